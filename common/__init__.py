@@ -1,0 +1,1 @@
+"""Small shared helpers: bus, codec, rate loop, config. No process logic."""

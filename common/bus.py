@@ -1,0 +1,217 @@
+"""The message bus: one Zenoh session per process, openpilot-style Pub/SubMaster helpers.
+
+Keys are `<rig prefix>/<topic>`, so two rigs share a LAN without hearing each other.
+Publishers use CongestionControl.DROP: a real-time publisher must never block on a slow or
+hung subscriber (a BLOCK put waited 5 s on a SIGSTOPped peer, see shared/NOTES.md).
+Consumers see what was lost as gaps in `seq`.
+
+Zenoh callbacks run on Zenoh's threads and must not block, so they only append the raw
+bytes with their receive time to a bounded deque. Decoding happens in `SubMaster.update()`,
+on the caller's thread.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import json
+import threading
+import time
+from collections.abc import Iterable
+
+import zenoh
+
+from teledemo.common.codec import CodecError, Message, decode, encode
+
+MSGPACK = zenoh.Encoding("application/msgpack")
+
+
+class BusConfigError(ValueError):
+    """The `zenoh:` section could not be turned into a Zenoh config."""
+
+
+def zenoh_config(section: dict | None) -> zenoh.Config:
+    """Build a Zenoh config from launch.yaml's `zenoh:` map (Zenoh's own JSON5 keys).
+
+    Empty means Zenoh's default: peer mode with multicast scouting, no router needed.
+    """
+    cfg = zenoh.Config()
+    for key, value in (section or {}).items():
+        try:
+            cfg.insert_json5(key, json.dumps(value))
+        except Exception as exc:
+            raise BusConfigError(f"zenoh.{key}: {exc}") from exc
+    return cfg
+
+
+class Bus:
+    """A process's Zenoh session plus its name and rig prefix."""
+
+    def __init__(self, process: str, prefix: str, zenoh_section: dict | None = None):
+        self.process = process
+        self.prefix = prefix.strip("/")
+        self.session = zenoh.open(zenoh_config(zenoh_section))
+
+    def key(self, topic: str) -> str:
+        return f"{self.prefix}/{topic}"
+
+    def topic(self, key: str) -> str:
+        return key[len(self.prefix) + 1 :] if key.startswith(self.prefix + "/") else key
+
+    def close(self) -> None:
+        self.session.close()
+
+
+class PubMaster:
+    """Publishes messages, filling in the envelope: seq per topic, src, stamp_ns."""
+
+    def __init__(self, bus: Bus, topics: Iterable[str] = ()):
+        self.bus = bus
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._seq: dict[str, int] = {}
+        for topic in topics:
+            self._publisher(topic)
+
+    def _publisher(self, topic: str) -> zenoh.Publisher:
+        pub = self._pubs.get(topic)
+        if pub is None:
+            pub = self.bus.session.declare_publisher(
+                self.bus.key(topic),
+                encoding=MSGPACK,
+                congestion_control=zenoh.CongestionControl.DROP,
+                express=True,
+            )
+            self._pubs[topic] = pub
+            self._seq[topic] = 0
+        return pub
+
+    def send(self, topic: str, msg: Message) -> Message:
+        """Publish msg on topic. A zero stamp_ns means "now"; a set one is kept."""
+        pub = self._publisher(topic)
+        self._seq[topic] += 1
+        msg.seq = self._seq[topic]
+        msg.src = self.bus.process
+        if not msg.stamp_ns:
+            msg.stamp_ns = time.time_ns()
+        pub.put(encode(msg))
+        return msg
+
+
+@dataclasses.dataclass
+class TopicStats:
+    received: int = 0
+    invalid: int = 0
+    dropped: int = 0
+    """Messages missing from seq gaps: lost on the bus or by a slow reader."""
+    overflow: int = 0
+    """Messages pushed out of our own bounded queue before update() read them."""
+    last_recv_ns: int = 0
+
+
+class SubMaster:
+    """Subscribes to topics and keeps, for each, the latest message and its receive time.
+
+    Topics may be Zenoh wildcards ("camera/*", "**"); messages are then filed under the
+    concrete topic they came on. Topics listed in `queued` must not be missed: every message
+    on them is also kept in order for `drain()`.
+    """
+
+    def __init__(
+        self,
+        bus: Bus,
+        topics: Iterable[str],
+        queued: Iterable[str] = (),
+        queue_size: int = 8192,
+        max_age_s: float = 0.5,
+    ):
+        self.bus = bus
+        self.max_age_s = max_age_s
+        self.latest: dict[str, Message] = {}
+        self.recv_ns: dict[str, int] = {}
+        self.stats: dict[str, TopicStats] = collections.defaultdict(TopicStats)
+        self.updated: set[str] = set()
+        self._last_seq: dict[tuple[str, str], int] = {}
+        self._wake = threading.Event()
+        self._subs = []
+        self._raw: list[tuple[collections.deque, bool, list[int]]] = []
+        self._queue: collections.deque[tuple[str, int, Message]] = collections.deque()
+        queued = set(queued)
+        for topic in list(topics) + [t for t in queued if t not in topics]:
+            self._subscribe(topic, topic in queued, queue_size if topic in queued else 256)
+
+    def _subscribe(self, topic: str, is_queued: bool, size: int) -> None:
+        raw: collections.deque = collections.deque(maxlen=size)
+        overflow = [0]
+        wake = self._wake
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if len(raw) == raw.maxlen:
+                overflow[0] += 1
+            raw.append((str(sample.key_expr), time.time_ns(), sample.payload.to_bytes()))
+            wake.set()
+
+        self._subs.append(self.bus.session.declare_subscriber(self.bus.key(topic), on_sample))
+        self._raw.append((raw, is_queued, overflow))
+
+    def update(self, timeout: float = 0.0) -> int:
+        """Decode what arrived; wait up to `timeout` seconds if nothing has. Returns count."""
+        if timeout > 0 and not any(raw for raw, _, _ in self._raw):
+            self._wake.wait(timeout)
+        self._wake.clear()
+        self.updated.clear()
+        n = 0
+        for raw, is_queued, overflow in self._raw:
+            while raw:
+                key, recv_ns, payload = raw.popleft()
+                topic = self.bus.topic(key)
+                stats = self.stats[topic]
+                if overflow[0]:
+                    stats.overflow += overflow[0]
+                    overflow[0] = 0
+                try:
+                    msg = decode(payload)
+                except CodecError:
+                    stats.invalid += 1
+                    continue
+                self._count_gap(topic, msg, stats)
+                stats.received += 1
+                stats.last_recv_ns = recv_ns
+                self.latest[topic] = msg
+                self.recv_ns[topic] = recv_ns
+                self.updated.add(topic)
+                if is_queued:
+                    self._queue.append((topic, recv_ns, msg))
+                n += 1
+        return n
+
+    def _count_gap(self, topic: str, msg: Message, stats: TopicStats) -> None:
+        key = (topic, msg.src)
+        last = self._last_seq.get(key)
+        if last is not None and msg.seq > last + 1:
+            stats.dropped += msg.seq - last - 1
+        self._last_seq[key] = msg.seq
+
+    def drain(self) -> list[tuple[str, int, Message]]:
+        """Every queued-topic message since the last drain, in arrival order."""
+        out = list(self._queue)
+        self._queue.clear()
+        return out
+
+    def __getitem__(self, topic: str) -> Message | None:
+        return self.latest.get(topic)
+
+    def age_s(self, topic: str) -> float:
+        recv = self.recv_ns.get(topic)
+        return float("inf") if recv is None else (time.time_ns() - recv) / 1e9
+
+    def fresh(self, topic: str, max_age_s: float | None = None) -> bool:
+        return self.age_s(topic) <= (self.max_age_s if max_age_s is None else max_age_s)
+
+    @property
+    def invalid_total(self) -> int:
+        return sum(s.invalid for s in self.stats.values())
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs.clear()

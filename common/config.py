@@ -1,0 +1,238 @@
+"""launch.yaml: loading, `--set` overrides, and typed config dataclasses with clear errors.
+
+Every error names the file and the dotted key, e.g.
+    launch.yaml: processes[2].restart: 'sometimes' is not one of always, on-failure, never
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
+import yaml
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A launch.yaml (or override) problem, with the file and key it is about."""
+
+
+@dataclasses.dataclass
+class RigConfig:
+    """Who this rig is: its name, the key prefix all its topics live under, its robot."""
+
+    name: str = "default"
+    prefix: str = "teledemo/default"
+    robot_type: str = "teledemo_sim_arm"
+    task: str = "pick up the red cube"
+    operator: str = ""
+
+
+@dataclasses.dataclass
+class ProcessSpec:
+    """One entry of `processes:`. Processes start in list order and stop in reverse."""
+
+    name: str
+    module: str = ""
+    restart: Literal["always", "on-failure", "never"] = "on-failure"
+    shutdown_on_exit: bool = False
+    """When this process exits by itself (the operator pressed Esc), stop the whole rig."""
+
+    def __post_init__(self) -> None:
+        self.module = self.module or self.name
+
+
+@dataclasses.dataclass
+class LaunchConfig:
+    path: str
+    rig: RigConfig
+    zenoh: dict
+    data_dir: str
+    processes: list[ProcessSpec]
+    sections: dict[str, dict]
+    raw: dict
+
+    def section(self, process: str) -> dict:
+        return self.sections.get(process) or {}
+
+
+TOP_LEVEL = ("rig", "zenoh", "data_dir", "processes")
+
+
+def _describe(value: Any) -> str:
+    return f"{value!r} ({type(value).__name__})"
+
+
+def _convert(value: Any, hint: Any, where: str) -> Any:
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for option in args:
+            if option is type(None):
+                continue
+            try:
+                return _convert(value, option, where)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0] if errors else f"{where}: bad value {_describe(value)}")
+    if origin is Literal:
+        if value not in args:
+            choices = ", ".join(str(a) for a in args)
+            raise ConfigError(f"{where}: {value!r} is not one of {choices}")
+        return value
+    if dataclasses.is_dataclass(hint):
+        return build(hint, value, where)
+    if origin is list:
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: expected a list, got {_describe(value)}")
+        return [_convert(v, args[0], f"{where}[{i}]") for i, v in enumerate(value)]
+    if origin is dict or hint is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a map, got {_describe(value)}")
+        if not args:
+            return dict(value)
+        return {str(k): _convert(v, args[1], f"{where}.{k}") for k, v in value.items()}
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {_describe(value)}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {_describe(value)}")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {_describe(value)}")
+        return value
+    if hint is str:
+        if not isinstance(value, (str, int, float)) or isinstance(value, bool):
+            raise ConfigError(f"{where}: expected a string, got {_describe(value)}")
+        return str(value)
+    return value
+
+
+def build(cls: type[T], data: Any, where: str) -> T:
+    """Build config dataclass `cls` from a YAML map, rejecting unknown keys and bad types."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a map, got {_describe(data)}")
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    hints = typing.get_type_hints(cls)
+    for key in data:
+        if key not in fields:
+            known = ", ".join(fields) or "none"
+            raise ConfigError(f"{where}.{key}: unknown key (known keys: {known})")
+    kwargs = {k: _convert(v, hints[k], f"{where}.{k}") for k, v in data.items()}
+    missing = [
+        name
+        for name, f in fields.items()
+        if name not in kwargs
+        and f.default is dataclasses.MISSING
+        and f.default_factory is dataclasses.MISSING
+    ]
+    if missing:
+        raise ConfigError(f"{where}.{missing[0]}: required key is missing")
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"{where}: {exc}") from exc
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """`a.b.c=value` -> (["a", "b", "c"], value parsed as YAML)."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected dotted.key=value")
+    key, raw = text.split("=", 1)
+    parts = key.strip().split(".")
+    if not all(parts):
+        raise ConfigError(f"--set {text!r}: empty part in key {key!r}")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"--set {text!r}: value is not valid YAML: {exc}") from exc
+    return parts, value
+
+
+def apply_override(data: dict, text: str) -> None:
+    parts, value = parse_override(text)
+    node: Any = data
+    for i, part in enumerate(parts[:-1]):
+        where = ".".join(parts[: i + 1])
+        if isinstance(node, list):
+            node = _list_item(node, part, where, text)
+            continue
+        if node.get(part) is None:
+            node[part] = {}
+        node = node[part]
+        if not isinstance(node, (dict, list)):
+            raise ConfigError(f"--set {text!r}: {where} is {_describe(node)}, not a map")
+    last = parts[-1]
+    if isinstance(node, list):
+        idx = _list_index(node, last, ".".join(parts), text)
+        node[idx] = value
+    else:
+        node[last] = value
+
+
+def _list_index(node: list, part: str, where: str, text: str) -> int:
+    if not part.isdigit() or int(part) >= len(node):
+        raise ConfigError(f"--set {text!r}: {where}: no list item {part!r}")
+    return int(part)
+
+
+def _list_item(node: list, part: str, where: str, text: str) -> Any:
+    return node[_list_index(node, part, where, text)]
+
+
+def load_launch(path: str | Path, overrides: list[str] = ()) -> LaunchConfig:
+    """Read launch.yaml, apply `--set` overrides, and check the rig-wide keys."""
+    path = Path(path)
+    name = str(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{name}: cannot read: {exc.strerror}") from exc
+    try:
+        data = yaml.safe_load(text) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{name}: not valid YAML: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{name}: the top level must be a map of keys")
+    for text_override in overrides:
+        apply_override(data, text_override)
+    return launch_from_dict(data, name)
+
+
+def launch_from_dict(data: dict, name: str) -> LaunchConfig:
+    rig = build(RigConfig, data.get("rig"), f"{name}: rig")
+    zenoh_section = data.get("zenoh") or {}
+    if not isinstance(zenoh_section, dict):
+        raise ConfigError(f"{name}: zenoh: expected a map of Zenoh config keys")
+    data_dir = _convert(data.get("data_dir", "data"), str, f"{name}: data_dir")
+    procs_raw = data.get("processes")
+    if not isinstance(procs_raw, list) or not procs_raw:
+        raise ConfigError(f"{name}: processes: expected a non-empty list of processes")
+    processes = [build(ProcessSpec, p, f"{name}: processes[{i}]") for i, p in enumerate(procs_raw)]
+    seen: set[str] = set()
+    for i, spec in enumerate(processes):
+        if spec.name in seen:
+            raise ConfigError(f"{name}: processes[{i}].name: {spec.name!r} is listed twice")
+        if spec.name in TOP_LEVEL:
+            raise ConfigError(f"{name}: processes[{i}].name: {spec.name!r} is a reserved key")
+        seen.add(spec.name)
+    for key, value in data.items():
+        if key not in TOP_LEVEL and key not in seen:
+            known = ", ".join(list(TOP_LEVEL) + sorted(seen))
+            raise ConfigError(f"{name}: {key}: not a process name or rig key (known: {known})")
+        if key in seen and value is not None and not isinstance(value, dict):
+            raise ConfigError(f"{name}: {key}: a process section must be a map")
+    sections = {k: v or {} for k, v in data.items() if k in seen}
+    return LaunchConfig(name, rig, zenoh_section, data_dir, processes, sections, data)

@@ -1,0 +1,107 @@
+"""What every process shares: argument parsing, its bus, heartbeats and a clean stop."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import time
+from typing import TypeVar
+
+from teledemo.common.bus import Bus, BusConfigError, PubMaster
+from teledemo.common.config import ConfigError, LaunchConfig, build, load_launch
+from teledemo.common.rate import Ratekeeper
+from teledemo.schemas import Heartbeat, topics
+
+T = TypeVar("T")
+_PAGE = os.sysconf("SC_PAGE_SIZE")
+
+
+class Node:
+    """A running process. `running` turns False on SIGTERM or SIGINT; loops check it."""
+
+    def __init__(self, name: str, launch: LaunchConfig):
+        self.name = name
+        self.launch = launch
+        self.log = logging.getLogger(name)
+        self.running = True
+        signal.signal(signal.SIGTERM, self._stop)
+        signal.signal(signal.SIGINT, self._stop)
+        try:
+            self.bus = Bus(name, launch.rig.prefix, launch.zenoh)
+        except BusConfigError as exc:
+            raise ConfigError(f"{launch.path}: {exc}") from exc
+        self.pm = PubMaster(self.bus)
+        self._next_heartbeat = 0.0
+        self._cpu_mark = (time.monotonic(), time.process_time())
+
+    def _stop(self, signum: int, _frame: object) -> None:
+        self.log.info("got %s, stopping", signal.Signals(signum).name)
+        self.running = False
+
+    def heartbeat(self, rk: Ratekeeper | None = None, invalid_messages: int = 0) -> None:
+        """Publish a heartbeat if a second has passed since the last one."""
+        now = time.monotonic()
+        if now < self._next_heartbeat:
+            return
+        self._next_heartbeat = now + 1.0
+        wall0, cpu0 = self._cpu_mark
+        cpu = time.process_time()
+        cpu_percent = 100.0 * (cpu - cpu0) / max(now - wall0, 1e-6)
+        self._cpu_mark = (now, cpu)
+        with open("/proc/self/statm") as f:
+            rss = int(f.read().split()[1]) * _PAGE
+        self.pm.send(
+            topics.heartbeat_topic(self.name),
+            Heartbeat(
+                process=self.name,
+                pid=os.getpid(),
+                loop_hz=rk.rate_hz if rk else 0.0,
+                overruns=rk.overruns if rk else 0,
+                jitter_ms=rk.jitter_ms if rk else 0.0,
+                cpu_percent=cpu_percent,
+                rss_bytes=rss,
+                invalid_messages=invalid_messages,
+            ),
+        )
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+def start(default_name: str, config_cls: type[T], argv: list[str] | None = None) -> tuple[Node, T]:
+    """Parse a process's command line, load its launch.yaml section and open its bus.
+
+    Exits with status 2 and a message naming the file and key when the config is bad.
+    """
+    parser = argparse.ArgumentParser(
+        prog=f"python -m teledemo.processes.{default_name}",
+        description=(config_cls.__doc__ or "").strip().splitlines()[0]
+        if config_cls.__doc__
+        else None,
+    )
+    parser.add_argument(
+        "--config", default="launch.yaml", help="launch file (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--name", default=default_name, help="process name: its section in the file"
+    )
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a setting"
+    )
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=os.environ.get("TELEDEMO_LOG", "INFO"),
+        format="%(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        launch = load_launch(args.config, args.set)
+        config = build(config_cls, launch.section(args.name), f"{launch.path}: {args.name}")
+        node = Node(args.name, launch)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    return node, config

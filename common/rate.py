@@ -1,0 +1,62 @@
+"""Fixed-rate loops that measure themselves (openpilot's Ratekeeper, with jitter stats)."""
+
+from __future__ import annotations
+
+import collections
+import math
+import time
+
+
+class Ratekeeper:
+    """Sleeps so that successive `keep_time()` calls are one period apart.
+
+    An iteration that misses its deadline is counted as an overrun; one that misses it by
+    more than a whole period restarts the schedule from now instead of bursting to catch up.
+    """
+
+    def __init__(self, rate_hz: float, window: int = 300):
+        if not (rate_hz > 0 and math.isfinite(rate_hz)):
+            raise ValueError(f"rate must be a positive number of Hz, got {rate_hz!r}")
+        self.period = 1.0 / rate_hz
+        self.overruns = 0
+        self.frame = 0
+        self._next = time.monotonic() + self.period
+        self._last = None
+        self._periods: collections.deque[float] = collections.deque(maxlen=window)
+
+    def keep_time(self) -> bool:
+        """Wait for the next tick. Returns True when this iteration overran."""
+        self.frame += 1
+        now = time.monotonic()
+        remaining = self._next - now
+        lagged = remaining < 0
+        if remaining > 0:
+            time.sleep(remaining)
+        if lagged:
+            self.overruns += 1
+        if remaining < -self.period:
+            self._next = time.monotonic() + self.period
+        else:
+            self._next += self.period
+        tick = time.monotonic()
+        if self._last is not None:
+            self._periods.append(tick - self._last)
+        self._last = tick
+        return lagged
+
+    @property
+    def mean_period(self) -> float:
+        return sum(self._periods) / len(self._periods) if self._periods else self.period
+
+    @property
+    def rate_hz(self) -> float:
+        return 1.0 / self.mean_period if self.mean_period > 0 else 0.0
+
+    @property
+    def jitter_ms(self) -> float:
+        """Standard deviation of the measured period, in milliseconds."""
+        n = len(self._periods)
+        if n < 2:
+            return 0.0
+        mean = self.mean_period
+        return 1000.0 * math.sqrt(sum((p - mean) ** 2 for p in self._periods) / (n - 1))

@@ -1,0 +1,29 @@
+"""Message schemas and topic names: the one place every message type is defined."""
+
+from teledemo.schemas import topics
+from teledemo.schemas.messages import (
+    CameraFrame,
+    EpisodeControl,
+    EpisodeStatus,
+    Heartbeat,
+    InputState,
+    RobotCommand,
+    RobotState,
+    SimState,
+)
+
+SCHEMA_VERSION = 1
+"""The version of the whole message set, recorded in episode metadata."""
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "CameraFrame",
+    "EpisodeControl",
+    "EpisodeStatus",
+    "Heartbeat",
+    "InputState",
+    "RobotCommand",
+    "RobotState",
+    "SimState",
+    "topics",
+]

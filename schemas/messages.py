@@ -1,0 +1,166 @@
+"""Every message type teledemo sends, each defined once with its version.
+
+Bump VERSION when a field changes meaning or shape: old readers then refuse new data with
+a clear CodecError instead of misreading it. Topics (keys under the rig prefix) are in
+schemas/topics.py.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import field
+
+import numpy as np
+
+from teledemo.common.codec import Message, register
+
+
+def _empty() -> np.ndarray:
+    return np.zeros(0)
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class InputState(Message):
+    """One device's state. Axes are normalized to [-1, 1]; buttons are held (True) or not."""
+
+    SCHEMA = "input_state"
+    VERSION = 1
+
+    device: str
+    connected: bool = True
+    axes: dict[str, float] = field(default_factory=dict)
+    buttons: dict[str, bool] = field(default_factory=dict)
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class RobotCommand(Message):
+    """What the robot should do next. `mode` says which of the fields is in force.
+
+    ee_delta: [dx, dy, dz, droll, dpitch, dyaw] in metres and radians, in the base frame,
+    to add to the end-effector target this control tick. gripper: 0 open .. 1 closed.
+    joint_target: absolute joint positions (radians). base_velocity: [v m/s, w rad/s].
+    """
+
+    SCHEMA = "robot_command"
+    VERSION = 1
+    MODES = ("ee_delta", "joint_target", "base_velocity")
+
+    mode: str
+    ee_delta: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    gripper: float = 0.0
+    joint_target: np.ndarray = field(default_factory=_empty)
+    base_velocity: np.ndarray = field(default_factory=lambda: np.zeros(2))
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class RobotState(Message):
+    """Measured robot state, stamped when it was read. ee_quat is [w, x, y, z].
+
+    base_pose is [x, y, yaw] for mobile robots and empty for fixed ones.
+    """
+
+    SCHEMA = "robot_state"
+    VERSION = 1
+
+    robot_type: str
+    joint_names: list[str]
+    joint_pos: np.ndarray
+    joint_vel: np.ndarray
+    ee_pos: np.ndarray
+    ee_quat: np.ndarray
+    gripper: float
+    base_pose: np.ndarray = field(default_factory=_empty)
+    rejected_commands: int = 0
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class SimState(Message):
+    """What a sim camera needs to render the scene exactly as the robot saw it."""
+
+    SCHEMA = "sim_state"
+    VERSION = 1
+
+    model: str
+    sim_time: float
+    qpos: np.ndarray
+    mocap_pos: np.ndarray = field(default_factory=_empty)
+    mocap_quat: np.ndarray = field(default_factory=_empty)
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class CameraFrame(Message):
+    """One JPEG frame. stamp_ns is the capture time (for sim: the sim state's stamp).
+
+    intrinsics: [fx, fy, cx, cy] in pixels.
+    """
+
+    SCHEMA = "camera_frame"
+    VERSION = 1
+
+    camera: str
+    width: int
+    height: int
+    jpeg: bytes
+    intrinsics: np.ndarray
+    frame_index: int = 0
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class EpisodeControl(Message):
+    """A request to the logger (and the sim, for reset).
+
+    action: start | stop | discard | label | reset. success labels the episode for
+    stop and label; None leaves it unlabelled.
+    """
+
+    SCHEMA = "episode_control"
+    VERSION = 1
+    ACTIONS = ("start", "stop", "discard", "label", "reset")
+
+    action: str
+    task: str = ""
+    success: bool | None = None
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class EpisodeStatus(Message):
+    """The logger's answer to each control event, and a 1 Hz reminder of its state.
+
+    state: idle | recording | saved | discarded | error.
+    """
+
+    SCHEMA = "episode_status"
+    VERSION = 1
+
+    state: str
+    episode_index: int = -1
+    path: str = ""
+    task: str = ""
+    duration_s: float = 0.0
+    message: str = ""
+    finalize_ms: float = 0.0
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class Heartbeat(Message):
+    """Once a second from every process: is it alive, and is its loop keeping time."""
+
+    SCHEMA = "heartbeat"
+    VERSION = 1
+
+    process: str
+    pid: int
+    loop_hz: float
+    overruns: int
+    jitter_ms: float
+    cpu_percent: float
+    rss_bytes: int
+    invalid_messages: int = 0

@@ -1,0 +1,19 @@
+"""Topic names, relative to the rig prefix (the full key is `<prefix>/<topic>`)."""
+
+ROBOT_COMMAND = "robot/command"
+ROBOT_STATE = "robot/state"
+SIM_STATE = "sim/state"
+EPISODE_CONTROL = "episode/control"
+EPISODE_STATUS = "episode/status"
+
+
+def input_topic(device: str) -> str:
+    return f"input/{device}"
+
+
+def camera_topic(camera: str) -> str:
+    return f"camera/{camera}"
+
+
+def heartbeat_topic(process: str) -> str:
+    return f"heartbeat/{process}"

@@ -1,0 +1,1 @@
+"""Command-line tools: the teledemo command, supervisor, inspect."""

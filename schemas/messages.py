@@ -11,7 +11,6 @@ import dataclasses
 from dataclasses import field
 
 import numpy as np
-
 from teledemo.common.codec import Message, register
 
 

@@ -1,0 +1,71 @@
+# The default rig: a simulated arm with two cameras, driven from the keyboard (X11).
+# Processes start in this order and stop in reverse: input first, logger last, so an
+# open episode is always closed cleanly. Each process reads the section named after it.
+# Any key can be overridden: teledemo launch launch.yaml --set input.device=scripted
+
+rig:
+  name: default
+  prefix: teledemo/default      # every topic is <prefix>/<topic>; one prefix per rig on a LAN
+  robot_type: teledemo_sim_arm
+  task: pick up the red cube
+  operator: ""
+
+# Zenoh's own config keys. Empty: peer mode with multicast scouting, no router needed.
+zenoh: {}
+
+data_dir: data
+
+processes:
+  - name: logger
+    restart: always
+  - name: monitor
+    restart: on-failure
+  - name: sim_robot
+    restart: on-failure
+  - name: camera_front          # one process per camera: each renders on its own core
+    module: cameras
+    restart: on-failure
+  - name: camera_wrist
+    module: cameras
+    restart: on-failure
+  - name: mapper
+    restart: on-failure
+  - name: input
+    restart: on-failure
+    shutdown_on_exit: true      # Esc on the keyboard ends the session
+
+logger:
+  max_episodes: 0
+
+monitor:
+  log_interval_s: 10
+
+sim_robot:
+  model: arm_table
+  rate_hz: 30
+  physics_hz: 480
+  command_timeout_s: 0.2
+
+camera_front:
+  model: arm_table
+  cameras:
+    - {name: front, width: 640, height: 480, rate_hz: 30, jpeg_quality: 90}
+
+camera_wrist:
+  model: arm_table
+  cameras:
+    - {name: wrist, width: 640, height: 480, rate_hz: 30, jpeg_quality: 90}
+
+mapper:
+  mode: cartesian-delta
+  rate_hz: 30
+  pos_scale: 0.25               # m/s at full deflection
+  rot_scale: 1.0                # rad/s at full deflection
+  deadman: true                 # hold space (keyboard) to move
+
+input:
+  device: keyboard              # keyboard | scripted
+  rate_hz: 30
+  scripted:
+    episodes: 0
+    wait_for: [robot/state, episode/status, camera/front, camera/wrist]

@@ -1,0 +1,38 @@
+"""The `teledemo` command."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from teledemo.tools import inspect_episodes, launch
+
+COMMANDS = {
+    "launch": (
+        launch,
+        "run every process of launch.yaml, restart them by policy, stop them in order",
+    ),
+    "inspect": (
+        inspect_episodes,
+        "show an episode's topics, counts, rates, camera gaps and metadata",
+    ),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="teledemo",
+        description="Teleoperate a robot and record synchronized demonstration episodes.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=(module.__doc__ or help_text).strip())
+        p.formatter_class = argparse.RawDescriptionHelpFormatter
+        module.add_arguments(p)
+        p.set_defaults(run=module.run)
+    args = parser.parse_args(argv)
+    return args.run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

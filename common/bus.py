@@ -20,6 +20,7 @@ import time
 from collections.abc import Iterable
 
 import zenoh
+
 from teledemo.common.codec import CodecError, Message, decode, encode
 
 MSGPACK = zenoh.Encoding("application/msgpack")

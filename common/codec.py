@@ -10,6 +10,7 @@ exact version raises CodecError, the one error type subscribers count and drop.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import types
 import typing
 from typing import Any, TypeVar
@@ -120,6 +121,13 @@ def _type_ok(value: Any, hint: Any) -> bool:
     return True
 
 
+@functools.cache
+def _layout(cls: type[Message]) -> tuple[dict[str, Any], frozenset[str]]:
+    """Type hints and body field names of a schema, computed once (hints are slow)."""
+    fields = frozenset(f.name for f in dataclasses.fields(cls) if f.name not in ENVELOPE_FIELDS)
+    return typing.get_type_hints(cls), fields
+
+
 def decode(payload: bytes, expect: type[Message] | None = None) -> Message:
     """Decode one payload; `expect` also rejects a valid message of another schema."""
     try:
@@ -141,8 +149,7 @@ def decode(payload: bytes, expect: type[Message] | None = None) -> Message:
     body = env["body"]
     if not isinstance(body, dict):
         raise CodecError(f"{name}: body is not a map")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name for f in dataclasses.fields(cls) if f.name not in ENVELOPE_FIELDS}
+    hints, fields = _layout(cls)
     if set(body) != fields:
         missing, extra = fields - set(body), set(body) - fields
         raise CodecError(f"{name}: missing fields {sorted(missing)}, unknown {sorted(extra)}")

@@ -10,14 +10,17 @@ import time
 class Ratekeeper:
     """Sleeps so that successive `keep_time()` calls are one period apart.
 
-    An iteration that misses its deadline is counted as an overrun; one that misses it by
-    more than a whole period restarts the schedule from now instead of bursting to catch up.
+    An iteration that misses its deadline by over 10% of a period is an overrun. A short
+    stall (this VM pauses up to ~80 ms now and then) is caught up by running the next
+    ticks back to back, so a 30 Hz loop still gives 30 ticks a second; a stall longer than
+    `max_catch_up` periods restarts the schedule from now instead.
     """
 
-    def __init__(self, rate_hz: float, window: int = 300):
+    def __init__(self, rate_hz: float, window: int = 300, max_catch_up: int = 5):
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ValueError(f"rate must be a positive number of Hz, got {rate_hz!r}")
         self.period = 1.0 / rate_hz
+        self.max_catch_up = max_catch_up
         self.overruns = 0
         self.frame = 0
         self._next = time.monotonic() + self.period
@@ -29,12 +32,12 @@ class Ratekeeper:
         self.frame += 1
         now = time.monotonic()
         remaining = self._next - now
-        lagged = remaining < 0
+        lagged = remaining < -0.1 * self.period
         if remaining > 0:
             time.sleep(remaining)
         if lagged:
             self.overruns += 1
-        if remaining < -self.period:
+        if remaining < -self.max_catch_up * self.period:
             self._next = time.monotonic() + self.period
         else:
             self._next += self.period

@@ -21,6 +21,7 @@ os.environ.setdefault("LP_NUM_THREADS", "0")
 import cv2  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+
 from teledemo.common import node as node_lib  # noqa: E402
 from teledemo.common.bus import SubMaster  # noqa: E402
 from teledemo.processes.sim_model import load_model  # noqa: E402
@@ -46,6 +47,8 @@ class CamerasConfig:
     cameras: list[CameraSpec] = dataclasses.field(default_factory=lambda: [CameraSpec("front")])
     shadows: bool = False
     reflections: bool = False
+    max_backlog: int = 30
+    """Sim states waiting to be rendered before the oldest are dropped (and counted)."""
 
 
 CONFIG_CLASS = CamerasConfig
@@ -100,34 +103,35 @@ def main(argv: list[str] | None = None) -> None:
     model = load_model(cfg.model)
     data = mujoco.MjData(model)
     cams = [SimCamera(model, spec, cfg) for spec in cfg.cameras]
-    sm = SubMaster(node.bus, [topics.SIM_STATE])
+    # Queued, not latest-only: after a stall (this VM pauses now and then) the backlog is
+    # rendered late rather than skipped, so no state goes without its frames.
+    sm = SubMaster(node.bus, [], queued=[topics.SIM_STATE], queue_size=cfg.max_backlog)
     node.log.info(
         "rendering %s",
         ", ".join(f"{c.name} {c.width}x{c.height}@{c.rate_hz:g}" for c in cfg.cameras),
     )
-    last_seq = None
     while node.running:
         sm.update(timeout=0.1)
-        state = sm[topics.SIM_STATE]
         node.heartbeat(invalid_messages=sm.invalid_total)
-        if not isinstance(state, SimState) or state.seq == last_seq:
-            continue
-        last_seq = state.seq
-        if state.qpos.shape != (model.nq,):
-            node.log.warning(
-                "sim state has %s qpos, model has %d: dropped", state.qpos.shape, model.nq
-            )
-            continue
-        data.qpos[:] = state.qpos
-        data.time = state.sim_time
-        if model.nmocap and state.mocap_pos.size == 3 * model.nmocap:
-            data.mocap_pos[:] = state.mocap_pos.reshape(-1, 3)
-            data.mocap_quat[:] = state.mocap_quat.reshape(-1, 4)
-        mujoco.mj_kinematics(model, data)
-        mujoco.mj_camlight(model, data)
-        for cam in cams:
-            if cam.due(state.sim_time):
-                node.pm.send(topics.camera_topic(cam.spec.name), cam.render(data, state.stamp_ns))
+        for _topic, _recv_ns, state in sm.drain():
+            if not isinstance(state, SimState):
+                continue
+            if state.qpos.shape != (model.nq,):
+                node.log.warning(
+                    "sim state has %s qpos, model has %d: dropped", state.qpos.shape, model.nq
+                )
+                continue
+            data.qpos[:] = state.qpos
+            data.time = state.sim_time
+            if model.nmocap and state.mocap_pos.size == 3 * model.nmocap:
+                data.mocap_pos[:] = state.mocap_pos.reshape(-1, 3)
+                data.mocap_quat[:] = state.mocap_quat.reshape(-1, 4)
+            mujoco.mj_kinematics(model, data)
+            mujoco.mj_camlight(model, data)
+            for cam in cams:
+                if cam.due(state.sim_time):
+                    frame = cam.render(data, state.stamp_ns)
+                    node.pm.send(topics.camera_topic(cam.spec.name), frame)
     node.close()
 
 

@@ -14,6 +14,7 @@ import time
 from typing import Literal
 
 import numpy as np
+
 from teledemo.common import node as node_lib
 from teledemo.common.bus import SubMaster
 from teledemo.common.node import Node
@@ -96,7 +97,11 @@ CONFIG_CLASS = InputConfig
 
 
 class KeyboardDevice:
-    """Tracks which keys are held (press and release events) from an X11 listener."""
+    """Tracks which keys are held (press and release events) from an X11 listener.
+
+    A tap shorter than one tick still shows as pressed in the next read, so quick
+    presses of Enter or Esc are never lost between two samples.
+    """
 
     def __init__(self, cfg: KeyboardConfig):
         from pynput import keyboard  # needs an X server: import only for this backend
@@ -104,6 +109,7 @@ class KeyboardDevice:
         self.cfg = cfg
         self._keyboard = keyboard
         self._held: set[str] = set()
+        self._tapped: set[str] = set()
         self._lock = threading.Lock()
         self.listener = keyboard.Listener(on_press=self._on_press, on_release=self._on_release)
         self.listener.start()
@@ -121,6 +127,7 @@ class KeyboardDevice:
         if name:
             with self._lock:
                 self._held.add(name)
+                self._tapped.add(name)
 
     def _on_release(self, key: object) -> None:
         name = self._name(key)
@@ -130,7 +137,8 @@ class KeyboardDevice:
 
     def read(self) -> InputState:
         with self._lock:
-            held = set(self._held)
+            held = self._held | self._tapped
+            self._tapped = set()
         axes = {
             axis: float((plus in held) - (minus in held))
             for axis, (plus, minus) in self.cfg.axes.items()
@@ -184,10 +192,14 @@ class ScriptedOperator:
 
     def wait_ready(self) -> bool:
         deadline = time.monotonic() + self.cfg.wait_timeout_s
+        next_report = time.monotonic() + 5.0
         while self.node.running and time.monotonic() < deadline:
             missing = [t for t in self.cfg.wait_for if not self.sm.fresh(t, 2.0)]
             if not missing:
                 return True
+            if time.monotonic() > next_report:
+                self.node.log.info("waiting for %s", ", ".join(missing))
+                next_report += 5.0
             self.tick({"gripper": 0.0})
         if self.node.running:
             self.node.log.error("gave up waiting for %s", ", ".join(missing))
@@ -231,9 +243,15 @@ class ScriptedOperator:
         cube = np.array(self.cfg.cube_pos, dtype=float)
         self.control("reset")
         self.hold(self.cfg.pause_s, 0.0)
-        self.statuses.clear()
-        self.control("start", task=self.task)
-        answer = self.wait_status({"recording", "error"}, 5.0)
+        answer = None
+        for _attempt in range(5):  # control events ride a best-effort bus: ask again
+            self.statuses.clear()
+            self.control("start", task=self.task)
+            answer = self.wait_status({"recording", "error"}, 1.5)
+            if answer is not None:
+                break
+        if answer is not None and "already recording" in answer.message:
+            answer.state = "recording"  # an earlier attempt got through
         if answer is None or answer.state != "recording":
             why = answer.message if answer else "no answer from the logger"
             self.node.log.warning("episode not started: %s", why)
@@ -243,6 +261,8 @@ class ScriptedOperator:
         self.hold(self.cfg.grasp_dwell_s, 1.0)
         ok &= self.move_to(cube + [0, 0, self.cfg.lift_height], 1.0)
         self.hold(0.3, 1.0)
+        if not self.node.running:
+            return False  # stopped mid-episode: the logger closes it as a shutdown
         state = self.sm[topics.ROBOT_STATE]
         # Fingers stopped part-way closed: something (the cube) is between them.
         holding = isinstance(state, RobotState) and 0.2 < state.gripper < 0.9

@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
+
 from teledemo.common import node as node_lib
 from teledemo.common.bus import SubMaster, TopicStats
 from teledemo.common.codec import Message

@@ -13,6 +13,7 @@ import math
 from typing import Literal
 
 import numpy as np
+
 from teledemo.common import node as node_lib
 from teledemo.common.bus import SubMaster
 from teledemo.common.rate import Ratekeeper

@@ -14,6 +14,7 @@ import time
 
 import mujoco
 import numpy as np
+
 from teledemo.common import node as node_lib
 from teledemo.common.bus import SubMaster
 from teledemo.common.rate import Ratekeeper

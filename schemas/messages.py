@@ -11,6 +11,7 @@ import dataclasses
 from dataclasses import field
 
 import numpy as np
+
 from teledemo.common.codec import Message, register
 
 

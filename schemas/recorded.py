@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 from foxglove.messages import CompressedImage, Timestamp
+
 from teledemo.common.codec import Message
 from teledemo.schemas.messages import CameraFrame
 

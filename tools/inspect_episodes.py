@@ -14,6 +14,7 @@ from pathlib import Path
 
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
+
 from teledemo.schemas.recorded import IMAGE_SCHEMA
 
 

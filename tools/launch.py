@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import yaml
+
 from teledemo.common.bus import Bus, BusConfigError, SubMaster
 from teledemo.common.config import ConfigError, LaunchConfig, ProcessSpec, build, load_launch
 from teledemo.schemas import EpisodeStatus, topics

@@ -1,0 +1,87 @@
+"""Shared fixtures. Every Zenoh session in these tests talks over loopback only: a router
+session listening on 127.0.0.1 and clients connected to it, multicast scouting off."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from teledemo.common.bus import zenoh_config
+
+REPO = Path(__file__).resolve().parent.parent
+LAUNCH = REPO / "launch.yaml"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def zenoh_loopback() -> dict:
+    """A Zenoh router on 127.0.0.1; returns the `zenoh:` section that connects to it."""
+    port = free_port()
+    router = zenoh.open(
+        zenoh_config(
+            {
+                "mode": "router",
+                "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+                "scouting": {"multicast": {"enabled": False}},
+            }
+        )
+    )
+    yield {
+        "mode": "client",
+        "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+        "scouting": {"multicast": {"enabled": False}},
+    }
+    router.close()
+
+
+def zenoh_override(section: dict) -> str:
+    return "zenoh=" + json.dumps(section)
+
+
+@pytest.fixture
+def prefix(request) -> str:
+    """A rig prefix of this test's own, so no two tests hear each other."""
+    return f"teledemo/test/{request.node.name[:40]}_{os.getpid()}"
+
+
+@pytest.fixture
+def xvfb():
+    """A real X server on a free display; yields its DISPLAY value."""
+    if not shutil.which("Xvfb") or not shutil.which("xdotool"):
+        pytest.fail("Xvfb and xdotool are needed (apt-get install xvfb xdotool)")
+    for num in range(90, 120):
+        if not Path(f"/tmp/.X11-unix/X{num}").exists() and not Path(f"/tmp/.X{num}-lock").exists():
+            break
+    display = f":{num}"
+    proc = subprocess.Popen(
+        ["Xvfb", display, "-screen", "0", "640x480x24", "-nolisten", "tcp"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 10
+    while not Path(f"/tmp/.X11-unix/X{num}").exists():
+        if time.monotonic() > deadline or proc.poll() is not None:
+            proc.kill()
+            pytest.fail(f"Xvfb {display} did not start")
+        time.sleep(0.05)
+    yield display
+    proc.terminate()
+    proc.wait(timeout=5)
+
+
+def process_cmd(module: str, *args: str) -> list[str]:
+    return [sys.executable, "-m", f"teledemo.processes.{module}", "--config", str(LAUNCH), *args]

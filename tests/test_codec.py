@@ -1,0 +1,169 @@
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from teledemo.common.bus import Bus, PubMaster, SubMaster
+from teledemo.common.codec import CodecError, decode, encode, registered_schemas
+from teledemo.schemas import (
+    CameraFrame,
+    EpisodeControl,
+    EpisodeStatus,
+    Heartbeat,
+    InputState,
+    RobotCommand,
+    RobotState,
+    SimState,
+)
+
+SAMPLES = [
+    InputState(device="keyboard", axes={"x": 1.0, "y": -0.5}, buttons={"enable": True}),
+    RobotCommand(mode="ee_delta", ee_delta=np.arange(6, dtype=np.float64) / 7, gripper=0.5),
+    RobotCommand(mode="joint_target", joint_target=np.array([0.1, -0.2], dtype=np.float32)),
+    RobotState(
+        robot_type="arm",
+        joint_names=["a", "b"],
+        joint_pos=np.array([0.5, -1.25]),
+        joint_vel=np.zeros(2),
+        ee_pos=np.array([0.3, 0.0, 0.2]),
+        ee_quat=np.array([1.0, 0, 0, 0]),
+        gripper=0.25,
+        base_pose=np.array([1.0, 2.0, 0.5]),
+    ),
+    SimState(model="arm_table", sim_time=1.5, qpos=np.linspace(0, 1, 15)),
+    CameraFrame(
+        camera="front",
+        width=4,
+        height=2,
+        jpeg=os.urandom(100),
+        intrinsics=np.array([500.0, 500.0, 2.0, 1.0]),
+    ),
+    EpisodeControl(action="stop", success=True),
+    EpisodeControl(action="start", task="pick", success=None),
+    EpisodeStatus(state="saved", episode_index=3, path="/x.mcap", finalize_ms=2.5),
+    Heartbeat(
+        process="p", pid=1, loop_hz=30.0, overruns=0, jitter_ms=0.1, cpu_percent=1.0, rss_bytes=9
+    ),
+]
+
+
+def _equal(a, b) -> bool:
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            if not (isinstance(y, np.ndarray) and x.dtype == y.dtype and x.shape == y.shape):
+                return False
+            if not np.array_equal(x, y):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
+def test_every_schema_has_a_sample():
+    assert {type(s) for s in SAMPLES} == set(registered_schemas().values())
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda m: m.SCHEMA)
+def test_round_trip(msg):
+    msg.seq, msg.stamp_ns, msg.src = 42, 1_700_000_000_123_456_789, "tester"
+    out = decode(encode(msg))
+    assert type(out) is type(msg)
+    assert _equal(out, msg)
+    assert (out.seq, out.stamp_ns, out.src) == (42, 1_700_000_000_123_456_789, "tester")
+
+
+def test_numpy_dtype_and_shape_survive():
+    arr = np.arange(24, dtype=np.int16).reshape(2, 3, 4)
+    out = decode(encode(SimState(model="m", sim_time=0.0, qpos=arr)))
+    assert out.qpos.dtype == np.int16 and out.qpos.shape == (2, 3, 4)
+    assert np.array_equal(out.qpos, arr)
+
+
+def test_truncated_payloads_raise_codec_error():
+    payload = encode(SAMPLES[3])
+    for cut in (1, 10, len(payload) // 2, len(payload) - 1):
+        with pytest.raises(CodecError):
+            decode(payload[:cut])
+
+
+def test_random_bytes_raise_codec_error():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        with pytest.raises(CodecError):
+            decode(rng.bytes(int(rng.integers(0, 300))))
+
+
+def test_wrong_schema_and_version():
+    payload = encode(SAMPLES[0])
+    with pytest.raises(CodecError, match="expected schema 'robot_state'"):
+        decode(payload, expect=RobotState)
+    env = msgpack.unpackb(payload)
+    env["version"] = 99
+    with pytest.raises(CodecError, match="version 99"):
+        decode(msgpack.packb(env))
+    env["version"] = 1
+    env["schema"] = "no_such_schema"
+    with pytest.raises(CodecError, match="unknown schema"):
+        decode(msgpack.packb(env))
+
+
+def test_missing_extra_and_mistyped_fields():
+    env = msgpack.unpackb(encode(SAMPLES[0]))
+    del env["body"]["axes"]
+    with pytest.raises(CodecError, match="missing fields"):
+        decode(msgpack.packb(env))
+    env = msgpack.unpackb(encode(SAMPLES[0]))
+    env["body"]["device"] = 5
+    with pytest.raises(CodecError, match="device"):
+        decode(msgpack.packb(env))
+
+
+def test_subscriber_survives_garbage_burst(zenoh_loopback, prefix):
+    pub_bus = Bus("garbage", prefix, zenoh_loopback)
+    sub_bus = Bus("listener", prefix, zenoh_loopback)
+    sm = SubMaster(sub_bus, ["robot/state"])
+    pm = PubMaster(pub_bus)
+    raw = pub_bus.session.declare_publisher(pub_bus.key("robot/state"))
+    time.sleep(0.5)  # let the subscription reach the publisher
+    rng = np.random.default_rng(1)
+    for i in range(100):
+        raw.put(rng.bytes(64) if i % 2 else b"")
+        time.sleep(0.001)
+    pm.send("robot/state", SAMPLES[3])
+    deadline = time.monotonic() + 5
+    while sm["robot/state"] is None and time.monotonic() < deadline:
+        sm.update(timeout=0.1)
+    assert isinstance(sm["robot/state"], RobotState)
+    assert sm.stats["robot/state"].invalid == 100
+    assert sm.stats["robot/state"].received == 1
+    assert sm.fresh("robot/state", 2.0)
+    sm.close()
+    pub_bus.close()
+    sub_bus.close()
+
+
+def test_seq_gaps_are_counted_as_drops(zenoh_loopback, prefix):
+    bus = Bus("p", prefix, zenoh_loopback)
+    sm = SubMaster(bus, ["t"], queued=["t"])
+    pm = PubMaster(bus)
+    time.sleep(0.3)
+    msg = EpisodeControl(action="reset")
+    for i in range(10):
+        pm._seq["t"] = pm._seq.get("t", 0) + (2 if i == 5 else 0)  # skip one seq number
+        pm.send("t", msg)
+        time.sleep(0.005)
+    deadline = time.monotonic() + 5
+    got = []
+    while len(got) < 10 and time.monotonic() < deadline:
+        sm.update(timeout=0.1)
+        got += sm.drain()
+    assert len(got) == 10
+    assert sm.stats["t"].dropped == 2
+    sm.close()
+    bus.close()

@@ -51,6 +51,7 @@ class Bus:
         self.process = process
         self.prefix = prefix.strip("/")
         self.session = zenoh.open(zenoh_config(zenoh_section))
+        self._submasters: list[SubMaster] = []
 
     def key(self, topic: str) -> str:
         return f"{self.prefix}/{topic}"
@@ -59,6 +60,10 @@ class Bus:
         return key[len(self.prefix) + 1 :] if key.startswith(self.prefix + "/") else key
 
     def close(self) -> None:
+        # Undeclare subscribers first: a Python callback keeps a Zenoh thread alive, which
+        # would otherwise hold the interpreter open at exit.
+        for sm in self._submasters:
+            sm.close()
         self.session.close()
 
 
@@ -125,6 +130,7 @@ class SubMaster:
         max_age_s: float = 0.5,
     ):
         self.bus = bus
+        bus._submasters.append(self)
         self.max_age_s = max_age_s
         self.latest: dict[str, Message] = {}
         self.recv_ns: dict[str, int] = {}

@@ -74,6 +74,8 @@ class ScriptedConfig:
     slow_radius_m: float = 0.04
     phase_timeout_s: float = 4.0
     grasp_dwell_s: float = 0.6
+    hold_s: float = 0.3
+    """Time spent holding the cube up before stopping: sets the episode's length."""
     pause_s: float = 0.5
     wait_for: list[str] = dataclasses.field(
         default_factory=lambda: [topics.ROBOT_STATE, topics.EPISODE_STATUS]
@@ -260,7 +262,7 @@ class ScriptedOperator:
         ok &= self.move_to(cube, 0.0)
         self.hold(self.cfg.grasp_dwell_s, 1.0)
         ok &= self.move_to(cube + [0, 0, self.cfg.lift_height], 1.0)
-        self.hold(0.3, 1.0)
+        self.hold(self.cfg.hold_s, 1.0)
         if not self.node.running:
             return False  # stopped mid-episode: the logger closes it as a shutdown
         state = self.sm[topics.ROBOT_STATE]

@@ -223,3 +223,35 @@ def test_sigint_mid_episode_leaves_a_complete_mcap(tmp_path, zenoh_loopback):
         "input", "mapper", "camera_wrist", "camera_front", "sim_robot", "monitor", "logger"
     ]  # fmt: skip
     assert all(rc == "0" for _, rc in stopped)
+
+
+def test_a_killed_supervisor_leaves_no_orphans_and_loses_no_episode(tmp_path, zenoh_loopback):
+    prefix = f"teledemo/test/kill_{free_port()}"
+    proc = subprocess.Popen(
+        launch_cmd(tmp_path, zenoh_loopback, prefix, "--set", "input.scripted.hold_s=30"),
+        stdout=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob("episode_*.mcap.part")):
+        assert time.monotonic() < deadline and proc.poll() is None, "no episode started"
+        time.sleep(0.1)
+    time.sleep(1.0)
+    children = subprocess.run(
+        ["pgrep", "-P", str(proc.pid)], capture_output=True, text=True
+    ).stdout.split()
+    assert len(children) == 7
+    proc.kill()  # SIGKILL: the supervisor gets no chance to stop anything itself
+    proc.wait()
+    deadline = time.monotonic() + 30
+    alive = children
+    while alive and time.monotonic() < deadline:
+        alive = [
+            pid
+            for pid in children
+            if Path(f"/proc/{pid}").exists()
+            and "teledemo" in Path(f"/proc/{pid}/cmdline").read_text(errors="replace")
+        ]
+        time.sleep(0.2)
+    assert alive == [], "processes outlived their supervisor"
+    (path,) = tmp_path.glob("episode_*.mcap")  # the logger closed the open episode
+    assert read_episode(path)["metadata"]["episode"]["ended_by"] == "shutdown"

@@ -5,12 +5,16 @@ from __future__ import annotations
 import argparse
 import sys
 
-from teledemo.tools import inspect_episodes, launch
+from teledemo.tools import bench, inspect_episodes, launch
 
 COMMANDS = {
     "launch": (
         launch,
         "run every process of launch.yaml, restart them by policy, stop them in order",
+    ),
+    "bench": (
+        bench,
+        "measure the rig: recorded frame ratio, CPU, wait between episodes, with a baseline",
     ),
     "inspect": (
         inspect_episodes,

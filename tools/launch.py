@@ -10,6 +10,7 @@ so inputs stop first and the logger last, closing any open episode cleanly.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import dataclasses
 import importlib
 import os
@@ -28,6 +29,16 @@ from teledemo.common.config import ConfigError, LaunchConfig, ProcessSpec, build
 from teledemo.schemas import EpisodeStatus, topics
 
 BACKOFF_MAX_S = 30.0
+_libc = ctypes.CDLL(None, use_errno=True)
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: get SIGTERM if the supervisor dies, even by SIGKILL,
+    so no process outlives it (an orphaned logger would keep recording)."""
+    _libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
 HEALTHY_AFTER_S = 10.0
 
 
@@ -98,6 +109,7 @@ class Supervisor:
             stdin=subprocess.DEVNULL,
             env=env,
             start_new_session=True,  # Ctrl-C reaches only us; we stop children in order
+            preexec_fn=_die_with_parent,
         )
         child.state = "running"
         child.started_at = time.monotonic()

@@ -1,0 +1,216 @@
+"""teledemo bench rig: run the default rig headless and measure what matters for data.
+
+It launches `teledemo launch` with the scripted operator for N episodes of about
+`--episode-s` seconds each, listens on the bus, then reports:
+- the recorded frame ratio per camera: frames captured between the episode's start and
+  stop and recorded, over camera rate x episode duration;
+- the whole supervisor tree's CPU use (supervisor plus every process it started);
+- the wait between episodes: from the stop event to the logger's "saved" answer, as seen
+  by a bystander on the bus, and the logger's own finalize time;
+- a baseline in the same run: the same episode's frames written the way a typical
+  tutorial recorder does it (HDF5, one group per frame, gzip-9 images, all at stop).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from teledemo.common.bus import Bus, SubMaster
+from teledemo.common.config import ConfigError, load_launch
+from teledemo.schemas import EpisodeControl, EpisodeStatus, topics
+from teledemo.schemas.recorded import IMAGE_SCHEMA
+
+MOTION_S = 2.6  # the scripted reach-grasp-lift before its hold, measured on this rig
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    rig = sub.add_parser("rig", help="the default rig: frame ratio, CPU, wait between episodes")
+    rig.add_argument("config", nargs="?", default="launch.yaml", help="launch file")
+    rig.add_argument("--episodes", type=int, default=3, help="episodes to record (default 3)")
+    rig.add_argument(
+        "--episode-s", type=float, default=20.0, help="length of each episode (default 20 s)"
+    )
+    rig.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    rig.add_argument("--data", help="where episodes go (default: a temporary folder)")
+    rig.add_argument("--json", help="also write the figures to this JSON file")
+    rig.add_argument("--no-baseline", action="store_true", help="skip the HDF5 baseline")
+
+
+class Bystander:
+    """Watches episode control and status on the bus from its own session."""
+
+    def __init__(self, prefix: str, zenoh_section: dict):
+        self.bus = Bus("bench", prefix, zenoh_section)
+        self.sm = SubMaster(self.bus, [], queued=[topics.EPISODE_CONTROL, topics.EPISODE_STATUS])
+        self.stop_ns: list[int] = []
+        self.saved: list[tuple[int, EpisodeStatus]] = []
+        self.running = True
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while self.running:
+            self.sm.update(timeout=0.05)
+            for _topic, recv_ns, msg in self.sm.drain():
+                if isinstance(msg, EpisodeControl) and msg.action == "stop":
+                    self.stop_ns.append(recv_ns)
+                elif isinstance(msg, EpisodeStatus) and msg.state == "saved":
+                    self.saved.append((recv_ns, msg))
+                    sys.stderr.write(
+                        f"\rbench: {len(self.saved)} episode(s) saved, last {msg.duration_s:.1f} s"
+                    )
+                    sys.stderr.flush()
+
+    def close(self) -> None:
+        self.running = False
+        self.thread.join()
+        self.sm.close()
+        self.bus.close()
+
+
+def episode_frames(path: Path) -> tuple[dict, dict[str, list[bytes]], dict[str, list[int]]]:
+    """Metadata, JPEG bytes per camera topic, and capture stamps per camera topic."""
+    frames: dict[str, list[bytes]] = {}
+    stamps: dict[str, list[int]] = {}
+    decoders = DecoderFactory()
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[decoders])
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}["episode"]
+        for schema, channel, message in reader.iter_messages():
+            if schema and schema.name == IMAGE_SCHEMA.name:
+                image = decoders.decoder_for("protobuf", schema)(message.data)
+                frames.setdefault(channel.topic, []).append(bytes(image.data))
+                stamps.setdefault(channel.topic, []).append(message.publish_time)
+    return meta, frames, stamps
+
+
+def hdf5_baseline(frames: dict[str, list[bytes]], out: Path) -> float:
+    """Seconds a tutorial-style recorder spends writing one episode at stop."""
+    import h5py
+
+    raw = {t: [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in v]
+           for t, v in frames.items()}  # fmt: skip
+    n = min(len(v) for v in raw.values())
+    t0 = time.perf_counter()
+    with h5py.File(out, "w") as f:
+        for i in range(n):
+            group = f.create_group(f"frame_{i:06d}")
+            for topic, images in raw.items():
+                name = topic.strip("/").replace("/", "_")
+                group.create_dataset(name, data=images[i], compression="gzip", compression_opts=9)
+    return time.perf_counter() - t0
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        launch = load_launch(args.config, args.set)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    data = Path(args.data or tempfile.mkdtemp(prefix="teledemo-bench-"))
+    data.mkdir(parents=True, exist_ok=True)
+    hold = max(0.3, args.episode_s - MOTION_S)
+    cmd = [
+        sys.executable, "-m", "teledemo.tools.cli", "launch", args.config,
+        "--data", str(data), "--episodes", str(args.episodes),
+        "--set", "input.device=scripted",
+        "--set", f"input.scripted.hold_s={hold}",
+        "--set", "input.scripted.phase_timeout_s=8",
+        *[a for s in args.set for a in ("--set", s)],
+    ]  # fmt: skip
+    watcher = Bystander(launch.rig.prefix, launch.zenoh)
+    t0 = time.monotonic()
+    log_path = data / "bench-launch.log"
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        _pid, status, usage = os.wait4(proc.pid, 0)
+    wall = time.monotonic() - t0
+    time.sleep(0.3)
+    watcher.close()
+    sys.stderr.write("\n")
+    if os.waitstatus_to_exitcode(status) != 0:
+        print(f"error: the rig failed, see {log_path}", file=sys.stderr)
+        return 1
+    cpu_s = usage.ru_utime + usage.ru_stime
+
+    camera_rates = {
+        cam.get("name"): float(cam.get("rate_hz", 30.0))
+        for spec in launch.processes
+        if spec.module == "cameras"
+        for cam in launch.section(spec.name).get("cameras", [])
+    }
+    files = sorted(data.glob("episode_*.mcap"))
+    per_episode = []
+    baseline_s = None
+    for i, path in enumerate(files):
+        meta, frames, stamps = episode_frames(path)
+        start, end = int(meta["start_time_ns"]), int(meta["end_time_ns"])
+        duration = (end - start) / 1e9
+        cams = json.loads(meta["cameras"])
+        # Frames captured between start and stop, against what the camera's rate promises.
+        ratios = {
+            name: sum(start <= t <= end for t in stamps[cam["topic"]])
+            / (camera_rates.get(name, 30.0) * duration)
+            for name, cam in cams.items()
+        }
+        per_episode.append({"path": str(path), "duration_s": duration, "frame_ratio": ratios})
+        if i == 0 and not args.no_baseline:
+            baseline_s = hdf5_baseline(frames, data / "baseline.h5")
+            baseline_s_per_episode_s = baseline_s / duration
+
+    waits = []
+    for stop_ns in watcher.stop_ns:
+        later = [recv for recv, _ in watcher.saved if recv >= stop_ns]
+        if later:
+            waits.append((min(later) - stop_ns) / 1e6)
+    finalize = [st.finalize_ms for _, st in watcher.saved]
+    all_ratios = [r for ep in per_episode for r in ep["frame_ratio"].values()]
+    result = {
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": f"{os.cpu_count()} cores, {platform.machine()}, Python {platform.python_version()}",
+        "episodes": per_episode,
+        "frame_ratio_min": min(all_ratios) if all_ratios else 0.0,
+        "frame_ratio_mean": float(np.mean(all_ratios)) if all_ratios else 0.0,
+        "cpu_percent_of_one_core": 100.0 * cpu_s / wall,
+        "cpu_percent_of_machine": 100.0 * cpu_s / wall / (os.cpu_count() or 1),
+        "stop_to_saved_ms": waits,
+        "logger_finalize_ms": finalize,
+        "wall_s": wall,
+    }
+    print(f"episodes: {len(per_episode)} in {data}")
+    for ep in per_episode:
+        ratios = ", ".join(f"{k} {v:.3f}" for k, v in ep["frame_ratio"].items())
+        print(f"  {Path(ep['path']).name}: {ep['duration_s']:.1f} s, frame ratio {ratios}")
+    print(f"recorded frame ratio: min {result['frame_ratio_min']:.4f}, "
+          f"mean {result['frame_ratio_mean']:.4f}")  # fmt: skip
+    print(f"supervisor tree CPU: {result['cpu_percent_of_one_core']:.0f}% of one core "
+          f"({result['cpu_percent_of_machine']:.0f}% of the machine)")  # fmt: skip
+    if waits:
+        print(f"stop -> saved (bystander on the bus): max {max(waits):.1f} ms, "
+              f"mean {np.mean(waits):.1f} ms; logger finalize max {max(finalize):.1f} ms")  # fmt: skip
+    if baseline_s is not None:
+        result["baseline_hdf5_s"] = baseline_s
+        result["baseline_hdf5_s_per_episode_s"] = baseline_s_per_episode_s
+        ours = max(waits) / 1000 if waits else float("nan")
+        result["stop_wait_ratio_to_baseline"] = ours / baseline_s
+        print(f"baseline (HDF5, group per frame, gzip-9), first episode: {baseline_s:.1f} s "
+              f"({baseline_s_per_episode_s:.2f}x its duration); ours is "
+              f"{result['stop_wait_ratio_to_baseline']:.5f}x that")  # fmt: skip
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    return 0

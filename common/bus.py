@@ -52,6 +52,14 @@ class Bus:
         self.prefix = prefix.strip("/")
         self.session = zenoh.open(zenoh_config(zenoh_section))
         self._submasters: list[SubMaster] = []
+        self._closed = False
+        # Subscriber callbacks run on non-daemon Zenoh threads that live until the session
+        # closes, and the interpreter waits for them at exit before atexit runs: a process
+        # leaving by an exception would hang. This hook runs before that wait (the stdlib's
+        # concurrent.futures uses it the same way).
+        register = getattr(threading, "_register_atexit", None)
+        if register is not None:
+            register(self.close)
 
     def key(self, topic: str) -> str:
         return f"{self.prefix}/{topic}"
@@ -60,6 +68,9 @@ class Bus:
         return key[len(self.prefix) + 1 :] if key.startswith(self.prefix + "/") else key
 
     def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
         # Undeclare subscribers first: a Python callback keeps a Zenoh thread alive, which
         # would otherwise hold the interpreter open at exit.
         for sm in self._submasters:

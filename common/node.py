@@ -34,6 +34,7 @@ class Node:
         except BusConfigError as exc:
             raise ConfigError(f"{launch.path}: {exc}") from exc
         self.pm = PubMaster(self.bus)
+        self._closed = False
         self._next_heartbeat = 0.0
         self._cpu_mark = (time.monotonic(), time.process_time())
 
@@ -68,7 +69,17 @@ class Node:
         )
 
     def close(self) -> None:
-        self.bus.close()
+        if not self._closed:
+            self._closed = True
+            self.bus.close()
+
+    def __enter__(self) -> Node:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        # A session left open keeps a Zenoh thread alive, and the interpreter would wait
+        # for it forever at exit (seen when the supervisor died and stdout broke).
+        self.close()
 
 
 def start(default_name: str, config_cls: type[T], argv: list[str] | None = None) -> tuple[Node, T]:

@@ -100,39 +100,39 @@ class SimCamera:
 
 def main(argv: list[str] | None = None) -> None:
     node, cfg = node_lib.start("cameras", CamerasConfig, argv)
-    model = load_model(cfg.model)
-    data = mujoco.MjData(model)
-    cams = [SimCamera(model, spec, cfg) for spec in cfg.cameras]
-    # Queued, not latest-only: after a stall (this VM pauses now and then) the backlog is
-    # rendered late rather than skipped, so no state goes without its frames.
-    sm = SubMaster(node.bus, [], queued=[topics.SIM_STATE], queue_size=cfg.max_backlog)
-    node.log.info(
-        "rendering %s",
-        ", ".join(f"{c.name} {c.width}x{c.height}@{c.rate_hz:g}" for c in cfg.cameras),
-    )
-    while node.running:
-        sm.update(timeout=0.1)
-        node.heartbeat(invalid_messages=sm.invalid_total)
-        for _topic, _recv_ns, state in sm.drain():
-            if not isinstance(state, SimState):
-                continue
-            if state.qpos.shape != (model.nq,):
-                node.log.warning(
-                    "sim state has %s qpos, model has %d: dropped", state.qpos.shape, model.nq
-                )
-                continue
-            data.qpos[:] = state.qpos
-            data.time = state.sim_time
-            if model.nmocap and state.mocap_pos.size == 3 * model.nmocap:
-                data.mocap_pos[:] = state.mocap_pos.reshape(-1, 3)
-                data.mocap_quat[:] = state.mocap_quat.reshape(-1, 4)
-            mujoco.mj_kinematics(model, data)
-            mujoco.mj_camlight(model, data)
-            for cam in cams:
-                if cam.due(state.sim_time):
-                    frame = cam.render(data, state.stamp_ns)
-                    node.pm.send(topics.camera_topic(cam.spec.name), frame)
-    node.close()
+    with node:  # closes the bus on any exit, exceptions included
+        model = load_model(cfg.model)
+        data = mujoco.MjData(model)
+        cams = [SimCamera(model, spec, cfg) for spec in cfg.cameras]
+        # Queued, not latest-only: after a stall (this VM pauses now and then) the backlog is
+        # rendered late rather than skipped, so no state goes without its frames.
+        sm = SubMaster(node.bus, [], queued=[topics.SIM_STATE], queue_size=cfg.max_backlog)
+        node.log.info(
+            "rendering %s",
+            ", ".join(f"{c.name} {c.width}x{c.height}@{c.rate_hz:g}" for c in cfg.cameras),
+        )
+        while node.running:
+            sm.update(timeout=0.1)
+            node.heartbeat(invalid_messages=sm.invalid_total)
+            for _topic, _recv_ns, state in sm.drain():
+                if not isinstance(state, SimState):
+                    continue
+                if state.qpos.shape != (model.nq,):
+                    node.log.warning(
+                        "sim state has %s qpos, model has %d: dropped", state.qpos.shape, model.nq
+                    )
+                    continue
+                data.qpos[:] = state.qpos
+                data.time = state.sim_time
+                if model.nmocap and state.mocap_pos.size == 3 * model.nmocap:
+                    data.mocap_pos[:] = state.mocap_pos.reshape(-1, 3)
+                    data.mocap_quat[:] = state.mocap_quat.reshape(-1, 4)
+                mujoco.mj_kinematics(model, data)
+                mujoco.mj_camlight(model, data)
+                for cam in cams:
+                    if cam.due(state.sim_time):
+                        frame = cam.render(data, state.stamp_ns)
+                        node.pm.send(topics.camera_topic(cam.spec.name), frame)
 
 
 if __name__ == "__main__":

@@ -81,6 +81,9 @@ class ScriptedConfig:
         default_factory=lambda: [topics.ROBOT_STATE, topics.EPISODE_STATUS]
     )
     wait_timeout_s: float = 60.0
+    max_lag_s: float = 0.1
+    """Start only once every wait_for stream is this close to the robot state's stamp: a
+    pipeline still catching up after start-up would miss the episode's first frames."""
     task: str = ""
     """Empty uses rig.task."""
 
@@ -196,7 +199,15 @@ class ScriptedOperator:
         deadline = time.monotonic() + self.cfg.wait_timeout_s
         next_report = time.monotonic() + 5.0
         while self.node.running and time.monotonic() < deadline:
-            missing = [t for t in self.cfg.wait_for if not self.sm.fresh(t, 2.0)]
+            missing = [t for t in self.cfg.wait_for if not self.sm.fresh(t, 0.5)]
+            state = self.sm[topics.ROBOT_STATE]
+            if not missing and state is not None:
+                lag_ns = int(self.cfg.max_lag_s * 1e9)
+                missing = [
+                    f"{t} (behind)"
+                    for t in self.cfg.wait_for
+                    if t.startswith("camera/") and state.stamp_ns - self.sm[t].stamp_ns > lag_ns
+                ]
             if not missing:
                 return True
             if time.monotonic() > next_report:
@@ -287,11 +298,11 @@ class ScriptedOperator:
 
 def main(argv: list[str] | None = None) -> None:
     node, cfg = node_lib.start("input", InputConfig, argv)
-    if cfg.device == "keyboard":
-        run_keyboard(node, cfg)
-    else:
-        ScriptedOperator(node, cfg).run()
-    node.close()
+    with node:  # closes the bus on any exit, exceptions included
+        if cfg.device == "keyboard":
+            run_keyboard(node, cfg)
+        else:
+            ScriptedOperator(node, cfg).run()
 
 
 if __name__ == "__main__":

@@ -45,6 +45,9 @@ class LoggerConfig:
     chunk_size: int = 1 << 20
     flush_interval_s: float = 0.5
     status_interval_s: float = 1.0
+    late_window_s: float = 0.3
+    """After a stop, how long messages captured before it are still taken into the
+    episode (frames on their way from a camera running behind)."""
 
 
 CONFIG_CLASS = LoggerConfig
@@ -80,6 +83,12 @@ class Episode:
         self.rig = rig
         self.success: bool | None = None
         self.start_ns = time.time_ns()
+        self.end_ns = 0
+        self.stop_stamp_ns = 0
+        self.finish_at = 0.0
+        self.ended_by = "stop"
+        self.drops_at_start: dict[str, int] = {}
+        self.drops: dict[str, int] = {}
         self.counts: dict[str, int] = {}
         self.cameras: dict[str, dict] = {}
         self.writer = Writer(self.file, chunk_size=chunk_size, compression=CompressionType.LZ4)
@@ -145,8 +154,8 @@ class Episode:
     def flush(self) -> None:
         self.file.flush()
 
-    def finish(self, ended_by: str, drops: dict[str, int]) -> Path:
-        end_ns = time.time_ns()
+    def finish(self, drops: dict[str, int]) -> Path:
+        end_ns = self.end_ns or time.time_ns()
         meta = {
             "index": str(self.index),
             "task": self.task,
@@ -158,7 +167,7 @@ class Episode:
             "message_counts": json.dumps(self.counts, sort_keys=True),
             "dropped": json.dumps(drops, sort_keys=True),
             "cameras": json.dumps(self.cameras, sort_keys=True),
-            "ended_by": ended_by,
+            "ended_by": self.ended_by,
             "host": socket.gethostname(),
             **self.rig,
         }
@@ -181,7 +190,7 @@ class Episode:
 
     @property
     def duration_s(self) -> float:
-        return (time.time_ns() - self.start_ns) / 1e9
+        return ((self.end_ns or time.time_ns()) - self.start_ns) / 1e9
 
 
 class Recorder:
@@ -200,8 +209,8 @@ class Recorder:
             "operator": rig.operator,
         }
         self.episode: Episode | None = None
+        self.closing: list[Episode] = []
         self.started = 0
-        self._drops_at_start: dict[str, int] = {}
         unfinished = sorted(p.name for p in self.data_dir.glob("episode_*.mcap.part"))
         if unfinished:
             node.log.warning(
@@ -242,48 +251,61 @@ class Recorder:
                 self.status("error", f"cannot create an episode in {self.data_dir}: {exc}")
                 return
             self.started += 1
-            self._drops_at_start = self._drops()
+            self.episode.drops_at_start = self._drops()
             self.node.log.info("recording episode %d: %s", self.episode.index, task)
             self.status("recording")
-        elif action in ("stop", "discard", "label"):
-            if not self.episode:
-                self.status("error", f"{action}: no episode is recording")
-                return
-            if ctl.success is not None:
-                self.episode.success = ctl.success
-            if action == "stop":
-                self.close("stop")
-            elif action == "discard":
-                ep, self.episode = self.episode, None
-                ep.discard()
-                self.node.log.info("discarded episode %d", ep.index)
-                self.status("discarded", episode_index=ep.index, path=str(ep.part_path))
-            else:
-                self.status("recording", f"labelled success={ctl.success}")
+            return
+        target = self.episode or (self.closing[-1] if self.closing and action == "label" else None)
+        if target is None:
+            self.status("error", f"{action}: no episode is recording")
+            return
+        if ctl.success is not None:
+            target.success = ctl.success
+        if action == "stop":
+            self.stop(ctl.stamp_ns)
+        elif action == "discard":
+            self.episode = None
+            target.discard()
+            self.node.log.info("discarded episode %d", target.index)
+            self.status("discarded", episode_index=target.index, path=str(target.part_path))
+        elif action == "label":
+            self.status("recording" if self.episode else "idle", f"labelled success={ctl.success}")
 
-    def close(self, ended_by: str) -> None:
-        ep = self.episode
+    def stop(self, stop_stamp_ns: int) -> None:
+        """End the episode now; it stays open `late_window_s` more for messages captured
+        before the stop that are still on their way, then it is finished. The next
+        episode can start at once."""
+        ep, self.episode = self.episode, None
         if ep is None:
             return
-        t0 = time.perf_counter()
         now = self._drops()
-        drops = {t: n - self._drops_at_start.get(t, 0) for t, n in now.items()}
-        drops = {t: n for t, n in drops.items() if n}
-        duration = ep.duration_s
+        ep.drops = {t: n - ep.drops_at_start.get(t, 0) for t, n in now.items()}
+        ep.end_ns = time.time_ns()
+        ep.stop_stamp_ns = stop_stamp_ns or ep.end_ns
+        ep.finish_at = time.monotonic() + self.cfg.late_window_s
+        self.closing.append(ep)
+        self.status("idle", f"episode {ep.index} stopped, finishing")
+
+    def finish_due(self, force: bool = False) -> None:
+        now = time.monotonic()
+        for ep in [e for e in self.closing if force or now >= e.finish_at]:
+            self.closing.remove(ep)
+            self.finish(ep)
+
+    def finish(self, ep: Episode) -> None:
+        t0 = time.perf_counter()
         try:
-            path = ep.finish(ended_by, drops)
+            path = ep.finish({t: n for t, n in ep.drops.items() if n})
         except OSError as exc:
-            self.episode = None
             self.node.log.error("episode %d could not be finished: %s", ep.index, exc)
             self.status("error", f"episode {ep.index} not finished, kept as {ep.part_path}: {exc}")
             return
-        self.episode = None
         finalize_ms = (time.perf_counter() - t0) * 1000
         self.node.log.info(
             "saved episode %d: %s (%.1f s, finalized in %.1f ms)",
             ep.index,
             path,
-            duration,
+            ep.duration_s,
             finalize_ms,
         )
         self.status(
@@ -291,46 +313,57 @@ class Recorder:
             episode_index=ep.index,
             path=str(path),
             task=ep.task,
-            duration_s=duration,
+            duration_s=ep.duration_s,
             finalize_ms=finalize_ms,
         )
 
     def record(self, topic: str, recv_ns: int, msg: Message) -> None:
+        for ep in self.closing:  # captured before that episode's stop: it belongs there
+            if msg.stamp_ns <= ep.stop_stamp_ns:
+                ep.write(topic, recv_ns, msg)
+                return
         if self.episode:
             self.episode.write(topic, recv_ns, msg)
+
+    def shutdown(self) -> None:
+        if self.episode:
+            self.episode.ended_by = "shutdown"
+            self.stop(time.time_ns())
+        self.finish_due(force=True)
 
 
 def main(argv: list[str] | None = None) -> None:
     node, cfg = node_lib.start("logger", LoggerConfig, argv)
-    sm = SubMaster(node.bus, [], queued=["**"])
-    rec = Recorder(node, cfg, sm)
-    node.log.info("recording into %s", rec.data_dir.resolve())
-    next_flush = next_status = 0.0
-    while node.running:
-        sm.update(timeout=0.02)
+    with node:  # closes the bus on any exit, exceptions included
+        sm = SubMaster(node.bus, [], queued=["**"])
+        rec = Recorder(node, cfg, sm)
+        node.log.info("recording into %s", rec.data_dir.resolve())
+        next_flush = next_status = 0.0
+        while node.running:
+            sm.update(timeout=0.02)
+            for topic, recv_ns, msg in sm.drain():
+                if isinstance(msg, EpisodeControl) and topic == topics.EPISODE_CONTROL:
+                    # The event itself goes into the episode it opens or closes.
+                    if msg.action == "start":
+                        rec.handle(msg)
+                    rec.record(topic, recv_ns, msg)
+                    if msg.action != "start":
+                        rec.handle(msg)
+                else:
+                    rec.record(topic, recv_ns, msg)
+            rec.finish_due()
+            now = time.monotonic()
+            if rec.episode and now >= next_flush:
+                rec.episode.flush()
+                next_flush = now + cfg.flush_interval_s
+            if now >= next_status:
+                rec.status("recording" if rec.episode else "idle")
+                next_status = now + cfg.status_interval_s
+            node.heartbeat(invalid_messages=sm.invalid_total)
+        sm.update()
         for topic, recv_ns, msg in sm.drain():
-            if isinstance(msg, EpisodeControl) and topic == topics.EPISODE_CONTROL:
-                # The event itself goes into the episode it opens or closes.
-                if msg.action == "start":
-                    rec.handle(msg)
-                rec.record(topic, recv_ns, msg)
-                if msg.action != "start":
-                    rec.handle(msg)
-            else:
-                rec.record(topic, recv_ns, msg)
-        now = time.monotonic()
-        if rec.episode and now >= next_flush:
-            rec.episode.flush()
-            next_flush = now + cfg.flush_interval_s
-        if now >= next_status:
-            rec.status("recording" if rec.episode else "idle")
-            next_status = now + cfg.status_interval_s
-        node.heartbeat(invalid_messages=sm.invalid_total)
-    sm.update()
-    for topic, recv_ns, msg in sm.drain():
-        rec.record(topic, recv_ns, msg)
-    rec.close("shutdown")
-    node.close()
+            rec.record(topic, recv_ns, msg)
+        rec.shutdown()
 
 
 if __name__ == "__main__":

@@ -109,21 +109,21 @@ def freshest_input(sm: SubMaster, max_age_s: float) -> InputState | None:
 
 def main(argv: list[str] | None = None) -> None:
     node, cfg = node_lib.start("mapper", MapperConfig, argv)
-    mapper = CartesianMapper(cfg)
-    sm = SubMaster(node.bus, ["input/*", topics.EPISODE_STATUS])
-    rk = Ratekeeper(cfg.rate_hz)
-    while node.running:
-        sm.update()
-        status = sm[topics.EPISODE_STATUS]
-        if isinstance(status, EpisodeStatus):
-            mapper.recording = status.state == "recording"
-        state = freshest_input(sm, cfg.input_timeout_s)
-        for event in mapper.events(state):
-            node.pm.send(topics.EPISODE_CONTROL, event)
-        node.pm.send(topics.ROBOT_COMMAND, mapper.command(state))
-        node.heartbeat(rk, sm.invalid_total)
-        rk.keep_time()
-    node.close()
+    with node:  # closes the bus on any exit, exceptions included
+        mapper = CartesianMapper(cfg)
+        sm = SubMaster(node.bus, ["input/*", topics.EPISODE_STATUS])
+        rk = Ratekeeper(cfg.rate_hz)
+        while node.running:
+            sm.update()
+            status = sm[topics.EPISODE_STATUS]
+            if isinstance(status, EpisodeStatus):
+                mapper.recording = status.state == "recording"
+            state = freshest_input(sm, cfg.input_timeout_s)
+            for event in mapper.events(state):
+                node.pm.send(topics.EPISODE_CONTROL, event)
+            node.pm.send(topics.ROBOT_COMMAND, mapper.command(state))
+            node.heartbeat(rk, sm.invalid_total)
+            rk.keep_time()
 
 
 if __name__ == "__main__":

@@ -51,25 +51,26 @@ def render(sm: SubMaster, rates: dict[str, float], stale_s: float) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     node, cfg = node_lib.start("monitor", MonitorConfig, argv)
-    sm = SubMaster(node.bus, ["**"])
-    tty = sys.stdout.isatty()
-    interval = cfg.interval_s if tty else cfg.log_interval_s
-    last_counts: dict[str, int] = {}
-    last_t = time.monotonic()
-    while node.running:
-        deadline = last_t + interval
-        while node.running and time.monotonic() < deadline:
-            sm.update(timeout=0.05)
-            node.heartbeat(invalid_messages=sm.invalid_total)
-        now = time.monotonic()
-        rates = {
-            t: (s.received - last_counts.get(t, 0)) / (now - last_t) for t, s in sm.stats.items()
-        }
-        last_counts = {t: s.received for t, s in sm.stats.items()}
-        last_t = now
-        text = render(sm, rates, cfg.stale_s)
-        print("\x1b[H\x1b[2J" + text if tty else text, flush=True)
-    node.close()
+    with node:  # closes the bus on any exit, exceptions included
+        sm = SubMaster(node.bus, ["**"])
+        tty = sys.stdout.isatty()
+        interval = cfg.interval_s if tty else cfg.log_interval_s
+        last_counts: dict[str, int] = {}
+        last_t = time.monotonic()
+        while node.running:
+            deadline = last_t + interval
+            while node.running and time.monotonic() < deadline:
+                sm.update(timeout=0.05)
+                node.heartbeat(invalid_messages=sm.invalid_total)
+            now = time.monotonic()
+            rates = {
+                t: (s.received - last_counts.get(t, 0)) / (now - last_t)
+                for t, s in sm.stats.items()
+            }
+            last_counts = {t: s.received for t, s in sm.stats.items()}
+            last_t = now
+            text = render(sm, rates, cfg.stale_s)
+            print("\x1b[H\x1b[2J" + text if tty else text, flush=True)
 
 
 if __name__ == "__main__":

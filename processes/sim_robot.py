@@ -197,45 +197,45 @@ class ArmSim:
 
 def main(argv: list[str] | None = None) -> None:
     node, cfg = node_lib.start("sim_robot", SimRobotConfig, argv)
-    sim = ArmSim(cfg)
-    sm = SubMaster(node.bus, [topics.ROBOT_COMMAND], queued=[topics.EPISODE_CONTROL])
-    rk = Ratekeeper(cfg.rate_hz)
-    rejected = 0
-    last_cmd_seq = None
-    node.log.info(
-        "%s: %d joints, control %.0f Hz, physics %.0f Hz",
-        cfg.model,
-        len(sim.qadr),
-        cfg.rate_hz,
-        cfg.rate_hz * sim.substeps,
-    )
-    while node.running:
-        sm.update()
-        for _topic, _recv, msg in sm.drain():
-            if isinstance(msg, EpisodeControl) and msg.action == "reset":
-                sim.reset()
-                node.log.info("scene reset")
-        cmd = sm[topics.ROBOT_COMMAND]
-        if (
-            isinstance(cmd, RobotCommand)
-            and cmd.seq != last_cmd_seq
-            and sm.fresh(topics.ROBOT_COMMAND, cfg.command_timeout_s)
-        ):
-            last_cmd_seq = cmd.seq
-            problem = sim.validate(cmd)
-            if problem:
-                rejected += 1
-                node.log.warning("rejected command %d: %s", cmd.seq, problem)
-            else:
-                sim.apply(cmd)
-        sim.step()
-        robot, simstate = sim.state(time.time_ns())
-        robot.rejected_commands = rejected
-        node.pm.send(topics.ROBOT_STATE, robot)
-        node.pm.send(topics.SIM_STATE, simstate)
-        node.heartbeat(rk, sm.invalid_total)
-        rk.keep_time()
-    node.close()
+    with node:  # closes the bus on any exit, exceptions included
+        sim = ArmSim(cfg)
+        sm = SubMaster(node.bus, [topics.ROBOT_COMMAND], queued=[topics.EPISODE_CONTROL])
+        rk = Ratekeeper(cfg.rate_hz)
+        rejected = 0
+        last_cmd_seq = None
+        node.log.info(
+            "%s: %d joints, control %.0f Hz, physics %.0f Hz",
+            cfg.model,
+            len(sim.qadr),
+            cfg.rate_hz,
+            cfg.rate_hz * sim.substeps,
+        )
+        while node.running:
+            sm.update()
+            for _topic, _recv, msg in sm.drain():
+                if isinstance(msg, EpisodeControl) and msg.action == "reset":
+                    sim.reset()
+                    node.log.info("scene reset")
+            cmd = sm[topics.ROBOT_COMMAND]
+            if (
+                isinstance(cmd, RobotCommand)
+                and cmd.seq != last_cmd_seq
+                and sm.fresh(topics.ROBOT_COMMAND, cfg.command_timeout_s)
+            ):
+                last_cmd_seq = cmd.seq
+                problem = sim.validate(cmd)
+                if problem:
+                    rejected += 1
+                    node.log.warning("rejected command %d: %s", cmd.seq, problem)
+                else:
+                    sim.apply(cmd)
+            sim.step()
+            robot, simstate = sim.state(time.time_ns())
+            robot.rejected_commands = rejected
+            node.pm.send(topics.ROBOT_STATE, robot)
+            node.pm.send(topics.SIM_STATE, simstate)
+            node.heartbeat(rk, sm.invalid_total)
+            rk.keep_time()
 
 
 if __name__ == "__main__":

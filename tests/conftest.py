@@ -1,5 +1,5 @@
 """Shared fixtures. Every Zenoh session in these tests talks over loopback only: a router
-session listening on 127.0.0.1 and clients connected to it, multicast scouting off."""
+session listening on 127.0.0.1, peers that find each other through it, multicast off."""
 
 from __future__ import annotations
 
@@ -40,9 +40,13 @@ def zenoh_loopback() -> dict:
             }
         )
     )
+    # Peers that meet through the router (gossip) and then talk to each other directly,
+    # each listening on a loopback port of its own: the default peer topology, minus
+    # multicast, so no packet leaves 127.0.0.1.
     yield {
-        "mode": "client",
+        "mode": "peer",
         "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+        "listen": {"endpoints": ["tcp/127.0.0.1:0"]},
         "scouting": {"multicast": {"enabled": False}},
     }
     router.close()

@@ -103,10 +103,14 @@ def test_every_topic_is_present(recorded):
 
 def test_camera_frame_counts_match_rate_times_duration(recorded):
     for ep in recorded["episodes"]:
-        duration = float(ep["metadata"]["episode"]["duration_s"])
-        expected = 30.0 * duration
+        meta = ep["metadata"]["episode"]
+        start, end = int(meta["start_time_ns"]), int(meta["end_time_ns"])
+        expected = 30.0 * (end - start) / 1e9
         for cam in CAMERAS:
-            count = len(ep["topics"][f"/camera/{cam}"])
+            # Frames captured while the episode was recording (a camera running behind at
+            # start also delivers a few frames captured just before it).
+            stamps = [m.publish_time for m, _ in ep["topics"][f"/camera/{cam}"]]
+            count = sum(start <= t <= end for t in stamps)
             assert abs(count - expected) <= 0.05 * expected, (cam, count, expected)
 
 
@@ -122,10 +126,12 @@ def test_images_are_real_jpegs_synchronized_with_sim_state(recorded):
                 stamp = image.timestamp.seconds * 10**9 + image.timestamp.nanos
                 assert stamp == message.publish_time
                 assert message.log_time >= message.publish_time
-            # A frame carries the exact stamp of the sim state it shows. The few without a
-            # match were rendered from a state received just before the episode started.
-            matched = sum(m.publish_time in sim_stamps for m, _ in frames)
-            assert matched >= 0.9 * len(frames), (cam, matched, len(frames))
+            # A frame carries the exact stamp of the sim state it shows. Frames of states
+            # from before the episode's first recorded state have no match to look for.
+            first = min(sim_stamps)
+            later = [m.publish_time for m, _ in frames if m.publish_time >= first]
+            matched = sum(t in sim_stamps for t in later)
+            assert matched >= 0.95 * len(later), (cam, matched, len(later))
             pixels = cv2.imdecode(np.frombuffer(frames[-1][1].data, np.uint8), cv2.IMREAD_COLOR)
             assert pixels.shape == (480, 640, 3) and pixels.std() > 10
 
@@ -252,6 +258,7 @@ def test_a_killed_supervisor_leaves_no_orphans_and_loses_no_episode(tmp_path, ze
             and "teledemo" in Path(f"/proc/{pid}/cmdline").read_text(errors="replace")
         ]
         time.sleep(0.2)
-    assert alive == [], "processes outlived their supervisor"
+    survivors = [Path(f"/proc/{pid}/cmdline").read_text().replace("\0", " ") for pid in alive]
+    assert alive == [], f"processes outlived their supervisor: {survivors}"
     (path,) = tmp_path.glob("episode_*.mcap")  # the logger closed the open episode
     assert read_episode(path)["metadata"]["episode"]["ended_by"] == "shutdown"

@@ -1,0 +1,113 @@
+"""The logger process on a real bus: episode lifecycle, late frames, indices."""
+
+from __future__ import annotations
+
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from teledemo.common.bus import Bus, PubMaster, SubMaster
+from teledemo.schemas import CameraFrame, EpisodeControl, EpisodeStatus, topics
+
+from .conftest import process_cmd, zenoh_override
+
+
+@pytest.fixture
+def logger(tmp_path, zenoh_loopback, prefix):
+    (tmp_path / "episode_000004.mcap").write_bytes(b"")  # an earlier run's last episode
+    proc = subprocess.Popen(
+        process_cmd(
+            "logger",
+            "--set", f"rig.prefix={prefix}",
+            "--set", f"data_dir={tmp_path}",
+            "--set", "logger.max_episodes=3",
+            "--set", zenoh_override(zenoh_loopback),
+        )
+    )  # fmt: skip
+    bus = Bus("tester", prefix, zenoh_loopback)
+    sm = SubMaster(bus, [topics.EPISODE_STATUS], queued=[topics.EPISODE_STATUS])
+    pm = PubMaster(bus)
+    deadline = time.monotonic() + 30
+    while sm[topics.EPISODE_STATUS] is None:
+        assert time.monotonic() < deadline and proc.poll() is None, "logger did not come up"
+        sm.update(timeout=0.1)
+    sm.drain()
+    yield pm, sm, tmp_path
+    proc.terminate()
+    proc.wait(timeout=20)
+    bus.close()
+
+
+def wait_status(
+    sm: SubMaster, state: str, index: int | None = None, timeout: float = 5.0
+) -> tuple[float, EpisodeStatus]:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        sm.update(timeout=0.01)
+        for _t, _r, msg in sm.drain():
+            if isinstance(msg, EpisodeStatus) and msg.state == state:
+                if index is None or msg.episode_index == index:
+                    return time.monotonic(), msg
+    raise AssertionError(f"no {state!r} status for episode {index}")
+
+
+def frame(stamp_ns: int, index: int) -> CameraFrame:
+    return CameraFrame(
+        stamp_ns=stamp_ns, camera="front", width=2, height=2, jpeg=b"\xff\xd8fake",
+        intrinsics=np.ones(4), frame_index=index,
+    )  # fmt: skip
+
+
+def frames_in(path: Path) -> list[int]:
+    with open(path, "rb") as f:
+        return [
+            m.sequence for _s, c, m in make_reader(f).iter_messages() if c.topic == "/camera/front"
+        ]
+
+
+def test_lifecycle_late_frames_and_indices(logger):
+    pm, sm, data = logger
+    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start", task="t1"))
+    _, rec = wait_status(sm, "recording")
+    assert rec.episode_index == 5  # continues after episode_000004 already in the folder
+    now = time.time_ns()
+    for i in range(5):
+        pm.send(topics.camera_topic("front"), frame(now + i * 1000, i))
+    stop = pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop", success=False))
+    t_stop = time.monotonic()
+    # Captured just before the stop, arriving just after it: still part of episode 5.
+    pm.send(topics.camera_topic("front"), frame(stop.stamp_ns - 1, 5))
+    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start", task="t2"))
+    t_next, nxt = wait_status(sm, "recording", index=6)
+    assert t_next - t_stop < 1.0  # the next episode did not wait for the first to finish
+    pm.send(topics.camera_topic("front"), frame(time.time_ns(), 6))  # after the stop: not 5
+    _, saved = wait_status(sm, "saved")
+    assert saved.episode_index == 5
+    assert frames_in(Path(saved.path)) == [1, 2, 3, 4, 5, 6]  # seq numbers of frames 0..5
+    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="discard"))
+    _, gone = wait_status(sm, "discarded")
+    assert gone.episode_index == 6
+    assert not (data / "episode_000006.mcap.part").exists()
+    assert not (data / "episode_000006.mcap").exists()
+    with open(saved.path, "rb") as f:
+        meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}["episode"]
+    assert meta["task"] == "t1" and meta["success"] == "false" and meta["index"] == "5"
+
+
+def test_errors_are_answered(logger):
+    pm, sm, _data = logger
+    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop"))
+    _, err = wait_status(sm, "error")
+    assert "no episode is recording" in err.message
+    for _ in range(3):
+        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
+        wait_status(sm, "recording")
+        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop"))
+        wait_status(sm, "saved")
+    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
+    _, err = wait_status(sm, "error")
+    assert "episode limit reached (3)" in err.message

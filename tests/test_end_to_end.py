@@ -4,6 +4,7 @@ records episodes, and we read the MCAP files back with the mcap library."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
 import subprocess
@@ -262,3 +263,33 @@ def test_a_killed_supervisor_leaves_no_orphans_and_loses_no_episode(tmp_path, ze
     assert alive == [], f"processes outlived their supervisor: {survivors}"
     (path,) = tmp_path.glob("episode_*.mcap")  # the logger closed the open episode
     assert read_episode(path)["metadata"]["episode"]["ended_by"] == "shutdown"
+
+
+def test_restart_policy_and_duration(tmp_path, zenoh_loopback):
+    """A crashed process is restarted by its policy; --duration ends the run by itself."""
+    prefix = f"teledemo/test/restart_{free_port()}"
+    proc = subprocess.Popen(
+        launch_cmd(tmp_path, zenoh_loopback, prefix, "--duration", "12"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    lines: list[str] = []
+    try:
+        for line in proc.stdout:
+            lines.append(line)
+            found = re.search(r"started sim_robot \(pid (\d+)\)", line)
+            if found:
+                time.sleep(3.0)
+                os.kill(int(found.group(1)), signal.SIGKILL)
+                break
+        lines += proc.stdout.readlines()
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    out = "".join(lines)
+    assert "sim_robot exited with -9; restarting in 0.5 s" in out, out[-3000:]
+    assert len(re.findall(r"started sim_robot \(pid \d+\)", out)) == 2
+    assert "stopping (12 s elapsed)" in out
+    assert proc.returncode == 0

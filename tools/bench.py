@@ -5,8 +5,9 @@ It launches `teledemo launch` with the scripted operator for N episodes of about
 - the recorded frame ratio per camera: frames captured between the episode's start and
   stop and recorded, over camera rate x episode duration;
 - the whole supervisor tree's CPU use (supervisor plus every process it started);
-- the wait between episodes: from the stop event to the logger's "saved" answer, as seen
-  by a bystander on the bus, and the logger's own finalize time;
+- the wait between episodes: from the stop event to the logger's answer that it stopped
+  (it then takes a start), as seen by a bystander on the bus; also stop to "saved", which
+  includes the late-frame window, and the logger's own finalize time;
 - a baseline in the same run: the same episode's frames written the way a typical
   tutorial recorder does it (HDF5, one group per frame, gzip-9 images, all at stop).
 """
@@ -59,6 +60,7 @@ class Bystander:
         self.sm = SubMaster(self.bus, [], queued=[topics.EPISODE_CONTROL, topics.EPISODE_STATUS])
         self.stop_ns: list[int] = []
         self.saved: list[tuple[int, EpisodeStatus]] = []
+        self.stopped: list[int] = []  # the logger's answer to a stop: ready for a start
         self.running = True
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
@@ -69,6 +71,8 @@ class Bystander:
             for _topic, recv_ns, msg in self.sm.drain():
                 if isinstance(msg, EpisodeControl) and msg.action == "stop":
                     self.stop_ns.append(recv_ns)
+                elif isinstance(msg, EpisodeStatus) and "stopped, finishing" in msg.message:
+                    self.stopped.append(recv_ns)
                 elif isinstance(msg, EpisodeStatus) and msg.state == "saved":
                     self.saved.append((recv_ns, msg))
                     sys.stderr.write(
@@ -173,11 +177,17 @@ def run(args: argparse.Namespace) -> int:
             baseline_s = hdf5_baseline(frames, data / "baseline.h5")
             baseline_s_per_episode_s = baseline_s / duration
 
-    waits = []
-    for stop_ns in watcher.stop_ns:
-        later = [recv for recv, _ in watcher.saved if recv >= stop_ns]
-        if later:
-            waits.append((min(later) - stop_ns) / 1e6)
+    def after(events: list[int]) -> list[float]:
+        """For each stop, milliseconds until the first such event after it."""
+        out = []
+        for stop_ns in watcher.stop_ns:
+            later = [t for t in events if t >= stop_ns]
+            if later:
+                out.append((min(later) - stop_ns) / 1e6)
+        return out
+
+    waits = after(watcher.stopped)
+    saved_after = after([recv for recv, _ in watcher.saved])
     finalize = [st.finalize_ms for _, st in watcher.saved]
     all_ratios = [r for ep in per_episode for r in ep["frame_ratio"].values()]
     result = {
@@ -188,7 +198,8 @@ def run(args: argparse.Namespace) -> int:
         "frame_ratio_mean": float(np.mean(all_ratios)) if all_ratios else 0.0,
         "cpu_percent_of_one_core": 100.0 * cpu_s / wall,
         "cpu_percent_of_machine": 100.0 * cpu_s / wall / (os.cpu_count() or 1),
-        "stop_to_saved_ms": waits,
+        "stop_to_ready_ms": waits,
+        "stop_to_saved_ms": saved_after,
         "logger_finalize_ms": finalize,
         "wall_s": wall,
     }
@@ -201,8 +212,12 @@ def run(args: argparse.Namespace) -> int:
     print(f"supervisor tree CPU: {result['cpu_percent_of_one_core']:.0f}% of one core "
           f"({result['cpu_percent_of_machine']:.0f}% of the machine)")  # fmt: skip
     if waits:
-        print(f"stop -> saved (bystander on the bus): max {max(waits):.1f} ms, "
-              f"mean {np.mean(waits):.1f} ms; logger finalize max {max(finalize):.1f} ms")  # fmt: skip
+        print(f"stop -> logger ready for the next start (bystander on the bus): "
+              f"max {max(waits):.1f} ms, mean {np.mean(waits):.1f} ms")  # fmt: skip
+    if saved_after:
+        print(f"stop -> episode saved (includes the {launch.section('logger').get('late_window_s', 0.3)} s "
+              f"late-frame window): max {max(saved_after):.1f} ms; "
+              f"logger finalize max {max(finalize):.1f} ms")  # fmt: skip
     if baseline_s is not None:
         result["baseline_hdf5_s"] = baseline_s
         result["baseline_hdf5_s_per_episode_s"] = baseline_s_per_episode_s

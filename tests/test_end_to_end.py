@@ -293,3 +293,18 @@ def test_restart_policy_and_duration(tmp_path, zenoh_loopback):
     assert len(re.findall(r"started sim_robot \(pid \d+\)", out)) == 2
     assert "stopping (12 s elapsed)" in out
     assert proc.returncode == 0
+
+
+def test_inspect_draws_a_contact_sheet(recorded, tmp_path):
+    import cv2
+
+    out = tmp_path / "sheet.png"
+    subprocess.run(
+        [sys.executable, "-m", "teledemo.tools.cli", "inspect", str(recorded["files"][0]),
+         "--contact-sheet", str(out)],
+        capture_output=True, text=True, timeout=60, check=True,
+    )  # fmt: skip
+    sheet = cv2.imread(str(out))
+    assert sheet.shape == (2 * 240, 6 * 320, 3)  # a row per camera, six moments each
+    top, bottom = sheet[:240].astype(float), sheet[240:].astype(float)
+    assert np.abs(top - bottom).mean() > 10  # two different cameras, not one twice

@@ -75,6 +75,46 @@ def summarize(path: Path) -> dict:
     }
 
 
+def contact_sheet(path: Path, out: Path, columns: int = 6, width: int = 320) -> Path:
+    """A PNG with `columns` frames of each camera, evenly spread over the episode."""
+    import cv2
+    import numpy as np
+    from mcap_protobuf.decoder import DecoderFactory
+
+    jpegs: dict[str, list[tuple[int, bytes]]] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        cameras = [
+            ch.topic
+            for ch in (summary.channels.values() if summary else [])
+            if summary.schemas.get(ch.schema_id)
+            and summary.schemas[ch.schema_id].name == IMAGE_SCHEMA.name
+        ]
+        for _schema, channel, message, image in reader.iter_decoded_messages(topics=cameras):
+            jpegs.setdefault(channel.topic, []).append((message.publish_time, image.data))
+    if not jpegs:
+        raise InspectError(f"{path}: no camera frames to show")
+    t0 = min(v[0][0] for v in jpegs.values())
+    rows = []
+    for topic in sorted(jpegs):
+        frames = jpegs[topic]
+        tiles = []
+        for i in np.linspace(0, len(frames) - 1, columns).astype(int):
+            stamp, data = frames[i]
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+            img = cv2.resize(img, (width, width * img.shape[0] // img.shape[1]))
+            label = f"{topic}  t={(stamp - t0) / 1e9:.2f}s"
+            cv2.putText(img, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3)
+            cv2.putText(img, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
+            tiles.append(img)
+        rows.append(np.hstack(tiles))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(out), np.vstack(rows)):
+        raise InspectError(f"{out}: could not write the contact sheet")
+    return out
+
+
 def episode_files(path: Path) -> list[Path]:
     if path.is_dir():
         return sorted(path.glob("episode_*.mcap"))
@@ -105,6 +145,12 @@ def format_text(info: dict) -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("path", help="an episode .mcap file, or a data folder of episodes")
     parser.add_argument("--json", action="store_true", help="print machine-readable JSON")
+    parser.add_argument(
+        "--contact-sheet",
+        metavar="OUT",
+        help="also draw frames of every camera: OUT is a .png for one episode file, "
+        "or a folder that gets one episode_NNNNNN.png per episode",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -127,4 +173,13 @@ def run(args: argparse.Namespace) -> int:
         print("\n\n".join(format_text(i) for i in infos))
     for p in unfinished:
         print(f"warning: unfinished episode {p} (not inspected)", file=sys.stderr)
+    if args.contact_sheet:
+        out = Path(args.contact_sheet)
+        try:
+            for f in files:
+                target = out if Path(args.path).is_file() else out / f"{f.name.split('.')[0]}.png"
+                print(f"contact sheet: {contact_sheet(f, target)}", file=sys.stderr)
+        except InspectError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
     return 0

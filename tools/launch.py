@@ -259,7 +259,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"\n{len(saved)} episode(s) saved this run in {data_dir}:")
     for index in sorted(saved):
         print(f"  {saved[index]}")
-    print(f"inspect with: teledemo inspect {data_dir}")
+    exe = sys.argv[0] if Path(sys.argv[0]).name == "teledemo" else "teledemo"
+    print(f"inspect with: {exe} inspect {data_dir}")
     failed = sup.failed()
     if failed:
         print(f"failed processes: {', '.join(failed)}", file=sys.stderr)

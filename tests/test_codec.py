@@ -167,3 +167,39 @@ def test_seq_gaps_are_counted_as_drops(zenoh_loopback, prefix):
     assert sm.stats["t"].dropped == 2
     sm.close()
     bus.close()
+
+
+def test_publisher_does_not_block_on_a_hung_subscriber(zenoh_loopback, prefix):
+    """A SIGSTOPped subscriber must not stall a real-time publisher (DROP, not BLOCK)."""
+    import signal
+    import subprocess
+
+    from .conftest import process_cmd, zenoh_override
+
+    sub = subprocess.Popen(
+        process_cmd("monitor", "--set", f"rig.prefix={prefix}",
+                    "--set", zenoh_override(zenoh_loopback)),
+        stdout=subprocess.DEVNULL,
+    )  # fmt: skip
+    bus = Bus("camera", prefix, zenoh_loopback)
+    pm = PubMaster(bus)
+    big = CameraFrame(
+        camera="front", width=640, height=480, jpeg=os.urandom(900_000), intrinsics=np.ones(4)
+    )
+    try:
+        time.sleep(3.0)  # the monitor is up and subscribed to everything
+        sub.send_signal(signal.SIGSTOP)
+        t0 = time.monotonic()
+        worst = 0.0
+        for _ in range(300):  # 270 MB at a peer that reads nothing
+            t = time.monotonic()
+            pm.send("camera/front", big)
+            worst = max(worst, time.monotonic() - t)
+        total = time.monotonic() - t0
+    finally:
+        sub.send_signal(signal.SIGCONT)
+        sub.terminate()
+        sub.wait(timeout=20)
+        bus.close()
+    assert worst < 1.0, f"a put blocked for {worst:.2f} s"
+    assert total < 10.0

@@ -57,15 +57,18 @@ camera_wrist:
     - {name: wrist, width: 640, height: 480, rate_hz: 30, jpeg_quality: 90}
 
 mapper:
-  mode: cartesian-delta
-  rate_hz: 30
-  pos_scale: 0.25               # m/s at full deflection
+  mode: cartesian-delta         # cartesian-delta | diff-drive | joint-delta
+  rate_hz: 30                   # = the robot's control rate
+  pos_scale: 0.25               # m/s at full deflection; change live on mapper/params
   rot_scale: 1.0                # rad/s at full deflection
-  deadman: true                 # hold space (keyboard) to move
+  smoothing: ema                # none | ema | moving-average
+  smoothing_strength: 0.3
+  deadman: {gamepad: true, spacemouse: true}   # hold LB / the left button to move
 
 input:
-  device: keyboard              # keyboard | scripted
-  rate_hz: 30
+  device: keyboard              # keyboard | terminal | gamepad | spacemouse | scripted
+  rate_hz: 30                   # least publish rate; device events go out at once
+  gamepad: {path: auto, layout: xbox, deadzone: 0.1}
   scripted:
     episodes: 0
     wait_for: [robot/state, episode/status, camera/front, camera/wrist]

@@ -149,8 +149,9 @@ class SubMaster:
         self.updated: set[str] = set()
         self._last_seq: dict[tuple[str, str], int] = {}
         self._wake = threading.Event()
+        self._lock = threading.Lock()
         self._subs = []
-        self._raw: list[tuple[collections.deque, bool, list[int]]] = []
+        self._raw: list[tuple[collections.deque, bool, collections.Counter[str]]] = []
         self._queue: collections.deque[tuple[str, int, Message]] = collections.deque()
         queued = set(queued)
         for topic in list(topics) + [t for t in queued if t not in topics]:
@@ -158,13 +159,16 @@ class SubMaster:
 
     def _subscribe(self, topic: str, is_queued: bool, size: int) -> None:
         raw: collections.deque = collections.deque(maxlen=size)
-        overflow = [0]
+        overflow: collections.Counter[str] = collections.Counter()
+        lock = self._lock
         wake = self._wake
 
         def on_sample(sample: zenoh.Sample) -> None:
-            if len(raw) == raw.maxlen:
-                overflow[0] += 1
-            raw.append((str(sample.key_expr), time.time_ns(), sample.payload.to_bytes()))
+            item = (str(sample.key_expr), time.time_ns(), sample.payload.to_bytes())
+            with lock:
+                if len(raw) == raw.maxlen:
+                    overflow[raw[0][0]] += 1  # the oldest, about to be pushed out
+                raw.append(item)
             wake.set()
 
         self._subs.append(self.bus.session.declare_subscriber(self.bus.key(topic), on_sample))
@@ -178,13 +182,16 @@ class SubMaster:
         self.updated.clear()
         n = 0
         for raw, is_queued, overflow in self._raw:
-            while raw:
-                key, recv_ns, payload = raw.popleft()
+            with self._lock:
+                items = list(raw)
+                raw.clear()
+                lost = dict(overflow)
+                overflow.clear()
+            for key, count in lost.items():
+                self.stats[self.bus.topic(key)].overflow += count
+            for key, recv_ns, payload in items:
                 topic = self.bus.topic(key)
                 stats = self.stats[topic]
-                if overflow[0]:
-                    stats.overflow += overflow[0]
-                    overflow[0] = 0
                 try:
                     msg = decode(payload)
                 except CodecError:

@@ -37,6 +37,11 @@ class Message:
     stamp_ns: int = 0
     src: str = ""
 
+    def check(self) -> str | None:
+        """Why a decoded message is unusable (bad shapes, values), or None. Schemas
+        override it; decode() turns a reason into a CodecError."""
+        return None
+
 
 ENVELOPE_FIELDS = ("seq", "stamp_ns", "src")
 _REGISTRY: dict[str, type[Message]] = {}
@@ -159,4 +164,11 @@ def decode(payload: bytes, expect: type[Message] | None = None) -> Message:
     for key, hint in (("seq", int), ("stamp_ns", int), ("src", str)):
         if not _type_ok(env[key], hint):
             raise CodecError(f"{name}: envelope {key} is not {hint.__name__}")
-    return cls(seq=env["seq"], stamp_ns=env["stamp_ns"], src=env["src"], **body)
+    for key in ("seq", "stamp_ns"):
+        if not 0 <= env[key] < 2**63:
+            raise CodecError(f"{name}: envelope {key}={env[key]} is out of range")
+    msg = cls(seq=env["seq"], stamp_ns=env["stamp_ns"], src=env["src"], **body)
+    problem = msg.check()
+    if problem:
+        raise CodecError(f"{name}: {problem}")
+    return msg

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import ctypes
 import logging
 import os
 import signal
@@ -17,6 +18,7 @@ from teledemo.schemas import Heartbeat, topics
 
 T = TypeVar("T")
 _PAGE = os.sysconf("SC_PAGE_SIZE")
+PR_SET_PDEATHSIG = 1
 
 
 class Node:
@@ -82,6 +84,18 @@ class Node:
         self.close()
 
 
+def _die_with_supervisor() -> None:
+    """Under `teledemo launch`: get SIGTERM when the supervisor dies, even by SIGKILL, so
+    no process outlives it (an orphaned logger would keep recording). Set here, after
+    exec, not in a pre-exec hook, which is unsafe in a threaded parent."""
+    parent = os.environ.get("TELEDEMO_SUPERVISOR_PID")
+    if not parent:
+        return
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    if os.getppid() != int(parent):  # it died before we asked
+        raise SystemExit(1)
+
+
 def start(default_name: str, config_cls: type[T], argv: list[str] | None = None) -> tuple[Node, T]:
     """Parse a process's command line, load its launch.yaml section and open its bus.
 
@@ -103,6 +117,7 @@ def start(default_name: str, config_cls: type[T], argv: list[str] | None = None)
         "--set", action="append", default=[], metavar="KEY=VALUE", help="override a setting"
     )
     args = parser.parse_args(argv)
+    _die_with_supervisor()
     logging.basicConfig(
         level=os.environ.get("TELEDEMO_LOG", "INFO"),
         format="%(levelname)s %(message)s",

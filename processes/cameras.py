@@ -38,6 +38,14 @@ class CameraSpec:
     rate_hz: float = 30.0
     jpeg_quality: int = 90
 
+    def __post_init__(self) -> None:
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError(f"camera {self.name}: width and height must be positive")
+        if not self.rate_hz > 0:
+            raise ValueError(f"camera {self.name}: rate_hz must be positive, got {self.rate_hz}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"camera {self.name}: jpeg_quality must be 1..100")
+
 
 @dataclasses.dataclass
 class CamerasConfig:
@@ -57,6 +65,11 @@ CONFIG_CLASS = CamerasConfig
 class SimCamera:
     def __init__(self, model: mujoco.MjModel, spec: CameraSpec, cfg: CamerasConfig):
         self.spec = spec
+        names = [model.camera(i).name for i in range(model.ncam)]
+        if spec.name not in names:
+            raise ValueError(
+                f"camera {spec.name!r} is not in the model (it has {', '.join(names)})"
+            )
         self.cam_id = model.camera(spec.name).id
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, spec.width)
         model.vis.global_.offheight = max(model.vis.global_.offheight, spec.height)
@@ -103,7 +116,11 @@ def main(argv: list[str] | None = None) -> None:
     with node:  # closes the bus on any exit, exceptions included
         model = load_model(cfg.model)
         data = mujoco.MjData(model)
-        cams = [SimCamera(model, spec, cfg) for spec in cfg.cameras]
+        try:
+            cams = [SimCamera(model, spec, cfg) for spec in cfg.cameras]
+        except ValueError as exc:
+            node.log.error("%s: %s.cameras: %s", node.launch.path, node.name, exc)
+            raise SystemExit(2) from None
         # Queued, not latest-only: after a stall (this VM pauses now and then) the backlog is
         # rendered late rather than skipped, so no state goes without its frames.
         sm = SubMaster(node.bus, [], queued=[topics.SIM_STATE], queue_size=cfg.max_backlog)

@@ -1,308 +1,83 @@
 """input: reads one operator device and publishes its state on input/<device>.
 
-Backends (launch.yaml `input.device`):
-- keyboard: X11 through pynput. Holding a key gives continuous motion; Esc quits.
-- scripted: a deterministic operator for demos and CI. It watches robot/state and drives
-  the arm through reach, grasp and lift, and sends episode reset/start/stop itself.
+`input.device` picks the backend (processes/input_devices/): keyboard (X11), terminal
+(termios, works over SSH), gamepad and spacemouse (Linux evdev), or scripted. A state is
+published as soon as the device reports something, and at least `rate_hz` times a second
+so that consumers can tell a live device from a dead one.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import threading
 import time
 from typing import Literal
 
-import numpy as np
-
 from teledemo.common import node as node_lib
-from teledemo.common.bus import SubMaster
 from teledemo.common.node import Node
-from teledemo.common.rate import Ratekeeper
-from teledemo.schemas import EpisodeControl, EpisodeStatus, InputState, RobotState, topics
+from teledemo.processes.input_devices import InputDevice
+from teledemo.processes.input_devices.gamepad import GamepadConfig, GamepadDevice
+from teledemo.processes.input_devices.keyboard import KeyboardConfig, KeyboardDevice
+from teledemo.processes.input_devices.scripted import ScriptedConfig, ScriptedOperator
+from teledemo.processes.input_devices.spacemouse import SpacemouseConfig, SpacemouseDevice
+from teledemo.processes.input_devices.terminal import TerminalConfig, TerminalDevice
+from teledemo.schemas import topics
 
-AXES = ("x", "y", "z", "roll", "pitch", "yaw")
-
-
-def _default_axis_keys() -> dict[str, list[str]]:
-    # [key for +1, key for -1]; x is forward, y is left, z is up (the robot's base frame).
-    return {
-        "x": ["w", "s"],
-        "y": ["a", "d"],
-        "z": ["r", "f"],
-        "roll": ["l", "j"],
-        "pitch": ["i", "k"],
-        "yaw": ["q", "e"],
-    }
-
-
-def _default_button_keys() -> dict[str, str]:
-    return {
-        "enable": "space",
-        "gripper_toggle": "g",
-        "episode_toggle": "enter",
-        "episode_discard": "backspace",
-        "label_success": "y",
-        "label_failure": "n",
-        "quit": "esc",
-    }
-
-
-@dataclasses.dataclass
-class KeyboardConfig:
-    """X11 keyboard key map. Key names: a single character, or pynput's Key names."""
-
-    axes: dict[str, list[str]] = dataclasses.field(default_factory=_default_axis_keys)
-    buttons: dict[str, str] = dataclasses.field(default_factory=_default_button_keys)
-
-    def __post_init__(self) -> None:
-        for axis, keys in self.axes.items():
-            if len(keys) != 2:
-                raise ValueError(f"axes.{axis} needs [plus_key, minus_key], got {keys}")
-
-
-@dataclasses.dataclass
-class ScriptedConfig:
-    """The scripted operator: where the cube is, how it moves, how many episodes."""
-
-    episodes: int = 0
-    """0 records until the rig is stopped."""
-    cube_pos: list[float] = dataclasses.field(default_factory=lambda: [0.40, 0.0, 0.02])
-    hover_height: float = 0.10
-    lift_height: float = 0.15
-    tolerance_m: float = 0.01
-    slow_radius_m: float = 0.04
-    phase_timeout_s: float = 4.0
-    grasp_dwell_s: float = 0.6
-    hold_s: float = 0.3
-    """Time spent holding the cube up before stopping: sets the episode's length."""
-    pause_s: float = 0.5
-    wait_for: list[str] = dataclasses.field(
-        default_factory=lambda: [topics.ROBOT_STATE, topics.EPISODE_STATUS]
-    )
-    wait_timeout_s: float = 60.0
-    max_lag_s: float = 0.1
-    """Start only once every wait_for stream is this close to the robot state's stamp: a
-    pipeline still catching up after start-up would miss the episode's first frames."""
-    task: str = ""
-    """Empty uses rig.task."""
+DEVICES = {
+    "keyboard": KeyboardDevice,
+    "terminal": TerminalDevice,
+    "gamepad": GamepadDevice,
+    "spacemouse": SpacemouseDevice,
+}
 
 
 @dataclasses.dataclass
 class InputConfig:
-    """Operator input device."""
+    """Operator input device: which backend, and each backend's settings."""
 
-    device: Literal["keyboard", "scripted"] = "keyboard"
+    device: Literal["keyboard", "terminal", "gamepad", "spacemouse", "scripted"] = "keyboard"
     rate_hz: float = 30.0
+    """Least publish rate; device events are published as they come."""
     keyboard: KeyboardConfig = dataclasses.field(default_factory=KeyboardConfig)
+    terminal: TerminalConfig = dataclasses.field(default_factory=TerminalConfig)
+    gamepad: GamepadConfig = dataclasses.field(default_factory=GamepadConfig)
+    spacemouse: SpacemouseConfig = dataclasses.field(default_factory=SpacemouseConfig)
     scripted: ScriptedConfig = dataclasses.field(default_factory=ScriptedConfig)
 
 
 CONFIG_CLASS = InputConfig
 
 
-class KeyboardDevice:
-    """Tracks which keys are held (press and release events) from an X11 listener.
-
-    A tap shorter than one tick still shows as pressed in the next read, so quick
-    presses of Enter or Esc are never lost between two samples.
-    """
-
-    def __init__(self, cfg: KeyboardConfig):
-        from pynput import keyboard  # needs an X server: import only for this backend
-
-        self.cfg = cfg
-        self._keyboard = keyboard
-        self._held: set[str] = set()
-        self._tapped: set[str] = set()
-        self._lock = threading.Lock()
-        self.listener = keyboard.Listener(on_press=self._on_press, on_release=self._on_release)
-        self.listener.start()
-        self.listener.wait()
-
-    def _name(self, key: object) -> str | None:
-        char = getattr(key, "char", None)
-        if char:
-            return char.lower()
-        name = getattr(key, "name", None)
-        return name.removesuffix("_l").removesuffix("_r") if name else None
-
-    def _on_press(self, key: object) -> None:
-        name = self._name(key)
-        if name:
-            with self._lock:
-                self._held.add(name)
-                self._tapped.add(name)
-
-    def _on_release(self, key: object) -> None:
-        name = self._name(key)
-        if name:
-            with self._lock:
-                self._held.discard(name)
-
-    def read(self) -> InputState:
-        with self._lock:
-            held = self._held | self._tapped
-            self._tapped = set()
-        axes = {
-            axis: float((plus in held) - (minus in held))
-            for axis, (plus, minus) in self.cfg.axes.items()
-        }
-        buttons = {name: key in held for name, key in self.cfg.buttons.items()}
-        return InputState(device="keyboard", axes=axes, buttons=buttons)
-
-    def close(self) -> None:
-        self.listener.stop()
-
-
-def run_keyboard(node: Node, cfg: InputConfig) -> None:
-    dev = KeyboardDevice(cfg.keyboard)
-    node.log.info("keyboard ready: hold %s to move", cfg.keyboard.buttons.get("enable"))
-    rk = Ratekeeper(cfg.rate_hz)
-    topic = topics.input_topic("keyboard")
+def run_device(node: Node, dev: InputDevice, name: str, rate_hz: float) -> None:
+    topic = topics.input_topic(name)
+    period = 1.0 / rate_hz
+    next_keepalive = time.monotonic()
     while node.running:
-        state = dev.read()
-        node.pm.send(topic, state)
-        if state.buttons.get("quit"):
+        fired = dev.wait(max(0.0, next_keepalive - time.monotonic()))
+        node.pm.send(topic, dev.read())
+        if dev.quit:
             node.log.info("quit key pressed")
             break
-        node.heartbeat(rk)
-        rk.keep_time()
-    dev.close()
-
-
-class ScriptedOperator:
-    """Closed-loop waypoint follower that moves like a careful human operator."""
-
-    def __init__(self, node: Node, cfg: InputConfig):
-        self.node = node
-        self.cfg = cfg.scripted
-        self.rk = Ratekeeper(cfg.rate_hz)
-        self.task = self.cfg.task or node.launch.rig.task
-        self.sm = SubMaster(
-            node.bus,
-            list(dict.fromkeys([*self.cfg.wait_for, topics.ROBOT_STATE])),
-            queued=[topics.EPISODE_STATUS],
-        )
-        self.topic = topics.input_topic("scripted")
-        self.statuses: list[EpisodeStatus] = []
-
-    def tick(self, axes: dict[str, float]) -> None:
-        full = {a: 0.0 for a in AXES} | axes
-        self.node.pm.send(self.topic, InputState(device="scripted", axes=full, buttons={}))
-        self.node.heartbeat(self.rk, self.sm.invalid_total)
-        self.rk.keep_time()
-        self.sm.update()
-        self.statuses += [m for _, _, m in self.sm.drain() if isinstance(m, EpisodeStatus)]
-
-    def wait_ready(self) -> bool:
-        deadline = time.monotonic() + self.cfg.wait_timeout_s
-        next_report = time.monotonic() + 5.0
-        while self.node.running and time.monotonic() < deadline:
-            missing = [t for t in self.cfg.wait_for if not self.sm.fresh(t, 0.5)]
-            state = self.sm[topics.ROBOT_STATE]
-            if not missing and state is not None:
-                lag_ns = int(self.cfg.max_lag_s * 1e9)
-                missing = [
-                    f"{t} (behind)"
-                    for t in self.cfg.wait_for
-                    if t.startswith("camera/") and state.stamp_ns - self.sm[t].stamp_ns > lag_ns
-                ]
-            if not missing:
-                return True
-            if time.monotonic() > next_report:
-                self.node.log.info("waiting for %s", ", ".join(missing))
-                next_report += 5.0
-            self.tick({"gripper": 0.0})
-        if self.node.running:
-            self.node.log.error("gave up waiting for %s", ", ".join(missing))
-        return False
-
-    def hold(self, seconds: float, gripper: float) -> None:
-        end = time.monotonic() + seconds
-        while self.node.running and time.monotonic() < end:
-            self.tick({"gripper": gripper})
-
-    def move_to(self, target: np.ndarray, gripper: float) -> bool:
-        end = time.monotonic() + self.cfg.phase_timeout_s
-        while self.node.running and time.monotonic() < end:
-            state = self.sm[topics.ROBOT_STATE]
-            if not isinstance(state, RobotState):
-                self.tick({"gripper": gripper})
-                continue
-            error = target - state.ee_pos
-            if np.linalg.norm(error) < self.cfg.tolerance_m:
-                return True
-            axes = np.clip(error / self.cfg.slow_radius_m, -1.0, 1.0)
-            self.tick({"x": axes[0], "y": axes[1], "z": axes[2], "gripper": gripper})
-        return False
-
-    def control(self, action: str, **kw: object) -> None:
-        self.node.pm.send(topics.EPISODE_CONTROL, EpisodeControl(action=action, **kw))
-
-    def wait_status(self, states: set[str], timeout: float) -> EpisodeStatus | None:
-        end = time.monotonic() + timeout
-        while self.node.running and time.monotonic() < end:
-            for i, st in enumerate(self.statuses):
-                if st.state in states:
-                    del self.statuses[: i + 1]
-                    return st
-            self.statuses.clear()
-            self.tick({"gripper": 0.0})
-        return None
-
-    def episode(self) -> bool:
-        """One reset, start, reach-grasp-lift, stop. False when the logger refused."""
-        cube = np.array(self.cfg.cube_pos, dtype=float)
-        self.control("reset")
-        self.hold(self.cfg.pause_s, 0.0)
-        answer = None
-        for _attempt in range(5):  # control events ride a best-effort bus: ask again
-            self.statuses.clear()
-            self.control("start", task=self.task)
-            answer = self.wait_status({"recording", "error"}, 1.5)
-            if answer is not None:
-                break
-        if answer is not None and "already recording" in answer.message:
-            answer.state = "recording"  # an earlier attempt got through
-        if answer is None or answer.state != "recording":
-            why = answer.message if answer else "no answer from the logger"
-            self.node.log.warning("episode not started: %s", why)
-            return False
-        ok = self.move_to(cube + [0, 0, self.cfg.hover_height], 0.0)
-        ok &= self.move_to(cube, 0.0)
-        self.hold(self.cfg.grasp_dwell_s, 1.0)
-        ok &= self.move_to(cube + [0, 0, self.cfg.lift_height], 1.0)
-        self.hold(self.cfg.hold_s, 1.0)
-        if not self.node.running:
-            return False  # stopped mid-episode: the logger closes it as a shutdown
-        state = self.sm[topics.ROBOT_STATE]
-        # Fingers stopped part-way closed: something (the cube) is between them.
-        holding = isinstance(state, RobotState) and 0.2 < state.gripper < 0.9
-        self.control("stop", success=bool(ok and holding))
-        self.wait_status({"saved", "error"}, 5.0)
-        self.node.log.info("episode done: reached=%s holding=%s", ok, holding)
-        return True
-
-    def run(self) -> None:
-        if not self.wait_ready():
-            return
-        done = 0
-        while self.node.running and (self.cfg.episodes == 0 or done < self.cfg.episodes):
-            if not self.episode():
-                break
-            done += 1
-        while self.node.running:  # keep publishing so the mapper holds the arm still
-            self.tick({"gripper": 0.0})
+        if not fired:
+            next_keepalive = max(next_keepalive + period, time.monotonic())
+        node.heartbeat()
 
 
 def main(argv: list[str] | None = None) -> None:
     node, cfg = node_lib.start("input", InputConfig, argv)
-    with node:  # closes the bus on any exit, exceptions included
-        if cfg.device == "keyboard":
-            run_keyboard(node, cfg)
-        else:
-            ScriptedOperator(node, cfg).run()
+    with node:
+        if cfg.device == "scripted":
+            ScriptedOperator(node, cfg.scripted, cfg.rate_hz).run()
+            return
+        try:
+            dev = DEVICES[cfg.device](getattr(cfg, cfg.device))
+        except RuntimeError as exc:
+            node.log.error("%s", exc)
+            raise SystemExit(1) from None
+        node.log.info("%s ready", cfg.device)
+        try:
+            run_device(node, dev, cfg.device, cfg.rate_hz)
+        finally:
+            dev.close()
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ import json
 import os
 import re
 import socket
+import struct
 import time
 from pathlib import Path
 
@@ -41,7 +42,7 @@ class LoggerConfig:
     data_dir: str = ""
     """Empty uses the rig's data_dir."""
     max_episodes: int = 0
-    """Refuse to start more than this many episodes in this run; 0 is no limit."""
+    """Refuse to start an episode once this many are saved in this run; 0 is no limit."""
     chunk_size: int = 1 << 20
     flush_interval_s: float = 0.5
     status_interval_s: float = 1.0
@@ -89,6 +90,7 @@ class Episode:
         self.ended_by = "stop"
         self.drops_at_start: dict[str, int] = {}
         self.drops: dict[str, int] = {}
+        self.write_errors: dict[str, int] = {}
         self.counts: dict[str, int] = {}
         self.cameras: dict[str, dict] = {}
         self.writer = Writer(self.file, chunk_size=chunk_size, compression=CompressionType.LZ4)
@@ -166,6 +168,7 @@ class Episode:
             "schema_version": str(SCHEMA_VERSION),
             "message_counts": json.dumps(self.counts, sort_keys=True),
             "dropped": json.dumps(drops, sort_keys=True),
+            "write_errors": json.dumps(self.write_errors, sort_keys=True),
             "cameras": json.dumps(self.cameras, sort_keys=True),
             "ended_by": self.ended_by,
             "host": socket.gethostname(),
@@ -210,7 +213,7 @@ class Recorder:
         }
         self.episode: Episode | None = None
         self.closing: list[Episode] = []
-        self.started = 0
+        self.kept = 0  # episodes saved in this run (discarded ones do not count)
         unfinished = sorted(p.name for p in self.data_dir.glob("episode_*.mcap.part"))
         if unfinished:
             node.log.warning(
@@ -237,11 +240,13 @@ class Recorder:
 
     def handle(self, ctl: EpisodeControl) -> None:
         action = ctl.action
+        if action == "reset":
+            return  # for the sim, not for us
         if action == "start":
             if self.episode:
                 self.status("error", f"episode {self.episode.index} is already recording")
                 return
-            if self.cfg.max_episodes and self.started >= self.cfg.max_episodes:
+            if self.cfg.max_episodes and self.kept + len(self.closing) >= self.cfg.max_episodes:
                 self.status("error", f"episode limit reached ({self.cfg.max_episodes})")
                 return
             task = ctl.task or self.node.launch.rig.task
@@ -250,7 +255,6 @@ class Recorder:
             except OSError as exc:
                 self.status("error", f"cannot create an episode in {self.data_dir}: {exc}")
                 return
-            self.started += 1
             self.episode.drops_at_start = self._drops()
             self.node.log.info("recording episode %d: %s", self.episode.index, task)
             self.status("recording")
@@ -301,6 +305,7 @@ class Recorder:
             self.status("error", f"episode {ep.index} not finished, kept as {ep.part_path}: {exc}")
             return
         finalize_ms = (time.perf_counter() - t0) * 1000
+        self.kept += 1
         self.node.log.info(
             "saved episode %d: %s (%.1f s, finalized in %.1f ms)",
             ep.index,
@@ -317,13 +322,30 @@ class Recorder:
             finalize_ms=finalize_ms,
         )
 
+    def dispatch(self, topic: str, recv_ns: int, msg: Message) -> None:
+        """Record a message; handle it too if it is an episode control event. The event
+        itself goes into the episode it opens or closes."""
+        control = isinstance(msg, EpisodeControl) and topic == topics.EPISODE_CONTROL
+        if control and msg.action == "start":
+            self.handle(msg)
+        self.record(topic, recv_ns, msg)
+        if control and msg.action != "start":
+            self.handle(msg)
+
     def record(self, topic: str, recv_ns: int, msg: Message) -> None:
+        target = self.episode
         for ep in self.closing:  # captured before that episode's stop: it belongs there
             if msg.stamp_ns <= ep.stop_stamp_ns:
-                ep.write(topic, recv_ns, msg)
-                return
-        if self.episode:
-            self.episode.write(topic, recv_ns, msg)
+                target = ep
+                break
+        if target is None:
+            return
+        try:
+            target.write(topic, recv_ns, msg)
+        except (ValueError, TypeError, OverflowError, struct.error) as exc:
+            target.write_errors[topic] = target.write_errors.get(topic, 0) + 1
+            if target.write_errors[topic] == 1:
+                self.node.log.warning("%s: message not recordable, dropped: %s", topic, exc)
 
     def shutdown(self) -> None:
         if self.episode:
@@ -339,31 +361,25 @@ def main(argv: list[str] | None = None) -> None:
         rec = Recorder(node, cfg, sm)
         node.log.info("recording into %s", rec.data_dir.resolve())
         next_flush = next_status = 0.0
-        while node.running:
-            sm.update(timeout=0.02)
+        try:
+            while node.running:
+                sm.update(timeout=0.02)
+                for topic, recv_ns, msg in sm.drain():
+                    rec.dispatch(topic, recv_ns, msg)
+                rec.finish_due()
+                now = time.monotonic()
+                if rec.episode and now >= next_flush:
+                    rec.episode.flush()
+                    next_flush = now + cfg.flush_interval_s
+                if now >= next_status:
+                    rec.status("recording" if rec.episode else "idle")
+                    next_status = now + cfg.status_interval_s
+                node.heartbeat(invalid_messages=sm.invalid_total)
+            sm.update()
             for topic, recv_ns, msg in sm.drain():
-                if isinstance(msg, EpisodeControl) and topic == topics.EPISODE_CONTROL:
-                    # The event itself goes into the episode it opens or closes.
-                    if msg.action == "start":
-                        rec.handle(msg)
-                    rec.record(topic, recv_ns, msg)
-                    if msg.action != "start":
-                        rec.handle(msg)
-                else:
-                    rec.record(topic, recv_ns, msg)
-            rec.finish_due()
-            now = time.monotonic()
-            if rec.episode and now >= next_flush:
-                rec.episode.flush()
-                next_flush = now + cfg.flush_interval_s
-            if now >= next_status:
-                rec.status("recording" if rec.episode else "idle")
-                next_status = now + cfg.status_interval_s
-            node.heartbeat(invalid_messages=sm.invalid_total)
-        sm.update()
-        for topic, recv_ns, msg in sm.drain():
-            rec.record(topic, recv_ns, msg)
-        rec.shutdown()
+                rec.dispatch(topic, recv_ns, msg)
+        finally:  # whatever happened, close what is open: nothing recorded is lost
+            rec.shutdown()
 
 
 if __name__ == "__main__":

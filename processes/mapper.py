@@ -1,129 +1,345 @@
 """mapper: turns operator input into robot commands and episode events.
 
-Cartesian-delta mode: each tick, axes x/y/z (and roll/pitch/yaw) in [-1, 1] become an
-end-effector displacement of axis * scale / rate. Motion needs the dead-man `enable` button
-held, except from the scripted operator. Button presses (rising edges) become episode
-control events. A stale or disconnected device gives zero motion.
+Modes (`mapper.mode`):
+- cartesian-delta: end-effector translation and rotation deltas, axis x scale / rate;
+- diff-drive: base linear and angular velocity, axis x configured maximum (and the
+  optional camera pan/tilt from the right stick);
+- joint-delta: device axes move selected joints, axis x joint_scale / rate.
+
+Bindings say which device axis drives which command axis ("-lx" flips the sign); each
+device has defaults. Then: deadzone, smoothing (EMA or moving average), the dead-man
+switch (on by default for gamepad and spacemouse; releasing it stops motion at once and
+clears the filters), and button edges become episode events. A new input is mapped at
+once, and a command goes out at least `rate_hz` times a second; each carries the
+stamp_ns of the input it came from. Scales can be changed live on mapper/params.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
+import time
 from typing import Literal
 
 import numpy as np
 
 from teledemo.common import node as node_lib
 from teledemo.common.bus import SubMaster
-from teledemo.common.rate import Ratekeeper
-from teledemo.schemas import EpisodeControl, EpisodeStatus, InputState, RobotCommand, topics
+from teledemo.schemas import (
+    EpisodeControl,
+    EpisodeStatus,
+    InputState,
+    MapperParams,
+    RobotCommand,
+    topics,
+)
+
+CARTESIAN_AXES = ("x", "y", "z", "roll", "pitch", "yaw")
+DEFAULT_BINDINGS: dict[str, dict[str, dict[str, str]]] = {
+    "cartesian-delta": {
+        "gamepad": {"x": "ly", "y": "-lx", "z": "ry", "yaw": "-rx"},
+        "*": {a: a for a in CARTESIAN_AXES},
+    },
+    "diff-drive": {
+        "gamepad": {"linear": "ly", "angular": "-lx", "pan": "-rx", "tilt": "ry"},
+        "*": {"linear": "x", "angular": "y"},  # W/S drive, A/D turn
+    },
+    "joint-delta": {
+        "gamepad": {"0": "lx", "1": "ly", "2": "ry", "3": "rx", "4": "dpad_y", "5": "dpad_x"},
+        "*": {str(i): a for i, a in enumerate(CARTESIAN_AXES)},
+    },
+}
+DEFAULT_EVENTS: dict[str, dict[str, str]] = {
+    "gamepad": {"a": "start", "b": "stop_success", "x": "discard", "y": "label_failure"},
+    "*": {
+        "episode_toggle": "toggle",
+        "episode_end": "stop",
+        "episode_rerecord": "rerecord",
+        "episode_discard": "discard",
+        "label_success": "label_success",
+        "label_failure": "label_failure",
+        "quit": "stop_if_recording",
+    },
+}
+EVENT_ACTIONS = {
+    "start": [("start", None)],
+    "stop": [("stop", None)],
+    "stop_success": [("stop", True)],
+    "stop_failure": [("stop", False)],
+    "discard": [("discard", None)],
+    "label_success": [("label", True)],
+    "label_failure": [("label", False)],
+    "rerecord": [("discard", None), ("start", None)],
+}
 
 
 @dataclasses.dataclass
 class MapperConfig:
-    """Input-to-command mapping: mode, scales, dead-man switch."""
+    """Input-to-command mapping: mode, scales, bindings, smoothing, dead-man switch."""
 
-    mode: Literal["cartesian-delta"] = "cartesian-delta"
+    mode: Literal["cartesian-delta", "diff-drive", "joint-delta"] = "cartesian-delta"
     rate_hz: float = 30.0
+    """Least command rate; a new input is mapped as soon as it arrives."""
     pos_scale: float = 0.25
-    """End-effector speed in m/s at full axis deflection."""
+    """cartesian-delta: end-effector speed in m/s at full deflection."""
     rot_scale: float = 1.0
-    """End-effector angular speed in rad/s at full axis deflection."""
+    """cartesian-delta: angular speed in rad/s at full deflection."""
+    linear_max: float = 0.5
+    angular_max: float = 1.5
+    joint_scale: float = 1.0
+    """joint-delta: joint speed in rad/s at full deflection."""
+    joints: int = 6
+    """joint-delta: how many joints the command has."""
+    pan_tilt_max: float = 1.0
+    gripper_speed: float = 1.5
+    """Gripper travel per second while a trigger is fully pressed (0 open .. 1 closed)."""
     input_timeout_s: float = 0.25
-    deadman: bool = True
-    enable_button: str = "enable"
-    no_deadman_devices: list[str] = dataclasses.field(default_factory=lambda: ["scripted"])
+    deadzone: float = 0.0
+    """Extra deadzone applied here, after the device's own."""
+    smoothing: Literal["none", "ema", "moving-average"] = "ema"
+    smoothing_strength: float = 0.3
+    """ema: weight kept from the previous value, in [0, 1)."""
+    smoothing_window: int = 4
+    """moving-average: samples averaged."""
+    deadman: dict[str, bool] = dataclasses.field(
+        default_factory=lambda: {"gamepad": True, "spacemouse": True}
+    )
+    """Per device: motion only while its enable button is held. Unlisted devices: off."""
+    enable_button: dict[str, str] = dataclasses.field(
+        default_factory=lambda: {"gamepad": "lb", "*": "enable"}
+    )
+    bindings: dict[str, dict[str, str]] = dataclasses.field(default_factory=dict)
+    """Per device, {command axis: "[-]device axis"}; replaces that device's defaults."""
+    events: dict[str, dict[str, str]] = dataclasses.field(default_factory=dict)
+    """Per device, {button: action}; replaces that device's default episode buttons."""
 
     def __post_init__(self) -> None:
-        for key in ("rate_hz", "pos_scale", "rot_scale", "input_timeout_s"):
+        for key in ("rate_hz", "pos_scale", "rot_scale", "linear_max", "angular_max",
+                    "joint_scale", "input_timeout_s"):  # fmt: skip
             value = getattr(self, key)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{key} must be a positive number, got {value}")
+        if not 0.0 <= self.smoothing_strength < 1.0:
+            raise ValueError(f"smoothing_strength must be in [0, 1), got {self.smoothing_strength}")
+        for device, events in self.events.items():
+            for button, action in events.items():
+                if action not in EVENT_ACTIONS and action not in ("toggle", "stop_if_recording"):
+                    raise ValueError(f"events.{device}.{button}: unknown action {action!r}")
 
 
 CONFIG_CLASS = MapperConfig
 
 
-class CartesianMapper:
+def _per_device(table: dict, device: str, default=None):
+    return table.get(device, table.get("*", default))
+
+
+class Smoother:
+    """Per-axis EMA or moving average; reset() forgets the past (dead-man released)."""
+
+    def __init__(self, kind: str, strength: float, window: int):
+        self.kind, self.strength, self.window = kind, strength, max(1, window)
+        self._ema: dict[str, float] = {}
+        self._hist: dict[str, collections.deque] = {}
+
+    def __call__(self, axis: str, value: float) -> float:
+        if self.kind == "ema":
+            prev = self._ema.get(axis, 0.0)  # ramps up from rest, also after a reset
+            out = self.strength * prev + (1.0 - self.strength) * value
+            self._ema[axis] = out
+            return out
+        if self.kind == "moving-average":
+            hist = self._hist.setdefault(axis, collections.deque(maxlen=self.window))
+            hist.append(value)
+            return sum(hist) / len(hist)
+        return value
+
+    def reset(self) -> None:
+        self._ema.clear()
+        self._hist.clear()
+
+
+def deadzone(value: float, dz: float) -> float:
+    if abs(value) <= dz:
+        return 0.0
+    return math.copysign(min(1.0, (abs(value) - dz) / (1.0 - dz)), value) if dz else value
+
+
+class Mapper:
+    """The mapping itself, free of the bus: one input state in, one command out."""
+
     def __init__(self, cfg: MapperConfig):
         self.cfg = cfg
         self.gripper = 0.0
         self.recording = False
-        self._prev_buttons: dict[str, bool] = {}
+        self.smoother = Smoother(cfg.smoothing, cfg.smoothing_strength, cfg.smoothing_window)
+        self._prev_buttons: dict[str, dict[str, bool]] = {}
+        self._last_t: float | None = None
 
-    def command(self, state: InputState | None) -> RobotCommand:
-        """The command for this tick; zero motion without a live, enabled device."""
-        delta = np.zeros(6)
-        if state is not None and state.connected:
-            if "gripper" in state.axes:
-                self.gripper = float(np.clip(state.axes["gripper"], 0.0, 1.0))
-            enabled = (
-                not self.cfg.deadman
-                or state.device in self.cfg.no_deadman_devices
-                or state.buttons.get(self.cfg.enable_button, False)
+    def set_params(self, params: MapperParams) -> dict[str, float]:
+        """Apply the non-None values that are positive and finite; return what changed."""
+        changed = {}
+        for f in dataclasses.fields(MapperParams):
+            value = getattr(params, f.name, None)
+            if f.name in ("seq", "stamp_ns", "src") or value is None:
+                continue
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{f.name} must be a positive number, got {value}")
+            if getattr(self.cfg, f.name) != value:
+                setattr(self.cfg, f.name, float(value))
+                changed[f.name] = float(value)
+        return changed
+
+    def active_params(self) -> MapperParams:
+        return MapperParams(
+            pos_scale=self.cfg.pos_scale,
+            rot_scale=self.cfg.rot_scale,
+            linear_max=self.cfg.linear_max,
+            angular_max=self.cfg.angular_max,
+            joint_scale=self.cfg.joint_scale,
+        )
+
+    def _axes(self, state: InputState) -> dict[str, float]:
+        bindings = self.cfg.bindings.get(state.device) or _per_device(
+            DEFAULT_BINDINGS[self.cfg.mode], state.device
+        )
+        out = {}
+        for target, source in bindings.items():
+            sign = -1.0 if source.startswith("-") else 1.0
+            raw = state.axes.get(source.lstrip("-"), 0.0)
+            value = sign * raw if math.isfinite(raw) else 0.0
+            value = max(-1.0, min(1.0, value))
+            out[target] = self.smoother(target, deadzone(value, self.cfg.deadzone))
+        return out
+
+    def enabled(self, state: InputState) -> bool:
+        if not self.cfg.deadman.get(state.device, False):
+            return True
+        button = _per_device(self.cfg.enable_button, state.device, "enable")
+        return bool(state.buttons.get(button, False))
+
+    def command(self, state: InputState | None, now: float | None = None) -> RobotCommand:
+        """The command for this moment; zero motion without a live, enabled device."""
+        now = time.monotonic() if now is None else now
+        dt = 0.0 if self._last_t is None else min(now - self._last_t, 0.2)
+        self._last_t = now
+        cmd = RobotCommand(mode=MODE_COMMAND[self.cfg.mode], gripper=self.gripper)
+        live = state is not None and state.connected
+        if live and self.enabled(state):
+            axes = self._axes(state)
+        else:
+            axes = {}
+            self.smoother.reset()  # released: stop at once, no filter tail
+        if live:
+            self._gripper(state, dt)
+            cmd.gripper = self.gripper
+            cmd.input_stamp_ns = state.stamp_ns
+        step = 1.0 / self.cfg.rate_hz
+        if self.cfg.mode == "cartesian-delta":
+            vec = np.array([axes.get(a, 0.0) for a in CARTESIAN_AXES])
+            cmd.ee_delta = np.concatenate(
+                [vec[:3] * self.cfg.pos_scale * step, vec[3:] * self.cfg.rot_scale * step]
             )
-            if enabled:
-                axes = np.array([state.axes.get(a, 0.0) for a in AXIS_ORDER], dtype=float)
-                if np.all(np.isfinite(axes)):
-                    axes = np.clip(axes, -1.0, 1.0)
-                    delta[:3] = axes[:3] * self.cfg.pos_scale / self.cfg.rate_hz
-                    delta[3:] = axes[3:] * self.cfg.rot_scale / self.cfg.rate_hz
-        return RobotCommand(mode="ee_delta", ee_delta=delta, gripper=self.gripper)
+        elif self.cfg.mode == "diff-drive":
+            cmd.base_velocity = np.array(
+                [axes.get("linear", 0.0) * self.cfg.linear_max,
+                 axes.get("angular", 0.0) * self.cfg.angular_max]
+            )  # fmt: skip
+            cmd.pan_tilt = np.array([axes.get("pan", 0.0), axes.get("tilt", 0.0)]) * (
+                self.cfg.pan_tilt_max
+            )
+        else:
+            delta = np.array([axes.get(str(i), 0.0) for i in range(self.cfg.joints)])
+            cmd.joint_delta = delta * self.cfg.joint_scale * step
+        return cmd
+
+    def _gripper(self, state: InputState, dt: float) -> None:
+        if "gripper" in state.axes:  # absolute (scripted)
+            value = state.axes["gripper"]
+            if math.isfinite(value):
+                self.gripper = min(1.0, max(0.0, value))
+        elif "rt" in state.axes or "lt" in state.axes:  # triggers: close with RT, open with LT
+            rate = state.axes.get("rt", 0.0) - state.axes.get("lt", 0.0)
+            if math.isfinite(rate):
+                self.gripper = min(1.0, max(0.0, self.gripper + rate * self.cfg.gripper_speed * dt))
 
     def events(self, state: InputState | None) -> list[EpisodeControl]:
-        """Episode events from buttons that went down since the last tick."""
+        """Episode events from buttons that went down since this device's last state:
+        one press is one event, however fast the device is polled."""
         if state is None:
             return []
-        pressed = {b for b, down in state.buttons.items() if down and not self._prev_buttons.get(b)}
-        self._prev_buttons = dict(state.buttons)
+        prev = self._prev_buttons.get(state.device, {})
+        pressed = [b for b, down in state.buttons.items() if down and not prev.get(b, False)]
+        self._prev_buttons[state.device] = dict(state.buttons)
         if "gripper_toggle" in pressed:
             self.gripper = 0.0 if self.gripper > 0.5 else 1.0
+        table = self.cfg.events.get(state.device) or _per_device(DEFAULT_EVENTS, state.device)
         out = []
-        if "episode_toggle" in pressed:
-            out.append(EpisodeControl(action="stop" if self.recording else "start"))
-        if "episode_discard" in pressed:
-            out.append(EpisodeControl(action="discard"))
-        if "label_success" in pressed:
-            out.append(EpisodeControl(action="label", success=True))
-        if "label_failure" in pressed:
-            out.append(EpisodeControl(action="label", success=False))
+        for button in pressed:
+            action = table.get(button)
+            if action == "toggle":
+                steps = [("stop" if self.recording else "start", None)]
+            elif action == "stop_if_recording":
+                steps = [("stop", None)] if self.recording else []
+            else:
+                steps = EVENT_ACTIONS.get(action, [])
+            out += [EpisodeControl(action=a, success=s) for a, s in steps]
         return out
 
 
-AXIS_ORDER = ("x", "y", "z", "roll", "pitch", "yaw")
+MODE_COMMAND = {
+    "cartesian-delta": "ee_delta",
+    "diff-drive": "base_velocity",
+    "joint-delta": "joint_delta",
+}
 
 
 def freshest_input(sm: SubMaster, max_age_s: float) -> InputState | None:
     best = None
     for topic, msg in sm.latest.items():
-        if (
-            topic.startswith("input/")
-            and isinstance(msg, InputState)
-            and sm.fresh(topic, max_age_s)
-        ):
-            if best is None or sm.recv_ns[topic] > sm.recv_ns[best]:
-                best = topic
+        if not (topic.startswith("input/") and isinstance(msg, InputState)):
+            continue
+        if sm.fresh(topic, max_age_s) and (best is None or sm.recv_ns[topic] > sm.recv_ns[best]):
+            best = topic
     return sm.latest[best] if best else None
 
 
 def main(argv: list[str] | None = None) -> None:
     node, cfg = node_lib.start("mapper", MapperConfig, argv)
-    with node:  # closes the bus on any exit, exceptions included
-        mapper = CartesianMapper(cfg)
-        sm = SubMaster(node.bus, ["input/*", topics.EPISODE_STATUS])
-        rk = Ratekeeper(cfg.rate_hz)
+    with node:
+        mapper = Mapper(cfg)
+        sm = SubMaster(
+            node.bus, ["input/*", topics.EPISODE_STATUS], queued=["input/*", topics.MAPPER_PARAMS]
+        )
+        period = 1.0 / cfg.rate_hz
+        next_command = time.monotonic()
+        node.pm.send(topics.MAPPER_ACTIVE_PARAMS, mapper.active_params())
         while node.running:
-            sm.update()
+            sm.update(timeout=max(0.0, next_command - time.monotonic()))
             status = sm[topics.EPISODE_STATUS]
             if isinstance(status, EpisodeStatus):
                 mapper.recording = status.state == "recording"
-            state = freshest_input(sm, cfg.input_timeout_s)
-            for event in mapper.events(state):
-                node.pm.send(topics.EPISODE_CONTROL, event)
-            node.pm.send(topics.ROBOT_COMMAND, mapper.command(state))
-            node.heartbeat(rk, sm.invalid_total)
-            rk.keep_time()
+            fresh_input = False
+            for topic, _recv, msg in sm.drain():
+                if isinstance(msg, MapperParams) and topic == topics.MAPPER_PARAMS:
+                    try:
+                        changed = mapper.set_params(msg)
+                    except ValueError as exc:
+                        node.log.warning("mapper/params from %s refused: %s", msg.src, exc)
+                        continue
+                    node.log.info("params changed by %s: %s", msg.src, changed)
+                    node.pm.send(topics.MAPPER_ACTIVE_PARAMS, mapper.active_params())
+                elif isinstance(msg, InputState):
+                    for event in mapper.events(msg):  # every state, so no press is missed
+                        node.pm.send(topics.EPISODE_CONTROL, event)
+                    fresh_input = True
+            now = time.monotonic()
+            if fresh_input or now >= next_command:
+                state = freshest_input(sm, cfg.input_timeout_s)
+                node.pm.send(topics.ROBOT_COMMAND, mapper.command(state, now))
+                next_command = max(next_command + period, now) if not fresh_input else now + period
+            node.heartbeat(invalid_messages=sm.invalid_total)
 
 
 if __name__ == "__main__":

@@ -43,6 +43,7 @@ class SimRobotConfig:
     command_timeout_s: float = 0.2
     max_ee_step_m: float = 0.02
     max_ee_rot_step_rad: float = 0.1
+    max_joint_step_rad: float = 0.1
     workspace_min: list[float] = dataclasses.field(default_factory=lambda: [0.1, -0.45, 0.0])
     workspace_max: list[float] = dataclasses.field(default_factory=lambda: [0.7, 0.45, 0.5])
     ik_damping: float = 0.01
@@ -106,8 +107,16 @@ class ArmSim:
                 mujoco.mju_quat2Mat(dmat, quat)
                 self.target_mat = dmat.reshape(3, 3) @ self.target_mat
             self._solve_ik()
-        else:  # joint_target, checked by validate()
-            self.q_target = np.clip(cmd.joint_target, self.limits[:, 0], self.limits[:, 1])
+        else:  # joint_target or joint_delta, checked by validate()
+            target = (
+                cmd.joint_target
+                if cmd.mode == "joint_target"
+                else self.q_target
+                + np.clip(
+                    cmd.joint_delta, -self.cfg.max_joint_step_rad, self.cfg.max_joint_step_rad
+                )
+            )
+            self.q_target = np.clip(target, self.limits[:, 0], self.limits[:, 1])
             self._sync_target_to_joints()
         self.gripper_cmd = float(np.clip(cmd.gripper, 0.0, 1.0))
         self._apply_ctrl()
@@ -159,9 +168,9 @@ class ArmSim:
 
     def validate(self, cmd: RobotCommand) -> str | None:
         """Why the command cannot be applied, or None when it can."""
-        if cmd.mode not in ("ee_delta", "joint_target"):
+        if cmd.mode not in ("ee_delta", "joint_target", "joint_delta"):
             return f"mode {cmd.mode!r} is not supported by an arm"
-        arr = cmd.ee_delta if cmd.mode == "ee_delta" else cmd.joint_target
+        arr = getattr(cmd, cmd.mode)
         want = 6 if cmd.mode == "ee_delta" else len(self.qadr)
         if arr.shape != (want,):
             return f"{cmd.mode} has shape {arr.shape}, expected ({want},)"

@@ -7,12 +7,13 @@ from teledemo.schemas.messages import (
     EpisodeStatus,
     Heartbeat,
     InputState,
+    MapperParams,
     RobotCommand,
     RobotState,
     SimState,
 )
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 """The version of the whole message set, recorded in episode metadata."""
 
 __all__ = [
@@ -22,6 +23,7 @@ __all__ = [
     "EpisodeStatus",
     "Heartbeat",
     "InputState",
+    "MapperParams",
     "RobotCommand",
     "RobotState",
     "SimState",

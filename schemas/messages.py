@@ -32,6 +32,15 @@ class InputState(Message):
     axes: dict[str, float] = field(default_factory=dict)
     buttons: dict[str, bool] = field(default_factory=dict)
 
+    def check(self) -> str | None:
+        if not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in self.axes.values()
+        ):
+            return "axes must be numbers"
+        if not all(isinstance(v, bool) for v in self.buttons.values()):
+            return "buttons must be true or false"
+        return None
+
 
 @register
 @dataclasses.dataclass(kw_only=True)
@@ -39,19 +48,30 @@ class RobotCommand(Message):
     """What the robot should do next. `mode` says which of the fields is in force.
 
     ee_delta: [dx, dy, dz, droll, dpitch, dyaw] in metres and radians, in the base frame,
-    to add to the end-effector target this control tick. gripper: 0 open .. 1 closed.
-    joint_target: absolute joint positions (radians). base_velocity: [v m/s, w rad/s].
+    to add to the end-effector target. gripper: 0 open .. 1 closed. joint_target:
+    absolute joint positions (radians); joint_delta: radians to add to each joint target.
+    base_velocity: [v m/s, w rad/s].
     """
 
     SCHEMA = "robot_command"
-    VERSION = 1
-    MODES = ("ee_delta", "joint_target", "base_velocity")
+    VERSION = 2
+    MODES = ("ee_delta", "joint_target", "joint_delta", "base_velocity")
 
     mode: str
     ee_delta: np.ndarray = field(default_factory=lambda: np.zeros(6))
     gripper: float = 0.0
     joint_target: np.ndarray = field(default_factory=_empty)
+    joint_delta: np.ndarray = field(default_factory=_empty)
     base_velocity: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    pan_tilt: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    """Camera pan and tilt rates in rad/s, for rigs with a pan-tilt head."""
+    input_stamp_ns: int = 0
+    """stamp_ns of the input state this command was made from: event-to-command latency."""
+
+    def check(self) -> str | None:
+        if self.mode not in self.MODES:
+            return f"mode {self.mode!r} is not one of {', '.join(self.MODES)}"
+        return None
 
 
 @register
@@ -74,6 +94,14 @@ class RobotState(Message):
     gripper: float
     base_pose: np.ndarray = field(default_factory=_empty)
     rejected_commands: int = 0
+
+    def check(self) -> str | None:
+        n = len(self.joint_names)
+        if self.joint_pos.shape != (n,) or self.joint_vel.shape != (n,):
+            return f"joint arrays must have one value per joint name ({n})"
+        if self.ee_pos.shape != (3,) or self.ee_quat.shape != (4,):
+            return "ee_pos must have 3 values and ee_quat 4"
+        return None
 
 
 @register
@@ -108,6 +136,13 @@ class CameraFrame(Message):
     jpeg: bytes
     intrinsics: np.ndarray
     frame_index: int = 0
+
+    def check(self) -> str | None:
+        if self.intrinsics.shape != (4,):
+            return f"intrinsics must be [fx, fy, cx, cy], got shape {self.intrinsics.shape}"
+        if self.width <= 0 or self.height <= 0:
+            return f"bad size {self.width}x{self.height}"
+        return None
 
 
 @register
@@ -146,6 +181,24 @@ class EpisodeStatus(Message):
     duration_s: float = 0.0
     message: str = ""
     finalize_ms: float = 0.0
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class MapperParams(Message):
+    """Live tuning of the mapper (on mapper/params), and its answer (mapper/active_params).
+
+    None leaves a value as it is. The logger records both, so every change is in the data.
+    """
+
+    SCHEMA = "mapper_params"
+    VERSION = 1
+
+    pos_scale: float | None = None
+    rot_scale: float | None = None
+    linear_max: float | None = None
+    angular_max: float | None = None
+    joint_scale: float | None = None
 
 
 @register

@@ -12,6 +12,7 @@ from __future__ import annotations
 import base64
 import dataclasses
 import json
+import math
 import types
 import typing
 from typing import Any
@@ -46,13 +47,13 @@ def _json_type(hint: Any) -> dict:
     if hint is int:
         return {"type": "integer"}
     if hint is float:
-        return {"type": "number"}
+        return {"type": ["number", "null"]}
     if hint is str:
         return {"type": "string"}
     if hint is bytes:
         return {"type": "string", "contentEncoding": "base64"}
     if hint is np.ndarray:
-        return {"type": "array", "items": {"type": "number"}}
+        return {"type": "array", "items": {"type": ["number", "null"]}}
     if origin is list:
         return {"type": "array", "items": _json_type(args[0]) if args else {}}
     if origin is dict:
@@ -73,6 +74,17 @@ def json_schema(cls: type[Message]) -> bytes:
     return json.dumps(schema).encode()
 
 
+def _finite(value: Any) -> Any:
+    """NaN and Inf are not JSON: they are written as null (the schemas allow it)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
 def to_json(msg: Message) -> bytes:
     out = {}
     for f in dataclasses.fields(msg):
@@ -81,8 +93,8 @@ def to_json(msg: Message) -> bytes:
             value = value.tolist()
         elif isinstance(value, bytes):
             value = base64.b64encode(value).decode()
-        out[f.name] = value
-    return json.dumps(out, allow_nan=True).encode()
+        out[f.name] = _finite(value)
+    return json.dumps(out, allow_nan=False).encode()
 
 
 def image_message(frame: CameraFrame) -> bytes:

@@ -5,6 +5,8 @@ ROBOT_STATE = "robot/state"
 SIM_STATE = "sim/state"
 EPISODE_CONTROL = "episode/control"
 EPISODE_STATUS = "episode/status"
+MAPPER_PARAMS = "mapper/params"
+MAPPER_ACTIVE_PARAMS = "mapper/active_params"
 
 
 def input_topic(device: str) -> str:

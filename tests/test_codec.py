@@ -16,6 +16,7 @@ from teledemo.schemas import (
     EpisodeStatus,
     Heartbeat,
     InputState,
+    MapperParams,
     RobotCommand,
     RobotState,
     SimState,
@@ -49,6 +50,7 @@ SAMPLES = [
     Heartbeat(
         process="p", pid=1, loop_hz=30.0, overruns=0, jitter_ms=0.1, cpu_percent=1.0, rss_bytes=9
     ),
+    MapperParams(pos_scale=0.1, rot_scale=None),
 ]
 
 
@@ -111,6 +113,28 @@ def test_wrong_schema_and_version():
     env["schema"] = "no_such_schema"
     with pytest.raises(CodecError, match="unknown schema"):
         decode(msgpack.packb(env))
+
+
+def test_values_that_would_crash_a_consumer_are_refused():
+    def bad(msg, key, value, where="body"):
+        env = msgpack.unpackb(encode(msg))
+        (env[where] if where == "body" else env)[key] = value
+        return msgpack.packb(env, default=lambda a: a)
+
+    with pytest.raises(CodecError, match="stamp_ns=-1 is out of range"):
+        decode(bad(SAMPLES[0], "stamp_ns", -1, where="env"))
+    with pytest.raises(CodecError, match="axes must be numbers"):
+        decode(bad(SAMPLES[0], "axes", {"x": "a"}))
+    frame = encode(SAMPLES[5])
+    env = msgpack.unpackb(frame, ext_hook=lambda c, d: msgpack.ExtType(c, d))
+    env["body"]["intrinsics"] = msgpack.unpackb(
+        encode(SimState(model="m", sim_time=0.0, qpos=np.zeros(3))),
+        ext_hook=lambda c, d: msgpack.ExtType(c, d),
+    )["body"]["qpos"]
+    with pytest.raises(CodecError, match="intrinsics must be"):
+        decode(msgpack.packb(env))
+    with pytest.raises(CodecError, match="mode 'fly'"):
+        decode(encode(RobotCommand(mode="fly")))
 
 
 def test_missing_extra_and_mistyped_fields():

@@ -17,6 +17,8 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
+from teledemo.schemas import SCHEMA_VERSION
+
 from .conftest import LAUNCH, free_port, zenoh_loopback, zenoh_override  # noqa: F401
 
 CAMERAS = ("front", "wrist")
@@ -157,7 +159,7 @@ def test_metadata_is_right(recorded):
         assert meta["index"] == str(index)
         assert meta["task"] == "pick up the red cube"
         assert meta["success"] == "true"  # the scripted operator held the cube at the top
-        assert meta["schema_version"] == "1"
+        assert meta["schema_version"] == str(SCHEMA_VERSION)
         assert meta["robot_type"] == "teledemo_sim_arm"
         assert meta["ended_by"] == "stop"
         counts = json.loads(meta["message_counts"])

@@ -1,45 +1,142 @@
-import numpy as np
+import math
 
-from teledemo.processes.mapper import CartesianMapper, MapperConfig
-from teledemo.schemas import InputState
+import numpy as np
+import pytest
+
+from teledemo.common.config import ConfigError, build
+from teledemo.processes.mapper import Mapper, MapperConfig
+from teledemo.schemas import InputState, MapperParams
+
+
+def pad(axes=None, **buttons):
+    return InputState(device="gamepad", axes=axes or {}, buttons=buttons)
 
 
 def keyboard(axes=None, **buttons):
     return InputState(device="keyboard", axes=axes or {}, buttons=buttons)
 
 
-def test_no_motion_without_the_deadman_button():
-    m = CartesianMapper(MapperConfig(pos_scale=0.3, rate_hz=30))
-    cmd = m.command(keyboard({"x": 1.0}, enable=False))
-    assert np.all(cmd.ee_delta == 0)
-    cmd = m.command(keyboard({"x": 1.0, "yaw": -1.0}, enable=True))
-    assert cmd.ee_delta[0] == np.float64(0.3 / 30)
-    assert cmd.ee_delta[5] == np.float64(-1.0 / 30)
+def raw(**kw):
+    return MapperConfig(smoothing="none", **kw)
 
 
-def test_scripted_needs_no_deadman_and_nan_gives_no_motion():
-    m = CartesianMapper(MapperConfig())
-    cmd = m.command(InputState(device="scripted", axes={"z": 0.5, "gripper": 1.0}))
-    assert cmd.ee_delta[2] > 0 and cmd.gripper == 1.0
-    cmd = m.command(InputState(device="scripted", axes={"z": float("nan")}))
-    assert np.all(cmd.ee_delta == 0)
+def test_cartesian_signs_and_scales_for_the_gamepad():
+    m = Mapper(raw(pos_scale=0.3, rot_scale=0.6, rate_hz=30))
+    cmd = m.command(pad({"ly": 1.0, "lx": 0.5, "ry": -1.0, "rx": 1.0}, lb=True))
+    assert cmd.mode == "ee_delta"
+    x, y, z, roll, pitch, yaw = cmd.ee_delta
+    assert x == pytest.approx(0.3 / 30)  # left stick up: forward
+    assert y == pytest.approx(-0.5 * 0.3 / 30)  # left stick right: -y (to the right)
+    assert z == pytest.approx(-0.3 / 30)  # right stick down: down
+    assert yaw == pytest.approx(-0.6 / 30)  # right stick right: turn right
+    assert roll == pitch == 0.0
+
+
+def test_deadman_is_on_for_the_gamepad_and_off_for_the_keyboard():
+    m = Mapper(raw())
+    assert np.all(m.command(pad({"ly": 1.0}, lb=False)).ee_delta == 0)
+    assert m.command(pad({"ly": 1.0}, lb=True)).ee_delta[0] > 0
+    assert m.command(keyboard({"x": 1.0})).ee_delta[0] > 0
+    m = Mapper(raw(deadman={"keyboard": True}))
+    assert np.all(m.command(keyboard({"x": 1.0}, enable=False)).ee_delta == 0)
+    assert m.command(keyboard({"x": 1.0}, enable=True)).ee_delta[0] > 0
+
+
+def test_releasing_the_deadman_stops_at_once_despite_smoothing():
+    m = Mapper(MapperConfig(smoothing="ema", smoothing_strength=0.9))
+    for _ in range(50):
+        m.command(pad({"ly": 1.0}, lb=True))
+    assert np.all(m.command(pad({"ly": 1.0}, lb=False)).ee_delta == 0)
+    first = m.command(pad({"ly": 1.0}, lb=True)).ee_delta[0]
+    assert first == pytest.approx(0.1 * 0.25 / 30)  # filter restarted, no old state
+
+
+def test_ema_and_moving_average_smooth_a_step():
+    ema = Mapper(MapperConfig(smoothing="ema", smoothing_strength=0.5))
+    ema.command(keyboard({"x": 0.0}))
+    values = [ema.command(keyboard({"x": 1.0})).ee_delta[0] for _ in range(3)]
+    full = 0.25 / 30
+    assert values == pytest.approx([0.5 * full, 0.75 * full, 0.875 * full])
+    ma = Mapper(MapperConfig(smoothing="moving-average", smoothing_window=4))
+    ma.command(keyboard({"x": 0.0}))
+    values = [ma.command(keyboard({"x": 1.0})).ee_delta[0] for _ in range(4)]
+    assert values == pytest.approx([0.5 * full, 2 / 3 * full, 0.75 * full, full])
+
+
+def test_deadzone_and_nan():
+    m = Mapper(raw(deadzone=0.2))
+    assert m.command(keyboard({"x": 0.15})).ee_delta[0] == 0.0
+    assert m.command(keyboard({"x": 0.6})).ee_delta[0] == pytest.approx(0.5 * 0.25 / 30)
+    assert np.all(m.command(keyboard({"x": math.nan})).ee_delta == 0)
+
+
+def test_diff_drive_and_joint_delta():
+    m = Mapper(raw(mode="diff-drive"))
+    cmd = m.command(pad({"ly": 0.5, "lx": -1.0, "rx": 0.5}, lb=True))
+    assert cmd.mode == "base_velocity"
+    assert cmd.base_velocity == pytest.approx([0.25, 1.5])  # stick left: turn left
+    assert cmd.pan_tilt == pytest.approx([-0.5, 0.0])
+    cmd = m.command(keyboard({"x": -1.0, "y": 1.0}))  # S and A: back, turning left
+    assert cmd.base_velocity == pytest.approx([-0.5, 1.5])
+    m = Mapper(raw(mode="joint-delta", joint_scale=0.6, rate_hz=30))
+    cmd = m.command(keyboard({"x": 1.0, "yaw": -1.0}))
+    assert cmd.mode == "joint_delta"
+    assert cmd.joint_delta == pytest.approx([0.02, 0, 0, 0, 0, -0.02])
+
+
+def test_triggers_drive_the_gripper():
+    m = Mapper(raw(gripper_speed=1.0))
+    m.command(pad({"rt": 1.0}), now=0.0)
+    assert m.command(pad({"rt": 1.0}), now=0.1).gripper == pytest.approx(0.1)
+    assert m.command(pad({"rt": 1.0}), now=0.2).gripper == pytest.approx(0.2)
+    assert m.command(pad({"lt": 1.0}), now=0.3).gripper == pytest.approx(0.1)
+
+
+def test_live_scale_change():
+    m = Mapper(raw(pos_scale=0.25))
+    assert m.set_params(MapperParams(pos_scale=0.1)) == {"pos_scale": 0.1}
+    assert m.command(keyboard({"x": 1.0})).ee_delta[0] == pytest.approx(0.1 / 30)
+    assert m.set_params(MapperParams(pos_scale=0.1)) == {}
+    with pytest.raises(ValueError, match="pos_scale must be a positive number"):
+        m.set_params(MapperParams(pos_scale=float("nan")))
+
+
+def test_gamepad_episode_buttons_one_event_per_press():
+    m = Mapper(raw())
+    seen = []
+    for a in [False, True, True, True, False, False, True]:  # held over three polls
+        seen += [(e.action, e.success) for e in m.events(pad(a=a))]
+    assert seen == [("start", None), ("start", None)]
+    assert [(e.action, e.success) for e in m.events(pad(b=True))] == [("stop", True)]
+    assert [e.action for e in m.events(pad(x=True))] == ["discard"]
+    assert [(e.action, e.success) for e in m.events(pad(y=True))] == [("label", False)]
+
+
+def test_keyboard_episode_keys():
+    m = Mapper(raw())
+    assert [e.action for e in m.events(keyboard(episode_toggle=True))] == ["start"]
+    m.recording = True
+    assert [e.action for e in m.events(keyboard(episode_end=True))] == ["stop"]
+    assert [e.action for e in m.events(keyboard(episode_rerecord=True))] == ["discard", "start"]
+    assert [e.action for e in m.events(keyboard(quit=True))] == ["stop"]
+    m.recording = False
+    m.events(keyboard())
+    assert m.events(keyboard(quit=True)) == []
 
 
 def test_stale_or_disconnected_device_gives_zero_motion():
-    m = CartesianMapper(MapperConfig(deadman=False))
+    m = Mapper(raw())
     assert np.all(m.command(None).ee_delta == 0)
-    state = InputState(device="pad", connected=False, axes={"x": 1.0})
+    state = InputState(device="keyboard", connected=False, axes={"x": 1.0})
     assert np.all(m.command(state).ee_delta == 0)
 
 
-def test_button_edges_become_episode_events():
-    m = CartesianMapper(MapperConfig())
-    assert [e.action for e in m.events(keyboard(episode_toggle=True))] == ["start"]
-    assert m.events(keyboard(episode_toggle=True)) == []  # still held: no new event
-    m.recording = True
-    m.events(keyboard(episode_toggle=False))
-    assert [e.action for e in m.events(keyboard(episode_toggle=True))] == ["stop"]
-    events = m.events(keyboard(label_success=True, episode_discard=True))
-    assert sorted(e.action for e in events) == ["discard", "label"]
-    m.events(keyboard(gripper_toggle=True))
-    assert m.gripper == 1.0
+def test_command_carries_the_input_stamp():
+    state = keyboard({"x": 1.0})
+    state.stamp_ns = 123456789
+    assert Mapper(raw()).command(state).input_stamp_ns == 123456789
+
+
+def test_bad_event_action_is_a_config_error():
+    with pytest.raises(ConfigError, match="events.gamepad.a: unknown action 'begin'"):
+        build(MapperConfig, {"events": {"gamepad": {"a": "begin"}}}, "launch.yaml: mapper")

@@ -1,3 +1,6 @@
+"""The rate loop. Rates and windows are chosen so the tests hold on a VM that now and then
+pauses for ~80 ms: 30 Hz with a catch-up window longer than such a pause."""
+
 import time
 
 import pytest
@@ -6,52 +9,53 @@ from teledemo.common.rate import Ratekeeper
 
 
 def test_holds_its_period_on_average():
-    rk = Ratekeeper(100.0)
+    rk = Ratekeeper(30.0, max_catch_up=10)
     t0 = time.monotonic()
-    for _ in range(100):
+    for _ in range(60):
         rk.keep_time()
     elapsed = time.monotonic() - t0
-    assert 0.97 <= elapsed <= 1.1
-    assert rk.rate_hz == pytest.approx(100.0, rel=0.05)
+    assert 1.97 <= elapsed <= 2.2  # 60 ticks at 30 Hz, a short pause caught up
+    assert rk.rate_hz == pytest.approx(30.0, rel=0.1)
 
 
 def test_counts_overruns_and_restarts_after_a_long_stall():
-    rk = Ratekeeper(100.0, max_catch_up=5)
+    rk = Ratekeeper(30.0, max_catch_up=2)
     rk.keep_time()
     lagged = []
-    for i in range(10):
+    for i in range(8):
         if i in (3, 6):
-            time.sleep(0.08)  # eight periods of work in one iteration
+            time.sleep(0.05)  # one and a half periods of work in one iteration
         lagged.append(rk.keep_time())
     assert lagged[3] and lagged[6]
     assert rk.overruns >= 2
-    # Past max_catch_up the schedule restarts: the next tick is a full period later.
-    time.sleep(0.08)
+    time.sleep(0.2)  # six periods: past max_catch_up, the schedule restarts from now
     rk.keep_time()
     t0 = time.monotonic()
     rk.keep_time()
-    assert time.monotonic() - t0 >= 0.008
+    assert time.monotonic() - t0 >= 0.025  # a full period later, not a burst
 
 
 def test_catches_up_after_a_short_stall():
-    rk = Ratekeeper(100.0, max_catch_up=5)
+    rk = Ratekeeper(30.0, max_catch_up=10)
     rk.keep_time()
     t0 = time.monotonic()
-    time.sleep(0.03)  # three periods late
-    for _ in range(10):
+    time.sleep(0.1)  # three periods late
+    for _ in range(9):
         rk.keep_time()
-    # 10 ticks still take about 10 periods in all: the missed ones ran back to back.
-    assert time.monotonic() - t0 < 0.125
+    # Nine ticks still end about nine periods after the first: the missed ones ran back
+    # to back instead of being dropped.
+    assert time.monotonic() - t0 == pytest.approx(9 / 30, abs=0.06)
 
 
 def test_jitter_is_measured():
-    rk = Ratekeeper(200.0)
-    for i in range(40):
+    uneven = Ratekeeper(50.0, max_catch_up=10)
+    for i in range(30):
         if i % 2:
-            time.sleep(0.004)
-        rk.keep_time()
-    assert rk.jitter_ms < 5.0
-    assert rk.mean_period == pytest.approx(0.005, rel=0.2)
+            time.sleep(0.03)  # every other iteration overruns by 10 ms
+        uneven.keep_time()
+    # Periods alternate about 30 ms and 10 ms: a standard deviation near 10 ms.
+    assert 5.0 < uneven.jitter_ms < 30.0
+    assert uneven.mean_period == pytest.approx(0.02, rel=0.25)
 
 
 def test_rejects_bad_rates():

@@ -10,7 +10,6 @@ so inputs stop first and the logger last, closing any open episode cleanly.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import dataclasses
 import importlib
 import os
@@ -29,17 +28,7 @@ from teledemo.common.config import ConfigError, LaunchConfig, ProcessSpec, build
 from teledemo.schemas import EpisodeStatus, topics
 
 BACKOFF_MAX_S = 30.0
-_libc = ctypes.CDLL(None, use_errno=True)
-PR_SET_PDEATHSIG = 1
-
-
-def _die_with_parent() -> None:
-    """In the child before exec: get SIGTERM if the supervisor dies, even by SIGKILL,
-    so no process outlives it (an orphaned logger would keep recording)."""
-    _libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-
-
-HEALTHY_AFTER_S = 10.0
+HEALTHY_AFTER_S = 10.0  # a process that ran this long starts its backoff afresh
 
 
 def validate_sections(launch: LaunchConfig) -> None:
@@ -101,7 +90,10 @@ class Supervisor:
             "--name",
             child.spec.name,
         ]
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        # The child asks for SIGTERM when we die (node.start), so none outlives us.
+        env = dict(os.environ, PYTHONUNBUFFERED="1", TELEDEMO_SUPERVISOR_PID=str(os.getpid()))
+        if sys.stdin.isatty():  # the terminal input backend reads the operator's terminal
+            env["TELEDEMO_TTY"] = os.ttyname(sys.stdin.fileno())
         child.proc = subprocess.Popen(
             cmd,
             stdout=subprocess.PIPE,
@@ -109,7 +101,6 @@ class Supervisor:
             stdin=subprocess.DEVNULL,
             env=env,
             start_new_session=True,  # Ctrl-C reaches only us; we stop children in order
-            preexec_fn=_die_with_parent,
         )
         child.state = "running"
         child.started_at = time.monotonic()
@@ -238,12 +229,19 @@ def run(args: argparse.Namespace) -> int:
         sup.start(child)
     t0 = time.monotonic()
     saved: dict[int, str] = {}
+    existing = set(data_dir.glob("episode_*.mcap"))
+    next_scan = 0.0
     while not sup.stop_requested:
         status_sm.update(timeout=0.1)
         for _t, _r, msg in status_sm.drain():
             if isinstance(msg, EpisodeStatus) and msg.state == "saved":
                 saved[msg.episode_index] = msg.path
         sup.poll()
+        if args.episodes and time.monotonic() >= next_scan:
+            # Status messages are best effort: the files themselves are the ground truth.
+            next_scan = time.monotonic() + 1.0
+            for path in set(data_dir.glob("episode_*.mcap")) - existing:
+                saved.setdefault(int(path.name[8:14]), str(path))
         if args.episodes and len(saved) >= args.episodes:
             sup.stop_requested = f"{len(saved)} episodes saved"
         elif args.duration and time.monotonic() - t0 >= args.duration:

@@ -1,0 +1,177 @@
+"""The scripted operator: deterministic reach, grasp and lift, for demos and CI.
+
+It watches robot/state like a person watching the arm, steers the end effector through
+waypoints above the cube, down, closed, and up, judges success by whether the fingers
+stopped part-way closed (something is between them), and sends the episode reset, start
+and stop events itself.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from teledemo.common.bus import SubMaster
+from teledemo.common.node import Node
+from teledemo.common.rate import Ratekeeper
+from teledemo.schemas import EpisodeControl, EpisodeStatus, InputState, RobotState, topics
+
+AXES = ("x", "y", "z", "roll", "pitch", "yaw")
+
+
+@dataclasses.dataclass
+class ScriptedConfig:
+    """The scripted operator: where the cube is, how it moves, how many episodes."""
+
+    episodes: int = 0
+    """0 records until the rig is stopped."""
+    cube_pos: list[float] = dataclasses.field(default_factory=lambda: [0.40, 0.0, 0.02])
+    hover_height: float = 0.10
+    lift_height: float = 0.15
+    tolerance_m: float = 0.01
+    slow_radius_m: float = 0.04
+    phase_timeout_s: float = 4.0
+    grasp_dwell_s: float = 0.6
+    hold_s: float = 0.3
+    """Time spent holding the cube up before stopping: sets the episode's length."""
+    pause_s: float = 0.5
+    wait_for: list[str] = dataclasses.field(
+        default_factory=lambda: [topics.ROBOT_STATE, topics.EPISODE_STATUS]
+    )
+    wait_timeout_s: float = 60.0
+    max_lag_s: float = 0.1
+    """Start only once every wait_for stream is this close to the robot state's stamp: a
+    pipeline still catching up after start-up would miss the episode's first frames."""
+    task: str = ""
+    """Empty uses rig.task."""
+
+
+class ScriptedOperator:
+    """Closed-loop waypoint follower that moves like a careful human operator."""
+
+    def __init__(self, node: Node, cfg: ScriptedConfig, rate_hz: float):
+        self.node = node
+        self.cfg = cfg
+        self.rk = Ratekeeper(rate_hz)
+        self.task = self.cfg.task or node.launch.rig.task
+        self.sm = SubMaster(
+            node.bus,
+            list(dict.fromkeys([*self.cfg.wait_for, topics.ROBOT_STATE])),
+            queued=[topics.EPISODE_STATUS],
+        )
+        self.topic = topics.input_topic("scripted")
+        self.statuses: list[EpisodeStatus] = []
+
+    def tick(self, axes: dict[str, float]) -> None:
+        full = {a: 0.0 for a in AXES} | axes
+        self.node.pm.send(self.topic, InputState(device="scripted", axes=full, buttons={}))
+        self.node.heartbeat(self.rk, self.sm.invalid_total)
+        self.rk.keep_time()
+        self.sm.update()
+        self.statuses += [m for _, _, m in self.sm.drain() if isinstance(m, EpisodeStatus)]
+
+    def wait_ready(self) -> bool:
+        deadline = time.monotonic() + self.cfg.wait_timeout_s
+        next_report = time.monotonic() + 5.0
+        while self.node.running and time.monotonic() < deadline:
+            missing = [t for t in self.cfg.wait_for if not self.sm.fresh(t, 0.5)]
+            state = self.sm[topics.ROBOT_STATE]
+            if not missing and state is not None:
+                lag_ns = int(self.cfg.max_lag_s * 1e9)
+                missing = [
+                    f"{t} (behind)"
+                    for t in self.cfg.wait_for
+                    if t.startswith("camera/") and state.stamp_ns - self.sm[t].stamp_ns > lag_ns
+                ]
+            if not missing:
+                return True
+            if time.monotonic() > next_report:
+                self.node.log.info("waiting for %s", ", ".join(missing))
+                next_report += 5.0
+            self.tick({"gripper": 0.0})
+        if self.node.running:
+            self.node.log.error("gave up waiting for %s", ", ".join(missing))
+        return False
+
+    def hold(self, seconds: float, gripper: float) -> None:
+        end = time.monotonic() + seconds
+        while self.node.running and time.monotonic() < end:
+            self.tick({"gripper": gripper})
+
+    def move_to(self, target: np.ndarray, gripper: float) -> bool:
+        end = time.monotonic() + self.cfg.phase_timeout_s
+        while self.node.running and time.monotonic() < end:
+            state = self.sm[topics.ROBOT_STATE]
+            if not isinstance(state, RobotState):
+                self.tick({"gripper": gripper})
+                continue
+            error = target - state.ee_pos
+            if np.linalg.norm(error) < self.cfg.tolerance_m:
+                return True
+            axes = np.clip(error / self.cfg.slow_radius_m, -1.0, 1.0)
+            self.tick({"x": axes[0], "y": axes[1], "z": axes[2], "gripper": gripper})
+        return False
+
+    def control(self, action: str, **kw: object) -> None:
+        self.node.pm.send(topics.EPISODE_CONTROL, EpisodeControl(action=action, **kw))
+
+    def wait_status(self, states: set[str], timeout: float) -> EpisodeStatus | None:
+        end = time.monotonic() + timeout
+        while self.node.running and time.monotonic() < end:
+            for i, st in enumerate(self.statuses):
+                if st.state in states:
+                    del self.statuses[: i + 1]
+                    return st
+            self.statuses.clear()
+            self.tick({"gripper": 0.0})
+        return None
+
+    def episode(self) -> bool:
+        """One reset, start, reach-grasp-lift, stop. False when the logger refused."""
+        cube = np.array(self.cfg.cube_pos, dtype=float)
+        self.control("reset")
+        self.hold(self.cfg.pause_s, 0.0)
+        answer = None
+        for _attempt in range(5):  # control events ride a best-effort bus: ask again
+            self.statuses.clear()
+            self.control("start", task=self.task)
+            answer = self.wait_status({"recording", "error"}, 1.5)
+            if answer is not None:
+                break
+        if answer is not None and "already recording" in answer.message:
+            answer.state = "recording"  # an earlier attempt got through
+        if answer is None or answer.state != "recording":
+            why = answer.message if answer else "no answer from the logger"
+            self.node.log.warning("episode not started: %s", why)
+            return False
+        ok = self.move_to(cube + [0, 0, self.cfg.hover_height], 0.0)
+        ok &= self.move_to(cube, 0.0)
+        self.hold(self.cfg.grasp_dwell_s, 1.0)
+        ok &= self.move_to(cube + [0, 0, self.cfg.lift_height], 1.0)
+        self.hold(self.cfg.hold_s, 1.0)
+        if not self.node.running:
+            return False  # stopped mid-episode: the logger closes it as a shutdown
+        state = self.sm[topics.ROBOT_STATE]
+        # Fingers stopped part-way closed: something (the cube) is between them.
+        holding = isinstance(state, RobotState) and 0.2 < state.gripper < 0.9
+        for _attempt in range(3):  # a lost stop would merge two demonstrations
+            self.statuses.clear()
+            self.control("stop", success=bool(ok and holding))
+            if self.wait_status({"idle", "saved", "error"}, 1.5):
+                break
+        self.wait_status({"saved"}, 5.0)
+        self.node.log.info("episode done: reached=%s holding=%s", ok, holding)
+        return True
+
+    def run(self) -> None:
+        if not self.wait_ready():
+            return
+        done = 0
+        while self.node.running and (self.cfg.episodes == 0 or done < self.cfg.episodes):
+            if not self.episode():
+                break
+            done += 1
+        while self.node.running:  # keep publishing so the mapper holds the arm still
+            self.tick({"gripper": 0.0})

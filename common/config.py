@@ -118,6 +118,25 @@ def _convert(value: Any, hint: Any, where: str) -> Any:
     return value
 
 
+def _merge_default(f: dataclasses.Field, value: Any) -> Any:
+    """A map given for a map-valued setting adds to its defaults instead of replacing
+    them: `--set input.spacemouse.axes.z.scale=0.5` keeps the other axes and z's code."""
+    if not isinstance(value, dict) or f.default_factory is dataclasses.MISSING:
+        return value
+    default = f.default_factory()
+    if not isinstance(default, dict):
+        return value
+    merged = {
+        k: dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v for k, v in default.items()
+    }
+    for k, v in value.items():
+        if isinstance(v, dict) and isinstance(merged.get(k), dict):
+            merged[k] = {**merged[k], **v}
+        else:
+            merged[k] = v
+    return merged
+
+
 def build(cls: type[T], data: Any, where: str) -> T:
     """Build config dataclass `cls` from a YAML map, rejecting unknown keys and bad types."""
     if data is None:
@@ -130,7 +149,9 @@ def build(cls: type[T], data: Any, where: str) -> T:
         if key not in fields:
             known = ", ".join(fields) or "none"
             raise ConfigError(f"{where}.{key}: unknown key (known keys: {known})")
-    kwargs = {k: _convert(v, hints[k], f"{where}.{k}") for k, v in data.items()}
+    kwargs = {
+        k: _convert(_merge_default(fields[k], v), hints[k], f"{where}.{k}") for k, v in data.items()
+    }
     missing = [
         name
         for name, f in fields.items()

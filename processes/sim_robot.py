@@ -91,9 +91,21 @@ class ArmSim:
         self.target_pos = self.data.site_xpos[self.site].copy()
         self.target_mat = self.data.site_xmat[self.site].reshape(3, 3).copy()
         self.gripper_cmd = 0.0
+        self._moving = False
+        self._apply_ctrl()
+
+    def hold_here(self) -> None:
+        """Hold the arm where it is now, not where the servos were still heading: motion
+        stops at once when the operator lets go (or the commands stop)."""
+        self.q_target = self.data.qpos[self.qadr].copy()
+        self._sync_target_to_joints()
         self._apply_ctrl()
 
     def apply(self, cmd: RobotCommand) -> None:
+        moving = bool(np.any(getattr(cmd, cmd.mode, np.zeros(0))))
+        if self._moving and not moving and cmd.mode in ("ee_delta", "joint_delta"):
+            self.hold_here()
+        self._moving = moving
         if cmd.mode == "ee_delta":
             step = np.clip(cmd.ee_delta[:3], -self.cfg.max_ee_step_m, self.cfg.max_ee_step_m)
             self.target_pos = np.clip(self.target_pos + step, self.ws_min, self.ws_max)
@@ -212,6 +224,7 @@ def main(argv: list[str] | None = None) -> None:
         rk = Ratekeeper(cfg.rate_hz)
         rejected = 0
         last_cmd_seq = None
+        watchdog_tripped = False
         node.log.info(
             "%s: %d joints, control %.0f Hz, physics %.0f Hz",
             cfg.model,
@@ -226,11 +239,13 @@ def main(argv: list[str] | None = None) -> None:
                     sim.reset()
                     node.log.info("scene reset")
             cmd = sm[topics.ROBOT_COMMAND]
-            if (
-                isinstance(cmd, RobotCommand)
-                and cmd.seq != last_cmd_seq
-                and sm.fresh(topics.ROBOT_COMMAND, cfg.command_timeout_s)
-            ):
+            fresh = sm.fresh(topics.ROBOT_COMMAND, cfg.command_timeout_s)
+            if cmd is not None and not fresh and not watchdog_tripped:
+                sim.hold_here()  # commands stopped coming: hold position
+                watchdog_tripped = True
+                node.log.warning("no command for %.2f s: holding position", cfg.command_timeout_s)
+            if isinstance(cmd, RobotCommand) and cmd.seq != last_cmd_seq and fresh:
+                watchdog_tripped = False
                 last_cmd_seq = cmd.seq
                 problem = sim.validate(cmd)
                 if problem:

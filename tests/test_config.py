@@ -31,7 +31,10 @@ def test_override_sets_nested_keys():
 @pytest.mark.parametrize(
     ("override", "message"),
     [
-        ("input.device=joystick", "input.device: 'joystick' is not one of keyboard, terminal, gamepad"),
+        (
+            "input.device=joystick",
+            "input.device: 'joystick' is not one of keyboard, terminal, gamepad",
+        ),
         ("sim_robot.rate_hz=fast", "sim_robot.rate_hz: expected a number"),
         ("mapper.pos_scal=1", "mapper.pos_scal: unknown key"),
         ("mapper.pos_scale=-1", "pos_scale must be a positive number"),

@@ -17,16 +17,17 @@ def wait_for(sm: SubMaster, topic: str, check, timeout: float = 10.0) -> InputSt
     last = None
     while time.monotonic() < deadline:
         sm.update(timeout=0.05)
-        last = sm[topic]
-        if isinstance(last, InputState) and check(last):
-            return last
+        for _t, _r, msg in sm.drain():  # every message: a tap may be followed at once
+            last = msg
+            if isinstance(msg, InputState) and check(msg):
+                return msg
     raise AssertionError(f"{topic}: condition not met, last message {last}")
 
 
 def test_keyboard_publishes_held_keys_as_axes(xvfb, zenoh_loopback, prefix):
     env = dict(os.environ, DISPLAY=xvfb)
     bus = Bus("test", prefix, zenoh_loopback)
-    sm = SubMaster(bus, ["input/keyboard"])
+    sm = SubMaster(bus, ["input/keyboard"], queued=["input/keyboard"])
     proc = subprocess.Popen(
         process_cmd(
             "input",
@@ -53,12 +54,34 @@ def test_keyboard_publishes_held_keys_as_axes(xvfb, zenoh_loopback, prefix):
         time.sleep(0.5)  # holding a key keeps it held: no auto-repeat release
         sm.update()
         assert sm[topic].axes["x"] == 1.0
+        sm.drain()
         key("keyup", "w", "keyup", "d", "keyup", "space")
         wait_for(sm, topic, lambda s: s.axes["x"] == 0.0 and s.axes["y"] == 0.0)
         key("keydown", "r", "keydown", "q")
         up = wait_for(sm, topic, lambda s: s.axes["z"] == 1.0 and s.axes["yaw"] == 1.0)
         assert up.axes["x"] == 0.0
         key("keyup", "r", "keyup", "q")
+        for xkey, button in (
+            ("Right", "episode_end"),
+            ("Left", "episode_rerecord"),
+            ("Return", "episode_toggle"),
+            ("BackSpace", "episode_discard"),
+        ):
+            key("key", xkey)  # a tap, press and release within one tick, is still seen
+            wait_for(sm, topic, lambda s, b=button: s.buttons[b])
+        for xkey, axis, sign in (
+            ("s", "x", -1),
+            ("f", "z", -1),
+            ("e", "yaw", -1),
+            ("i", "pitch", 1),
+            ("k", "pitch", -1),
+            ("l", "roll", 1),
+            ("j", "roll", -1),
+        ):
+            key("keydown", xkey)
+            wait_for(sm, topic, lambda s, a=axis, v=sign: s.axes[a] == v)
+            key("keyup", xkey)
+            wait_for(sm, topic, lambda s, a=axis: s.axes[a] == 0.0)
         key("key", "Escape")
         assert proc.wait(timeout=10) == 0  # Esc quits the input process cleanly
     finally:

@@ -27,7 +27,7 @@
   <default>
     <joint damping="2" armature="0.05"/>
     <geom condim="4" friction="1.2 0.02 0.001" solref="0.01 1"/>
-    <position kp="300" kv="30" forcerange="-80 80"/>
+    <position kp="1000" kv="150" forcerange="-150 150"/>
     <default class="finger">
       <joint type="slide" damping="5" armature="0.01" range="0 0.04"/>
       <position kp="400" kv="20" forcerange="-25 25" ctrlrange="0 0.04"/>

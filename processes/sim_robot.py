@@ -225,6 +225,7 @@ def main(argv: list[str] | None = None) -> None:
         rejected = 0
         last_cmd_seq = None
         watchdog_tripped = False
+        applied: tuple[int, int] = (0, 0)  # (input stamp, receive time) of the last command
         node.log.info(
             "%s: %d joints, control %.0f Hz, physics %.0f Hz",
             cfg.model,
@@ -253,9 +254,11 @@ def main(argv: list[str] | None = None) -> None:
                     node.log.warning("rejected command %d: %s", cmd.seq, problem)
                 else:
                     sim.apply(cmd)
+                    applied = (cmd.input_stamp_ns, sm.recv_ns[topics.ROBOT_COMMAND])
             sim.step()
             robot, simstate = sim.state(time.time_ns())
             robot.rejected_commands = rejected
+            robot.command_input_stamp_ns, robot.command_recv_ns = applied
             node.pm.send(topics.ROBOT_STATE, robot)
             node.pm.send(topics.SIM_STATE, simstate)
             node.heartbeat(rk, sm.invalid_total)

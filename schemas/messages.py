@@ -83,7 +83,7 @@ class RobotState(Message):
     """
 
     SCHEMA = "robot_state"
-    VERSION = 1
+    VERSION = 2
 
     robot_type: str
     joint_names: list[str]
@@ -94,6 +94,10 @@ class RobotState(Message):
     gripper: float
     base_pose: np.ndarray = field(default_factory=_empty)
     rejected_commands: int = 0
+    command_input_stamp_ns: int = 0
+    """input_stamp_ns of the last command applied, and when the driver received it: the
+    device-event-to-robot latency can be measured from the recording itself."""
+    command_recv_ns: int = 0
 
     def check(self) -> str | None:
         n = len(self.joint_names)

@@ -18,6 +18,7 @@ import argparse
 import json
 import os
 import platform
+import struct
 import subprocess
 import sys
 import tempfile
@@ -50,6 +51,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     rig.add_argument("--data", help="where episodes go (default: a temporary folder)")
     rig.add_argument("--json", help="also write the figures to this JSON file")
     rig.add_argument("--no-baseline", action="store_true", help="skip the HDF5 baseline")
+    lat = sub.add_parser(
+        "input-latency",
+        help="gamepad event (FIFO write) to mapper command and to sim_robot: p50, p99",
+    )
+    lat.add_argument("config", nargs="?", default="launch.yaml", help="launch file")
+    lat.add_argument("--events", type=int, default=2000, help="gamepad reports (default 2000)")
+    lat.add_argument("--rate", type=float, default=100.0, help="reports a second (default 100)")
+    lat.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    lat.add_argument("--json", help="also write the figures to this JSON file")
 
 
 class Bystander:
@@ -121,6 +131,10 @@ def hdf5_baseline(frames: dict[str, list[bytes]], out: Path) -> float:
 
 
 def run(args: argparse.Namespace) -> int:
+    return run_rig(args) if args.bench == "rig" else run_input_latency(args)
+
+
+def run_rig(args: argparse.Namespace) -> int:
     try:
         launch = load_launch(args.config, args.set)
     except ConfigError as exc:
@@ -229,3 +243,142 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2))
     return 0
+
+
+def _percentiles(values_ns: list[int]) -> dict[str, float]:
+    ms = np.array(values_ns, dtype=float) / 1e6
+    if ms.size == 0:
+        return {"n": 0}
+    return {
+        "n": int(ms.size),
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "max_ms": float(ms.max()),
+    }
+
+
+def run_input_latency(args: argparse.Namespace) -> int:
+    """Real processes (input with a gamepad on a FIFO, mapper, sim_robot) on the rig's
+    bus; the bench writes evdev reports and times them through to the robot."""
+    from teledemo.common.bus import Bus
+    from teledemo.common.rate import Ratekeeper
+    from teledemo.processes.input_devices.gamepad import LAYOUTS, apply_deadzone, normalize
+    from teledemo.schemas import InputState, RobotCommand, RobotState
+
+    if not 0 < args.events <= 20000:
+        print("error: --events: 1 to 20000 (each report has a stick value of its own)")
+        return 2
+    try:
+        launch = load_launch(args.config, args.set)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    work = Path(tempfile.mkdtemp(prefix="teledemo-latency-"))
+    fifo = work / "event0"
+    os.mkfifo(fifo)
+    sets = [a for s in args.set for a in ("--set", s)]
+    common = [sys.executable, "-m"]
+    tail = ["--config", args.config, *sets]
+    procs = [
+        subprocess.Popen([*common, "teledemo.processes.sim_robot", *tail], stderr=subprocess.DEVNULL),
+        subprocess.Popen([*common, "teledemo.processes.mapper", *tail,
+                          "--set", "mapper.smoothing=none"], stderr=subprocess.DEVNULL),
+        subprocess.Popen([*common, "teledemo.processes.input", *tail,
+                          "--set", "input.device=gamepad", "--set", f"input.gamepad.path={fifo}",
+                          "--set", "input.gamepad.layout=xbox"], stderr=subprocess.DEVNULL),
+    ]  # fmt: skip
+    bus = Bus("bench", launch.rig.prefix, launch.zenoh)
+    queued = ["input/gamepad", topics.ROBOT_COMMAND, topics.ROBOT_STATE]
+    sm = SubMaster(bus, [], queued=queued, queue_size=65536)
+    deadzone = float(launch.section("input").get("gamepad", {}).get("deadzone", 0.1))
+    _code, lo, hi, flip = LAYOUTS["xbox"]["lx"]
+    try:
+        fd = None
+        deadline = time.monotonic() + 60
+        while fd is None:
+            try:
+                fd = os.open(fifo, os.O_WRONLY | os.O_NONBLOCK)
+            except OSError:
+                if time.monotonic() > deadline or any(p.poll() is not None for p in procs):
+                    print("error: the input process did not open the gamepad", file=sys.stderr)
+                    return 1
+                time.sleep(0.05)
+        os.set_blocking(fd, True)
+
+        def report(*events: tuple[int, int, int]) -> int:
+            now = time.time_ns()
+            sec, usec = divmod(now // 1000, 1_000_000)
+            data = b"".join(struct.pack("llHHi", sec, usec, t, c, v) for t, c, v in events)
+            os.write(fd, data + struct.pack("llHHi", sec, usec, 0, 0, 0))
+            return now
+
+        report((1, 0x136, 1))  # hold LB, the dead-man button
+        time.sleep(2.0)  # everyone subscribed, the sim running
+        sm.update()
+        sm.drain()
+        writes: dict[float, int] = {}
+        rk = Ratekeeper(args.rate)
+        for i in range(args.events):
+            raw = 10000 + i  # a stick value of its own, past the deadzone: known downstream
+            lx = apply_deadzone(normalize(raw, lo, hi, flip, False), deadzone)
+            writes[lx] = report((3, 0, raw))
+            rk.keep_time()
+            if i % 200 == 0:
+                sys.stderr.write(f"\rbench: {i}/{args.events} reports")
+                sys.stderr.flush()
+        time.sleep(1.0)
+        sys.stderr.write(f"\rbench: {args.events}/{args.events} reports\n")
+        sm.update()
+        messages = sm.drain()
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=20)
+        sm.close()
+        bus.close()
+    write_of_input: dict[int, int] = {}
+    to_input, to_command, to_bystander, to_robot = [], [], [], []
+    first_state: set[float] = set()
+    for _topic, _recv_ns, msg in messages:
+        lx = msg.axes.get("lx") if isinstance(msg, InputState) else None
+        if lx in writes and lx not in first_state:  # keepalives repeat a state: skip them
+            first_state.add(lx)
+            write_of_input[msg.stamp_ns] = writes[lx]
+            to_input.append(msg.stamp_ns - writes[lx])
+    seen_robot: set[int] = set()
+    seen_command: set[int] = set()
+    for _topic, recv_ns, msg in messages:
+        if isinstance(msg, RobotCommand) and msg.input_stamp_ns in write_of_input:
+            if msg.input_stamp_ns in seen_command:
+                continue  # the same input mapped again on the keepalive tick
+            seen_command.add(msg.input_stamp_ns)
+            t0 = write_of_input[msg.input_stamp_ns]
+            to_command.append(msg.stamp_ns - t0)
+            to_bystander.append(recv_ns - t0)
+        elif isinstance(msg, RobotState) and msg.command_input_stamp_ns in write_of_input:
+            if msg.command_input_stamp_ns not in seen_robot:  # each command once
+                seen_robot.add(msg.command_input_stamp_ns)
+                to_robot.append(msg.command_recv_ns - write_of_input[msg.command_input_stamp_ns])
+    result = {
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": f"{os.cpu_count()} cores, {platform.machine()}, Python {platform.python_version()}",
+        "events": args.events,
+        "rate_hz": args.rate,
+        "event_to_input_state": _percentiles(to_input),
+        "event_to_mapper_command": _percentiles(to_command),
+        "event_to_command_at_a_bystander": _percentiles(to_bystander),
+        "event_to_command_received_by_sim_robot": _percentiles(to_robot),
+    }
+    print(f"{args.events} gamepad reports at {args.rate:g} Hz; latency from the FIFO write:")
+    for key in ("event_to_input_state", "event_to_mapper_command",
+                "event_to_command_at_a_bystander", "event_to_command_received_by_sim_robot"):  # fmt: skip
+        r = result[key]
+        if r["n"]:
+            print(f"  {key.replace('_', ' ')}: p50 {r['p50_ms']:.2f} ms, "
+                  f"p99 {r['p99_ms']:.2f} ms, max {r['max_ms']:.2f} ms (n={r['n']})")  # fmt: skip
+        else:
+            print(f"  {key.replace('_', ' ')}: no samples")
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    return 0 if to_command else 1

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from teledemo.tools import bench, inspect_episodes, launch
+from teledemo.tools import bench, inspect_episodes, launch, tune
 
 COMMANDS = {
     "launch": (
@@ -16,6 +16,7 @@ COMMANDS = {
         bench,
         "measure the rig: recorded frame ratio, CPU, wait between episodes, with a baseline",
     ),
+    "tune": (tune, "change the mapper's scales live (pos_scale, rot_scale, ...)"),
     "inspect": (
         inspect_episodes,
         "show an episode's topics, counts, rates, camera gaps and metadata",

@@ -1,0 +1,65 @@
+"""The mapper process on a real bus: event-driven commands, input stamps, live tuning."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import pytest
+
+from teledemo.common.bus import Bus, PubMaster, SubMaster
+from teledemo.schemas import EpisodeControl, InputState, RobotCommand, topics
+
+from .conftest import LAUNCH, process_cmd, zenoh_override
+
+
+def test_live_scale_change_and_input_stamps(zenoh_loopback, prefix):
+    sets = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
+    mapper = subprocess.Popen(
+        process_cmd("mapper", *sets, "--set", "mapper.smoothing=none",
+                    "--set", "mapper.pos_scale=0.3"),
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    bus = Bus("keyboard", prefix, zenoh_loopback)
+    pm = PubMaster(bus)
+    sm = SubMaster(bus, [], queued=[topics.ROBOT_COMMAND, topics.EPISODE_CONTROL])
+    controls: list[EpisodeControl] = []
+
+    def command_for(state: InputState, timeout: float = 10.0) -> RobotCommand:
+        deadline = time.monotonic() + timeout
+        sent = pm.send("input/keyboard", state)
+        while time.monotonic() < deadline:
+            sm.update(timeout=0.05)
+            for _t, _r, msg in sm.drain():
+                if isinstance(msg, EpisodeControl):
+                    controls.append(msg)
+                if isinstance(msg, RobotCommand) and msg.input_stamp_ns == sent.stamp_ns:
+                    return msg
+        raise AssertionError("no command carried the input's stamp")
+
+    try:
+        time.sleep(1.0)
+        cmd = command_for(InputState(device="keyboard", axes={"x": 1.0}))
+        assert cmd.ee_delta[0] == pytest.approx(0.3 / 30)
+        tune = subprocess.run(
+            [sys.executable, "-m", "teledemo.tools.cli", "tune", "pos_scale=0.1",
+             "--config", str(LAUNCH), *sets],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert tune.returncode == 0, tune.stderr
+        assert "pos_scale=0.1" in tune.stdout
+        cmd = command_for(InputState(device="keyboard", axes={"x": 1.0}))
+        assert cmd.ee_delta[0] == pytest.approx(0.1 / 30)
+        # One press is one event however many states repeat it.
+        for _ in range(5):
+            command_for(InputState(device="keyboard", buttons={"episode_toggle": True}))
+        time.sleep(0.3)
+        sm.update()
+        controls += [m for _t, _r, m in sm.drain() if isinstance(m, EpisodeControl)]
+        assert [e.action for e in controls] == ["start"]
+    finally:
+        mapper.terminate()
+        _, err = mapper.communicate(timeout=20)
+        bus.close()
+    assert "params changed by tune: {'pos_scale': 0.1}" in err

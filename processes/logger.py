@@ -44,7 +44,11 @@ class LoggerConfig:
     max_episodes: int = 0
     """Refuse to start an episode once this many are saved in this run; 0 is no limit."""
     chunk_size: int = 1 << 20
+    """MCAP chunk size. The open chunk lives in memory until it is full, so a killed
+    logger loses at most this much of the open episode (1 MiB: about 0.3 s of two
+    cameras); crash recovery proper comes with `teledemo recover`."""
     flush_interval_s: float = 0.5
+    """How often written chunks are pushed from Python's buffer to the OS."""
     status_interval_s: float = 1.0
     late_window_s: float = 0.3
     """After a stop, how long messages captured before it are still taken into the
@@ -85,6 +89,7 @@ class Episode:
         self.success: bool | None = None
         self.start_ns = time.time_ns()
         self.end_ns = 0
+        self.start_stamp_ns = 0
         self.stop_stamp_ns = 0
         self.finish_at = 0.0
         self.ended_by = "stop"
@@ -164,6 +169,10 @@ class Episode:
             "success": {True: "true", False: "false", None: "unknown"}[self.success],
             "start_time_ns": str(self.start_ns),
             "end_time_ns": str(end_ns),
+            # The operator's start and stop as stamped at their source: messages are taken
+            # in by receive time from the start, and by capture stamp up to the stop.
+            "start_stamp_ns": str(self.start_stamp_ns),
+            "stop_stamp_ns": str(self.stop_stamp_ns),
             "duration_s": f"{(end_ns - self.start_ns) / 1e9:.3f}",
             "schema_version": str(SCHEMA_VERSION),
             "message_counts": json.dumps(self.counts, sort_keys=True),
@@ -256,6 +265,7 @@ class Recorder:
                 self.status("error", f"cannot create an episode in {self.data_dir}: {exc}")
                 return
             self.episode.drops_at_start = self._drops()
+            self.episode.start_stamp_ns = ctl.stamp_ns
             self.node.log.info("recording episode %d: %s", self.episode.index, task)
             self.status("recording")
             return

@@ -219,7 +219,11 @@ class ArmSim:
 def main(argv: list[str] | None = None) -> None:
     node, cfg = node_lib.start("sim_robot", SimRobotConfig, argv)
     with node:  # closes the bus on any exit, exceptions included
-        sim = ArmSim(cfg)
+        try:
+            sim = ArmSim(cfg)
+        except (KeyError, ValueError, FileNotFoundError) as exc:
+            node.log.error("%s: %s: %s", node.launch.path, node.name, exc)  # names a key
+            raise SystemExit(2) from None
         sm = SubMaster(node.bus, [topics.ROBOT_COMMAND], queued=[topics.EPISODE_CONTROL])
         rk = Ratekeeper(cfg.rate_hz)
         rejected = 0

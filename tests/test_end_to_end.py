@@ -75,13 +75,15 @@ def recorded(tmp_path_factory):
     gen = zenoh_loopback.__wrapped__()
     section = next(gen)
     prefix = f"teledemo/test/e2e_{free_port()}"
-    run = subprocess.run(
-        launch_cmd(data, section, prefix, "--episodes", "2"),
-        capture_output=True,
-        text=True,
-        timeout=240,
-    )
-    next(gen, None)
+    try:
+        run = subprocess.run(
+            launch_cmd(data, section, prefix, "--episodes", "2"),
+            capture_output=True,
+            text=True,
+            timeout=240,
+        )
+    finally:
+        next(gen, None)  # closes the router
     assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-2000:]
     files = sorted(data.glob("episode_*.mcap"))
     return {

@@ -13,6 +13,7 @@ import argparse
 import dataclasses
 import importlib
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -254,6 +255,7 @@ def run(args: argparse.Namespace) -> int:
             saved[msg.episode_index] = msg.path
     status_sm.close()
     bus.close()
+    shutil.rmtree(run_dir, ignore_errors=True)
     print(f"\n{len(saved)} episode(s) saved this run in {data_dir}:")
     for index in sorted(saved):
         print(f"  {saved[index]}")

@@ -56,6 +56,14 @@ class Ratekeeper:
         return 1.0 / self.mean_period if self.mean_period > 0 else 0.0
 
     @property
+    def jitter_p99_ms(self) -> float:
+        """99th percentile of how far a period strayed from the nominal one, in ms."""
+        if not self._periods:
+            return 0.0
+        errors = sorted(abs(p - self.period) for p in self._periods)
+        return 1000.0 * errors[min(len(errors) - 1, int(0.99 * len(errors)))]
+
+    @property
     def jitter_ms(self) -> float:
         """Standard deviation of the measured period, in milliseconds."""
         n = len(self._periods)

@@ -28,6 +28,7 @@ from teledemo.schemas import (
     CameraFrame,
     EpisodeControl,
     EpisodeStatus,
+    RobotStatus,
     recorded,
     topics,
 )
@@ -91,6 +92,8 @@ class Episode:
         self.end_ns = 0
         self.start_stamp_ns = 0
         self.stop_stamp_ns = 0
+        self.scene_seed = -1
+        self.success_source = ""
         self.finish_at = 0.0
         self.ended_by = "stop"
         self.drops_at_start: dict[str, int] = {}
@@ -167,6 +170,8 @@ class Episode:
             "index": str(self.index),
             "task": self.task,
             "success": {True: "true", False: "false", None: "unknown"}[self.success],
+            "success_source": self.success_source or "none",
+            "scene_seed": str(self.scene_seed),
             "start_time_ns": str(self.start_ns),
             "end_time_ns": str(end_ns),
             # The operator's start and stop as stamped at their source: messages are taken
@@ -222,6 +227,7 @@ class Recorder:
         }
         self.episode: Episode | None = None
         self.closing: list[Episode] = []
+        self.scene: RobotStatus | None = None  # the driver's latest: seed, task success
         self.kept = 0  # episodes saved in this run (discarded ones do not count)
         unfinished = sorted(p.name for p in self.data_dir.glob("episode_*.mcap.part"))
         if unfinished:
@@ -265,6 +271,7 @@ class Recorder:
                 self.status("error", f"cannot create an episode in {self.data_dir}: {exc}")
                 return
             self.episode.drops_at_start = self._drops()
+            self.episode.scene_seed = self.scene.scene_seed if self.scene else -1
             self.episode.start_stamp_ns = ctl.stamp_ns
             self.node.log.info("recording episode %d: %s", self.episode.index, task)
             self.status("recording")
@@ -275,6 +282,7 @@ class Recorder:
             return
         if ctl.success is not None:
             target.success = ctl.success
+            target.success_source = "operator"
         if action == "stop":
             self.stop(ctl.stamp_ns)
         elif action == "discard":
@@ -294,6 +302,9 @@ class Recorder:
             return
         now = self._drops()
         ep.drops = {t: n - ep.drops_at_start.get(t, 0) for t, n in now.items()}
+        if ep.success is None and self.scene is not None and self.scene.task_success is not None:
+            ep.success = self.scene.task_success  # pre-labelled by the scene
+            ep.success_source = "scene"
         ep.end_ns = time.time_ns()
         ep.stop_stamp_ns = stop_stamp_ns or ep.end_ns
         ep.finish_at = time.monotonic() + self.cfg.late_window_s
@@ -335,6 +346,10 @@ class Recorder:
     def dispatch(self, topic: str, recv_ns: int, msg: Message) -> None:
         """Record a message; handle it too if it is an episode control event. The event
         itself goes into the episode it opens or closes."""
+        if isinstance(msg, RobotStatus):
+            self.scene = msg
+            if self.episode and self.episode.scene_seed < 0:
+                self.episode.scene_seed = msg.scene_seed
         control = isinstance(msg, EpisodeControl) and topic == topics.EPISODE_CONTROL
         if control and msg.action == "start":
             self.handle(msg)

@@ -1,25 +1,27 @@
-"""sim_robot: a MuJoCo arm that takes robot commands and publishes robot and sim state.
+"""sim_robot: a MuJoCo arm at a table, run by the common robot loop (robot_driver.py).
 
-Each control tick (default 30 Hz) it reads the latest command, moves the end-effector
-target by the commanded delta, solves damped-least-squares IK for joint targets, steps
-physics (default 480 Hz, 16 substeps) and publishes RobotState and SimState with one
-stamp: the time the state was read. Cameras render that SimState, so images and state
-carry the same stamp.
+Each control tick (default 30 Hz) the loop hands it the latest valid command; the arm
+moves its end-effector target by the commanded delta (clamped to a workspace box and a
+per-tick step), solves damped-least-squares IK within the joint limits, steps physics
+(default 480 Hz, 16 substeps) and publishes RobotState and SimState with one stamp: the
+time the state was read. Cameras render that SimState, so images and state carry the
+same stamp. Each reset puts the cube at a new random spot from a seed that is published
+(robot/status) and recorded; the scene reports success when the cube is in the bin.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
-import time
 
 import mujoco
 import numpy as np
 
 from teledemo.common import node as node_lib
-from teledemo.common.bus import SubMaster
-from teledemo.common.rate import Ratekeeper
+from teledemo.common.codec import Message
+from teledemo.processes import robot_driver
 from teledemo.processes.sim_model import load_model
-from teledemo.schemas import EpisodeControl, RobotCommand, RobotState, SimState, topics
+from teledemo.schemas import RobotCommand, RobotState, SimState, topics
 
 ARM_JOINTS = ["waist", "shoulder", "elbow", "forearm_roll", "wrist_pitch", "wrist_roll"]
 
@@ -48,6 +50,13 @@ class SimRobotConfig:
     workspace_max: list[float] = dataclasses.field(default_factory=lambda: [0.7, 0.45, 0.5])
     ik_damping: float = 0.01
     ik_iterations: int = 5
+    object_body: str = "cube"
+    """The object the task is about ("" for none): randomized at reset, watched for success."""
+    object_xy_range: list[float] = dataclasses.field(default_factory=lambda: [0.05, 0.08])
+    """Half-range of the object's random start offset from the model's, in x and y (m)."""
+    goal_body: str = "bin"
+    goal_half_size: list[float] = dataclasses.field(default_factory=lambda: [0.07, 0.07, 0.06])
+    """Success: the object's centre is within this box around the goal body."""
 
     def __post_init__(self) -> None:
         if self.rate_hz <= 0 or self.physics_hz < self.rate_hz:
@@ -73,19 +82,45 @@ class ArmSim:
         self.dofs = np.array([m.jnt_dofadr[j] for j in self.joint_ids])
         self.limits = np.array([m.jnt_range[j] for j in self.joint_ids])
         self.arm_act = [m.actuator(n).id for n in cfg.arm_actuators]
+        kp = m.actuator_gainprm[self.arm_act, 0]
+        self._lag_s = np.where(
+            kp > 0, -m.actuator_biasprm[self.arm_act, 2] / np.maximum(kp, 1e-9), 0
+        )
         self.grip_act = [m.actuator(n).id for n in cfg.gripper_actuators]
         self.grip_qadr = [m.jnt_qposadr[m.actuator_trnid[a, 0]] for a in self.grip_act]
         self.site = m.site(cfg.ee_site).id
         self.home_key = m.key(cfg.home_keyframe).id if cfg.home_keyframe else -1
         self.ws_min = np.array(cfg.workspace_min)
         self.ws_max = np.array(cfg.workspace_max)
-        self.reset()
+        self.robot_type = cfg.robot_type
+        self.rate_hz = cfg.rate_hz
+        self.hits: collections.Counter[str] = collections.Counter()
+        self.object = m.body(cfg.object_body).id if cfg.object_body else -1
+        self.goal = m.body(cfg.goal_body).id if cfg.goal_body else -1
+        self.object_qadr = -1
+        if self.object >= 0 and m.body_jntnum[self.object] == 1:
+            joint = m.body_jntadr[self.object]
+            if m.jnt_type[joint] == mujoco.mjtJoint.mjJNT_FREE:
+                self.object_qadr = m.jnt_qposadr[joint]
+        self._seeds = np.random.default_rng()
+        self.reset(0)
 
-    def reset(self) -> None:
+    @property
+    def sim_time(self) -> float:
+        return float(self.data.time)
+
+    def reset(self, seed: int | None) -> int:
+        """Arm home, object at a new random spot. Returns the seed, to be recorded."""
+        if seed is None:
+            seed = int(self._seeds.integers(0, 2**31 - 1))
         if self.home_key >= 0:
             mujoco.mj_resetDataKeyframe(self.model, self.data, self.home_key)
         else:
             mujoco.mj_resetData(self.model, self.data)
+        if self.object_qadr >= 0:
+            rng = np.random.default_rng(seed)
+            offset = rng.uniform(-1.0, 1.0, 2) * np.array(self.cfg.object_xy_range)
+            self.data.qpos[self.object_qadr : self.object_qadr + 2] += offset
         mujoco.mj_forward(self.model, self.data)
         self.q_target = self.data.qpos[self.qadr].copy()
         self.target_pos = self.data.site_xpos[self.site].copy()
@@ -93,25 +128,42 @@ class ArmSim:
         self.gripper_cmd = 0.0
         self._moving = False
         self._apply_ctrl()
+        return seed
 
-    def hold_here(self) -> None:
-        """Hold the arm where it is now, not where the servos were still heading: motion
-        stops at once when the operator lets go (or the commands stop)."""
+    def scene(self) -> tuple[bool | None, dict[str, list[float]]]:
+        objects = {}
+        if self.object >= 0:
+            objects[self.cfg.object_body] = self.data.xpos[self.object].round(4).tolist()
+        if self.goal >= 0:
+            objects[self.cfg.goal_body] = self.data.xpos[self.goal].round(4).tolist()
+        if self.object < 0 or self.goal < 0:
+            return None, objects
+        offset = np.abs(self.data.xpos[self.object] - self.data.xpos[self.goal])
+        return bool(np.all(offset <= np.array(self.cfg.goal_half_size))), objects
+
+    def hold(self) -> None:
+        """Hold the arm where it is now, not where its servos were still heading: motion
+        stops at once when the operator lets go, the commands stop, or the e-stop is hit."""
         self.q_target = self.data.qpos[self.qadr].copy()
         self._sync_target_to_joints()
         self._apply_ctrl()
 
     def apply(self, cmd: RobotCommand) -> None:
-        moving = bool(np.any(getattr(cmd, cmd.mode, np.zeros(0))))
+        moving = bool(np.any(getattr(cmd, cmd.mode)))
         if self._moving and not moving and cmd.mode in ("ee_delta", "joint_delta"):
-            self.hold_here()
+            self.hold()  # the operator let go: stop here, not where the servos lag to
         self._moving = moving
         if cmd.mode == "ee_delta":
             step = np.clip(cmd.ee_delta[:3], -self.cfg.max_ee_step_m, self.cfg.max_ee_step_m)
-            self.target_pos = np.clip(self.target_pos + step, self.ws_min, self.ws_max)
             rot = np.clip(
                 cmd.ee_delta[3:], -self.cfg.max_ee_rot_step_rad, self.cfg.max_ee_rot_step_rad
             )
+            if np.any(step != cmd.ee_delta[:3]) or np.any(rot != cmd.ee_delta[3:]):
+                self.hits["velocity"] += 1
+            wanted = self.target_pos + step
+            self.target_pos = np.clip(wanted, self.ws_min, self.ws_max)
+            if np.any(self.target_pos != wanted):
+                self.hits["workspace"] += 1
             if np.any(rot):
                 quat = np.zeros(4)
                 mujoco.mju_axisAngle2Quat(quat, rot / np.linalg.norm(rot), np.linalg.norm(rot))
@@ -120,15 +172,17 @@ class ArmSim:
                 self.target_mat = dmat.reshape(3, 3) @ self.target_mat
             self._solve_ik()
         else:  # joint_target or joint_delta, checked by validate()
-            target = (
-                cmd.joint_target
-                if cmd.mode == "joint_target"
-                else self.q_target
-                + np.clip(
-                    cmd.joint_delta, -self.cfg.max_joint_step_rad, self.cfg.max_joint_step_rad
-                )
-            )
+            if cmd.mode == "joint_target":
+                target = cmd.joint_target
+            else:
+                limit = self.cfg.max_joint_step_rad
+                step = np.clip(cmd.joint_delta, -limit, limit)
+                if np.any(step != cmd.joint_delta):
+                    self.hits["velocity"] += 1
+                target = self.q_target + step
             self.q_target = np.clip(target, self.limits[:, 0], self.limits[:, 1])
+            if np.any(self.q_target != target):
+                self.hits["joint_limit"] += 1
             self._sync_target_to_joints()
         self.gripper_cmd = float(np.clip(cmd.gripper, 0.0, 1.0))
         self._apply_ctrl()
@@ -142,6 +196,7 @@ class ArmSim:
         quat = np.zeros(4)
         err_rot = np.zeros(3)
         lam = self.cfg.ik_damping**2 * np.eye(6)
+        clipped = False
         for _ in range(self.cfg.ik_iterations):
             mujoco.mj_kinematics(m, d)
             mujoco.mj_comPos(m, d)
@@ -153,9 +208,11 @@ class ArmSim:
             mujoco.mju_quat2Vel(err_rot, quat, 1.0)
             err = np.concatenate([err_pos, err_rot])
             dq = jac.T @ np.linalg.solve(jac @ jac.T + lam, err)
-            d.qpos[self.qadr] = np.clip(
-                d.qpos[self.qadr] + dq, self.limits[:, 0], self.limits[:, 1]
-            )
+            wanted = d.qpos[self.qadr] + dq
+            d.qpos[self.qadr] = np.clip(wanted, self.limits[:, 0], self.limits[:, 1])
+            clipped = clipped or bool(np.any(d.qpos[self.qadr] != wanted))
+        if clipped:
+            self.hits["joint_limit"] += 1
         self.q_target = d.qpos[self.qadr].copy()
         # Keep the target reachable: it never runs far ahead of what IK can reach.
         mujoco.mj_kinematics(m, d)
@@ -186,11 +243,22 @@ class ArmSim:
         want = 6 if cmd.mode == "ee_delta" else len(self.qadr)
         if arr.shape != (want,):
             return f"{cmd.mode} has shape {arr.shape}, expected ({want},)"
-        if not (np.all(np.isfinite(arr)) and np.isfinite(cmd.gripper)):
-            return "command has NaN or Inf"
         return None
 
-    def state(self, stamp_ns: int) -> tuple[RobotState, SimState]:
+    def extra(self, stamp_ns: int) -> list[tuple[str, Message]]:
+        """The sim state the cameras render, with the robot state's stamp."""
+        d = self.data
+        sim = SimState(
+            stamp_ns=stamp_ns,
+            model=self.cfg.model,
+            sim_time=float(d.time),
+            qpos=d.qpos.copy(),
+            mocap_pos=d.mocap_pos.copy().ravel(),
+            mocap_quat=d.mocap_quat.copy().ravel(),
+        )
+        return [(topics.SIM_STATE, sim)]
+
+    def state(self, stamp_ns: int) -> RobotState:
         d = self.data
         quat = np.zeros(4)
         mujoco.mju_mat2Quat(quat, d.site_xmat[self.site])
@@ -205,15 +273,7 @@ class ArmSim:
             ee_quat=quat,
             gripper=float(np.clip(1.0 - opening, 0.0, 1.0)),
         )
-        sim = SimState(
-            stamp_ns=stamp_ns,
-            model=self.cfg.model,
-            sim_time=float(d.time),
-            qpos=d.qpos.copy(),
-            mocap_pos=d.mocap_pos.copy().ravel(),
-            mocap_quat=d.mocap_quat.copy().ravel(),
-        )
-        return robot, sim
+        return robot
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -224,12 +284,6 @@ def main(argv: list[str] | None = None) -> None:
         except (KeyError, ValueError, FileNotFoundError) as exc:
             node.log.error("%s: %s: %s", node.launch.path, node.name, exc)  # names a key
             raise SystemExit(2) from None
-        sm = SubMaster(node.bus, [topics.ROBOT_COMMAND], queued=[topics.EPISODE_CONTROL])
-        rk = Ratekeeper(cfg.rate_hz)
-        rejected = 0
-        last_cmd_seq = None
-        watchdog_tripped = False
-        applied: tuple[int, int] = (0, 0)  # (input stamp, receive time) of the last command
         node.log.info(
             "%s: %d joints, control %.0f Hz, physics %.0f Hz",
             cfg.model,
@@ -237,36 +291,7 @@ def main(argv: list[str] | None = None) -> None:
             cfg.rate_hz,
             cfg.rate_hz * sim.substeps,
         )
-        while node.running:
-            sm.update()
-            for _topic, _recv, msg in sm.drain():
-                if isinstance(msg, EpisodeControl) and msg.action == "reset":
-                    sim.reset()
-                    node.log.info("scene reset")
-            cmd = sm[topics.ROBOT_COMMAND]
-            fresh = sm.fresh(topics.ROBOT_COMMAND, cfg.command_timeout_s)
-            if cmd is not None and not fresh and not watchdog_tripped:
-                sim.hold_here()  # commands stopped coming: hold position
-                watchdog_tripped = True
-                node.log.warning("no command for %.2f s: holding position", cfg.command_timeout_s)
-            if isinstance(cmd, RobotCommand) and cmd.seq != last_cmd_seq and fresh:
-                watchdog_tripped = False
-                last_cmd_seq = cmd.seq
-                problem = sim.validate(cmd)
-                if problem:
-                    rejected += 1
-                    node.log.warning("rejected command %d: %s", cmd.seq, problem)
-                else:
-                    sim.apply(cmd)
-                    applied = (cmd.input_stamp_ns, sm.recv_ns[topics.ROBOT_COMMAND])
-            sim.step()
-            robot, simstate = sim.state(time.time_ns())
-            robot.rejected_commands = rejected
-            robot.command_input_stamp_ns, robot.command_recv_ns = applied
-            node.pm.send(topics.ROBOT_STATE, robot)
-            node.pm.send(topics.SIM_STATE, simstate)
-            node.heartbeat(rk, sm.invalid_total)
-            rk.keep_time()
+        robot_driver.run(node, sim, robot_driver.LoopSafety(cfg.command_timeout_s))
 
 
 if __name__ == "__main__":

@@ -5,11 +5,13 @@ from teledemo.schemas.messages import (
     CameraFrame,
     EpisodeControl,
     EpisodeStatus,
+    EStop,
     Heartbeat,
     InputState,
     MapperParams,
     RobotCommand,
     RobotState,
+    RobotStatus,
     SimState,
 )
 
@@ -20,12 +22,14 @@ __all__ = [
     "SCHEMA_VERSION",
     "CameraFrame",
     "EpisodeControl",
+    "EStop",
     "EpisodeStatus",
     "Heartbeat",
     "InputState",
     "MapperParams",
     "RobotCommand",
     "RobotState",
+    "RobotStatus",
     "SimState",
     "topics",
 ]

@@ -110,6 +110,45 @@ class RobotState(Message):
 
 @register
 @dataclasses.dataclass(kw_only=True)
+class RobotStatus(Message):
+    """The driver's health, safety and scene, once a second and whenever it changes.
+
+    limit_hits counts every time a safety limit changed a command, by kind:
+    nonfinite (rejected), invalid (rejected), estop (ignored while engaged), joint_limit,
+    workspace, velocity (clamped), watchdog (held for lack of commands).
+    """
+
+    SCHEMA = "robot_status"
+    VERSION = 1
+
+    robot_type: str
+    estop: bool = False
+    watchdog_active: bool = False
+    limit_hits: dict[str, int] = field(default_factory=dict)
+    real_time_factor: float = 1.0
+    loop_hz: float = 0.0
+    loop_jitter_p99_ms: float = 0.0
+    loop_overruns: int = 0
+    scene_seed: int = -1
+    task_success: bool | None = None
+    objects: dict[str, list[float]] = field(default_factory=dict)
+    """Object positions [x, y, z] in the world, for sims (the scripted operator uses them)."""
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class EStop(Message):
+    """Engage (freeze the robot where it is) or clear the emergency stop."""
+
+    SCHEMA = "estop"
+    VERSION = 1
+
+    engaged: bool
+    reason: str = ""
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
 class SimState(Message):
     """What a sim camera needs to render the scene exactly as the robot saw it."""
 

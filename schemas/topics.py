@@ -2,6 +2,8 @@
 
 ROBOT_COMMAND = "robot/command"
 ROBOT_STATE = "robot/state"
+ROBOT_STATUS = "robot/status"
+ROBOT_ESTOP = "robot/estop"
 SIM_STATE = "sim/state"
 EPISODE_CONTROL = "episode/control"
 EPISODE_STATUS = "episode/status"

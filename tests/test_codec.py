@@ -14,11 +14,13 @@ from teledemo.schemas import (
     CameraFrame,
     EpisodeControl,
     EpisodeStatus,
+    EStop,
     Heartbeat,
     InputState,
     MapperParams,
     RobotCommand,
     RobotState,
+    RobotStatus,
     SimState,
 )
 
@@ -51,6 +53,14 @@ SAMPLES = [
         process="p", pid=1, loop_hz=30.0, overruns=0, jitter_ms=0.1, cpu_percent=1.0, rss_bytes=9
     ),
     MapperParams(pos_scale=0.1, rot_scale=None),
+    RobotStatus(
+        robot_type="arm",
+        limit_hits={"workspace": 2},
+        scene_seed=7,
+        task_success=None,
+        objects={"cube": [0.4, 0.0, 0.02]},
+    ),
+    EStop(engaged=True, reason="test"),
 ]
 
 

@@ -1,5 +1,6 @@
 import numpy as np
 
+from teledemo.processes import robot_driver
 from teledemo.processes.sim_robot import ArmSim, SimRobotConfig
 from teledemo.schemas import RobotCommand
 
@@ -13,9 +14,9 @@ def run(sim, cmd, ticks):
 
 def test_cartesian_delta_moves_the_end_effector_that_way():
     sim = ArmSim(SimRobotConfig())
-    start, _ = sim.state(0)
+    start = sim.state(0)
     run(sim, RobotCommand(mode="ee_delta", ee_delta=np.array([0, 0, 0.005, 0, 0, 0])), 30)
-    end, _ = sim.state(0)
+    end = sim.state(0)
     moved = end.ee_pos - start.ee_pos
     assert 0.1 < moved[2] < 0.17  # asked for 30 x 5 mm up
     assert abs(moved[0]) < 0.02 and abs(moved[1]) < 0.02
@@ -28,7 +29,7 @@ def test_grasp_and_lift_the_cube():
 
     def goto(target, grip, ticks):
         for _ in range(ticks):
-            ee = sim.state(0)[0].ee_pos
+            ee = sim.state(0).ee_pos
             step = np.clip(target - ee, -0.008, 0.008)
             sim.apply(RobotCommand(mode="ee_delta", ee_delta=np.r_[step, 0, 0, 0], gripper=grip))
             sim.step()
@@ -38,21 +39,63 @@ def test_grasp_and_lift_the_cube():
     goto(cube_pos, 1.0, 20)
     goto(cube_pos + [0, 0, 0.15], 1.0, 40)
     assert sim.data.xpos[cube][2] > cube_pos[2] + 0.1
-    assert 0.2 < sim.state(0)[0].gripper < 0.9
+    assert 0.2 < sim.state(0).gripper < 0.9
 
 
 def test_bad_commands_are_rejected_with_a_reason():
     sim = ArmSim(SimRobotConfig())
     nan = RobotCommand(mode="ee_delta", ee_delta=np.array([np.nan, 0, 0, 0, 0, 0]))
-    assert "NaN" in sim.validate(nan)
+    assert not robot_driver.finite(nan)  # the loop rejects these for every driver
+    assert not robot_driver.finite(RobotCommand(mode="ee_delta", gripper=float("inf")))
+    assert robot_driver.finite(RobotCommand(mode="ee_delta"))
     assert "shape" in sim.validate(RobotCommand(mode="ee_delta", ee_delta=np.zeros(3)))
     assert "not supported" in sim.validate(RobotCommand(mode="base_velocity"))
 
 
-def test_workspace_and_joint_limits_hold():
+def test_workspace_and_joint_limits_hold_and_are_counted():
     sim = ArmSim(SimRobotConfig(workspace_max=[0.7, 0.45, 0.3]))
     run(sim, RobotCommand(mode="ee_delta", ee_delta=np.array([0, 0, 0.02, 0, 0, 0])), 60)
     assert sim.target_pos[2] <= 0.3 + 1e-9
+    assert sim.state(0).ee_pos[2] < 0.31
+    assert sim.hits["workspace"] > 0
     cmd = RobotCommand(mode="joint_target", joint_target=np.full(6, 10.0))
     sim.apply(cmd)
     assert np.all(sim.q_target <= sim.limits[:, 1])
+    assert sim.hits["joint_limit"] == 1
+    sim.apply(RobotCommand(mode="ee_delta", ee_delta=np.array([0.5, 0, 0, 0, 0, 0])))
+    assert sim.hits["velocity"] == 1  # a 50 cm step is clamped to max_ee_step_m
+
+
+def test_ik_follows_deltas_in_several_directions():
+    for direction in ([1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, -1], [-1, 0, 0]):
+        sim = ArmSim(SimRobotConfig())
+        start = sim.state(0).ee_pos
+        step = np.array(direction, dtype=float) * 0.004
+        run(sim, RobotCommand(mode="ee_delta", ee_delta=np.r_[step, 0, 0, 0]), 20)
+        for _ in range(15):  # let the servos settle on the last target
+            sim.apply(RobotCommand(mode="ee_delta"))
+            sim.step()
+        moved = sim.state(0).ee_pos - start
+        wanted = step * 20
+        # The servos lag a moving target, and letting go holds the arm where it is, so
+        # it covers most of the way, in the commanded direction, and stops at its target.
+        assert moved @ wanted / (np.linalg.norm(moved) * np.linalg.norm(wanted)) > 0.97
+        assert 0.6 < np.linalg.norm(moved) / np.linalg.norm(wanted) < 1.1, (direction, moved)
+        assert np.linalg.norm(sim.state(0).ee_pos - sim.target_pos) < 0.005
+
+
+def test_reset_randomizes_the_cube_from_its_seed_and_success_is_detected():
+    sim = ArmSim(SimRobotConfig())
+    sim.reset(123)
+    first = sim.scene()[1]["cube"]
+    sim.reset(124)
+    assert sim.scene()[1]["cube"] != first
+    sim.reset(123)
+    assert sim.scene()[1]["cube"] == first  # the same seed, the same scene
+    assert sim.scene()[0] is False
+    bin_pos = sim.data.xpos[sim.goal]
+    adr = sim.object_qadr
+    sim.data.qpos[adr : adr + 3] = bin_pos + [0, 0, 0.03]  # drop it into the bin
+    for _ in range(20):
+        sim.step()
+    assert sim.scene()[0] is True

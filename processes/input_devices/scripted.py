@@ -1,9 +1,10 @@
 """The scripted operator: deterministic reach, grasp and lift, for demos and CI.
 
-It watches robot/state like a person watching the arm, steers the end effector through
-waypoints above the cube, down, closed, and up, judges success by whether the fingers
-stopped part-way closed (something is between them), and sends the episode reset, start
-and stop events itself.
+It watches robot/state like a person watching the arm, takes the cube's and the bin's
+positions from robot/status after each reset (the sim randomizes the cube), steers the
+end effector above the cube, down, closed, up, over the bin and lets go, takes the
+scene's success verdict (cube in the bin), and sends the episode reset, start and stop
+events itself.
 """
 
 from __future__ import annotations
@@ -16,7 +17,14 @@ import numpy as np
 from teledemo.common.bus import SubMaster
 from teledemo.common.node import Node
 from teledemo.common.rate import Ratekeeper
-from teledemo.schemas import EpisodeControl, EpisodeStatus, InputState, RobotState, topics
+from teledemo.schemas import (
+    EpisodeControl,
+    EpisodeStatus,
+    InputState,
+    RobotState,
+    RobotStatus,
+    topics,
+)
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 
@@ -27,7 +35,10 @@ class ScriptedConfig:
 
     episodes: int = 0
     """0 records until the rig is stopped."""
-    cube_pos: list[float] = dataclasses.field(default_factory=lambda: [0.40, 0.0, 0.02])
+    cube_pos: list[float] = dataclasses.field(default_factory=list)
+    """Where the cube is; empty: where robot/status says it is after the reset."""
+    place: bool = True
+    """Also carry the cube to the bin and let go (the scene then judges success)."""
     hover_height: float = 0.10
     lift_height: float = 0.15
     tolerance_m: float = 0.01
@@ -58,7 +69,7 @@ class ScriptedOperator:
         self.task = self.cfg.task or node.launch.rig.task
         self.sm = SubMaster(
             node.bus,
-            list(dict.fromkeys([*self.cfg.wait_for, topics.ROBOT_STATE])),
+            list(dict.fromkeys([*self.cfg.wait_for, topics.ROBOT_STATE, topics.ROBOT_STATUS])),
             queued=[topics.EPISODE_STATUS],
         )
         self.topic = topics.input_topic("scripted")
@@ -128,11 +139,32 @@ class ScriptedOperator:
             self.tick({"gripper": 0.0})
         return None
 
+    def scene(self) -> RobotStatus | None:
+        status = self.sm[topics.ROBOT_STATUS]
+        return status if isinstance(status, RobotStatus) else None
+
+    def object_pos(self, name: str, fallback: list[float]) -> np.ndarray | None:
+        if fallback:
+            return np.array(fallback, dtype=float)
+        status = self.scene()
+        if status is None or name not in status.objects:
+            return None
+        return np.array(status.objects[name], dtype=float)
+
     def episode(self) -> bool:
-        """One reset, start, reach-grasp-lift, stop. False when the logger refused."""
-        cube = np.array(self.cfg.cube_pos, dtype=float)
+        """One reset, start, reach-grasp-lift(-place), stop. False when the logger refused."""
+        seed_before = self.scene().scene_seed if self.scene() else None
         self.control("reset")
         self.hold(self.cfg.pause_s, 0.0)
+        deadline = time.monotonic() + 3.0  # the sim's status after the reset: the new cube
+        while self.node.running and self.scene() and self.scene().scene_seed == seed_before:
+            if time.monotonic() > deadline:
+                break
+            self.tick({"gripper": 0.0})
+        cube = self.object_pos("cube", self.cfg.cube_pos)
+        if cube is None:
+            self.node.log.error("no cube position: set input.scripted.cube_pos")
+            return False
         answer = None
         for _attempt in range(5):  # control events ride a best-effort bus: ask again
             self.statuses.clear()
@@ -156,13 +188,25 @@ class ScriptedOperator:
         state = self.sm[topics.ROBOT_STATE]
         # Fingers stopped part-way closed: something (the cube) is between them.
         holding = isinstance(state, RobotState) and 0.2 < state.gripper < 0.9
+        success = bool(ok and holding)
+        goal = self.object_pos("bin", []) if self.cfg.place else None
+        if goal is not None:
+            above = goal + [0, 0, self.cfg.lift_height]
+            ok &= self.move_to(above, 1.0)
+            ok &= self.move_to(goal + [0, 0, 0.07], 1.0)
+            self.hold(self.cfg.grasp_dwell_s, 0.0)  # let go
+            self.move_to(above, 0.0)
+            status = self.scene()
+            success = bool(status and status.task_success)  # the scene's verdict
+        if not self.node.running:
+            return False
         for _attempt in range(3):  # a lost stop would merge two demonstrations
             self.statuses.clear()
-            self.control("stop", success=bool(ok and holding))
+            self.control("stop", success=success)
             if self.wait_status({"idle", "saved", "error"}, 1.5):
                 break
         self.wait_status({"saved"}, 5.0)
-        self.node.log.info("episode done: reached=%s holding=%s", ok, holding)
+        self.node.log.info("episode done: reached=%s holding=%s success=%s", ok, holding, success)
         return True
 
     def run(self) -> None:

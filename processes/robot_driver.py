@@ -1,0 +1,168 @@
+"""The robot interface every driver implements, and the control loop that runs it.
+
+A driver (sim_robot's ArmSim, or a real arm's driver: one new file) provides:
+- `robot_type`, `rate_hz`;
+- `validate(cmd) -> reason | None`: can this command kind and shape be applied at all;
+- `apply(cmd)`: act on a valid command, enforcing its own joint limits, workspace box and
+  velocity limits, and counting each hit in `hits` (a Counter of limit kinds);
+- `hold()`: stop where it is now (zero velocity for a base);
+- `step()`: one control period (physics substeps in sim; nothing for hardware that runs
+  itself);
+- `state(stamp_ns) -> RobotState`, `extra(stamp_ns) -> [(topic, message)]` (the sim state
+  for cameras), `reset(seed) -> seed`, `scene() -> (task_success, objects)`, `sim_time`
+  (None for hardware).
+
+`run()` is the loop around it, the same for every driver, so the safety rules are
+enforced whatever the mapper sends: NaN or Inf commands are rejected and counted, a
+command watchdog holds position when commands stop, the e-stop topic freezes the robot
+until cleared, and every limit hit is counted and published in robot/status.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import time
+from typing import Protocol
+
+import numpy as np
+
+from teledemo.common.bus import SubMaster
+from teledemo.common.codec import Message
+from teledemo.common.node import Node
+from teledemo.common.rate import Ratekeeper
+from teledemo.schemas import EpisodeControl, EStop, RobotCommand, RobotState, RobotStatus, topics
+
+
+class RobotDriver(Protocol):
+    robot_type: str
+    rate_hz: float
+    hits: collections.Counter
+    sim_time: float | None
+
+    def validate(self, cmd: RobotCommand) -> str | None: ...
+
+    def apply(self, cmd: RobotCommand) -> None: ...
+
+    def hold(self) -> None: ...
+
+    def step(self) -> None: ...
+
+    def state(self, stamp_ns: int) -> RobotState: ...
+
+    def extra(self, stamp_ns: int) -> list[tuple[str, Message]]: ...
+
+    def reset(self, seed: int | None) -> int: ...
+
+    def scene(self) -> tuple[bool | None, dict[str, list[float]]]: ...
+
+
+@dataclasses.dataclass
+class LoopSafety:
+    """The limits the loop enforces for every driver."""
+
+    command_timeout_s: float = 0.2
+    status_interval_s: float = 1.0
+
+
+def finite(cmd: RobotCommand) -> bool:
+    arrays = (cmd.ee_delta, cmd.joint_target, cmd.joint_delta, cmd.base_velocity, cmd.pan_tilt)
+    return bool(np.isfinite(cmd.gripper) and all(np.all(np.isfinite(a)) for a in arrays))
+
+
+def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
+    sm = SubMaster(
+        node.bus,
+        [topics.ROBOT_COMMAND],
+        queued=[topics.EPISODE_CONTROL, topics.ROBOT_ESTOP],
+    )
+    rk = Ratekeeper(driver.rate_hz)
+    hits = driver.hits
+    estop = False
+    watchdog = False
+    last_seq = None
+    applied = (0, 0)  # (input stamp, receive time) of the last command applied
+    seed = driver.reset(None)
+    rtf_mark = (time.monotonic(), driver.sim_time)
+    rtf = 1.0
+    next_status = 0.0
+    status_dirty = True
+    last_success = None
+    while node.running:
+        sm.update()
+        for _topic, _recv, msg in sm.drain():
+            if isinstance(msg, EpisodeControl) and msg.action == "reset":
+                seed = driver.reset(None)
+                node.log.info("scene reset (seed %d)", seed)
+                status_dirty = True
+            elif isinstance(msg, EStop) and msg.engaged != estop:
+                estop = msg.engaged
+                if estop:
+                    driver.hold()
+                node.log.warning(
+                    "E-STOP %s by %s%s", "ENGAGED" if estop else "cleared", msg.src,
+                    f": {msg.reason}" if msg.reason else "",
+                )  # fmt: skip
+                status_dirty = True
+        cmd = sm[topics.ROBOT_COMMAND]
+        fresh = sm.fresh(topics.ROBOT_COMMAND, safety.command_timeout_s)
+        if cmd is not None and not fresh and not watchdog:
+            driver.hold()  # commands stopped coming: hold position
+            watchdog = True
+            hits["watchdog"] += 1
+            status_dirty = True
+            node.log.warning("no command for %.2f s: holding", safety.command_timeout_s)
+        if isinstance(cmd, RobotCommand) and cmd.seq != last_seq and fresh:
+            last_seq = cmd.seq
+            if watchdog:
+                watchdog, status_dirty = False, True
+            if estop:
+                hits["estop"] += 1
+            elif not finite(cmd):
+                hits["nonfinite"] += 1
+                node.log.warning("rejected command %d from %s: NaN or Inf", cmd.seq, cmd.src)
+            elif problem := driver.validate(cmd):
+                hits["invalid"] += 1
+                node.log.warning("rejected command %d: %s", cmd.seq, problem)
+            else:
+                driver.apply(cmd)
+                applied = (cmd.input_stamp_ns, sm.recv_ns[topics.ROBOT_COMMAND])
+        driver.step()
+        stamp = time.time_ns()
+        robot = driver.state(stamp)
+        robot.rejected_commands = hits["nonfinite"] + hits["invalid"] + hits["estop"]
+        robot.command_input_stamp_ns, robot.command_recv_ns = applied
+        node.pm.send(topics.ROBOT_STATE, robot)
+        for topic, msg in driver.extra(stamp):
+            node.pm.send(topic, msg)
+        now = time.monotonic()
+        success, objects = driver.scene()
+        if success != last_success:
+            last_success, status_dirty = success, True
+        if status_dirty or now >= next_status:
+            wall0, sim0 = rtf_mark
+            if driver.sim_time is not None and sim0 is not None and now - wall0 > 0.5:
+                if driver.sim_time >= sim0:  # (a reset sends sim time back to zero)
+                    rtf = (driver.sim_time - sim0) / (now - wall0)
+                rtf_mark = (now, driver.sim_time)
+            node.pm.send(
+                topics.ROBOT_STATUS,
+                RobotStatus(
+                    stamp_ns=stamp,
+                    robot_type=driver.robot_type,
+                    estop=estop,
+                    watchdog_active=watchdog,
+                    limit_hits=dict(hits),
+                    real_time_factor=rtf,
+                    loop_hz=rk.rate_hz,
+                    loop_jitter_p99_ms=rk.jitter_p99_ms,
+                    loop_overruns=rk.overruns,
+                    scene_seed=seed,
+                    task_success=success,
+                    objects=objects,
+                ),
+            )
+            next_status = now + safety.status_interval_s
+            status_dirty = False
+        node.heartbeat(rk, sm.invalid_total)
+        rk.keep_time()

@@ -1,9 +1,15 @@
-"""cameras: renders the published sim state offscreen and publishes JPEG frames.
+"""cameras: publishes JPEG frames from sim cameras or real (OpenCV) cameras.
 
-Each frame carries the stamp_ns of the SimState it shows, so in simulation an image and
-the robot state it belongs to have the same stamp. Rendering is MuJoCo on EGL (Mesa's
-CPU driver here) with shadows, reflections and multisampling off: with them on, a
-640x480 frame costs about ten times as much (shared/NOTES.md).
+Sim cameras (`source: sim`) render the published sim state offscreen; each frame carries
+the stamp_ns of the SimState it shows, so in simulation an image and the robot state it
+belongs to have the same stamp. Rendering is MuJoCo on EGL (Mesa's CPU driver here) with
+shadows, reflections and multisampling off: with them on, a 640x480 frame costs about ten
+times as much (shared/NOTES.md).
+
+Real cameras (`source:` a device index, a /dev/video path, a video file or an RTSP/HTTP
+URL) are read by OpenCV on a thread each, stamped when the frame is grabbed, not when it
+is published. A camera that fails reconnects with backoff and says so; the process
+carries on. Every camera publishes camera/<name>/health once a second.
 """
 
 from __future__ import annotations
@@ -11,6 +17,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import threading
+import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 # Mesa's llvmpipe: rasterizing on the calling thread costs less CPU in total than its
@@ -25,18 +33,29 @@ import numpy as np  # noqa: E402
 from teledemo.common import node as node_lib  # noqa: E402
 from teledemo.common.bus import SubMaster  # noqa: E402
 from teledemo.processes.sim_model import load_model  # noqa: E402
-from teledemo.schemas import CameraFrame, SimState, topics  # noqa: E402
+from teledemo.schemas import CameraFrame, CameraHealth, SimState, topics  # noqa: E402
 
 
 @dataclasses.dataclass
 class CameraSpec:
-    """One camera of the scene: the MJCF camera name, its resolution, rate and quality."""
+    """One camera: its name (for sim: the MJCF camera), source, resolution, rate, quality."""
 
     name: str
+    source: str = "sim"
+    """sim, a device index ("0"), a /dev/video path, a video file, or an rtsp:// http:// URL."""
     width: int = 640
     height: int = 480
     rate_hz: float = 30.0
+    """Sim: render rate. Real: the fps asked of the device (a file plays at its own fps)."""
     jpeg_quality: int = 90
+    fourcc: str = ""
+    """Real: ask the device for this pixel format, e.g. MJPG (most USB cameras need it
+    for 640x480 at 30 fps)."""
+    intrinsics: list[float] = dataclasses.field(default_factory=list)
+    """Real: [fx, fy, cx, cy]. Empty: a 60 degree horizontal field of view, centred."""
+    loop: bool = False
+    """Real, files: start again at the end (else the camera reports `ended`)."""
+    reconnect_max_s: float = 10.0
 
     def __post_init__(self) -> None:
         if self.width <= 0 or self.height <= 0:
@@ -45,11 +64,19 @@ class CameraSpec:
             raise ValueError(f"camera {self.name}: rate_hz must be positive, got {self.rate_hz}")
         if not 1 <= self.jpeg_quality <= 100:
             raise ValueError(f"camera {self.name}: jpeg_quality must be 1..100")
+        if self.intrinsics and len(self.intrinsics) != 4:
+            raise ValueError(f"camera {self.name}: intrinsics must be [fx, fy, cx, cy]")
+        if self.fourcc and len(self.fourcc) != 4:
+            raise ValueError(f"camera {self.name}: fourcc must be 4 characters, like MJPG")
+
+    @property
+    def is_sim(self) -> bool:
+        return self.source == "sim"
 
 
 @dataclasses.dataclass
 class CamerasConfig:
-    """Sim cameras rendered from sim/state."""
+    """Cameras: sim ones rendered from sim/state, real ones read with OpenCV."""
 
     model: str = "arm_table"
     cameras: list[CameraSpec] = dataclasses.field(default_factory=lambda: [CameraSpec("front")])
@@ -83,11 +110,14 @@ class SimCamera:
         self.period_s = 1.0 / spec.rate_hz
         self.last_sim_time = -1.0
         self.frames = 0
+        self.dropped = 0
 
     def due(self, sim_time: float) -> bool:
         """Decimate by simulated time, which advances exactly one control period per state
         (wall-clock stamps jitter). A reset sends sim time back: render at once."""
         elapsed = sim_time - self.last_sim_time
+        if self.last_sim_time >= 0 and elapsed > 1.5 * self.period_s:
+            self.dropped += round(elapsed / self.period_s) - 1  # states that never came
         return elapsed < 0 or elapsed >= self.period_s - 1e-6
 
     def render(self, data: mujoco.MjData, stamp_ns: int) -> CameraFrame:
@@ -111,26 +141,181 @@ class SimCamera:
         )
 
 
+def default_intrinsics(width: int, height: int) -> np.ndarray:
+    f = 0.5 * width / math.tan(math.radians(60.0) / 2)
+    return np.array([f, f, width / 2, height / 2])
+
+
+def open_capture(spec: CameraSpec) -> cv2.VideoCapture:
+    source: int | str = int(spec.source) if spec.source.isdigit() else spec.source
+    cap = cv2.VideoCapture(source)
+    if cap.isOpened() and (isinstance(source, int) or source.startswith("/dev/")):
+        if spec.fourcc:
+            cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*spec.fourcc))
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, spec.width)
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, spec.height)
+        cap.set(cv2.CAP_PROP_FPS, spec.rate_hz)
+    return cap
+
+
+class RealCamera:
+    """One OpenCV source on its own thread: grab, stamp, encode, publish; reconnect."""
+
+    def __init__(self, spec: CameraSpec, node: node_lib.Node):
+        self.spec = spec
+        self.node = node
+        self.topic = topics.camera_topic(spec.name)
+        node.pm._publisher(self.topic)  # declared here, used from the thread
+        self.state = "connecting"
+        self.message = ""
+        self.frames = 0
+        self.dropped = 0
+        self.reconnects = 0
+        self._stamps: list[float] = []
+        self._lock = threading.Lock()
+        self.is_file = os.path.isfile(spec.source) or (
+            "://" not in spec.source and not spec.source.isdigit()
+            and not spec.source.startswith("/dev/")
+        )  # fmt: skip
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _set(self, state: str, message: str = "") -> None:
+        if state != self.state or message != self.message:
+            log = (
+                self.node.log.warning if state in ("reconnecting", "ended") else self.node.log.info
+            )
+            log("camera %s (%s): %s%s", self.spec.name, self.spec.source, state,
+                f": {message}" if message else "")  # fmt: skip
+        self.state, self.message = state, message
+
+    def _run(self) -> None:
+        backoff = 0.5
+        while self.node.running:
+            cap = open_capture(self.spec)
+            if not cap.isOpened():
+                cap.release()
+                self._set("reconnecting", f"cannot open; next try in {backoff:.1f} s")
+                self.reconnects += 1
+                time.sleep(backoff)
+                backoff = min(self.spec.reconnect_max_s, backoff * 2)
+                continue
+            backoff = 0.5
+            fps = cap.get(cv2.CAP_PROP_FPS) if self.is_file else 0.0
+            period = 1.0 / (fps if fps and fps > 0 else self.spec.rate_hz)
+            self._set("streaming")
+            ended = self._stream(cap, period)
+            cap.release()
+            if ended and self.is_file and not self.spec.loop:
+                self._set("ended", f"end of file after {self.frames} frames")
+                return
+            if self.node.running:
+                self._set("reconnecting", "source stopped delivering frames")
+                self.reconnects += 1
+                time.sleep(backoff)
+
+    def _stream(self, cap: cv2.VideoCapture, period: float) -> bool:
+        """Read until the source fails; True when it ended (end of file)."""
+        next_t = time.monotonic()
+        last_stamp = None
+        while self.node.running:
+            if self.is_file:  # a file plays at its own fps, not as fast as it decodes
+                delay = next_t - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                next_t = max(next_t + period, time.monotonic() - period)
+            if not cap.grab():
+                return True
+            stamp = time.time_ns()  # capture time: right after the grab
+            ok, image = cap.retrieve()
+            if not ok or image is None:
+                return False
+            if last_stamp is not None:
+                gap = (stamp - last_stamp) / 1e9
+                if gap > 1.5 * period:
+                    self.dropped += round(gap / period) - 1
+            last_stamp = stamp
+            ok, jpeg = cv2.imencode(
+                ".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.spec.jpeg_quality]
+            )
+            if not ok:
+                continue
+            h, w = image.shape[:2]
+            intr = (
+                np.array(self.spec.intrinsics) if self.spec.intrinsics else default_intrinsics(w, h)
+            )
+            self.frames += 1
+            with self._lock:
+                self._stamps.append(time.monotonic())
+            self.node.pm.send(
+                self.topic,
+                CameraFrame(stamp_ns=stamp, camera=self.spec.name, width=w, height=h,
+                            jpeg=jpeg.tobytes(), intrinsics=intr, frame_index=self.frames),
+            )  # fmt: skip
+        return False
+
+    def rate_hz(self) -> float:
+        now = time.monotonic()
+        with self._lock:
+            self._stamps = [t for t in self._stamps if now - t <= 2.0]
+            stamps = list(self._stamps)
+        if len(stamps) < 2 or now - stamps[-1] > 1.0:
+            return 0.0
+        return (len(stamps) - 1) / (stamps[-1] - stamps[0])
+
+
+def publish_health(node: node_lib.Node, cams: list, rates: dict[str, float]) -> None:
+    for cam in cams:
+        real = isinstance(cam, RealCamera)
+        node.pm.send(
+            topics.camera_health_topic(cam.spec.name),
+            CameraHealth(
+                camera=cam.spec.name,
+                source=cam.spec.source,
+                state=cam.state if real else "streaming",
+                rate_hz=cam.rate_hz() if real else rates.get(cam.spec.name, 0.0),
+                frames=cam.frames,
+                dropped=cam.dropped,
+                reconnects=cam.reconnects if real else 0,
+                message=cam.message if real else "",
+            ),
+        )
+
+
 def main(argv: list[str] | None = None) -> None:
     node, cfg = node_lib.start("cameras", CamerasConfig, argv)
     with node:  # closes the bus on any exit, exceptions included
-        model = load_model(cfg.model)
-        data = mujoco.MjData(model)
+        sim_specs = [c for c in cfg.cameras if c.is_sim]
+        model = load_model(cfg.model) if sim_specs else None
+        data = mujoco.MjData(model) if model is not None else None
         try:
-            cams = [SimCamera(model, spec, cfg) for spec in cfg.cameras]
+            sims = [SimCamera(model, spec, cfg) for spec in sim_specs]
         except ValueError as exc:
             node.log.error("%s: %s.cameras: %s", node.launch.path, node.name, exc)
             raise SystemExit(2) from None
+        reals = [RealCamera(spec, node) for spec in cfg.cameras if not spec.is_sim]
         # Queued, not latest-only: after a stall (this VM pauses now and then) the backlog is
         # rendered late rather than skipped, so no state goes without its frames.
-        sm = SubMaster(node.bus, [], queued=[topics.SIM_STATE], queue_size=cfg.max_backlog)
-        node.log.info(
-            "rendering %s",
-            ", ".join(f"{c.name} {c.width}x{c.height}@{c.rate_hz:g}" for c in cfg.cameras),
+        sm = SubMaster(
+            node.bus, [], queued=[topics.SIM_STATE] if sims else [], queue_size=cfg.max_backlog
         )
+        node.log.info(
+            "cameras: %s",
+            ", ".join(
+                f"{c.name} ({c.source}) {c.width}x{c.height}@{c.rate_hz:g}" for c in cfg.cameras
+            ),
+        )
+        next_health = time.monotonic() + 1.0
+        sim_counts = {c.spec.name: 0 for c in sims}
         while node.running:
             sm.update(timeout=0.1)
             node.heartbeat(invalid_messages=sm.invalid_total)
+            now = time.monotonic()
+            if now >= next_health:
+                rates = {c.spec.name: c.frames - sim_counts[c.spec.name] for c in sims}
+                sim_counts = {c.spec.name: c.frames for c in sims}
+                publish_health(node, [*sims, *reals], rates)
+                next_health = now + 1.0
             for _topic, _recv_ns, state in sm.drain():
                 if not isinstance(state, SimState):
                     continue
@@ -146,7 +331,7 @@ def main(argv: list[str] | None = None) -> None:
                     data.mocap_quat[:] = state.mocap_quat.reshape(-1, 4)
                 mujoco.mj_kinematics(model, data)
                 mujoco.mj_camlight(model, data)
-                for cam in cams:
+                for cam in sims:
                     if cam.due(state.sim_time):
                         frame = cam.render(data, state.stamp_ns)
                         node.pm.send(topics.camera_topic(cam.spec.name), frame)

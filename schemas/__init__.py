@@ -3,6 +3,7 @@
 from teledemo.schemas import topics
 from teledemo.schemas.messages import (
     CameraFrame,
+    CameraHealth,
     EpisodeControl,
     EpisodeStatus,
     EStop,
@@ -21,6 +22,7 @@ SCHEMA_VERSION = 2
 __all__ = [
     "SCHEMA_VERSION",
     "CameraFrame",
+    "CameraHealth",
     "EpisodeControl",
     "EStop",
     "EpisodeStatus",

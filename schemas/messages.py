@@ -190,6 +190,28 @@ class CameraFrame(Message):
 
 @register
 @dataclasses.dataclass(kw_only=True)
+class CameraHealth(Message):
+    """Once a second per camera (on camera/<name>/health): is it streaming, how fast.
+
+    state: streaming | connecting | reconnecting | ended. dropped: frames missing from
+    the expected rate (gaps in capture) or never rendered (sim backlog).
+    """
+
+    SCHEMA = "camera_health"
+    VERSION = 1
+
+    camera: str
+    source: str
+    state: str
+    rate_hz: float
+    frames: int
+    dropped: int
+    reconnects: int = 0
+    message: str = ""
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
 class EpisodeControl(Message):
     """A request to the logger (and the sim, for reset).
 

@@ -19,5 +19,9 @@ def camera_topic(camera: str) -> str:
     return f"camera/{camera}"
 
 
+def camera_health_topic(camera: str) -> str:
+    return f"camera/{camera}/health"
+
+
 def heartbeat_topic(process: str) -> str:
     return f"heartbeat/{process}"

@@ -12,6 +12,7 @@ from teledemo.common.bus import Bus, PubMaster, SubMaster
 from teledemo.common.codec import CodecError, decode, encode, registered_schemas
 from teledemo.schemas import (
     CameraFrame,
+    CameraHealth,
     EpisodeControl,
     EpisodeStatus,
     EStop,
@@ -61,6 +62,9 @@ SAMPLES = [
         objects={"cube": [0.4, 0.0, 0.02]},
     ),
     EStop(engaged=True, reason="test"),
+    CameraHealth(
+        camera="front", source="sim", state="streaming", rate_hz=30.0, frames=9, dropped=0
+    ),
 ]
 
 

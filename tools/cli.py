@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from teledemo.tools import bench, inspect_episodes, launch, tune
+from teledemo.tools import bench, cameras_list, inspect_episodes, launch, tune
 
 COMMANDS = {
     "launch": (
@@ -16,6 +16,7 @@ COMMANDS = {
         bench,
         "measure the rig: recorded frame ratio, CPU, wait between episodes, with a baseline",
     ),
+    "cameras": (cameras_list, "list the cameras (video devices) this machine has"),
     "tune": (tune, "change the mapper's scales live (pos_scale, rot_scale, ...)"),
     "inspect": (
         inspect_episodes,

@@ -82,6 +82,8 @@ class CamerasConfig:
     cameras: list[CameraSpec] = dataclasses.field(default_factory=lambda: [CameraSpec("front")])
     shadows: bool = False
     reflections: bool = False
+    multisample: int = 0
+    """Offscreen MSAA samples (MuJoCo's default is 4; each costs a lot on a CPU)."""
     max_backlog: int = 30
     """Sim states waiting to be rendered before the oldest are dropped (and counted)."""
 
@@ -287,6 +289,8 @@ def main(argv: list[str] | None = None) -> None:
     with node:  # closes the bus on any exit, exceptions included
         sim_specs = [c for c in cfg.cameras if c.is_sim]
         model = load_model(cfg.model) if sim_specs else None
+        if model is not None:
+            model.vis.quality.offsamples = cfg.multisample
         data = mujoco.MjData(model) if model is not None else None
         try:
             sims = [SimCamera(model, spec, cfg) for spec in sim_specs]
@@ -307,13 +311,16 @@ def main(argv: list[str] | None = None) -> None:
         )
         next_health = time.monotonic() + 1.0
         sim_counts = {c.spec.name: 0 for c in sims}
+        last_health = time.monotonic()
         while node.running:
             sm.update(timeout=0.1)
             node.heartbeat(invalid_messages=sm.invalid_total)
             now = time.monotonic()
             if now >= next_health:
-                rates = {c.spec.name: c.frames - sim_counts[c.spec.name] for c in sims}
+                elapsed = now - last_health
+                rates = {c.spec.name: (c.frames - sim_counts[c.spec.name]) / elapsed for c in sims}
                 sim_counts = {c.spec.name: c.frames for c in sims}
+                last_health = now
                 publish_health(node, [*sims, *reals], rates)
                 next_health = now + 1.0
             for _topic, _recv_ns, state in sm.drain():

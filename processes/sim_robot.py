@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+from typing import Literal
 
 import mujoco
 import numpy as np
@@ -30,6 +31,8 @@ ARM_JOINTS = ["waist", "shoulder", "elbow", "forearm_roll", "wrist_pitch", "wris
 class SimRobotConfig:
     """Simulated arm: model, rates, IK limits and the command watchdog."""
 
+    robot: Literal["arm", "base"] = "arm"
+    """arm: the table scene's arm (ArmSim); base: a diff-drive base (BaseSim)."""
     model: str = "arm_table"
     robot_type: str = "teledemo_sim_arm"
     rate_hz: float = 30.0
@@ -57,6 +60,12 @@ class SimRobotConfig:
     goal_body: str = "bin"
     goal_half_size: list[float] = dataclasses.field(default_factory=lambda: [0.07, 0.07, 0.06])
     """Success: the object's centre is within this box around the goal body."""
+    base_joints: list[str] = dataclasses.field(
+        default_factory=lambda: ["base_x", "base_y", "base_yaw"]
+    )
+    base_actuators: list[str] = dataclasses.field(default_factory=lambda: ["vx", "vy", "wz"])
+    max_linear: float = 0.5
+    max_angular: float = 1.5
 
     def __post_init__(self) -> None:
         if self.rate_hz <= 0 or self.physics_hz < self.rate_hz:
@@ -276,16 +285,95 @@ class ArmSim:
         return robot
 
 
+class BaseSim:
+    """A differential-drive base: (v, w) commands, unicycle kinematics, real collisions."""
+
+    def __init__(self, cfg: SimRobotConfig):
+        self.cfg = cfg
+        self.model = load_model(cfg.model)
+        self.substeps = max(1, round(cfg.physics_hz / cfg.rate_hz))
+        self.model.opt.timestep = 1.0 / (cfg.rate_hz * self.substeps)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self.qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in cfg.base_joints])
+        self.dofs = np.array([m.jnt_dofadr[m.joint(n).id] for n in cfg.base_joints])
+        self.act = [m.actuator(n).id for n in cfg.base_actuators]
+        self.robot_type = cfg.robot_type
+        self.rate_hz = cfg.rate_hz
+        self.hits: collections.Counter[str] = collections.Counter()
+        self.velocity = np.zeros(2)
+        self.reset(0)
+
+    @property
+    def sim_time(self) -> float:
+        return float(self.data.time)
+
+    def reset(self, seed: int | None) -> int:
+        mujoco.mj_resetData(self.model, self.data)
+        mujoco.mj_forward(self.model, self.data)
+        self.velocity = np.zeros(2)
+        return 0 if seed is None else seed
+
+    def validate(self, cmd: RobotCommand) -> str | None:
+        if cmd.mode != "base_velocity":
+            return f"mode {cmd.mode!r} is not supported by a mobile base"
+        if cmd.base_velocity.shape != (2,):
+            return f"base_velocity has shape {cmd.base_velocity.shape}, expected (2,)"
+        return None
+
+    def apply(self, cmd: RobotCommand) -> None:
+        limits = np.array([self.cfg.max_linear, self.cfg.max_angular])
+        self.velocity = np.clip(cmd.base_velocity, -limits, limits)
+        if np.any(self.velocity != cmd.base_velocity):
+            self.hits["velocity"] += 1
+
+    def hold(self) -> None:
+        self.velocity = np.zeros(2)
+
+    def step(self) -> None:
+        v, w = self.velocity
+        for _ in range(self.substeps):
+            yaw = self.data.qpos[self.qadr[2]]
+            self.data.ctrl[self.act] = [v * np.cos(yaw), v * np.sin(yaw), w]
+            mujoco.mj_step(self.model, self.data)
+
+    def state(self, stamp_ns: int) -> RobotState:
+        x, y, yaw = (float(self.data.qpos[a]) for a in self.qadr)
+        vx, vy, wz = (float(self.data.qvel[d]) for d in self.dofs)
+        quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+        return RobotState(
+            stamp_ns=stamp_ns,
+            robot_type=self.cfg.robot_type,
+            joint_names=[],
+            joint_pos=np.zeros(0),
+            joint_vel=np.zeros(0),
+            ee_pos=np.array([x, y, 0.0]),
+            ee_quat=quat,
+            gripper=0.0,
+            base_pose=np.array([x, y, yaw]),
+            base_velocity=np.array([vx * np.cos(yaw) + vy * np.sin(yaw), wz]),
+        )
+
+    def extra(self, stamp_ns: int) -> list[tuple[str, Message]]:
+        sim = SimState(stamp_ns=stamp_ns, model=self.cfg.model, sim_time=float(self.data.time),
+                       qpos=self.data.qpos.copy())  # fmt: skip
+        return [(topics.SIM_STATE, sim)]
+
+    def scene(self) -> tuple[bool | None, dict[str, list[float]]]:
+        return None, {}
+
+
 def main(argv: list[str] | None = None) -> None:
     node, cfg = node_lib.start("sim_robot", SimRobotConfig, argv)
     with node:  # closes the bus on any exit, exceptions included
         try:
-            sim = ArmSim(cfg)
+            sim = ArmSim(cfg) if cfg.robot == "arm" else BaseSim(cfg)
         except (KeyError, ValueError, FileNotFoundError) as exc:
             node.log.error("%s: %s: %s", node.launch.path, node.name, exc)  # names a key
             raise SystemExit(2) from None
         node.log.info(
-            "%s: %d joints, control %.0f Hz, physics %.0f Hz",
+            "%s %s: %d joints, control %.0f Hz, physics %.0f Hz",
+            cfg.robot,
             cfg.model,
             len(sim.qadr),
             cfg.rate_hz,

@@ -79,7 +79,8 @@ class RobotCommand(Message):
 class RobotState(Message):
     """Measured robot state, stamped when it was read. ee_quat is [w, x, y, z].
 
-    base_pose is [x, y, yaw] for mobile robots and empty for fixed ones.
+    base_pose is [x, y, yaw] for mobile robots and empty for fixed ones (in sim it is the
+    true pose, which is also the odometry).
     """
 
     SCHEMA = "robot_state"
@@ -93,6 +94,8 @@ class RobotState(Message):
     ee_quat: np.ndarray
     gripper: float
     base_pose: np.ndarray = field(default_factory=_empty)
+    base_velocity: np.ndarray = field(default_factory=_empty)
+    """Mobile bases: measured [v m/s, w rad/s] in the base frame (odometry twist)."""
     rejected_commands: int = 0
     command_input_stamp_ns: int = 0
     """input_stamp_ns of the last command applied, and when the driver received it: the

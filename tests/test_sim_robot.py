@@ -99,3 +99,24 @@ def test_reset_randomizes_the_cube_from_its_seed_and_success_is_detected():
     for _ in range(20):
         sim.step()
     assert sim.scene()[0] is True
+
+
+def test_an_external_mjcf_loads_from_a_path_with_names_from_config(tmp_path):
+    from teledemo.processes.sim_model import model_path
+
+    xml = model_path("arm_table").read_text()
+    renames = {"waist": "j1", "shoulder": "j2", "elbow": "j3", "forearm_roll": "j4",
+               "wrist_pitch": "j5", "wrist_roll": "j6", '"ee"': '"tool0"', '"cube"': '"box"'}  # fmt: skip
+    for old, new in renames.items():
+        xml = xml.replace(f'"{old}"' if not old.startswith('"') else old,
+                          f'"{new}"' if not new.startswith('"') else new)  # fmt: skip
+    path = tmp_path / "my_robot.xml"
+    path.write_text(xml)
+    joints = ["j1", "j2", "j3", "j4", "j5", "j6"]
+    sim = ArmSim(SimRobotConfig(model=str(path), arm_joints=joints, arm_actuators=joints,
+                                ee_site="tool0", object_body="box"))  # fmt: skip
+    assert sim.state(0).joint_names == joints
+    start = sim.state(0).ee_pos
+    run(sim, RobotCommand(mode="ee_delta", ee_delta=np.array([0, 0, 0.004, 0, 0, 0])), 20)
+    assert sim.state(0).ee_pos[2] - start[2] > 0.04
+    assert "box" in sim.scene()[1]

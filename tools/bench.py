@@ -51,6 +51,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     rig.add_argument("--data", help="where episodes go (default: a temporary folder)")
     rig.add_argument("--json", help="also write the figures to this JSON file")
     rig.add_argument("--no-baseline", action="store_true", help="skip the HDF5 baseline")
+    cams = sub.add_parser(
+        "cameras", help="sim camera render rate and CPU with the robot loop; jitter p99"
+    )
+    cams.add_argument("config", nargs="?", default="launch.yaml", help="launch file")
+    cams.add_argument("--cameras", default="front,wrist,top", help="MJCF cameras, one process each")
+    cams.add_argument("--seconds", type=float, default=20.0)
+    cams.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    cams.add_argument("--json", help="also write the figures to this JSON file")
     lat = sub.add_parser(
         "input-latency",
         help="gamepad event (FIFO write) to mapper command and to sim_robot: p50, p99",
@@ -131,7 +139,8 @@ def hdf5_baseline(frames: dict[str, list[bytes]], out: Path) -> float:
 
 
 def run(args: argparse.Namespace) -> int:
-    return run_rig(args) if args.bench == "rig" else run_input_latency(args)
+    runners = {"rig": run_rig, "input-latency": run_input_latency, "cameras": run_cameras}
+    return runners[args.bench](args)
 
 
 def run_rig(args: argparse.Namespace) -> int:
@@ -382,3 +391,101 @@ def run_input_latency(args: argparse.Namespace) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2))
     return 0 if to_command else 1
+
+
+def _camera_phase(args, launch, names: list[str], extra: list[str], seconds: float) -> dict:
+    """sim_robot plus one camera process per name; what a bystander sees over `seconds`."""
+    from teledemo.common.bus import Bus
+    from teledemo.schemas import CameraHealth, Heartbeat, RobotStatus
+
+    sets = [a for s in args.set for a in ("--set", s)]
+    tail = ["--config", args.config, *sets]
+    procs = [subprocess.Popen([sys.executable, "-m", "teledemo.processes.sim_robot", *tail],
+                              stderr=subprocess.DEVNULL)]  # fmt: skip
+    for name in names:
+        spec = json.dumps([{"name": name, "width": 640, "height": 480, "rate_hz": 30}])
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "teledemo.processes.cameras", "--name", "camera_front",
+             *tail, "--set", f"camera_front.cameras={spec}", *extra],
+            stderr=subprocess.DEVNULL,
+        ))  # fmt: skip
+    bus = Bus("bench", launch.rig.prefix, launch.zenoh)
+    sm = SubMaster(bus, [], queued=["camera/*/health", topics.ROBOT_STATUS, "heartbeat/*"])
+    health: dict[str, list[float]] = {n: [] for n in names}
+    cpu: list[float] = []
+    robot_cpu: list[float] = []
+    jitter: list[float] = []
+    rtf: list[float] = []
+    try:
+        time.sleep(5.0)  # start-up, and llvmpipe compiling its shaders
+        sm.update()
+        sm.drain()
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            sm.update(timeout=0.2)
+            for _t, _r, msg in sm.drain():
+                if isinstance(msg, CameraHealth) and msg.camera in health:
+                    health[msg.camera].append(msg.rate_hz)
+                elif isinstance(msg, RobotStatus):
+                    jitter.append(msg.loop_jitter_p99_ms)
+                    rtf.append(msg.real_time_factor)
+                elif isinstance(msg, Heartbeat):
+                    (robot_cpu if msg.process == "sim_robot" else cpu).append(msg.cpu_percent)
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=20)
+        bus.close()
+    return {
+        "render_hz": {n: float(np.mean(v)) if v else 0.0 for n, v in health.items()},
+        "camera_cpu_percent_each": float(np.mean(cpu)) if cpu else 0.0,
+        "sim_robot_cpu_percent": float(np.mean(robot_cpu)) if robot_cpu else 0.0,
+        "robot_loop_jitter_p99_ms": float(max(jitter)) if jitter else 0.0,
+        "robot_loop_jitter_p99_ms_median_of_windows": float(np.median(jitter)) if jitter else 0.0,
+        "robot_real_time_factor": float(np.mean(rtf)) if rtf else 0.0,
+    }
+
+
+def run_cameras(args: argparse.Namespace) -> int:
+    try:
+        launch = load_launch(args.config, args.set)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    names = [n for n in args.cameras.split(",") if n]
+    print(f"bench: {len(names)} sim cameras at 640x480, 30 Hz, with the robot loop, "
+          f"{args.seconds:g} s ...", file=sys.stderr)  # fmt: skip
+    ours = _camera_phase(args, launch, names, [], args.seconds)
+    print("bench: baseline, one camera with MuJoCo's default shadows, reflections, 4x MSAA",
+          file=sys.stderr)  # fmt: skip
+    base = _camera_phase(
+        args, launch, names[:1],
+        ["--set", "camera_front.shadows=true", "--set", "camera_front.reflections=true",
+         "--set", "camera_front.multisample=4"],
+        min(args.seconds, 10.0),
+    )  # fmt: skip
+    result = {
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": f"{os.cpu_count()} cores, {platform.machine()}, Python {platform.python_version()}",
+        "ours": ours,
+        "baseline_default_rendering_one_camera": base,
+    }
+    for name, hz in ours["render_hz"].items():
+        print(f"  {name}: {hz:.1f} Hz")
+    print(f"  CPU: {ours['camera_cpu_percent_each']:.0f}% of a core per camera process, "
+          f"sim_robot {ours['sim_robot_cpu_percent']:.0f}%")  # fmt: skip
+    print(f"  robot loop: p99 jitter {ours['robot_loop_jitter_p99_ms']:.2f} ms (worst "
+          f"window; median window {ours['robot_loop_jitter_p99_ms_median_of_windows']:.2f} ms), "
+          f"real-time factor {ours['robot_real_time_factor']:.3f}")  # fmt: skip
+    b = base["render_hz"][names[0]]
+    ratio = (ours["camera_cpu_percent_each"] / max(ours["render_hz"][names[0]], 1e-9)) / (
+        base["camera_cpu_percent_each"] / max(b, 1e-9)
+    )
+    result["cpu_per_frame_ratio_to_baseline"] = ratio
+    print(f"  baseline ({names[0]} alone, default rendering): {b:.1f} Hz at "
+          f"{base['camera_cpu_percent_each']:.0f}% CPU; our CPU per frame is {ratio:.2f}x "
+          "the baseline's")  # fmt: skip
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    return 0

@@ -220,6 +220,7 @@ class RealCamera:
         """Read until the source fails; True when it ended (end of file)."""
         next_t = time.monotonic()
         last_stamp = None
+        v4l2 = not self.is_file and cap.getBackendName() == "V4L2"
         while self.node.running:
             if self.is_file:  # a file plays at its own fps, not as fast as it decodes
                 delay = next_t - time.monotonic()
@@ -229,6 +230,15 @@ class RealCamera:
             if not cap.grab():
                 return True
             stamp = time.time_ns()  # capture time: right after the grab
+            if v4l2:
+                # V4L2 gives the driver's buffer time (CLOCK_MONOTONIC, ms): closer to the
+                # exposure than our grab. Used when it is plausible (within 0.5 s before).
+                buffer_ms = cap.get(cv2.CAP_PROP_POS_MSEC)
+                if buffer_ms > 0:
+                    mono_to_wall = time.time_ns() - time.monotonic_ns()
+                    corrected = int(buffer_ms * 1e6) + mono_to_wall
+                    if 0 <= stamp - corrected < 500_000_000:
+                        stamp = corrected
             ok, image = cap.retrieve()
             if not ok or image is None:
                 return False

@@ -454,6 +454,13 @@ def run_cameras(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     names = [n for n in args.cameras.split(",") if n]
+    from teledemo.common.rate import Ratekeeper
+
+    print("bench: floor, a bare 30 Hz loop that does nothing, 10 s", file=sys.stderr)
+    bare = Ratekeeper(30.0, window=300)
+    for _ in range(300):
+        bare.keep_time()
+    floor_p99 = bare.jitter_p99_ms
     print(f"bench: {len(names)} sim cameras at 640x480, 30 Hz, with the robot loop, "
           f"{args.seconds:g} s ...", file=sys.stderr)  # fmt: skip
     ours = _camera_phase(args, launch, names, [], args.seconds)
@@ -468,6 +475,7 @@ def run_cameras(args: argparse.Namespace) -> int:
     result = {
         "date": time.strftime("%Y-%m-%d"),
         "machine": f"{os.cpu_count()} cores, {platform.machine()}, Python {platform.python_version()}",
+        "bare_loop_jitter_p99_ms": floor_p99,
         "ours": ours,
         "baseline_default_rendering_one_camera": base,
     }
@@ -477,7 +485,8 @@ def run_cameras(args: argparse.Namespace) -> int:
           f"sim_robot {ours['sim_robot_cpu_percent']:.0f}%")  # fmt: skip
     print(f"  robot loop: p99 jitter {ours['robot_loop_jitter_p99_ms']:.2f} ms (worst "
           f"window; median window {ours['robot_loop_jitter_p99_ms_median_of_windows']:.2f} ms), "
-          f"real-time factor {ours['robot_real_time_factor']:.3f}")  # fmt: skip
+          f"real-time factor {ours['robot_real_time_factor']:.3f}); a bare loop here: p99 "
+          f"{floor_p99:.2f} ms")  # fmt: skip
     b = base["render_hz"][names[0]]
     ratio = (ours["camera_cpu_percent_each"] / max(ours["render_hz"][names[0]], 1e-9)) / (
         base["camera_cpu_percent_each"] / max(b, 1e-9)

@@ -106,7 +106,8 @@ class Bystander:
 
 
 def episode_frames(path: Path) -> tuple[dict, dict[str, list[bytes]], dict[str, list[int]]]:
-    """Metadata, JPEG bytes per camera topic, and capture stamps per camera topic."""
+    """Metadata, JPEG bytes per camera topic, and capture stamps per camera topic (the
+    sim state's stamps too, under /sim/state, with no bytes)."""
     frames: dict[str, list[bytes]] = {}
     stamps: dict[str, list[int]] = {}
     decoders = DecoderFactory()
@@ -114,6 +115,8 @@ def episode_frames(path: Path) -> tuple[dict, dict[str, list[bytes]], dict[str, 
         reader = make_reader(f, decoder_factories=[decoders])
         meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}["episode"]
         for schema, channel, message in reader.iter_messages():
+            if channel.topic == "/sim/state":
+                stamps.setdefault(channel.topic, []).append(message.publish_time)
             if schema and schema.name == IMAGE_SCHEMA.name:
                 image = decoders.decoder_for("protobuf", schema)(message.data)
                 frames.setdefault(channel.topic, []).append(bytes(image.data))
@@ -195,7 +198,14 @@ def run_rig(args: argparse.Namespace) -> int:
             / (camera_rates.get(name, 30.0) * duration)
             for name, cam in cams.items()
         }
-        per_episode.append({"path": str(path), "duration_s": duration, "frame_ratio": ratios})
+        # Against the sim states in the window: did the cameras miss any state they had?
+        sim = set(t for t in stamps.get("/sim/state", []) if start <= t <= end)
+        per_state = {
+            name: len(sim & set(stamps[cam["topic"]])) / max(len(sim), 1)
+            for name, cam in cams.items()
+        }
+        per_episode.append({"path": str(path), "duration_s": duration, "frame_ratio": ratios,
+                            "frames_per_sim_state": per_state})  # fmt: skip
         if i == 0 and not args.no_baseline:
             baseline_s = hdf5_baseline(frames, data / "baseline.h5")
             baseline_s_per_episode_s = baseline_s / duration
@@ -213,12 +223,14 @@ def run_rig(args: argparse.Namespace) -> int:
     saved_after = after([recv for recv, _ in watcher.saved])
     finalize = [st.finalize_ms for _, st in watcher.saved]
     all_ratios = [r for ep in per_episode for r in ep["frame_ratio"].values()]
+    per_state_all = [r for ep in per_episode for r in ep["frames_per_sim_state"].values()]
     result = {
         "date": time.strftime("%Y-%m-%d"),
         "machine": f"{os.cpu_count()} cores, {platform.machine()}, Python {platform.python_version()}",
         "episodes": per_episode,
         "frame_ratio_min": min(all_ratios) if all_ratios else 0.0,
         "frame_ratio_mean": float(np.mean(all_ratios)) if all_ratios else 0.0,
+        "frames_per_sim_state_min": min(per_state_all) if per_state_all else 0.0,
         "cpu_percent_of_one_core": 100.0 * cpu_s / wall,
         "cpu_percent_of_machine": 100.0 * cpu_s / wall / (os.cpu_count() or 1),
         "stop_to_ready_ms": waits,
@@ -231,7 +243,8 @@ def run_rig(args: argparse.Namespace) -> int:
         ratios = ", ".join(f"{k} {v:.3f}" for k, v in ep["frame_ratio"].items())
         print(f"  {Path(ep['path']).name}: {ep['duration_s']:.1f} s, frame ratio {ratios}")
     print(f"recorded frame ratio: min {result['frame_ratio_min']:.4f}, "
-          f"mean {result['frame_ratio_mean']:.4f}")  # fmt: skip
+          f"mean {result['frame_ratio_mean']:.4f}; frames per sim state recorded: min "
+          f"{result['frames_per_sim_state_min']:.4f}")  # fmt: skip
     print(f"supervisor tree CPU: {result['cpu_percent_of_one_core']:.0f}% of one core "
           f"({result['cpu_percent_of_machine']:.0f}% of the machine)")  # fmt: skip
     if waits:

@@ -111,3 +111,54 @@ def test_errors_are_answered(logger):
     pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
     _, err = wait_status(sm, "error")
     assert "episode limit reached (3)" in err.message
+
+
+def test_episode_command_controls_the_logger_and_relabels(logger, zenoh_loopback, prefix):
+    import json
+    import sys
+
+    from .conftest import LAUNCH
+
+    _pm, _sm, data = logger
+
+    def episode(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, "-m", "teledemo.tools.cli", "episode", *args, "--config",
+             str(LAUNCH), "--set", f"rig.prefix={prefix}", "--set",
+             zenoh_override(zenoh_loopback)],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+
+    out = episode("start", "--task", "stack the blocks")
+    assert out.returncode == 0 and "recording: episode 5" in out.stdout, out.stderr
+    out = episode("label", "--failure")
+    assert out.returncode == 0 and "labelled success=False" in out.stdout, out.stderr
+    out = episode("stop")
+    assert out.returncode == 0, out.stderr
+    path = data / "episode_000005.mcap"
+    deadline = time.monotonic() + 10
+    while not path.exists():
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+
+    def meta_and_count(p):
+        with open(p, "rb") as f:
+            reader = make_reader(f)
+            meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}["episode"]
+            msgs = [(c.topic, m.log_time, m.publish_time, m.sequence, m.data)
+                    for _s, c, m in reader.iter_messages()]  # fmt: skip
+        return meta, msgs
+
+    meta, before = meta_and_count(path)
+    assert meta["success"] == "false" and meta["task"] == "stack the blocks"
+    out = subprocess.run(
+        [sys.executable, "-m", "teledemo.tools.cli", "episode", "label", str(path), "--success"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    meta, after = meta_and_count(path)
+    assert meta["success"] == "true" and meta["success_source"] == "relabel"
+    assert after == before  # every message kept as it was
+    assert json.loads(meta["message_counts"])
+    out = episode("stop")
+    assert out.returncode == 1 and "no episode is recording" in out.stderr

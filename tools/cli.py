@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from teledemo.tools import bench, cameras_list, inspect_episodes, launch, tune
+from teledemo.tools import bench, cameras_list, episode, inspect_episodes, launch, tune
 
 COMMANDS = {
     "launch": (
@@ -17,6 +17,7 @@ COMMANDS = {
         "measure the rig: recorded frame ratio, CPU, wait between episodes, with a baseline",
     ),
     "cameras": (cameras_list, "list the cameras (video devices) this machine has"),
+    "episode": (episode, "start, stop, discard or label an episode; relabel a saved one"),
     "tune": (tune, "change the mapper's scales live (pos_scale, rot_scale, ...)"),
     "inspect": (
         inspect_episodes,

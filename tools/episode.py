@@ -1,0 +1,133 @@
+"""teledemo episode: control the logger from the command line, and relabel episodes.
+
+    teledemo episode start [--task T]       start recording (answers with the index)
+    teledemo episode stop [--success | --failure]
+    teledemo episode discard
+    teledemo episode label --success | --failure          the episode being recorded
+    teledemo episode label PATH --success | --failure     a saved episode, after the fact
+
+Relabelling a saved file rewrites it with the new label in its metadata (every message,
+schema and channel copied as is), then replaces the original atomically, so a crash
+midway leaves the original untouched.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from teledemo.common.bus import Bus, BusConfigError, PubMaster, SubMaster
+from teledemo.common.config import ConfigError, load_launch
+from teledemo.schemas import EpisodeControl, EpisodeStatus, topics
+
+ANSWERS = {"start": {"recording"}, "stop": {"idle", "saved"}, "discard": {"discarded"},
+           "label": {"recording", "idle"}}  # fmt: skip
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("action", choices=["start", "stop", "discard", "label"])
+    parser.add_argument("path", nargs="?", help="label: a saved episode file to relabel")
+    label = parser.add_mutually_exclusive_group()
+    label.add_argument("--success", action="store_true", help="label it a success")
+    label.add_argument("--failure", action="store_true", help="label it a failure")
+    parser.add_argument("--task", default="", help="start: the task description")
+    parser.add_argument("--config", default="launch.yaml", help="launch file (for the bus)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the logger")
+
+
+def relabel(path: Path, success: bool) -> Path:
+    """Rewrite `path` with episode.success set; atomic replace."""
+    tmp = path.with_name(path.name + ".relabel")
+    with open(path, "rb") as src:
+        reader = make_reader(src)
+        summary = reader.get_summary()
+        if summary is None:
+            raise ValueError(f"{path}: not a finished episode (no summary)")
+        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        if "episode" not in metadata:
+            raise ValueError(f"{path}: no episode metadata: not a teledemo episode")
+        metadata["episode"]["success"] = "true" if success else "false"
+        metadata["episode"]["success_source"] = "relabel"
+        with open(tmp, "wb") as out:
+            writer = Writer(out, compression=CompressionType.LZ4)
+            writer.start(profile="", library="teledemo")
+            schema_ids = {
+                sid: writer.register_schema(s.name, s.encoding, s.data)
+                for sid, s in summary.schemas.items()
+            }
+            channel_ids = {
+                cid: writer.register_channel(
+                    c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0), dict(c.metadata)
+                )
+                for cid, c in summary.channels.items()
+            }
+            for _schema, channel, message in reader.iter_messages(log_time_order=False):
+                writer.add_message(
+                    channel_ids[channel.id], message.log_time, message.data,
+                    message.publish_time, message.sequence,
+                )  # fmt: skip
+            for name, values in metadata.items():
+                writer.add_metadata(name, values)
+            writer.finish()
+            out.flush()
+            os.fsync(out.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def run(args: argparse.Namespace) -> int:
+    success = True if args.success else False if args.failure else None
+    if args.action == "label" and success is None:
+        print("error: label needs --success or --failure", file=sys.stderr)
+        return 2
+    if args.path:
+        if args.action != "label":
+            print("error: only label takes a PATH", file=sys.stderr)
+            return 2
+        try:
+            relabel(Path(args.path), success)
+        except (OSError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
+        print(f"{args.path}: success={'true' if success else 'false'}")
+        return 0
+    try:
+        launch = load_launch(args.config, args.set)
+        bus = Bus("episode-cli", launch.rig.prefix, launch.zenoh)
+    except (ConfigError, BusConfigError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        sm = SubMaster(bus, [], queued=[topics.EPISODE_STATUS])
+        pm = PubMaster(bus)
+        time.sleep(0.5)  # let the subscription meet the logger
+        pm.send(topics.EPISODE_CONTROL,
+                EpisodeControl(action=args.action, task=args.task, success=success))  # fmt: skip
+        deadline = time.monotonic() + args.timeout
+        while time.monotonic() < deadline:
+            sm.update(timeout=0.1)
+            for _t, _r, msg in sm.drain():
+                if not isinstance(msg, EpisodeStatus):
+                    continue
+                if msg.state == "error":
+                    print(f"error: logger: {msg.message}", file=sys.stderr)
+                    return 1
+                answered = (
+                    msg.state in ("discarded", "saved") or msg.message or args.action == "start"
+                )
+                if msg.state in ANSWERS[args.action] and answered:
+                    print(f"{msg.state}: episode {msg.episode_index} {msg.message}".rstrip())
+                    return 0
+        print(
+            f"error: no answer from a logger on {bus.key(topics.EPISODE_STATUS)}", file=sys.stderr
+        )
+        return 1
+    finally:
+        bus.close()

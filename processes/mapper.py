@@ -82,7 +82,8 @@ class MapperConfig:
     rate_hz: float = 30.0
     """Least command rate; a new input is mapped as soon as it arrives."""
     pos_scale: float = 0.25
-    """cartesian-delta: end-effector speed in m/s at full deflection."""
+    """cartesian-delta: end-effector speed in m/s at full deflection (each command is
+    pos_scale / rate_hz, applied once per control tick: keep rate_hz = the robot's rate)."""
     rot_scale: float = 1.0
     """cartesian-delta: angular speed in rad/s at full deflection."""
     linear_max: float = 0.5
@@ -99,7 +100,8 @@ class MapperConfig:
     """Extra deadzone applied here, after the device's own."""
     smoothing: Literal["none", "ema", "moving-average"] = "ema"
     smoothing_strength: float = 0.3
-    """ema: weight kept from the previous value, in [0, 1)."""
+    """ema: weight kept from the previous value per 1/30 s, in [0, 1) (time-based, so
+    the same however often the device reports)."""
     smoothing_window: int = 4
     """moving-average: samples averaged."""
     deadman: dict[str, bool] = dataclasses.field(
@@ -143,10 +145,12 @@ class Smoother:
         self._ema: dict[str, float] = {}
         self._hist: dict[str, collections.deque] = {}
 
-    def __call__(self, axis: str, value: float) -> float:
+    def __call__(self, axis: str, value: float, dt: float = 1 / 30) -> float:
         if self.kind == "ema":
             prev = self._ema.get(axis, 0.0)  # ramps up from rest, also after a reset
-            out = self.strength * prev + (1.0 - self.strength) * value
+            # strength is per 1/30 s: the same time constant however fast input arrives
+            keep = self.strength ** (dt * 30.0) if dt > 0 else self.strength
+            out = keep * prev + (1.0 - keep) * value
             self._ema[axis] = out
             return out
         if self.kind == "moving-average":
@@ -179,16 +183,17 @@ class Mapper:
 
     def set_params(self, params: MapperParams) -> dict[str, float]:
         """Apply the non-None values that are positive and finite; return what changed."""
-        changed = {}
-        for f in dataclasses.fields(MapperParams):
-            value = getattr(params, f.name, None)
-            if f.name in ("seq", "stamp_ns", "src") or value is None:
-                continue
+        given = {
+            f.name: getattr(params, f.name)
+            for f in dataclasses.fields(MapperParams)
+            if f.name not in ("seq", "stamp_ns", "src") and getattr(params, f.name) is not None
+        }
+        for name, value in given.items():  # all checked before any is applied
             if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{f.name} must be a positive number, got {value}")
-            if getattr(self.cfg, f.name) != value:
-                setattr(self.cfg, f.name, float(value))
-                changed[f.name] = float(value)
+                raise ValueError(f"{name} must be a positive number, got {value}")
+        changed = {n: float(v) for n, v in given.items() if getattr(self.cfg, n) != v}
+        for name, value in changed.items():
+            setattr(self.cfg, name, value)
         return changed
 
     def active_params(self) -> MapperParams:
@@ -200,7 +205,7 @@ class Mapper:
             joint_scale=self.cfg.joint_scale,
         )
 
-    def _axes(self, state: InputState) -> dict[str, float]:
+    def _axes(self, state: InputState, dt: float) -> dict[str, float]:
         bindings = self.cfg.bindings.get(state.device) or _per_device(
             DEFAULT_BINDINGS[self.cfg.mode], state.device
         )
@@ -210,7 +215,7 @@ class Mapper:
             raw = state.axes.get(source.lstrip("-"), 0.0)
             value = sign * raw if math.isfinite(raw) else 0.0
             value = max(-1.0, min(1.0, value))
-            out[target] = self.smoother(target, deadzone(value, self.cfg.deadzone))
+            out[target] = self.smoother(target, deadzone(value, self.cfg.deadzone), dt)
         return out
 
     def enabled(self, state: InputState) -> bool:
@@ -227,12 +232,13 @@ class Mapper:
         cmd = RobotCommand(mode=MODE_COMMAND[self.cfg.mode], gripper=self.gripper)
         live = state is not None and state.connected
         if live and self.enabled(state):
-            axes = self._axes(state)
+            axes = self._axes(state, dt if dt > 0 else 1.0 / self.cfg.rate_hz)
         else:
             axes = {}
             self.smoother.reset()  # released: stop at once, no filter tail
         if live:
-            self._gripper(state, dt)
+            if self.enabled(state):  # the gripper moves only with the dead-man held, too
+                self._gripper(state, dt)
             cmd.gripper = self.gripper
             cmd.input_stamp_ns = state.stamp_ns
         step = 1.0 / self.cfg.rate_hz

@@ -67,7 +67,10 @@ class LoopSafety:
 
 def finite(cmd: RobotCommand) -> bool:
     arrays = (cmd.ee_delta, cmd.joint_target, cmd.joint_delta, cmd.base_velocity, cmd.pan_tilt)
-    return bool(np.isfinite(cmd.gripper) and all(np.all(np.isfinite(a)) for a in arrays))
+    try:
+        return bool(np.isfinite(cmd.gripper) and all(np.all(np.isfinite(a)) for a in arrays))
+    except TypeError:  # not numbers at all
+        return False
 
 
 def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
@@ -82,6 +85,8 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
     watchdog = False
     last_seq = None
     applied = (0, 0)  # (input stamp, receive time) of the last command applied
+    last_applied = 0.0
+    moving = False  # the last command was applied (so a rejection must stop the robot)
     seed = driver.reset(None)
     rtf_mark = (time.monotonic(), driver.sim_time)
     rtf = 1.0
@@ -92,6 +97,9 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
         sm.update()
         for _topic, _recv, msg in sm.drain():
             if isinstance(msg, EpisodeControl) and msg.action == "reset":
+                if estop:
+                    node.log.warning("reset refused: the e-stop is engaged")
+                    continue
                 seed = driver.reset(None)
                 node.log.info("scene reset (seed %d)", seed)
                 status_dirty = True
@@ -106,27 +114,39 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
                 status_dirty = True
         cmd = sm[topics.ROBOT_COMMAND]
         fresh = sm.fresh(topics.ROBOT_COMMAND, safety.command_timeout_s)
-        if cmd is not None and not fresh and not watchdog:
+        # The watchdog counts only commands that were applied: a stream of rejected ones
+        # must not keep a base driving on its last good velocity.
+        applied_recently = time.monotonic() - last_applied <= safety.command_timeout_s
+        if last_applied and not applied_recently and not watchdog:
             driver.hold()  # commands stopped coming: hold position
+            moving = False
             watchdog = True
             hits["watchdog"] += 1
             status_dirty = True
             node.log.warning("no command for %.2f s: holding", safety.command_timeout_s)
         if isinstance(cmd, RobotCommand) and cmd.seq != last_seq and fresh:
             last_seq = cmd.seq
-            if watchdog:
-                watchdog, status_dirty = False, True
             if estop:
                 hits["estop"] += 1
             elif not finite(cmd):
                 hits["nonfinite"] += 1
+                if moving:
+                    driver.hold()  # once: holding again each tick would let it creep
+                    moving = False
                 node.log.warning("rejected command %d from %s: NaN or Inf", cmd.seq, cmd.src)
             elif problem := driver.validate(cmd):
                 hits["invalid"] += 1
+                if moving:
+                    driver.hold()
+                    moving = False
                 node.log.warning("rejected command %d: %s", cmd.seq, problem)
             else:
                 driver.apply(cmd)
+                moving = True
                 applied = (cmd.input_stamp_ns, sm.recv_ns[topics.ROBOT_COMMAND])
+                last_applied = time.monotonic()
+                if watchdog:
+                    watchdog, status_dirty = False, True
         driver.step()
         stamp = time.time_ns()
         robot = driver.state(stamp)

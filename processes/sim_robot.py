@@ -181,17 +181,28 @@ class ArmSim:
                 self.target_mat = dmat.reshape(3, 3) @ self.target_mat
             self._solve_ik()
         else:  # joint_target or joint_delta, checked by validate()
-            if cmd.mode == "joint_target":
-                target = cmd.joint_target
-            else:
-                limit = self.cfg.max_joint_step_rad
-                step = np.clip(cmd.joint_delta, -limit, limit)
-                if np.any(step != cmd.joint_delta):
-                    self.hits["velocity"] += 1
-                target = self.q_target + step
-            self.q_target = np.clip(target, self.limits[:, 0], self.limits[:, 1])
-            if np.any(self.q_target != target):
+            wanted = (
+                cmd.joint_target - self.q_target
+                if cmd.mode == "joint_target"
+                else (cmd.joint_delta)
+            )
+            limit = self.cfg.max_joint_step_rad  # both joint modes: a speed limit per tick
+            step = np.clip(wanted, -limit, limit)
+            if np.any(step != wanted):
+                self.hits["velocity"] += 1
+            target = self.q_target + step
+            clipped = np.clip(target, self.limits[:, 0], self.limits[:, 1])
+            if np.any(clipped != target):
                 self.hits["joint_limit"] += 1
+            previous = self.q_target
+            self.q_target = clipped
+            self._sync_target_to_joints()
+            inside = np.all(self.target_pos >= self.ws_min) and np.all(
+                self.target_pos <= self.ws_max
+            )
+            if not inside:  # joint moves must keep the end effector in its box too
+                self.hits["workspace"] += 1
+                self.q_target = previous
             self._sync_target_to_joints()
         self.gripper_cmd = float(np.clip(cmd.gripper, 0.0, 1.0))
         self._apply_ctrl()
@@ -271,13 +282,18 @@ class ArmSim:
         d = self.data
         quat = np.zeros(4)
         mujoco.mju_mat2Quat(quat, d.site_xmat[self.site])
-        opening = np.mean([d.qpos[a] for a in self.grip_qadr]) / self.cfg.gripper_open
+        opening = (
+            np.mean([d.qpos[a] for a in self.grip_qadr]) / self.cfg.gripper_open
+            if self.grip_qadr
+            else 1.0  # no gripper: report it open
+        )
         robot = RobotState(
             stamp_ns=stamp_ns,
             robot_type=self.cfg.robot_type,
             joint_names=list(self.cfg.arm_joints),
             joint_pos=d.qpos[self.qadr].copy(),
             joint_vel=d.qvel[self.dofs].copy(),
+            joint_effort=d.actuator_force[self.arm_act].copy(),
             ee_pos=d.site_xpos[self.site].copy(),
             ee_quat=quat,
             gripper=float(np.clip(1.0 - opening, 0.0, 1.0)),

@@ -19,6 +19,14 @@ def _empty() -> np.ndarray:
     return np.zeros(0)
 
 
+def _numeric_1d(**arrays: np.ndarray) -> str | None:
+    """Why one of these arrays is not a flat array of numbers, or None."""
+    for name, arr in arrays.items():
+        if arr.ndim != 1 or arr.dtype.kind not in "fiu":
+            return f"{name} must be a 1-D array of numbers, got {arr.dtype} {arr.shape}"
+    return None
+
+
 @register
 @dataclasses.dataclass(kw_only=True)
 class InputState(Message):
@@ -71,7 +79,10 @@ class RobotCommand(Message):
     def check(self) -> str | None:
         if self.mode not in self.MODES:
             return f"mode {self.mode!r} is not one of {', '.join(self.MODES)}"
-        return None
+        return _numeric_1d(
+            ee_delta=self.ee_delta, joint_target=self.joint_target, joint_delta=self.joint_delta,
+            base_velocity=self.base_velocity, pan_tilt=self.pan_tilt,
+        )  # fmt: skip
 
 
 @register
@@ -91,6 +102,8 @@ class RobotState(Message):
     joint_pos: np.ndarray
     joint_vel: np.ndarray
     ee_pos: np.ndarray
+    joint_effort: np.ndarray = field(default_factory=_empty)
+    """Joint torques or forces the actuators apply (N m or N), where the driver knows them."""
     ee_quat: np.ndarray
     gripper: float
     base_pose: np.ndarray = field(default_factory=_empty)
@@ -103,6 +116,10 @@ class RobotState(Message):
     command_recv_ns: int = 0
 
     def check(self) -> str | None:
+        bad = _numeric_1d(joint_pos=self.joint_pos, joint_vel=self.joint_vel,
+                          ee_pos=self.ee_pos, ee_quat=self.ee_quat)  # fmt: skip
+        if bad:
+            return bad
         n = len(self.joint_names)
         if self.joint_pos.shape != (n,) or self.joint_vel.shape != (n,):
             return f"joint arrays must have one value per joint name ({n})"
@@ -163,6 +180,9 @@ class SimState(Message):
     qpos: np.ndarray
     mocap_pos: np.ndarray = field(default_factory=_empty)
     mocap_quat: np.ndarray = field(default_factory=_empty)
+
+    def check(self) -> str | None:
+        return _numeric_1d(qpos=self.qpos, mocap_pos=self.mocap_pos, mocap_quat=self.mocap_quat)
 
 
 @register

@@ -95,10 +95,14 @@ def test_round_trip(msg):
 
 
 def test_numpy_dtype_and_shape_survive():
-    arr = np.arange(24, dtype=np.int16).reshape(2, 3, 4)
+    arr = np.arange(24, dtype=np.int16)
     out = decode(encode(SimState(model="m", sim_time=0.0, qpos=arr)))
-    assert out.qpos.dtype == np.int16 and out.qpos.shape == (2, 3, 4)
+    assert out.qpos.dtype == np.int16 and out.qpos.shape == (24,)
     assert np.array_equal(out.qpos, arr)
+    with pytest.raises(CodecError, match="qpos must be a 1-D array of numbers"):
+        decode(encode(SimState(model="m", sim_time=0.0, qpos=arr.reshape(2, 3, 4))))
+    with pytest.raises(CodecError, match="ee_delta must be a 1-D array of numbers"):
+        decode(encode(RobotCommand(mode="ee_delta", ee_delta=np.array(list("abcdef")))))
 
 
 def test_truncated_payloads_raise_codec_error():

@@ -153,6 +153,8 @@ def test_terminal_keys_parse():
     assert parse_keys(b"wA \r\x1b[C\x1b[D\x7f\x1b") == [
         "w", "a", "space", "enter", "right", "left", "backspace", "esc"
     ]  # fmt: skip
+    # Delete, Home, F1, F5, Ctrl+Right and Alt+w are consumed whole: none of them is Esc.
+    assert parse_keys(b"\x1b[3~\x1b[H\x1bOP\x1b[15~\x1b[1;5C\x1bw") == []
 
 
 def test_terminal_backend_through_a_pty(zenoh_loopback, prefix):

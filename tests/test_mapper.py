@@ -44,19 +44,24 @@ def test_deadman_is_on_for_the_gamepad_and_off_for_the_keyboard():
 
 def test_releasing_the_deadman_stops_at_once_despite_smoothing():
     m = Mapper(MapperConfig(smoothing="ema", smoothing_strength=0.9))
-    for _ in range(50):
-        m.command(pad({"ly": 1.0}, lb=True))
-    assert np.all(m.command(pad({"ly": 1.0}, lb=False)).ee_delta == 0)
-    first = m.command(pad({"ly": 1.0}, lb=True)).ee_delta[0]
+    for k in range(50):
+        m.command(pad({"ly": 1.0}, lb=True), now=k / 30)
+    assert np.all(m.command(pad({"ly": 1.0}, lb=False), now=50 / 30).ee_delta == 0)
+    first = m.command(pad({"ly": 1.0}, lb=True), now=51 / 30).ee_delta[0]
     assert first == pytest.approx(0.1 * 0.25 / 30)  # filter restarted, no old state
 
 
 def test_ema_and_moving_average_smooth_a_step():
     ema = Mapper(MapperConfig(smoothing="ema", smoothing_strength=0.5))
-    ema.command(keyboard({"x": 0.0}))
-    values = [ema.command(keyboard({"x": 1.0})).ee_delta[0] for _ in range(3)]
+    ema.command(keyboard({"x": 0.0}), now=0.0)
+    values = [ema.command(keyboard({"x": 1.0}), now=k / 30).ee_delta[0] for k in (1, 2, 3)]
     full = 0.25 / 30
     assert values == pytest.approx([0.5 * full, 0.75 * full, 0.875 * full])
+    # Time-based: input twice as often moves half as far per step, the same per second.
+    fast = Mapper(MapperConfig(smoothing="ema", smoothing_strength=0.5))
+    fast.command(keyboard({"x": 0.0}), now=0.0)
+    halves = [fast.command(keyboard({"x": 1.0}), now=k / 60).ee_delta[0] for k in (1, 2)]
+    assert halves[1] == pytest.approx(0.5 * full)
     ma = Mapper(MapperConfig(smoothing="moving-average", smoothing_window=4))
     ma.command(keyboard({"x": 0.0}))
     values = [ma.command(keyboard({"x": 1.0})).ee_delta[0] for _ in range(4)]
@@ -84,12 +89,13 @@ def test_diff_drive_and_joint_delta():
     assert cmd.joint_delta == pytest.approx([0.02, 0, 0, 0, 0, -0.02])
 
 
-def test_triggers_drive_the_gripper():
+def test_triggers_drive_the_gripper_only_with_the_deadman():
     m = Mapper(raw(gripper_speed=1.0))
-    m.command(pad({"rt": 1.0}), now=0.0)
-    assert m.command(pad({"rt": 1.0}), now=0.1).gripper == pytest.approx(0.1)
-    assert m.command(pad({"rt": 1.0}), now=0.2).gripper == pytest.approx(0.2)
-    assert m.command(pad({"lt": 1.0}), now=0.3).gripper == pytest.approx(0.1)
+    m.command(pad({"rt": 1.0}, lb=True), now=0.0)
+    assert m.command(pad({"rt": 1.0}, lb=True), now=0.1).gripper == pytest.approx(0.1)
+    assert m.command(pad({"rt": 1.0}, lb=True), now=0.2).gripper == pytest.approx(0.2)
+    assert m.command(pad({"lt": 1.0}, lb=True), now=0.3).gripper == pytest.approx(0.1)
+    assert m.command(pad({"rt": 1.0}, lb=False), now=0.4).gripper == pytest.approx(0.1)
 
 
 def test_live_scale_change():
@@ -97,8 +103,9 @@ def test_live_scale_change():
     assert m.set_params(MapperParams(pos_scale=0.1)) == {"pos_scale": 0.1}
     assert m.command(keyboard({"x": 1.0})).ee_delta[0] == pytest.approx(0.1 / 30)
     assert m.set_params(MapperParams(pos_scale=0.1)) == {}
-    with pytest.raises(ValueError, match="pos_scale must be a positive number"):
-        m.set_params(MapperParams(pos_scale=float("nan")))
+    with pytest.raises(ValueError, match="rot_scale must be a positive number"):
+        m.set_params(MapperParams(pos_scale=0.2, rot_scale=float("nan")))
+    assert m.cfg.pos_scale == 0.1  # a refused message changes nothing
 
 
 def test_gamepad_episode_buttons_one_event_per_press():

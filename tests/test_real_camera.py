@@ -98,9 +98,11 @@ def test_reconnects_when_the_source_appears(tmp_path, zenoh_loopback, prefix, li
         staged = tmp_path / "staged.avi"
         write_video(staged, frames=30)
         os.rename(staged, video)  # the source comes (back)
-        frames, health = collect(listener, lambda f, h: len(f) >= 30)
+        frames, health = collect(
+            listener, lambda f, h: len(f) >= 30 and any(x.state == "streaming" for x in h)
+        )
         assert len(frames) >= 30
-        assert any(h.state == "streaming" for h in health) or frames
+        assert any(h.state == "streaming" for h in health)
     finally:
         proc.terminate()
         _, err = proc.communicate(timeout=20)

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from teledemo.processes import robot_driver
 from teledemo.processes.sim_robot import ArmSim, SimRobotConfig
@@ -58,12 +59,16 @@ def test_workspace_and_joint_limits_hold_and_are_counted():
     assert sim.target_pos[2] <= 0.3 + 1e-9
     assert sim.state(0).ee_pos[2] < 0.31
     assert sim.hits["workspace"] > 0
-    cmd = RobotCommand(mode="joint_target", joint_target=np.full(6, 10.0))
-    sim.apply(cmd)
-    assert np.all(sim.q_target <= sim.limits[:, 1])
-    assert sim.hits["joint_limit"] == 1
+    sim = ArmSim(SimRobotConfig())
+    target = sim.q_target.copy()
+    target[5] = 10.0  # the wrist roll (it keeps the tool in its box), far past its limit
+    for _ in range(60):
+        sim.apply(RobotCommand(mode="joint_target", joint_target=target))
+    assert sim.q_target[5] == pytest.approx(sim.limits[5, 1])  # clamped, not followed
+    assert sim.hits["joint_limit"] > 0 and sim.hits["velocity"] > 0  # and rate-limited
+    before = sim.hits["velocity"]
     sim.apply(RobotCommand(mode="ee_delta", ee_delta=np.array([0.5, 0, 0, 0, 0, 0])))
-    assert sim.hits["velocity"] == 1  # a 50 cm step is clamped to max_ee_step_m
+    assert sim.hits["velocity"] == before + 1  # a 50 cm step is clamped to max_ee_step_m
 
 
 def test_ik_follows_deltas_in_several_directions():
@@ -120,3 +125,15 @@ def test_an_external_mjcf_loads_from_a_path_with_names_from_config(tmp_path):
     run(sim, RobotCommand(mode="ee_delta", ee_delta=np.array([0, 0, 0.004, 0, 0, 0])), 20)
     assert sim.state(0).ee_pos[2] - start[2] > 0.04
     assert "box" in sim.scene()[1]
+
+
+def test_joint_moves_that_leave_the_workspace_are_refused():
+    sim = ArmSim(SimRobotConfig())
+    target = sim.q_target.copy()
+    target[0] = 2.5  # swing the waist round: the tool would leave its box
+    for _ in range(60):
+        sim.apply(RobotCommand(mode="joint_target", joint_target=target))
+    assert np.all(sim.target_pos >= sim.ws_min - 1e-9) and np.all(
+        sim.target_pos <= sim.ws_max + 1e-9
+    )
+    assert sim.hits["workspace"] > 0

@@ -80,7 +80,12 @@ def find_devices(
             tried.append(path)
             found.append(path)
     words = [w.lower() for w in name_words]
-    for path in sorted(glob.glob("/dev/input/event*")):
+
+    def number(path: str) -> int:
+        digits = "".join(ch for ch in os.path.basename(path) if ch.isdigit())
+        return int(digits or 0)
+
+    for path in sorted(glob.glob("/dev/input/event*"), key=number):
         tried.append(path)
         name = device_name(path).lower()
         if any(w in name for w in words) and os.path.realpath(path) not in map(
@@ -169,6 +174,10 @@ class EvdevReader:
                 )
             except (Unplugged, OSError) as exc:
                 log.warning("%s: %s unplugged (%s)", self.section, path, exc)
+            except Exception as exc:  # an event `inputs` cannot decode, a short read: reopen
+                log.warning(
+                    "%s: %s: %s: %s; reopening", self.section, path, type(exc).__name__, exc
+                )
             finally:
                 node.close()
                 if self.connected:

@@ -87,6 +87,7 @@ class SpacemouseDevice:
         with self._lock:
             self._raw.clear()
             self._buttons.clear()
+            self._pressed.clear()
 
     def read(self) -> InputState:
         connected = self.reader.connected

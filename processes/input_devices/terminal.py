@@ -2,7 +2,8 @@
 
 A terminal sends no key-release events, only the key again while it is held (key
 repeat). So a key counts as held for `initial_hold_s` after its first press (long enough
-to cover the terminal's repeat delay, typically 250-500 ms) and for `repeat_hold_s` after
+to cover the repeat delay: 250 ms on the Linux console, 500 ms on many desktops, 660 ms
+by Xorg's default) and for `repeat_hold_s` after
 each repeat. Consequences: a short tap moves for about `initial_hold_s`; motion stops
 about `repeat_hold_s` after the key is let go; and a terminal repeats only the last key
 pressed, so two held keys (a diagonal) do not both stay held.
@@ -36,21 +37,31 @@ class TerminalConfig(KeyMapConfig):
     tty: str = ""
     """Terminal device to read. Empty: standard input if it is a terminal, else the
     supervisor's terminal (TELEDEMO_TTY)."""
-    initial_hold_s: float = 0.5
+    initial_hold_s: float = 0.7
     repeat_hold_s: float = 0.12
 
 
 def parse_keys(data: bytes) -> list[str]:
-    """Key names in a chunk of terminal input; a lone ESC is the Esc key."""
+    """Key names in a chunk of terminal input. A lone ESC is the Esc key; any other escape
+    sequence (Delete, Home, F-keys, Alt+key) is consumed whole, and only the arrows mean
+    something, so no stray key quits the rig."""
     keys = []
     i = 0
     while i < len(data):
         byte = data[i : i + 1]
         if byte == b"\x1b":
-            seq = data[i + 1 : i + 3]
-            if seq in ESCAPES:
-                keys.append(ESCAPES[seq])
-                i += 3
+            nxt = data[i + 1 : i + 2]
+            if nxt in (b"[", b"O"):  # CSI or SS3: parameters, then one final byte
+                j = i + 2
+                while j < len(data) and not (0x40 <= data[j] <= 0x7E):
+                    j += 1
+                seq = data[i + 1 : j + 1]
+                if seq in ESCAPES:
+                    keys.append(ESCAPES[seq])
+                i = j + 1
+                continue
+            if nxt:  # Alt+key arrives as ESC key: not Esc
+                i += 2
                 continue
             keys.append("esc")
         elif byte in SPECIAL:

@@ -150,7 +150,9 @@ def default_intrinsics(width: int, height: int) -> np.ndarray:
 
 def open_capture(spec: CameraSpec) -> cv2.VideoCapture:
     source: int | str = int(spec.source) if spec.source.isdigit() else spec.source
-    cap = cv2.VideoCapture(source)
+    # Bounded waits: a network stream that stops must fail the read, not hang it.
+    params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, 5000, cv2.CAP_PROP_READ_TIMEOUT_MSEC, 5000]
+    cap = cv2.VideoCapture(source, cv2.CAP_ANY, params)
     if cap.isOpened() and (isinstance(source, int) or source.startswith("/dev/")):
         if spec.fourcc:
             cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*spec.fourcc))

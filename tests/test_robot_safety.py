@@ -140,3 +140,32 @@ def test_workspace_clamp_holds(zenoh_loopback, prefix):
         assert rig.status.limit_hits["workspace"] > 10
     finally:
         rig.close()
+
+
+def test_episode_reset_command_and_estop_refusal(zenoh_loopback, prefix):
+    import sys
+
+    from .conftest import LAUNCH
+
+    rig = Rig(zenoh_loopback, prefix)
+
+    def reset() -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, "-m", "teledemo.tools.cli", "episode", "reset", "--config",
+             str(LAUNCH), "--set", f"rig.prefix={prefix}", "--set",
+             zenoh_override(zenoh_loopback), "--timeout", "4"],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+
+    try:
+        seed = rig.status.scene_seed
+        out = reset()
+        assert out.returncode == 0, out.stderr
+        assert "reset: scene seed" in out.stdout and str(seed) not in out.stdout
+        rig.pm.send(topics.ROBOT_ESTOP, EStop(engaged=True))
+        rig.wait(0.5)
+        out = reset()
+        assert out.returncode == 1 and "did not reset" in out.stderr
+    finally:
+        err = rig.close()
+    assert "reset refused: the e-stop is engaged" in err

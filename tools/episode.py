@@ -3,6 +3,7 @@
     teledemo episode start [--task T]       start recording (answers with the index)
     teledemo episode stop [--success | --failure]
     teledemo episode discard
+    teledemo episode reset                  home the robot, new object positions (sim)
     teledemo episode label --success | --failure          the episode being recorded
     teledemo episode label PATH --success | --failure     a saved episode, after the fact
 
@@ -24,14 +25,14 @@ from mcap.writer import CompressionType, Writer
 
 from teledemo.common.bus import Bus, BusConfigError, PubMaster, SubMaster
 from teledemo.common.config import ConfigError, load_launch
-from teledemo.schemas import EpisodeControl, EpisodeStatus, topics
+from teledemo.schemas import EpisodeControl, EpisodeStatus, RobotStatus, topics
 
 ANSWERS = {"start": {"recording"}, "stop": {"idle", "saved"}, "discard": {"discarded"},
            "label": {"recording", "idle"}}  # fmt: skip
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("action", choices=["start", "stop", "discard", "label"])
+    parser.add_argument("action", choices=["start", "stop", "discard", "label", "reset"])
     parser.add_argument("path", nargs="?", help="label: a saved episode file to relabel")
     label = parser.add_mutually_exclusive_group()
     label.add_argument("--success", action="store_true", help="label it a success")
@@ -82,6 +83,27 @@ def relabel(path: Path, success: bool) -> Path:
     return path
 
 
+def reset(bus: Bus, timeout: float) -> int:
+    """Ask the robot driver for a reset; wait for its status with a new scene seed."""
+    sm = SubMaster(bus, [topics.ROBOT_STATUS])
+    deadline = time.monotonic() + timeout
+    while sm[topics.ROBOT_STATUS] is None and time.monotonic() < deadline:
+        sm.update(timeout=0.1)
+    before = sm[topics.ROBOT_STATUS]
+    if not isinstance(before, RobotStatus):
+        print(f"error: no robot driver on {bus.key(topics.ROBOT_STATUS)}", file=sys.stderr)
+        return 1
+    PubMaster(bus).send(topics.EPISODE_CONTROL, EpisodeControl(action="reset"))
+    while time.monotonic() < deadline:
+        sm.update(timeout=0.1)
+        now = sm[topics.ROBOT_STATUS]
+        if isinstance(now, RobotStatus) and now.scene_seed != before.scene_seed:
+            print(f"reset: scene seed {now.scene_seed}")
+            return 0
+    print("error: the robot did not reset (e-stop engaged?)", file=sys.stderr)
+    return 1
+
+
 def run(args: argparse.Namespace) -> int:
     success = True if args.success else False if args.failure else None
     if args.action == "label" and success is None:
@@ -105,6 +127,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     try:
+        if args.action == "reset":
+            return reset(bus, args.timeout)
         sm = SubMaster(bus, [], queued=[topics.EPISODE_STATUS])
         pm = PubMaster(bus)
         time.sleep(0.5)  # let the subscription meet the logger

@@ -29,16 +29,19 @@ class InputProcess:
         )
         self.bus = Bus("test", prefix, zenoh_section)
         self.topic = f"input/{device}"
-        self.sm = SubMaster(self.bus, [self.topic])
+        self.sm = SubMaster(self.bus, [self.topic], queued=[self.topic])
 
     def wait_for(self, check, timeout=10.0) -> InputState:
+        """The first state, among every one published, that passes `check` (a state that
+        lasts one event, like a relative spacemouse push, is seen too)."""
         deadline = time.monotonic() + timeout
         last = None
         while time.monotonic() < deadline:
             self.sm.update(timeout=0.02)
-            last = self.sm[self.topic]
-            if isinstance(last, InputState) and check(last):
-                return last
+            for _t, _r, msg in self.sm.drain():
+                last = msg
+                if isinstance(msg, InputState) and check(msg):
+                    return msg
         raise AssertionError(f"condition not met; last state {last}")
 
     def stop(self) -> str:
@@ -176,6 +179,7 @@ def test_terminal_backend_through_a_pty(zenoh_loopback, prefix):
             time.sleep(0.05)
         dev.sm.update()
         assert dev.sm[dev.topic].axes["x"] == 1.0
+        dev.sm.drain()
         dev.wait_for(lambda s: s.axes["x"] == 0.0, timeout=2)  # let go: stops soon
         assert time.monotonic() - t0 > 0.8
         os.write(master, b"d")

@@ -86,9 +86,10 @@ class PubMaster:
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._seq: dict[str, int] = {}
         for topic in topics:
-            self._publisher(topic)
+            self.declare(topic)
 
-    def _publisher(self, topic: str) -> zenoh.Publisher:
+    def declare(self, topic: str) -> zenoh.Publisher:
+        """The topic's publisher, declared now if need be (before threads share it)."""
         pub = self._pubs.get(topic)
         if pub is None:
             pub = self.bus.session.declare_publisher(
@@ -103,7 +104,7 @@ class PubMaster:
 
     def send(self, topic: str, msg: Message) -> Message:
         """Publish msg on topic. A zero stamp_ns means "now"; a set one is kept."""
-        pub = self._publisher(topic)
+        pub = self.declare(topic)
         self._seq[topic] += 1
         msg.seq = self._seq[topic]
         msg.src = self.bus.process

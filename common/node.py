@@ -21,6 +21,15 @@ _PAGE = os.sysconf("SC_PAGE_SIZE")
 PR_SET_PDEATHSIG = 1
 
 
+def open_bus(name: str, launch: LaunchConfig) -> Bus:
+    """A Zenoh session on the rig of `launch`, for a process or a tool; a bad `zenoh:`
+    section is a ConfigError that names the file and key."""
+    try:
+        return Bus(name, launch.rig.prefix, launch.zenoh)
+    except BusConfigError as exc:
+        raise ConfigError(f"{launch.path}: {exc}") from exc
+
+
 class Node:
     """A running process. `running` turns False on SIGTERM or SIGINT; loops check it."""
 
@@ -31,10 +40,7 @@ class Node:
         self.running = True
         signal.signal(signal.SIGTERM, self._stop)
         signal.signal(signal.SIGINT, self._stop)
-        try:
-            self.bus = Bus(name, launch.rig.prefix, launch.zenoh)
-        except BusConfigError as exc:
-            raise ConfigError(f"{launch.path}: {exc}") from exc
+        self.bus = open_bus(name, launch)
         self.pm = PubMaster(self.bus)
         self._closed = False
         self._next_heartbeat = 0.0

@@ -169,7 +169,7 @@ class RealCamera:
         self.spec = spec
         self.node = node
         self.topic = topics.camera_topic(spec.name)
-        node.pm._publisher(self.topic)  # declared here, used from the thread
+        node.pm.declare(self.topic)  # declared here, used from the thread
         self.state = "connecting"
         self.message = ""
         self.frames = 0

@@ -75,8 +75,9 @@ class SimRobotConfig:
 CONFIG_CLASS = SimRobotConfig
 
 
-class ArmSim:
-    """The MuJoCo model plus a differential-IK end-effector target."""
+class MujocoScene:
+    """What every MuJoCo driver shares: the model, stepped at physics_hz in whole substeps
+    of the control period, its limit counters, and the sim state the cameras render."""
 
     def __init__(self, cfg: SimRobotConfig):
         self.cfg = cfg
@@ -84,6 +85,33 @@ class ArmSim:
         self.substeps = max(1, round(cfg.physics_hz / cfg.rate_hz))
         self.model.opt.timestep = 1.0 / (cfg.rate_hz * self.substeps)
         self.data = mujoco.MjData(self.model)
+        self.robot_type = cfg.robot_type
+        self.rate_hz = cfg.rate_hz
+        self.hits: collections.Counter[str] = collections.Counter()
+
+    @property
+    def sim_time(self) -> float:
+        return float(self.data.time)
+
+    def extra(self, stamp_ns: int) -> list[tuple[str, Message]]:
+        """The sim state the cameras render, with the robot state's stamp."""
+        d = self.data
+        sim = SimState(
+            stamp_ns=stamp_ns,
+            model=self.cfg.model,
+            sim_time=float(d.time),
+            qpos=d.qpos.copy(),
+            mocap_pos=d.mocap_pos.copy().ravel(),
+            mocap_quat=d.mocap_quat.copy().ravel(),
+        )
+        return [(topics.SIM_STATE, sim)]
+
+
+class ArmSim(MujocoScene):
+    """The MuJoCo model plus a differential-IK end-effector target."""
+
+    def __init__(self, cfg: SimRobotConfig):
+        super().__init__(cfg)
         self.ik_data = mujoco.MjData(self.model)
         m = self.model
         self.joint_ids = [m.joint(n).id for n in cfg.arm_joints]
@@ -101,9 +129,6 @@ class ArmSim:
         self.home_key = m.key(cfg.home_keyframe).id if cfg.home_keyframe else -1
         self.ws_min = np.array(cfg.workspace_min)
         self.ws_max = np.array(cfg.workspace_max)
-        self.robot_type = cfg.robot_type
-        self.rate_hz = cfg.rate_hz
-        self.hits: collections.Counter[str] = collections.Counter()
         self.object = m.body(cfg.object_body).id if cfg.object_body else -1
         self.goal = m.body(cfg.goal_body).id if cfg.goal_body else -1
         self.object_qadr = -1
@@ -113,10 +138,6 @@ class ArmSim:
                 self.object_qadr = m.jnt_qposadr[joint]
         self._seeds = np.random.default_rng()
         self.reset(0)
-
-    @property
-    def sim_time(self) -> float:
-        return float(self.data.time)
 
     def reset(self, seed: int | None) -> int:
         """Arm home, object at a new random spot. Returns the seed, to be recorded."""
@@ -265,19 +286,6 @@ class ArmSim:
             return f"{cmd.mode} has shape {arr.shape}, expected ({want},)"
         return None
 
-    def extra(self, stamp_ns: int) -> list[tuple[str, Message]]:
-        """The sim state the cameras render, with the robot state's stamp."""
-        d = self.data
-        sim = SimState(
-            stamp_ns=stamp_ns,
-            model=self.cfg.model,
-            sim_time=float(d.time),
-            qpos=d.qpos.copy(),
-            mocap_pos=d.mocap_pos.copy().ravel(),
-            mocap_quat=d.mocap_quat.copy().ravel(),
-        )
-        return [(topics.SIM_STATE, sim)]
-
     def state(self, stamp_ns: int) -> RobotState:
         d = self.data
         quat = np.zeros(4)
@@ -301,28 +309,17 @@ class ArmSim:
         return robot
 
 
-class BaseSim:
+class BaseSim(MujocoScene):
     """A differential-drive base: (v, w) commands, unicycle kinematics, real collisions."""
 
     def __init__(self, cfg: SimRobotConfig):
-        self.cfg = cfg
-        self.model = load_model(cfg.model)
-        self.substeps = max(1, round(cfg.physics_hz / cfg.rate_hz))
-        self.model.opt.timestep = 1.0 / (cfg.rate_hz * self.substeps)
-        self.data = mujoco.MjData(self.model)
+        super().__init__(cfg)
         m = self.model
         self.qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in cfg.base_joints])
         self.dofs = np.array([m.jnt_dofadr[m.joint(n).id] for n in cfg.base_joints])
         self.act = [m.actuator(n).id for n in cfg.base_actuators]
-        self.robot_type = cfg.robot_type
-        self.rate_hz = cfg.rate_hz
-        self.hits: collections.Counter[str] = collections.Counter()
         self.velocity = np.zeros(2)
         self.reset(0)
-
-    @property
-    def sim_time(self) -> float:
-        return float(self.data.time)
 
     def reset(self, seed: int | None) -> int:
         mujoco.mj_resetData(self.model, self.data)
@@ -369,11 +366,6 @@ class BaseSim:
             base_pose=np.array([x, y, yaw]),
             base_velocity=np.array([vx * np.cos(yaw) + vy * np.sin(yaw), wz]),
         )
-
-    def extra(self, stamp_ns: int) -> list[tuple[str, Message]]:
-        sim = SimState(stamp_ns=stamp_ns, model=self.cfg.model, sim_time=float(self.data.time),
-                       qpos=self.data.qpos.copy())  # fmt: skip
-        return [(topics.SIM_STATE, sim)]
 
     def scene(self) -> tuple[bool | None, dict[str, list[float]]]:
         return None, {}

@@ -244,7 +244,6 @@ class EpisodeControl(Message):
 
     SCHEMA = "episode_control"
     VERSION = 1
-    ACTIONS = ("start", "stop", "discard", "label", "reset")
 
     action: str
     task: str = ""

@@ -31,10 +31,6 @@ def mcap_topic(topic: str) -> str:
     return "/" + topic.lstrip("/")
 
 
-def bus_topic(mcap_topic_name: str) -> str:
-    return mcap_topic_name.lstrip("/")
-
-
 def _json_type(hint: Any) -> dict:
     origin = typing.get_origin(hint)
     args = typing.get_args(hint)

@@ -31,8 +31,9 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from teledemo.common.bus import Bus, SubMaster
-from teledemo.common.config import ConfigError, load_launch
+from teledemo.common.bus import SubMaster
+from teledemo.common.config import ConfigError, LaunchConfig, load_launch
+from teledemo.common.node import open_bus
 from teledemo.schemas import EpisodeControl, EpisodeStatus, topics
 from teledemo.schemas.recorded import IMAGE_SCHEMA
 
@@ -73,8 +74,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 class Bystander:
     """Watches episode control and status on the bus from its own session."""
 
-    def __init__(self, prefix: str, zenoh_section: dict):
-        self.bus = Bus("bench", prefix, zenoh_section)
+    def __init__(self, launch: LaunchConfig):
+        self.bus = open_bus("bench", launch)
         self.sm = SubMaster(self.bus, [], queued=[topics.EPISODE_CONTROL, topics.EPISODE_STATUS])
         self.stop_ns: list[int] = []
         self.saved: list[tuple[int, EpisodeStatus]] = []
@@ -163,7 +164,7 @@ def run_rig(args: argparse.Namespace) -> int:
         "--set", "input.scripted.phase_timeout_s=8",
         *[a for s in args.set for a in ("--set", s)],
     ]  # fmt: skip
-    watcher = Bystander(launch.rig.prefix, launch.zenoh)
+    watcher = Bystander(launch)
     t0 = time.monotonic()
     log_path = data / "bench-launch.log"
     with open(log_path, "w") as log:
@@ -282,7 +283,6 @@ def _percentiles(values_ns: list[int]) -> dict[str, float]:
 def run_input_latency(args: argparse.Namespace) -> int:
     """Real processes (input with a gamepad on a FIFO, mapper, sim_robot) on the rig's
     bus; the bench writes evdev reports and times them through to the robot."""
-    from teledemo.common.bus import Bus
     from teledemo.common.rate import Ratekeeper
     from teledemo.processes.input_devices.gamepad import LAYOUTS, apply_deadzone, normalize
     from teledemo.schemas import InputState, RobotCommand, RobotState
@@ -309,7 +309,7 @@ def run_input_latency(args: argparse.Namespace) -> int:
                           "--set", "input.device=gamepad", "--set", f"input.gamepad.path={fifo}",
                           "--set", "input.gamepad.layout=xbox"], stderr=subprocess.DEVNULL),
     ]  # fmt: skip
-    bus = Bus("bench", launch.rig.prefix, launch.zenoh)
+    bus = open_bus("bench", launch)
     queued = ["input/gamepad", topics.ROBOT_COMMAND, topics.ROBOT_STATE]
     sm = SubMaster(bus, [], queued=queued, queue_size=65536)
     deadzone = float(launch.section("input").get("gamepad", {}).get("deadzone", 0.1))
@@ -408,7 +408,6 @@ def run_input_latency(args: argparse.Namespace) -> int:
 
 def _camera_phase(args, launch, names: list[str], extra: list[str], seconds: float) -> dict:
     """sim_robot plus one camera process per name; what a bystander sees over `seconds`."""
-    from teledemo.common.bus import Bus
     from teledemo.schemas import CameraHealth, Heartbeat, RobotStatus
 
     sets = [a for s in args.set for a in ("--set", s)]
@@ -422,7 +421,7 @@ def _camera_phase(args, launch, names: list[str], extra: list[str], seconds: flo
              *tail, "--set", f"camera_front.cameras={spec}", *extra],
             stderr=subprocess.DEVNULL,
         ))  # fmt: skip
-    bus = Bus("bench", launch.rig.prefix, launch.zenoh)
+    bus = open_bus("bench", launch)
     sm = SubMaster(bus, [], queued=["camera/*/health", topics.ROBOT_STATUS, "heartbeat/*"])
     health: dict[str, list[float]] = {n: [] for n in names}
     cpu: list[float] = []

@@ -23,8 +23,9 @@ from pathlib import Path
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from teledemo.common.bus import Bus, BusConfigError, PubMaster, SubMaster
+from teledemo.common.bus import Bus, PubMaster, SubMaster
 from teledemo.common.config import ConfigError, load_launch
+from teledemo.common.node import open_bus
 from teledemo.schemas import EpisodeControl, EpisodeStatus, RobotStatus, topics
 
 ANSWERS = {"start": {"recording"}, "stop": {"idle", "saved"}, "discard": {"discarded"},
@@ -121,9 +122,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{args.path}: success={'true' if success else 'false'}")
         return 0
     try:
-        launch = load_launch(args.config, args.set)
-        bus = Bus("episode-cli", launch.rig.prefix, launch.zenoh)
-    except (ConfigError, BusConfigError) as exc:
+        bus = open_bus("episode-cli", load_launch(args.config, args.set))
+    except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     try:

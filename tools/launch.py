@@ -24,8 +24,9 @@ from pathlib import Path
 
 import yaml
 
-from teledemo.common.bus import Bus, BusConfigError, SubMaster
+from teledemo.common.bus import SubMaster
 from teledemo.common.config import ConfigError, LaunchConfig, ProcessSpec, build, load_launch
+from teledemo.common.node import open_bus
 from teledemo.schemas import EpisodeStatus, topics
 
 BACKOFF_MAX_S = 30.0
@@ -211,9 +212,9 @@ def run(args: argparse.Namespace) -> int:
     resolved.write_text(yaml.safe_dump(launch.raw, sort_keys=False))
 
     try:
-        bus = Bus("launch", launch.rig.prefix, launch.zenoh)
-    except BusConfigError as exc:
-        print(f"error: {launch.path}: {exc}", file=sys.stderr)
+        bus = open_bus("launch", launch)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     status_sm = SubMaster(bus, [], queued=[topics.EPISODE_STATUS])
     sup = Supervisor(launch, resolved)

@@ -15,9 +15,10 @@ import math
 import sys
 import time
 
-from teledemo.common.bus import Bus, BusConfigError, PubMaster, SubMaster
+from teledemo.common.bus import PubMaster, SubMaster
 from teledemo.common.codec import ENVELOPE_FIELDS
 from teledemo.common.config import ConfigError, load_launch
+from teledemo.common.node import open_bus
 from teledemo.schemas import MapperParams, topics
 
 TUNABLE = [f.name for f in dataclasses.fields(MapperParams) if f.name not in ENVELOPE_FIELDS]
@@ -49,9 +50,8 @@ def run(args: argparse.Namespace) -> int:
             return 2
         setattr(params, name, value)
     try:
-        launch = load_launch(args.config, args.set)
-        bus = Bus("tune", launch.rig.prefix, launch.zenoh)
-    except (ConfigError, BusConfigError) as exc:
+        bus = open_bus("tune", load_launch(args.config, args.set))
+    except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     try:

@@ -24,6 +24,39 @@ class InputDevice(Protocol):
     def close(self) -> None: ...
 
 
+class HeldKeys:
+    """Which keys or buttons are down, from press and release events on another thread.
+
+    A press is also latched until the next take(), so a tap shorter than one read (Enter,
+    Esc, a button) is still seen once.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._held: set[str] = set()
+        self._tapped: set[str] = set()
+
+    def set(self, name: str, down: bool) -> None:
+        with self._lock:
+            if down:
+                self._held.add(name)
+                self._tapped.add(name)
+            else:
+                self._held.discard(name)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._held.clear()
+            self._tapped.clear()
+
+    def take(self) -> set[str]:
+        """Held now, or pressed since the last take()."""
+        with self._lock:
+            out = self._held | self._tapped
+            self._tapped = set()
+        return out
+
+
 class EventFlag:
     """Set by a device's reader thread when its state changed; the input loop waits on it."""
 

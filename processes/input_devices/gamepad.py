@@ -12,6 +12,7 @@ import dataclasses
 import threading
 from typing import Literal
 
+from teledemo.processes.input_devices import HeldKeys
 from teledemo.processes.input_devices.evdev import EvdevReader, find_devices
 from teledemo.schemas import InputState
 
@@ -90,8 +91,7 @@ class GamepadDevice:
         self.code_to_button = BUTTONS[cfg.layout] | COMMON_BUTTONS
         self._lock = threading.Lock()
         self._raw: dict[str, int] = {}
-        self._buttons: dict[str, bool] = {}
-        self._pressed: set[str] = set()
+        self.buttons = HeldKeys()
         self.reader = EvdevReader(
             "gamepad",
             cfg.path,
@@ -111,22 +111,18 @@ class GamepadDevice:
                 self._raw[self.code_to_axis[code]] = value
             elif ev_type == "Key" and code in self.code_to_button:
                 name = self.code_to_button[code]
-                self._buttons[name] = value != 0
-                if value:
-                    self._pressed.add(name)
+                self.buttons.set(name, value != 0)
 
     def _on_disconnect(self) -> None:
         with self._lock:
             self._raw.clear()
-            self._buttons.clear()
-            self._pressed.clear()
+        self.buttons.clear()
 
     def read(self) -> InputState:
         connected = self.reader.connected
         with self._lock:
             raw = dict(self._raw)
-            held = {b for b, down in self._buttons.items() if down} | self._pressed
-            self._pressed = set()
+        held = self.buttons.take()
         axes = {}
         for name, (_code, lo, hi, flip) in self.axes_map.items():
             value = normalize(raw.get(name, self._centre(name)), lo, hi, flip, name in TRIGGERS)

@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
-import threading
 
-from teledemo.processes.input_devices import EventFlag
+from teledemo.processes.input_devices import EventFlag, HeldKeys
 from teledemo.processes.input_devices.keymap import KeyMapConfig
 from teledemo.schemas import InputState
 
@@ -16,11 +15,7 @@ class KeyboardConfig(KeyMapConfig):
 
 
 class KeyboardDevice:
-    """Tracks which keys are held from an X11 listener.
-
-    A tap shorter than one tick still shows as pressed in the next read, so a quick press
-    of Enter or Esc is never lost between two samples.
-    """
+    """Tracks which keys are held from an X11 listener (taps latched, see HeldKeys)."""
 
     def __init__(self, cfg: KeyboardConfig):
         try:
@@ -33,9 +28,7 @@ class KeyboardDevice:
         self.cfg = cfg
         self.quit = False
         self.changed = EventFlag()
-        self._held: set[str] = set()
-        self._tapped: set[str] = set()
-        self._lock = threading.Lock()
+        self.keys = HeldKeys()
         self.listener = keyboard.Listener(on_press=self._on_press, on_release=self._on_release)
         self.listener.start()
         self.listener.wait()
@@ -51,23 +44,17 @@ class KeyboardDevice:
     def _on_press(self, key: object) -> None:
         name = self._name(key)
         if name:
-            with self._lock:
-                self._held.add(name)
-                self._tapped.add(name)
+            self.keys.set(name, True)
             self.changed.set()
 
     def _on_release(self, key: object) -> None:
         name = self._name(key)
         if name:
-            with self._lock:
-                self._held.discard(name)
+            self.keys.set(name, False)
             self.changed.set()
 
     def read(self) -> InputState:
-        with self._lock:
-            held = self._held | self._tapped
-            self._tapped = set()
-        axes, buttons = self.cfg.state(held)
+        axes, buttons = self.cfg.state(self.keys.take())
         self.quit = self.quit or buttons.get("quit", False)
         return InputState(device="keyboard", axes=axes, buttons=buttons)
 

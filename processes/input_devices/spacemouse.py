@@ -13,6 +13,7 @@ import dataclasses
 import threading
 import time
 
+from teledemo.processes.input_devices import HeldKeys
 from teledemo.processes.input_devices.evdev import EvdevReader, find_devices
 from teledemo.processes.input_devices.gamepad import apply_deadzone
 from teledemo.schemas import InputState
@@ -58,8 +59,7 @@ class SpacemouseDevice:
         self.quit = False
         self._lock = threading.Lock()
         self._raw: dict[str, tuple[int, float, bool]] = {}  # code -> (value, time, relative)
-        self._buttons: dict[str, bool] = {}
-        self._pressed: set[str] = set()
+        self.buttons = HeldKeys()
         self.reader = EvdevReader(
             "spacemouse",
             cfg.path,
@@ -79,23 +79,19 @@ class SpacemouseDevice:
                 self._raw[code.replace("ABS_", "REL_")] = (value, time.monotonic(), relative)
             elif ev_type == "Key" and code in self.cfg.buttons:
                 name = self.cfg.buttons[code]
-                self._buttons[name] = value != 0
-                if value:
-                    self._pressed.add(name)
+                self.buttons.set(name, value != 0)
 
     def _on_disconnect(self) -> None:
         with self._lock:
             self._raw.clear()
-            self._buttons.clear()
-            self._pressed.clear()
+        self.buttons.clear()
 
     def read(self) -> InputState:
         connected = self.reader.connected
         now = time.monotonic()
         with self._lock:
             raw = dict(self._raw)
-            held = {b for b, down in self._buttons.items() if down} | self._pressed
-            self._pressed = set()
+        held = self.buttons.take()
         axes = {}
         for name, axis in self.cfg.axes.items():
             value, stamp, relative = raw.get(axis.code, (0, now, False))

@@ -182,6 +182,7 @@ class SubMaster:
         self._wake.clear()
         self.updated.clear()
         n = 0
+        arrived: list[tuple[str, int, Message]] = []
         for raw, is_queued, overflow in self._raw:
             with self._lock:
                 items = list(raw)
@@ -205,8 +206,10 @@ class SubMaster:
                 self.recv_ns[topic] = recv_ns
                 self.updated.add(topic)
                 if is_queued:
-                    self._queue.append((topic, recv_ns, msg))
+                    arrived.append((topic, recv_ns, msg))
                 n += 1
+        # Each subscription has its own buffer: merge them so drain() keeps arrival order.
+        self._queue.extend(sorted(arrived, key=lambda item: item[1]))
         return n
 
     def _count_gap(self, topic: str, msg: Message, stats: TopicStats) -> None:

@@ -211,6 +211,22 @@ def test_seq_gaps_are_counted_as_drops(zenoh_loopback, prefix):
     bus.close()
 
 
+def test_drain_keeps_arrival_order_across_topics(zenoh_loopback, prefix):
+    # Subscribed in the opposite order to the sends: a per-subscription order would fail.
+    bus = Bus("p", prefix, zenoh_loopback)
+    sm = SubMaster(bus, [], queued=["b", "a"])
+    pm = PubMaster(bus, ["a", "b"])
+    time.sleep(0.3)
+    for i in range(6):
+        pm.send("a" if i % 2 == 0 else "b", EpisodeControl(action="reset"))
+        time.sleep(0.01)
+    time.sleep(0.3)
+    sm.update()
+    assert [topic for topic, _recv, _msg in sm.drain()] == ["a", "b"] * 3
+    sm.close()
+    bus.close()
+
+
 def test_publisher_does_not_block_on_a_hung_subscriber(zenoh_loopback, prefix):
     """A SIGSTOPped subscriber must not stall a real-time publisher (DROP, not BLOCK)."""
     import signal

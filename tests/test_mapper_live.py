@@ -31,11 +31,14 @@ def test_live_scale_change_and_input_stamps(zenoh_loopback, prefix):
         sent = pm.send("input/keyboard", state)
         while time.monotonic() < deadline:
             sm.update(timeout=0.05)
+            found = None
             for _t, _r, msg in sm.drain():
                 if isinstance(msg, EpisodeControl):
                     controls.append(msg)
                 if isinstance(msg, RobotCommand) and msg.input_stamp_ns == sent.stamp_ns:
-                    return msg
+                    found = msg
+            if found is not None:
+                return found
         raise AssertionError("no command carried the input's stamp")
 
     try:

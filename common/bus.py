@@ -24,6 +24,8 @@ import zenoh
 from teledemo.common.codec import CodecError, Message, decode, encode
 
 MSGPACK = zenoh.Encoding("application/msgpack")
+WAIT_BEFORE_DROP_KEY = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
+WAIT_BEFORE_DROP_US = 10_000
 
 
 class BusConfigError(ValueError):
@@ -36,6 +38,10 @@ def zenoh_config(section: dict | None) -> zenoh.Config:
     Empty means Zenoh's default: peer mode with multicast scouting, no router needed.
     """
     cfg = zenoh.Config()
+    # A DROP put waits this long (µs) for room in the transmit queue before dropping.
+    # Zenoh's 1 ms lost a few states per episode on a loaded 2-core machine; 10 ms lost
+    # none, and a hung subscriber still cannot hold a put for long.
+    cfg.insert_json5(WAIT_BEFORE_DROP_KEY, str(WAIT_BEFORE_DROP_US))
     for key, value in (section or {}).items():
         try:
             cfg.insert_json5(key, json.dumps(value))

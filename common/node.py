@@ -8,13 +8,14 @@ import logging
 import os
 import signal
 import sys
+import threading
 import time
 from typing import TypeVar
 
 from teledemo.common.bus import Bus, BusConfigError, PubMaster
 from teledemo.common.config import ConfigError, LaunchConfig, build, load_launch
 from teledemo.common.rate import Ratekeeper
-from teledemo.schemas import Heartbeat, topics
+from teledemo.schemas import Heartbeat, LogEntry, topics
 
 T = TypeVar("T")
 _PAGE = os.sysconf("SC_PAGE_SIZE")
@@ -30,6 +31,37 @@ def open_bus(name: str, launch: LaunchConfig) -> Bus:
         raise ConfigError(f"{launch.path}: {exc}") from exc
 
 
+class BusLogHandler(logging.Handler):
+    """Publishes this process's log lines on log/<process>, so the logger records them
+    with the episode (Foxglove's Log panel) and the monitor can show them."""
+
+    def __init__(self, bus: Bus, process: str, level: int = logging.INFO):
+        super().__init__(level)
+        self.process = process
+        self.pm = PubMaster(bus, [topics.log_topic(process)])
+        self._sending = threading.local()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if getattr(self._sending, "active", False):
+            return  # a log line from inside the bus itself: do not loop
+        self._sending.active = True
+        try:
+            entry = LogEntry(
+                stamp_ns=int(record.created * 1e9),
+                level=record.levelno,
+                name=self.process,
+                message=record.getMessage(),
+                file=record.pathname,
+                line=record.lineno or 0,
+            )
+            with self.lock:
+                self.pm.send(topics.log_topic(self.process), entry)
+        except Exception:  # logging must never take a process down
+            self.handleError(record)
+        finally:
+            self._sending.active = False
+
+
 class Node:
     """A running process. `running` turns False on SIGTERM or SIGINT; loops check it."""
 
@@ -42,6 +74,8 @@ class Node:
         signal.signal(signal.SIGINT, self._stop)
         self.bus = open_bus(name, launch)
         self.pm = PubMaster(self.bus)
+        self._log_handler = BusLogHandler(self.bus, name)
+        logging.getLogger().addHandler(self._log_handler)
         self._closed = False
         self._next_heartbeat = 0.0
         self._cpu_mark = (time.monotonic(), time.process_time())
@@ -79,6 +113,7 @@ class Node:
     def close(self) -> None:
         if not self._closed:
             self._closed = True
+            logging.getLogger().removeHandler(self._log_handler)
             self.bus.close()
 
     def __enter__(self) -> Node:

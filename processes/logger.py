@@ -2,19 +2,28 @@
 
 Between an episode's start and stop it writes each message with log time = receive time,
 publish time = the source's stamp_ns and sequence = seq, in Foxglove-decodable channels
-(schemas/recorded.py). The file is `episode_NNNNNN.mcap.part` while open, and is renamed
-to `episode_NNNNNN.mcap` once finished and fsynced. Stopping only writes the last chunk
-and the summary, so the next episode can start at once.
+(schemas/recorded.py). Episode metadata and the sync report (common/sync.py) go into MCAP
+metadata records.
+
+Crash safety: the file is `episode_NNNNNN.mcap.part` while open. Every `flush_interval_s`
+the open chunk is closed, written and fsynced, so a SIGKILL or a power cut loses at most
+that much; `teledemo recover` turns what is on disk into a valid episode. A finished
+episode is fsynced and renamed to `episode_NNNNNN.mcap`. A write error (a full disk)
+stops the episode, keeps what was written as `episode_NNNNNN.mcap.<reason>.part`, and
+the logger stays up. Stopping only writes the last chunk and the summary, so the next
+episode can start at once.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import errno
+import fcntl
 import json
 import os
 import re
+import signal
 import socket
-import struct
 import time
 from pathlib import Path
 
@@ -23,17 +32,23 @@ from mcap.writer import CompressionType, Writer
 from teledemo.common import node as node_lib
 from teledemo.common.bus import SubMaster, TopicStats
 from teledemo.common.codec import Message
+from teledemo.common.config import LaunchConfig
+from teledemo.common.sync import SyncThresholds, sync_report
 from teledemo.schemas import (
     SCHEMA_VERSION,
     CameraFrame,
     EpisodeControl,
     EpisodeStatus,
+    RobotState,
     RobotStatus,
     recorded,
     topics,
 )
 
-EPISODE_RE = re.compile(r"^episode_(\d{6})\.mcap(\.part)?$")
+EPISODE_RE = re.compile(r"^episode_(\d{6})\.mcap(?:(?:\.([a-z-]+))?\.part)?$")
+"""episode_NNNNNN.mcap (finished), .mcap.part (open or unfinished) and .mcap.REASON.part
+(stopped by a write error: disk-full, write-error)."""
+DISK_FULL = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 
 
 @dataclasses.dataclass
@@ -45,22 +60,56 @@ class LoggerConfig:
     max_episodes: int = 0
     """Refuse to start an episode once this many are saved in this run; 0 is no limit."""
     chunk_size: int = 1 << 20
-    """MCAP chunk size. The open chunk lives in memory until it is full, so a killed
-    logger loses at most this much of the open episode (1 MiB: about 0.3 s of two
-    cameras); crash recovery proper comes with `teledemo recover`."""
+    """Largest MCAP chunk. The open chunk lives in memory, so it is also closed every
+    flush_interval_s."""
     flush_interval_s: float = 0.5
-    """How often written chunks are pushed from Python's buffer to the OS."""
+    """How often the open chunk is closed, written and fsynced: what a SIGKILL or a power
+    cut can lose of the open episode at most."""
     status_interval_s: float = 1.0
     late_window_s: float = 0.3
     """After a stop, how long messages captured before it are still taken into the
     episode (frames on their way from a camera running behind)."""
+    sync: SyncThresholds = dataclasses.field(default_factory=SyncThresholds)
+    """When the sync report flags an episode for review."""
 
 
 CONFIG_CLASS = LoggerConfig
 
 
-def episode_name(index: int, part: bool = False) -> str:
-    return f"episode_{index:06d}.mcap" + (".part" if part else "")
+def episode_name(index: int, part: bool = False, reason: str = "") -> str:
+    return (
+        f"episode_{index:06d}.mcap" + (f".{reason}" if reason else "") + (".part" if part else "")
+    )
+
+
+def unfinished_episodes(data_dir: Path) -> list[Path]:
+    """Episode files that were never finished: open ones, crashed ones, stopped ones."""
+    return sorted(
+        p for p in data_dir.glob("episode_*.part") if (m := EPISODE_RE.match(p.name)) and m
+    )
+
+
+def expected_rates(launch: LaunchConfig) -> dict[str, float]:
+    """The rate each camera and the robot state should have, from launch.yaml."""
+    rates = {}
+    for spec in launch.processes:
+        section = launch.section(spec.name)
+        if spec.module == "cameras":
+            for cam in section.get("cameras") or []:
+                if isinstance(cam, dict) and "name" in cam:
+                    rates[topics.camera_topic(cam["name"])] = float(cam.get("rate_hz", 30))
+        elif spec.module == "sim_robot":
+            rates[topics.ROBOT_STATE] = float(section.get("rate_hz", 30))
+    return rates
+
+
+class WriteError(Exception):
+    """The episode file cannot be written (full disk, I/O error): stop it, keep it."""
+
+    def __init__(self, episode: Episode, exc: OSError):
+        self.episode = episode
+        self.reason = "disk-full" if exc.errno in DISK_FULL else "write-error"
+        super().__init__(f"{exc.strerror or exc} ({self.reason})")
 
 
 def next_index(data_dir: Path) -> int:
@@ -81,6 +130,7 @@ class Episode:
                 break
             except FileExistsError:
                 index += 1
+        fcntl.flock(fd, fcntl.LOCK_EX)  # `teledemo recover` leaves a file being written alone
         self.index = index
         self.part_path = part
         self.final_path = data_dir / episode_name(index)
@@ -101,108 +151,156 @@ class Episode:
         self.write_errors: dict[str, int] = {}
         self.counts: dict[str, int] = {}
         self.cameras: dict[str, dict] = {}
+        self.streams: dict[str, tuple[list[int], list[int]]] = {}
+        """Capture stamps and seqs of the cameras and the robot state, for the sync report."""
+        self.failed: WriteError | None = None
         self.writer = Writer(self.file, chunk_size=chunk_size, compression=CompressionType.LZ4)
-        self.writer.start(profile="", library="teledemo")
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
+        self._guard(lambda: self.writer.start(profile="", library="teledemo"))
 
-    def _channel(self, topic: str, msg: Message) -> int:
-        channel = self._channels.get(topic)
-        if channel is not None:
-            return channel
-        if isinstance(msg, CameraFrame):
-            schema_key = recorded.IMAGE_SCHEMA.name
-            if schema_key not in self._schemas:
-                self._schemas[schema_key] = self.writer.register_schema(
-                    name=recorded.IMAGE_SCHEMA.name,
-                    encoding=recorded.IMAGE_SCHEMA.encoding,
-                    data=recorded.IMAGE_SCHEMA.data,
-                )
-            encoding = "protobuf"
-        else:
-            schema_key = f"teledemo.{msg.SCHEMA}"
-            if schema_key not in self._schemas:
-                self._schemas[schema_key] = self.writer.register_schema(
-                    name=schema_key, encoding="jsonschema", data=recorded.json_schema(type(msg))
-                )
-            encoding = recorded.JSON_ENCODING
-        channel = self.writer.register_channel(
-            topic=recorded.mcap_topic(topic),
-            message_encoding=encoding,
-            schema_id=self._schemas[schema_key],
-            metadata={"src": msg.src, "teledemo_schema": msg.SCHEMA, "version": str(msg.VERSION)},
-        )
-        self._channels[topic] = channel
-        return channel
+    def _guard(self, write) -> None:
+        """Run a write; an OSError (a full disk) becomes a WriteError for this episode."""
+        try:
+            write()
+        except OSError as exc:
+            raise WriteError(self, exc) from exc
 
-    def write(self, topic: str, recv_ns: int, msg: Message) -> None:
-        channel = self._channel(topic, msg)
-        if isinstance(msg, CameraFrame):
-            data = recorded.image_message(msg)
-            if msg.camera not in self.cameras:
-                fx, fy, cx, cy = (float(v) for v in msg.intrinsics)
-                self.cameras[msg.camera] = {
-                    "topic": recorded.mcap_topic(topic),
-                    "width": msg.width,
-                    "height": msg.height,
-                    "fx": fx,
-                    "fy": fy,
-                    "cx": cx,
-                    "cy": cy,
-                }
-        else:
-            data = recorded.to_json(msg)
-        self.writer.add_message(
-            channel_id=channel,
-            log_time=recv_ns,
-            publish_time=msg.stamp_ns,
-            data=data,
-            sequence=msg.seq & 0xFFFFFFFF,
-        )
-        self.counts[topic] = self.counts.get(topic, 0) + 1
-
-    def flush(self) -> None:
-        self.file.flush()
-
-    def finish(self, drops: dict[str, int]) -> Path:
-        end_ns = self.end_ns or time.time_ns()
-        meta = {
+    def start_metadata(self) -> dict[str, str]:
+        """What is known at the start: written at once, so a crashed episode keeps it."""
+        return {
             "index": str(self.index),
             "task": self.task,
-            "success": {True: "true", False: "false", None: "unknown"}[self.success],
-            "success_source": self.success_source or "none",
             "scene_seed": str(self.scene_seed),
             "start_time_ns": str(self.start_ns),
-            "end_time_ns": str(end_ns),
-            # The operator's start and stop as stamped at their source: messages are taken
-            # in by receive time from the start, and by capture stamp up to the stop.
             "start_stamp_ns": str(self.start_stamp_ns),
-            "stop_stamp_ns": str(self.stop_stamp_ns),
-            "duration_s": f"{(end_ns - self.start_ns) / 1e9:.3f}",
             "schema_version": str(SCHEMA_VERSION),
-            "message_counts": json.dumps(self.counts, sort_keys=True),
-            "dropped": json.dumps(drops, sort_keys=True),
-            "write_errors": json.dumps(self.write_errors, sort_keys=True),
-            "cameras": json.dumps(self.cameras, sort_keys=True),
-            "ended_by": self.ended_by,
             "host": socket.gethostname(),
             **self.rig,
         }
-        self.writer.add_metadata("episode", meta)
-        self.writer.finish()
-        self.file.flush()
-        os.fsync(self.file.fileno())
-        self.file.close()
-        os.rename(self.part_path, self.final_path)
-        dir_fd = os.open(self.final_path.parent, os.O_RDONLY)
+
+    def begin(self) -> None:
+        self._guard(lambda: self.writer.add_metadata("episode_start", self.start_metadata()))
+        self.flush()
+
+    def _channel(self, record: recorded.Record, msg: Message) -> int:
+        channel = self._channels.get(record.topic)
+        if channel is not None:
+            return channel
+        schema = record.schema
+        if schema.name not in self._schemas:
+            self._schemas[schema.name] = self.writer.register_schema(
+                name=schema.name, encoding=schema.encoding, data=schema.data
+            )
+        src = "rig" if record.topic == recorded.LOG_TOPIC else msg.src
+        channel = self.writer.register_channel(
+            topic=record.topic,
+            message_encoding=record.message_encoding,
+            schema_id=self._schemas[schema.name],
+            metadata={"src": src, "teledemo_schema": msg.SCHEMA, "version": str(msg.VERSION)},
+        )
+        self._channels[record.topic] = channel
+        return channel
+
+    def write(self, topic: str, recv_ns: int, msg: Message) -> None:
+        """Raises WriteError when the file cannot take it; ValueError and kin for a
+        message that cannot be recorded."""
+        out = recorded.records(topic, msg)
+        if isinstance(msg, CameraFrame) and msg.camera not in self.cameras:
+            fx, fy, cx, cy = (float(v) for v in msg.intrinsics)
+            self.cameras[msg.camera] = {
+                "topic": recorded.mcap_topic(topic),
+                "width": msg.width,
+                "height": msg.height,
+                "fx": fx,
+                "fy": fy,
+                "cx": cx,
+                "cy": cy,
+            }
         try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
+            for record in out:
+                self.writer.add_message(
+                    channel_id=self._channel(record, msg),
+                    log_time=recv_ns,
+                    publish_time=msg.stamp_ns,
+                    data=record.data,
+                    sequence=msg.seq & 0xFFFFFFFF,
+                )
+                self.counts[record.topic] = self.counts.get(record.topic, 0) + 1
+        except OSError as exc:
+            raise WriteError(self, exc) from exc
+        if isinstance(msg, (CameraFrame, RobotState)):
+            stamps, seqs = self.streams.setdefault(topic, ([], []))
+            stamps.append(msg.stamp_ns)
+            seqs.append(msg.seq)
+
+    def flush(self) -> None:
+        """Close the open chunk and put it on the disk: a crash loses nothing before this."""
+
+        def flush() -> None:
+            self.writer.flush()
+            os.fdatasync(self.file.fileno())
+
+        self._guard(flush)
+
+    def metadata(self, drops: dict[str, int], thresholds: SyncThresholds, rates: dict) -> dict:
+        end_ns = self.end_ns or time.time_ns()
+        cameras = sorted(t for t in self.streams if t != topics.ROBOT_STATE)
+        sync, flags = sync_report(self.streams, cameras, topics.ROBOT_STATE, thresholds, rates)
+        return {
+            **self.start_metadata(),
+            "success": {True: "true", False: "false", None: "unknown"}[self.success],
+            "success_source": self.success_source or "none",
+            "end_time_ns": str(end_ns),
+            # The operator's start and stop as stamped at their source: an episode holds the
+            # messages captured between them (start_stamp_ns is in episode_start).
+            "stop_stamp_ns": str(self.stop_stamp_ns),
+            "duration_s": f"{(end_ns - self.start_ns) / 1e9:.3f}",
+            "message_counts": json.dumps(self.counts, sort_keys=True),  # per MCAP topic
+            "dropped": json.dumps(drops, sort_keys=True),
+            "write_errors": json.dumps(self.write_errors, sort_keys=True),
+            "cameras": json.dumps(self.cameras, sort_keys=True),
+            "sync": json.dumps(sync, sort_keys=True),
+            "flagged": "true" if flags else "false",
+            "flag_reasons": json.dumps(flags),
+            "ended_by": self.ended_by,
+        }
+
+    def finish(self, meta: dict[str, str]) -> Path:
+        def finish() -> None:
+            self.writer.add_metadata("episode", meta)
+            self.writer.finish()
+            self.file.flush()
+            os.fsync(self.file.fileno())
+            self.file.close()
+            os.rename(self.part_path, self.final_path)
+            dir_fd = os.open(self.final_path.parent, os.O_RDONLY)
+            try:
+                os.fsync(dir_fd)
+            finally:
+                os.close(dir_fd)
+
+        self._guard(finish)
         return self.final_path
 
+    def abandon(self, reason: str) -> Path:
+        """After a write error: close what is on disk and rename it so it is marked."""
+        try:
+            self.file.close()
+        except OSError:
+            pass  # the buffered tail could not be written: the disk said why already
+        marked = self.part_path.with_name(episode_name(self.index, part=True, reason=reason))
+        try:
+            os.rename(self.part_path, marked)
+        except OSError:
+            return self.part_path
+        return marked
+
     def discard(self) -> None:
-        self.file.close()
+        try:
+            self.file.close()
+        except OSError:
+            pass
         self.part_path.unlink(missing_ok=True)
 
     @property
@@ -229,12 +327,15 @@ class Recorder:
         self.closing: list[Episode] = []
         self.scene: RobotStatus | None = None  # the driver's latest: seed, task success
         self.kept = 0  # episodes saved in this run (discarded ones do not count)
-        unfinished = sorted(p.name for p in self.data_dir.glob("episode_*.mcap.part"))
+        self.rates = expected_rates(node.launch)
+        unfinished = [p.name for p in unfinished_episodes(self.data_dir)]
         if unfinished:
             node.log.warning(
-                "unfinished episodes in %s (kept, not overwritten): %s",
+                "unfinished episodes in %s (kept, not overwritten): %s; "
+                "turn them into episodes with: teledemo recover %s",
                 self.data_dir,
                 ", ".join(unfinished),
+                self.data_dir,
             )
 
     def status(self, state: str, message: str = "", **kw: object) -> None:
@@ -266,14 +367,23 @@ class Recorder:
                 return
             task = ctl.task or self.node.launch.rig.task
             try:
-                self.episode = Episode(self.data_dir, task, self.rig_meta, self.cfg.chunk_size)
+                ep = Episode(self.data_dir, task, self.rig_meta, self.cfg.chunk_size)
             except OSError as exc:
                 self.status("error", f"cannot create an episode in {self.data_dir}: {exc}")
                 return
-            self.episode.drops_at_start = self._drops()
-            self.episode.scene_seed = self.scene.scene_seed if self.scene else -1
-            self.episode.start_stamp_ns = ctl.stamp_ns
-            self.node.log.info("recording episode %d: %s", self.episode.index, task)
+            except WriteError as exc:
+                self.fail(exc)
+                return
+            ep.drops_at_start = self._drops()
+            ep.scene_seed = self.scene.scene_seed if self.scene else -1
+            ep.start_stamp_ns = ctl.stamp_ns
+            self.episode = ep
+            try:
+                ep.begin()
+            except WriteError as exc:
+                self.fail(exc)
+                return
+            self.node.log.info("recording episode %d: %s", ep.index, task)
             self.status("recording")
             return
         target = self.episode or (self.closing[-1] if self.closing and action == "label" else None)
@@ -319,13 +429,19 @@ class Recorder:
 
     def finish(self, ep: Episode) -> None:
         t0 = time.perf_counter()
+        meta = ep.metadata({t: n for t, n in ep.drops.items() if n}, self.cfg.sync, self.rates)
         try:
-            path = ep.finish({t: n for t, n in ep.drops.items() if n})
-        except OSError as exc:
-            self.node.log.error("episode %d could not be finished: %s", ep.index, exc)
-            self.status("error", f"episode {ep.index} not finished, kept as {ep.part_path}: {exc}")
+            path = ep.finish(meta)
+        except WriteError as exc:
+            self.fail(exc)
             return
         finalize_ms = (time.perf_counter() - t0) * 1000
+        if meta["flagged"] == "true":
+            self.node.log.warning(
+                "episode %d flagged for review: %s",
+                ep.index,
+                "; ".join(json.loads(meta["flag_reasons"])),
+            )
         self.kept += 1
         self.node.log.info(
             "saved episode %d: %s (%.1f s, finalized in %.1f ms)",
@@ -343,6 +459,33 @@ class Recorder:
             finalize_ms=finalize_ms,
         )
 
+    def fail(self, err: WriteError) -> None:
+        """A write error: stop that episode, keep what is on disk, marked, and stay up."""
+        ep = err.episode
+        if self.episode is ep:
+            self.episode = None
+        if ep in self.closing:
+            self.closing.remove(ep)
+        path = ep.abandon(err.reason)
+        self.node.log.error(
+            "episode %d stopped: cannot write %s: %s. What was written is kept as %s; "
+            "free space, then `teledemo recover %s`",
+            ep.index, ep.part_path, err, path, path,
+        )  # fmt: skip
+        self.status(
+            "error",
+            f"episode {ep.index} stopped by a write error: {err}; kept as {path}",
+            episode_index=ep.index,
+            path=str(path),
+        )
+
+    def flush(self) -> None:
+        for ep in [e for e in (self.episode, *self.closing) if e]:
+            try:
+                ep.flush()
+            except WriteError as exc:
+                self.fail(exc)
+
     def dispatch(self, topic: str, recv_ns: int, msg: Message) -> None:
         """Record a message; handle it too if it is an episode control event. The event
         itself goes into the episode it opens or closes."""
@@ -359,6 +502,8 @@ class Recorder:
 
     def record(self, topic: str, recv_ns: int, msg: Message) -> None:
         target = self.episode
+        if target is not None and msg.stamp_ns < target.start_stamp_ns:
+            target = None  # captured before the start (a camera's backlog): not this episode
         for ep in self.closing:  # captured before that episode's stop: it belongs there
             if msg.stamp_ns <= ep.stop_stamp_ns:
                 target = ep
@@ -367,7 +512,9 @@ class Recorder:
             return
         try:
             target.write(topic, recv_ns, msg)
-        except (ValueError, TypeError, OverflowError, struct.error) as exc:
+        except WriteError as exc:
+            self.fail(exc)
+        except Exception as exc:  # a message we cannot convert must not stop the recording
             target.write_errors[topic] = target.write_errors.get(topic, 0) + 1
             if target.write_errors[topic] == 1:
                 self.node.log.warning("%s: message not recordable, dropped: %s", topic, exc)
@@ -381,6 +528,9 @@ class Recorder:
 
 def main(argv: list[str] | None = None) -> None:
     node, cfg = node_lib.start("logger", LoggerConfig, argv)
+    # Past a file size limit the kernel sends SIGXFSZ, which kills by default: take the
+    # EFBIG error instead, like a full disk.
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     with node:  # closes the bus on any exit, exceptions included
         sm = SubMaster(node.bus, [], queued=["**"])
         rec = Recorder(node, cfg, sm)
@@ -393,8 +543,8 @@ def main(argv: list[str] | None = None) -> None:
                     rec.dispatch(topic, recv_ns, msg)
                 rec.finish_due()
                 now = time.monotonic()
-                if rec.episode and now >= next_flush:
-                    rec.episode.flush()
+                if now >= next_flush:
+                    rec.flush()
                     next_flush = now + cfg.flush_interval_s
                 if now >= next_status:
                     rec.status("recording" if rec.episode else "idle")

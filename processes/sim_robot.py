@@ -22,7 +22,7 @@ from teledemo.common import node as node_lib
 from teledemo.common.codec import Message
 from teledemo.processes import robot_driver
 from teledemo.processes.sim_model import load_model
-from teledemo.schemas import RobotCommand, RobotState, SimState, topics
+from teledemo.schemas import RobotCommand, RobotState, SceneFrames, SimState, topics
 
 ARM_JOINTS = ["waist", "shoulder", "elbow", "forearm_roll", "wrist_pitch", "wrist_roll"]
 
@@ -88,6 +88,10 @@ class MujocoScene:
         self.robot_type = cfg.robot_type
         self.rate_hz = cfg.rate_hz
         self.hits: collections.Counter[str] = collections.Counter()
+        self.body_names = [
+            mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_BODY, i) or f"body{i}"
+            for i in range(1, self.model.nbody)
+        ]
 
     @property
     def sim_time(self) -> float:
@@ -104,7 +108,12 @@ class MujocoScene:
             mocap_pos=d.mocap_pos.copy().ravel(),
             mocap_quat=d.mocap_quat.copy().ravel(),
         )
-        return [(topics.SIM_STATE, sim)]
+        frames = SceneFrames(
+            stamp_ns=stamp_ns,
+            names=self.body_names,
+            poses=np.hstack([d.xpos[1:], d.xquat[1:]]),
+        )
+        return [(topics.SIM_STATE, sim), (topics.SCENE_FRAMES, frames)]
 
 
 class ArmSim(MujocoScene):

@@ -9,10 +9,12 @@ from teledemo.schemas.messages import (
     EStop,
     Heartbeat,
     InputState,
+    LogEntry,
     MapperParams,
     RobotCommand,
     RobotState,
     RobotStatus,
+    SceneFrames,
     SimState,
 )
 
@@ -28,10 +30,12 @@ __all__ = [
     "EpisodeStatus",
     "Heartbeat",
     "InputState",
+    "LogEntry",
     "MapperParams",
     "RobotCommand",
     "RobotState",
     "RobotStatus",
+    "SceneFrames",
     "SimState",
     "topics",
 ]

@@ -187,6 +187,44 @@ class SimState(Message):
 
 @register
 @dataclasses.dataclass(kw_only=True)
+class SceneFrames(Message):
+    """Where each body of the scene is, stamped like the robot state it goes with, so a
+    3D view can show the robot move (the logger writes it as foxglove.FrameTransforms).
+    poses: one row [x, y, z, qw, qx, qy, qz] per name, in the `parent` frame.
+    """
+
+    SCHEMA = "scene_frames"
+    VERSION = 1
+
+    parent: str = "world"
+    names: list[str]
+    poses: np.ndarray
+
+    def check(self) -> str | None:
+        if self.poses.dtype.kind not in "fiu" or self.poses.shape != (len(self.names), 7):
+            return f"poses must be {len(self.names)} x 7 numbers, got {self.poses.shape}"
+        return None
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class LogEntry(Message):
+    """One log line of a process (on log/<process>), so episodes keep the rig's logs.
+    level is Python's: 10 debug, 20 info, 30 warning, 40 error, 50 critical.
+    """
+
+    SCHEMA = "log_entry"
+    VERSION = 1
+
+    level: int
+    name: str
+    message: str
+    file: str = ""
+    line: int = 0
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
 class CameraFrame(Message):
     """One JPEG frame. stamp_ns is the capture time (for sim: the sim state's stamp).
 

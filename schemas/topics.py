@@ -5,6 +5,7 @@ ROBOT_STATE = "robot/state"
 ROBOT_STATUS = "robot/status"
 ROBOT_ESTOP = "robot/estop"
 SIM_STATE = "sim/state"
+SCENE_FRAMES = "scene/frames"
 EPISODE_CONTROL = "episode/control"
 EPISODE_STATUS = "episode/status"
 MAPPER_PARAMS = "mapper/params"
@@ -25,3 +26,7 @@ def camera_health_topic(camera: str) -> str:
 
 def heartbeat_topic(process: str) -> str:
     return f"heartbeat/{process}"
+
+
+def log_topic(process: str) -> str:
+    return f"log/{process}"

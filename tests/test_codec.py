@@ -18,10 +18,12 @@ from teledemo.schemas import (
     EStop,
     Heartbeat,
     InputState,
+    LogEntry,
     MapperParams,
     RobotCommand,
     RobotState,
     RobotStatus,
+    SceneFrames,
     SimState,
 )
 
@@ -62,6 +64,8 @@ SAMPLES = [
         objects={"cube": [0.4, 0.0, 0.02]},
     ),
     EStop(engaged=True, reason="test"),
+    SceneFrames(names=["base", "cube"], poses=np.arange(14, dtype=np.float64).reshape(2, 7)),
+    LogEntry(level=30, name="sim_robot", message="no command: holding", file="x.py", line=3),
     CameraHealth(
         camera="front", source="sim", state="streaming", rate_hz=30.0, frames=9, dropped=0
     ),

@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import jsonschema
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -32,7 +33,12 @@ EXPECTED_TOPICS = {
     "/episode/control",
     "/episode/status",
     "/heartbeat/sim_robot",
+    "/robot/joint_states",
+    "/robot/ee_pose",
+    "/tf",
+    "/log",
 }
+LAYOUT = Path(__file__).resolve().parent.parent / "tools" / "layouts" / "default_rig.json"
 
 
 def launch_cmd(data: Path, zenoh_section: dict, prefix: str, *extra: str) -> list[str]:
@@ -49,23 +55,21 @@ def launch_cmd(data: Path, zenoh_section: dict, prefix: str, *extra: str) -> lis
 def read_episode(path: Path) -> dict:
     """Every message of an episode, decoded, per topic, plus metadata."""
     out: dict = {"topics": {}, "metadata": {}}
+    decoders = DecoderFactory()  # per file: it caches decoders by schema id
     with open(path, "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        reader = make_reader(f)
         out["metadata"] = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         for schema, channel, message in reader.iter_messages():
             if channel.message_encoding == "json":
                 body = json.loads(message.data)
+                assert schema.encoding == "jsonschema"
+                # Decodes with its declared schema, as Foxglove would.
+                jsonschema.validate(body, json.loads(schema.data))
             else:
-                body = reader_decode(schema, message)
+                assert channel.message_encoding == "protobuf" and schema.encoding == "protobuf"
+                body = decoders.decoder_for("protobuf", schema)(message.data)
             out["topics"].setdefault(channel.topic, []).append((message, body))
     return out
-
-
-_decoders = DecoderFactory()
-
-
-def reader_decode(schema, message):
-    return _decoders.decoder_for("protobuf", schema)(message.data)
 
 
 @pytest.fixture(scope="module")
@@ -155,6 +159,62 @@ def test_robot_state_and_commands_show_the_arm_moved(recorded):
         assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
 
 
+def test_foxglove_3d_channels_follow_the_robot(recorded):
+    for ep in recorded["episodes"]:
+        states = [body for _, body in ep["topics"]["/robot/state"]]
+        joints = [body for _, body in ep["topics"]["/robot/joint_states"]]
+        poses = [body for _, body in ep["topics"]["/robot/ee_pose"]]
+        assert len(joints) == len(poses) == len(states)
+        assert [j.name for j in joints[-1].joints] == states[-1]["joint_names"]
+        assert [j.position for j in joints[-1].joints] == pytest.approx(states[-1]["joint_pos"][:6])
+        last = poses[-1].pose.position
+        assert [last.x, last.y, last.z] == pytest.approx(states[-1]["ee_pos"])
+        assert poses[-1].frame_id == "world"
+        tf = [body for _, body in ep["topics"]["/tf"]]
+        children = {t.child_frame_id: t for t in tf[-1].transforms}
+        assert {"hand", "cube", "bin"} <= set(children)
+        assert all(t.parent_frame_id == "world" for t in tf[-1].transforms)
+        lifted = [t.transforms[0] for t in tf]  # the frames move as the arm does
+        assert len({round(t.translation.z, 4) for t in tf for t in t.transforms}) > 10, lifted[:1]
+        logs = [body for _, body in ep["topics"]["/log"]]
+        assert any("recording episode" in log.message and log.name == "logger" for log in logs)
+
+
+def test_layout_names_only_recorded_topics(recorded):
+    layout = json.loads(LAYOUT.read_text())
+    assert set(layout["configById"]) == set(
+        re.findall(r'"(\w+![\w]+)"', json.dumps(layout["layout"]))
+    )
+    topics = set(recorded["episodes"][0]["topics"])
+    named = set()
+    for config in layout["configById"].values():
+        for key in ("topicToRender", "topicPath"):
+            if key in config:
+                named.add(config[key].split(".")[0])
+        if "imageMode" in config and "imageTopic" in config["imageMode"]:
+            named.add(config["imageMode"]["imageTopic"])
+        for path in config.get("paths", []):
+            named.add(re.match(r"(/[\w/]+)", path["value"]).group(1))
+        named |= {t for t in config.get("topics", {}) if t.startswith("/")}
+    named.discard("/input/keyboard")  # plotted for keyboard rigs; this run was scripted
+    assert named and named <= topics, named - topics
+
+
+def test_sync_report_is_clean_for_the_sim(recorded):
+    for ep in recorded["episodes"]:
+        meta = ep["metadata"]["episode"]
+        sync = json.loads(meta["sync"])
+        for cam in CAMERAS:
+            report = sync[f"camera/{cam}"]
+            assert report["frames"] == len(ep["topics"][f"/camera/{cam}"])
+            assert report["skew_p99_ms"] <= 1.0  # a sim frame has its state's exact stamp
+            assert report["outside_state_span"] <= 3  # the first frames, from before start
+            assert 27 < report["rate_hz"] < 33
+        assert sync["robot/state"]["frames"] == len(ep["topics"]["/robot/state"])
+        assert meta["flagged"] in ("true", "false")
+        assert (meta["flagged"] == "true") == bool(json.loads(meta["flag_reasons"]))
+
+
 def test_metadata_is_right(recorded):
     for index, ep in enumerate(recorded["episodes"]):
         meta = ep["metadata"]["episode"]
@@ -165,7 +225,7 @@ def test_metadata_is_right(recorded):
         assert meta["robot_type"] == "teledemo_sim_arm"
         assert meta["ended_by"] == "stop"
         counts = json.loads(meta["message_counts"])
-        assert counts == {t.lstrip("/"): len(v) for t, v in ep["topics"].items()}
+        assert counts == {t: len(v) for t, v in ep["topics"].items()}
         assert 1.0 < float(meta["duration_s"]) < 30.0
 
 
@@ -179,6 +239,12 @@ def test_inspect_json_agrees(recorded):
     )
     infos = json.loads(out.stdout)["episodes"]
     assert len(infos) == 2
+    summary = json.loads(out.stdout)["summary"]
+    assert summary["episodes"] == 2 and summary["success_ratio"] == 1.0
+    assert summary["tasks"] == {
+        "pick up the red cube": {"episodes": 2, "success": 2, "failure": 0, "unknown": 0}
+    }
+    assert summary["total_duration_s"] == pytest.approx(sum(i["duration_s"] for i in infos))
     for info, ep in zip(infos, recorded["episodes"], strict=True):
         assert {t: v["count"] for t, v in info["topics"].items()} == {
             t: len(v) for t, v in ep["topics"].items()
@@ -305,10 +371,27 @@ def test_inspect_draws_a_contact_sheet(recorded, tmp_path):
     out = tmp_path / "sheet.png"
     subprocess.run(
         [sys.executable, "-m", "teledemo.tools.cli", "inspect", str(recorded["files"][0]),
-         "--contact-sheet", str(out)],
+         "--contact-sheet", str(out), "--no-report"],
         capture_output=True, text=True, timeout=60, check=True,
     )  # fmt: skip
     sheet = cv2.imread(str(out))
     assert sheet.shape == (2 * 240, 6 * 320, 3)  # a row per camera, six moments each
     top, bottom = sheet[:240].astype(float), sheet[240:].astype(float)
     assert np.abs(top - bottom).mean() > 10  # two different cameras, not one twice
+
+
+def test_inspect_writes_a_readable_png_report(recorded, tmp_path):
+    import cv2
+
+    out = tmp_path / "report.png"
+    run = subprocess.run(
+        [sys.executable, "-m", "teledemo.tools.cli", "inspect", str(recorded["files"][0]),
+         "--report", str(out)],
+        capture_output=True, text=True, timeout=120, check=True,
+    )  # fmt: skip
+    assert "sync:" in run.stdout and "camera/front" in run.stdout
+    report = cv2.imread(str(out))
+    assert report is not None and report.shape[1] >= 1000 and report.shape[0] >= 900
+    # Plots (mostly white), camera frames (coloured), the sync text: not one flat picture.
+    rows = report.reshape(report.shape[0], -1).std(axis=1)
+    assert (rows > 40).mean() > 0.2

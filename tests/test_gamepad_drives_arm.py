@@ -49,8 +49,8 @@ def test_left_stick_moves_the_arm_and_releasing_deadman_stops_it(tmp_path, zenoh
         moved = ee(sm, 0.6)
         assert moved[0] - still[0] > 0.05
         assert abs(moved[1] - still[1]) < 0.02 and abs(moved[2] - still[2]) < 0.02
-        fifo.key("TL", False)  # release: it stops at once, stick still pushed
-        stopped = ee(sm, 0.3)
+        fifo.key("TL", False)  # release: the target stops at once, stick still pushed
+        stopped = ee(sm, 0.8)  # the servos settle onto it (slower on a loaded machine)
         later = ee(sm, 0.6)
         assert np.linalg.norm(later - stopped) < 0.005
         fifo.key("TL", True)

@@ -16,19 +16,22 @@ from teledemo.schemas import CameraFrame, EpisodeControl, EpisodeStatus, topics
 from .conftest import process_cmd, zenoh_override
 
 
-@pytest.fixture
-def logger(tmp_path, zenoh_loopback, prefix):
-    (tmp_path / "episode_000004.mcap").write_bytes(b"")  # an earlier run's last episode
+def start_logger(data: Path, zenoh_section: dict, prefix: str, *sets: str, **popen):
+    """A real logger process on the test's bus, up and answering; and a tester's bus.
+    Its log goes to data/logger.log (a pipe nobody reads could fill and block it)."""
+    log = open(data / "logger.log", "a")  # noqa: SIM115 (the child keeps it)
     proc = subprocess.Popen(
         process_cmd(
             "logger",
             "--set", f"rig.prefix={prefix}",
-            "--set", f"data_dir={tmp_path}",
-            "--set", "logger.max_episodes=3",
-            "--set", zenoh_override(zenoh_loopback),
-        )
+            "--set", f"data_dir={data}",
+            "--set", zenoh_override(zenoh_section),
+            *sets,
+        ),
+        stderr=log, **popen,
     )  # fmt: skip
-    bus = Bus("tester", prefix, zenoh_loopback)
+    log.close()
+    bus = Bus("tester", prefix, zenoh_section)
     sm = SubMaster(bus, [topics.EPISODE_STATUS], queued=[topics.EPISODE_STATUS])
     pm = PubMaster(bus)
     deadline = time.monotonic() + 30
@@ -36,10 +39,26 @@ def logger(tmp_path, zenoh_loopback, prefix):
         assert time.monotonic() < deadline and proc.poll() is None, "logger did not come up"
         sm.update(timeout=0.1)
     sm.drain()
-    yield pm, sm, tmp_path
-    proc.terminate()
+    return proc, bus, pm, sm
+
+
+def stop_logger(proc: subprocess.Popen, bus: Bus, data: Path) -> str:
+    """Its log lines."""
+    if proc.poll() is None:
+        proc.terminate()
     proc.wait(timeout=20)
     bus.close()
+    return (data / "logger.log").read_text()
+
+
+@pytest.fixture
+def logger(tmp_path, zenoh_loopback, prefix):
+    (tmp_path / "episode_000004.mcap").write_bytes(b"")  # an earlier run's last episode
+    proc, bus, pm, sm = start_logger(
+        tmp_path, zenoh_loopback, prefix, "--set", "logger.max_episodes=3"
+    )
+    yield pm, sm, tmp_path
+    stop_logger(proc, bus, tmp_path)
 
 
 def wait_status(
@@ -162,3 +181,30 @@ def test_episode_command_controls_the_logger_and_relabels(logger, zenoh_loopback
     assert json.loads(meta["message_counts"])
     out = episode("stop")
     assert out.returncode == 1 and "no episode is recording" in out.stderr
+
+
+def test_two_loggers_on_one_folder_never_share_an_index(tmp_path, zenoh_loopback, prefix):
+    first = start_logger(tmp_path, zenoh_loopback, prefix)
+    second = start_logger(tmp_path, zenoh_loopback, prefix, "--name", "logger2")
+    _proc, _bus, pm, sm = first
+    try:
+        for _ in range(3):  # both loggers hear every start: each must take its own index
+            pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
+            recording = set()
+            deadline = time.monotonic() + 10
+            while len(recording) < 2 and time.monotonic() < deadline:
+                sm.update(timeout=0.05)
+                recording |= {
+                    (m.src, m.episode_index) for _t, _r, m in sm.drain() if m.state == "recording"
+                }
+            assert len({index for _src, index in recording}) == 2, recording
+            pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop"))
+            time.sleep(0.5)
+    finally:
+        stop_logger(*second[:2], tmp_path)
+        stop_logger(*first[:2], tmp_path)
+    saved = sorted(p.name for p in tmp_path.glob("episode_*.mcap"))
+    assert saved == [f"episode_{i:06d}.mcap" for i in range(6)]
+    for p in tmp_path.glob("episode_*.mcap"):
+        with open(p, "rb") as f:
+            assert make_reader(f).get_summary() is not None

@@ -9,7 +9,8 @@ It launches `teledemo launch` with the scripted operator for N episodes of about
   (it then takes a start), as seen by a bystander on the bus; also stop to "saved", which
   includes the late-frame window, and the logger's own finalize time;
 - a baseline in the same run: the same episode's frames written the way a typical
-  tutorial recorder does it (HDF5, one group per frame, gzip-9 images, all at stop).
+  tutorial recorder does it (`bench logger`'s HDF5 recorder: one group per frame, gzip-9
+  images, all at stop).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from teledemo.common.config import ConfigError, LaunchConfig, load_launch
 from teledemo.common.node import open_bus
 from teledemo.schemas import EpisodeControl, EpisodeStatus, topics
 from teledemo.schemas.recorded import IMAGE_SCHEMA
+from teledemo.tools import bench_logger
 
 MOTION_S = 2.6  # the scripted reach-grasp-lift before its hold, measured on this rig
 
@@ -60,6 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cams.add_argument("--seconds", type=float, default=20.0)
     cams.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     cams.add_argument("--json", help="also write the figures to this JSON file")
+    bench_logger.add_arguments(sub)
     lat = sub.add_parser(
         "input-latency",
         help="gamepad event (FIFO write) to mapper command and to sim_robot: p50, p99",
@@ -125,25 +128,22 @@ def episode_frames(path: Path) -> tuple[dict, dict[str, list[bytes]], dict[str, 
     return meta, frames, stamps
 
 
-def hdf5_baseline(frames: dict[str, list[bytes]], out: Path) -> float:
-    """Seconds a tutorial-style recorder spends writing one episode at stop."""
-    import h5py
-
-    raw = {t: [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in v]
-           for t, v in frames.items()}  # fmt: skip
-    n = min(len(v) for v in raw.values())
-    t0 = time.perf_counter()
-    with h5py.File(out, "w") as f:
-        for i in range(n):
-            group = f.create_group(f"frame_{i:06d}")
-            for topic, images in raw.items():
-                name = topic.strip("/").replace("/", "_")
-                group.create_dataset(name, data=images[i], compression="gzip", compression_opts=9)
-    return time.perf_counter() - t0
+def hdf5_baseline(frames: dict[str, list[bytes]], stamps: dict[str, list[int]], out: Path) -> float:
+    """Seconds the tutorial HDF5 recorder (bench_logger.tutorial_recorder) spends writing
+    one episode at stop."""
+    images = {t.rsplit("/", 1)[-1]: [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR)
+              for j in v] for t, v in frames.items()}  # fmt: skip
+    first = sorted(frames)[0]
+    return bench_logger.tutorial_recorder(out, 0, images, stamps[first])
 
 
 def run(args: argparse.Namespace) -> int:
-    runners = {"rig": run_rig, "input-latency": run_input_latency, "cameras": run_cameras}
+    runners = {
+        "rig": run_rig,
+        "input-latency": run_input_latency,
+        "cameras": run_cameras,
+        "logger": bench_logger.run,
+    }
     return runners[args.bench](args)
 
 
@@ -208,7 +208,7 @@ def run_rig(args: argparse.Namespace) -> int:
         per_episode.append({"path": str(path), "duration_s": duration, "frame_ratio": ratios,
                             "frames_per_sim_state": per_state})  # fmt: skip
         if i == 0 and not args.no_baseline:
-            baseline_s = hdf5_baseline(frames, data / "baseline.h5")
+            baseline_s = hdf5_baseline(frames, stamps, data / "baseline.h5")
             baseline_s_per_episode_s = baseline_s / duration
 
     def after(events: list[int]) -> list[float]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from teledemo.tools import bench, cameras_list, episode, inspect_episodes, launch, tune
+from teledemo.tools import bench, cameras_list, episode, inspect_episodes, launch, recover, tune
 
 COMMANDS = {
     "launch": (
@@ -19,6 +19,10 @@ COMMANDS = {
     "cameras": (cameras_list, "list the cameras (video devices) this machine has"),
     "episode": (episode, "start, stop, discard or label an episode; relabel a saved one"),
     "tune": (tune, "change the mapper's scales live (pos_scale, rot_scale, ...)"),
+    "recover": (
+        recover,
+        "turn unfinished episodes (killed logger, power cut, full disk) into valid ones",
+    ),
     "inspect": (
         inspect_episodes,
         "show an episode's topics, counts, rates, camera gaps and metadata",

@@ -1,8 +1,13 @@
-"""teledemo inspect: what is in an episode file, or in every episode of a data folder.
+"""teledemo inspect: review an episode, or summarize a data folder ("every 50 episodes,
+spot-check a few").
 
-Reads only MCAP records (no message decoding), so it is fast even on large episodes:
-topics, message counts, rates, duration, metadata, and for each camera the largest gap
-between consecutive frames by capture time (publish time).
+- `inspect EPISODE.mcap` prints its topics, counts, rates, camera gaps, metadata and sync
+  report, and writes a PNG report beside it (or to --report): the state, command and
+  input trajectories with the episode's events marked, a contact sheet of every camera
+  at evenly spaced times, and the sync figures.
+- `inspect DATA_DIR` prints the dataset: episodes per task, success ratio, total
+  duration, and the episodes the sync report flagged, with why.
+`--json` gives the same as JSON for both.
 """
 
 from __future__ import annotations
@@ -59,7 +64,7 @@ def summarize(path: Path) -> dict:
             entry["max_gap_s"] = round(max(gaps), 6) if gaps else 0.0
         topics[topic] = entry
     episode = metadata.get("episode", {})
-    for key in ("message_counts", "dropped", "cameras"):
+    for key in ("message_counts", "dropped", "cameras", "sync", "flag_reasons"):
         if key in episode:
             try:
                 episode[key] = json.loads(episode[key])
@@ -79,11 +84,12 @@ def contact_sheet(path: Path, out: Path, columns: int = 6, width: int = 320) -> 
     """A PNG with `columns` frames of each camera, evenly spread over the episode."""
     import cv2
     import numpy as np
-    from mcap_protobuf.decoder import DecoderFactory
+
+    from teledemo.tools.episode_report import image_data
 
     jpegs: dict[str, list[tuple[int, bytes]]] = {}
     with open(path, "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        reader = make_reader(f)
         summary = reader.get_summary()
         cameras = [
             ch.topic
@@ -91,8 +97,10 @@ def contact_sheet(path: Path, out: Path, columns: int = 6, width: int = 320) -> 
             if summary.schemas.get(ch.schema_id)
             and summary.schemas[ch.schema_id].name == IMAGE_SCHEMA.name
         ]
-        for _schema, channel, message, image in reader.iter_decoded_messages(topics=cameras):
-            jpegs.setdefault(channel.topic, []).append((message.publish_time, image.data))
+        for _schema, channel, message in reader.iter_messages(topics=cameras):
+            jpegs.setdefault(channel.topic, []).append(
+                (message.publish_time, image_data(message.data))
+            )
     if not jpegs:
         raise InspectError(f"{path}: no camera frames to show")
     t0 = min(v[0][0] for v in jpegs.values())
@@ -135,16 +143,93 @@ def format_text(info: dict) -> str:
     for topic, t in info["topics"].items():
         gap = f"{t['max_gap_s']:>11.3f}" if "max_gap_s" in t else ""
         lines.append(f"  {topic:<28}{t['count']:>8}{t['rate_hz']:>10.2f}{gap}")
+    sync = meta.get("sync")
+    if isinstance(sync, dict) and sync:
+        lines.append(
+            f"  sync: {'stream':<20}{'frames':>7}{'rate Hz':>9}{'dropped':>8}{'max gap s':>10}"
+            f"{'skew mean/p99/max ms':>23}"
+        )
+        for topic, r in sorted(sync.items()):
+            skew = (
+                f"{r['skew_mean_ms']:.2f} / {r['skew_p99_ms']:.2f} / {r['skew_max_ms']:.2f}"
+                if "skew_mean_ms" in r
+                else ""
+            )
+            lines.append(
+                f"        {topic:<20}{r['frames']:>7}{r['rate_hz']:>9.2f}{r['dropped']:>8}"
+                f"{r['max_interval_s']:>10.3f}{skew:>23}"
+            )
+    for reason in meta.get("flag_reasons") or []:
+        lines.append(f"  FLAGGED: {reason}")
     for key, value in meta.items():
-        if key not in ("index", "task", "success"):
+        if key not in ("index", "task", "success", "sync", "flag_reasons"):
             text = json.dumps(value) if isinstance(value, (dict, list)) else value
             lines.append(f"  {key}: {text}")
+    return "\n".join(lines)
+
+
+def dataset_summary(infos: list[dict]) -> dict:
+    """Episodes per task, success ratio, total duration and flagged episodes."""
+    tasks: dict[str, dict] = {}
+    flagged = []
+    for info in infos:
+        meta = info["metadata"].get("episode", {})
+        task = tasks.setdefault(
+            meta.get("task", ""), {"episodes": 0, "success": 0, "failure": 0, "unknown": 0}
+        )
+        task["episodes"] += 1
+        outcome = {"true": "success", "false": "failure"}.get(meta.get("success"), "unknown")
+        task[outcome] += 1
+        if meta.get("flagged") == "true":
+            flagged.append({"path": info["path"], "reasons": meta.get("flag_reasons") or []})
+    labelled = sum(t["success"] + t["failure"] for t in tasks.values())
+    successes = sum(t["success"] for t in tasks.values())
+    return {
+        "episodes": len(infos),
+        "total_duration_s": round(sum(i["duration_s"] for i in infos), 3),
+        "success_ratio": round(successes / labelled, 4) if labelled else None,
+        "tasks": tasks,
+        "flagged": flagged,
+    }
+
+
+def format_summary(summary: dict, infos: list[dict], unfinished: list[Path]) -> str:
+    ratio = summary["success_ratio"]
+    lines = [
+        f"{summary['episodes']} episodes, {summary['total_duration_s'] / 60:.1f} min, "
+        f"success ratio {'-' if ratio is None else f'{ratio:.0%}'} (of labelled episodes)",
+        f"  {'task':<36}{'episodes':>9}{'success':>9}{'failure':>9}{'unknown':>9}",
+    ]
+    for task, t in sorted(summary["tasks"].items()):
+        lines.append(
+            f"  {task[:35]:<36}{t['episodes']:>9}{t['success']:>9}{t['failure']:>9}"
+            f"{t['unknown']:>9}"
+        )
+    lines.append(f"  {'episode':<24}{'task':<28}{'success':>8}{'duration s':>12}  flagged")
+    for info in infos:
+        meta = info["metadata"].get("episode", {})
+        flag = "yes" if meta.get("flagged") == "true" else ""
+        lines.append(
+            f"  {Path(info['path']).name:<24}{meta.get('task', '')[:27]:<28}"
+            f"{meta.get('success', '?'):>8}{info['duration_s']:>12.2f}  {flag}"
+        )
+    for item in summary["flagged"]:
+        lines.append(f"  flagged {Path(item['path']).name}: {'; '.join(item['reasons'])}")
+    for p in unfinished:
+        lines.append(f"  unfinished {p.name}: run `teledemo recover {p}`")
     return "\n".join(lines)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("path", help="an episode .mcap file, or a data folder of episodes")
     parser.add_argument("--json", action="store_true", help="print machine-readable JSON")
+    parser.add_argument(
+        "--report",
+        metavar="PNG",
+        help="for one episode: where to write its PNG report "
+        "(default: beside it, episode_NNNNNN.report.png)",
+    )
+    parser.add_argument("--no-report", action="store_true", help="do not draw the PNG report")
     parser.add_argument(
         "--contact-sheet",
         metavar="OUT",
@@ -154,8 +239,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    path = Path(args.path)
     try:
-        files = episode_files(Path(args.path))
+        files = episode_files(path)
         infos = [summarize(p) for p in files]
     except InspectError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -163,23 +249,27 @@ def run(args: argparse.Namespace) -> int:
     if not infos:
         print(f"error: {args.path}: no episode_*.mcap files", file=sys.stderr)
         return 1
-    unfinished = (
-        sorted(Path(args.path).glob("episode_*.mcap.part")) if Path(args.path).is_dir() else []
-    )
-    if args.json:
-        out = infos[0] if Path(args.path).is_file() else {"episodes": infos}
-        print(json.dumps(out, indent=2))
+    unfinished = sorted(path.glob("episode_*.part")) if path.is_dir() else []
+    if path.is_file():
+        print(json.dumps(infos[0], indent=2) if args.json else format_text(infos[0]))
     else:
-        print("\n\n".join(format_text(i) for i in infos))
-    for p in unfinished:
-        print(f"warning: unfinished episode {p} (not inspected)", file=sys.stderr)
-    if args.contact_sheet:
-        out = Path(args.contact_sheet)
-        try:
+        summary = dataset_summary(infos)
+        if args.json:
+            print(json.dumps({"summary": summary, "episodes": infos}, indent=2))
+        else:
+            print(format_summary(summary, infos, unfinished))
+    try:
+        if path.is_file() and not args.no_report:
+            from teledemo.tools.episode_report import write_report
+
+            out = Path(args.report) if args.report else path.with_suffix(".report.png")
+            print(f"report: {write_report(path, out)}", file=sys.stderr)
+        if args.contact_sheet:
+            out = Path(args.contact_sheet)
             for f in files:
-                target = out if Path(args.path).is_file() else out / f"{f.name.split('.')[0]}.png"
+                target = out if path.is_file() else out / f"{f.name.split('.')[0]}.png"
                 print(f"contact sheet: {contact_sheet(f, target)}", file=sys.stderr)
-        except InspectError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 1
+    except InspectError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     return 0

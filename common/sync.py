@@ -1,0 +1,115 @@
+"""The sync report: how complete and how well aligned an episode's streams are.
+
+Computed from each message's capture stamp (stamp_ns) and seq only, so the logger, `teledemo
+recover` and `inspect` give the same figures for the same file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+
+@dataclasses.dataclass
+class SyncThresholds:
+    """When an episode is flagged for review. A camera is judged against the robot state."""
+
+    max_interval_s: float = 0.25
+    """Longest allowed time between two frames (or states) of one stream."""
+    max_dropped_ratio: float = 0.01
+    """Messages missing from seq gaps, as a share of those received."""
+    max_skew_p99_ms: float = 20.0
+    """p99 of each camera frame's distance to the nearest robot state sample."""
+    min_rate_ratio: float = 0.9
+    """Effective rate against the stream's expected rate, where one is known."""
+
+
+def stream_report(
+    stamps_ns: list[int], seqs: list[int], expected_hz: float | None = None
+) -> dict[str, float | int]:
+    """Frames, effective rate, seq-gap drops and the longest interval of one stream."""
+    stamps = np.sort(np.asarray(stamps_ns, dtype=np.int64))
+    span_s = (stamps[-1] - stamps[0]) / 1e9 if len(stamps) > 1 else 0.0
+    ordered = np.sort(np.asarray(seqs, dtype=np.int64))
+    steps = np.diff(ordered)
+    dropped = int(np.sum(steps[steps > 1] - 1)) if len(steps) else 0
+    report: dict[str, float | int] = {
+        "frames": len(stamps),
+        "rate_hz": round((len(stamps) - 1) / span_s, 3) if span_s > 0 else 0.0,
+        "dropped": dropped,
+        "max_interval_s": round(float(np.max(np.diff(stamps))) / 1e9, 6) if span_s else 0.0,
+    }
+    if expected_hz:
+        report["expected_hz"] = expected_hz
+    return report
+
+
+def skew_report(frame_stamps_ns: list[int], state_stamps_ns: list[int]) -> dict[str, float]:
+    """|stamp_ns| distance of each frame to the nearest state sample, in milliseconds.
+
+    Frames captured outside the recorded state timeline (a camera's first frame can show
+    a state from just before the start) are counted, not judged: a state stream that
+    stops early shows as its own longest interval."""
+    states = np.sort(np.asarray(state_stamps_ns, dtype=np.int64))
+    frames = np.asarray(frame_stamps_ns, dtype=np.int64)
+    if not len(states) or not len(frames):
+        return {}
+    inside = (frames >= states[0]) & (frames <= states[-1])
+    outside = int(np.sum(~inside))
+    frames = frames[inside]
+    if not len(frames):
+        return {"outside_state_span": outside}
+    right = np.clip(np.searchsorted(states, frames), 0, len(states) - 1)
+    left = np.clip(right - 1, 0, len(states) - 1)
+    skew = np.minimum(np.abs(frames - states[left]), np.abs(frames - states[right])) / 1e6
+    return {
+        "skew_mean_ms": round(float(np.mean(skew)), 3),
+        "skew_p99_ms": round(float(np.percentile(skew, 99)), 3),
+        "skew_max_ms": round(float(np.max(skew)), 3),
+        "outside_state_span": outside,
+    }
+
+
+def sync_report(
+    streams: dict[str, tuple[list[int], list[int]]],
+    cameras: list[str],
+    state_topic: str,
+    thresholds: SyncThresholds,
+    expected_hz: dict[str, float] | None = None,
+) -> tuple[dict[str, dict], list[str]]:
+    """The per-stream report (cameras and the state stream) and the reasons to flag it.
+
+    streams maps a topic to its (stamps_ns, seqs)."""
+    expected_hz = expected_hz or {}
+    report: dict[str, dict] = {}
+    flags: list[str] = []
+    state = streams.get(state_topic)
+    for topic in [*cameras, state_topic]:
+        if topic not in streams or not streams[topic][0]:
+            if topic == state_topic and cameras:
+                flags.append(f"{topic}: no robot state recorded")
+            continue
+        stamps, seqs = streams[topic]
+        entry: dict = stream_report(stamps, seqs, expected_hz.get(topic))
+        if topic in cameras and state:
+            entry.update(skew_report(stamps, state[0]))
+        report[topic] = entry
+        flags += _judge(topic, entry, thresholds)
+    return report, flags
+
+
+def _judge(topic: str, entry: dict, t: SyncThresholds) -> list[str]:
+    reasons = []
+    if entry["max_interval_s"] > t.max_interval_s:
+        reasons.append(
+            f"{topic}: longest interval {entry['max_interval_s']:.3f} s > {t.max_interval_s} s"
+        )
+    if entry["frames"] and entry["dropped"] / entry["frames"] > t.max_dropped_ratio:
+        reasons.append(f"{topic}: {entry['dropped']} dropped of {entry['frames']} received")
+    if entry.get("skew_p99_ms", 0.0) > t.max_skew_p99_ms:
+        reasons.append(f"{topic}: skew p99 {entry['skew_p99_ms']:.1f} ms > {t.max_skew_p99_ms} ms")
+    expected = entry.get("expected_hz")
+    if expected and entry["rate_hz"] < t.min_rate_ratio * expected:
+        reasons.append(f"{topic}: rate {entry['rate_hz']:.1f} Hz < {t.min_rate_ratio} x {expected}")
+    return reasons

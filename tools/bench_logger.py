@@ -1,0 +1,302 @@
+"""teledemo bench logger: what recording costs, against a typical tutorial recorder.
+
+A feeder process publishes three 640x480 JPEG cameras at 30 Hz (real MuJoCo renders of the
+arm scene) and robot state, command and input at 100 Hz; a real logger process records
+N back-to-back episodes. Measured:
+- the logger's CPU time per second of recording, and per camera tick (three frames);
+- frames lost: published while recording but not in the files (goal: 0);
+- bytes written per second;
+- the time from a stop until the logger has the next episode recording.
+Baseline, in the same run on the same frames: a typical tutorial recorder, one HDF5 file
+per episode, one group `frame_NNNN` per tick with a `timestamp` attribute, an `images`
+group with one gzip-9 uint8 HxWx3 dataset per camera, an `actions` group of small
+datasets, a `feedback` group of attributes, and file attributes for the episode index,
+task, success and frame count. Headline: its write cost per tick over ours.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from teledemo.common.config import ConfigError, load_launch
+from teledemo.common.node import open_bus
+
+CAMERAS = ("front", "wrist", "top")
+FEED_HZ = 100.0
+CAMERA_HZ = 30.0
+
+
+def add_arguments(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "logger", help="logger CPU, frames lost, bytes/s, stop-to-start; HDF5 baseline"
+    )
+    p.add_argument(
+        "config", nargs="?", default="launch.yaml", help="launch file (its zenoh: section)"
+    )
+    p.add_argument("--episodes", type=int, default=3, help="back-to-back episodes (default 3)")
+    p.add_argument("--episode-s", type=float, default=10.0, help="seconds each (default 10)")
+    p.add_argument(
+        "--baseline-ticks", type=int, default=90,
+        help="camera ticks the HDF5 baseline writes (default 90: 3 s; it is slow)",
+    )  # fmt: skip
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--data", help="where episodes go (default: a temporary folder)")
+    p.add_argument("--json", help="also write the figures to this JSON file")
+
+
+def render_frames(per_camera: int = 30) -> dict[str, list[bytes]]:
+    """JPEGs of the arm scene from three cameras while the arm moves (quality 90)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import cv2
+    import mujoco
+
+    from teledemo.processes.sim_model import load_model
+
+    model = load_model("arm_table")
+    data = mujoco.MjData(model)
+    renderer = mujoco.Renderer(model, 480, 640)
+    out: dict[str, list[bytes]] = {c: [] for c in CAMERAS}
+    rng = np.random.default_rng(0)
+    for _ in range(per_camera):
+        data.qpos[:6] = rng.uniform(-0.8, 0.8, 6)
+        mujoco.mj_forward(model, data)
+        for cam in CAMERAS:
+            renderer.update_scene(data, camera=cam)
+            ok, jpeg = cv2.imencode(
+                ".jpg", renderer.render()[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90]
+            )
+            out[cam].append(jpeg.tobytes())
+    renderer.close()
+    return out
+
+
+def feeder(config: str, sets: list[str], conn) -> None:
+    """Child process: publish on request for a given time; answer with what was sent."""
+    from teledemo.common.bus import PubMaster
+    from teledemo.common.rate import Ratekeeper
+    from teledemo.schemas import CameraFrame, InputState, RobotCommand, RobotState, topics
+
+    frames = render_frames()
+    launch = load_launch(config, sets)
+    bus = open_bus("bench_feeder", launch)
+    pm = PubMaster(bus)
+    intrinsics = np.array([500.0, 500.0, 320.0, 240.0])
+    conn.send("ready")
+    while (seconds := conn.recv()) is not None:
+        rk = Ratekeeper(FEED_HZ)
+        sent: dict[str, list[int]] = {}
+        t_end = time.monotonic() + seconds
+        tick = 0
+        while time.monotonic() < t_end:
+            now = time.time_ns()
+            pm.send(topics.ROBOT_STATE, RobotState(
+                stamp_ns=now, robot_type="bench", joint_names=[f"j{i}" for i in range(6)],
+                joint_pos=np.full(6, tick * 1e-3), joint_vel=np.zeros(6), ee_pos=np.zeros(3),
+                ee_quat=np.array([1.0, 0, 0, 0]), gripper=0.5,
+            ))  # fmt: skip
+            pm.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_delta", stamp_ns=now))
+            pm.send(
+                topics.input_topic("bench"),
+                InputState(device="bench", axes={"x": 0.5}, stamp_ns=now),
+            )
+            if tick % round(FEED_HZ / CAMERA_HZ) == 0:
+                for cam in CAMERAS:
+                    jpeg = frames[cam][(tick // 3) % len(frames[cam])]
+                    topic = topics.camera_topic(cam)
+                    pm.send(topic, CameraFrame(
+                        stamp_ns=now, camera=cam, width=640, height=480, jpeg=jpeg,
+                        intrinsics=intrinsics,
+                    ))  # fmt: skip
+                    sent.setdefault(topic, []).append(now)
+            tick += 1
+            rk.keep_time()
+        conn.send(sent)
+    bus.close()
+
+
+def tutorial_recorder(
+    out: Path, index: int, images: dict[str, list[np.ndarray]], stamps: list[int]
+) -> float:
+    """Seconds the typical tutorial HDF5 recorder takes to write one episode."""
+    import h5py
+
+    n = min(len(v) for v in images.values())
+    t0 = time.perf_counter()
+    with h5py.File(out, "w") as f:
+        for i in range(n):
+            group = f.create_group(f"frame_{i:04d}")
+            group.attrs["timestamp"] = stamps[i] / 1e9
+            image_group = group.create_group("images")
+            for cam, frames in images.items():
+                image_group.create_dataset(
+                    cam, data=frames[i], compression="gzip", compression_opts=9
+                )
+            actions = group.create_group("actions")
+            actions.create_dataset("ee_delta", data=np.zeros(6))
+            actions.create_dataset("gripper", data=np.array([0.5]))
+            feedback = group.create_group("feedback")
+            feedback.attrs["joint_pos"] = np.zeros(6)
+            feedback.attrs["gripper"] = 0.5
+        f.attrs.update({"episode_index": index, "task": "bench", "success": True, "frame_count": n})
+    return time.perf_counter() - t0
+
+
+def _cpu_s(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def run(args: argparse.Namespace) -> int:
+    import cv2
+    from mcap.reader import make_reader
+
+    from teledemo.common.bus import PubMaster, SubMaster
+    from teledemo.schemas import EpisodeControl, EpisodeStatus, topics
+    from teledemo.tools.episode_report import image_data
+
+    try:
+        launch = load_launch(args.config, args.set)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    data = Path(args.data or tempfile.mkdtemp(prefix="teledemo-bench-logger-"))
+    data.mkdir(parents=True, exist_ok=True)
+    sets = [a for s in args.set for a in ("--set", s)]
+    log = open(data / "bench-logger.log", "w")  # noqa: SIM115 (the child keeps it)
+    logger = subprocess.Popen(
+        [sys.executable, "-m", "teledemo.processes.logger", "--config", args.config,
+         "--set", f"data_dir={data}", *sets],
+        stdout=log, stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    ctx = multiprocessing.get_context("spawn")  # Zenoh sessions do not survive fork
+    parent, child = ctx.Pipe()
+    feed = ctx.Process(target=feeder, args=(args.config, args.set, child), daemon=True)
+    feed.start()
+    bus = open_bus("bench", launch)
+    pm = PubMaster(bus)
+    sm = SubMaster(bus, [], queued=[topics.EPISODE_STATUS])
+
+    def wait_for(state: str, after_index: int = -1, timeout: float = 30.0) -> tuple[int, int]:
+        """Receive time and episode index of the logger's next status in `state` about
+        an episode past `after_index` (its 1 Hz reminders repeat the current one)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if logger.poll() is not None:
+                raise RuntimeError(f"the logger exited ({logger.returncode}); see {log.name}")
+            sm.update(timeout=0.005)
+            for _t, recv, msg in sm.drain():
+                if isinstance(msg, EpisodeStatus) and msg.state == state:
+                    if msg.episode_index > after_index or state == "idle":
+                        return recv, msg.episode_index
+        raise RuntimeError(f"no {state!r} status from the logger in {timeout} s")
+
+    try:
+        if parent.recv() != "ready":
+            raise RuntimeError("the feeder did not start")
+        wait_for("idle")
+        cpu0 = _cpu_s(logger.pid)
+        sent: list[dict[str, list[int]]] = []
+        start_after_stop_ms: list[float] = []
+        recorded_s = 0.0
+        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start", task="bench"))
+        _, index = wait_for("recording")
+        for i in range(args.episodes):
+            sys.stderr.write(f"\rbench logger: episode {i + 1}/{args.episodes}")
+            sys.stderr.flush()
+            t0 = time.monotonic()
+            parent.send(args.episode_s)
+            sent.append(parent.recv())
+            recorded_s += time.monotonic() - t0
+            stop = pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop"))
+            if i + 1 < args.episodes:  # the next one at once, as an operator would
+                pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start", task="bench"))
+                recv, index = wait_for("recording", after_index=index)
+                start_after_stop_ms.append((recv - stop.stamp_ns) / 1e6)
+        deadline = time.monotonic() + 30
+        while len(list(data.glob("episode_*.mcap"))) < args.episodes:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the logger did not save {args.episodes} episodes")
+            time.sleep(0.05)
+        cpu_s = _cpu_s(logger.pid) - cpu0
+    finally:
+        sys.stderr.write("\n")
+        parent.send(None)
+        feed.join(timeout=10)
+        logger.terminate()
+        logger.wait(timeout=30)
+        sm.close()
+        bus.close()
+
+    files = sorted(data.glob("episode_*.mcap"))
+    lost = 0
+    published = 0
+    size = sum(p.stat().st_size for p in files)
+    first_images: dict[str, list[np.ndarray]] = {}
+    first_stamps: list[int] = []
+    for k, path in enumerate(files):
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            got: dict[str, set[int]] = {}
+            for _s, channel, message in reader.iter_messages(
+                topics=[f"/camera/{c}" for c in CAMERAS]
+            ):
+                got.setdefault(channel.topic.lstrip("/"), set()).add(message.publish_time)
+                if k == 0 and len(first_images.get(channel.topic, [])) < args.baseline_ticks:
+                    img = cv2.imdecode(
+                        np.frombuffer(image_data(message.data), np.uint8), cv2.IMREAD_COLOR
+                    )
+                    first_images.setdefault(channel.topic, []).append(img)
+                    if channel.topic == "/camera/front":
+                        first_stamps.append(message.publish_time)
+        for topic, stamps in sent[k].items():
+            published += len(stamps)
+            lost += len(set(stamps) - got.get(topic, set()))
+    ticks = published / len(CAMERAS)
+    ours_per_tick_ms = 1000 * cpu_s / ticks
+    base_images = {t.rsplit("/", 1)[1]: v for t, v in first_images.items()}
+    n_base = min(len(v) for v in base_images.values())
+    baseline_s = tutorial_recorder(data / "baseline_episode_0.h5", 0, base_images, first_stamps)
+    baseline_per_tick_ms = 1000 * baseline_s / n_base
+    result = {
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": f"{os.cpu_count()} cores, {platform.machine()}, Python {platform.python_version()}",
+        "episodes": len(files),
+        "recorded_s": round(recorded_s, 2),
+        "camera_frames_published": published,
+        "camera_frames_lost": lost,
+        "logger_cpu_s_per_recorded_s": round(cpu_s / recorded_s, 4),
+        "logger_cpu_ms_per_tick": round(ours_per_tick_ms, 3),
+        "bytes_per_s": round(size / recorded_s),
+        "stop_to_next_recording_ms": [round(v, 1) for v in start_after_stop_ms],
+        "baseline_hdf5_ms_per_tick": round(baseline_per_tick_ms, 2),
+        "baseline_hdf5_bytes_per_tick": round(
+            (data / "baseline_episode_0.h5").stat().st_size / n_base
+        ),
+        "baseline_ticks": n_base,
+        "write_cost_ratio_baseline_over_ours": round(baseline_per_tick_ms / ours_per_tick_ms, 1),
+    }
+    print(f"{len(files)} episodes, {recorded_s:.1f} s recorded in {data}")
+    print(f"logger CPU: {result['logger_cpu_s_per_recorded_s']:.3f} s per s of recording "
+          f"({ours_per_tick_ms:.2f} ms per tick of {len(CAMERAS)} cameras + state/command/input)")  # fmt: skip
+    print(f"camera frames lost: {lost} of {published}")
+    print(f"written: {result['bytes_per_s'] / 1e6:.2f} MB/s")
+    if start_after_stop_ms:
+        print(f"stop -> next episode recording: max {max(start_after_stop_ms):.1f} ms")
+    print(f"baseline (tutorial HDF5 recorder, gzip-9): {baseline_per_tick_ms:.1f} ms per tick, "
+          f"{result['baseline_hdf5_bytes_per_tick'] / 1e3:.0f} kB per tick; "
+          f"write cost ratio baseline/ours: {result['write_cost_ratio_baseline_over_ours']}x")  # fmt: skip
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    return 0 if lost == 0 else 1

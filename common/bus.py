@@ -24,8 +24,10 @@ import zenoh
 from teledemo.common.codec import CodecError, Message, decode, encode
 
 MSGPACK = zenoh.Encoding("application/msgpack")
-WAIT_BEFORE_DROP_KEY = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
-WAIT_BEFORE_DROP_US = 10_000
+TX_QUEUE_DEFAULTS = {
+    "transport/link/tx/queue/size/data": 16,  # Zenoh allows at most 16
+    "transport/link/tx/queue/congestion_control/drop/wait_before_drop": 10_000,  # µs
+}
 
 
 class BusConfigError(ValueError):
@@ -38,10 +40,13 @@ def zenoh_config(section: dict | None) -> zenoh.Config:
     Empty means Zenoh's default: peer mode with multicast scouting, no router needed.
     """
     cfg = zenoh.Config()
-    # A DROP put waits this long (µs) for room in the transmit queue before dropping.
-    # Zenoh's 1 ms lost a few states per episode on a loaded 2-core machine; 10 ms lost
-    # none, and a hung subscriber still cannot hold a put for long.
-    cfg.insert_json5(WAIT_BEFORE_DROP_KEY, str(WAIT_BEFORE_DROP_US))
+    # Room for bursts: an express put takes a whole batch of the transmit queue (Zenoh's
+    # default is 2 batches), and a publisher catching up after a stall sends several at
+    # once. A DROP put then waits up to 10 ms (Zenoh: 1 ms) for room before dropping. With
+    # Zenoh's defaults a loaded 2-core machine lost a few messages per episode; a hung
+    # subscriber still cannot hold a put for long.
+    for key, value in TX_QUEUE_DEFAULTS.items():
+        cfg.insert_json5(key, json.dumps(value))
     for key, value in (section or {}).items():
         try:
             cfg.insert_json5(key, json.dumps(value))
@@ -94,15 +99,19 @@ class PubMaster:
         for topic in topics:
             self.declare(topic)
 
-    def declare(self, topic: str) -> zenoh.Publisher:
-        """The topic's publisher, declared now if need be (before threads share it)."""
+    def declare(self, topic: str, bulk: bool = False) -> zenoh.Publisher:
+        """The topic's publisher, declared now if need be (before threads share it).
+
+        Small real-time messages go express (sent at once, each in a batch of its own);
+        bulk streams (camera frames) are batched, so a burst of them fits the transmit
+        queue instead of being dropped."""
         pub = self._pubs.get(topic)
         if pub is None:
             pub = self.bus.session.declare_publisher(
                 self.bus.key(topic),
                 encoding=MSGPACK,
                 congestion_control=zenoh.CongestionControl.DROP,
-                express=True,
+                express=not bulk,
             )
             self._pubs[topic] = pub
             self._seq[topic] = 0

@@ -169,7 +169,7 @@ class RealCamera:
         self.spec = spec
         self.node = node
         self.topic = topics.camera_topic(spec.name)
-        node.pm.declare(self.topic)  # declared here, used from the thread
+        node.pm.declare(self.topic, bulk=True)  # declared here, used from the thread
         self.state = "connecting"
         self.message = ""
         self.frames = 0
@@ -309,6 +309,8 @@ def main(argv: list[str] | None = None) -> None:
         except ValueError as exc:
             node.log.error("%s: %s.cameras: %s", node.launch.path, node.name, exc)
             raise SystemExit(2) from None
+        for cam in sims:
+            node.pm.declare(topics.camera_topic(cam.spec.name), bulk=True)
         reals = [RealCamera(spec, node) for spec in cfg.cameras if not spec.is_sim]
         # Queued, not latest-only: after a stall (this VM pauses now and then) the backlog is
         # rendered late rather than skipped, so no state goes without its frames.

@@ -91,6 +91,8 @@ def feeder(config: str, sets: list[str], conn) -> None:
     launch = load_launch(config, sets)
     bus = open_bus("bench_feeder", launch)
     pm = PubMaster(bus)
+    for cam in CAMERAS:
+        pm.declare(topics.camera_topic(cam), bulk=True)  # as the camera process does
     intrinsics = np.array([500.0, 500.0, 320.0, 240.0])
     conn.send("ready")
     while (seconds := conn.recv()) is not None:
@@ -110,7 +112,7 @@ def feeder(config: str, sets: list[str], conn) -> None:
                 topics.input_topic("bench"),
                 InputState(device="bench", axes={"x": 0.5}, stamp_ns=now),
             )
-            if tick % round(FEED_HZ / CAMERA_HZ) == 0:
+            if int(tick * CAMERA_HZ / FEED_HZ) != int((tick - 1) * CAMERA_HZ / FEED_HZ):
                 for cam in CAMERAS:
                     jpeg = frames[cam][(tick // 3) % len(frames[cam])]
                     topic = topics.camera_topic(cam)

@@ -5,7 +5,7 @@
 -->
 <mujoco model="teledemo_arm_table">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.00208333" integrator="implicitfast" cone="elliptic" impratio="10"/>
+  <option timestep="0.00208333" integrator="implicitfast" cone="elliptic" impratio="10" noslip_iterations="3"/>
 
   <visual>
     <global offwidth="1280" offheight="960"/>

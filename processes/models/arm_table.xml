@@ -31,7 +31,7 @@
     <default class="finger">
       <joint type="slide" damping="5" armature="0.01" range="0 0.04"/>
       <position kp="400" kv="20" forcerange="-25 25" ctrlrange="0 0.04"/>
-      <geom type="box" material="finger_mat" friction="2 0.05 0.001" mass="0.05"/>
+      <geom type="box" material="finger_mat" friction="2 0.05 0.001" mass="0.05" solref="0.004 1" solimp="0.95 0.99 0.001"/>
     </default>
   </default>
 

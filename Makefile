@@ -2,7 +2,7 @@
 # need on a fresh Debian machine (system packages when run as root, then a venv).
 VENV ?= .venv
 PY := $(VENV)/bin/python
-APT_PACKAGES := xvfb xdotool libegl1 libgl1-mesa-dri iproute2
+APT_PACKAGES := xvfb xdotool libegl1 libgl1-mesa-dri iproute2 ffmpeg
 export MUJOCO_GL ?= egl
 
 .PHONY: demo test system-deps venv bench lint
@@ -16,7 +16,7 @@ system-deps:
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --upgrade pip
-	$(PY) -m pip install -e '.[test,bench]'
+	$(PY) -m pip install -e '.[test,bench,lerobot]'
 	touch $@
 
 venv: $(VENV)/.installed

@@ -314,6 +314,7 @@ class ArmSim(MujocoScene):
             ee_pos=d.site_xpos[self.site].copy(),
             ee_quat=quat,
             gripper=float(np.clip(1.0 - opening, 0.0, 1.0)),
+            joint_target=self.q_target.copy(),
         )
         return robot
 

@@ -18,7 +18,7 @@ from teledemo.schemas.messages import (
     SimState,
 )
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """The version of the whole message set, recorded in episode metadata."""
 
 __all__ = [

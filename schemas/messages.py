@@ -95,7 +95,7 @@ class RobotState(Message):
     """
 
     SCHEMA = "robot_state"
-    VERSION = 2
+    VERSION = 3
 
     robot_type: str
     joint_names: list[str]
@@ -109,6 +109,10 @@ class RobotState(Message):
     base_pose: np.ndarray = field(default_factory=_empty)
     base_velocity: np.ndarray = field(default_factory=_empty)
     """Mobile bases: measured [v m/s, w rad/s] in the base frame (odometry twist)."""
+    joint_target: np.ndarray = field(default_factory=_empty)
+    """The joint positions the driver is servoing to (for Cartesian commands: the IK
+    solution), one per joint name; empty where the driver does not know them. Exported
+    as the joint-space action of a Cartesian rig."""
     rejected_commands: int = 0
     command_input_stamp_ns: int = 0
     """input_stamp_ns of the last command applied, and when the driver received it: the
@@ -125,6 +129,8 @@ class RobotState(Message):
             return f"joint arrays must have one value per joint name ({n})"
         if self.ee_pos.shape != (3,) or self.ee_quat.shape != (4,):
             return "ee_pos must have 3 values and ee_quat 4"
+        if self.joint_target.size and self.joint_target.shape != (n,):
+            return f"joint_target must be empty or have one value per joint name ({n})"
         return None
 
 

@@ -5,7 +5,16 @@ from __future__ import annotations
 import argparse
 import sys
 
-from teledemo.tools import bench, cameras_list, episode, inspect_episodes, launch, recover, tune
+from teledemo.tools import (
+    bench,
+    cameras_list,
+    episode,
+    export_lerobot,
+    inspect_episodes,
+    launch,
+    recover,
+    tune,
+)
 
 COMMANDS = {
     "launch": (
@@ -22,6 +31,10 @@ COMMANDS = {
     "recover": (
         recover,
         "turn unfinished episodes (killed logger, power cut, full disk) into valid ones",
+    ),
+    "export": (
+        export_lerobot,
+        "export recorded episodes as a LeRobot dataset, resampled onto the fps grid",
     ),
     "inspect": (
         inspect_episodes,

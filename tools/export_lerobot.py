@@ -1,0 +1,635 @@
+"""teledemo export lerobot: turn recorded MCAP episodes into a LeRobot dataset.
+
+Each episode is resampled onto the dataset's fps grid (tools/resample.py): at each tick the
+frame each camera really captured nearest to it, the robot state interpolated at it, and
+the command in force at it. The dataset is built in a staging folder next to --out and
+swapped in atomically when it is complete, so an interrupted export (Ctrl-C, SIGKILL)
+leaves the previous dataset as it was. Exporting into an existing dataset appends only
+the episodes it does not have yet (matched by episode index and start time), after
+checking that fps and features match.
+
+Features:
+- observation.images.<camera>: video of the source frames (decoded from the MCAP JPEGs);
+- observation.state: joint positions and gripper (mobile bases: base x, y, yaw, v, w),
+  named after the robot's joints;
+- observation.ee_pose: end-effector [x, y, z, qw, qx, qy, qz] (arms);
+- action: the command in the robot's action space, named. Cartesian rigs: the joint target
+  the driver servoed to (`--action joint-target`, the default) or the Cartesian delta and
+  gripper (`--action delta`).
+The task comes from each episode's metadata; the success label, the source MCAP file and
+the resampling figures of every episode are in meta/teledemo_episodes.jsonl.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import copy
+import ctypes
+import dataclasses
+import json
+import os
+import re
+import shutil
+import signal
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from teledemo.schemas.recorded import IMAGE_SCHEMA
+from teledemo.tools import lerobot_adapter, resample
+
+SIDECAR = Path("meta") / "teledemo_episodes.jsonl"
+STATE_TOPIC = "/robot/state"
+COMMAND_TOPIC = "/robot/command"
+ARM_ACTION_KINDS = ("joint-target", "delta")
+
+
+class ExportError(Exception):
+    pass
+
+
+@dataclasses.dataclass
+class Source:
+    """One recorded episode and what its metadata says."""
+
+    path: Path
+    meta: dict[str, str]
+
+    @property
+    def key(self) -> str:
+        """Identity across relabels and re-exports: index plus start time."""
+        return f"{self.meta.get('index', '?')}@{self.meta.get('start_time_ns', '?')}"
+
+    @property
+    def success(self) -> bool | None:
+        return {"true": True, "false": False}.get(self.meta.get("success", ""))
+
+    @property
+    def flag_reasons(self) -> list[str]:
+        if self.meta.get("flagged") != "true":
+            return []
+        try:
+            return list(json.loads(self.meta.get("flag_reasons", "[]")))
+        except json.JSONDecodeError:
+            return ["flagged"]
+
+
+def parse_selection(text: str) -> set[int]:
+    """'0-3,7' -> {0, 1, 2, 3, 7}."""
+    out: set[int] = set()
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        m = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
+        if not m:
+            raise ExportError(f"--episodes: {part!r} is not N or N-M")
+        lo, hi = int(m.group(1)), int(m.group(2) or m.group(1))
+        out.update(range(lo, hi + 1))
+    return out
+
+
+def read_metadata(path: Path) -> dict[str, str]:
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    except Exception as exc:
+        raise ExportError(f"{path}: not a readable episode: {exc}") from exc
+    if "episode" not in meta:
+        raise ExportError(f"{path}: no episode metadata (not a teledemo episode)")
+    return meta["episode"]
+
+
+@dataclasses.dataclass
+class Camera:
+    name: str
+    topic: str
+    width: int
+    height: int
+    stamps: np.ndarray  # capture stamps, sorted
+
+
+@dataclasses.dataclass
+class Streams:
+    """Everything but the pixels of one episode, in capture-stamp order."""
+
+    joint_names: list[str]
+    state_t: np.ndarray
+    state: dict[str, np.ndarray]
+    command_t: np.ndarray
+    command: dict[str, np.ndarray]
+    mode: str
+    cameras: list[Camera]
+
+
+def read_streams(path: Path) -> Streams:
+    from mcap.reader import make_reader
+
+    states: list[tuple[int, dict]] = []
+    commands: list[tuple[int, dict]] = []
+    cams: dict[str, list[int]] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        if summary is None:
+            raise ExportError(f"{path}: unfinished episode (no summary); run teledemo recover")
+        cam_topics = {
+            c.topic
+            for c in summary.channels.values()
+            if summary.schemas.get(c.schema_id)
+            and summary.schemas[c.schema_id].name == IMAGE_SCHEMA.name
+        }
+        wanted = [STATE_TOPIC, COMMAND_TOPIC, *sorted(cam_topics)]
+        for _schema, channel, message in reader.iter_messages(topics=wanted):
+            if channel.topic == STATE_TOPIC:
+                states.append((message.publish_time, json.loads(message.data)))
+            elif channel.topic == COMMAND_TOPIC:
+                commands.append((message.publish_time, json.loads(message.data)))
+            else:
+                cams.setdefault(channel.topic, []).append(message.publish_time)
+    if not states:
+        raise ExportError(f"{path}: no {STATE_TOPIC} messages")
+    if not commands:
+        raise ExportError(f"{path}: no {COMMAND_TOPIC} messages")
+    if not cams:
+        raise ExportError(f"{path}: no camera frames")
+    states.sort(key=lambda r: r[0])
+    commands.sort(key=lambda r: r[0])
+    meta = read_metadata(path)
+    info = json.loads(meta.get("cameras", "{}") or "{}")
+    cameras = []
+    for topic in sorted(cams):
+        name = topic.rsplit("/", 1)[-1]
+        size = info.get(name, {})
+        if "width" not in size:
+            raise ExportError(f"{path}: no size for camera {name} in the episode metadata")
+        cameras.append(
+            Camera(
+                name, topic, int(size["width"]), int(size["height"]), np.sort(np.array(cams[topic]))
+            )
+        )
+
+    def column(rows: list[tuple[int, dict]], key: str, default: list | float) -> np.ndarray:
+        values = [r[1].get(key, default) for r in rows]
+        values = [default if v is None else v for v in values]
+        return np.array(values, dtype=float)
+
+    modes = [r[1].get("mode", "") for r in commands]
+    joint_names = list(states[0][1].get("joint_names") or [])
+    n = len(joint_names)
+    state = {
+        "joint_pos": column(states, "joint_pos", [0.0] * n).reshape(len(states), n),
+        "gripper": column(states, "gripper", 0.0),
+        "ee_pos": column(states, "ee_pos", [0.0] * 3),
+        "ee_quat": column(states, "ee_quat", [1.0, 0, 0, 0]),
+    }
+    targets = [r[1].get("joint_target") or [] for r in states]
+    if n and all(len(t) == n for t in targets):
+        state["joint_target"] = np.array(targets, dtype=float)
+    poses = [r[1].get("base_pose") or [] for r in states]
+    if all(len(p) == 3 for p in poses):
+        state["base_pose"] = np.array(poses, dtype=float)
+        vels = [r[1].get("base_velocity") or [0.0, 0.0] for r in states]
+        state["base_velocity"] = np.array(vels, dtype=float)
+    command = {
+        "ee_delta": column(commands, "ee_delta", [0.0] * 6),
+        "gripper": column(commands, "gripper", 0.0),
+        "base_velocity": column(commands, "base_velocity", [0.0, 0.0]),
+    }
+    for key in ("joint_delta", "joint_target"):
+        rows = [r[1].get(key) or [] for r in commands]
+        if n and all(len(v) == n for v in rows):
+            command[key] = np.array(rows, dtype=float)
+    return Streams(
+        joint_names=joint_names,
+        state_t=np.array([r[0] for r in states], dtype=np.int64),
+        state=state,
+        command_t=np.array([r[0] for r in commands], dtype=np.int64),
+        command=command,
+        mode=max(set(modes), key=modes.count),
+        cameras=cameras,
+    )
+
+
+@dataclasses.dataclass
+class Layout:
+    """The dataset's features, and how to fill them from one episode's streams."""
+
+    features: dict
+    action_kind: str
+    mobile: bool
+
+
+def layout_for(streams: Streams, action_kind: str) -> Layout:
+    mobile = "base_pose" in streams.state
+    names = list(streams.joint_names)
+    state_names = [*names, "gripper"] if names else []
+    if mobile:
+        state_names += ["base_x", "base_y", "base_yaw", "base_v", "base_w"]
+    if not state_names:
+        raise ExportError("the robot state has no joints and no base pose: nothing to export")
+    mode = streams.mode
+    if mode == "ee_delta":
+        kind = action_kind if action_kind != "auto" else "joint-target"
+        if kind == "joint-target" and "joint_target" not in streams.state:
+            if action_kind == "joint-target":
+                raise ExportError(
+                    "--action joint-target: this recording has no joint targets in "
+                    "/robot/state (recorded before schema 3); use --action delta"
+                )
+            kind = "delta"
+        if kind == "joint-target":
+            action_names = [*names, "gripper"]
+        else:
+            action_names = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+    elif mode == "base_velocity":
+        kind, action_names = "base-velocity", ["v", "w"]
+    elif mode in ("joint_delta", "joint_target"):
+        kind = mode.replace("_", "-")
+        if mode not in streams.command:
+            raise ExportError(f"the {mode} commands do not have one value per joint")
+        action_names = [*names, "gripper"]
+    else:
+        raise ExportError(f"commands of mode {mode!r} cannot be exported")
+    features: dict = {
+        "observation.state": {
+            "dtype": "float32",
+            "shape": (len(state_names),),
+            "names": state_names,
+        },
+        "action": {"dtype": "float32", "shape": (len(action_names),), "names": action_names},
+    }
+    if names:
+        features["observation.ee_pose"] = {
+            "dtype": "float32", "shape": (7,), "names": ["x", "y", "z", "qw", "qx", "qy", "qz"],
+        }  # fmt: skip
+    for cam in streams.cameras:
+        features[f"observation.images.{cam.name}"] = {
+            "dtype": "video",
+            "shape": (cam.height, cam.width, 3),
+            "names": ["height", "width", "channels"],
+        }
+    return Layout(features, kind, mobile)
+
+
+@dataclasses.dataclass
+class Plan:
+    """One episode on the fps grid: the ticks kept and, for each, its values and frames."""
+
+    ticks: np.ndarray
+    state: np.ndarray
+    action: np.ndarray
+    ee_pose: np.ndarray | None
+    frame_stamps: dict[str, np.ndarray]  # per camera, the chosen frame's stamp per kept tick
+    gap_ticks: int
+    total_ticks: int
+    max_frame_offset_ms: float
+
+
+def plan_episode(
+    streams: Streams, layout: Layout, fps: float, tolerance_s: float, on_gap: str
+) -> Plan:
+    firsts = [int(streams.state_t[0]), int(streams.command_t[0])]
+    lasts = [int(streams.state_t[-1]), int(streams.command_t[-1])]
+    firsts += [int(c.stamps[0]) for c in streams.cameras]
+    lasts += [int(c.stamps[-1]) for c in streams.cameras]
+    ticks = resample.grid(firsts, lasts, fps)
+    if not len(ticks):
+        raise ExportError("the streams never all have data at the same time")
+    tol_ns = tolerance_s * 1e9
+    gap = np.zeros(len(ticks), dtype=bool)
+    chosen: dict[str, np.ndarray] = {}
+    offsets = []
+    for cam in streams.cameras:
+        idx, dist = resample.nearest(cam.stamps, ticks)
+        far = dist > tol_ns
+        gap |= far
+        if on_gap == "hold":  # the last frame really captured at or before the tick
+            idx = np.where(far, resample.latest(cam.stamps, ticks), idx)
+        chosen[cam.name] = cam.stamps[idx]
+        offsets.append(np.abs(cam.stamps[idx] - ticks))
+    keep = ~gap if on_gap == "drop" else np.ones(len(ticks), dtype=bool)
+    t = ticks
+    st, s = streams.state_t, streams.state
+    parts = []
+    if streams.joint_names:
+        parts += [
+            resample.linear(st, s["joint_pos"], t),
+            s["gripper"][resample.latest(st, t)][:, None],
+        ]
+    if layout.mobile:
+        pose = s["base_pose"]
+        parts += [
+            resample.linear(st, pose[:, :2], t),
+            resample.angles(st, pose[:, 2:3], t),
+            resample.linear(st, s["base_velocity"], t),
+        ]
+    state = np.hstack(parts)
+    ct, c = streams.command_t, streams.command
+    now = resample.latest(ct, t)
+    if layout.action_kind == "joint-target":
+        target = s["joint_target"][resample.latest(st, t)]
+        action = np.hstack([target, c["gripper"][now][:, None]])
+    elif layout.action_kind == "delta":
+        action = np.hstack([c["ee_delta"][now], c["gripper"][now][:, None]])
+    elif layout.action_kind == "base-velocity":
+        action = c["base_velocity"][now]
+    else:
+        key = layout.action_kind.replace("-", "_")
+        action = np.hstack([c[key][now], c["gripper"][now][:, None]])
+    ee = None
+    if streams.joint_names:
+        ee = np.hstack([resample.linear(st, s["ee_pos"], t), resample.slerp(st, s["ee_quat"], t)])
+    kept_offsets = np.max(np.vstack(offsets), axis=0)[keep] if offsets else np.zeros(0)
+    return Plan(
+        ticks=t[keep],
+        state=state[keep].astype(np.float32),
+        action=action[keep].astype(np.float32),
+        ee_pose=ee[keep].astype(np.float32) if ee is not None else None,
+        frame_stamps={k: v[keep] for k, v in chosen.items()},
+        gap_ticks=int(gap.sum()),
+        total_ticks=len(ticks),
+        max_frame_offset_ms=float(kept_offsets.max() / 1e6) if len(kept_offsets) else 0.0,
+    )
+
+
+def decode_jpeg(message: bytes) -> np.ndarray:
+    import cv2
+
+    from teledemo.tools.episode_report import image_data
+
+    bgr = cv2.imdecode(np.frombuffer(image_data(message), np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ExportError("a camera frame is not a readable JPEG")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def frames(
+    path: Path, streams: Streams, plan: Plan, pool: concurrent.futures.Executor
+) -> Iterator[dict[str, np.ndarray]]:
+    """The RGB images of every kept tick, in order, streamed from the file: frames are
+    decoded on the pool as they are read, and let go once their last tick is out."""
+    from mcap.reader import make_reader
+
+    uses: dict[tuple[str, int], list[int]] = {}
+    for name, stamps in plan.frame_stamps.items():
+        for k, stamp in enumerate(stamps):
+            uses.setdefault((name, int(stamp)), []).append(k)
+    topics = {c.topic: c.name for c in streams.cameras}
+    slots: dict[int, dict[str, concurrent.futures.Future]] = {}
+    n_cams = len(streams.cameras)
+    next_tick = 0
+    with open(path, "rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages(topics=list(topics)):
+            name = topics[channel.topic]
+            ticks = uses.pop((name, message.publish_time), None)
+            if not ticks:
+                continue
+            future = pool.submit(decode_jpeg, message.data)
+            for k in ticks:
+                slots.setdefault(k, {})[name] = future
+            while next_tick in slots and len(slots[next_tick]) == n_cams:
+                yield {n: fut.result() for n, fut in slots.pop(next_tick).items()}
+                next_tick += 1
+    if next_tick != len(plan.ticks):
+        raise ExportError(f"{path}: {len(plan.ticks) - next_tick} ticks lost their frames")
+
+
+def _exchange(a: Path, b: Path) -> None:
+    """Swap two directories atomically (Linux renameat2 RENAME_EXCHANGE)."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    at_fdcwd, rename_exchange = -100, 2
+    if libc.renameat2(at_fdcwd, bytes(a), at_fdcwd, bytes(b), rename_exchange) != 0:
+        err = ctypes.get_errno()
+        raise OSError(err, f"cannot swap {a} and {b}: {os.strerror(err)}")
+
+
+def read_sidecar(root: Path) -> list[dict]:
+    path = root / SIDECAR
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def check_compatible(existing: dict, features: dict, fps: int, ds_fps: int, out: Path) -> None:
+    if ds_fps != fps:
+        raise ExportError(f"{out}: the dataset is at {ds_fps} fps, this export at {fps} (--fps)")
+    for key, ft in features.items():
+        have = existing.get(key)
+        if have is None:
+            raise ExportError(f"{out}: the dataset has no feature {key!r}")
+        for field in ("dtype", "shape", "names"):
+            a, b = have.get(field), ft.get(field)
+            if (list(a) if isinstance(a, (list, tuple)) else a) != (
+                list(b) if isinstance(b, (list, tuple)) else b
+            ):
+                raise ExportError(f"{out}: feature {key!r} has {field} {a}, this export {b}")
+    extra = {k for k in existing if k.startswith(("observation.", "action"))} - set(features)
+    if extra:
+        raise ExportError(f"{out}: the dataset has features this export lacks: {sorted(extra)}")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="format", required=True, metavar="FORMAT")
+    p = sub.add_parser(
+        "lerobot", help="a LeRobot dataset (videos, parquet), checked by LeRobot's loader"
+    )
+    p.add_argument("data_dir", help="folder of recorded episode_*.mcap files")
+    p.add_argument("--out", required=True, help="dataset folder (created, or appended to)")
+    p.add_argument("--repo-id", required=True, help="dataset name, e.g. me/pick_cube")
+    p.add_argument("--fps", type=int, help="grid rate (default: the cameras' rate)")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument(
+        "--success-only", action="store_true", help="only successes (default: skip failures)"
+    )
+    which.add_argument(
+        "--include-failed", action="store_true", help="keep failed episodes, with the label"
+    )
+    p.add_argument(
+        "--skip-flagged", action="store_true", help="skip episodes the sync report flagged"
+    )
+    p.add_argument("--task", help="task string for every episode (default: each episode's own)")
+    p.add_argument("--episodes", metavar="SEL", help="episode indices, e.g. 0-9,12 (default: all)")
+    p.add_argument(
+        "--codec",
+        choices=["libsvtav1", "h264"],
+        default="libsvtav1",
+        help="video codec (default libsvtav1)",
+    )
+    p.add_argument(
+        "--action", choices=["auto", *ARM_ACTION_KINDS], default="auto",
+        help="Cartesian rigs: joint-target (default) or delta (dx..dyaw, gripper)",
+    )  # fmt: skip
+    p.add_argument(
+        "--on-gap", choices=["drop", "hold", "fail"], default="drop",
+        help="a tick whose nearest frame of some camera is further than --tolerance: leave it "
+        "out (default), repeat the last frame, or stop",
+    )  # fmt: skip
+    p.add_argument("--tolerance", type=float, help="seconds (default: half a frame period)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 2, help="JPEG decode threads")
+
+
+def select(args: argparse.Namespace, data_dir: Path) -> tuple[list[Source], list[str]]:
+    files = sorted(data_dir.glob("episode_*.mcap"))
+    if not files:
+        raise ExportError(f"{data_dir}: no episode_*.mcap files")
+    chosen = parse_selection(args.episodes) if args.episodes else None
+    sources, notes = [], []
+    for path in files:
+        src = Source(path, read_metadata(path))
+        index = int(src.meta.get("index", "-1"))
+        if chosen is not None and index not in chosen:
+            continue
+        if src.success is not True and not args.include_failed:
+            notes.append(f"skipped {path.name}: success={src.meta.get('success', 'unknown')}")
+            continue
+        if src.flag_reasons:
+            if args.skip_flagged:
+                notes.append(f"skipped {path.name}: flagged ({'; '.join(src.flag_reasons)})")
+                continue
+            notes.append(f"warning: {path.name} is flagged: {'; '.join(src.flag_reasons)}")
+        sources.append(src)
+    return sources, notes
+
+
+def camera_fps(meta: dict[str, str]) -> int:
+    try:
+        sync = json.loads(meta.get("sync", "{}") or "{}")
+    except json.JSONDecodeError:
+        sync = {}
+    rates = [
+        v.get("expected_hz") or v.get("rate_hz") for k, v in sync.items() if k.startswith("camera/")
+    ]
+    rates = [r for r in rates if r]
+    return int(round(min(rates))) if rates else 30
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        return export(args)
+    except (ExportError, lerobot_adapter.LeRobotMissing) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted: the dataset in --out is as it was before", file=sys.stderr)
+        return 130
+
+
+def export(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    data_dir, out = Path(args.data_dir), Path(args.out).resolve()
+    if not data_dir.is_dir():
+        raise ExportError(f"{data_dir}: no such folder")
+    lerobot_adapter.dataset_class()  # a clear message now if lerobot is missing
+    sources, notes = select(args, data_dir)
+    for note in notes:
+        print(note, file=sys.stderr)
+    fps = args.fps or camera_fps(sources[0].meta if sources else {})
+    tolerance = args.tolerance if args.tolerance is not None else 0.5 / fps
+    existing = out.exists() and (out / "meta" / "info.json").exists()
+    if out.exists() and not existing:
+        raise ExportError(f"{out}: exists and is not a LeRobot dataset")
+    done = {e["source_key"] for e in read_sidecar(out)} if existing else set()
+    todo = [s for s in sources if s.key not in done]
+    if not todo:
+        print(f"nothing to export: {len(sources)} selected, all already in {out}")
+        return 0
+    for stale in out.parent.glob(f".{out.name}.staging-*"):
+        shutil.rmtree(stale, ignore_errors=True)  # left by an export that was killed
+    staging = out.parent / f".{out.name}.staging-{os.getpid()}"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    first_streams = read_streams(todo[0].path)
+    layout = layout_for(first_streams, args.action)
+    robot_type = todo[0].meta.get("robot_type", "unknown")
+    previous_sigterm = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    records: list[dict] = []
+    try:
+        if existing:
+            shutil.copytree(out, staging, symlinks=True)
+            ds = lerobot_adapter.open_for_append(args.repo_id, staging, args.codec)
+            check_compatible(ds.meta.features, layout.features, fps, int(ds.meta.fps), out)
+            start_index = ds.meta.total_episodes
+        else:
+            features = copy.deepcopy(layout.features)  # LeRobot adds to the dict it is given
+            ds = lerobot_adapter.create(
+                args.repo_id, staging, fps, features, robot_type, args.codec
+            )
+            start_index = 0
+        with concurrent.futures.ThreadPoolExecutor(max(1, args.workers)) as pool:
+            overall = tqdm(todo, desc="episodes", unit="ep", disable=None)
+            for n, src in enumerate(overall):
+                streams = first_streams if n == 0 else read_streams(src.path)
+                this = layout_for(streams, args.action)
+                if this.features != layout.features:
+                    raise ExportError(f"{src.path}: its features differ from {todo[0].path.name}'s")
+                plan = plan_episode(streams, layout, fps, tolerance, args.on_gap)
+                if plan.gap_ticks and args.on_gap == "fail":
+                    raise ExportError(
+                        f"{src.path}: {plan.gap_ticks} ticks have no frame within {tolerance:.3f} s "
+                        "(--on-gap fail)"
+                    )
+                task = args.task or src.meta.get("task") or "unknown task"
+                bar = tqdm(
+                    total=len(plan.ticks),
+                    desc=src.path.name,
+                    unit="frame",
+                    leave=False,
+                    disable=None,
+                )
+                for k, images in enumerate(frames(src.path, streams, plan, pool)):
+                    frame = {
+                        "observation.state": plan.state[k],
+                        "action": plan.action[k],
+                        "task": task,
+                    }
+                    if plan.ee_pose is not None:
+                        frame["observation.ee_pose"] = plan.ee_pose[k]
+                    for name, image in images.items():
+                        frame[f"observation.images.{name}"] = image
+                    ds.add_frame(frame)
+                    bar.update()
+                bar.close()
+                ds.save_episode()
+                record = {
+                    "episode_index": start_index + n,
+                    "source": str(src.path.resolve()),
+                    "source_key": src.key,
+                    "success": src.success,
+                    "task": task,
+                    "frames": len(plan.ticks),
+                    "grid_ticks": plan.total_ticks,
+                    "gap_ticks": plan.gap_ticks,
+                    "on_gap": args.on_gap,
+                    "max_frame_offset_ms": round(plan.max_frame_offset_ms, 3),
+                    "flag_reasons": src.flag_reasons,
+                    "action": layout.action_kind,
+                }
+                records.append(record)
+                tqdm.write(
+                    f"{src.path.name} -> episode {record['episode_index']}: {record['frames']} frames, "
+                    f"{plan.gap_ticks} of {plan.total_ticks} ticks with a camera gap ({args.on_gap})",
+                    file=sys.stderr,
+                )
+        ds.finalize()
+        with open(staging / SIDECAR, "a") as f:
+            for record in records:
+                f.write(json.dumps(record) + "\n")
+        if existing:
+            _exchange(staging, out)
+            shutil.rmtree(staging)  # now the previous dataset
+        else:
+            os.rename(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    finally:
+        signal.signal(signal.SIGTERM, previous_sigterm)
+    print(
+        f"exported {len(records)} episode(s), {sum(r['frames'] for r in records)} frames at {fps} fps "
+        f"into {out} (lerobot {lerobot_adapter.version()}, action: {layout.action_kind})"
+    )
+    return 0

@@ -16,6 +16,11 @@ system-deps:
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --upgrade pip
+	$(PY) -m pip install -e '.[test,bench]'
+	touch $@
+
+# LeRobot (and torch) only for the tests and the export: the demo does not need them.
+$(VENV)/.lerobot: $(VENV)/.installed
 	$(PY) -m pip install -e '.[test,bench,lerobot]'
 	touch $@
 
@@ -24,7 +29,7 @@ venv: $(VENV)/.installed
 demo: system-deps venv
 	$(VENV)/bin/teledemo launch launch.yaml --set input.device=scripted --episodes 3 --data data
 
-test: system-deps venv
+test: system-deps venv $(VENV)/.lerobot
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest -q

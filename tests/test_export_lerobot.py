@@ -1,0 +1,298 @@
+"""`teledemo export lerobot`, judged by LeRobot's own loader.
+
+Three sim episodes are recorded by the real rig with the scripted operator; the wrist
+camera is frozen (SIGSTOP) for 0.6 s in the second; the first is relabelled a failure.
+Every check below reads the dataset back with `LeRobotDataset` and compares it with
+values this file computes from the MCAP on its own.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from .conftest import free_port, zenoh_loopback  # noqa: F401
+from .test_end_to_end import launch_cmd
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the datasets are local: never ask the hub
+FPS = 30
+
+
+def cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "teledemo.tools.cli", *args],
+        capture_output=True, text=True, timeout=timeout,
+    )  # fmt: skip
+
+
+def freeze_wrist_camera_in_second_episode(prefix: str, data: Path, stop: threading.Event) -> None:
+    """SIGSTOP the wrist camera process for 0.6 s once episode 1 has been recording 2 s."""
+    while not stop.is_set() and not (data / "episode_000001.mcap.part").exists():
+        time.sleep(0.05)
+    time.sleep(2.0)
+    out = subprocess.run(["pgrep", "-f", f"camera_wrist.*{prefix}"], capture_output=True, text=True)
+    for pid in map(int, out.stdout.split()):
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(0.6)
+        os.kill(pid, signal.SIGCONT)
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    data = tmp_path_factory.mktemp("data")
+    gen = zenoh_loopback.__wrapped__()
+    section = next(gen)
+    prefix = f"teledemo/test/export_{free_port()}"
+    stop = threading.Event()
+    freezer = threading.Thread(
+        target=freeze_wrist_camera_in_second_episode, args=(prefix, data, stop)
+    )
+    freezer.start()
+    try:
+        run = subprocess.run(launch_cmd(data, section, prefix, "--episodes", "3"),
+                             capture_output=True, text=True, timeout=300)  # fmt: skip
+    finally:
+        stop.set()
+        freezer.join()
+        next(gen, None)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
+    files = sorted(data.glob("episode_*.mcap"))
+    assert len(files) == 3
+    out = cli("episode", "label", str(files[0]), "--failure")
+    assert out.returncode == 0, out.stderr
+    return data
+
+
+def source_streams(path: Path) -> dict:
+    """Stamps and values straight from the MCAP, for the checks."""
+    out: dict = {"state": [], "command": [], "frames": {}}
+    decoders = DecoderFactory()
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            if channel.topic == "/robot/state":
+                out["state"].append((message.publish_time, json.loads(message.data)))
+            elif channel.topic == "/robot/command":
+                out["command"].append((message.publish_time, json.loads(message.data)))
+            elif channel.topic.startswith("/camera/") and channel.message_encoding == "protobuf":
+                image = decoders.decoder_for("protobuf", schema)(message.data)
+                name = channel.topic.rsplit("/", 1)[1]
+                out["frames"].setdefault(name, []).append((message.publish_time, bytes(image.data)))
+    return out
+
+
+def expected(src: dict, on_gap: str = "drop") -> dict:
+    """The ticks, state, action and source frame of each tick, computed here, by loops."""
+    st = np.array([t for t, _ in src["state"]])
+    ct = np.array([t for t, _ in src["command"]])
+    cams = {n: np.array([t for t, _ in v]) for n, v in sorted(src["frames"].items())}
+    start = max([st[0], ct[0]] + [c[0] for c in cams.values()])
+    end = min([st[-1], ct[-1]] + [c[-1] for c in cams.values()])
+    n = int((end - start) * FPS // 1_000_000_000) + 1
+    ticks = [int(start + k * 1_000_000_000 / FPS) for k in range(n)]
+    rows = []
+    gaps = 0
+    for t in ticks:
+        chosen, gap = {}, False
+        for name, stamps in cams.items():
+            i = int(np.argmin(np.abs(stamps - t)))
+            gap |= abs(int(stamps[i]) - t) > 0.5e9 / FPS
+            chosen[name] = i
+        gaps += gap
+        if gap and on_gap == "drop":
+            continue
+        after = int(np.searchsorted(st, t, side="right"))
+        lo, hi = max(after - 1, 0), min(after, len(st) - 1)
+        w = 0.0 if hi == lo else (t - st[lo]) / (st[hi] - st[lo])
+        q = np.array(src["state"][lo][1]["joint_pos"]) * (1 - w)
+        q += np.array(src["state"][hi][1]["joint_pos"]) * w
+        state = [*q, src["state"][lo][1]["gripper"]]
+        cmd = src["command"][max(int(np.searchsorted(ct, t, side="right")) - 1, 0)][1]
+        action = [*src["state"][lo][1]["joint_target"], cmd["gripper"]]
+        rows.append({"t": t, "state": state, "action": action, "frames": chosen})
+    return {"rows": rows, "gaps": gaps, "grid": n}
+
+
+def load(root: Path, **kwargs):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset("test/teledemo", root=root, **kwargs)
+
+
+def psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = np.mean((a.astype(float) - b.astype(float)) ** 2)
+    return 10 * np.log10(255.0**2 / max(mse, 1e-9))
+
+
+@pytest.fixture(scope="module")
+def exported(recorded, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds") / "dataset"
+    run = cli("export", "lerobot", str(recorded), "--out", str(out), "--repo-id", "test/teledemo")
+    assert run.returncode == 0, run.stderr[-3000:]
+    return out, run
+
+
+def test_default_export_skips_the_failure_and_loads_in_lerobot(recorded, exported):
+    out, run = exported
+    assert "skipped episode_000000.mcap: success=false" in run.stderr
+    ds = load(out)
+    assert ds.meta.total_episodes == 2 and ds.meta.fps == FPS
+    assert ds.meta.robot_type == "teledemo_sim_arm"
+    feats = ds.meta.features
+    joints = source_streams(recorded / "episode_000001.mcap")["state"][0][1]["joint_names"]
+    assert len(joints) == 6
+    assert feats["observation.state"]["names"] == [*joints, "gripper"]
+    assert feats["action"]["names"] == [*joints, "gripper"]  # the joint target, by default
+    assert feats["observation.ee_pose"]["names"] == ["x", "y", "z", "qw", "qx", "qy", "qz"]
+    for cam in ("front", "wrist"):
+        assert list(feats[f"observation.images.{cam}"]["shape"]) == [480, 640, 3]
+    assert set(ds.meta.tasks.index) == {"pick up the red cube"}
+    sidecar = [
+        json.loads(x) for x in (out / "meta/teledemo_episodes.jsonl").read_text().splitlines()
+    ]
+    assert [Path(r["source"]).name for r in sidecar] == [
+        "episode_000001.mcap",
+        "episode_000002.mcap",
+    ]
+    assert all(r["success"] is True and r["action"] == "joint-target" for r in sidecar)
+
+
+def test_state_action_and_images_match_the_mcap_at_every_tick(recorded, exported):
+    out, _ = exported
+    ds = load(out)
+    sidecar = [
+        json.loads(x) for x in (out / "meta/teledemo_episodes.jsonl").read_text().splitlines()
+    ]
+    starts = np.cumsum([0] + [r["frames"] for r in sidecar])
+    for ep, record in enumerate(sidecar):
+        src = source_streams(Path(record["source"]))
+        want = expected(src)
+        assert record["frames"] == len(want["rows"]) and record["gap_ticks"] == want["gaps"]
+        assert record["grid_ticks"] == want["grid"]
+        for k, row in enumerate(want["rows"]):
+            item = ds.hf_dataset[int(starts[ep] + k)]
+            assert np.allclose(item["observation.state"], row["state"], atol=1e-5), (ep, k)
+            assert np.allclose(item["action"], row["action"], atol=1e-5), (ep, k)
+        for k in np.linspace(0, len(want["rows"]) - 1, 5).astype(int):
+            item = ds[int(starts[ep] + k)]
+            for cam, i in want["rows"][k]["frames"].items():
+                jpeg = cv2.imdecode(
+                    np.frombuffer(src["frames"][cam][i][1], np.uint8), cv2.IMREAD_COLOR
+                )
+                video = (item[f"observation.images.{cam}"].numpy().transpose(1, 2, 0) * 255).round()
+                assert psnr(video[:, :, ::-1], jpeg) > 30.0, (ep, k, cam)
+
+
+def test_the_camera_gap_is_counted_and_handled(recorded, exported, tmp_path):
+    out, run = exported
+    sidecar = [
+        json.loads(x) for x in (out / "meta/teledemo_episodes.jsonl").read_text().splitlines()
+    ]
+    frozen = next(r for r in sidecar if r["source"].endswith("episode_000001.mcap"))
+    assert frozen["gap_ticks"] >= 12  # 0.6 s of wrist camera at 30 Hz, less the tolerance
+    assert f"{frozen['gap_ticks']} of {frozen['grid_ticks']} ticks with a camera gap" in run.stderr
+    fail = cli("export", "lerobot", str(recorded), "--out", str(tmp_path / "f"), "--repo-id", "t/f",
+               "--episodes", "1", "--on-gap", "fail")  # fmt: skip
+    assert (
+        fail.returncode == 1
+        and "episode_000001.mcap" in fail.stderr
+        and "--on-gap fail" in fail.stderr
+    )
+    assert not (tmp_path / "f").exists() and not list(tmp_path.glob(".f.staging-*"))
+    hold = cli("export", "lerobot", str(recorded), "--out", str(tmp_path / "h"), "--repo-id", "t/h",
+               "--episodes", "1", "--on-gap", "hold")  # fmt: skip
+    assert hold.returncode == 0, hold.stderr
+    assert load(tmp_path / "h").meta.total_frames == frozen["grid_ticks"]
+
+
+def test_delta_timestamps_query(exported):
+    out, _ = exported
+    ds = load(
+        out,
+        delta_timestamps={"action": [0.0, 1 / FPS, 2 / FPS], "observation.state": [-1 / FPS, 0.0]},
+    )
+    item = ds[5]
+    assert tuple(item["action"].shape) == (3, 7) and tuple(item["observation.state"].shape) == (
+        2,
+        7,
+    )
+    assert np.allclose(item["action"][0], ds.hf_dataset[5]["action"], atol=1e-6)
+
+
+def test_include_failed_and_incremental_export(recorded, tmp_path):
+    out = tmp_path / "inc"
+    first = cli("export", "lerobot", str(recorded), "--out", str(out), "--repo-id", "t/inc",
+                "--include-failed", "--episodes", "0", "--codec", "h264")  # fmt: skip
+    assert first.returncode == 0, first.stderr
+    assert load(out).meta.total_episodes == 1
+    more = cli("export", "lerobot", str(recorded), "--out", str(out), "--repo-id", "t/inc",
+               "--include-failed", "--codec", "h264")  # fmt: skip
+    assert more.returncode == 0, more.stderr
+    assert "exported 2 episode(s)" in more.stdout  # only the two it did not have
+    ds = load(out)
+    assert ds.meta.total_episodes == 3
+    sidecar = [
+        json.loads(x) for x in (out / "meta/teledemo_episodes.jsonl").read_text().splitlines()
+    ]
+    assert [r["success"] for r in sidecar] == [False, True, True]
+    assert [r["episode_index"] for r in sidecar] == [0, 1, 2]
+    again = cli("export", "lerobot", str(recorded), "--out", str(out), "--repo-id", "t/inc",
+                "--include-failed")  # fmt: skip
+    assert again.returncode == 0 and "nothing to export" in again.stdout
+    bad = tmp_path / "bad"
+    shutil.copytree(out, bad)
+    (bad / "meta/teledemo_episodes.jsonl").write_text("")
+    mismatch = cli("export", "lerobot", str(recorded), "--out", str(bad), "--repo-id", "t/inc",
+                   "--include-failed", "--fps", "15", "--episodes", "0")  # fmt: skip
+    assert mismatch.returncode == 1 and "15" in mismatch.stderr and "fps" in mismatch.stderr
+
+
+def test_sigkill_mid_export_leaves_the_old_dataset_loadable(recorded, tmp_path):
+    out = tmp_path / "kill"
+    first = cli("export", "lerobot", str(recorded), "--out", str(out), "--repo-id", "t/kill",
+                "--episodes", "1")  # fmt: skip
+    assert first.returncode == 0, first.stderr
+    before = sorted(str(p.relative_to(out)) for p in out.rglob("*"))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "teledemo.tools.cli", "export", "lerobot", str(recorded),
+         "--out", str(out), "--repo-id", "t/kill", "--include-failed"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".kill.staging-*/data")) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(2.0)  # well into the new episodes
+    assert proc.poll() is None, "the export ended before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*")) == before
+    ds = load(out)
+    assert ds.meta.total_episodes == 1 and len(ds) == ds.meta.total_frames
+    again = cli("export", "lerobot", str(recorded), "--out", str(out), "--repo-id", "t/kill",
+                "--include-failed")  # fmt: skip
+    assert again.returncode == 0, again.stderr
+    assert load(out).meta.total_episodes == 3
+    assert not list(tmp_path.glob(".kill.staging-*"))  # the killed run's staging is gone
+
+
+def test_without_lerobot_the_export_says_how_to_install(recorded, tmp_path):
+    code = (
+        "import sys; sys.modules['lerobot'] = None\n"
+        "from teledemo.tools.cli import main\n"
+        f"sys.exit(main(['export', 'lerobot', {str(recorded)!r}, '--out', {str(tmp_path / 'x')!r},"
+        " '--repo-id', 'a/b']))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 1 and "pip install -e '.[lerobot]'" in out.stderr, out.stderr

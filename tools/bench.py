@@ -37,7 +37,7 @@ from teledemo.common.config import ConfigError, LaunchConfig, load_launch
 from teledemo.common.node import open_bus
 from teledemo.schemas import EpisodeControl, EpisodeStatus, topics
 from teledemo.schemas.recorded import IMAGE_SCHEMA
-from teledemo.tools import bench_logger
+from teledemo.tools import bench_export, bench_logger
 
 MOTION_S = 2.6  # the scripted reach-grasp-lift before its hold, measured on this rig
 
@@ -63,6 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cams.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     cams.add_argument("--json", help="also write the figures to this JSON file")
     bench_logger.add_arguments(sub)
+    bench_export.add_arguments(sub)
     lat = sub.add_parser(
         "input-latency",
         help="gamepad event (FIFO write) to mapper command and to sim_robot: p50, p99",
@@ -143,6 +144,7 @@ def run(args: argparse.Namespace) -> int:
         "input-latency": run_input_latency,
         "cameras": run_cameras,
         "logger": bench_logger.run,
+        "export": bench_export.run,
     }
     return runners[args.bench](args)
 

@@ -17,6 +17,7 @@ task, success and frame count. Headline: its write cost per tick over ours.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import multiprocessing
 import os
@@ -160,31 +161,34 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def run(args: argparse.Namespace) -> int:
-    import cv2
-    from mcap.reader import make_reader
+@dataclasses.dataclass
+class Recording:
+    """What `record` did: the episode files, the frame stamps sent for each, timings."""
 
+    files: list[Path]
+    sent: list[dict[str, list[int]]]
+    start_after_stop_ms: list[float]
+    recorded_s: float
+    logger_cpu_s: float
+
+
+def record(config: str, sets: list[str], data: Path, episodes: int, episode_s: float) -> Recording:
+    """Record `episodes` back-to-back episodes of the feeder's three cameras with a real
+    logger into `data`."""
     from teledemo.common.bus import PubMaster, SubMaster
     from teledemo.schemas import EpisodeControl, EpisodeStatus, topics
-    from teledemo.tools.episode_report import image_data
 
-    try:
-        launch = load_launch(args.config, args.set)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    data = Path(args.data or tempfile.mkdtemp(prefix="teledemo-bench-logger-"))
-    data.mkdir(parents=True, exist_ok=True)
-    sets = [a for s in args.set for a in ("--set", s)]
+    launch = load_launch(config, sets)
+    set_args = [a for s in sets for a in ("--set", s)]
     log = open(data / "bench-logger.log", "w")  # noqa: SIM115 (the child keeps it)
     logger = subprocess.Popen(
-        [sys.executable, "-m", "teledemo.processes.logger", "--config", args.config,
-         "--set", f"data_dir={data}", *sets],
+        [sys.executable, "-m", "teledemo.processes.logger", "--config", config,
+         "--set", f"data_dir={data}", *set_args],
         stdout=log, stderr=subprocess.STDOUT,
     )  # fmt: skip
     ctx = multiprocessing.get_context("spawn")  # Zenoh sessions do not survive fork
     parent, child = ctx.Pipe()
-    feed = ctx.Process(target=feeder, args=(args.config, args.set, child), daemon=True)
+    feed = ctx.Process(target=feeder, args=(config, sets, child), daemon=True)
     feed.start()
     bus = open_bus("bench", launch)
     pm = PubMaster(bus)
@@ -214,22 +218,22 @@ def run(args: argparse.Namespace) -> int:
         recorded_s = 0.0
         pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start", task="bench"))
         _, index = wait_for("recording")
-        for i in range(args.episodes):
-            sys.stderr.write(f"\rbench logger: episode {i + 1}/{args.episodes}")
+        for i in range(episodes):
+            sys.stderr.write(f"\rbench logger: episode {i + 1}/{episodes}")
             sys.stderr.flush()
             t0 = time.monotonic()
-            parent.send(args.episode_s)
+            parent.send(episode_s)
             sent.append(parent.recv())
             recorded_s += time.monotonic() - t0
             stop = pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop"))
-            if i + 1 < args.episodes:  # the next one at once, as an operator would
+            if i + 1 < episodes:  # the next one at once, as an operator would
                 pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start", task="bench"))
                 recv, index = wait_for("recording", after_index=index)
                 start_after_stop_ms.append((recv - stop.stamp_ns) / 1e6)
         deadline = time.monotonic() + 30
-        while len(list(data.glob("episode_*.mcap"))) < args.episodes:
+        while len(list(data.glob("episode_*.mcap"))) < episodes:
             if time.monotonic() > deadline:
-                raise RuntimeError(f"the logger did not save {args.episodes} episodes")
+                raise RuntimeError(f"the logger did not save {episodes} episodes")
             time.sleep(0.05)
         cpu_s = _cpu_s(logger.pid) - cpu0
     finally:
@@ -241,7 +245,27 @@ def run(args: argparse.Namespace) -> int:
         sm.close()
         bus.close()
 
-    files = sorted(data.glob("episode_*.mcap"))
+    return Recording(
+        sorted(data.glob("episode_*.mcap")), sent, start_after_stop_ms, recorded_s, cpu_s
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    import cv2
+    from mcap.reader import make_reader
+
+    from teledemo.tools.episode_report import image_data
+
+    try:
+        load_launch(args.config, args.set)  # a bad file fails here, with its name
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    data = Path(args.data or tempfile.mkdtemp(prefix="teledemo-bench-logger-"))
+    data.mkdir(parents=True, exist_ok=True)
+    rec = record(args.config, args.set, data, args.episodes, args.episode_s)
+    files, sent, start_after_stop_ms = rec.files, rec.sent, rec.start_after_stop_ms
+    recorded_s, cpu_s = rec.recorded_s, rec.logger_cpu_s
     lost = 0
     published = 0
     size = sum(p.stat().st_size for p in files)

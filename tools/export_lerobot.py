@@ -528,7 +528,12 @@ def export(args: argparse.Namespace) -> int:
     sources, notes = select(args, data_dir)
     for note in notes:
         print(note, file=sys.stderr)
-    fps = args.fps or camera_fps(sources[0].meta if sources else {})
+    if not sources:
+        raise ExportError(
+            f"{data_dir}: no episode selected ({len(notes)} skipped; unlabelled and failed "
+            "episodes need --include-failed)"
+        )
+    fps = args.fps or camera_fps(sources[0].meta)
     tolerance = args.tolerance if args.tolerance is not None else 0.5 / fps
     existing = out.exists() and (out / "meta" / "info.json").exists()
     if out.exists() and not existing:

@@ -53,3 +53,95 @@ def test_monitor_shows_rates_drops_and_recording(zenoh_loopback, prefix):
     assert any(22 <= r <= 38 for r in rates), (rates, out)
     assert 3 <= int(rows[-1][1]) <= 6, out  # dropped: the seq gap (and any real loss)
     assert "RECORDING episode 7" in out
+
+
+def _proto_class(schema_name: str, schema_b64: str):
+    """A protobuf message class from a Foxglove advertise entry's FileDescriptorSet."""
+    import base64
+
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    pool = descriptor_pool.DescriptorPool()
+    for fd in descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(schema_b64)).file:
+        pool.Add(fd)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema_name))
+
+
+def test_foxglove_live_server_bridges_cameras_and_joint_states(zenoh_loopback, prefix):
+    import json
+    import struct
+
+    from websockets.sync.client import connect
+
+    from teledemo.schemas import CameraFrame
+
+    from .conftest import free_port
+
+    port = free_port()
+    proc = subprocess.Popen(
+        process_cmd(
+            "monitor",
+            "--set", f"rig.prefix={prefix}",
+            "--set", f"monitor.foxglove_port={port}",
+            "--set", zenoh_override(zenoh_loopback),
+        ),
+        stdout=subprocess.DEVNULL,
+    )  # fmt: skip
+    bus = Bus("robot", prefix, zenoh_loopback)
+    pm = PubMaster(bus)
+    state = RobotState(
+        robot_type="arm", joint_names=["shoulder", "elbow"], joint_pos=np.array([0.25, -0.5]),
+        joint_vel=np.zeros(2), ee_pos=np.zeros(3), ee_quat=np.array([1.0, 0, 0, 0]), gripper=0.0,
+    )  # fmt: skip
+    ok, jpeg = __import__("cv2").imencode(".jpg", np.full((48, 64, 3), 200, np.uint8))
+    frame = CameraFrame(camera="front", width=64, height=48, jpeg=jpeg.tobytes(),
+                        intrinsics=np.array([50.0, 50.0, 32.0, 24.0]))  # fmt: skip
+    got: dict[str, object] = {}
+    try:
+        deadline = time.monotonic() + 30
+        ws = None
+        while ws is None:
+            try:
+                ws = connect(
+                    f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], open_timeout=2
+                )
+            except OSError:
+                assert time.monotonic() < deadline and proc.poll() is None, "no Foxglove server"
+                time.sleep(0.2)
+        with ws:
+            channels: dict[int, dict] = {}
+            subscribed: dict[int, dict] = {}
+            while len(got) < 2:
+                assert time.monotonic() < deadline, f"got only {sorted(got)}"
+                pm.send(topics.ROBOT_STATE, state)
+                pm.send(topics.camera_topic("front"), frame)
+                try:
+                    raw = ws.recv(timeout=0.2)
+                except TimeoutError:
+                    continue
+                if isinstance(raw, str):
+                    msg = json.loads(raw)
+                    if msg.get("op") == "advertise":
+                        for ch in msg["channels"]:
+                            channels[ch["id"]] = ch
+                            if ch["topic"] in ("/camera/front", "/robot/joint_states"):
+                                sub_id = len(subscribed) + 1
+                                subscribed[sub_id] = ch
+                                ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                                    {"id": sub_id, "channelId": ch["id"]}]}))  # fmt: skip
+                    continue
+                opcode, sub_id, _log_time = struct.unpack_from("<BIQ", raw)
+                if opcode != 1 or sub_id not in subscribed:
+                    continue
+                ch = subscribed[sub_id]
+                cls = _proto_class(ch["schemaName"], ch["schema"])
+                got[ch["topic"]] = cls.FromString(raw[13:])
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+        bus.close()
+    image = got["/camera/front"]
+    assert image.format == "jpeg" and bytes(image.data) == jpeg.tobytes()  # the bytes as sent
+    joints = got["/robot/joint_states"]
+    assert [j.name for j in joints.joints] == ["shoulder", "elbow"]
+    assert [j.position for j in joints.joints] == [0.25, -0.5]

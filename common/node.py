@@ -7,6 +7,7 @@ import ctypes
 import logging
 import os
 import signal
+import socket
 import sys
 import threading
 import time
@@ -74,6 +75,10 @@ class Node:
         signal.signal(signal.SIGINT, self._stop)
         self.bus = open_bus(name, launch)
         self.pm = PubMaster(self.bus)
+        # Presence across machines: the token vanishes when the process or its link dies.
+        self._alive = self.bus.session.liveliness().declare_token(
+            self.bus.key(topics.alive_topic(socket.gethostname(), name))
+        )
         self._log_handler = BusLogHandler(self.bus, name)
         logging.getLogger().addHandler(self._log_handler)
         self._closed = False
@@ -114,6 +119,7 @@ class Node:
         if not self._closed:
             self._closed = True
             logging.getLogger().removeHandler(self._log_handler)
+            self._alive.undeclare()
             self.bus.close()
 
     def __enter__(self) -> Node:

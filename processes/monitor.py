@@ -12,12 +12,15 @@ from __future__ import annotations
 
 import dataclasses
 import sys
+import threading
 import time
 
+import zenoh
+
 from teledemo.common import node as node_lib
-from teledemo.common.bus import SubMaster
+from teledemo.common.bus import Bus, SubMaster
 from teledemo.common.codec import Message
-from teledemo.schemas import EpisodeStatus, recorded, topics
+from teledemo.schemas import EpisodeStatus, Heartbeat, recorded, topics
 
 
 @dataclasses.dataclass
@@ -61,6 +64,63 @@ class FoxgloveBridge:
         self.server.stop()
 
 
+class Presence:
+    """Which processes hold a liveliness token (on any machine), and their comings and
+    goings. Zenoh calls back on its own thread: only a dict and a list change there."""
+
+    def __init__(self, bus: Bus):
+        self.bus = bus
+        self.lock = threading.Lock()
+        self.alive: dict[tuple[str, str], bool] = {}
+        self.events: list[str] = []
+        self.sub = bus.session.liveliness().declare_subscriber(
+            bus.key(topics.ALIVE_ALL), self._on_change, history=True
+        )
+
+    def _on_change(self, sample: zenoh.Sample) -> None:
+        parts = self.bus.topic(str(sample.key_expr)).split("/")
+        if len(parts) != 3:
+            return
+        key = (parts[1], parts[2])
+        up = sample.kind == zenoh.SampleKind.PUT
+        with self.lock:
+            was = self.alive.get(key)
+            self.alive[key] = up
+            if up and was is False:
+                self.events.append(f"process {key[1]} on {key[0]} is back")
+            elif not up:
+                self.events.append(
+                    f"process {key[1]} on {key[0]} died (its liveliness token is gone)"
+                )
+
+    def snapshot(self) -> tuple[dict[tuple[str, str], bool], list[str]]:
+        with self.lock:
+            events, self.events = self.events, []
+            return dict(self.alive), events
+
+    def close(self) -> None:
+        self.sub.undeclare()
+
+
+def render_processes(alive: dict[tuple[str, str], bool], sm: SubMaster, stale_s: float) -> str:
+    """alive, STALLED (token held, no heartbeat for stale_s: hung or stopped) or DIED."""
+    lines = [
+        f"{'process':<16}{'machine':<14}{'state':<9}{'hb age s':>9}{'cpu %':>7}{'rss MB':>8}{'loop Hz':>9}"
+    ]
+    for (machine, process), up in sorted(alive.items(), key=lambda kv: kv[0][::-1]):
+        hb = sm[topics.heartbeat_topic(process)]
+        age = sm.age_s(topics.heartbeat_topic(process))
+        state = "alive" if up and age <= stale_s else "STALLED" if up else "DIED"
+        if isinstance(hb, Heartbeat):
+            figures = (
+                f"{age:>9.1f}{hb.cpu_percent:>7.0f}{hb.rss_bytes / 1e6:>8.0f}{hb.loop_hz:>9.1f}"
+            )
+        else:
+            figures = f"{'-':>9}{'-':>7}{'-':>8}{'-':>9}"
+        lines.append(f"{process:<16}{machine:<14}{state:<9}{figures}")
+    return "\n".join(lines)
+
+
 def render(sm: SubMaster, rates: dict[str, float], stale_s: float) -> str:
     status = sm[topics.EPISODE_STATUS]
     if isinstance(status, EpisodeStatus) and sm.fresh(topics.EPISODE_STATUS, stale_s):
@@ -98,6 +158,7 @@ def main(argv: list[str] | None = None) -> None:
                     cfg.foxglove_host, cfg.foxglove_port, exc,
                 )  # fmt: skip
         sm = SubMaster(node.bus, ["**"], queued=["**"] if bridge else [])
+        presence = Presence(node.bus)
         tty = sys.stdout.isatty()
         interval = cfg.interval_s if tty else cfg.log_interval_s
         last_counts: dict[str, int] = {}
@@ -119,8 +180,12 @@ def main(argv: list[str] | None = None) -> None:
             }
             last_counts = {t: s.received for t, s in sm.stats.items()}
             last_t = now
-            text = render(sm, rates, cfg.stale_s)
+            alive, events = presence.snapshot()
+            for event in events:
+                (node.log.info if event.endswith("is back") else node.log.warning)(event)
+            text = render(sm, rates, cfg.stale_s) + "\n" + render_processes(alive, sm, cfg.stale_s)
             print("\x1b[H\x1b[2J" + text if tty else text, flush=True)
+        presence.close()
         if bridge:
             bridge.close()
 

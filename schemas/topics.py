@@ -30,3 +30,11 @@ def heartbeat_topic(process: str) -> str:
 
 def log_topic(process: str) -> str:
     return f"log/{process}"
+
+
+def alive_topic(machine: str, process: str) -> str:
+    """Liveliness token of a running process (held for as long as its session lives)."""
+    return f"alive/{machine}/{process}"
+
+
+ALIVE_ALL = "alive/**"

@@ -111,8 +111,10 @@ def test_foxglove_live_server_bridges_cameras_and_joint_states(zenoh_loopback, p
         with ws:
             channels: dict[int, dict] = {}
             subscribed: dict[int, dict] = {}
+            ops: list[str] = []
+            next_sub = 0
             while len(got) < 2:
-                assert time.monotonic() < deadline, f"got only {sorted(got)}"
+                assert time.monotonic() < deadline, f"got only {sorted(got)}; ops {ops}"
                 pm.send(topics.ROBOT_STATE, state)
                 pm.send(topics.camera_topic("front"), frame)
                 try:
@@ -121,11 +123,15 @@ def test_foxglove_live_server_bridges_cameras_and_joint_states(zenoh_loopback, p
                     continue
                 if isinstance(raw, str):
                     msg = json.loads(raw)
+                    ops.append(msg.get("op", "?"))
+                    if msg.get("op") == "unadvertise":  # then advertised again, new id
+                        gone = set(msg["channelIds"])
+                        subscribed = {k: v for k, v in subscribed.items() if v["id"] not in gone}
                     if msg.get("op") == "advertise":
                         for ch in msg["channels"]:
                             channels[ch["id"]] = ch
                             if ch["topic"] in ("/camera/front", "/robot/joint_states"):
-                                sub_id = len(subscribed) + 1
+                                sub_id = next_sub = next_sub + 1
                                 subscribed[sub_id] = ch
                                 ws.send(json.dumps({"op": "subscribe", "subscriptions": [
                                     {"id": sub_id, "channelId": ch["id"]}]}))  # fmt: skip
@@ -145,3 +151,48 @@ def test_foxglove_live_server_bridges_cameras_and_joint_states(zenoh_loopback, p
     joints = got["/robot/joint_states"]
     assert [j.name for j in joints.joints] == ["shoulder", "elbow"]
     assert [j.position for j in joints.joints] == [0.25, -0.5]
+
+
+def test_monitor_sees_a_process_stall_die_and_come_back(zenoh_loopback, prefix):
+    import signal
+    import socket
+    import threading
+
+    common = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
+    monitor = subprocess.Popen(
+        process_cmd("monitor", *common, "--set", "monitor.log_interval_s=0.5",
+                    "--set", "monitor.foxglove_port=0"),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(monitor.stdout), daemon=True).start()
+    host = socket.gethostname()
+
+    def wait_for(pattern: str, since: int, timeout: float = 20.0) -> int:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for i in range(since, len(lines)):
+                if re.search(pattern, lines[i]):
+                    return i
+            time.sleep(0.1)
+        raise AssertionError(f"monitor never showed {pattern!r}; last lines: {lines[-12:]}")
+
+    mapper = subprocess.Popen(process_cmd("mapper", *common))
+    try:
+        at = wait_for(rf"^mapper\s+{re.escape(host)}\s+alive", 0)
+        mapper.send_signal(signal.SIGSTOP)  # alive (token held) but silent
+        at = wait_for(r"^mapper\s+\S+\s+STALLED", at)
+        mapper.send_signal(signal.SIGCONT)
+        at = wait_for(r"^mapper\s+\S+\s+alive", at)
+        mapper.kill()
+        mapper.wait()
+        at = wait_for(r"^mapper\s+\S+\s+DIED", at)
+        wait_for(rf"process mapper on {re.escape(host)} died", 0)
+        mapper = subprocess.Popen(process_cmd("mapper", *common))
+        at = wait_for(r"^mapper\s+\S+\s+alive", at)
+        wait_for(rf"process mapper on {re.escape(host)} is back", 0)
+    finally:
+        mapper.kill()
+        mapper.wait()
+        monitor.terminate()
+        monitor.wait(timeout=20)

@@ -1,7 +1,8 @@
 """`teledemo export lerobot`, judged by LeRobot's own loader.
 
 Three sim episodes are recorded by the real rig with the scripted operator; the wrist
-camera is frozen (SIGSTOP) for 0.6 s in the second; the first is relabelled a failure.
+camera is killed in the second (the supervisor restarts it); the first is relabelled a
+failure.
 Every check below reads the dataset back with `LeRobotDataset` and compares it with
 values this file computes from the MCAP on its own.
 """
@@ -38,16 +39,23 @@ def cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
     )  # fmt: skip
 
 
-def freeze_wrist_camera_in_second_episode(prefix: str, data: Path, stop: threading.Event) -> None:
-    """SIGSTOP the wrist camera process for 0.6 s once episode 1 has been recording 2 s."""
+def kill_wrist_camera_in_second_episode(prefix: str, data: Path, stop: threading.Event) -> None:
+    """SIGKILL the wrist camera once episode 1 has been recording 2 s: the supervisor
+    restarts it, and until then that camera captures nothing (a real gap). A SIGSTOP
+    would not do: a sim camera renders the states it missed once it runs again."""
     while not stop.is_set() and not (data / "episode_000001.mcap.part").exists():
         time.sleep(0.05)
     time.sleep(2.0)
-    out = subprocess.run(["pgrep", "-f", f"camera_wrist.*{prefix}"], capture_output=True, text=True)
-    for pid in map(int, out.stdout.split()):
-        os.kill(pid, signal.SIGSTOP)
-        time.sleep(0.6)
-        os.kill(pid, signal.SIGCONT)
+    # The supervisor's command line names the prefix; its children only their --name.
+    sup = subprocess.run(["pgrep", "-f", f"cli launch .*{prefix}"], capture_output=True, text=True)
+    pids = []
+    for parent in sup.stdout.split():
+        out = subprocess.run(["pgrep", "-P", parent, "-f", "name camera_wrist$"],
+                             capture_output=True, text=True)  # fmt: skip
+        pids += [int(p) for p in out.stdout.split()]
+    assert pids, "no wrist camera process to kill"
+    for pid in pids:
+        os.kill(pid, signal.SIGKILL)
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +66,7 @@ def recorded(tmp_path_factory):
     prefix = f"teledemo/test/export_{free_port()}"
     stop = threading.Event()
     freezer = threading.Thread(
-        target=freeze_wrist_camera_in_second_episode, args=(prefix, data, stop)
+        target=kill_wrist_camera_in_second_episode, args=(prefix, data, stop)
     )
     freezer.start()
     try:
@@ -201,7 +209,10 @@ def test_the_camera_gap_is_counted_and_handled(recorded, exported, tmp_path):
         json.loads(x) for x in (out / "meta/teledemo_episodes.jsonl").read_text().splitlines()
     ]
     frozen = next(r for r in sidecar if r["source"].endswith("episode_000001.mcap"))
-    assert frozen["gap_ticks"] >= 12  # 0.6 s of wrist camera at 30 Hz, less the tolerance
+    assert frozen["gap_ticks"] >= 12  # the camera's restart takes well over 0.4 s
+    with open(frozen["source"], "rb") as f:  # and the sync report saw the same gap
+        meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}["episode"]
+    assert json.loads(meta["sync"])["camera/wrist"]["max_interval_s"] > 12 / FPS
     assert f"{frozen['gap_ticks']} of {frozen['grid_ticks']} ticks with a camera gap" in run.stderr
     fail = cli("export", "lerobot", str(recorded), "--out", str(tmp_path / "f"), "--repo-id", "t/f",
                "--episodes", "1", "--on-gap", "fail")  # fmt: skip

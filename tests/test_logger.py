@@ -208,3 +208,37 @@ def test_two_loggers_on_one_folder_never_share_an_index(tmp_path, zenoh_loopback
     for p in tmp_path.glob("episode_*.mcap"):
         with open(p, "rb") as f:
             assert make_reader(f).get_summary() is not None
+
+
+def test_client_mode_through_our_own_router(tmp_path):
+    """Multicast off, explicit endpoints: `teledemo router` joins a logger and a tester
+    that are both Zenoh clients, and an episode is recorded through it."""
+    import sys
+
+    from .conftest import free_port
+
+    port = free_port()
+    router = subprocess.Popen(
+        [sys.executable, "-m", "teledemo.tools.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert "router: listening on" in router.stdout.readline()
+        client = {
+            "mode": "client",
+            "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+            "scouting": {"multicast": {"enabled": False}},
+        }
+        proc, bus, pm, sm = start_logger(tmp_path, client, "teledemo/test/client_mode")
+        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
+        _, rec = wait_status(sm, "recording")
+        now = time.time_ns()
+        for i in range(5):
+            pm.send(topics.camera_topic("front"), frame(now + i, i))
+        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop"))
+        _, saved = wait_status(sm, "saved", index=rec.episode_index)
+        assert frames_in(Path(saved.path)) == [1, 2, 3, 4, 5]
+        stop_logger(proc, bus, tmp_path)
+    finally:
+        router.terminate()
+        assert router.wait(timeout=20) == 0

@@ -13,6 +13,7 @@ from teledemo.tools import (
     inspect_episodes,
     launch,
     recover,
+    router,
     tune,
 )
 
@@ -25,6 +26,7 @@ COMMANDS = {
         bench,
         "measure the rig: recorded frame ratio, CPU, wait between episodes, with a baseline",
     ),
+    "router": (router, "a Zenoh router, for networks without multicast (client mode)"),
     "cameras": (cameras_list, "list the cameras (video devices) this machine has"),
     "episode": (episode, "start, stop, discard or label an episode; relabel a saved one"),
     "tune": (tune, "change the mapper's scales live (pos_scale, rot_scale, ...)"),

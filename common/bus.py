@@ -45,14 +45,24 @@ def zenoh_config(section: dict | None) -> zenoh.Config:
     # once. A DROP put then waits up to 10 ms (Zenoh: 1 ms) for room before dropping. With
     # Zenoh's defaults a loaded 2-core machine lost a few messages per episode; a hung
     # subscriber still cannot hold a put for long.
-    for key, value in TX_QUEUE_DEFAULTS.items():
-        cfg.insert_json5(key, json.dumps(value))
     for key, value in (section or {}).items():
         try:
             cfg.insert_json5(key, json.dumps(value))
         except Exception as exc:
             raise BusConfigError(f"zenoh.{key}: {exc}") from exc
+    for key, value in TX_QUEUE_DEFAULTS.items():  # after: a `transport:` map must not undo them
+        if not _has_path(section or {}, key.split("/")):
+            cfg.insert_json5(key, json.dumps(value))
     return cfg
+
+
+def _has_path(section: dict, path: list[str]) -> bool:
+    node: object = section
+    for part in path:
+        if not isinstance(node, dict) or part not in node:
+            return False
+        node = node[part]
+    return True
 
 
 class Bus:

@@ -242,3 +242,62 @@ def test_client_mode_through_our_own_router(tmp_path):
     finally:
         router.terminate()
         assert router.wait(timeout=20) == 0
+
+
+def test_without_the_credentials_a_peer_cannot_publish(tmp_path):
+    """Zenoh usrpwd auth through `teledemo router --users`: the rig's processes carry the
+    credentials in their `zenoh:` section; a session without them, or with a wrong
+    password, is refused and cannot publish a robot command."""
+    import sys
+
+    import zenoh
+
+    from teledemo.common.bus import zenoh_config
+    from teledemo.schemas import RobotCommand
+
+    from .conftest import free_port
+
+    port = free_port()
+    users = tmp_path / "users.txt"
+    users.write_text("rig:s3cret\n")
+    router = subprocess.Popen(
+        [sys.executable, "-m", "teledemo.tools.cli", "router", "--listen",
+         f"tcp/127.0.0.1:{port}", "--users", str(users)],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+
+    def client(user: str | None, password: str = "") -> dict:
+        section = {
+            "mode": "client",
+            "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+            "scouting": {"multicast": {"enabled": False}},
+        }
+        if user:
+            section["transport"] = {"auth": {"usrpwd": {"user": user, "password": password}}}
+        return section
+
+    try:
+        assert "router: listening on" in router.stdout.readline()
+        data = tmp_path / "data"
+        data.mkdir()
+        proc, bus, pm, sm = start_logger(data, client("rig", "s3cret"), "teledemo/test/auth")
+        commands = SubMaster(bus, [], queued=[topics.ROBOT_COMMAND])
+        for section in (client(None), client("rig", "wrong"), client("intruder", "s3cret")):
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(zenoh_config(section))
+        good = zenoh.open(zenoh_config(client("rig", "s3cret")))  # the control: it works
+        time.sleep(0.5)
+        good.put(f"teledemo/test/auth/{topics.ROBOT_COMMAND}", b"not even msgpack")
+        deadline = time.monotonic() + 5
+        while not commands.stats[topics.ROBOT_COMMAND].invalid and time.monotonic() < deadline:
+            commands.update(timeout=0.1)
+        assert commands.stats[topics.ROBOT_COMMAND].invalid == 1  # it arrived (and was refused)
+        good.close()
+        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
+        wait_status(sm, "recording")  # the authenticated rig works through the same router
+        assert not [m for m in commands.drain() if isinstance(m[2], RobotCommand)]
+        commands.close()
+        stop_logger(proc, bus, data)
+    finally:
+        router.terminate()
+        router.wait(timeout=20)

@@ -28,6 +28,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--multicast", action="store_true", help="also answer multicast scouting (off by default)"
     )
+    parser.add_argument(
+        "--users",
+        metavar="FILE",
+        help="user:password lines; only sessions with one of them may connect "
+        "(Zenoh usrpwd authentication; the first line is the router's own)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -39,6 +45,16 @@ def run(args: argparse.Namespace) -> int:
         "listen": {"endpoints": endpoints},
         "scouting": {"multicast": {"enabled": bool(args.multicast)}},
     }
+    if args.users:
+        try:
+            first = next(line for line in open(args.users).read().splitlines() if ":" in line)
+        except (OSError, StopIteration) as exc:
+            print(f"error: --users {args.users}: no user:password line ({exc})", file=sys.stderr)
+            return 1
+        user, password = first.split(":", 1)
+        section["transport"] = {
+            "auth": {"usrpwd": {"user": user, "password": password, "dictionary_file": args.users}}
+        }
     try:
         session = zenoh.open(zenoh_config(section))
     except (BusConfigError, zenoh.ZError) as exc:

@@ -49,8 +49,13 @@ class FoxgloveBridge:
         self._foxglove = foxglove
         self.server = foxglove.start_server(name=name, host=host, port=port)
         self.channels: dict[str, object] = {}
+        self.by_topic: dict[str, list] = {}  # bus topic -> its Foxglove channels
 
     def forward(self, topic: str, recv_ns: int, msg: Message) -> None:
+        known = self.by_topic.get(topic)
+        if known and not any(ch.has_sinks() for ch in known):
+            return  # nobody subscribed: skip the conversion (a camera frame costs most)
+        out = self.by_topic.setdefault(topic, [])
         for rec in recorded.records(topic, msg):
             channel = self.channels.get(rec.topic)
             if channel is None:
@@ -58,6 +63,8 @@ class FoxgloveBridge:
                     rec.topic, schema=rec.schema, message_encoding=rec.message_encoding
                 )
                 self.channels[rec.topic] = channel
+            if channel not in out:
+                out.append(channel)
             channel.log(rec.data, log_time=recv_ns)
 
     def close(self) -> None:

@@ -109,7 +109,7 @@ def expected(src: dict, on_gap: str = "drop") -> dict:
     start = max([st[0], ct[0]] + [c[0] for c in cams.values()])
     end = min([st[-1], ct[-1]] + [c[-1] for c in cams.values()])
     n = int((end - start) * FPS // 1_000_000_000) + 1
-    ticks = [int(start + k * 1_000_000_000 / FPS) for k in range(n)]
+    ticks = [int(start) + int(k * 1_000_000_000 / FPS) for k in range(n)]  # exact ints
     rows = []
     gaps = 0
     for t in ticks:

@@ -64,6 +64,34 @@ def mcap_topic(topic: str) -> str:
     return "/" + topic.lstrip("/")
 
 
+def camera_topics(schemas: dict, channels: dict) -> set[str]:
+    """The MCAP topics of a file that carry camera frames (foxglove.CompressedImage), from
+    its schemas and channels by id (a summary's, or records read one by one)."""
+    return {
+        c.topic
+        for c in channels.values()
+        if (schema := schemas.get(c.schema_id)) is not None and schema.name == IMAGE_SCHEMA.name
+    }
+
+
+_IMAGE_CLASS = None
+
+
+def image_jpeg(message: bytes) -> bytes:
+    """The JPEG bytes of a recorded foxglove.CompressedImage message."""
+    global _IMAGE_CLASS
+    if _IMAGE_CLASS is None:
+        from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+        pool = descriptor_pool.DescriptorPool()
+        for fd in descriptor_pb2.FileDescriptorSet.FromString(IMAGE_SCHEMA.data).file:
+            pool.Add(fd)
+        _IMAGE_CLASS = message_factory.GetMessageClass(
+            pool.FindMessageTypeByName(IMAGE_SCHEMA.name)
+        )
+    return _IMAGE_CLASS.FromString(message).data
+
+
 def _json_type(hint: Any) -> dict:
     """One JSON type per field: Foxglove's schema parser takes no type lists or anyOf.
     Optional fields take their type; null (and NaN, written as null) still parse."""

@@ -50,15 +50,15 @@ def lerobot_record_baseline(path: Path, root: Path) -> float:
     import cv2
     from mcap.reader import make_reader
 
+    from teledemo.schemas.recorded import image_jpeg
     from teledemo.tools import lerobot_adapter
-    from teledemo.tools.episode_report import image_data
 
     frames: dict[str, list[bytes]] = {}
     with open(path, "rb") as f:
         for _s, channel, message in make_reader(f).iter_messages(
             topics=[f"/camera/{c}" for c in bench_logger.CAMERAS]
         ):
-            frames.setdefault(channel.topic.rsplit("/", 1)[1], []).append(image_data(message.data))
+            frames.setdefault(channel.topic.rsplit("/", 1)[1], []).append(image_jpeg(message.data))
     n = min(len(v) for v in frames.values())
     features = {
         "observation.state": {"dtype": "float32", "shape": (7,), "names": None},

@@ -254,7 +254,7 @@ def run(args: argparse.Namespace) -> int:
     import cv2
     from mcap.reader import make_reader
 
-    from teledemo.tools.episode_report import image_data
+    from teledemo.schemas.recorded import image_jpeg
 
     try:
         load_launch(args.config, args.set)  # a bad file fails here, with its name
@@ -281,7 +281,7 @@ def run(args: argparse.Namespace) -> int:
                 got.setdefault(channel.topic.lstrip("/"), set()).add(message.publish_time)
                 if k == 0 and len(first_images.get(channel.topic, [])) < args.baseline_ticks:
                     img = cv2.imdecode(
-                        np.frombuffer(image_data(message.data), np.uint8), cv2.IMREAD_COLOR
+                        np.frombuffer(image_jpeg(message.data), np.uint8), cv2.IMREAD_COLOR
                     )
                     first_images.setdefault(channel.topic, []).append(img)
                     if channel.topic == "/camera/front":

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
-from teledemo.schemas.recorded import IMAGE_SCHEMA
+from teledemo.schemas.recorded import camera_topics, image_jpeg
 
 EVENT_COLORS = {"start": "tab:green", "stop": "tab:red", "discard": "tab:gray",
                 "label": "tab:purple", "reset": "tab:orange"}  # fmt: skip
@@ -49,12 +49,7 @@ def read_episode(path: Path) -> dict:
         reader = make_reader(f)
         summary = reader.get_summary()
         metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-        cameras = {
-            ch.topic
-            for ch in (summary.channels.values() if summary else [])
-            if summary.schemas.get(ch.schema_id)
-            and summary.schemas[ch.schema_id].name == IMAGE_SCHEMA.name
-        }
+        cameras = camera_topics(summary.schemas, summary.channels) if summary else set()
         for _schema, channel, message in reader.iter_messages():
             if channel.topic in cameras:
                 jpegs.setdefault(channel.topic, []).append((message.publish_time, message.data))
@@ -72,30 +67,11 @@ def _frames(jpegs: list[tuple[int, bytes]], columns: int) -> list[tuple[int, np.
     out = []
     for i in picks:
         stamp, data = jpegs[i]
-        jpeg = image_data(data)
+        jpeg = image_jpeg(data)
         img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
         if img is not None:
             out.append((stamp, img[:, :, ::-1]))
     return out
-
-
-_IMAGE_CLASS = None
-
-
-def image_data(message: bytes) -> bytes:
-    """The JPEG bytes of a recorded foxglove.CompressedImage."""
-    global _IMAGE_CLASS
-    if _IMAGE_CLASS is None:
-        from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-
-        fds = descriptor_pb2.FileDescriptorSet.FromString(IMAGE_SCHEMA.data)
-        pool = descriptor_pool.DescriptorPool()
-        for fd in fds.file:
-            pool.Add(fd)
-        _IMAGE_CLASS = message_factory.GetMessageClass(
-            pool.FindMessageTypeByName(IMAGE_SCHEMA.name)
-        )
-    return _IMAGE_CLASS.FromString(message).data
 
 
 def write_report(path: Path, out: Path, columns: int = 6) -> Path:

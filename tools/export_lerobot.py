@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from teledemo.schemas.recorded import IMAGE_SCHEMA
+from teledemo.schemas.recorded import camera_topics, image_jpeg
 from teledemo.tools import lerobot_adapter, resample
 
 SIDECAR = Path("meta") / "teledemo_episodes.jsonl"
@@ -125,7 +125,9 @@ class Streams:
     cameras: list[Camera]
 
 
-def read_streams(path: Path) -> Streams:
+def read_streams(path: Path, meta: dict[str, str]) -> Streams:
+    """One pass over the file for state, commands and frame stamps; `meta` is its episode
+    metadata, already read when the episode was selected."""
     from mcap.reader import make_reader
 
     states: list[tuple[int, dict]] = []
@@ -136,12 +138,7 @@ def read_streams(path: Path) -> Streams:
         summary = reader.get_summary()
         if summary is None:
             raise ExportError(f"{path}: unfinished episode (no summary); run teledemo recover")
-        cam_topics = {
-            c.topic
-            for c in summary.channels.values()
-            if summary.schemas.get(c.schema_id)
-            and summary.schemas[c.schema_id].name == IMAGE_SCHEMA.name
-        }
+        cam_topics = camera_topics(summary.schemas, summary.channels)
         wanted = [STATE_TOPIC, COMMAND_TOPIC, *sorted(cam_topics)]
         for _schema, channel, message in reader.iter_messages(topics=wanted):
             if channel.topic == STATE_TOPIC:
@@ -158,7 +155,6 @@ def read_streams(path: Path) -> Streams:
         raise ExportError(f"{path}: no camera frames")
     states.sort(key=lambda r: r[0])
     commands.sort(key=lambda r: r[0])
-    meta = read_metadata(path)
     info = json.loads(meta.get("cameras", "{}") or "{}")
     cameras = []
     for topic in sorted(cams):
@@ -359,9 +355,7 @@ def plan_episode(
 def decode_jpeg(message: bytes) -> np.ndarray:
     import cv2
 
-    from teledemo.tools.episode_report import image_data
-
-    bgr = cv2.imdecode(np.frombuffer(image_data(message), np.uint8), cv2.IMREAD_COLOR)
+    bgr = cv2.imdecode(np.frombuffer(image_jpeg(message), np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
         raise ExportError("a camera frame is not a readable JPEG")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
@@ -547,7 +541,7 @@ def export(args: argparse.Namespace) -> int:
         shutil.rmtree(stale, ignore_errors=True)  # left by an export that was killed
     staging = out.parent / f".{out.name}.staging-{os.getpid()}"
     out.parent.mkdir(parents=True, exist_ok=True)
-    first_streams = read_streams(todo[0].path)
+    first_streams = read_streams(todo[0].path, todo[0].meta)
     layout = layout_for(first_streams, args.action)
     robot_type = todo[0].meta.get("robot_type", "unknown")
     previous_sigterm = signal.signal(signal.SIGTERM, signal.default_int_handler)
@@ -567,7 +561,7 @@ def export(args: argparse.Namespace) -> int:
         with concurrent.futures.ThreadPoolExecutor(max(1, args.workers)) as pool:
             overall = tqdm(todo, desc="episodes", unit="ep", disable=None)
             for n, src in enumerate(overall):
-                streams = first_streams if n == 0 else read_streams(src.path)
+                streams = first_streams if n == 0 else read_streams(src.path, src.meta)
                 this = layout_for(streams, args.action)
                 if this.features != layout.features:
                     raise ExportError(f"{src.path}: its features differ from {todo[0].path.name}'s")

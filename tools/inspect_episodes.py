@@ -20,7 +20,7 @@ from pathlib import Path
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
-from teledemo.schemas.recorded import IMAGE_SCHEMA
+from teledemo.schemas.recorded import camera_topics, image_jpeg
 
 
 class InspectError(Exception):
@@ -44,12 +44,7 @@ def summarize(path: Path) -> dict:
                 last = message.log_time if last is None else max(last, message.log_time)
     except (OSError, McapError, ValueError) as exc:
         raise InspectError(f"{path}: not a readable MCAP file: {exc}") from exc
-    image_topics = {
-        ch.topic
-        for ch in summary.channels.values()
-        if summary.schemas.get(ch.schema_id)
-        and summary.schemas[ch.schema_id].name == IMAGE_SCHEMA.name
-    }
+    image_topics = camera_topics(summary.schemas, summary.channels)
     duration = (last - first) / 1e9 if first is not None else 0.0
     topics = {}
     for topic in sorted(times):
@@ -85,21 +80,14 @@ def contact_sheet(path: Path, out: Path, columns: int = 6, width: int = 320) -> 
     import cv2
     import numpy as np
 
-    from teledemo.tools.episode_report import image_data
-
     jpegs: dict[str, list[tuple[int, bytes]]] = {}
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        cameras = [
-            ch.topic
-            for ch in (summary.channels.values() if summary else [])
-            if summary.schemas.get(ch.schema_id)
-            and summary.schemas[ch.schema_id].name == IMAGE_SCHEMA.name
-        ]
+        cameras = sorted(camera_topics(summary.schemas, summary.channels)) if summary else []
         for _schema, channel, message in reader.iter_messages(topics=cameras):
             jpegs.setdefault(channel.topic, []).append(
-                (message.publish_time, image_data(message.data))
+                (message.publish_time, image_jpeg(message.data))
             )
     if not jpegs:
         raise InspectError(f"{path}: no camera frames to show")

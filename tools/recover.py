@@ -73,11 +73,7 @@ def recover(part: Path, thresholds: SyncThresholds | None = None) -> dict:
     tmp = part.with_name(final.name + ".recovering")
     counts: dict[str, int] = {}
     streams: dict[str, tuple[list[int], list[int]]] = {}
-    image_topics = {
-        c.topic
-        for c in channels.values()
-        if c.schema_id in schemas and schemas[c.schema_id].name == recorded.IMAGE_SCHEMA.name
-    }
+    image_topics = recorded.camera_topics(schemas, channels)
     state_mcap = recorded.mcap_topic(topics.ROBOT_STATE)
     with open(tmp, "wb") as out:
         writer = Writer(out, compression=CompressionType.LZ4)

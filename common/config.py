@@ -14,6 +14,8 @@ from typing import Any, Literal, TypeVar
 
 import yaml
 
+from teledemo.schemas import topics
+
 T = TypeVar("T")
 
 
@@ -38,12 +40,18 @@ class ProcessSpec:
 
     name: str
     module: str = ""
+    command: list[str] = dataclasses.field(default_factory=list)
+    """Instead of a teledemo process, this argv (on another machine: only if that agent's
+    allow-list holds it exactly)."""
+    machine: str = ""
+    """Which machine's agent runs it; empty: the launcher's own machine."""
     restart: Literal["always", "on-failure", "never"] = "on-failure"
     shutdown_on_exit: bool = False
     """When this process exits by itself (the operator pressed Esc), stop the whole rig."""
 
     def __post_init__(self) -> None:
-        self.module = self.module or self.name
+        if not self.command:
+            self.module = self.module or self.name
 
 
 @dataclasses.dataclass
@@ -257,3 +265,18 @@ def launch_from_dict(data: dict, name: str) -> LaunchConfig:
             raise ConfigError(f"{name}: {key}: a process section must be a map")
     sections = {k: v or {} for k, v in data.items() if k in seen}
     return LaunchConfig(name, rig, zenoh_section, data_dir, processes, sections, data)
+
+
+def expected_rates(launch: LaunchConfig) -> dict[str, float]:
+    """The rate each camera and the robot state should have, from launch.yaml: the logger's
+    sync report and the monitor's rate warnings judge the streams against the same figures."""
+    rates = {}
+    for spec in launch.processes:
+        section = launch.section(spec.name)
+        if spec.module == "cameras":
+            for cam in section.get("cameras") or []:
+                if isinstance(cam, dict) and "name" in cam:
+                    rates[topics.camera_topic(cam["name"])] = float(cam.get("rate_hz", 30))
+        elif spec.module == "sim_robot":
+            rates[topics.ROBOT_STATE] = float(section.get("rate_hz", 30))
+    return rates

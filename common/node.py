@@ -23,6 +23,12 @@ _PAGE = os.sysconf("SC_PAGE_SIZE")
 PR_SET_PDEATHSIG = 1
 
 
+def machine_name() -> str:
+    """This machine's name on the rig: the agent's --machine (passed to its processes as
+    TELEDEMO_MACHINE), else the hostname. Two network namespaces share a hostname."""
+    return os.environ.get("TELEDEMO_MACHINE") or socket.gethostname()
+
+
 def open_bus(name: str, launch: LaunchConfig) -> Bus:
     """A Zenoh session on the rig of `launch`, for a process or a tool; a bad `zenoh:`
     section is a ConfigError that names the file and key."""
@@ -77,7 +83,7 @@ class Node:
         self.pm = PubMaster(self.bus)
         # Presence across machines: the token vanishes when the process or its link dies.
         self._alive = self.bus.session.liveliness().declare_token(
-            self.bus.key(topics.alive_topic(socket.gethostname(), name))
+            self.bus.key(topics.alive_topic(machine_name(), name))
         )
         self._log_handler = BusLogHandler(self.bus, name)
         logging.getLogger().addHandler(self._log_handler)

@@ -25,10 +25,19 @@ class SyncThresholds:
     """Effective rate against the stream's expected rate, where one is known."""
 
 
+MAX_GAPS_LISTED = 20
+
+
 def stream_report(
-    stamps_ns: list[int], seqs: list[int], expected_hz: float | None = None
-) -> dict[str, float | int]:
-    """Frames, effective rate, seq-gap drops and the longest interval of one stream."""
+    stamps_ns: list[int],
+    seqs: list[int],
+    expected_hz: float | None = None,
+    gap_s: float = 0.25,
+    t0_ns: int | None = None,
+) -> dict:
+    """Frames, effective rate, seq-gap drops and the longest interval of one stream, and
+    every interval longer than gap_s as [start, length] in seconds after t0_ns (default:
+    the stream's first stamp): a restarted camera and a network cut each show as one."""
     stamps = np.sort(np.asarray(stamps_ns, dtype=np.int64))
     span_s = (stamps[-1] - stamps[0]) / 1e9 if len(stamps) > 1 else 0.0
     ordered = np.sort(np.asarray(seqs, dtype=np.int64))
@@ -40,6 +49,14 @@ def stream_report(
         "dropped": dropped,
         "max_interval_s": round(float(np.max(np.diff(stamps))) / 1e9, 6) if span_s else 0.0,
     }
+    if len(stamps) > 1:
+        intervals = np.diff(stamps)
+        where = np.flatnonzero(intervals > gap_s * 1e9)[:MAX_GAPS_LISTED]
+        t0 = stamps[0] if t0_ns is None else t0_ns
+        report["gaps"] = [
+            [round(float(stamps[i] - t0) / 1e9, 3), round(float(intervals[i]) / 1e9, 3)]
+            for i in where
+        ]
     if expected_hz:
         report["expected_hz"] = expected_hz
     return report
@@ -85,13 +102,16 @@ def sync_report(
     report: dict[str, dict] = {}
     flags: list[str] = []
     state = streams.get(state_topic)
+    t0_ns = min((min(st) for st, _seqs in streams.values() if st), default=None)
     for topic in [*cameras, state_topic]:
         if topic not in streams or not streams[topic][0]:
             if topic == state_topic and cameras:
                 flags.append(f"{topic}: no robot state recorded")
             continue
         stamps, seqs = streams[topic]
-        entry: dict = stream_report(stamps, seqs, expected_hz.get(topic))
+        entry: dict = stream_report(
+            stamps, seqs, expected_hz.get(topic), thresholds.max_interval_s, t0_ns
+        )
         if topic in cameras and state:
             entry.update(skew_report(stamps, state[0]))
         report[topic] = entry

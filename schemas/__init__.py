@@ -2,6 +2,7 @@
 
 from teledemo.schemas import topics
 from teledemo.schemas.messages import (
+    AgentReply,
     CameraFrame,
     CameraHealth,
     EpisodeControl,
@@ -11,6 +12,10 @@ from teledemo.schemas.messages import (
     InputState,
     LogEntry,
     MapperParams,
+    ProcessLaunch,
+    ProcessOutput,
+    ProcessStatus,
+    ProcessStop,
     RobotCommand,
     RobotState,
     RobotStatus,
@@ -23,6 +28,7 @@ SCHEMA_VERSION = 3
 
 __all__ = [
     "SCHEMA_VERSION",
+    "AgentReply",
     "CameraFrame",
     "CameraHealth",
     "EpisodeControl",
@@ -32,6 +38,10 @@ __all__ = [
     "InputState",
     "LogEntry",
     "MapperParams",
+    "ProcessLaunch",
+    "ProcessOutput",
+    "ProcessStatus",
+    "ProcessStop",
     "RobotCommand",
     "RobotState",
     "RobotStatus",

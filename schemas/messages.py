@@ -303,7 +303,7 @@ class EpisodeStatus(Message):
     """
 
     SCHEMA = "episode_status"
-    VERSION = 1
+    VERSION = 2  # 2: disk_free_bytes, disk_total_bytes
 
     state: str
     episode_index: int = -1
@@ -312,6 +312,10 @@ class EpisodeStatus(Message):
     duration_s: float = 0.0
     message: str = ""
     finalize_ms: float = 0.0
+    disk_free_bytes: int = -1
+    """Space left for the logger (not root) on the disk of its data folder; -1: unknown.
+    The monitor warns before a full disk stops an episode."""
+    disk_total_bytes: int = -1
 
 
 @register
@@ -348,3 +352,82 @@ class Heartbeat(Message):
     cpu_percent: float
     rss_bytes: int
     invalid_messages: int = 0
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class ProcessLaunch(Message):
+    """A launcher asks a machine's agent (on agent/<machine>/launch) to run one process.
+
+    `module` names a teledemo process; `command` is an argv the agent's allow-list must hold
+    exactly. `config_yaml` is the launcher's resolved launch.yaml, so the agent's machine
+    needs no copy of it.
+    """
+
+    SCHEMA = "process_launch"
+    VERSION = 1
+
+    process: str
+    module: str = ""
+    command: list[str] = field(default_factory=list)
+    restart: str = "on-failure"
+    shutdown_on_exit: bool = False
+    config_yaml: str = ""
+    launcher: str = ""
+    """The launcher's id: its processes stop when it has been gone for the agent's grace."""
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class ProcessStop(Message):
+    """Stop one process an agent runs (on agent/<machine>/stop); the reply comes when done."""
+
+    SCHEMA = "process_stop"
+    VERSION = 1
+
+    process: str
+    timeout_s: float = 10.0
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class AgentReply(Message):
+    """An agent's answer to a launch or stop: ok, or why it refused."""
+
+    SCHEMA = "agent_reply"
+    VERSION = 1
+
+    ok: bool
+    message: str = ""
+    pid: int = 0
+    returncode: int = 0
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class ProcessStatus(Message):
+    """A supervised process changed state: starting | running | restarting | failed | stopped."""
+
+    SCHEMA = "process_status"
+    VERSION = 1
+
+    machine: str
+    process: str
+    state: str
+    pid: int = 0
+    returncode: int | None = None
+    restarts: int = 0
+    message: str = ""
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class ProcessOutput(Message):
+    """A batch of a supervised process's output lines, streamed back to the launcher."""
+
+    SCHEMA = "process_output"
+    VERSION = 1
+
+    machine: str
+    process: str
+    lines: list[str] = field(default_factory=list)

@@ -38,3 +38,19 @@ def alive_topic(machine: str, process: str) -> str:
 
 
 ALIVE_ALL = "alive/**"
+AGENT = "agent"
+"""The process name an agent's liveliness token carries: alive/<machine>/agent."""
+
+
+def agent_topic(machine: str, what: str) -> str:
+    """An agent's keys: launch and stop (queryables), status and output (published)."""
+    return f"agent/{machine}/{what}"
+
+
+AGENT_STATUS_ALL = "agent/*/status"
+AGENT_OUTPUT_ALL = "agent/*/output"
+
+
+def launcher_topic(launcher_id: str) -> str:
+    """Liveliness token of a running launcher; its agents' processes outlive it briefly."""
+    return f"launcher/{launcher_id}"

@@ -295,7 +295,7 @@ def test_sigint_mid_episode_leaves_a_complete_mcap(tmp_path, zenoh_loopback):
         assert len(ep["topics"][f"/camera/{cam}"]) >= 50
     assert len(ep["topics"]["/robot/state"]) >= 50
     # The input stopped first and the logger last: the episode's end covers both.
-    stopped = re.findall(r"^launch\s+\| stopped (\w+) \((-?\d+)\)$", out, re.MULTILINE)
+    stopped = re.findall(r"^launch\s+\| (\w+) stopped \((-?\d+)\)$", out, re.MULTILINE)
     assert [name for name, _ in stopped] == [
         "input", "mapper", "camera_wrist", "camera_front", "sim_robot", "monitor", "logger"
     ]  # fmt: skip
@@ -348,7 +348,7 @@ def test_restart_policy_and_duration(tmp_path, zenoh_loopback):
     try:
         for line in proc.stdout:
             lines.append(line)
-            found = re.search(r"started sim_robot \(pid (\d+)\)", line)
+            found = re.search(r"sim_robot running pid (\d+)", line)
             if found:
                 time.sleep(3.0)
                 os.kill(int(found.group(1)), signal.SIGKILL)
@@ -359,8 +359,13 @@ def test_restart_policy_and_duration(tmp_path, zenoh_loopback):
         if proc.poll() is None:
             proc.kill()
     out = "".join(lines)
-    assert "sim_robot exited with -9; restarting in 0.5 s" in out, out[-3000:]
-    assert len(re.findall(r"started sim_robot \(pid \d+\)", out)) == 2
+    assert "sim_robot restarting exited with -9; restarting in 0.5 s" in out, out[-3000:]
+    # starting, then running (its liveliness token seen) after the restart too
+    assert re.search(
+        r"sim_robot restarting .*\n(.*\n)*.*sim_robot starting pid .*\n(.*\n)*.*sim_robot running pid",
+        out,
+    )
+    assert len(re.findall(r"sim_robot starting pid \d+", out)) == 2
     assert "stopping (12 s elapsed)" in out
     assert proc.returncode == 0
 

@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from teledemo.tools import (
+    agent,
     bench,
     cameras_list,
     episode,
@@ -21,6 +22,10 @@ COMMANDS = {
     "launch": (
         launch,
         "run every process of launch.yaml, restart them by policy, stop them in order",
+    ),
+    "agent": (
+        agent,
+        "run, on this machine, the processes a launch on any machine asks for (allow-listed)",
     ),
     "bench": (
         bench,

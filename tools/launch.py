@@ -1,21 +1,24 @@
-"""teledemo launch: the supervisor that runs every process of launch.yaml on this machine.
+"""teledemo launch: the supervisor that runs every process of launch.yaml, on this machine
+and, for processes that name a `machine:`, through that machine's `teledemo agent`.
 
-Processes start in list order, each as `python -m teledemo.processes.<module>` with the
-resolved config, and their output is prefixed with their name. A process that exits is
-restarted by its policy (always / on-failure / never) with exponential backoff. On Ctrl-C,
-SIGTERM, `--duration` or `--episodes`, processes are stopped one by one in reverse order,
-so inputs stop first and the logger last, closing any open episode cleanly.
+Processes start in list order: local ones as `python -m teledemo.processes.<module>` with
+the resolved config, remote ones by asking their agent over Zenoh. Every output line comes
+back prefixed `machine/process`, and every state change (starting, running, restarting,
+failed, stopped) is shown. A process that exits is restarted by its policy (always /
+on-failure / never) with exponential backoff, by the supervisor of its own machine, so a
+cut network does not stop it. On Ctrl-C, SIGTERM, `--duration` or `--episodes`, processes
+are stopped one by one in reverse order, wherever they run, so inputs stop first and the
+logger last, closing any open episode cleanly.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib
 import os
+import secrets
 import shutil
 import signal
-import subprocess
 import sys
 import tempfile
 import threading
@@ -23,144 +26,230 @@ import time
 from pathlib import Path
 
 import yaml
+import zenoh
 
-from teledemo.common.bus import SubMaster
+from teledemo.common.bus import Bus, SubMaster
+from teledemo.common.codec import Message, decode, encode
 from teledemo.common.config import ConfigError, LaunchConfig, ProcessSpec, build, load_launch
-from teledemo.common.node import open_bus
-from teledemo.schemas import EpisodeStatus, topics
+from teledemo.common.node import machine_name, open_bus
+from teledemo.schemas import (
+    AgentReply,
+    EpisodeStatus,
+    ProcessLaunch,
+    ProcessOutput,
+    ProcessStatus,
+    ProcessStop,
+    topics,
+)
+from teledemo.tools.supervise import Child, Supervisor, process_module
 
-BACKOFF_MAX_S = 30.0
-HEALTHY_AFTER_S = 10.0  # a process that ran this long starts its backoff afresh
+AGENT_REPLY_TIMEOUT_S = 10.0
 
 
 def validate_sections(launch: LaunchConfig) -> None:
     """Build every process's config now, so a bad key fails before anything starts."""
     for i, spec in enumerate(launch.processes):
-        try:
-            module = importlib.import_module(f"teledemo.processes.{spec.module}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"teledemo.processes.{spec.module}":
-                raise
-            raise ConfigError(
-                f"{launch.path}: processes[{i}].module: no process named {spec.module!r}"
-            ) from None
-        config_cls = getattr(module, "CONFIG_CLASS", None)
-        if config_cls is None or not hasattr(module, "main"):
-            raise ConfigError(
-                f"{launch.path}: processes[{i}].module: {spec.module!r} is not a teledemo process"
-            )
-        build(config_cls, launch.section(spec.name), f"{launch.path}: {spec.name}")
+        if spec.command:
+            continue  # not ours: its own program checks its arguments
+        module = process_module(spec.module, f"{launch.path}: processes[{i}].module")
+        build(module.CONFIG_CLASS, launch.section(spec.name), f"{launch.path}: {spec.name}")
+
+
+class LaunchRefused(RuntimeError):
+    """An agent did not start a process: it refused, or it did not answer."""
 
 
 @dataclasses.dataclass
-class Child:
+class RemoteProcess:
+    """A process an agent runs for us; its state comes back on agent/<machine>/status."""
+
     spec: ProcessSpec
-    proc: subprocess.Popen | None = None
     state: str = "stopped"
-    started_at: float = 0.0
-    restarts: int = 0
-    next_start: float = 0.0
-    reader: threading.Thread | None = None
+    pid: int = 0
+    returncode: int | None = None
 
 
-class Supervisor:
-    def __init__(self, launch: LaunchConfig, config_path: Path, out=sys.stdout):
+class Launcher:
+    """Starts launch.yaml's processes in order, each on its machine, and stops them in
+    reverse. Local ones run under our own Supervisor; the others under their agent's."""
+
+    def __init__(self, launch: LaunchConfig, resolved: Path, bus: Bus, machine: str, out=None):
         self.launch = launch
-        self.config_path = config_path
-        self.children = [Child(spec) for spec in launch.processes]
-        self.out = out
+        self.resolved = resolved
+        self.bus = bus
+        self.machine = machine
+        self.out = out or sys.stdout
+        self.id = f"{machine}-{os.getpid()}-{secrets.token_hex(3)}"
         self._out_lock = threading.Lock()
-        self.width = max(len(c.spec.name) for c in self.children)
         self.stop_requested = ""
+        self.stopping = False
+        self.saved: dict[int, str] = {}
+        self.local: dict[str, Child] = {}
+        self.remote: dict[str, RemoteProcess] = {}
+        self.sup = Supervisor(machine, bus, self._on_local_output, self._on_local_state)
+        for spec in launch.processes:
+            if spec.machine in ("", machine):
+                self.local[spec.name] = self.sup.add(spec, resolved)
+            else:
+                self.remote[spec.name] = RemoteProcess(spec)
+        labels = [self.label(spec) for spec in launch.processes] + ["launch"]
+        self.width = max(len(f"{machine}/{label}") for label in labels)
+        self.agents: dict[str, bool] = {}
+        self._agent_events: list[str] = []
+        self._agents_lock = threading.Lock()
+        self._agent_sub = bus.session.liveliness().declare_subscriber(
+            bus.key(topics.alive_topic("*", topics.AGENT)), self._on_agent, history=True
+        )
+        self._token = bus.session.liveliness().declare_token(
+            bus.key(topics.launcher_topic(self.id))
+        )
+        self.sm = SubMaster(
+            bus,
+            [],
+            queued=[topics.EPISODE_STATUS, topics.AGENT_STATUS_ALL, topics.AGENT_OUTPUT_ALL],
+        )
+
+    def label(self, spec: ProcessSpec) -> str:
+        return spec.name if spec.name in self.local else f"{spec.machine}/{spec.name}"
 
     def say(self, name: str, line: str) -> None:
         with self._out_lock:
             self.out.write(f"{name:<{self.width}} | {line}\n")
             self.out.flush()
 
-    def _pump(self, child: Child, proc: subprocess.Popen) -> None:
-        for raw in proc.stdout:
-            self.say(child.spec.name, raw.decode(errors="replace").rstrip("\n"))
+    def _on_local_output(self, child: Child, line: str) -> None:
+        self.say(f"{self.machine}/{child.spec.name}", line)
 
-    def start(self, child: Child) -> None:
-        cmd = [
-            sys.executable,
-            "-m",
-            f"teledemo.processes.{child.spec.module}",
-            "--config",
-            str(self.config_path),
-            "--name",
-            child.spec.name,
-        ]
-        # The child asks for SIGTERM when we die (node.start), so none outlives us.
-        env = dict(os.environ, PYTHONUNBUFFERED="1", TELEDEMO_SUPERVISOR_PID=str(os.getpid()))
-        if sys.stdin.isatty():  # the terminal input backend reads the operator's terminal
-            env["TELEDEMO_TTY"] = os.ttyname(sys.stdin.fileno())
-        child.proc = subprocess.Popen(
-            cmd,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            env=env,
-            start_new_session=True,  # Ctrl-C reaches only us; we stop children in order
+    def _on_local_state(self, child: Child, note: str) -> None:
+        self.say("launch", f"{child.spec.name} {child.state} {note}")
+        if (
+            child.state == "stopped"
+            and child.spec.shutdown_on_exit
+            and not self.stopping
+            and not self.stop_requested
+        ):
+            self.stop_requested = f"{child.spec.name} exited"
+
+    def _on_agent(self, sample: zenoh.Sample) -> None:
+        machine = self.bus.topic(str(sample.key_expr)).split("/")[1]
+        up = sample.kind == zenoh.SampleKind.PUT
+        with self._agents_lock:
+            was = self.agents.get(machine)
+            self.agents[machine] = up
+            if up and was is False:
+                self._agent_events.append(f"agent on {machine} is back")
+            elif not up and was:
+                self._agent_events.append(f"agent on {machine} is gone (stopped, or unreachable)")
+
+    def machines(self) -> list[str]:
+        return sorted({p.spec.machine for p in self.remote.values()})
+
+    def wait_for_agents(self, timeout_s: float) -> list[str]:
+        """The machines whose agent did not appear within timeout_s."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            with self._agents_lock:
+                missing = [m for m in self.machines() if not self.agents.get(m)]
+            if not missing or time.monotonic() >= deadline:
+                return missing
+            time.sleep(0.05)
+
+    def _ask(self, machine: str, what: str, request: Message, timeout_s: float) -> AgentReply:
+        key = self.bus.key(topics.agent_topic(machine, what))
+        for reply in self.bus.session.get(key, payload=encode(request), timeout=timeout_s):
+            if reply.ok is None:
+                continue
+            answer = decode(reply.ok.payload.to_bytes())
+            if isinstance(answer, AgentReply):
+                return answer
+        raise LaunchRefused(f"the agent on {machine} did not answer within {timeout_s:g} s")
+
+    def start(self, spec: ProcessSpec) -> None:
+        if spec.name in self.local:
+            self.sup.start(self.local[spec.name])
+            return
+        remote = self.remote[spec.name]
+        request = ProcessLaunch(
+            process=spec.name,
+            module=spec.module,
+            command=list(spec.command),
+            restart=spec.restart,
+            shutdown_on_exit=spec.shutdown_on_exit,
+            config_yaml=self.resolved.read_text(),
+            launcher=self.id,
         )
-        child.state = "running"
-        child.started_at = time.monotonic()
-        child.reader = threading.Thread(target=self._pump, args=(child, child.proc), daemon=True)
-        child.reader.start()
-        self.say("launch", f"started {child.spec.name} (pid {child.proc.pid})")
+        answer = self._ask(spec.machine, "launch", request, AGENT_REPLY_TIMEOUT_S)
+        if not answer.ok:
+            raise LaunchRefused(
+                f"the agent on {spec.machine} refused {spec.name}: {answer.message}"
+            )
+        remote.state, remote.pid = "starting", answer.pid  # its status message says so too
 
-    def poll(self) -> None:
-        now = time.monotonic()
-        for child in self.children:
-            if child.state == "waiting" and now >= child.next_start:
-                self.start(child)
-                continue
-            if child.state != "running" or child.proc.poll() is None:
-                continue
-            rc = child.proc.returncode
-            child.reader.join(timeout=1.0)
-            policy = child.spec.restart
-            restart = policy == "always" or (policy == "on-failure" and rc != 0)
-            if child.spec.shutdown_on_exit and not (restart and rc != 0):
-                self.say("launch", f"{child.spec.name} exited ({rc}): stopping the rig")
-                child.state = "stopped"
-                self.stop_requested = f"{child.spec.name} exited"
-                return
-            if not restart:
-                child.state = "failed" if rc != 0 else "stopped"
-                self.say(
-                    "launch", f"{child.spec.name} exited with {rc}; policy {policy}: not restarted"
-                )
-                continue
-            if now - child.started_at > HEALTHY_AFTER_S:
-                child.restarts = 0
-            delay = min(BACKOFF_MAX_S, 0.5 * 2**child.restarts)
-            child.restarts += 1
-            child.state = "waiting"
-            child.next_start = now + delay
-            self.say("launch", f"{child.spec.name} exited with {rc}; restarting in {delay:.1f} s")
+    def poll(self, timeout_s: float = 0.1) -> None:
+        self.sup.poll()
+        self.sm.update(timeout=timeout_s)
+        for _topic, _recv, msg in self.sm.drain():
+            if isinstance(msg, ProcessOutput):
+                remote = self.remote.get(msg.process)
+                if remote and remote.spec.machine == msg.machine:
+                    for line in msg.lines:
+                        self.say(f"{msg.machine}/{msg.process}", line)
+            elif isinstance(msg, ProcessStatus):
+                self._on_remote_state(msg)
+            elif isinstance(msg, EpisodeStatus) and msg.state == "saved":
+                self.saved[msg.episode_index] = msg.path
+        with self._agents_lock:
+            events, self._agent_events = self._agent_events, []
+        for event in events:
+            self.say("launch", event)
+
+    def _on_remote_state(self, msg: ProcessStatus) -> None:
+        remote = self.remote.get(msg.process)
+        if remote is None or remote.spec.machine != msg.machine:
+            return
+        remote.state, remote.pid, remote.returncode = msg.state, msg.pid, msg.returncode
+        self.say("launch", f"{self.label(remote.spec)} {msg.state} {msg.message}")
+        if (
+            msg.state == "stopped"
+            and remote.spec.shutdown_on_exit
+            and not self.stopping
+            and not self.stop_requested
+        ):
+            self.stop_requested = f"{self.label(remote.spec)} exited"
 
     def stop_all(self, timeout_s: float) -> None:
-        for child in reversed(self.children):
-            proc = child.proc
-            if child.state != "running" or proc is None or proc.poll() is not None:
-                child.state = "stopped" if child.state != "failed" else child.state
+        """Every process, in reverse order, wherever it runs."""
+        self.stopping = True
+        for spec in reversed(self.launch.processes):
+            if spec.name in self.local:
+                self.sup.stop(self.local[spec.name], timeout_s)
+                self.poll(timeout_s=0.0)
                 continue
-            proc.send_signal(signal.SIGTERM)
+            remote = self.remote[spec.name]
+            if remote.state in ("stopped", "failed"):
+                continue
             try:
-                proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                self.say("launch", f"{child.spec.name} did not stop in {timeout_s:g} s: killed")
-                proc.kill()
-                proc.wait()
-            if child.reader:
-                child.reader.join(timeout=1.0)
-            child.state = "stopped"
-            self.say("launch", f"stopped {child.spec.name} ({proc.returncode})")
+                answer = self._ask(
+                    spec.machine, "stop", ProcessStop(process=spec.name, timeout_s=timeout_s),
+                    timeout_s + 5.0,
+                )  # fmt: skip
+            except LaunchRefused as exc:
+                self.say("launch", f"{self.label(spec)} not stopped: {exc}")
+                continue
+            self.poll(timeout_s=0.0)  # its last lines and its status, in order
+            if remote.state != "stopped":
+                remote.state, remote.returncode = "stopped", answer.returncode
+                self.say("launch", f"{self.label(spec)} stopped ({answer.returncode})")
 
     def failed(self) -> list[str]:
-        return [c.spec.name for c in self.children if c.state == "failed"]
+        local = [n for n, c in self.local.items() if c.state == "failed"]
+        return local + [self.label(r.spec) for r in self.remote.values() if r.state == "failed"]
+
+    def close(self) -> None:
+        self.sm.close()
+        self._agent_sub.undeclare()
+        self._token.undeclare()
+        self.sup.close()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -186,6 +275,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=10.0,
         help="seconds each process gets to exit on SIGTERM before it is killed",
     )
+    parser.add_argument(
+        "--machine",
+        default=machine_name(),
+        help="this machine's name: processes with this `machine:` (or none) run here "
+        "(default: the hostname)",
+    )
+    parser.add_argument(
+        "--agent-timeout",
+        type=float,
+        default=10.0,
+        help="seconds to wait for the agents of the machines launch.yaml names",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -204,9 +305,14 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    data_dir = Path(launch.data_dir).expanduser().resolve()
-    data_dir.mkdir(parents=True, exist_ok=True)
-    launch.raw["data_dir"] = str(data_dir)
+    data_dir = Path(launch.data_dir).expanduser()
+    logger_here = any(
+        p.module == "logger" and p.machine in ("", args.machine) for p in launch.processes
+    )
+    if logger_here:  # a remote logger's data_dir is a path on its own machine
+        data_dir = data_dir.resolve()
+        data_dir.mkdir(parents=True, exist_ok=True)
+        launch.raw["data_dir"] = str(data_dir)
     run_dir = Path(tempfile.mkdtemp(prefix="teledemo-launch-"))
     resolved = run_dir / "launch.resolved.yaml"
     resolved.write_text(yaml.safe_dump(launch.raw, sort_keys=False))
@@ -216,45 +322,56 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    status_sm = SubMaster(bus, [], queued=[topics.EPISODE_STATUS])
-    sup = Supervisor(launch, resolved)
+    launcher = Launcher(launch, resolved, bus, args.machine)
 
     def on_signal(signum: int, _frame: object) -> None:
-        if sup.stop_requested:
-            return
-        sup.stop_requested = signal.Signals(signum).name
+        if not launcher.stop_requested:
+            launcher.stop_requested = signal.Signals(signum).name
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
 
-    for child in sup.children:
-        sup.start(child)
-    t0 = time.monotonic()
-    saved: dict[int, str] = {}
+    rc = 0
+    missing = launcher.wait_for_agents(args.agent_timeout) if launcher.remote else []
+    if missing:
+        print(
+            f"error: {launch.path}: no agent answered within {args.agent_timeout:g} s on: "
+            f"{', '.join(missing)} (run `teledemo agent --machine NAME` there, with the same "
+            "zenoh: section)",
+            file=sys.stderr,
+        )
+        launcher.close()
+        bus.close()
+        shutil.rmtree(run_dir, ignore_errors=True)
+        return 2
     existing = set(data_dir.glob("episode_*.mcap"))
+    try:
+        for spec in launch.processes:
+            if launcher.stop_requested:
+                break
+            launcher.start(spec)
+    except LaunchRefused as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        launcher.stop_requested = "a process could not be launched"
+        rc = 1
+    t0 = time.monotonic()
     next_scan = 0.0
-    while not sup.stop_requested:
-        status_sm.update(timeout=0.1)
-        for _t, _r, msg in status_sm.drain():
-            if isinstance(msg, EpisodeStatus) and msg.state == "saved":
-                saved[msg.episode_index] = msg.path
-        sup.poll()
-        if args.episodes and time.monotonic() >= next_scan:
+    while not launcher.stop_requested:
+        launcher.poll()
+        if args.episodes and logger_here and time.monotonic() >= next_scan:
             # Status messages are best effort: the files themselves are the ground truth.
             next_scan = time.monotonic() + 1.0
             for path in set(data_dir.glob("episode_*.mcap")) - existing:
-                saved.setdefault(int(path.name[8:14]), str(path))
-        if args.episodes and len(saved) >= args.episodes:
-            sup.stop_requested = f"{len(saved)} episodes saved"
+                launcher.saved.setdefault(int(path.name[8:14]), str(path))
+        if args.episodes and len(launcher.saved) >= args.episodes:
+            launcher.stop_requested = f"{len(launcher.saved)} episodes saved"
         elif args.duration and time.monotonic() - t0 >= args.duration:
-            sup.stop_requested = f"{args.duration:g} s elapsed"
-    sup.say("launch", f"stopping ({sup.stop_requested})")
-    sup.stop_all(args.stop_timeout)
-    status_sm.update()
-    for _t, _r, msg in status_sm.drain():
-        if isinstance(msg, EpisodeStatus) and msg.state == "saved":
-            saved[msg.episode_index] = msg.path
-    status_sm.close()
+            launcher.stop_requested = f"{args.duration:g} s elapsed"
+    launcher.say("launch", f"stopping ({launcher.stop_requested})")
+    launcher.stop_all(args.stop_timeout)
+    launcher.poll()
+    saved = launcher.saved
+    launcher.close()
     bus.close()
     shutil.rmtree(run_dir, ignore_errors=True)
     print(f"\n{len(saved)} episode(s) saved this run in {data_dir}:")
@@ -262,11 +379,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {saved[index]}")
     exe = sys.argv[0] if Path(sys.argv[0]).name == "teledemo" else "teledemo"
     print(f"inspect with: {exe} inspect {data_dir}")
-    failed = sup.failed()
+    failed = launcher.failed()
     if failed:
         print(f"failed processes: {', '.join(failed)}", file=sys.stderr)
         return 1
     if args.episodes and len(saved) < args.episodes:
         print(f"only {len(saved)} of {args.episodes} episodes were saved", file=sys.stderr)
         return 1
-    return 0
+    return rc

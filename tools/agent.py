@@ -1,0 +1,270 @@
+"""teledemo agent: runs, on this machine, the processes that a `teledemo launch` on any
+machine of the rig asks for, over the Zenoh network the rig already uses.
+
+Start one on every machine (`teledemo agent --machine robot-pc`) with the same `zenoh:`
+section and rig prefix as launch.yaml; processes there name it with `machine: robot-pc`.
+The agent announces itself with a liveliness token (alive/<machine>/agent), restarts its
+processes by their policy on its own (a network cut does not stop them), streams their
+output and states back, and stops them when asked, or when their launcher has been gone
+for --orphan-grace seconds.
+
+Security: it starts only teledemo's own processes (teledemo.processes.*) and the exact
+commands in its --allow file. Any other request is refused and logged. Keep strangers
+off the network itself with Zenoh authentication or mTLS (README: Several machines).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shutil
+import signal
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import yaml
+import zenoh
+
+from teledemo.common.bus import PubMaster
+from teledemo.common.codec import CodecError, decode, encode
+from teledemo.common.config import ConfigError, ProcessSpec, launch_from_dict, load_launch
+from teledemo.common.node import machine_name, open_bus
+from teledemo.schemas import (
+    AgentReply,
+    ProcessLaunch,
+    ProcessOutput,
+    ProcessStatus,
+    ProcessStop,
+    topics,
+)
+from teledemo.tools.supervise import Child, Supervisor, process_module
+
+log = logging.getLogger("agent")
+
+
+def load_allow_list(path: str | None) -> list[list[str]]:
+    """The commands this agent may run besides teledemo's processes: a YAML file with
+    `commands:`, a list of argv lists, matched exactly."""
+    if not path:
+        return []
+    try:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from exc
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+    commands = data.get("commands", []) if isinstance(data, dict) else None
+    if not isinstance(commands, list) or not all(
+        isinstance(c, list) and c and all(isinstance(a, str) for a in c) for c in commands
+    ):
+        raise ConfigError(f"{path}: commands: expected a list of argv lists of strings")
+    return commands
+
+
+class Agent:
+    """Answers launch and stop queries and supervises what it started."""
+
+    def __init__(self, bus, machine: str, allow: list[list[str]], orphan_grace_s: float):
+        self.bus = bus
+        self.machine = machine
+        self.allow = allow
+        self.orphan_grace_s = orphan_grace_s
+        self.run_dir = Path(tempfile.mkdtemp(prefix=f"teledemo-agent-{machine}-"))
+        self._pub_lock = threading.Lock()
+        self.status_topic = topics.agent_topic(machine, "status")
+        self.output_topic = topics.agent_topic(machine, "output")
+        self.pm = PubMaster(bus, [self.status_topic, self.output_topic])
+        self.sup = Supervisor(machine, bus, self._on_output, self._on_state)
+        self.launch_q = bus.session.declare_queryable(
+            bus.key(topics.agent_topic(machine, "launch"))
+        )
+        self.stop_q = bus.session.declare_queryable(bus.key(topics.agent_topic(machine, "stop")))
+        self._launchers_lock = threading.Lock()
+        self._launcher_gone: dict[str, float] = {}
+        self._launcher_sub = bus.session.liveliness().declare_subscriber(
+            bus.key(topics.launcher_topic("*")), self._on_launcher, history=True
+        )
+        self.token = bus.session.liveliness().declare_token(
+            bus.key(topics.alive_topic(machine, topics.AGENT))
+        )
+
+    def _on_output(self, child: Child, line: str) -> None:
+        print(f"{child.spec.name} | {line}", flush=True)
+        msg = ProcessOutput(machine=self.machine, process=child.spec.name, lines=[line])
+        with self._pub_lock:
+            self.pm.send(self.output_topic, msg)
+
+    def _on_state(self, child: Child, note: str) -> None:
+        log.info("%s %s %s", child.spec.name, child.state, note)
+        msg = ProcessStatus(
+            machine=self.machine,
+            process=child.spec.name,
+            state=child.state,
+            pid=child.pid,
+            returncode=child.returncode,
+            restarts=child.restarts,
+            message=note,
+        )
+        with self._pub_lock:
+            self.pm.send(self.status_topic, msg)
+
+    def _on_launcher(self, sample: zenoh.Sample) -> None:
+        launcher = self.bus.topic(str(sample.key_expr)).split("/", 1)[1]
+        with self._launchers_lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._launcher_gone.pop(launcher, None)
+            else:
+                self._launcher_gone[launcher] = time.monotonic()
+
+    def check_launch(self, req: ProcessLaunch) -> str:
+        """Why this request is refused, or "" when it may run."""
+        if req.command:
+            if req.command not in self.allow:
+                return f"command {req.command!r} is not in this agent's allow-list"
+        else:
+            try:
+                process_module(req.module, f"process {req.process}")
+            except ConfigError as exc:
+                return str(exc)
+        current = self.sup.children.get(req.process)
+        if current and current.state in ("starting", "running", "restarting"):
+            return f"{req.process} is already running here (pid {current.pid})"
+        return ""
+
+    def launch(self, req: ProcessLaunch) -> AgentReply:
+        why = self.check_launch(req)
+        if why:
+            return AgentReply(ok=False, message=why)
+        config_path = self.run_dir / f"{req.launcher or 'anonymous'}.{req.process}.yaml"
+        try:
+            data = yaml.safe_load(req.config_yaml) if req.config_yaml else None
+            if not req.command:
+                launch_from_dict(data if isinstance(data, dict) else {}, "the launch request")
+            spec = ProcessSpec(
+                name=req.process,
+                module=req.module,
+                command=list(req.command),
+                restart=req.restart,
+                shutdown_on_exit=req.shutdown_on_exit,
+            )
+        except (yaml.YAMLError, ConfigError) as exc:
+            return AgentReply(ok=False, message=f"bad launch config: {exc}")
+        config_path.write_text(req.config_yaml)
+        child = self.sup.add(spec, config_path, req.launcher)
+        self.sup.start(child)
+        if child.state == "failed":
+            return AgentReply(ok=False, message=f"{req.process} did not start")
+        return AgentReply(ok=True, pid=child.pid, message=f"started on {self.machine}")
+
+    def stop(self, req: ProcessStop) -> AgentReply:
+        child = self.sup.children.get(req.process)
+        if child is None:
+            return AgentReply(ok=False, message=f"{req.process} is not run by this agent")
+        rc = self.sup.stop(child, req.timeout_s)
+        return AgentReply(ok=True, returncode=rc if rc is not None else 0)
+
+    def _answer(self, queryable, handle, kind: type, what: str) -> None:
+        while (query := queryable.try_recv()) is not None:
+            try:
+                req = decode(query.payload.to_bytes()) if query.payload else None
+            except CodecError as exc:
+                req, why = None, f"undecodable {what} request: {exc}"
+            else:
+                why = "" if isinstance(req, kind) else f"not a {kind.SCHEMA} message"
+            reply = handle(req) if not why else AgentReply(ok=False, message=why)
+            if not reply.ok:
+                log.warning(
+                    "refused %s request %s: %s", what, getattr(req, "process", "?"), reply.message
+                )
+            query.reply(query.key_expr, encode(reply))
+            query.drop()
+
+    def step(self) -> None:
+        self._answer(self.launch_q, self.launch, ProcessLaunch, "launch")
+        self._answer(self.stop_q, self.stop, ProcessStop, "stop")
+        self.sup.poll()
+        now = time.monotonic()
+        with self._launchers_lock:
+            orphaned = [
+                lid for lid, gone in self._launcher_gone.items() if now - gone > self.orphan_grace_s
+            ]
+            for lid in orphaned:
+                del self._launcher_gone[lid]
+        for lid in orphaned:
+            mine = [c for c in self.sup.children.values() if c.launcher == lid]
+            if mine:
+                log.warning(
+                    "launcher %s gone for %g s: stopping its %d process(es)",
+                    lid, self.orphan_grace_s, len(mine),
+                )  # fmt: skip
+            for child in reversed(mine):
+                self.sup.stop(child, 10.0)
+
+    def close(self) -> None:
+        for child in reversed(list(self.sup.children.values())):
+            self.sup.stop(child, 10.0)
+        self.launch_q.undeclare()
+        self.stop_q.undeclare()
+        self._launcher_sub.undeclare()
+        self.token.undeclare()
+        self.sup.close()
+        shutil.rmtree(self.run_dir, ignore_errors=True)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--machine",
+        default=machine_name(),
+        help="this machine's name, as launch.yaml's `machine:` keys name it (default: hostname)",
+    )
+    parser.add_argument(
+        "--config",
+        default="launch.yaml",
+        help="launch file whose rig prefix and zenoh: section the agent uses (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a setting"
+    )
+    parser.add_argument(
+        "--allow",
+        metavar="FILE",
+        help="YAML file with `commands:`, argv lists this agent may run besides teledemo's "
+        "own processes (matched exactly)",
+    )
+    parser.add_argument(
+        "--orphan-grace",
+        type=float,
+        default=30.0,
+        help="seconds a launcher may be unreachable before its processes here are stopped",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="agent %(levelname)s %(message)s")
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)  # imported by the process check
+    try:
+        launch = load_launch(args.config, args.set)
+        allow = load_allow_list(args.allow)
+        bus = open_bus(f"agent-{args.machine}", launch)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    agent = Agent(bus, args.machine, allow, args.orphan_grace)
+    print(
+        f"agent: machine {args.machine} ready on rig {launch.rig.prefix} "
+        f"({len(allow)} allowed command(s))",
+        flush=True,
+    )
+    while not stop.is_set():
+        agent.step()
+        stop.wait(0.05)
+    agent.close()
+    bus.close()
+    print("agent: stopped", flush=True)
+    return 0

@@ -1,0 +1,209 @@
+"""Running processes on one machine under a restart policy: shared by `teledemo launch`
+(its own machine) and `teledemo agent` (the processes other machines ask it for).
+
+A process is `starting` until its liveliness token appears on the bus (a teledemo process
+declares one as soon as its session is open), then `running`. One that exits is restarted
+by its policy (always / on-failure / never) with exponential backoff (`restarting`), or
+ends `failed` or `stopped`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import zenoh
+
+from teledemo.common.bus import Bus
+from teledemo.common.config import ConfigError, ProcessSpec
+from teledemo.schemas import topics
+
+BACKOFF_MAX_S = 30.0
+HEALTHY_AFTER_S = 10.0  # a process that ran this long starts its backoff afresh
+COMMAND_RUNNING_AFTER_S = 1.0  # a command (no token of its own) counts as running after this
+_MODULE_NAME = re.compile(r"[a-z_][a-z0-9_]*")
+
+
+def process_module(name: str, where: str):
+    """The teledemo process module called `name`, or a ConfigError naming `where`.
+
+    Only modules of teledemo.processes with a main() and a CONFIG_CLASS qualify: this is
+    also what keeps an agent from running anything else."""
+    if not _MODULE_NAME.fullmatch(name):
+        raise ConfigError(f"{where}: {name!r} is not a teledemo process name")
+    try:
+        module = importlib.import_module(f"teledemo.processes.{name}")
+    except ModuleNotFoundError as exc:
+        if exc.name != f"teledemo.processes.{name}":
+            raise
+        raise ConfigError(f"{where}: no process named {name!r}") from None
+    if getattr(module, "CONFIG_CLASS", None) is None or not hasattr(module, "main"):
+        raise ConfigError(f"{where}: {name!r} is not a teledemo process")
+    return module
+
+
+@dataclasses.dataclass
+class Child:
+    spec: ProcessSpec
+    config_path: Path
+    launcher: str = ""
+    proc: subprocess.Popen | None = None
+    state: str = "stopped"
+    started_at: float = 0.0
+    restarts: int = 0
+    next_start: float = 0.0
+    returncode: int | None = None
+    reader: threading.Thread | None = None
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid if self.proc else 0
+
+
+OutputHook = Callable[[Child, str], None]
+StateHook = Callable[[Child, str], None]
+
+
+class Supervisor:
+    """The processes of this machine. `on_output(child, line)` gets every output line,
+    `on_state(child, note)` every state change; both run on any thread."""
+
+    def __init__(self, machine: str, bus: Bus, on_output: OutputHook, on_state: StateHook) -> None:
+        self.machine = machine
+        self.on_output = on_output
+        self.on_state = on_state
+        self.children: dict[str, Child] = {}
+        self._lock = threading.Lock()
+        self._alive: set[str] = set()
+        self._alive_sub = bus.session.liveliness().declare_subscriber(
+            bus.key(topics.alive_topic(machine, "*")), self._on_alive, history=True
+        )
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        process = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(process)
+            else:
+                self._alive.discard(process)
+
+    def add(self, spec: ProcessSpec, config_path: Path, launcher: str = "") -> Child:
+        child = Child(spec, config_path, launcher)
+        self.children[spec.name] = child
+        return child
+
+    def _set(self, child: Child, state: str, note: str) -> None:
+        child.state = state
+        self.on_state(child, note)
+
+    def _pump(self, child: Child, proc: subprocess.Popen) -> None:
+        for raw in proc.stdout:
+            self.on_output(child, raw.decode(errors="replace").rstrip("\n"))
+
+    def start(self, child: Child) -> None:
+        spec = child.spec
+        if spec.command:
+            cmd = list(spec.command)
+        else:
+            cmd = [sys.executable, "-m", f"teledemo.processes.{spec.module}"]
+            cmd += ["--config", str(child.config_path), "--name", spec.name]
+        # The child asks for SIGTERM when we die (node.start), so none outlives us.
+        env = dict(
+            os.environ,
+            PYTHONUNBUFFERED="1",
+            TELEDEMO_SUPERVISOR_PID=str(os.getpid()),
+            TELEDEMO_MACHINE=self.machine,
+        )
+        if sys.stdin.isatty():  # the terminal input backend reads the operator's terminal
+            env["TELEDEMO_TTY"] = os.ttyname(sys.stdin.fileno())
+        try:
+            child.proc = subprocess.Popen(
+                cmd,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=env,
+                start_new_session=True,  # Ctrl-C reaches only us; we stop children in order
+            )
+        except OSError as exc:
+            child.proc = None
+            child.returncode = None
+            self._set(child, "failed", f"cannot start {cmd[0]}: {exc.strerror}")
+            return
+        child.started_at = time.monotonic()
+        child.returncode = None
+        child.reader = threading.Thread(target=self._pump, args=(child, child.proc), daemon=True)
+        child.reader.start()
+        self._set(child, "starting", f"pid {child.proc.pid}")
+
+    def poll(self) -> None:
+        """Advance every child: starting → running, exits → restart by policy."""
+        now = time.monotonic()
+        with self._lock:
+            alive = set(self._alive)
+        for child in list(self.children.values()):
+            if child.state == "restarting" and now >= child.next_start:
+                self.start(child)
+                continue
+            if child.proc is None or child.state not in ("starting", "running"):
+                continue
+            if child.proc.poll() is None:
+                if child.state == "starting" and (
+                    child.spec.name in alive
+                    or (child.spec.command and now - child.started_at > COMMAND_RUNNING_AFTER_S)
+                ):
+                    self._set(child, "running", f"pid {child.proc.pid}")
+                continue
+            self._exited(child, now)
+
+    def _exited(self, child: Child, now: float) -> None:
+        rc = child.returncode = child.proc.returncode
+        child.reader.join(timeout=1.0)
+        policy = child.spec.restart
+        restart = policy == "always" or (policy == "on-failure" and rc != 0)
+        if child.spec.shutdown_on_exit and not (restart and rc != 0):
+            self._set(child, "stopped", f"exited ({rc}) by itself")
+            return
+        if not restart:
+            state = "failed" if rc != 0 else "stopped"
+            self._set(child, state, f"exited with {rc}; policy {policy}: not restarted")
+            return
+        if now - child.started_at > HEALTHY_AFTER_S:
+            child.restarts = 0
+        delay = min(BACKOFF_MAX_S, 0.5 * 2**child.restarts)
+        child.restarts += 1
+        child.next_start = now + delay
+        self._set(child, "restarting", f"exited with {rc}; restarting in {delay:.1f} s")
+
+    def stop(self, child: Child, timeout_s: float) -> int | None:
+        """SIGTERM, then SIGKILL after timeout_s; returns the exit code."""
+        proc = child.proc
+        if proc is None or proc.poll() is not None or child.state not in ("starting", "running"):
+            if child.state not in ("failed", "stopped"):
+                self._set(child, "stopped", "was not running")
+            return proc.returncode if proc else None
+        proc.send_signal(signal.SIGTERM)
+        note = ""
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            note = f"; did not stop in {timeout_s:g} s: killed"
+            proc.kill()
+            proc.wait()
+        if child.reader:
+            child.reader.join(timeout=1.0)
+        child.returncode = proc.returncode
+        self._set(child, "stopped", f"({proc.returncode}){note}")
+        return proc.returncode
+
+    def close(self) -> None:
+        self._alive_sub.undeclare()

@@ -2,7 +2,7 @@
 # need on a fresh Debian machine (system packages when run as root, then a venv).
 VENV ?= .venv
 PY := $(VENV)/bin/python
-APT_PACKAGES := xvfb xdotool libegl1 libgl1-mesa-dri iproute2 ffmpeg
+APT_PACKAGES := xvfb xdotool libegl1 libgl1-mesa-dri iproute2 ffmpeg tmux openssl
 export MUJOCO_GL ?= egl
 
 .PHONY: demo test system-deps venv bench lint

@@ -23,21 +23,38 @@ class SyncThresholds:
     """p99 of each camera frame's distance to the nearest robot state sample."""
     min_rate_ratio: float = 0.9
     """Effective rate against the stream's expected rate, where one is known."""
+    max_latency_ms: float = 500.0
+    """Longest time from a message's stamp to the logger receiving it: past this the
+    stream stalled on its way (a cut network), even if nothing was lost."""
 
 
 MAX_GAPS_LISTED = 20
 
 
+def _gaps(times: np.ndarray, gap_s: float, t0: int) -> list[list[float]]:
+    """Every interval of sorted `times` longer than gap_s, as [start, length] in seconds
+    after t0."""
+    intervals = np.diff(times)
+    where = np.flatnonzero(intervals > gap_s * 1e9)[:MAX_GAPS_LISTED]
+    return [
+        [round(float(times[i] - t0) / 1e9, 3), round(float(intervals[i]) / 1e9, 3)] for i in where
+    ]
+
+
 def stream_report(
     stamps_ns: list[int],
     seqs: list[int],
+    recv_ns: list[int] | None = None,
     expected_hz: float | None = None,
     gap_s: float = 0.25,
     t0_ns: int | None = None,
 ) -> dict:
-    """Frames, effective rate, seq-gap drops and the longest interval of one stream, and
-    every interval longer than gap_s as [start, length] in seconds after t0_ns (default:
-    the stream's first stamp): a restarted camera and a network cut each show as one."""
+    """Frames, effective rate, seq-gap drops and the longest interval of one stream.
+
+    `gaps`: every stamp interval longer than gap_s, as [start, length] in seconds after
+    t0_ns (default: the first stamp): data missing, e.g. a restarted camera. `stalls`: the
+    same for receive times, with the stamp-to-receive latency: data late, e.g. a cut
+    network whose frames TCP delivered once the link was back."""
     stamps = np.sort(np.asarray(stamps_ns, dtype=np.int64))
     span_s = (stamps[-1] - stamps[0]) / 1e9 if len(stamps) > 1 else 0.0
     ordered = np.sort(np.asarray(seqs, dtype=np.int64))
@@ -49,14 +66,16 @@ def stream_report(
         "dropped": dropped,
         "max_interval_s": round(float(np.max(np.diff(stamps))) / 1e9, 6) if span_s else 0.0,
     }
+    t0 = int(stamps[0]) if t0_ns is None and len(stamps) else t0_ns or 0
     if len(stamps) > 1:
-        intervals = np.diff(stamps)
-        where = np.flatnonzero(intervals > gap_s * 1e9)[:MAX_GAPS_LISTED]
-        t0 = stamps[0] if t0_ns is None else t0_ns
-        report["gaps"] = [
-            [round(float(stamps[i] - t0) / 1e9, 3), round(float(intervals[i]) / 1e9, 3)]
-            for i in where
-        ]
+        report["gaps"] = _gaps(stamps, gap_s, t0)
+    if recv_ns is not None and len(recv_ns) == len(stamps_ns) and len(stamps):
+        recv = np.asarray(recv_ns, dtype=np.int64)
+        latency = (recv - np.asarray(stamps_ns, dtype=np.int64)) / 1e6
+        report["latency_p50_ms"] = round(float(np.percentile(latency, 50)), 3)
+        report["latency_p99_ms"] = round(float(np.percentile(latency, 99)), 3)
+        report["latency_max_ms"] = round(float(np.max(latency)), 3)
+        report["stalls"] = _gaps(np.sort(recv), gap_s, t0)
     if expected_hz:
         report["expected_hz"] = expected_hz
     return report
@@ -89,7 +108,7 @@ def skew_report(frame_stamps_ns: list[int], state_stamps_ns: list[int]) -> dict[
 
 
 def sync_report(
-    streams: dict[str, tuple[list[int], list[int]]],
+    streams: dict[str, tuple[list[int], list[int], list[int]]],
     cameras: list[str],
     state_topic: str,
     thresholds: SyncThresholds,
@@ -97,20 +116,20 @@ def sync_report(
 ) -> tuple[dict[str, dict], list[str]]:
     """The per-stream report (cameras and the state stream) and the reasons to flag it.
 
-    streams maps a topic to its (stamps_ns, seqs)."""
+    streams maps a topic to its (stamps_ns, seqs, recv_ns)."""
     expected_hz = expected_hz or {}
     report: dict[str, dict] = {}
     flags: list[str] = []
     state = streams.get(state_topic)
-    t0_ns = min((min(st) for st, _seqs in streams.values() if st), default=None)
+    t0_ns = min((min(st) for st, *_ in streams.values() if st), default=None)
     for topic in [*cameras, state_topic]:
         if topic not in streams or not streams[topic][0]:
             if topic == state_topic and cameras:
                 flags.append(f"{topic}: no robot state recorded")
             continue
-        stamps, seqs = streams[topic]
+        stamps, seqs, recv = streams[topic]
         entry: dict = stream_report(
-            stamps, seqs, expected_hz.get(topic), thresholds.max_interval_s, t0_ns
+            stamps, seqs, recv, expected_hz.get(topic), thresholds.max_interval_s, t0_ns
         )
         if topic in cameras and state:
             entry.update(skew_report(stamps, state[0]))
@@ -129,6 +148,12 @@ def _judge(topic: str, entry: dict, t: SyncThresholds) -> list[str]:
         reasons.append(f"{topic}: {entry['dropped']} dropped of {entry['frames']} received")
     if entry.get("skew_p99_ms", 0.0) > t.max_skew_p99_ms:
         reasons.append(f"{topic}: skew p99 {entry['skew_p99_ms']:.1f} ms > {t.max_skew_p99_ms} ms")
+    if entry.get("latency_max_ms", 0.0) > t.max_latency_ms:
+        longest = max((length for _, length in entry.get("stalls", [])), default=0.0)
+        reasons.append(
+            f"{topic}: arrived up to {entry['latency_max_ms']:.0f} ms late "
+            f"(> {t.max_latency_ms:g} ms; longest stall {longest:.1f} s)"
+        )
     expected = entry.get("expected_hz")
     if expected and entry["rate_hz"] < t.min_rate_ratio * expected:
         reasons.append(f"{topic}: rate {entry['rate_hz']:.1f} Hz < {t.min_rate_ratio} x {expected}")

@@ -72,7 +72,7 @@ def recover(part: Path, thresholds: SyncThresholds | None = None) -> dict:
 
     tmp = part.with_name(final.name + ".recovering")
     counts: dict[str, int] = {}
-    streams: dict[str, tuple[list[int], list[int]]] = {}
+    streams: dict[str, tuple[list[int], list[int], list[int]]] = {}
     image_topics = recorded.camera_topics(schemas, channels)
     state_mcap = recorded.mcap_topic(topics.ROBOT_STATE)
     with open(tmp, "wb") as out:
@@ -102,9 +102,10 @@ def recover(part: Path, thresholds: SyncThresholds | None = None) -> dict:
             topic = channels[m.channel_id].topic
             counts[topic] = counts.get(topic, 0) + 1
             if topic in image_topics or topic == state_mcap:
-                stamps, seqs = streams.setdefault(topic.lstrip("/"), ([], []))
+                stamps, seqs, recvs = streams.setdefault(topic.lstrip("/"), ([], [], []))
                 stamps.append(m.publish_time)
                 seqs.append(m.sequence)
+                recvs.append(m.log_time)
         cameras = sorted(t.lstrip("/") for t in image_topics)
         sync, flags = sync_report(
             streams, cameras, topics.ROBOT_STATE, thresholds or SyncThresholds()

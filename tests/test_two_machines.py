@@ -1,0 +1,226 @@
+"""Two machines in one box: network namespaces A and B joined by a veth pair, an agent in
+each, one launch. The sim robot and its camera run in B; the logger, mapper and scripted
+input in A. Zenoh runs with its default config (peer mode, multicast scouting): the
+namespaces' only route is the veth pair, so no packet leaves them."""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from mcap.reader import make_reader
+
+from teledemo.tools.netns import NetnsError, NetnsPair
+
+from .conftest import LAUNCH
+
+HOLD_S = 20.0  # the scripted operator holds the cube this long: the episode spans the test
+CAMERA = "/camera/front"
+
+
+@pytest.fixture
+def machines():
+    try:
+        pair = NetnsPair(f"td{os.getpid() % 100000}")
+    except NetnsError as exc:
+        pytest.skip(f"network namespaces cannot be made here: {exc}")
+    yield pair
+    pair.close()
+
+
+class Output:
+    """A process's output lines, read on a thread, searchable with a deadline."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.lines: list[str] = []
+        self._new: queue.Queue[str] = queue.Queue()
+        self._thread = threading.Thread(target=self._read, args=(proc,), daemon=True)
+        self._thread.start()
+
+    def _read(self, proc: subprocess.Popen) -> None:
+        for line in proc.stdout:
+            self._new.put(line.rstrip("\n"))
+
+    def wait(self, pattern: str, timeout: float, after: int = 0) -> tuple[int, re.Match]:
+        """The first line at index >= after matching pattern; fails after timeout s."""
+        deadline = time.monotonic() + timeout
+        while True:
+            for i in range(after, len(self.lines)):
+                found = re.search(pattern, self.lines[i])
+                if found:
+                    return i, found
+            after = max(after, len(self.lines))
+            left = deadline - time.monotonic()
+            if left <= 0:
+                tail = "\n".join(self.lines[-60:])
+                pytest.fail(f"no line matching {pattern!r} within {timeout:g} s:\n{tail}")
+            try:
+                self.lines.append(self._new.get(timeout=min(left, 0.2)))
+            except queue.Empty:
+                pass
+
+    @property
+    def text(self) -> str:
+        while not self._new.empty():
+            self.lines.append(self._new.get())
+        return "\n".join(self.lines)
+
+
+def two_machine_launch(tmp_path: Path, prefix: str) -> Path:
+    data = yaml.safe_load(LAUNCH.read_text())
+    data["rig"]["prefix"] = prefix
+    data["processes"] = [
+        {"name": "logger", "machine": "A", "restart": "always"},
+        {"name": "sim_robot", "machine": "B"},
+        {"name": "camera_front", "module": "cameras", "machine": "B"},
+        {"name": "mapper", "machine": "A"},
+        {"name": "input", "machine": "A", "shutdown_on_exit": True},
+    ]
+    for unused in ("camera_wrist", "monitor"):
+        data.pop(unused)
+    data["input"]["device"] = "scripted"
+    data["input"]["scripted"].update(
+        episodes=1, hold_s=HOLD_S, wait_for=["robot/state", "episode/status", "camera/front"]
+    )
+    path = tmp_path / "two_machines.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "teledemo.tools.cli", *args]
+
+
+def spawn(argv: list[str]) -> subprocess.Popen:
+    env = dict(os.environ, MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
+    return subprocess.Popen(
+        argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+    )
+
+
+def camera_frames(path: Path) -> tuple[list[tuple[int, int]], int, dict]:
+    """(stamp_ns, seq) of every front camera frame, the first camera or state stamp (the
+    sync report's time zero), and the episode metadata."""
+    frames, first_state = [], None
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        for _schema, channel, message in reader.iter_messages(topics=[CAMERA, "/robot/state"]):
+            if channel.topic == CAMERA:
+                frames.append((message.publish_time, message.sequence))
+            elif first_state is None or message.publish_time < first_state:
+                first_state = message.publish_time
+    frames.sort()
+    return frames, min(frames[0][0], first_state or frames[0][0]), meta
+
+
+def test_two_machines_restart_agent_loss_and_a_cut_link(machines, tmp_path, prefix):
+    launch_file = two_machine_launch(tmp_path, prefix)
+    data = tmp_path / "data"
+    conf = ["--config", str(launch_file)]
+    agents = [
+        spawn(machines.cmd(0, cli("agent", "--machine", "A", *conf))),
+        spawn(machines.cmd(1, cli("agent", "--machine", "B", *conf))),
+    ]
+    agent_out = [Output(a) for a in agents]
+    launcher = spawn(
+        machines.cmd(
+            0,
+            cli("launch", str(launch_file), "--data", str(data), "--machine", "ctl",
+                "--agent-timeout", "30"),
+        )
+    )  # fmt: skip
+    out = Output(launcher)
+    try:
+        # B's frames reach A's logger: the episode starts once A has seen camera/front.
+        i, _ = out.wait(r"A/logger +\| INFO recording episode 0", 90)
+        t_record = time.time_ns()
+        _, cam = out.wait(r"launch +\| B/camera_front running pid (\d+)", 5)
+        time.sleep(3.0)
+        os.kill(int(cam.group(1)), signal.SIGKILL)  # pids are global across namespaces
+        t_kill = time.time_ns()
+        j, _ = out.wait(r"B/camera_front restarting exited with -9", 15, after=i)
+        k, back = out.wait(r"B/camera_front running pid (\d+)", 30, after=j)
+        assert back.group(1) != cam.group(1)
+        time.sleep(3.0)
+
+        machines.link(False)  # pull B's cable for 5 s
+        t_cut = time.time_ns()
+        time.sleep(5.0)
+        machines.link(True)
+        t_mend = time.time_ns()
+
+        # Both sides carry on by themselves: the episode ends as scripted and is saved.
+        out.wait(r"A/logger +\| INFO saved episode 0", HOLD_S + 60, after=k)
+        (path,) = data.glob("episode_*.mcap")
+
+        agents[1].send_signal(signal.SIGTERM)  # B's agent stops, and says so
+        m, _ = out.wait(r"launch +\| B/camera_front stopped", 20)
+        out.wait(r"launch +\| agent on B is gone", 30, after=m)
+        launcher.send_signal(signal.SIGINT)
+        assert launcher.wait(timeout=60) == 0, out.text[-3000:]
+    finally:
+        for proc in [launcher, *agents]:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+
+    frames, t0, meta = camera_frames(path)
+    episode = meta["episode"]
+    sync = json.loads(episode["sync"])["camera/front"]
+    stamps = [s for s, _ in frames]
+
+    def count(t0_ns: int, t1_ns: int) -> int:
+        return sum(t0_ns <= s < t1_ns for s in stamps)
+
+    # B's frames arrive at the expected rate while all is well (30 Hz, 2 s windows).
+    assert 50 <= count(t_record + int(0.5e9), t_record + int(2.5e9)) <= 62, sync
+    assert 50 <= count(t_mend + int(3e9), t_mend + int(5e9)) <= 62, sync
+
+    # Nothing recorded before the cut is lost: each camera incarnation's seqs run without
+    # a hole up to the cut (seq starts again at 1 after the restart).
+    before = [(s, q) for s, q in frames if s < t_cut - int(0.3e9)]
+    runs, holes = 1, 0
+    for (_, prev), (_, seq) in zip(before, before[1:], strict=False):
+        if seq < prev:
+            runs += 1
+        elif seq != prev + 1:
+            holes += seq - prev - 1
+    assert (runs, holes) == (2, 0), before[-5:]
+
+    # The sync report shows both where they happened. The restart after the kill is a
+    # gap in the frames. The cut link is a stall: no frame reached A while it was down;
+    # TCP delivered what B's socket buffer held once it was back (late, not lost), and
+    # what did not fit would be a gap.
+    # (A span can start up to a few seconds late: until B's kernel socket buffer filled,
+    # B's writes still succeeded, and TCP delivered those after the cut.)
+    def near(spans: list, t_ns: int, longer_s: float) -> list:
+        return [g for g in spans if -1 < (t0 + g[0] * 1e9 - t_ns) / 1e9 < 3 and g[1] > longer_s]
+
+    assert near(sync["gaps"], t_kill, 0.4), (sync, t0, t_kill)
+    assert near(sync["stalls"] + sync["gaps"], t_cut, 3.0), (sync, t0, t_cut)
+    assert sync["latency_max_ms"] > 4000, sync
+    # Robot states are small and sent express: those of the cut were dropped, not queued.
+    state = json.loads(episode["sync"])["robot/state"]
+    assert near(state["gaps"], t_cut, 3.0), (state, t0, t_cut)
+    assert episode["flagged"] == "true"
+    reasons = json.loads(episode["flag_reasons"])
+    assert any(r.startswith("camera/front: longest interval") for r in reasons), reasons
+    assert any(r.startswith("camera/front: arrived up to") for r in reasons), reasons
+
+    # The agent in B ran both of its processes and stopped them before it left.
+    b_text = agent_out[1].text
+    assert "camera_front stopped" in b_text and "sim_robot stopped" in b_text, b_text[-2000:]

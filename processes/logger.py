@@ -32,7 +32,7 @@ from mcap.writer import CompressionType, Writer
 from teledemo.common import node as node_lib
 from teledemo.common.bus import SubMaster, TopicStats
 from teledemo.common.codec import Message
-from teledemo.common.config import LaunchConfig
+from teledemo.common.config import expected_rates
 from teledemo.common.sync import SyncThresholds, sync_report
 from teledemo.schemas import (
     SCHEMA_VERSION,
@@ -89,20 +89,6 @@ def unfinished_episodes(data_dir: Path) -> list[Path]:
     )
 
 
-def expected_rates(launch: LaunchConfig) -> dict[str, float]:
-    """The rate each camera and the robot state should have, from launch.yaml."""
-    rates = {}
-    for spec in launch.processes:
-        section = launch.section(spec.name)
-        if spec.module == "cameras":
-            for cam in section.get("cameras") or []:
-                if isinstance(cam, dict) and "name" in cam:
-                    rates[topics.camera_topic(cam["name"])] = float(cam.get("rate_hz", 30))
-        elif spec.module == "sim_robot":
-            rates[topics.ROBOT_STATE] = float(section.get("rate_hz", 30))
-    return rates
-
-
 class WriteError(Exception):
     """The episode file cannot be written (full disk, I/O error): stop it, keep it."""
 
@@ -151,8 +137,9 @@ class Episode:
         self.write_errors: dict[str, int] = {}
         self.counts: dict[str, int] = {}
         self.cameras: dict[str, dict] = {}
-        self.streams: dict[str, tuple[list[int], list[int]]] = {}
-        """Capture stamps and seqs of the cameras and the robot state, for the sync report."""
+        self.streams: dict[str, tuple[list[int], list[int], list[int]]] = {}
+        """Capture stamps, seqs and receive times of the cameras and the robot state, for
+        the sync report."""
         self.failed: WriteError | None = None
         self.writer = Writer(self.file, chunk_size=chunk_size, compression=CompressionType.LZ4)
         self._channels: dict[str, int] = {}
@@ -230,9 +217,10 @@ class Episode:
         except OSError as exc:
             raise WriteError(self, exc) from exc
         if isinstance(msg, (CameraFrame, RobotState)):
-            stamps, seqs = self.streams.setdefault(topic, ([], []))
+            stamps, seqs, recvs = self.streams.setdefault(topic, ([], [], []))
             stamps.append(msg.stamp_ns)
             seqs.append(msg.seq)
+            recvs.append(recv_ns)
 
     def flush(self) -> None:
         """Close the open chunk and put it on the disk: a crash loses nothing before this."""
@@ -345,10 +333,21 @@ class Recorder:
             "path": str(ep.part_path) if ep else "",
             "task": ep.task if ep else "",
             "duration_s": ep.duration_s if ep else 0.0,
+            **self.disk(),
         } | kw
         self.node.pm.send(
             topics.EPISODE_STATUS, EpisodeStatus(state=state, message=message, **fields)
         )
+
+    def disk(self) -> dict[str, int]:
+        """Free and total bytes on the disk of the data folder, as this (unprivileged)
+        process can use them, for the operator to see before a full disk stops an episode."""
+        try:
+            st = os.statvfs(self.data_dir)
+        except OSError:
+            return {}
+        return {"disk_free_bytes": st.f_bavail * st.f_frsize,
+                "disk_total_bytes": st.f_blocks * st.f_frsize}  # fmt: skip
 
     def _drops(self) -> dict[str, int]:
         stats: dict[str, TopicStats] = self.sm.stats

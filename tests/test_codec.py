@@ -11,6 +11,7 @@ import pytest
 from teledemo.common.bus import Bus, PubMaster, SubMaster
 from teledemo.common.codec import CodecError, decode, encode, registered_schemas
 from teledemo.schemas import (
+    AgentReply,
     CameraFrame,
     CameraHealth,
     EpisodeControl,
@@ -20,6 +21,10 @@ from teledemo.schemas import (
     InputState,
     LogEntry,
     MapperParams,
+    ProcessLaunch,
+    ProcessOutput,
+    ProcessStatus,
+    ProcessStop,
     RobotCommand,
     RobotState,
     RobotStatus,
@@ -69,6 +74,13 @@ SAMPLES = [
     CameraHealth(
         camera="front", source="sim", state="streaming", rate_hz=30.0, frames=9, dropped=0
     ),
+    ProcessLaunch(process="camera_front", module="cameras", config_yaml="rig: {}", launcher="x"),
+    ProcessLaunch(process="tool", command=["python3", "-c", "print(1)"], restart="never"),
+    ProcessStop(process="camera_front", timeout_s=5.0),
+    AgentReply(ok=False, message="not in the allow-list"),
+    ProcessStatus(machine="b", process="camera_front", state="restarting", returncode=-9),
+    ProcessStatus(machine="b", process="camera_front", state="running", pid=7),
+    ProcessOutput(machine="b", process="camera_front", lines=["INFO one", "INFO two"]),
 ]
 
 

@@ -9,6 +9,7 @@ from teledemo.tools import (
     agent,
     bench,
     cameras_list,
+    dashboard,
     episode,
     export_lerobot,
     inspect_episodes,
@@ -34,6 +35,10 @@ COMMANDS = {
     "router": (router, "a Zenoh router, for networks without multicast (client mode)"),
     "cameras": (cameras_list, "list the cameras (video devices) this machine has"),
     "episode": (episode, "start, stop, discard or label an episode; relabel a saved one"),
+    "monitor": (
+        dashboard,
+        "live dashboard of the rig on this terminal; keys start, stop, label, discard episodes",
+    ),
     "tune": (tune, "change the mapper's scales live (pos_scale, rot_scale, ...)"),
     "recover": (
         recover,

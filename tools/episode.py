@@ -84,6 +84,21 @@ def relabel(path: Path, success: bool) -> Path:
     return path
 
 
+def request(pm: PubMaster, action: str, task: str = "", success: bool | None = None) -> None:
+    """Send one episode control event to the logger. This command and the monitor's keys
+    both go through here, so the logger sees the same events from either."""
+    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action=action, task=task, success=success))
+
+
+def is_answer(action: str, msg: EpisodeStatus) -> bool:
+    """Whether `msg` answers a request for `action` (an error always does), rather than
+    being the logger's 1 Hz reminder of its state."""
+    if msg.state == "error":
+        return True
+    answered = msg.state in ("discarded", "saved") or bool(msg.message) or action == "start"
+    return msg.state in ANSWERS.get(action, ()) and answered
+
+
 def reset(bus: Bus, timeout: float) -> int:
     """Ask the robot driver for a reset; wait for its status with a new scene seed."""
     sm = SubMaster(bus, [topics.ROBOT_STATUS])
@@ -132,8 +147,7 @@ def run(args: argparse.Namespace) -> int:
         sm = SubMaster(bus, [], queued=[topics.EPISODE_STATUS])
         pm = PubMaster(bus)
         time.sleep(0.5)  # let the subscription meet the logger
-        pm.send(topics.EPISODE_CONTROL,
-                EpisodeControl(action=args.action, task=args.task, success=success))  # fmt: skip
+        request(pm, args.action, args.task, success)
         deadline = time.monotonic() + args.timeout
         while time.monotonic() < deadline:
             sm.update(timeout=0.1)
@@ -143,10 +157,7 @@ def run(args: argparse.Namespace) -> int:
                 if msg.state == "error":
                     print(f"error: logger: {msg.message}", file=sys.stderr)
                     return 1
-                answered = (
-                    msg.state in ("discarded", "saved") or msg.message or args.action == "start"
-                )
-                if msg.state in ANSWERS[args.action] and answered:
+                if is_answer(args.action, msg):
                     print(f"{msg.state}: episode {msg.episode_index} {msg.message}".rstrip())
                     return 0
         print(

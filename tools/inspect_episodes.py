@@ -147,6 +147,14 @@ def format_text(info: dict) -> str:
                 f"        {topic:<20}{r['frames']:>7}{r['rate_hz']:>9.2f}{r['dropped']:>8}"
                 f"{r['max_interval_s']:>10.3f}{skew:>23}"
             )
+            if "latency_p50_ms" in r:
+                lines.append(
+                    f"        {'':<20}latency p50/p99/max {r['latency_p50_ms']:.1f} / "
+                    f"{r['latency_p99_ms']:.1f} / {r['latency_max_ms']:.1f} ms"
+                )
+            for kind, spans in (("gap", r.get("gaps", [])), ("stall", r.get("stalls", []))):
+                for start, length in spans:
+                    lines.append(f"        {'':<20}{kind} of {length:.2f} s at {start:.2f} s")
     for reason in meta.get("flag_reasons") or []:
         lines.append(f"  FLAGGED: {reason}")
     for key, value in meta.items():

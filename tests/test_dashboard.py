@@ -1,0 +1,314 @@
+"""`teledemo monitor` on a real terminal: a detached tmux session (private socket) runs the
+dashboard against a launched rig; we read the screen with `capture-pane` and press its
+keys with `send-keys`."""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from mcap.reader import make_reader
+
+from teledemo.common.bus import Bus, SubMaster, TopicStats
+from teledemo.schemas import EpisodeStatus, topics
+
+from .conftest import LAUNCH, REPO, zenoh_override
+
+CAMERA_ROW = re.compile(r"^\s*camera/front\s+([\d.]+)\s+30\s", re.MULTILINE)
+
+
+def small_rig(tmp_path: Path, scripted: bool) -> Path:
+    """launch.yaml cut down for 2 cores: the sim, one 320x240 camera, the logger, and
+    (scripted) the mapper and the scripted operator. No monitor: the one under test is
+    the dashboard."""
+    data = yaml.safe_load(LAUNCH.read_text())
+    keep = {"logger", "sim_robot", "camera_front"} | ({"mapper", "input"} if scripted else set())
+    data["processes"] = [p for p in data["processes"] if p["name"] in keep]
+    for name in ("monitor", "camera_wrist", "mapper", "input"):
+        if name not in keep:
+            data.pop(name, None)
+    cam = data["camera_front"]["cameras"][0]
+    cam.update(width=320, height=240)
+    if scripted:
+        data["input"]["device"] = "scripted"
+        data["input"]["scripted"]["wait_for"] = [
+            topics.ROBOT_STATE, topics.EPISODE_STATUS, topics.camera_topic("front"),
+        ]  # fmt: skip
+    path = tmp_path / "launch.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+class Rig:
+    """A launched rig plus the dashboard in tmux; everything it started, it stops."""
+
+    def __init__(self, tmp_path: Path, zenoh_section: dict, prefix: str, scripted: bool):
+        if not shutil.which("tmux"):
+            pytest.fail("tmux is needed (apt-get install tmux)")
+        self.tmp = tmp_path
+        self.data = tmp_path / "data"
+        self.config = small_rig(tmp_path, scripted)
+        self.overrides = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_section)]
+        self.socket = f"teledemo-test-{os.getpid()}-{time.monotonic_ns()}"
+        self.stderr = tmp_path / "dashboard.stderr"
+        self.env = {**os.environ, "LANG": "C.UTF-8", "LC_ALL": "C.UTF-8"}
+        self.env.setdefault("MUJOCO_GL", "egl")
+        self._out = open(tmp_path / "launch.out", "w")  # closed in close()
+        self.launch = subprocess.Popen(
+            [sys.executable, "-m", "teledemo.tools.cli", "launch", str(self.config),
+             "--data", str(self.data), *self.overrides],
+            stdout=self._out, stderr=subprocess.STDOUT,
+            env=self.env, start_new_session=True,
+        )  # fmt: skip
+        cmd = [sys.executable, "-m", "teledemo.tools.cli", "monitor",
+               "--config", str(self.config), *self.overrides]  # fmt: skip
+        self.tmux("new-session", "-d", "-s", "dash", "-x", "160", "-y", "50", "-c", str(REPO),
+                  f"exec {shlex.join(cmd)} 2>{shlex.quote(str(self.stderr))}")  # fmt: skip
+
+    def tmux(self, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            ["tmux", "-u", "-L", self.socket, *args],
+            capture_output=True, text=True, env=self.env, check=check, timeout=10,
+        )  # fmt: skip
+
+    def screen(self) -> str:
+        out = self.tmux("capture-pane", "-p", "-t", "dash", check=False)
+        return out.stdout if out.returncode == 0 else ""
+
+    def press(self, *keys: str) -> None:
+        for key in keys:
+            literal = len(key) == 1
+            self.tmux("send-keys", "-t", "dash", *(["-l"] if literal else []), key)
+
+    def wait_screen(self, what: str, ok, timeout: float = 40.0) -> str:
+        """Poll the pane until ok(text) holds; fail with the last screen and stderr."""
+        deadline = time.monotonic() + timeout
+        text = ""
+        while time.monotonic() < deadline:
+            text = self.screen()
+            if text and ok(text):
+                return text
+            assert self.launch.poll() is None, f"the rig stopped:\n{self.launch_output()}"
+            time.sleep(0.3)
+        raise AssertionError(f"the dashboard never showed {what}:\n{text}\n{self.errors()}")
+
+    def session_alive(self) -> bool:
+        return self.tmux("has-session", "-t", "dash", check=False).returncode == 0
+
+    def errors(self) -> str:
+        err = self.stderr.read_text()[-3000:] if self.stderr.exists() else ""
+        return f"--- dashboard stderr:\n{err}\n--- launch:\n{self.launch_output()}"
+
+    def launch_output(self) -> str:
+        path = self.tmp / "launch.out"
+        return path.read_text()[-3000:] if path.exists() else ""
+
+    def close(self) -> None:
+        self.tmux("kill-server", check=False)
+        if self.launch.poll() is None:
+            os.killpg(self.launch.pid, signal.SIGINT)  # the supervisor stops them in order
+            try:
+                self.launch.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.launch.pid, signal.SIGKILL)
+                self.launch.wait()
+        self._out.close()
+
+
+@pytest.fixture
+def rig_factory(tmp_path, zenoh_loopback, prefix):
+    rigs: list[Rig] = []
+
+    def make(scripted: bool) -> Rig:
+        rigs.append(Rig(tmp_path, zenoh_loopback, prefix, scripted))
+        return rigs[-1]
+
+    yield make
+    for rig in rigs:
+        rig.close()
+
+
+def camera_rate(text: str) -> float | None:
+    m = CAMERA_ROW.search(text)
+    return float(m.group(1)) if m else None
+
+
+def test_dashboard_shows_rates_processes_and_recording(rig_factory):
+    rig = rig_factory(scripted=True)
+
+    def recording_at_rate(text: str) -> bool:
+        rate = camera_rate(text)
+        return (
+            rate is not None
+            and 24 <= rate <= 36
+            and re.search(r"RECORDING episode \d+ \(\d+\.\d s\)", text) is not None
+        )
+
+    text = rig.wait_screen("camera/front near 30 Hz while RECORDING", recording_at_rate, 60)
+    assert re.search(r"^\s*robot/state\s+[\d.]+\s+30\s", text, re.MULTILINE), text
+    # Processes with their machine, state and heartbeat figures.
+    for process in ("logger", "sim_robot", "camera_front", "input"):
+        assert re.search(rf"^\s*{process}\s+\S+\s+alive\s+[\d.]+\s+\d+\s+\d+", text, re.M), text
+    assert re.search(r"disk: [\d.]+ [KMGT]iB free of [\d.]+ [KMGT]iB", text), text
+    assert "[s] start" in text and "[q] quit" in text
+
+
+def test_dashboard_keys_start_label_stop_and_discard(rig_factory, zenoh_loopback, prefix):
+    rig = rig_factory(scripted=False)
+    bus = Bus("dashboard-test", prefix, zenoh_loopback)
+    sm = SubMaster(bus, [], queued=[topics.EPISODE_STATUS])
+    statuses: list[EpisodeStatus] = []
+
+    def wait_status(pred, what: str, timeout: float = 20.0) -> EpisodeStatus:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            sm.update(timeout=0.1)
+            statuses.extend(m for _t, _r, m in sm.drain() if isinstance(m, EpisodeStatus))
+            for st in statuses:
+                if pred(st):
+                    return st
+        raise AssertionError(f"no {what} on the bus; screen:\n{rig.screen()}\n{rig.errors()}")
+
+    def wait_file(path: Path, present: bool, timeout: float = 20.0) -> None:
+        deadline = time.monotonic() + timeout
+        while path.exists() != present:
+            assert time.monotonic() < deadline, f"{path} present={not present}\n{rig.screen()}"
+            time.sleep(0.1)
+
+    try:
+        rig.wait_screen(
+            "an idle logger and the camera", lambda t: "logger idle" in t and camera_rate(t), 60
+        )
+        idle = wait_status(lambda st: st.state == "idle", "idle status")
+        assert 0 < idle.disk_free_bytes <= idle.disk_total_bytes  # the logger's disk figures
+        assert not list(rig.data.glob("episode_*"))
+
+        rig.press("t", *"stack the cubes", "Enter")  # the task for the next episode
+        rig.wait_screen("the typed task", lambda t: "next task: stack the cubes" in t)
+        rig.press("s")
+        started = wait_status(lambda st: st.state == "recording", "recording status")
+        assert started.task == "stack the cubes" and started.episode_index == 0
+        wait_file(rig.data / "episode_000000.mcap.part", True)
+        rig.wait_screen("RECORDING episode 0", lambda t: "RECORDING episode 0" in t)
+
+        rig.press("l")  # label: success
+        wait_status(lambda st: "labelled success=True" in st.message, "label answer")
+        rig.press("f")  # stop as a failure: overrides the label
+        saved = wait_status(lambda st: st.state == "saved", "saved status")
+        path = rig.data / "episode_000000.mcap"
+        assert saved.path == str(path)
+        wait_file(path, True)
+        rig.wait_screen("the saved answer", lambda t: "> saved: episode 0" in t)
+        with open(path, "rb") as f:
+            meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+        assert meta["episode"]["task"] == "stack the cubes"
+        assert meta["episode"]["success"] == "false"
+        assert meta["episode"]["success_source"] == "operator"
+        frames = json_counts(meta)["/camera/front"]
+        assert frames > 0
+
+        rig.press("s")
+        wait_status(lambda st: st.state == "recording" and st.episode_index == 1, "episode 1")
+        wait_file(rig.data / "episode_000001.mcap.part", True)
+        rig.press("d")  # once only arms it
+        rig.wait_screen("the discard prompt", lambda t: "press d again" in t)
+        assert (rig.data / "episode_000001.mcap.part").exists()
+        rig.press("d")
+        wait_status(lambda st: st.state == "discarded" and st.episode_index == 1, "discard")
+        wait_file(rig.data / "episode_000001.mcap.part", False)
+        assert not (rig.data / "episode_000001.mcap").exists()
+
+        rig.press("q")
+        deadline = time.monotonic() + 15
+        while rig.session_alive():
+            assert time.monotonic() < deadline, f"q did not quit:\n{rig.screen()}"
+            time.sleep(0.2)
+    finally:
+        bus.close()
+
+
+def json_counts(meta: dict) -> dict[str, int]:
+    import json
+
+    return json.loads(meta["episode"]["message_counts"])
+
+
+class FakeSubMaster:
+    """What Watch reads of a SubMaster, filled by hand: counts and receive times."""
+
+    def __init__(self) -> None:
+        self.stats: dict[str, TopicStats] = {}
+        self.latest: dict[str, object] = {}
+        self.recv_ns: dict[str, int] = {}
+
+    def feed(self, topic: str, msg: object, count: int, ago_s: float = 0.0) -> None:
+        self.stats.setdefault(topic, TopicStats()).received += count
+        self.latest[topic] = msg
+        self.recv_ns[topic] = time.time_ns() - int(ago_s * 1e9)
+
+    def __getitem__(self, topic: str) -> object:
+        return self.latest.get(topic)
+
+    def age_s(self, topic: str) -> float:
+        recv = self.recv_ns.get(topic)
+        return float("inf") if recv is None else (time.time_ns() - recv) / 1e9
+
+    def fresh(self, topic: str, max_age_s: float) -> bool:
+        return self.age_s(topic) <= max_age_s
+
+
+def test_warnings_for_a_slow_camera_a_stale_stream_and_a_nearly_full_disk():
+    from types import SimpleNamespace
+
+    from rich.console import Console
+
+    from teledemo.common.config import load_launch
+    from teledemo.processes.monitor import Dashboard, MonitorConfig, Watch, render
+
+    launch = load_launch(LAUNCH)
+    cfg = MonitorConfig()
+    watch = Watch(launch, cfg)
+    watch._started -= 10  # past the start-up grace
+    watch._t = time.monotonic() - 1.0  # a 1 s interval
+    sm = FakeSubMaster()
+    sm.feed(topics.camera_topic("front"), None, 20)  # 20 Hz of 30: below 90 %
+    sm.feed(topics.camera_topic("wrist"), None, 30, ago_s=5.0)  # nothing for 5 s
+    sm.feed(topics.ROBOT_STATE, None, 30)
+    status = EpisodeStatus(state="recording", episode_index=4, task="t", duration_s=2.0,
+                           disk_free_bytes=512 << 20, disk_total_bytes=100 << 30)  # fmt: skip
+    sm.feed(topics.EPISODE_STATUS, status, 1)
+    snap = watch.snapshot(sm, {("m1", "logger"): True})
+    rows = {r.topic: r for r in snap.topics}
+    assert rows["camera/front"].problem == "SLOW"
+    assert rows["camera/wrist"].problem == "STALE"
+    assert rows["robot/state"].problem == ""
+    assert 19 <= rows["camera/front"].rate_hz <= 21
+    text = "\n".join(snap.warnings)
+    assert "camera/front: 20.0 Hz, expected 30 Hz" in text
+    assert "camera/wrist: STALE" in text
+    assert "disk nearly full: 512.0 MiB free (0.5%)" in text
+    assert "process logger on m1: STALLED" in text  # a token, no heartbeat
+    assert "robot/state" not in text
+    assert "WARNING disk nearly full" in render(snap)  # the plain-text log says it too
+
+    node = SimpleNamespace(launch=launch, name="monitor-cli", pm=None, running=True)
+    dash = Dashboard(node, cfg, keys=False)
+    dash.snapshot = snap
+    console = Console(record=True, width=160, force_terminal=True, color_system="standard")
+    console.print(dash.render())
+    ansi = console.export_text(styles=True, clear=False)
+    # In bold red: the warnings panel's lines and the stream's row.
+    assert re.search(r"\x1b\[1;31m[^\x1b]*camera/front: 20\.0 Hz", ansi), ansi
+    assert re.search(r"\x1b\[1;31m[^\x1b]*disk nearly full", ansi), ansi
+    assert re.search(r"\x1b\[1;31m\s*camera/wrist\s", ansi), ansi
+    plain = console.export_text()
+    assert "RECORDING episode 4" in plain and "disk: 512.0 MiB free of 100.0 GiB (0.5%)" in plain

@@ -13,6 +13,8 @@ import threading
 import time
 from typing import TypeVar
 
+import zenoh
+
 from teledemo.common.bus import Bus, BusConfigError, PubMaster
 from teledemo.common.config import ConfigError, LaunchConfig, build, load_launch
 from teledemo.common.rate import Ratekeeper
@@ -36,6 +38,8 @@ def open_bus(name: str, launch: LaunchConfig) -> Bus:
         return Bus(name, launch.rig.prefix, launch.zenoh)
     except BusConfigError as exc:
         raise ConfigError(f"{launch.path}: {exc}") from exc
+    except zenoh.ZError as exc:  # client mode: no router there, or credentials refused
+        raise ConfigError(f"{launch.path}: cannot open the Zenoh session: {exc}") from exc
 
 
 class BusLogHandler(logging.Handler):

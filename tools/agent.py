@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import re
 import shutil
 import signal
 import sys
@@ -43,6 +44,8 @@ from teledemo.schemas import (
 from teledemo.tools.supervise import Child, Supervisor, process_module
 
 log = logging.getLogger("agent")
+# Process names and launcher ids name files in the run dir and Zenoh keys: no paths.
+_SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
 
 
 def load_allow_list(path: str | None) -> list[list[str]]:
@@ -67,10 +70,20 @@ def load_allow_list(path: str | None) -> list[list[str]]:
 class Agent:
     """Answers launch and stop queries and supervises what it started."""
 
-    def __init__(self, bus, machine: str, allow: list[list[str]], orphan_grace_s: float):
+    def __init__(
+        self,
+        bus,
+        machine: str,
+        allow: list[list[str]],
+        orphan_grace_s: float,
+        zenoh_section: dict | None = None,
+    ):
         self.bus = bus
         self.machine = machine
         self.allow = allow
+        # Its processes join the rig as the agent did: the launcher's `zenoh:` holds the
+        # endpoints, credentials and certificate paths of the launcher's machine.
+        self.zenoh_section = zenoh_section
         self.orphan_grace_s = orphan_grace_s
         self.run_dir = Path(tempfile.mkdtemp(prefix=f"teledemo-agent-{machine}-"))
         self._pub_lock = threading.Lock()
@@ -121,6 +134,10 @@ class Agent:
 
     def check_launch(self, req: ProcessLaunch) -> str:
         """Why this request is refused, or "" when it may run."""
+        if not _SAFE_NAME.fullmatch(req.process):
+            return f"process name {req.process!r}: letters, digits, _ . - only"
+        if req.launcher and not _SAFE_NAME.fullmatch(req.launcher):
+            return f"launcher id {req.launcher!r}: letters, digits, _ . - only"
         if req.command:
             if req.command not in self.allow:
                 return f"command {req.command!r} is not in this agent's allow-list"
@@ -142,7 +159,13 @@ class Agent:
         try:
             data = yaml.safe_load(req.config_yaml) if req.config_yaml else None
             if not req.command:
-                launch_from_dict(data if isinstance(data, dict) else {}, "the launch request")
+                data = data if isinstance(data, dict) else {}
+                if self.zenoh_section is not None:
+                    data["zenoh"] = self.zenoh_section
+                launch_from_dict(data, "the launch request")
+                config_yaml = yaml.safe_dump(data, sort_keys=False)
+            else:
+                config_yaml = req.config_yaml
             spec = ProcessSpec(
                 name=req.process,
                 module=req.module,
@@ -152,7 +175,7 @@ class Agent:
             )
         except (yaml.YAMLError, ConfigError) as exc:
             return AgentReply(ok=False, message=f"bad launch config: {exc}")
-        config_path.write_text(req.config_yaml)
+        config_path.write_text(config_yaml)
         child = self.sup.add(spec, config_path, req.launcher)
         self.sup.start(child)
         if child.state == "failed":
@@ -174,7 +197,11 @@ class Agent:
                 req, why = None, f"undecodable {what} request: {exc}"
             else:
                 why = "" if isinstance(req, kind) else f"not a {kind.SCHEMA} message"
-            reply = handle(req) if not why else AgentReply(ok=False, message=why)
+            try:
+                reply = handle(req) if not why else AgentReply(ok=False, message=why)
+            except Exception as exc:  # one bad request must not take the agent down
+                log.exception("%s request failed", what)
+                reply = AgentReply(ok=False, message=f"{what} failed on the agent: {exc}")
             if not reply.ok:
                 log.warning(
                     "refused %s request %s: %s", what, getattr(req, "process", "?"), reply.message
@@ -255,7 +282,7 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    agent = Agent(bus, args.machine, allow, args.orphan_grace)
+    agent = Agent(bus, args.machine, allow, args.orphan_grace, launch.zenoh)
     print(
         f"agent: machine {args.machine} ready on rig {launch.rig.prefix} "
         f"({len(allow)} allowed command(s))",

@@ -321,6 +321,7 @@ def run(args: argparse.Namespace) -> int:
         bus = open_bus("launch", launch)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        shutil.rmtree(run_dir, ignore_errors=True)
         return 2
     launcher = Launcher(launch, resolved, bus, args.machine)
 

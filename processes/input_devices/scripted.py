@@ -87,7 +87,8 @@ class ScriptedOperator:
         deadline = time.monotonic() + self.cfg.wait_timeout_s
         next_report = time.monotonic() + 5.0
         while self.node.running and time.monotonic() < deadline:
-            missing = [t for t in self.cfg.wait_for if not self.sm.fresh(t, 0.5)]
+            # 1.5 s: the slowest of them, episode/status, comes once a second.
+            missing = [t for t in self.cfg.wait_for if not self.sm.fresh(t, 1.5)]
             state = self.sm[topics.ROBOT_STATE]
             if not missing and state is not None:
                 lag_ns = int(self.cfg.max_lag_s * 1e9)

@@ -1,0 +1,475 @@
+"""`teledemo agent` for real: an agent process and `teledemo launch` processes on a Zenoh
+network on loopback. The agent runs only teledemo's processes and its allow-list, refuses
+anything else (asked by a launcher or by anyone on the bus), works through an authenticated
+`teledemo router`, runs part of the rig in client mode, and its launcher notices when it goes.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from mcap.reader import make_reader
+
+from teledemo.common.bus import Bus, SubMaster
+from teledemo.common.codec import decode, encode
+from teledemo.schemas import AgentReply, ProcessLaunch, ProcessStatus, ProcessStop, topics
+
+from .conftest import LAUNCH, free_port, zenoh_override
+
+CLI = [sys.executable, "-m", "teledemo.tools.cli"]
+HERE = "here"  # the launchers' own machine name in these tests (never m1)
+
+
+def sleeper(marker: Path) -> list[str]:
+    """An argv that leaves `marker` behind when it runs, says so, and waits to be stopped."""
+    code = (
+        f"import pathlib, time; pathlib.Path({str(marker)!r}).touch(); "
+        "print('sleeper up', flush=True); time.sleep(60)"
+    )
+    return [sys.executable, "-c", code]
+
+
+def wait_for(what: str, check, timeout: float = 30.0, procs: tuple = ()):
+    """Poll `check()` until it returns something true; fail naming `what` at the deadline
+    or as soon as one of `procs` has exited."""
+    deadline = time.monotonic() + timeout
+    while True:
+        result = check()
+        if result:
+            return result
+        dead = [p.args[3] if len(p.args) > 3 else p.args for p in procs if p.poll() is not None]
+        assert not dead, f"{what}: {dead} exited first"
+        assert time.monotonic() < deadline, f"{what}: not within {timeout:g} s"
+        time.sleep(0.05)
+
+
+def read(path: Path) -> str:
+    return path.read_text() if path.exists() else ""
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+class Agent:
+    """A `teledemo agent --machine m1` process; its output goes to a file we poll."""
+
+    def __init__(self, tmp: Path, prefix: str, section: dict, allow: list[list[str]], *extra):
+        self.log = tmp / "agent.log"
+        allow_file = tmp / "allow.yaml"
+        allow_file.write_text(yaml.safe_dump({"commands": allow}))
+        with open(self.log, "a") as out:
+            self.proc = subprocess.Popen(
+                [*CLI, "agent", "--machine", "m1", "--config", str(LAUNCH),
+                 "--set", f"rig.prefix={prefix}", "--set", zenoh_override(section),
+                 "--allow", str(allow_file), *extra],
+                stdout=out, stderr=subprocess.STDOUT,
+            )  # fmt: skip
+        wait_for("agent ready", lambda: "ready on rig" in self.output(), procs=(self.proc,))
+
+    def output(self) -> str:
+        return read(self.log)
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        return self.proc.wait(timeout=30)
+
+
+@pytest.fixture
+def agent_factory():
+    agents: list[Agent] = []
+
+    def make(*args, **kwargs) -> Agent:
+        agents.append(Agent(*args, **kwargs))
+        return agents[-1]
+
+    yield make
+    for agent in agents:
+        try:
+            rc = agent.stop()  # SIGTERM: it stops its processes and removes its run dir
+        except subprocess.TimeoutExpired:
+            agent.proc.kill()
+            rc = agent.proc.wait()
+        assert rc == 0, f"the agent crashed or hung:\n{agent.output()[-3000:]}"
+
+
+class Launch:
+    """A `teledemo launch` process; stdout and stderr go to files we poll."""
+
+    def __init__(self, tmp: Path, config: Path, *args: str, tag: str = "launch"):
+        self.out, self.err = tmp / f"{tag}.out", tmp / f"{tag}.err"
+        with open(self.out, "w") as out, open(self.err, "w") as err:
+            self.proc = subprocess.Popen(
+                [*CLI, "launch", str(config), "--machine", HERE, *args], stdout=out, stderr=err
+            )
+
+    def stdout(self) -> str:
+        return read(self.out)
+
+    def stderr(self) -> str:
+        return read(self.err)
+
+    def wait(self, timeout: float = 60.0) -> int:
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            raise AssertionError(
+                f"launch did not exit:\n{self.stdout()}\n{self.stderr()}"
+            ) from None
+
+    def pid_of(self, label: str) -> int:
+        """The pid a process was started with, from the launcher's state lines."""
+        found = re.search(rf"{re.escape(label)} starting pid (\d+)", self.stdout())
+        return int(found.group(1)) if found else 0
+
+
+@pytest.fixture
+def launches():
+    started: list[Launch] = []
+
+    def make(*args, **kwargs) -> Launch:
+        started.append(Launch(*args, **kwargs))
+        return started[-1]
+
+    yield make
+    for launch in started:
+        if launch.proc.poll() is None:
+            launch.proc.kill()
+            launch.proc.wait()
+
+
+def write_launch(tmp: Path, prefix: str, section: dict, processes: list[dict], **top) -> Path:
+    path = tmp / f"launch-{len(list(tmp.glob('launch-*.yaml')))}.yaml"
+    data = {"rig": {"prefix": prefix}, "zenoh": section, "processes": processes, **top}
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def bus_seeing_the_agent(prefix: str, section: dict) -> Bus:
+    """A session of our own on the rig, once it sees the agent on m1 (and so its queryables)."""
+    bus = Bus("tester", prefix, section)
+    key = bus.key(topics.alive_topic("m1", topics.AGENT))
+    wait_for("agent reachable", lambda: list(bus.session.liveliness().get(key, timeout=1)))
+    return bus
+
+
+def ask(bus: Bus, what: str, request, machine: str = "m1") -> AgentReply:
+    """A query to an agent straight on the bus (no launcher), and its one reply."""
+    replies = list(
+        bus.session.get(bus.key(topics.agent_topic(machine, what)), payload=request, timeout=10)
+    )
+    assert len(replies) == 1 and replies[0].ok is not None, replies
+    return decode(replies[0].ok.payload.to_bytes(), AgentReply)
+
+
+# 1. The allow-list ------------------------------------------------------------------
+
+
+def test_a_refused_command_fails_the_launch_and_never_runs(
+    tmp_path, zenoh_loopback, prefix, agent_factory, launches
+):
+    allowed = sleeper(tmp_path / "allowed.ran")
+    refused = sleeper(tmp_path / "refused.ran")
+    agent = agent_factory(tmp_path, prefix, zenoh_loopback, [allowed])
+    config = write_launch(tmp_path, prefix, zenoh_loopback, [
+        {"name": "first", "machine": "m1", "command": allowed},
+        {"name": "intruder", "machine": "m1", "command": refused},
+    ])  # fmt: skip
+    launch = launches(tmp_path, config)
+    assert launch.wait() == 1, launch.stdout() + launch.stderr()
+    err = launch.stderr()
+    assert "the agent on m1 refused intruder" in err and repr(refused) in err, err
+    assert "not in this agent's allow-list" in err
+    assert re.search(r"refused launch request intruder: command .*allow-list", agent.output())
+    assert not (tmp_path / "refused.ran").exists()  # it never ran, not even briefly
+    assert "m1/intruder" not in launch.stdout()
+    # What had been started before the refusal was stopped again, in order.
+    out = launch.stdout()
+    assert (tmp_path / "allowed.ran").exists() and "m1/first stopped" in out, out
+    first = launch.pid_of("m1/first")
+    assert first and not alive(first)
+
+
+def test_an_allowed_command_runs_reports_and_stops_on_sigint(
+    tmp_path, zenoh_loopback, prefix, agent_factory, launches
+):
+    allowed = sleeper(tmp_path / "ran")
+    agent_factory(tmp_path, prefix, zenoh_loopback, [allowed])
+    config = write_launch(
+        tmp_path, prefix, zenoh_loopback, [{"name": "napper", "machine": "m1", "command": allowed}]
+    )
+    launch = launches(tmp_path, config)
+    wait_for("napper's output", lambda: re.search(r"^m1/napper +\| sleeper up$", launch.stdout(),
+             re.M), procs=(launch.proc,))  # fmt: skip
+    wait_for("napper running", lambda: "m1/napper running" in launch.stdout())
+    pid = launch.pid_of("m1/napper")
+    assert pid and alive(pid)
+    launch.proc.send_signal(signal.SIGINT)
+    assert launch.wait() == 0, launch.stdout() + launch.stderr()
+    assert re.search(r"m1/napper stopped \(-15\)", launch.stdout()), launch.stdout()
+    assert not alive(pid)
+
+
+def test_the_agent_itself_refuses_what_is_not_allowed(
+    tmp_path, zenoh_loopback, prefix, agent_factory, launches
+):
+    """Straight Zenoh queries, no launcher in between: the agent is the one that refuses."""
+    allowed = sleeper(tmp_path / "allowed.ran")
+    agent = agent_factory(tmp_path, prefix, zenoh_loopback, [allowed])
+    bus = bus_seeing_the_agent(prefix, zenoh_loopback)
+    try:
+        escape = "../" * 30 + str(tmp_path).lstrip("/")  # from the agent's run dir to ours
+        refusals = {
+            "not allowed": (ProcessLaunch(process="x", command=sleeper(tmp_path / "x.ran")),
+                            "not in this agent's allow-list"),
+            "allowed argv, one more argument": (
+                ProcessLaunch(process="x", command=[*allowed, "extra"]), "allow-list"),
+            "a stdlib module": (ProcessLaunch(process="x", module="os"), "no process named 'os'"),
+            "a path": (ProcessLaunch(process="x", module="../x"), "not a teledemo process name"),
+            "a dotted name": (ProcessLaunch(process="x", module="sim_model.os"),
+                              "not a teledemo process name"),
+            "not a process": (ProcessLaunch(process="x", module="sim_model"),
+                              "'sim_model' is not a teledemo process"),
+            "a process name that is a path": (
+                ProcessLaunch(process=f"{escape}/escape", command=allowed), "process name"),
+            "a launcher id that is a path": (
+                ProcessLaunch(process="x", command=allowed, launcher=f"{escape}/escape"),
+                "launcher id"),
+        }  # fmt: skip
+        for case, (request, why) in refusals.items():
+            reply = ask(bus, "launch", encode(request))
+            assert not reply.ok and why in reply.message, (case, reply)
+        reply = ask(bus, "launch", b"\x00 not msgpack")
+        assert not reply.ok and "undecodable launch request" in reply.message
+        reply = ask(bus, "launch", encode(ProcessStop(process="x")))
+        assert not reply.ok and "not a process_launch message" in reply.message
+        assert not list(tmp_path.glob("*.ran")) and not list(tmp_path.glob("escape*"))
+        assert agent.output().count("refused launch request") == len(refusals) + 2
+
+        # The control: an allowed command, asked for the same way, runs and stops.
+        reply = ask(bus, "launch", encode(ProcessLaunch(process="ok", command=allowed)))
+        assert reply.ok and reply.pid and alive(reply.pid), reply
+        wait_for("allowed command ran", (tmp_path / "allowed.ran").exists)
+        again = ask(bus, "launch", encode(ProcessLaunch(process="ok", command=allowed)))
+        assert not again.ok and "already running" in again.message
+        stopped = ask(bus, "stop", encode(ProcessStop(process="ok", timeout_s=5)))
+        assert stopped.ok and stopped.returncode == -signal.SIGTERM
+        assert not alive(reply.pid)
+    finally:
+        bus.close()
+    # A module the launcher itself knows is no process never even reaches the agent.
+    config = write_launch(
+        tmp_path, prefix, zenoh_loopback, [{"name": "x", "machine": "m1", "module": "os"}]
+    )
+    launch = launches(tmp_path, config)
+    assert launch.wait() == 2 and "no process named 'os'" in launch.stderr(), launch.stderr()
+
+
+def test_agent_processes_use_the_agents_own_zenoh_section(
+    tmp_path, zenoh_loopback, prefix, agent_factory
+):
+    """The launcher's resolved launch.yaml travels with the request, but its `zenoh:` is
+    the launcher's machine's: its endpoints (127.0.0.1 there), credentials and certificate
+    paths. The agent's processes must join the rig the way the agent itself did."""
+    agent_factory(tmp_path, prefix, zenoh_loopback, [])
+    dead = {
+        "mode": "client",
+        "connect": {"endpoints": [f"tcp/127.0.0.1:{free_port()}"]},  # nobody listens there
+        "scouting": {"multicast": {"enabled": False}},
+    }
+    resolved = yaml.safe_dump(
+        {"rig": {"prefix": prefix}, "zenoh": dead, "processes": [{"name": "mapper"}]}
+    )
+    bus = bus_seeing_the_agent(prefix, zenoh_loopback)
+    status = SubMaster(bus, [], queued=[topics.agent_topic("m1", "status")])
+    try:
+        request = ProcessLaunch(process="mapper", module="mapper", config_yaml=resolved,
+                                restart="never")  # fmt: skip
+        assert ask(bus, "launch", encode(request)).ok
+        states: list[ProcessStatus] = []
+
+        def settled():
+            status.update(timeout=0.05)
+            states.extend(m for _t, _r, m in status.drain())
+            return [m for m in states if m.state in ("running", "failed", "stopped")]
+
+        first = wait_for("mapper settled", settled)[0]
+        assert first.state == "running", states
+        assert ask(bus, "stop", encode(ProcessStop(process="mapper", timeout_s=10))).ok
+    finally:
+        status.close()
+        bus.close()
+
+
+# 2. Authentication ------------------------------------------------------------------
+
+
+def test_only_a_launcher_with_the_credentials_can_launch(tmp_path, prefix, agent_factory, launches):
+    """`teledemo router --users`: the agent joins with the credentials; launchers without
+    them (or with a wrong password) start nothing. That a session without them cannot
+    publish a RobotCommand either is test_logger.py's
+    test_without_the_credentials_a_peer_cannot_publish (its client sessions cannot even
+    open, so nothing they would publish can arrive)."""
+    port = free_port()
+    users = tmp_path / "users.txt"
+    users.write_text("rig:s3cret\n")
+    router = subprocess.Popen(
+        [*CLI, "router", "--listen", f"tcp/127.0.0.1:{port}", "--users", str(users)],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+
+    def section(mode: str = "client", user: str = "", password: str = "") -> dict:
+        s = {
+            "mode": mode,
+            "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+            "scouting": {"multicast": {"enabled": False}},
+        }
+        if mode == "peer":
+            s["listen"] = {"endpoints": ["tcp/127.0.0.1:0"]}
+        if user:
+            s["transport"] = {"auth": {"usrpwd": {"user": user, "password": password}}}
+        return s
+
+    try:
+        assert "router: listening on" in router.stdout.readline()
+        command = sleeper(tmp_path / "ran")
+        agent = agent_factory(tmp_path, prefix, section(user="rig", password="s3cret"), [command])
+        processes = [{"name": "guarded", "machine": "m1", "command": command}]
+
+        # A client without credentials, or with a wrong password, cannot open its session.
+        for tag, creds in (("none", {}), ("wrong", {"user": "rig", "password": "nope"})):
+            launch = launches(tmp_path, write_launch(
+                tmp_path, prefix, section(**creds), processes), tag=tag)  # fmt: skip
+            assert launch.wait() == 2, (tag, launch.stderr())
+            err = launch.stderr()
+            assert "cannot open the Zenoh session: Unable to connect" in err, (tag, err)
+            assert "Traceback" not in err
+        # A peer with a wrong password opens a session, but it reaches nobody: no agent.
+        launch = launches(tmp_path, write_launch(
+            tmp_path, prefix, section("peer", "rig", "nope"), processes),
+            "--agent-timeout", "3", tag="peer")  # fmt: skip
+        assert launch.wait() == 2
+        assert "no agent answered within 3 s on: m1" in launch.stderr(), launch.stderr()
+        assert not (tmp_path / "ran").exists()
+        assert "guarded" not in agent.output() and "launch request" not in agent.output()
+
+        # The control: the same launch with the credentials runs it.
+        launch = launches(tmp_path, write_launch(
+            tmp_path, prefix, section(user="rig", password="s3cret"), processes),
+            "--duration", "3", tag="good")  # fmt: skip
+        assert launch.wait() == 0, launch.stdout() + launch.stderr()
+        assert re.search(r"^m1/guarded +\| sleeper up$", launch.stdout(), re.M), launch.stdout()
+        assert (tmp_path / "ran").exists() and "m1/guarded stopped" in launch.stdout()
+    finally:
+        router.terminate()
+        router.wait(timeout=20)
+
+
+# 3. The rig in client mode, part of it through the agent -------------------------------
+
+
+def test_client_mode_rig_records_an_episode_through_router_and_agent(
+    tmp_path, prefix, agent_factory, launches, monkeypatch
+):
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    port = free_port()
+    router = subprocess.Popen(
+        [*CLI, "router", "--listen", f"tcp/127.0.0.1:{port}"], stdout=subprocess.PIPE, text=True
+    )
+    client = {
+        "mode": "client",
+        "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+        "scouting": {"multicast": {"enabled": False}},
+    }
+    try:
+        assert "router: listening on" in router.stdout.readline()
+        agent_factory(tmp_path, prefix, client, [])
+        rig = yaml.safe_load(LAUNCH.read_text())
+        rig["rig"]["prefix"] = prefix
+        rig["zenoh"] = client
+        keep = {"logger", "sim_robot", "camera_front", "mapper", "input"}
+        rig["processes"] = [p for p in rig["processes"] if p["name"] in keep]
+        for p in rig["processes"]:
+            if p["name"] in ("sim_robot", "camera_front"):
+                p["machine"] = "m1"
+        for name in ("camera_wrist", "monitor"):
+            del rig[name]
+        # 320x240 renders in a third of the time: the camera keeps its 30 Hz (and the
+        # operator's "not behind" check passes) even with other tests on the 2 cores.
+        rig["camera_front"]["cameras"][0].update(width=320, height=240)
+        config = tmp_path / "rig.yaml"
+        config.write_text(yaml.safe_dump(rig, sort_keys=False))
+        data = tmp_path / "data"
+        launch = launches(
+            tmp_path, config, "--episodes", "1", "--data", str(data),
+            "--set", "input.device=scripted",
+            "--set", "input.scripted.wait_for=[robot/state,episode/status,camera/front]",
+        )  # fmt: skip
+        rc = launch.wait(timeout=120)
+        out = launch.stdout()
+        assert rc == 0, out[-4000:] + launch.stderr()[-2000:]
+        assert "m1/sim_robot running" in out and "m1/camera_front running" in out, out
+        assert f"{HERE}/logger" in out and "1 episode(s) saved this run" in out
+    finally:
+        router.terminate()
+        router.wait(timeout=20)
+    [episode] = sorted(data.glob("episode_*.mcap"))
+    with open(episode, "rb") as f:
+        reader = make_reader(f)
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}["episode"]
+        stamps = [m.publish_time for _s, c, m in reader.iter_messages(topics=["/camera/front"])]
+    start, end = int(meta["start_time_ns"]), int(meta["end_time_ns"])
+    assert end - start > 1e9, meta
+    count = sum(start <= t <= end for t in stamps)
+    expected = 30.0 * (end - start) / 1e9
+    # Loose on the count (other tests may share the 2 cores: a loaded camera falls behind
+    # near the end), strict on the pace: frames come every 1/30 s.
+    assert 0.85 * expected <= count <= 1.05 * expected, (count, expected)
+    intervals = sorted(b - a for a, b in zip(stamps, stamps[1:], strict=False))
+    assert abs(intervals[len(intervals) // 2] / 1e9 - 1 / 30) < 0.05 / 30, intervals
+
+
+# 4. The agent goes away ---------------------------------------------------------------
+
+
+def test_the_launcher_reports_its_agent_gone_and_its_processes_stopped(
+    tmp_path, zenoh_loopback, prefix, agent_factory, launches
+):
+    command = sleeper(tmp_path / "ran")
+    agent = agent_factory(tmp_path, prefix, zenoh_loopback, [command])
+    config = write_launch(
+        tmp_path, prefix, zenoh_loopback, [{"name": "napper", "machine": "m1", "command": command}]
+    )
+    launch = launches(tmp_path, config)
+    wait_for("napper running", lambda: "m1/napper running" in launch.stdout(),
+             procs=(launch.proc,))  # fmt: skip
+    pid = launch.pid_of("m1/napper")
+    assert alive(pid)
+    assert agent.stop() == 0
+    assert "agent: stopped" in agent.output()
+    wait_for("agent gone", lambda: "agent on m1 is gone" in launch.stdout(), timeout=15,
+             procs=(launch.proc,))  # fmt: skip
+    stopped = re.compile(r"m1/napper stopped \(-15\)")
+    wait_for("napper reported stopped", lambda: stopped.search(launch.stdout()), timeout=5)
+    assert not alive(pid)
+    # Nothing left to stop on m1: the launcher ends at once, without waiting for the agent.
+    t0 = time.monotonic()
+    launch.proc.send_signal(signal.SIGINT)
+    assert launch.wait(timeout=15) == 0, launch.stdout() + launch.stderr()
+    assert time.monotonic() - t0 < 5
+    assert "not stopped" not in launch.stdout()

@@ -157,10 +157,15 @@ class Presence:
                     f"process {key[1]} on {key[0]} died (its liveliness token is gone)"
                 )
 
-    def snapshot(self) -> tuple[dict[tuple[str, str], bool], list[str]]:
+    def snapshot(self) -> dict[tuple[str, str], bool]:
+        with self.lock:
+            return dict(self.alive)
+
+    def take_events(self) -> list[str]:
+        """Comings and goings since the last call: logged at once, not with the table."""
         with self.lock:
             events, self.events = self.events, []
-            return dict(self.alive), events
+            return events
 
     def close(self) -> None:
         self.sub.undeclare()
@@ -701,14 +706,14 @@ def run(node: node_lib.Node, cfg: MonitorConfig, task: str = "") -> None:
                         except Exception as exc:  # one odd message must not stop the view
                             node.log.warning("%s: not forwarded to Foxglove: %s", topic, exc)
                 node.heartbeat(invalid_messages=sm.invalid_total)
+                for event in presence.take_events():
+                    (node.log.info if event.endswith("is back") else node.log.warning)(event)
+                    changed = True
                 if dash:
                     changed |= dash.poll()
                 if time.monotonic() >= next_view:
                     next_view = time.monotonic() + interval
-                    alive, events = presence.snapshot()
-                    for event in events:
-                        (node.log.info if event.endswith("is back") else node.log.warning)(event)
-                    snap = watch.snapshot(sm, alive)
+                    snap = watch.snapshot(sm, presence.snapshot())
                     if dash:
                         dash.show(snap)
                     else:

@@ -76,18 +76,20 @@ class Output:
         return "\n".join(self.lines)
 
 
-def two_machine_launch(tmp_path: Path, prefix: str) -> Path:
+def two_machine_launch(tmp_path: Path, prefix: str, zenoh_section: dict) -> Path:
     data = yaml.safe_load(LAUNCH.read_text())
     data["rig"]["prefix"] = prefix
+    data["zenoh"] = zenoh_section
     data["processes"] = [
         {"name": "logger", "machine": "A", "restart": "always"},
+        {"name": "monitor", "machine": "A"},
         {"name": "sim_robot", "machine": "B"},
         {"name": "camera_front", "module": "cameras", "machine": "B"},
         {"name": "mapper", "machine": "A"},
         {"name": "input", "machine": "A", "shutdown_on_exit": True},
     ]
-    for unused in ("camera_wrist", "monitor"):
-        data.pop(unused)
+    data.pop("camera_wrist")
+    data["monitor"] = {"foxglove_port": 0, "log_interval_s": 60}
     data["input"]["device"] = "scripted"
     data["input"]["scripted"].update(
         episodes=1, hold_s=HOLD_S, wait_for=["robot/state", "episode/status", "camera/front"]
@@ -124,8 +126,22 @@ def camera_frames(path: Path) -> tuple[list[tuple[int, int]], int, dict]:
     return frames, min(frames[0][0], first_state or frames[0][0]), meta
 
 
-def test_two_machines_restart_agent_loss_and_a_cut_link(machines, tmp_path, prefix):
-    launch_file = two_machine_launch(tmp_path, prefix)
+@pytest.mark.parametrize("mode", ["peer", "client"])
+def test_two_machines_restart_agent_loss_and_a_cut_link(machines, tmp_path, prefix, mode):
+    """peer: Zenoh's default, multicast scouting over the veth. client: no multicast, every
+    session connects to `teledemo router` in A by its explicit endpoint."""
+    router = None
+    section: dict = {}
+    if mode == "client":
+        endpoint = f"tcp/{machines.addresses[0]}:7447"
+        router = spawn(machines.cmd(0, cli("router", "--listen", endpoint)))
+        assert "router: listening on" in router.stdout.readline()
+        section = {
+            "mode": "client",
+            "connect": {"endpoints": [endpoint]},
+            "scouting": {"multicast": {"enabled": False}},
+        }
+    launch_file = two_machine_launch(tmp_path, prefix, section)
     data = tmp_path / "data"
     conf = ["--config", str(launch_file)]
     agents = [
@@ -152,6 +168,9 @@ def test_two_machines_restart_agent_loss_and_a_cut_link(machines, tmp_path, pref
         j, _ = out.wait(r"B/camera_front restarting exited with -9", 15, after=i)
         k, back = out.wait(r"B/camera_front running pid (\d+)", 30, after=j)
         assert back.group(1) != cam.group(1)
+        # The monitor in A saw it die and come back on B, by its liveliness token.
+        d, _ = out.wait(r"A/monitor +\| WARNING process camera_front on B died", 15, after=i)
+        out.wait(r"A/monitor +\| INFO process camera_front on B is back", 15, after=d)
         time.sleep(3.0)
 
         machines.link(False)  # pull B's cable for 5 s
@@ -170,7 +189,7 @@ def test_two_machines_restart_agent_loss_and_a_cut_link(machines, tmp_path, pref
         launcher.send_signal(signal.SIGINT)
         assert launcher.wait(timeout=60) == 0, out.text[-3000:]
     finally:
-        for proc in [launcher, *agents]:
+        for proc in [launcher, *agents, *([router] if router else [])]:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
                 try:

@@ -82,6 +82,13 @@ class Agent:
     def output(self) -> str:
         return read(self.log)
 
+    killed = False
+
+    def kill(self) -> None:
+        self.killed = True
+        self.proc.kill()
+        self.proc.wait(timeout=10)
+
     def stop(self) -> int:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
@@ -98,6 +105,8 @@ def agent_factory():
 
     yield make
     for agent in agents:
+        if agent.killed:
+            continue  # SIGKILLed by the test on purpose
         try:
             rc = agent.stop()  # SIGTERM: it stops its processes and removes its run dir
         except subprocess.TimeoutExpired:
@@ -473,3 +482,44 @@ def test_the_launcher_reports_its_agent_gone_and_its_processes_stopped(
     assert launch.wait(timeout=15) == 0, launch.stdout() + launch.stderr()
     assert time.monotonic() - t0 < 5
     assert "not stopped" not in launch.stdout()
+
+
+def test_a_returning_agent_gets_its_processes_again_and_a_killed_one_leaves_none(
+    tmp_path, zenoh_loopback, prefix, agent_factory, launches
+):
+    command = sleeper(tmp_path / "ran")
+    agent = agent_factory(tmp_path, prefix, zenoh_loopback, [command])
+    config = write_launch(
+        tmp_path, prefix, zenoh_loopback, [{"name": "napper", "machine": "m1", "command": command}]
+    )
+    launch = launches(tmp_path, config)
+    wait_for("napper running", lambda: "m1/napper running" in launch.stdout(),
+             procs=(launch.proc,))  # fmt: skip
+    first = launch.pid_of("m1/napper")
+    # SIGKILL: the agent cannot stop its command, the kernel does (PR_SET_PDEATHSIG).
+    agent.kill()
+    wait_for("napper gone with its agent", lambda: not running(first), timeout=5)
+    wait_for("agent gone", lambda: "agent on m1 is gone" in launch.stdout(), timeout=30,
+             procs=(launch.proc,))  # fmt: skip
+    # A new agent on m1 (the machine rebooted): the launcher starts the napper there again.
+    (tmp_path / "again").mkdir()
+    agent_factory(tmp_path / "again", prefix, zenoh_loopback, [command])
+    wait_for("agent back", lambda: "agent on m1 is back" in launch.stdout(), timeout=30,
+             procs=(launch.proc,))  # fmt: skip
+    pids = re.compile(r"m1/napper starting pid (\d+)")
+    wait_for("napper relaunched", lambda: len(pids.findall(launch.stdout())) == 2, timeout=15)
+    second = int(pids.findall(launch.stdout())[1])
+    assert second != first and running(second)
+    wait_for("napper running again", lambda: launch.stdout().count("m1/napper running") == 2)
+    launch.proc.send_signal(signal.SIGINT)
+    assert launch.wait(timeout=30) == 0, launch.stdout() + launch.stderr()
+    assert not running(second)
+
+
+def running(pid: int) -> bool:
+    """Alive and not a zombie waiting for a parent that is gone (pid 1 here reaps late)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False

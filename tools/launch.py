@@ -96,6 +96,8 @@ class Launcher:
         self.width = max(len(f"{machine}/{label}") for label in labels)
         self.agents: dict[str, bool] = {}
         self._agent_events: list[str] = []
+        self._agents_back: list[str] = []
+        self._agents_gone: list[str] = []
         self._agents_lock = threading.Lock()
         self._agent_sub = bus.session.liveliness().declare_subscriber(
             bus.key(topics.alive_topic("*", topics.AGENT)), self._on_agent, history=True
@@ -138,8 +140,10 @@ class Launcher:
             self.agents[machine] = up
             if up and was is False:
                 self._agent_events.append(f"agent on {machine} is back")
+                self._agents_back.append(machine)
             elif not up and was:
                 self._agent_events.append(f"agent on {machine} is gone (stopped, or unreachable)")
+                self._agents_gone.append(machine)
 
     def machines(self) -> list[str]:
         return sorted({p.spec.machine for p in self.remote.values()})
@@ -200,8 +204,40 @@ class Launcher:
                 self.saved[msg.episode_index] = msg.path
         with self._agents_lock:
             events, self._agent_events = self._agent_events, []
+            back, self._agents_back = self._agents_back, []
+            gone, self._agents_gone = self._agents_gone, []
         for event in events:
             self.say("launch", event)
+        for machine in gone:
+            for remote in self.remote.values():
+                if remote.spec.machine == machine and remote.state not in ("stopped", "failed"):
+                    remote.state = "lost"  # running on there, or killed with its agent
+        for machine in back:
+            self._relaunch(machine)
+
+    def _relaunch(self, machine: str) -> None:
+        """An agent came back: start again what it ran for us, unless the policy is never.
+        After a network cut its processes ran on, and it says so; after a restart of the
+        agent or its machine they are gone, and it starts them."""
+        if self.stopping or self.stop_requested:
+            return
+        for spec in self.launch.processes:
+            remote = self.remote.get(spec.name)
+            if (
+                remote is None
+                or spec.machine != machine
+                or remote.state not in ("lost", "stopped", "failed")
+                or spec.restart == "never"
+            ):
+                continue
+            try:
+                self.start(spec)
+            except LaunchRefused as exc:
+                if "already running" in str(exc):
+                    remote.state = "running"
+                    self.say("launch", f"{self.label(spec)} ran on while its agent was away")
+                else:
+                    self.say("launch", f"{self.label(spec)} not relaunched: {exc}")
 
     def _on_remote_state(self, msg: ProcessStatus) -> None:
         remote = self.remote.get(msg.process)
@@ -226,8 +262,10 @@ class Launcher:
                 self.poll(timeout_s=0.0)
                 continue
             remote = self.remote[spec.name]
-            if remote.state in ("stopped", "failed"):
-                continue
+            if remote.state in ("stopped", "failed") or (
+                remote.state == "lost" and not self.agents.get(spec.machine)
+            ):
+                continue  # nothing to stop, or no agent there to ask
             try:
                 answer = self._ask(
                     spec.machine, "stop", ProcessStop(process=spec.name, timeout_s=timeout_s),

@@ -31,6 +31,19 @@ BACKOFF_MAX_S = 30.0
 HEALTHY_AFTER_S = 10.0  # a process that ran this long starts its backoff afresh
 COMMAND_RUNNING_AFTER_S = 1.0  # a command (no token of its own) counts as running after this
 _MODULE_NAME = re.compile(r"[a-z_][a-z0-9_]*")
+# A command of the allow-list knows nothing of us: this asks the kernel for SIGTERM when
+# its supervisor dies (kept across exec), as teledemo processes do in node.start, so none
+# outlives a SIGKILLed agent. Not a pre-exec hook: those are unsafe in a threaded parent.
+_DIE_WITH_PARENT = """
+import ctypes, os, signal, sys
+ctypes.CDLL(None).prctl(1, signal.SIGTERM)
+if os.getppid() != int(sys.argv[1]):
+    sys.exit(1)
+try:
+    os.execvp(sys.argv[2], sys.argv[2:])
+except OSError as exc:
+    sys.exit(f"cannot start {sys.argv[2]}: {exc.strerror}")
+"""
 
 
 def process_module(name: str, where: str):
@@ -112,7 +125,7 @@ class Supervisor:
     def start(self, child: Child) -> None:
         spec = child.spec
         if spec.command:
-            cmd = list(spec.command)
+            cmd = [sys.executable, "-c", _DIE_WITH_PARENT, str(os.getpid()), *spec.command]
         else:
             cmd = [sys.executable, "-m", f"teledemo.processes.{spec.module}"]
             cmd += ["--config", str(child.config_path), "--name", spec.name]

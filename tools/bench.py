@@ -37,7 +37,7 @@ from teledemo.common.config import ConfigError, LaunchConfig, load_launch
 from teledemo.common.node import open_bus
 from teledemo.schemas import EpisodeControl, EpisodeStatus, topics
 from teledemo.schemas.recorded import IMAGE_SCHEMA
-from teledemo.tools import bench_export, bench_logger
+from teledemo.tools import bench_distributed, bench_export, bench_logger
 
 MOTION_S = 2.6  # the scripted reach-grasp-lift before its hold, measured on this rig
 
@@ -64,6 +64,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cams.add_argument("--json", help="also write the figures to this JSON file")
     bench_logger.add_arguments(sub)
     bench_export.add_arguments(sub)
+    bench_distributed.add_arguments(sub)
     lat = sub.add_parser(
         "input-latency",
         help="gamepad event (FIFO write) to mapper command and to sim_robot: p50, p99",
@@ -145,6 +146,7 @@ def run(args: argparse.Namespace) -> int:
         "cameras": run_cameras,
         "logger": bench_logger.run,
         "export": bench_export.run,
+        "distributed": bench_distributed.run,
     }
     return runners[args.bench](args)
 
@@ -282,12 +284,37 @@ def _percentiles(values_ns: list[int]) -> dict[str, float]:
     }
 
 
+def command_latencies(messages, origin: dict[int, int]) -> tuple[list[int], list[int], list[int]]:
+    """Nanoseconds from the origin of each input state (origin: its stamp_ns -> t0) to the
+    first RobotCommand made from it: (the command's stamp, its receive time in
+    `messages`); and to the first RobotState that reports it applied (when the robot
+    received it). messages: (topic, recv_ns, msg), as SubMaster.drain() gives them."""
+    from teledemo.schemas import RobotCommand, RobotState
+
+    to_command, to_receiver, to_robot = [], [], []
+    seen_robot: set[int] = set()
+    seen_command: set[int] = set()
+    for _topic, recv_ns, msg in messages:
+        if isinstance(msg, RobotCommand) and msg.input_stamp_ns in origin:
+            if msg.input_stamp_ns in seen_command:
+                continue  # the same input mapped again on the keepalive tick
+            seen_command.add(msg.input_stamp_ns)
+            t0 = origin[msg.input_stamp_ns]
+            to_command.append(msg.stamp_ns - t0)
+            to_receiver.append(recv_ns - t0)
+        elif isinstance(msg, RobotState) and msg.command_input_stamp_ns in origin:
+            if msg.command_input_stamp_ns not in seen_robot:  # each command once
+                seen_robot.add(msg.command_input_stamp_ns)
+                to_robot.append(msg.command_recv_ns - origin[msg.command_input_stamp_ns])
+    return to_command, to_receiver, to_robot
+
+
 def run_input_latency(args: argparse.Namespace) -> int:
     """Real processes (input with a gamepad on a FIFO, mapper, sim_robot) on the rig's
     bus; the bench writes evdev reports and times them through to the robot."""
     from teledemo.common.rate import Ratekeeper
     from teledemo.processes.input_devices.gamepad import LAYOUTS, apply_deadzone, normalize
-    from teledemo.schemas import InputState, RobotCommand, RobotState
+    from teledemo.schemas import InputState
 
     if not 0 < args.events <= 20000:
         print("error: --events: 1 to 20000 (each report has a stick value of its own)")
@@ -362,7 +389,7 @@ def run_input_latency(args: argparse.Namespace) -> int:
         sm.close()
         bus.close()
     write_of_input: dict[int, int] = {}
-    to_input, to_command, to_bystander, to_robot = [], [], [], []
+    to_input = []
     first_state: set[float] = set()
     for _topic, _recv_ns, msg in messages:
         lx = msg.axes.get("lx") if isinstance(msg, InputState) else None
@@ -370,20 +397,7 @@ def run_input_latency(args: argparse.Namespace) -> int:
             first_state.add(lx)
             write_of_input[msg.stamp_ns] = writes[lx]
             to_input.append(msg.stamp_ns - writes[lx])
-    seen_robot: set[int] = set()
-    seen_command: set[int] = set()
-    for _topic, recv_ns, msg in messages:
-        if isinstance(msg, RobotCommand) and msg.input_stamp_ns in write_of_input:
-            if msg.input_stamp_ns in seen_command:
-                continue  # the same input mapped again on the keepalive tick
-            seen_command.add(msg.input_stamp_ns)
-            t0 = write_of_input[msg.input_stamp_ns]
-            to_command.append(msg.stamp_ns - t0)
-            to_bystander.append(recv_ns - t0)
-        elif isinstance(msg, RobotState) and msg.command_input_stamp_ns in write_of_input:
-            if msg.command_input_stamp_ns not in seen_robot:  # each command once
-                seen_robot.add(msg.command_input_stamp_ns)
-                to_robot.append(msg.command_recv_ns - write_of_input[msg.command_input_stamp_ns])
+    to_command, to_bystander, to_robot = command_latencies(messages, write_of_input)
     result = {
         "date": time.strftime("%Y-%m-%d"),
         "machine": f"{os.cpu_count()} cores, {platform.machine()}, Python {platform.python_version()}",

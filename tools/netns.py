@@ -61,6 +61,8 @@ class NetnsPair:
     def close(self) -> None:
         for ns in self._made:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+        if self._made:  # a veth end still here (setup failed before moving it) would leak
+            subprocess.run(["ip", "link", "del", self.veths[0]], capture_output=True)
         self._made.clear()
 
     def __enter__(self) -> NetnsPair:

@@ -104,7 +104,8 @@ def agent_factory():
         return agents[-1]
 
     yield make
-    for agent in agents:
+    failures = []
+    for agent in agents:  # stop every one before judging any
         if agent.killed:
             continue  # SIGKILLed by the test on purpose
         try:
@@ -112,7 +113,9 @@ def agent_factory():
         except subprocess.TimeoutExpired:
             agent.proc.kill()
             rc = agent.proc.wait()
-        assert rc == 0, f"the agent crashed or hung:\n{agent.output()[-3000:]}"
+        if rc != 0:
+            failures.append(f"the agent crashed or hung ({rc}):\n{agent.output()[-3000:]}")
+    assert not failures, "\n".join(failures)
 
 
 class Launch:

@@ -7,6 +7,7 @@ Every error names the file and the dotted key, e.g.
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from pathlib import Path
@@ -69,6 +70,8 @@ class LaunchConfig:
 
 
 TOP_LEVEL = ("rig", "zenoh", "data_dir", "processes")
+SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
+"""Process and machine names: they become Zenoh key chunks and file names."""
 
 
 def _describe(value: Any) -> str:
@@ -256,6 +259,12 @@ def launch_from_dict(data: dict, name: str) -> LaunchConfig:
             raise ConfigError(f"{name}: processes[{i}].name: {spec.name!r} is listed twice")
         if spec.name in TOP_LEVEL:
             raise ConfigError(f"{name}: processes[{i}].name: {spec.name!r} is a reserved key")
+        for key, value in (("name", spec.name), ("machine", spec.machine)):
+            if value and not SAFE_NAME.fullmatch(value):
+                raise ConfigError(
+                    f"{name}: processes[{i}].{key}: {value!r}: letters, digits, _ . - only "
+                    "(it names Zenoh keys and files)"
+                )
         seen.add(spec.name)
     for key, value in data.items():
         if key not in TOP_LEVEL and key not in seen:

@@ -24,7 +24,7 @@ class SyncThresholds:
     min_rate_ratio: float = 0.9
     """Effective rate against the stream's expected rate, where one is known."""
     max_latency_ms: float = 500.0
-    """Longest time from a message's stamp to the logger receiving it: past this the
+    """p99 of the time from a message's stamp to the logger receiving it: past this the
     stream stalled on its way (a cut network), even if nothing was lost."""
 
 
@@ -39,6 +39,17 @@ def _gaps(times: np.ndarray, gap_s: float, t0: int) -> list[list[float]]:
     return [
         [round(float(times[i] - t0) / 1e9, 3), round(float(intervals[i]) / 1e9, 3)] for i in where
     ]
+
+
+def seq_drops(seqs: list[int]) -> int:
+    """Messages missing from seq gaps, in arrival order. A publisher that restarts counts
+    from 1 again: each of its runs is judged on its own, so one run's seqs cannot fill
+    another's holes."""
+    arr = np.asarray(seqs, dtype=np.int64)
+    if len(arr) < 2:
+        return 0
+    steps = np.diff(arr)
+    return int(np.sum(steps[steps > 1] - 1))
 
 
 def stream_report(
@@ -57,9 +68,7 @@ def stream_report(
     network whose frames TCP delivered once the link was back."""
     stamps = np.sort(np.asarray(stamps_ns, dtype=np.int64))
     span_s = (stamps[-1] - stamps[0]) / 1e9 if len(stamps) > 1 else 0.0
-    ordered = np.sort(np.asarray(seqs, dtype=np.int64))
-    steps = np.diff(ordered)
-    dropped = int(np.sum(steps[steps > 1] - 1)) if len(steps) else 0
+    dropped = seq_drops(seqs)
     report: dict[str, float | int] = {
         "frames": len(stamps),
         "rate_hz": round((len(stamps) - 1) / span_s, 3) if span_s > 0 else 0.0,
@@ -148,11 +157,12 @@ def _judge(topic: str, entry: dict, t: SyncThresholds) -> list[str]:
         reasons.append(f"{topic}: {entry['dropped']} dropped of {entry['frames']} received")
     if entry.get("skew_p99_ms", 0.0) > t.max_skew_p99_ms:
         reasons.append(f"{topic}: skew p99 {entry['skew_p99_ms']:.1f} ms > {t.max_skew_p99_ms} ms")
-    if entry.get("latency_max_ms", 0.0) > t.max_latency_ms:
+    if entry.get("latency_p99_ms", 0.0) > t.max_latency_ms:
         longest = max((length for _, length in entry.get("stalls", [])), default=0.0)
         reasons.append(
-            f"{topic}: arrived up to {entry['latency_max_ms']:.0f} ms late "
-            f"(> {t.max_latency_ms:g} ms; longest stall {longest:.1f} s)"
+            f"{topic}: arrived late, p99 {entry['latency_p99_ms']:.0f} ms > "
+            f"{t.max_latency_ms:g} ms (max {entry['latency_max_ms']:.0f} ms; longest stall "
+            f"{longest:.1f} s)"
         )
     expected = entry.get("expected_hz")
     if expected and entry["rate_hz"] < t.min_rate_ratio * expected:

@@ -26,6 +26,7 @@ import dataclasses
 import logging
 import math
 import os
+import re
 import select
 import sys
 import termios
@@ -343,7 +344,10 @@ class Watch:
         for (machine, process), up in sorted(alive.items(), key=lambda kv: kv[0][::-1]):
             hb = sm[topics.heartbeat_topic(process)]
             age = sm.age_s(topics.heartbeat_topic(process))
-            state = "alive" if up and age <= self.cfg.stale_s else "STALLED" if up else "DIED"
+            if process == topics.AGENT:  # an agent has no loop to stall: its token says it
+                state = "alive" if up else "DIED"
+            else:
+                state = "alive" if up and age <= self.cfg.stale_s else "STALLED" if up else "DIED"
             row = ProcessRow(process, machine, state)
             if isinstance(hb, Heartbeat):
                 row.hb_age_s, row.cpu_percent = age, hb.cpu_percent
@@ -394,6 +398,9 @@ class EventLog(logging.Handler):
 
     def emit(self, record: logging.LogRecord) -> None:
         self.events.append((record.levelno, record.getMessage()))
+
+
+_ESCAPE_SEQUENCE = re.compile(r"\x1b(\[[0-9;?]*[ -/]*[@-~]|O.)")
 
 
 class Dashboard:
@@ -512,8 +519,8 @@ class Dashboard:
             if not data:  # the terminal is gone
                 self.keys_on = False
                 break
-            if data.startswith("\x1b") and len(data) > 1 and self.editing is None:
-                continue  # an arrow or function key
+            if self.editing is None:  # arrows and function keys (End is ESC [ F) are no keys
+                data = _ESCAPE_SEQUENCE.sub("", data)
             for ch in data:
                 self.key(ch)
             changed = True

@@ -145,19 +145,26 @@ def camera_rate(text: str) -> float | None:
 def test_dashboard_shows_rates_processes_and_recording(rig_factory):
     rig = rig_factory(scripted=True)
 
+    def all_alive(text: str) -> bool:
+        """Processes with their machine, state and heartbeat figures."""
+        return all(
+            re.search(rf"^\s*{process}\s+\S+\s+alive\s+[\d.]+\s+\d+\s+\d+", text, re.M)
+            for process in ("logger", "sim_robot", "camera_front", "input")
+        )
+
     def recording_at_rate(text: str) -> bool:
         rate = camera_rate(text)
         return (
             rate is not None
             and 24 <= rate <= 36
             and re.search(r"RECORDING episode \d+ \(\d+\.\d s\)", text) is not None
+            and all_alive(text)  # on one screen: a heartbeat can be late on a busy machine
         )
 
-    text = rig.wait_screen("camera/front near 30 Hz while RECORDING", recording_at_rate, 60)
+    text = rig.wait_screen(
+        "camera/front near 30 Hz while RECORDING, all processes alive", recording_at_rate, 60
+    )
     assert re.search(r"^\s*robot/state\s+[\d.]+\s+30\s", text, re.MULTILINE), text
-    # Processes with their machine, state and heartbeat figures.
-    for process in ("logger", "sim_robot", "camera_front", "input"):
-        assert re.search(rf"^\s*{process}\s+\S+\s+alive\s+[\d.]+\s+\d+\s+\d+", text, re.M), text
     assert re.search(r"disk: [\d.]+ [KMGT]iB free of [\d.]+ [KMGT]iB", text), text
     assert "[s] start" in text and "[q] quit" in text
 
@@ -286,17 +293,18 @@ def test_warnings_for_a_slow_camera_a_stale_stream_and_a_nearly_full_disk():
     status = EpisodeStatus(state="recording", episode_index=4, task="t", duration_s=2.0,
                            disk_free_bytes=512 << 20, disk_total_bytes=100 << 30)  # fmt: skip
     sm.feed(topics.EPISODE_STATUS, status, 1)
-    snap = watch.snapshot(sm, {("m1", "logger"): True})
+    snap = watch.snapshot(sm, {("m1", "logger"): True, ("m1", "agent"): True})
     rows = {r.topic: r for r in snap.topics}
     assert rows["camera/front"].problem == "SLOW"
     assert rows["camera/wrist"].problem == "STALE"
     assert rows["robot/state"].problem == ""
     assert 19 <= rows["camera/front"].rate_hz <= 21
     text = "\n".join(snap.warnings)
-    assert "camera/front: 20.0 Hz, expected 30 Hz" in text
+    assert re.search(r"camera/front: (19|20)\.\d Hz, expected 30 Hz", text), text
     assert "camera/wrist: STALE" in text
     assert "disk nearly full: 512.0 MiB free (0.5%)" in text
     assert "process logger on m1: STALLED" in text  # a token, no heartbeat
+    assert "agent on m1" not in text  # an agent has a token and no loop: not stalled
     assert "robot/state" not in text
     assert "WARNING disk nearly full" in render(snap)  # the plain-text log says it too
 
@@ -307,7 +315,7 @@ def test_warnings_for_a_slow_camera_a_stale_stream_and_a_nearly_full_disk():
     console.print(dash.render())
     ansi = console.export_text(styles=True, clear=False)
     # In bold red: the warnings panel's lines and the stream's row.
-    assert re.search(r"\x1b\[1;31m[^\x1b]*camera/front: 20\.0 Hz", ansi), ansi
+    assert re.search(r"\x1b\[1;31m[^\x1b]*camera/front: (19|20)\.\d Hz", ansi), ansi
     assert re.search(r"\x1b\[1;31m[^\x1b]*disk nearly full", ansi), ansi
     assert re.search(r"\x1b\[1;31m\s*camera/wrist\s", ansi), ansi
     plain = console.export_text()

@@ -33,6 +33,8 @@ def machines():
     try:
         pair = NetnsPair(f"td{os.getpid() % 100000}")
     except NetnsError as exc:
+        if os.environ.get("CI"):  # CI here is root with iproute2: a skip would hide a fault
+            pytest.fail(f"network namespaces cannot be made on CI: {exc}")
         pytest.skip(f"network namespaces cannot be made here: {exc}")
     yield pair
     pair.close()
@@ -89,6 +91,8 @@ def two_machine_launch(tmp_path: Path, prefix: str, zenoh_section: dict) -> Path
         {"name": "input", "machine": "A", "shutdown_on_exit": True},
     ]
     data.pop("camera_wrist")
+    # 320x240: the rig, two agents and the test share 2 cores; the rate is what is judged.
+    data["camera_front"]["cameras"][0].update(width=320, height=240)
     data["monitor"] = {"foxglove_port": 0, "log_interval_s": 60}
     data["input"]["device"] = "scripted"
     data["input"]["scripted"].update(
@@ -238,7 +242,7 @@ def test_two_machines_restart_agent_loss_and_a_cut_link(machines, tmp_path, pref
     assert episode["flagged"] == "true"
     reasons = json.loads(episode["flag_reasons"])
     assert any(r.startswith("camera/front: longest interval") for r in reasons), reasons
-    assert any(r.startswith("camera/front: arrived up to") for r in reasons), reasons
+    assert any(r.startswith("camera/front: arrived late") for r in reasons), reasons
 
     # The agent in B ran both of its processes and stopped them before it left.
     b_text = agent_out[1].text

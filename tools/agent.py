@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import re
 import shutil
 import signal
 import sys
@@ -31,7 +30,13 @@ import zenoh
 
 from teledemo.common.bus import PubMaster
 from teledemo.common.codec import CodecError, decode, encode
-from teledemo.common.config import ConfigError, ProcessSpec, launch_from_dict, load_launch
+from teledemo.common.config import (
+    SAFE_NAME,
+    ConfigError,
+    ProcessSpec,
+    launch_from_dict,
+    load_launch,
+)
 from teledemo.common.node import machine_name, open_bus
 from teledemo.schemas import (
     AgentReply,
@@ -44,8 +49,8 @@ from teledemo.schemas import (
 from teledemo.tools.supervise import Child, Supervisor, process_module
 
 log = logging.getLogger("agent")
-# Process names and launcher ids name files in the run dir and Zenoh keys: no paths.
-_SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
+STATE_REMINDER_S = 2.0
+STOP_TIMEOUT_RANGE_S = (0.1, 60.0)  # a request cannot hold the agent's loop for longer
 
 
 def load_allow_list(path: str | None) -> list[list[str]]:
@@ -100,6 +105,7 @@ class Agent:
         self._launcher_sub = bus.session.liveliness().declare_subscriber(
             bus.key(topics.launcher_topic("*")), self._on_launcher, history=True
         )
+        self._next_reminder = 0.0
         self.token = bus.session.liveliness().declare_token(
             bus.key(topics.alive_topic(machine, topics.AGENT))
         )
@@ -112,6 +118,9 @@ class Agent:
 
     def _on_state(self, child: Child, note: str) -> None:
         log.info("%s %s %s", child.spec.name, child.state, note)
+        self._publish_state(child, note)
+
+    def _publish_state(self, child: Child, note: str) -> None:
         msg = ProcessStatus(
             machine=self.machine,
             process=child.spec.name,
@@ -134,9 +143,9 @@ class Agent:
 
     def check_launch(self, req: ProcessLaunch) -> str:
         """Why this request is refused, or "" when it may run."""
-        if not _SAFE_NAME.fullmatch(req.process):
+        if not SAFE_NAME.fullmatch(req.process):
             return f"process name {req.process!r}: letters, digits, _ . - only"
-        if req.launcher and not _SAFE_NAME.fullmatch(req.launcher):
+        if req.launcher and not SAFE_NAME.fullmatch(req.launcher):
             return f"launcher id {req.launcher!r}: letters, digits, _ . - only"
         if req.command:
             if req.command not in self.allow:
@@ -186,7 +195,8 @@ class Agent:
         child = self.sup.children.get(req.process)
         if child is None:
             return AgentReply(ok=False, message=f"{req.process} is not run by this agent")
-        rc = self.sup.stop(child, req.timeout_s)
+        low, high = STOP_TIMEOUT_RANGE_S
+        rc = self.sup.stop(child, min(max(req.timeout_s, low), high))
         return AgentReply(ok=True, returncode=rc if rc is not None else 0)
 
     def _answer(self, queryable, handle, kind: type, what: str) -> None:
@@ -214,6 +224,12 @@ class Agent:
         self._answer(self.stop_q, self.stop, ProcessStop, "stop")
         self.sup.poll()
         now = time.monotonic()
+        if now >= self._next_reminder:
+            # Status messages are best effort: say every state again now and then, so a
+            # launcher that missed one (a dropped message, a cut link) catches up.
+            self._next_reminder = now + STATE_REMINDER_S
+            for child in self.sup.children.values():
+                self._publish_state(child, "")
         with self._launchers_lock:
             orphaned = [
                 lid for lid, gone in self._launcher_gone.items() if now - gone > self.orphan_grace_s
@@ -273,6 +289,8 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="agent %(levelname)s %(message)s")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)  # imported by the process check
     try:
+        if not SAFE_NAME.fullmatch(args.machine):
+            raise ConfigError(f"--machine {args.machine!r}: letters, digits, _ . - only")
         launch = load_launch(args.config, args.set)
         allow = load_allow_list(args.allow)
         bus = open_bus(f"agent-{args.machine}", launch)

@@ -29,8 +29,15 @@ import yaml
 import zenoh
 
 from teledemo.common.bus import Bus, SubMaster
-from teledemo.common.codec import Message, decode, encode
-from teledemo.common.config import ConfigError, LaunchConfig, ProcessSpec, build, load_launch
+from teledemo.common.codec import CodecError, Message, decode, encode
+from teledemo.common.config import (
+    SAFE_NAME,
+    ConfigError,
+    LaunchConfig,
+    ProcessSpec,
+    build,
+    load_launch,
+)
 from teledemo.common.node import machine_name, open_bus
 from teledemo.schemas import (
     AgentReply,
@@ -84,6 +91,11 @@ class Launcher:
         self.stop_requested = ""
         self.stopping = False
         self.saved: dict[int, str] = {}
+        # Agents run their processes with their own zenoh: section; ours holds this
+        # machine's endpoints and maybe its password, which are no business of theirs.
+        self.remote_config = yaml.safe_dump(
+            {k: v for k, v in launch.raw.items() if k != "zenoh"}, sort_keys=False
+        )
         self.local: dict[str, Child] = {}
         self.remote: dict[str, RemoteProcess] = {}
         self.sup = Supervisor(machine, bus, self._on_local_output, self._on_local_state)
@@ -163,7 +175,11 @@ class Launcher:
         for reply in self.bus.session.get(key, payload=encode(request), timeout=timeout_s):
             if reply.ok is None:
                 continue
-            answer = decode(reply.ok.payload.to_bytes())
+            try:
+                answer = decode(reply.ok.payload.to_bytes())
+            except CodecError as exc:  # another teledemo version on that machine
+                raise LaunchRefused(f"the agent on {machine} answered in a form we cannot "
+                                    f"read ({exc}): is it the same teledemo version?") from exc  # fmt: skip
             if isinstance(answer, AgentReply):
                 return answer
         raise LaunchRefused(f"the agent on {machine} did not answer within {timeout_s:g} s")
@@ -179,7 +195,7 @@ class Launcher:
             command=list(spec.command),
             restart=spec.restart,
             shutdown_on_exit=spec.shutdown_on_exit,
-            config_yaml=self.resolved.read_text(),
+            config_yaml=self.remote_config,
             launcher=self.id,
         )
         answer = self._ask(spec.machine, "launch", request, AGENT_REPLY_TIMEOUT_S)
@@ -187,7 +203,7 @@ class Launcher:
             raise LaunchRefused(
                 f"the agent on {spec.machine} refused {spec.name}: {answer.message}"
             )
-        remote.state, remote.pid = "starting", answer.pid  # its status message says so too
+        remote.state, remote.pid = "starting", 0  # its status message (with the pid) says so
 
     def poll(self, timeout_s: float = 0.1) -> None:
         self.sup.poll()
@@ -215,6 +231,17 @@ class Launcher:
         for machine in back:
             self._relaunch(machine)
 
+    @staticmethod
+    def _wants_relaunch(remote: RemoteProcess) -> bool:
+        """Lost with its agent, or ended as its policy would restart (a stopped agent
+        stops its processes with SIGTERM); not a one-shot that finished well."""
+        policy = remote.spec.restart
+        if remote.state == "lost":
+            return policy != "never"
+        if remote.state not in ("stopped", "failed"):
+            return False
+        return policy == "always" or (policy == "on-failure" and remote.returncode != 0)
+
     def _relaunch(self, machine: str) -> None:
         """An agent came back: start again what it ran for us, unless the policy is never.
         After a network cut its processes ran on, and it says so; after a restart of the
@@ -223,12 +250,7 @@ class Launcher:
             return
         for spec in self.launch.processes:
             remote = self.remote.get(spec.name)
-            if (
-                remote is None
-                or spec.machine != machine
-                or remote.state not in ("lost", "stopped", "failed")
-                or spec.restart == "never"
-            ):
+            if remote is None or spec.machine != machine or not self._wants_relaunch(remote):
                 continue
             try:
                 self.start(spec)
@@ -243,6 +265,8 @@ class Launcher:
         remote = self.remote.get(msg.process)
         if remote is None or remote.spec.machine != msg.machine:
             return
+        if (remote.state, remote.pid) == (msg.state, msg.pid):
+            return  # the agent's periodic reminder: nothing new
         remote.state, remote.pid, remote.returncode = msg.state, msg.pid, msg.returncode
         self.say("launch", f"{self.label(remote.spec)} {msg.state} {msg.message}")
         if (
@@ -275,7 +299,9 @@ class Launcher:
                 self.say("launch", f"{self.label(spec)} not stopped: {exc}")
                 continue
             self.poll(timeout_s=0.0)  # its last lines and its status, in order
-            if remote.state != "stopped":
+            if not answer.ok:
+                self.say("launch", f"{self.label(spec)} not stopped: {answer.message}")
+            elif remote.state != "stopped":
                 remote.state, remote.returncode = "stopped", answer.returncode
                 self.say("launch", f"{self.label(spec)} stopped ({answer.returncode})")
 
@@ -332,6 +358,8 @@ def run(args: argparse.Namespace) -> int:
     if args.data:
         overrides.append(f"data_dir={args.data}")
     try:
+        if not SAFE_NAME.fullmatch(args.machine):
+            raise ConfigError(f"--machine {args.machine!r}: letters, digits, _ . - only")
         launch = load_launch(args.config, overrides)
         if args.episodes:
             logger = next((p.name for p in launch.processes if p.module == "logger"), None)
@@ -385,30 +413,32 @@ def run(args: argparse.Namespace) -> int:
         return 2
     existing = set(data_dir.glob("episode_*.mcap"))
     try:
-        for spec in launch.processes:
-            if launcher.stop_requested:
-                break
-            launcher.start(spec)
-    except LaunchRefused as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        launcher.stop_requested = "a process could not be launched"
-        rc = 1
-    t0 = time.monotonic()
-    next_scan = 0.0
-    while not launcher.stop_requested:
-        launcher.poll()
-        if args.episodes and logger_here and time.monotonic() >= next_scan:
-            # Status messages are best effort: the files themselves are the ground truth.
-            next_scan = time.monotonic() + 1.0
-            for path in set(data_dir.glob("episode_*.mcap")) - existing:
-                launcher.saved.setdefault(int(path.name[8:14]), str(path))
-        if args.episodes and len(launcher.saved) >= args.episodes:
-            launcher.stop_requested = f"{len(launcher.saved)} episodes saved"
-        elif args.duration and time.monotonic() - t0 >= args.duration:
-            launcher.stop_requested = f"{args.duration:g} s elapsed"
-    launcher.say("launch", f"stopping ({launcher.stop_requested})")
-    launcher.stop_all(args.stop_timeout)
-    launcher.poll()
+        try:
+            for spec in launch.processes:
+                if launcher.stop_requested:
+                    break
+                launcher.start(spec)
+        except LaunchRefused as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            launcher.stop_requested = "a process could not be launched"
+            rc = 1
+        t0 = time.monotonic()
+        next_scan = 0.0
+        while not launcher.stop_requested:
+            launcher.poll()
+            if args.episodes and logger_here and time.monotonic() >= next_scan:
+                # Status messages are best effort: the files themselves are the ground truth.
+                next_scan = time.monotonic() + 1.0
+                for path in set(data_dir.glob("episode_*.mcap")) - existing:
+                    launcher.saved.setdefault(int(path.name[8:14]), str(path))
+            if args.episodes and len(launcher.saved) >= args.episodes:
+                launcher.stop_requested = f"{len(launcher.saved)} episodes saved"
+            elif args.duration and time.monotonic() - t0 >= args.duration:
+                launcher.stop_requested = f"{args.duration:g} s elapsed"
+    finally:  # whatever went wrong here, stop the rig in order, everywhere
+        launcher.say("launch", f"stopping ({launcher.stop_requested or 'an error'})")
+        launcher.stop_all(args.stop_timeout)
+        launcher.poll(timeout_s=0.0)
     saved = launcher.saved
     launcher.close()
     bus.close()

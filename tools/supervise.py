@@ -119,8 +119,11 @@ class Supervisor:
         self.on_state(child, note)
 
     def _pump(self, child: Child, proc: subprocess.Popen) -> None:
-        for raw in proc.stdout:
-            self.on_output(child, raw.decode(errors="replace").rstrip("\n"))
+        for raw in proc.stdout:  # keep draining whatever happens: a full pipe hangs the child
+            try:
+                self.on_output(child, raw.decode(errors="replace").rstrip("\n"))
+            except Exception:  # a closed terminal, a bus error: lose the line, not the child
+                pass
 
     def start(self, child: Child) -> None:
         spec = child.spec
@@ -204,13 +207,15 @@ class Supervisor:
             if child.state not in ("failed", "stopped"):
                 self._set(child, "stopped", "was not running")
             return proc.returncode if proc else None
-        proc.send_signal(signal.SIGTERM)
+        # The whole process group (each child leads its own session): a command that is a
+        # shell script takes its own children with it.
+        _signal_group(proc, signal.SIGTERM)
         note = ""
         try:
             proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             note = f"; did not stop in {timeout_s:g} s: killed"
-            proc.kill()
+            _signal_group(proc, signal.SIGKILL)
             proc.wait()
         if child.reader:
             child.reader.join(timeout=1.0)
@@ -220,3 +225,10 @@ class Supervisor:
 
     def close(self) -> None:
         self._alive_sub.undeclare()
+
+
+def _signal_group(proc: subprocess.Popen, signum: int) -> None:
+    try:
+        os.killpg(proc.pid, signum)
+    except ProcessLookupError:
+        pass

@@ -210,9 +210,10 @@ def test_a_refused_command_fails_the_launch_and_never_runs(
     assert re.search(r"refused launch request intruder: command .*allow-list", agent.output())
     assert not (tmp_path / "refused.ran").exists()  # it never ran, not even briefly
     assert "m1/intruder" not in launch.stdout()
-    # What had been started before the refusal was stopped again, in order.
+    # What had been started before the refusal was stopped again (maybe before it got
+    # as far as leaving its marker: the stop follows the refusal at once).
     out = launch.stdout()
-    assert (tmp_path / "allowed.ran").exists() and "m1/first stopped" in out, out
+    assert "m1/first starting pid" in out and "m1/first stopped" in out, out
     first = launch.pid_of("m1/first")
     assert first and not alive(first)
 
@@ -526,3 +527,45 @@ def running(pid: int) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except FileNotFoundError:
         return False
+
+
+def test_a_second_agent_with_the_same_machine_name_is_refused(
+    tmp_path, zenoh_loopback, prefix, agent_factory
+):
+    agent_factory(tmp_path, prefix, zenoh_loopback, [])
+    twin = subprocess.run(
+        [*CLI, "agent", "--machine", "m1", "--config", str(LAUNCH),
+         "--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)],
+        capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    assert twin.returncode == 2, twin.stdout + twin.stderr
+    assert "an agent for machine 'm1' already runs" in twin.stderr
+    assert "ready on rig" not in twin.stdout
+
+
+def test_a_new_launcher_takes_over_from_a_killed_one(
+    tmp_path, zenoh_loopback, prefix, agent_factory, launches
+):
+    """A SIGKILLed launcher leaves its processes on the agent (they outlive it for the
+    orphan grace); a new launch of the same rig does not wait that out."""
+    command = sleeper(tmp_path / "ran")
+    agent = agent_factory(tmp_path, prefix, zenoh_loopback, [command])
+    config = write_launch(
+        tmp_path, prefix, zenoh_loopback, [{"name": "napper", "machine": "m1", "command": command}]
+    )
+    first = launches(tmp_path, config, tag="first")
+    wait_for("napper running", lambda: "m1/napper running" in first.stdout(),
+             procs=(first.proc,))  # fmt: skip
+    old_pid = first.pid_of("m1/napper")
+    first.proc.kill()
+    first.proc.wait(timeout=10)
+    assert running(old_pid)  # an unreachable launcher does not stop anything at once
+    second = launches(tmp_path, config, tag="second")
+    wait_for("napper taken over", lambda: "m1/napper running" in second.stdout(), timeout=30,
+             procs=(second.proc,))  # fmt: skip
+    new_pid = second.pid_of("m1/napper")
+    assert new_pid != old_pid and running(new_pid)
+    assert not running(old_pid)
+    assert "takes over" in agent.output()
+    second.proc.send_signal(signal.SIGINT)
+    assert second.wait(timeout=30) == 0, second.stdout() + second.stderr()

@@ -37,7 +37,7 @@ from teledemo.common.config import (
     launch_from_dict,
     load_launch,
 )
-from teledemo.common.node import machine_name, open_bus
+from teledemo.common.node import BusLogHandler, machine_name, open_bus
 from teledemo.schemas import (
     AgentReply,
     ProcessLaunch,
@@ -50,6 +50,7 @@ from teledemo.tools.supervise import Child, Supervisor, process_module
 
 log = logging.getLogger("agent")
 STATE_REMINDER_S = 2.0
+TWIN_WAIT_S = 1.5  # how long a starting agent listens for another of its machine name
 STOP_TIMEOUT_RANGE_S = (0.1, 60.0)  # a request cannot hold the agent's loop for longer
 
 
@@ -157,8 +158,19 @@ class Agent:
                 return str(exc)
         current = self.sup.children.get(req.process)
         if current and current.state in ("starting", "running", "restarting"):
+            if current.launcher and self._gone(current.launcher) and req.launcher:
+                # Its launcher crashed or was killed: the new one takes the rig over
+                # rather than wait out the orphan grace.
+                log.warning("%s: its launcher %s is gone; %s takes over",
+                            req.process, current.launcher, req.launcher)  # fmt: skip
+                self.sup.stop(current, 10.0)
+                return ""
             return f"{req.process} is already running here (pid {current.pid})"
         return ""
+
+    def _gone(self, launcher: str) -> bool:
+        with self._launchers_lock:
+            return launcher in self._launcher_gone
 
     def launch(self, req: ProcessLaunch) -> AgentReply:
         why = self.check_launch(req)
@@ -257,6 +269,22 @@ class Agent:
         shutil.rmtree(self.run_dir, ignore_errors=True)
 
 
+def twin_agent(bus, machine: str, wait_s: float = TWIN_WAIT_S) -> bool:
+    """Whether an agent for `machine` already runs on the rig: two would both start every
+    process asked of them. A subscriber with history, not a one-off query: right after
+    the session opens, its peers may not be connected yet."""
+    seen = threading.Event()
+    sub = bus.session.liveliness().declare_subscriber(
+        bus.key(topics.alive_topic(machine, topics.AGENT)),
+        lambda sample: seen.set() if sample.kind == zenoh.SampleKind.PUT else None,
+        history=True,
+    )
+    try:
+        return seen.wait(wait_s)
+    finally:
+        sub.undeclare()
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--machine",
@@ -300,6 +328,15 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
+    if twin_agent(bus, args.machine):
+        print(
+            f"error: an agent for machine {args.machine!r} already runs on rig "
+            f"{launch.rig.prefix}: give this one another --machine",
+            file=sys.stderr,
+        )
+        bus.close()
+        return 2
+    logging.getLogger().addHandler(BusLogHandler(bus, bus.process))  # refusals reach the rig
     agent = Agent(bus, args.machine, allow, args.orphan_grace, launch.zenoh)
     print(
         f"agent: machine {args.machine} ready on rig {launch.rig.prefix} "

@@ -57,6 +57,12 @@ class NetnsPair:
 
     def link(self, up: bool) -> None:
         _ip("-n", self.names[1], "link", "set", self.veths[1], "up" if up else "down")
+        if up:  # a link going down takes its routes with it: put the multicast one back
+            for ns, veth in zip(self.names, self.veths, strict=True):
+                subprocess.run(
+                    ["ip", "-n", ns, "route", "replace", "224.0.0.0/4", "dev", veth],
+                    capture_output=True,
+                )
 
     def close(self) -> None:
         for ns in self._made:

@@ -53,12 +53,16 @@ def process_module(name: str, where: str):
     also what keeps an agent from running anything else."""
     if not _MODULE_NAME.fullmatch(name):
         raise ConfigError(f"{where}: {name!r} is not a teledemo process name")
+    env = dict(os.environ)  # a process module may set variables for itself on import
     try:
         module = importlib.import_module(f"teledemo.processes.{name}")
     except ModuleNotFoundError as exc:
         if exc.name != f"teledemo.processes.{name}":
             raise
         raise ConfigError(f"{where}: no process named {name!r}") from None
+    finally:
+        os.environ.clear()
+        os.environ.update(env)  # ... which must not leak into every later child
     if getattr(module, "CONFIG_CLASS", None) is None or not hasattr(module, "main"):
         raise ConfigError(f"{where}: {name!r} is not a teledemo process")
     return module

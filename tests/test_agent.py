@@ -438,6 +438,9 @@ def test_client_mode_rig_records_an_episode_through_router_and_agent(
         assert rc == 0, out[-4000:] + launch.stderr()[-2000:]
         assert "m1/sim_robot running" in out and "m1/camera_front running" in out, out
         assert f"{HERE}/logger" in out and "1 episode(s) saved this run" in out
+        # Stopped in reverse order across both machines, as the local supervisor does.
+        stopped = re.findall(r"^launch +\| (\S+) stopped", out, re.M)
+        assert stopped == ["input", "mapper", "m1/camera_front", "m1/sim_robot", "logger"], out
     finally:
         router.terminate()
         router.wait(timeout=20)

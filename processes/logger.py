@@ -334,6 +334,7 @@ class Recorder:
             "task": ep.task if ep else "",
             "duration_s": ep.duration_s if ep else 0.0,
             **self.disk(),
+            "saved_this_run": self.kept,
         } | kw
         self.node.pm.send(
             topics.EPISODE_STATUS, EpisodeStatus(state=state, message=message, **fields)

@@ -303,7 +303,7 @@ class EpisodeStatus(Message):
     """
 
     SCHEMA = "episode_status"
-    VERSION = 2  # 2: disk_free_bytes, disk_total_bytes
+    VERSION = 3  # 2: disk_free_bytes, disk_total_bytes; 3: saved_this_run
 
     state: str
     episode_index: int = -1
@@ -316,6 +316,9 @@ class EpisodeStatus(Message):
     """Space left for the logger (not root) on the disk of its data folder; -1: unknown.
     The monitor warns before a full disk stops an episode."""
     disk_total_bytes: int = -1
+    saved_this_run: int = 0
+    """Episodes this logger saved since it started: in every status, so a launcher on
+    another machine counts them even if it missed a "saved" answer."""
 
 
 @register

@@ -417,8 +417,8 @@ def test_client_mode_rig_records_an_episode_through_router_and_agent(
         rig["zenoh"] = client
         keep = {"logger", "sim_robot", "camera_front", "mapper", "input"}
         rig["processes"] = [p for p in rig["processes"] if p["name"] in keep]
-        for p in rig["processes"]:
-            if p["name"] in ("sim_robot", "camera_front"):
+        for p in rig["processes"]:  # the logger too: --episodes then counts remote saves
+            if p["name"] in ("logger", "sim_robot", "camera_front"):
                 p["machine"] = "m1"
         for name in ("camera_wrist", "monitor"):
             del rig[name]
@@ -437,10 +437,11 @@ def test_client_mode_rig_records_an_episode_through_router_and_agent(
         out = launch.stdout()
         assert rc == 0, out[-4000:] + launch.stderr()[-2000:]
         assert "m1/sim_robot running" in out and "m1/camera_front running" in out, out
-        assert f"{HERE}/logger" in out and "1 episode(s) saved this run" in out
+        assert "m1/logger" in out and f"{HERE}/mapper" in out, out
+        assert "stopping (1 episodes saved)" in out, out
         # Stopped in reverse order across both machines, as the local supervisor does.
         stopped = re.findall(r"^launch +\| (\S+) stopped", out, re.M)
-        assert stopped == ["input", "mapper", "m1/camera_front", "m1/sim_robot", "logger"], out
+        assert stopped == ["input", "mapper", "m1/camera_front", "m1/sim_robot", "m1/logger"], out
     finally:
         router.terminate()
         router.wait(timeout=20)

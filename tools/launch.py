@@ -91,6 +91,7 @@ class Launcher:
         self.stop_requested = ""
         self.stopping = False
         self.saved: dict[int, str] = {}
+        self.logger_saved = 0  # what the logger's own statuses count (it may be remote)
         # Agents run their processes with their own zenoh: section; ours holds this
         # machine's endpoints and maybe its password, which are no business of theirs.
         self.remote_config = yaml.safe_dump(
@@ -216,8 +217,10 @@ class Launcher:
                         self.say(f"{msg.machine}/{msg.process}", line)
             elif isinstance(msg, ProcessStatus):
                 self._on_remote_state(msg)
-            elif isinstance(msg, EpisodeStatus) and msg.state == "saved":
-                self.saved[msg.episode_index] = msg.path
+            elif isinstance(msg, EpisodeStatus):
+                if msg.state == "saved":
+                    self.saved[msg.episode_index] = msg.path
+                self.logger_saved = max(self.logger_saved, msg.saved_this_run)
         with self._agents_lock:
             events, self._agent_events = self._agent_events, []
             back, self._agents_back = self._agents_back, []
@@ -431,8 +434,9 @@ def run(args: argparse.Namespace) -> int:
                 next_scan = time.monotonic() + 1.0
                 for path in set(data_dir.glob("episode_*.mcap")) - existing:
                     launcher.saved.setdefault(int(path.name[8:14]), str(path))
-            if args.episodes and len(launcher.saved) >= args.episodes:
-                launcher.stop_requested = f"{len(launcher.saved)} episodes saved"
+            saved_count = max(len(launcher.saved), launcher.logger_saved)
+            if args.episodes and saved_count >= args.episodes:
+                launcher.stop_requested = f"{saved_count} episodes saved"
             elif args.duration and time.monotonic() - t0 >= args.duration:
                 launcher.stop_requested = f"{args.duration:g} s elapsed"
     finally:  # whatever went wrong here, stop the rig in order, everywhere
@@ -452,7 +456,8 @@ def run(args: argparse.Namespace) -> int:
     if failed:
         print(f"failed processes: {', '.join(failed)}", file=sys.stderr)
         return 1
-    if args.episodes and len(saved) < args.episodes:
-        print(f"only {len(saved)} of {args.episodes} episodes were saved", file=sys.stderr)
+    saved_count = max(len(saved), launcher.logger_saved)
+    if args.episodes and saved_count < args.episodes:
+        print(f"only {saved_count} of {args.episodes} episodes were saved", file=sys.stderr)
         return 1
     return rc

@@ -232,10 +232,27 @@ def test_an_allowed_command_runs_reports_and_stops_on_sigint(
     wait_for("napper running", lambda: "m1/napper running" in launch.stdout())
     pid = launch.pid_of("m1/napper")
     assert pid and alive(pid)
-    launch.proc.send_signal(signal.SIGINT)
-    assert launch.wait() == 0, launch.stdout() + launch.stderr()
-    assert re.search(r"m1/napper stopped \(-15\)", launch.stdout()), launch.stdout()
-    assert not alive(pid)
+    # The agent stands in for the command on the rig: its token and its heartbeat.
+    bus = Bus("tester", prefix, zenoh_loopback)
+    try:
+        beats = SubMaster(bus, [topics.heartbeat_topic("napper")])
+
+        def beat():
+            beats.update(timeout=0.2)
+            return beats[topics.heartbeat_topic("napper")]
+
+        hb = wait_for("napper's heartbeat", beat, timeout=10)
+        assert hb.pid == pid and hb.rss_bytes > 1_000_000 and hb.src == "agent-m1"
+        key = bus.key(topics.alive_topic("m1", "napper"))
+        assert [r for r in bus.session.liveliness().get(key, timeout=2.0) if r.ok]
+        launch.proc.send_signal(signal.SIGINT)
+        assert launch.wait() == 0, launch.stdout() + launch.stderr()
+        assert re.search(r"m1/napper stopped \(-15\)", launch.stdout()), launch.stdout()
+        assert not alive(pid)
+        wait_for("napper's token gone",
+                 lambda: not [r for r in bus.session.liveliness().get(key, timeout=1.0) if r.ok])  # fmt: skip
+    finally:
+        bus.close()
 
 
 def test_the_agent_itself_refuses_what_is_not_allowed(

@@ -25,6 +25,7 @@ import threading
 import time
 from pathlib import Path
 
+import psutil
 import yaml
 import zenoh
 
@@ -40,6 +41,7 @@ from teledemo.common.config import (
 from teledemo.common.node import BusLogHandler, machine_name, open_bus
 from teledemo.schemas import (
     AgentReply,
+    Heartbeat,
     ProcessLaunch,
     ProcessOutput,
     ProcessStatus,
@@ -107,6 +109,8 @@ class Agent:
             bus.key(topics.launcher_topic("*")), self._on_launcher, history=True
         )
         self._next_reminder = 0.0
+        self._next_heartbeat = 0.0
+        self._stand_ins: dict[str, tuple[zenoh.LivelinessToken, psutil.Process]] = {}
         self.token = bus.session.liveliness().declare_token(
             bus.key(topics.alive_topic(machine, topics.AGENT))
         )
@@ -231,11 +235,49 @@ class Agent:
             query.reply(query.key_expr, encode(reply))
             query.drop()
 
+    def _stand_in_for_commands(self, now: float) -> None:
+        """An allow-listed command knows nothing of the rig: the agent holds its liveliness
+        token and sends its heartbeat (CPU and memory from psutil), so the monitor sees it
+        die and come back like any teledemo process."""
+        for name, child in self.sup.children.items():
+            up = bool(child.spec.command) and child.proc is not None and child.proc.poll() is None
+            held = self._stand_ins.get(name)
+            if held and (not up or held[1].pid != child.pid):
+                held[0].undeclare()
+                del self._stand_ins[name]
+                held = None
+            if up and held is None:
+                try:
+                    proc = psutil.Process(child.pid)
+                    proc.cpu_percent(None)  # the first call only starts the measurement
+                except psutil.Error:
+                    continue
+                token = self.bus.session.liveliness().declare_token(
+                    self.bus.key(topics.alive_topic(self.machine, name))
+                )
+                self._stand_ins[name] = (token, proc)
+        if now < self._next_heartbeat:
+            return
+        self._next_heartbeat = now + 1.0
+        for name, (_token, proc) in self._stand_ins.items():
+            try:
+                with proc.oneshot():
+                    cpu, rss = proc.cpu_percent(None), proc.memory_info().rss
+            except psutil.Error:
+                continue  # it just ended: the next step drops its token
+            beat = Heartbeat(
+                process=name, pid=proc.pid, loop_hz=0.0, overruns=0, jitter_ms=0.0,
+                cpu_percent=cpu, rss_bytes=rss,
+            )  # fmt: skip
+            with self._pub_lock:
+                self.pm.send(topics.heartbeat_topic(name), beat)
+
     def step(self) -> None:
         self._answer(self.launch_q, self.launch, ProcessLaunch, "launch")
         self._answer(self.stop_q, self.stop, ProcessStop, "stop")
         self.sup.poll()
         now = time.monotonic()
+        self._stand_in_for_commands(now)
         if now >= self._next_reminder:
             # Status messages are best effort: say every state again now and then, so a
             # launcher that missed one (a dropped message, a cut link) catches up.
@@ -261,6 +303,8 @@ class Agent:
     def close(self) -> None:
         for child in reversed(list(self.sup.children.values())):
             self.sup.stop(child, 10.0)
+        for token, _proc in self._stand_ins.values():
+            token.undeclare()
         self.launch_q.undeclare()
         self.stop_q.undeclare()
         self._launcher_sub.undeclare()

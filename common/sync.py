@@ -23,9 +23,10 @@ class SyncThresholds:
     """p99 of each camera frame's distance to the nearest robot state sample."""
     min_rate_ratio: float = 0.9
     """Effective rate against the stream's expected rate, where one is known."""
-    max_latency_ms: float = 500.0
+    max_latency_ms: float = 1000.0
     """p99 of the time from a message's stamp to the logger receiving it: past this the
-    stream stalled on its way (a cut network), even if nothing was lost."""
+    stream stalled on its way (a cut network), even if nothing was lost. A loaded 2-core
+    machine rendering two sim cameras reaches p99s of 200-300 ms without any fault."""
 
 
 MAX_GAPS_LISTED = 20

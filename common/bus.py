@@ -268,3 +268,40 @@ class SubMaster:
         for sub in self._subs:
             sub.undeclare()
         self._subs.clear()
+
+
+class Liveliness:
+    """Who holds a liveliness token under `topic_expr` (on any machine), and the changes
+    since last asked. Zenoh calls back on its own thread: only a dict and a list change
+    there; callers read them on theirs."""
+
+    def __init__(self, bus: Bus, topic_expr: str):
+        self.bus = bus
+        self._lock = threading.Lock()
+        self._alive: dict[str, bool] = {}
+        self._changes: list[tuple[str, bool, bool | None]] = []
+        self._sub = bus.session.liveliness().declare_subscriber(
+            bus.key(topic_expr), self._on_sample, history=True
+        )
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        topic = self.bus.topic(str(sample.key_expr))
+        up = sample.kind == zenoh.SampleKind.PUT
+        with self._lock:
+            was = self._alive.get(topic)
+            self._alive[topic] = up
+            self._changes.append((topic, up, was))
+
+    def alive(self) -> dict[str, bool]:
+        """Every topic seen: True while its token is held, False once it went away."""
+        with self._lock:
+            return dict(self._alive)
+
+    def take_changes(self) -> list[tuple[str, bool, bool | None]]:
+        """(topic, up now, up before: None if never seen) for each change since the last call."""
+        with self._lock:
+            changes, self._changes = self._changes, []
+            return changes
+
+    def close(self) -> None:
+        self._sub.undeclare()

@@ -70,8 +70,14 @@ class LaunchConfig:
 
 
 TOP_LEVEL = ("rig", "zenoh", "data_dir", "processes")
-SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
-"""Process and machine names: they become Zenoh key chunks and file names."""
+_SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
+
+
+def check_name(value: str, where: str) -> None:
+    """Process, machine and launcher names become Zenoh key chunks and file names: no
+    wildcards, slashes or spaces. A ConfigError naming `where` otherwise."""
+    if not _SAFE_NAME.fullmatch(value):
+        raise ConfigError(f"{where}: {value!r}: letters, digits, _ . - only")
 
 
 def _describe(value: Any) -> str:
@@ -259,12 +265,9 @@ def launch_from_dict(data: dict, name: str) -> LaunchConfig:
             raise ConfigError(f"{name}: processes[{i}].name: {spec.name!r} is listed twice")
         if spec.name in TOP_LEVEL:
             raise ConfigError(f"{name}: processes[{i}].name: {spec.name!r} is a reserved key")
-        for key, value in (("name", spec.name), ("machine", spec.machine)):
-            if value and not SAFE_NAME.fullmatch(value):
-                raise ConfigError(
-                    f"{name}: processes[{i}].{key}: {value!r}: letters, digits, _ . - only "
-                    "(it names Zenoh keys and files)"
-                )
+        check_name(spec.name, f"{name}: processes[{i}].name")
+        if spec.machine:
+            check_name(spec.machine, f"{name}: processes[{i}].machine")
         seen.add(spec.name)
     for key, value in data.items():
         if key not in TOP_LEVEL and key not in seen:

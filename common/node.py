@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import ctypes
 import logging
 import os
 import signal
@@ -11,18 +10,19 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import TypeVar
 
 import zenoh
 
 from teledemo.common.bus import Bus, BusConfigError, PubMaster
 from teledemo.common.config import ConfigError, LaunchConfig, build, load_launch
+from teledemo.common.deathsig import die_with_supervisor
 from teledemo.common.rate import Ratekeeper
 from teledemo.schemas import Heartbeat, LogEntry, topics
 
 T = TypeVar("T")
 _PAGE = os.sysconf("SC_PAGE_SIZE")
-PR_SET_PDEATHSIG = 1
 
 
 def machine_name() -> str:
@@ -141,18 +141,6 @@ class Node:
         self.close()
 
 
-def _die_with_supervisor() -> None:
-    """Under `teledemo launch`: get SIGTERM when the supervisor dies, even by SIGKILL, so
-    no process outlives it (an orphaned logger would keep recording). Set here, after
-    exec, not in a pre-exec hook, which is unsafe in a threaded parent."""
-    parent = os.environ.get("TELEDEMO_SUPERVISOR_PID")
-    if not parent:
-        return
-    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    if os.getppid() != int(parent):  # it died before we asked
-        raise SystemExit(1)
-
-
 def start(default_name: str, config_cls: type[T], argv: list[str] | None = None) -> tuple[Node, T]:
     """Parse a process's command line, load its launch.yaml section and open its bus.
 
@@ -174,17 +162,34 @@ def start(default_name: str, config_cls: type[T], argv: list[str] | None = None)
         "--set", action="append", default=[], metavar="KEY=VALUE", help="override a setting"
     )
     args = parser.parse_args(argv)
-    _die_with_supervisor()
+    die_with_supervisor()
+    setup_logging()
+    try:
+        return open_node(args.name, config_cls, args.config, args.set)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def setup_logging() -> None:
+    """Log lines to stderr (the supervisor prefixes them), at TELEDEMO_LOG's level."""
     logging.basicConfig(
         level=os.environ.get("TELEDEMO_LOG", "INFO"),
         format="%(levelname)s %(message)s",
         stream=sys.stderr,
     )
-    try:
-        launch = load_launch(args.config, args.set)
-        config = build(config_cls, launch.section(args.name), f"{launch.path}: {args.name}")
-        node = Node(args.name, launch)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
-    return node, config
+
+
+def open_node(
+    name: str,
+    config_cls: type[T],
+    config_path: str,
+    overrides: list[str],
+    section_of: Callable[[LaunchConfig], str] | None = None,
+) -> tuple[Node, T]:
+    """Load launch.yaml, build the config from its section (default: the one named
+    `name`) and open the bus. A bad config is a ConfigError naming the file and key."""
+    launch = load_launch(config_path, overrides)
+    section = section_of(launch) if section_of else name
+    config = build(config_cls, launch.section(section), f"{launch.path}: {section}")
+    return Node(name, launch), config

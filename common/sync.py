@@ -91,6 +91,15 @@ def stream_report(
     return report
 
 
+def nearest(stamps: np.ndarray, ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each tick, the index of the nearest of the sorted stamps and its distance."""
+    right = np.clip(np.searchsorted(stamps, ticks), 0, len(stamps) - 1)
+    left = np.clip(right - 1, 0, len(stamps) - 1)
+    d_left, d_right = np.abs(ticks - stamps[left]), np.abs(stamps[right] - ticks)
+    pick = np.where(d_left <= d_right, left, right)
+    return pick, np.minimum(d_left, d_right)
+
+
 def skew_report(frame_stamps_ns: list[int], state_stamps_ns: list[int]) -> dict[str, float]:
     """|stamp_ns| distance of each frame to the nearest state sample, in milliseconds.
 
@@ -106,9 +115,7 @@ def skew_report(frame_stamps_ns: list[int], state_stamps_ns: list[int]) -> dict[
     frames = frames[inside]
     if not len(frames):
         return {"outside_state_span": outside}
-    right = np.clip(np.searchsorted(states, frames), 0, len(states) - 1)
-    left = np.clip(right - 1, 0, len(states) - 1)
-    skew = np.minimum(np.abs(frames - states[left]), np.abs(frames - states[right])) / 1e6
+    skew = nearest(states, frames)[1] / 1e6
     return {
         "skew_mean_ms": round(float(np.mean(skew)), 3),
         "skew_p99_ms": round(float(np.percentile(skew, 99)), 3),

@@ -30,12 +30,10 @@ import re
 import select
 import sys
 import termios
-import threading
 import time
 import tty
 from typing import Any
 
-import zenoh
 from rich import box
 from rich.console import Console, Group
 from rich.live import Live
@@ -44,7 +42,7 @@ from rich.table import Table
 from rich.text import Text
 
 from teledemo.common import node as node_lib
-from teledemo.common.bus import Bus, PubMaster, SubMaster
+from teledemo.common.bus import Bus, Liveliness, PubMaster, SubMaster
 from teledemo.common.codec import Message
 from teledemo.common.config import LaunchConfig, expected_rates
 from teledemo.schemas import EpisodeStatus, Heartbeat, LogEntry, RobotStatus, recorded, topics
@@ -131,45 +129,33 @@ class FoxgloveBridge:
 
 class Presence:
     """Which processes hold a liveliness token (on any machine), and their comings and
-    goings. Zenoh calls back on its own thread: only a dict and a list change there."""
+    goings."""
 
     def __init__(self, bus: Bus):
-        self.bus = bus
-        self.lock = threading.Lock()
-        self.alive: dict[tuple[str, str], bool] = {}
-        self.events: list[str] = []
-        self.sub = bus.session.liveliness().declare_subscriber(
-            bus.key(topics.ALIVE_ALL), self._on_change, history=True
-        )
-
-    def _on_change(self, sample: zenoh.Sample) -> None:
-        parts = self.bus.topic(str(sample.key_expr)).split("/")
-        if len(parts) != 3:
-            return
-        key = (parts[1], parts[2])
-        up = sample.kind == zenoh.SampleKind.PUT
-        with self.lock:
-            was = self.alive.get(key)
-            self.alive[key] = up
-            if up and was is False:
-                self.events.append(f"process {key[1]} on {key[0]} is back")
-            elif not up:
-                self.events.append(
-                    f"process {key[1]} on {key[0]} died (its liveliness token is gone)"
-                )
+        self.tokens = Liveliness(bus, topics.ALIVE_ALL)
 
     def snapshot(self) -> dict[tuple[str, str], bool]:
-        with self.lock:
-            return dict(self.alive)
+        return {
+            key: up
+            for topic, up in self.tokens.alive().items()
+            if (key := topics.parse_alive(topic))
+        }
 
     def take_events(self) -> list[str]:
         """Comings and goings since the last call: logged at once, not with the table."""
-        with self.lock:
-            events, self.events = self.events, []
-            return events
+        events = []
+        for topic, up, was in self.tokens.take_changes():
+            key = topics.parse_alive(topic)
+            if key is None:
+                continue
+            if up and was is False:
+                events.append(f"process {key[1]} on {key[0]} is back")
+            elif not up:
+                events.append(f"process {key[1]} on {key[0]} died (its liveliness token is gone)")
+        return events
 
     def close(self) -> None:
-        self.sub.undeclare()
+        self.tokens.close()
 
 
 @dataclasses.dataclass

@@ -37,6 +37,12 @@ def alive_topic(machine: str, process: str) -> str:
     return f"alive/{machine}/{process}"
 
 
+def parse_alive(topic: str) -> tuple[str, str] | None:
+    """(machine, process) of an alive_topic(), or None for anything else."""
+    parts = topic.split("/")
+    return (parts[1], parts[2]) if len(parts) == 3 and parts[0] == "alive" else None
+
+
 ALIVE_ALL = "alive/**"
 AGENT = "agent"
 """The process name an agent's liveliness token carries: alive/<machine>/agent."""

@@ -29,12 +29,12 @@ import psutil
 import yaml
 import zenoh
 
-from teledemo.common.bus import PubMaster
+from teledemo.common.bus import Liveliness, PubMaster
 from teledemo.common.codec import CodecError, decode, encode
 from teledemo.common.config import (
-    SAFE_NAME,
     ConfigError,
     ProcessSpec,
+    check_name,
     launch_from_dict,
     load_launch,
 )
@@ -103,11 +103,9 @@ class Agent:
             bus.key(topics.agent_topic(machine, "launch"))
         )
         self.stop_q = bus.session.declare_queryable(bus.key(topics.agent_topic(machine, "stop")))
-        self._launchers_lock = threading.Lock()
+        self._launchers = Liveliness(bus, topics.launcher_topic("*"))
         self._launcher_gone: dict[str, float] = {}
-        self._launcher_sub = bus.session.liveliness().declare_subscriber(
-            bus.key(topics.launcher_topic("*")), self._on_launcher, history=True
-        )
+        """Launchers whose token went away, and when: their processes are orphans."""
         self._next_reminder = 0.0
         self._next_heartbeat = 0.0
         self._stand_ins: dict[str, tuple[zenoh.LivelinessToken, psutil.Process]] = {}
@@ -138,20 +136,22 @@ class Agent:
         with self._pub_lock:
             self.pm.send(self.status_topic, msg)
 
-    def _on_launcher(self, sample: zenoh.Sample) -> None:
-        launcher = self.bus.topic(str(sample.key_expr)).split("/", 1)[1]
-        with self._launchers_lock:
-            if sample.kind == zenoh.SampleKind.PUT:
+    def _track_launchers(self) -> None:
+        for topic, up, _was in self._launchers.take_changes():
+            launcher = topic.split("/", 1)[1]
+            if up:
                 self._launcher_gone.pop(launcher, None)
             else:
                 self._launcher_gone[launcher] = time.monotonic()
 
     def check_launch(self, req: ProcessLaunch) -> str:
         """Why this request is refused, or "" when it may run."""
-        if not SAFE_NAME.fullmatch(req.process):
-            return f"process name {req.process!r}: letters, digits, _ . - only"
-        if req.launcher and not SAFE_NAME.fullmatch(req.launcher):
-            return f"launcher id {req.launcher!r}: letters, digits, _ . - only"
+        try:
+            check_name(req.process, "process name")
+            if req.launcher:
+                check_name(req.launcher, "launcher id")
+        except ConfigError as exc:
+            return str(exc)
         if req.command:
             if req.command not in self.allow:
                 return f"command {req.command!r} is not in this agent's allow-list"
@@ -173,8 +173,8 @@ class Agent:
         return ""
 
     def _gone(self, launcher: str) -> bool:
-        with self._launchers_lock:
-            return launcher in self._launcher_gone
+        self._track_launchers()
+        return launcher in self._launcher_gone
 
     def launch(self, req: ProcessLaunch) -> AgentReply:
         why = self.check_launch(req)
@@ -284,12 +284,14 @@ class Agent:
             self._next_reminder = now + STATE_REMINDER_S
             for child in self.sup.children.values():
                 self._publish_state(child, "")
-        with self._launchers_lock:
-            orphaned = [
-                lid for lid, gone in self._launcher_gone.items() if now - gone > self.orphan_grace_s
-            ]
-            for lid in orphaned:
-                del self._launcher_gone[lid]
+        self._track_launchers()
+        orphaned = [
+            lid for lid, gone in self._launcher_gone.items() if now - gone > self.orphan_grace_s
+        ]
+        for lid in orphaned:
+            del self._launcher_gone[lid]
+        for lid in orphaned:
+            del self._launcher_gone[lid]
         for lid in orphaned:
             mine = [c for c in self.sup.children.values() if c.launcher == lid]
             if mine:
@@ -307,7 +309,7 @@ class Agent:
             token.undeclare()
         self.launch_q.undeclare()
         self.stop_q.undeclare()
-        self._launcher_sub.undeclare()
+        self._launchers.close()
         self.token.undeclare()
         self.sup.close()
         shutil.rmtree(self.run_dir, ignore_errors=True)
@@ -315,18 +317,18 @@ class Agent:
 
 def twin_agent(bus, machine: str, wait_s: float = TWIN_WAIT_S) -> bool:
     """Whether an agent for `machine` already runs on the rig: two would both start every
-    process asked of them. A subscriber with history, not a one-off query: right after
-    the session opens, its peers may not be connected yet."""
-    seen = threading.Event()
-    sub = bus.session.liveliness().declare_subscriber(
-        bus.key(topics.alive_topic(machine, topics.AGENT)),
-        lambda sample: seen.set() if sample.kind == zenoh.SampleKind.PUT else None,
-        history=True,
-    )
+    process asked of them. Listened for, not asked once: right after the session opens,
+    its peers may not be connected yet."""
+    tokens = Liveliness(bus, topics.alive_topic(machine, topics.AGENT))
     try:
-        return seen.wait(wait_s)
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            if any(tokens.alive().values()):
+                return True
+            time.sleep(0.05)
+        return False
     finally:
-        sub.undeclare()
+        tokens.close()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -361,8 +363,7 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="agent %(levelname)s %(message)s")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)  # imported by the process check
     try:
-        if not SAFE_NAME.fullmatch(args.machine):
-            raise ConfigError(f"--machine {args.machine!r}: letters, digits, _ . - only")
+        check_name(args.machine, "--machine")
         launch = load_launch(args.config, args.set)
         allow = load_allow_list(args.allow)
         bus = open_bus(f"agent-{args.machine}", launch)

@@ -26,12 +26,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import logging
-import os
 import sys
 
-from teledemo.common.config import ConfigError, build, load_launch
-from teledemo.common.node import Node
+from teledemo.common import node as node_lib
+from teledemo.common.config import ConfigError, LaunchConfig
 from teledemo.processes import monitor
 
 NAME = "monitor-cli"
@@ -62,19 +60,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    logging.basicConfig(
-        level=os.environ.get("TELEDEMO_LOG", "INFO"),
-        format="%(levelname)s %(message)s",
-        stream=sys.stderr,
-    )
+    node_lib.setup_logging()
+
+    def monitor_section(launch: LaunchConfig) -> str:
+        """The rig's monitor section (thresholds, intervals), if launch.yaml has a monitor."""
+        return next((p.name for p in launch.processes if p.module == "monitor"), "monitor")
+
     try:
-        launch = load_launch(args.config, args.set)
-        # The rig's monitor section (thresholds, intervals), if launch.yaml has a monitor.
-        section = next(
-            (launch.section(p.name) for p in launch.processes if p.module == "monitor"), {}
+        node, cfg = node_lib.open_node(
+            NAME, monitor.MonitorConfig, args.config, args.set, monitor_section
         )
-        cfg = build(monitor.MonitorConfig, section, f"{launch.path}: monitor")
-        node = Node(NAME, launch)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

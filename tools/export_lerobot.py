@@ -38,12 +38,14 @@ from pathlib import Path
 
 import numpy as np
 
-from teledemo.schemas.recorded import camera_topics, image_jpeg
+from teledemo.common.sync import nearest
+from teledemo.schemas import topics
+from teledemo.schemas.recorded import camera_topics, image_jpeg, mcap_topic
 from teledemo.tools import lerobot_adapter, resample
 
 SIDECAR = Path("meta") / "teledemo_episodes.jsonl"
-STATE_TOPIC = "/robot/state"
-COMMAND_TOPIC = "/robot/command"
+STATE_TOPIC = mcap_topic(topics.ROBOT_STATE)
+COMMAND_TOPIC = mcap_topic(topics.ROBOT_COMMAND)
 ARM_ACTION_KINDS = ("joint-target", "delta")
 
 
@@ -300,7 +302,7 @@ def plan_episode(
     chosen: dict[str, np.ndarray] = {}
     offsets = []
     for cam in streams.cameras:
-        idx, dist = resample.nearest(cam.stamps, ticks)
+        idx, dist = nearest(cam.stamps, ticks)
         far = dist > tol_ns
         gap |= far
         if on_gap == "hold":  # the last frame really captured at or before the tick

@@ -26,16 +26,15 @@ import time
 from pathlib import Path
 
 import yaml
-import zenoh
 
-from teledemo.common.bus import Bus, SubMaster
+from teledemo.common.bus import Bus, Liveliness, SubMaster
 from teledemo.common.codec import CodecError, Message, decode, encode
 from teledemo.common.config import (
-    SAFE_NAME,
     ConfigError,
     LaunchConfig,
     ProcessSpec,
     build,
+    check_name,
     load_launch,
 )
 from teledemo.common.node import machine_name, open_bus
@@ -48,7 +47,7 @@ from teledemo.schemas import (
     ProcessStop,
     topics,
 )
-from teledemo.tools.supervise import Child, Supervisor, process_module
+from teledemo.tools.supervise import Child, Supervisor, process_module, wants_restart
 
 AGENT_REPLY_TIMEOUT_S = 10.0
 
@@ -82,14 +81,12 @@ class Launcher:
 
     def __init__(self, launch: LaunchConfig, resolved: Path, bus: Bus, machine: str, out=None):
         self.launch = launch
-        self.resolved = resolved
         self.bus = bus
         self.machine = machine
         self.out = out or sys.stdout
         self.id = f"{machine}-{os.getpid()}-{secrets.token_hex(3)}"
         self._out_lock = threading.Lock()
         self.stop_requested = ""
-        self.stopping = False
         self.saved: dict[int, str] = {}
         self.logger_saved = 0  # what the logger's own statuses count (it may be remote)
         # Agents run their processes with their own zenoh: section; ours holds this
@@ -107,14 +104,7 @@ class Launcher:
                 self.remote[spec.name] = RemoteProcess(spec)
         labels = [self.label(spec) for spec in launch.processes] + ["launch"]
         self.width = max(len(f"{machine}/{label}") for label in labels)
-        self.agents: dict[str, bool] = {}
-        self._agent_events: list[str] = []
-        self._agents_back: list[str] = []
-        self._agents_gone: list[str] = []
-        self._agents_lock = threading.Lock()
-        self._agent_sub = bus.session.liveliness().declare_subscriber(
-            bus.key(topics.alive_topic("*", topics.AGENT)), self._on_agent, history=True
-        )
+        self._agent_tokens = Liveliness(bus, topics.alive_topic("*", topics.AGENT))
         self._token = bus.session.liveliness().declare_token(
             bus.key(topics.launcher_topic(self.id))
         )
@@ -136,27 +126,17 @@ class Launcher:
         self.say(f"{self.machine}/{child.spec.name}", line)
 
     def _on_local_state(self, child: Child, note: str) -> None:
-        self.say("launch", f"{child.spec.name} {child.state} {note}")
-        if (
-            child.state == "stopped"
-            and child.spec.shutdown_on_exit
-            and not self.stopping
-            and not self.stop_requested
-        ):
-            self.stop_requested = f"{child.spec.name} exited"
+        self._state_changed(child.spec, child.state, note)
 
-    def _on_agent(self, sample: zenoh.Sample) -> None:
-        machine = self.bus.topic(str(sample.key_expr)).split("/")[1]
-        up = sample.kind == zenoh.SampleKind.PUT
-        with self._agents_lock:
-            was = self.agents.get(machine)
-            self.agents[machine] = up
-            if up and was is False:
-                self._agent_events.append(f"agent on {machine} is back")
-                self._agents_back.append(machine)
-            elif not up and was:
-                self._agent_events.append(f"agent on {machine} is gone (stopped, or unreachable)")
-                self._agents_gone.append(machine)
+    def _state_changed(self, spec: ProcessSpec, state: str, note: str) -> None:
+        """Show it; a shutdown_on_exit process that ended by itself stops the rig."""
+        self.say("launch", f"{self.label(spec)} {state} {note}")
+        if state == "stopped" and spec.shutdown_on_exit and not self.stop_requested:
+            self.stop_requested = f"{self.label(spec)} exited"
+
+    def agents(self) -> dict[str, bool]:
+        """Machine -> whether its agent's token is held now."""
+        return {topics.parse_alive(t)[0]: up for t, up in self._agent_tokens.alive().items()}
 
     def machines(self) -> list[str]:
         return sorted({p.spec.machine for p in self.remote.values()})
@@ -165,8 +145,8 @@ class Launcher:
         """The machines whose agent did not appear within timeout_s."""
         deadline = time.monotonic() + timeout_s
         while True:
-            with self._agents_lock:
-                missing = [m for m in self.machines() if not self.agents.get(m)]
+            agents = self.agents()
+            missing = [m for m in self.machines() if not agents.get(m)]
             if not missing or time.monotonic() >= deadline:
                 return missing
             time.sleep(0.05)
@@ -221,18 +201,16 @@ class Launcher:
                 if msg.state == "saved":
                     self.saved[msg.episode_index] = msg.path
                 self.logger_saved = max(self.logger_saved, msg.saved_this_run)
-        with self._agents_lock:
-            events, self._agent_events = self._agent_events, []
-            back, self._agents_back = self._agents_back, []
-            gone, self._agents_gone = self._agents_gone, []
-        for event in events:
-            self.say("launch", event)
-        for machine in gone:
-            for remote in self.remote.values():
-                if remote.spec.machine == machine and remote.state not in ("stopped", "failed"):
-                    remote.state = "lost"  # running on there, or killed with its agent
-        for machine in back:
-            self._relaunch(machine)
+        for topic, up, was in self._agent_tokens.take_changes():
+            machine = topics.parse_alive(topic)[0]
+            if up and was is False:
+                self.say("launch", f"agent on {machine} is back")
+                self._relaunch(machine)
+            elif not up and was:
+                self.say("launch", f"agent on {machine} is gone (stopped, or unreachable)")
+                for remote in self.remote.values():
+                    if remote.spec.machine == machine and remote.state not in ("stopped", "failed"):
+                        remote.state = "lost"  # running on there, or killed with its agent
 
     @staticmethod
     def _wants_relaunch(remote: RemoteProcess) -> bool:
@@ -243,13 +221,13 @@ class Launcher:
             return policy != "never"
         if remote.state not in ("stopped", "failed"):
             return False
-        return policy == "always" or (policy == "on-failure" and remote.returncode != 0)
+        return wants_restart(policy, remote.returncode)
 
     def _relaunch(self, machine: str) -> None:
         """An agent came back: start again what it ran for us, unless the policy is never.
         After a network cut its processes ran on, and it says so; after a restart of the
         agent or its machine they are gone, and it starts them."""
-        if self.stopping or self.stop_requested:
+        if self.stop_requested:
             return
         for spec in self.launch.processes:
             remote = self.remote.get(spec.name)
@@ -271,18 +249,11 @@ class Launcher:
         if (remote.state, remote.pid) == (msg.state, msg.pid):
             return  # the agent's periodic reminder: nothing new
         remote.state, remote.pid, remote.returncode = msg.state, msg.pid, msg.returncode
-        self.say("launch", f"{self.label(remote.spec)} {msg.state} {msg.message}")
-        if (
-            msg.state == "stopped"
-            and remote.spec.shutdown_on_exit
-            and not self.stopping
-            and not self.stop_requested
-        ):
-            self.stop_requested = f"{self.label(remote.spec)} exited"
+        self._state_changed(remote.spec, msg.state, msg.message)
 
     def stop_all(self, timeout_s: float) -> None:
         """Every process, in reverse order, wherever it runs."""
-        self.stopping = True
+        self.stop_requested = self.stop_requested or "an error"
         for spec in reversed(self.launch.processes):
             if spec.name in self.local:
                 self.sup.stop(self.local[spec.name], timeout_s)
@@ -290,7 +261,7 @@ class Launcher:
                 continue
             remote = self.remote[spec.name]
             if remote.state in ("stopped", "failed") or (
-                remote.state == "lost" and not self.agents.get(spec.machine)
+                remote.state == "lost" and not self.agents().get(spec.machine)
             ):
                 continue  # nothing to stop, or no agent there to ask
             try:
@@ -314,7 +285,7 @@ class Launcher:
 
     def close(self) -> None:
         self.sm.close()
-        self._agent_sub.undeclare()
+        self._agent_tokens.close()
         self._token.undeclare()
         self.sup.close()
 
@@ -361,8 +332,7 @@ def run(args: argparse.Namespace) -> int:
     if args.data:
         overrides.append(f"data_dir={args.data}")
     try:
-        if not SAFE_NAME.fullmatch(args.machine):
-            raise ConfigError(f"--machine {args.machine!r}: letters, digits, _ . - only")
+        check_name(args.machine, "--machine")
         launch = load_launch(args.config, overrides)
         if args.episodes:
             logger = next((p.name for p in launch.processes if p.module == "logger"), None)
@@ -440,7 +410,8 @@ def run(args: argparse.Namespace) -> int:
             elif args.duration and time.monotonic() - t0 >= args.duration:
                 launcher.stop_requested = f"{args.duration:g} s elapsed"
     finally:  # whatever went wrong here, stop the rig in order, everywhere
-        launcher.say("launch", f"stopping ({launcher.stop_requested or 'an error'})")
+        launcher.stop_requested = launcher.stop_requested or "an error"
+        launcher.say("launch", f"stopping ({launcher.stop_requested})")
         launcher.stop_all(args.stop_timeout)
         launcher.poll(timeout_s=0.0)
     saved = launcher.saved

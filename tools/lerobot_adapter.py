@@ -36,7 +36,7 @@ def version() -> str:
         return "unknown"
 
 
-def _encoder_kwargs(func: Any, codec: str, encoder_threads: int | None) -> dict:
+def _encoder_kwargs(func: Any, codec: str) -> dict:
     params = inspect.signature(func).parameters
     kwargs: dict[str, Any] = {}
     if "rgb_encoder" in params:  # 0.6.x
@@ -47,8 +47,6 @@ def _encoder_kwargs(func: Any, codec: str, encoder_threads: int | None) -> dict:
         kwargs["vcodec"] = codec
     if "streaming_encoding" in params:
         kwargs["streaming_encoding"] = True
-    if "encoder_threads" in params and encoder_threads:
-        kwargs["encoder_threads"] = encoder_threads
     return kwargs
 
 
@@ -59,7 +57,6 @@ def create(
     features: dict,
     robot_type: str,
     codec: str,
-    encoder_threads: int | None = None,
 ) -> Any:
     cls = dataset_class()
     return cls.create(
@@ -69,16 +66,10 @@ def create(
         root=root,
         robot_type=robot_type,
         use_videos=True,
-        **_encoder_kwargs(cls.create, codec, encoder_threads),
+        **_encoder_kwargs(cls.create, codec),
     )
 
 
-def open_for_append(
-    repo_id: str, root: Path, codec: str, encoder_threads: int | None = None
-) -> Any:
+def open_for_append(repo_id: str, root: Path, codec: str) -> Any:
     cls = dataset_class()
-    return cls(repo_id, root=root, **_encoder_kwargs(cls.__init__, codec, encoder_threads))
-
-
-def load(repo_id: str, root: Path, **kwargs: Any) -> Any:
-    return dataset_class()(repo_id, root=root, **kwargs)
+    return cls(repo_id, root=root, **_encoder_kwargs(cls.__init__, codec))

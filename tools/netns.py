@@ -1,7 +1,7 @@
 """Two "machines" in one box: Linux network namespaces joined by a veth pair, for the
 two-machine tests and `teledemo bench distributed`. Needs root and iproute2.
 
-Each namespace gets `lo` up, one end of the veth pair (10.77.N.1 and .2/24) and a
+Each namespace gets `lo` up, one end of the veth pair (10.77.0.1 and .2/24) and a
 multicast route on it, so Zenoh's default multicast scouting finds the other side and no
 packet leaves the namespaces.
 """
@@ -27,14 +27,14 @@ def _ip(*args: str) -> None:
 class NetnsPair:
     """Namespaces `<tag>a` and `<tag>b`; `link(False)` cuts the cable, `link(True)` mends it."""
 
-    def __init__(self, tag: str, subnet: int = 77) -> None:
+    def __init__(self, tag: str) -> None:
         if os.geteuid() != 0:
             raise NetnsError("network namespaces need root")
         if not shutil.which("ip"):
             raise NetnsError("no `ip` command: apt-get install iproute2")
         self.names = (f"{tag}a", f"{tag}b")
         self.veths = (f"{tag}va", f"{tag}vb")
-        self.addresses = (f"10.77.{subnet}.1", f"10.77.{subnet}.2")
+        self.addresses = ("10.77.0.1", "10.77.0.2")
         self._made: list[str] = []
         try:
             for ns in self.names:

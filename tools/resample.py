@@ -24,15 +24,6 @@ def grid(first_ns: list[int], last_ns: list[int], fps: float) -> np.ndarray:
     return start + (np.arange(n, dtype=np.int64) * 1_000_000_000 / fps).astype(np.int64)
 
 
-def nearest(stamps: np.ndarray, ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For each tick, the index of the nearest stamp and its distance (ns)."""
-    right = np.clip(np.searchsorted(stamps, ticks), 0, len(stamps) - 1)
-    left = np.clip(right - 1, 0, len(stamps) - 1)
-    d_left, d_right = np.abs(ticks - stamps[left]), np.abs(stamps[right] - ticks)
-    pick = np.where(d_left <= d_right, left, right)
-    return pick, np.minimum(d_left, d_right)
-
-
 def latest(stamps: np.ndarray, ticks: np.ndarray) -> np.ndarray:
     """For each tick, the index of the last stamp at or before it (0 if none)."""
     return np.clip(np.searchsorted(stamps, ticks, side="right") - 1, 0, len(stamps) - 1)

@@ -21,9 +21,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import zenoh
-
-from teledemo.common.bus import Bus
+from teledemo.common.bus import Bus, Liveliness
 from teledemo.common.config import ConfigError, ProcessSpec
 from teledemo.schemas import topics
 
@@ -31,19 +29,6 @@ BACKOFF_MAX_S = 30.0
 HEALTHY_AFTER_S = 10.0  # a process that ran this long starts its backoff afresh
 COMMAND_RUNNING_AFTER_S = 1.0  # a command (no token of its own) counts as running after this
 _MODULE_NAME = re.compile(r"[a-z_][a-z0-9_]*")
-# A command of the allow-list knows nothing of us: this asks the kernel for SIGTERM when
-# its supervisor dies (kept across exec), as teledemo processes do in node.start, so none
-# outlives a SIGKILLed agent. Not a pre-exec hook: those are unsafe in a threaded parent.
-_DIE_WITH_PARENT = """
-import ctypes, os, signal, sys
-ctypes.CDLL(None).prctl(1, signal.SIGTERM)
-if os.getppid() != int(sys.argv[1]):
-    sys.exit(1)
-try:
-    os.execvp(sys.argv[2], sys.argv[2:])
-except OSError as exc:
-    sys.exit(f"cannot start {sys.argv[2]}: {exc.strerror}")
-"""
 
 
 def process_module(name: str, where: str):
@@ -68,6 +53,11 @@ def process_module(name: str, where: str):
     return module
 
 
+def wants_restart(policy: str, returncode: int | None) -> bool:
+    """What a restart policy says of a process that ended with returncode."""
+    return policy == "always" or (policy == "on-failure" and returncode != 0)
+
+
 @dataclasses.dataclass
 class Child:
     spec: ProcessSpec
@@ -86,32 +76,19 @@ class Child:
         return self.proc.pid if self.proc else 0
 
 
-OutputHook = Callable[[Child, str], None]
-StateHook = Callable[[Child, str], None]
+Hook = Callable[[Child, str], None]
 
 
 class Supervisor:
     """The processes of this machine. `on_output(child, line)` gets every output line,
     `on_state(child, note)` every state change; both run on any thread."""
 
-    def __init__(self, machine: str, bus: Bus, on_output: OutputHook, on_state: StateHook) -> None:
+    def __init__(self, machine: str, bus: Bus, on_output: Hook, on_state: Hook) -> None:
         self.machine = machine
         self.on_output = on_output
         self.on_state = on_state
         self.children: dict[str, Child] = {}
-        self._lock = threading.Lock()
-        self._alive: set[str] = set()
-        self._alive_sub = bus.session.liveliness().declare_subscriber(
-            bus.key(topics.alive_topic(machine, "*")), self._on_alive, history=True
-        )
-
-    def _on_alive(self, sample: zenoh.Sample) -> None:
-        process = str(sample.key_expr).rsplit("/", 1)[-1]
-        with self._lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self._alive.add(process)
-            else:
-                self._alive.discard(process)
+        self._tokens = Liveliness(bus, topics.alive_topic(machine, "*"))
 
     def add(self, spec: ProcessSpec, config_path: Path, launcher: str = "") -> Child:
         child = Child(spec, config_path, launcher)
@@ -132,7 +109,8 @@ class Supervisor:
     def start(self, child: Child) -> None:
         spec = child.spec
         if spec.command:
-            cmd = [sys.executable, "-c", _DIE_WITH_PARENT, str(os.getpid()), *spec.command]
+            # It knows nothing of us: the trampoline makes it die with us too.
+            cmd = [sys.executable, "-m", "teledemo.common.deathsig", *spec.command]
         else:
             cmd = [sys.executable, "-m", f"teledemo.processes.{spec.module}"]
             cmd += ["--config", str(child.config_path), "--name", spec.name]
@@ -168,8 +146,7 @@ class Supervisor:
     def poll(self) -> None:
         """Advance every child: starting → running, exits → restart by policy."""
         now = time.monotonic()
-        with self._lock:
-            alive = set(self._alive)
+        alive = {topics.parse_alive(t)[1] for t, up in self._tokens.alive().items() if up}
         for child in list(self.children.values()):
             if child.state == "restarting" and now >= child.next_start:
                 self.start(child)
@@ -189,7 +166,7 @@ class Supervisor:
         rc = child.returncode = child.proc.returncode
         child.reader.join(timeout=1.0)
         policy = child.spec.restart
-        restart = policy == "always" or (policy == "on-failure" and rc != 0)
+        restart = wants_restart(policy, rc)
         if child.spec.shutdown_on_exit and not (restart and rc != 0):
             self._set(child, "stopped", f"exited ({rc}) by itself")
             return
@@ -228,7 +205,7 @@ class Supervisor:
         return proc.returncode
 
     def close(self) -> None:
-        self._alive_sub.undeclare()
+        self._tokens.close()
 
 
 def _signal_group(proc: subprocess.Popen, signum: int) -> None:

@@ -590,3 +590,26 @@ def test_a_new_launcher_takes_over_from_a_killed_one(
     assert "takes over" in agent.output()
     second.proc.send_signal(signal.SIGINT)
     assert second.wait(timeout=30) == 0, second.stdout() + second.stderr()
+
+
+def test_an_orphaned_process_is_stopped_after_the_grace(
+    tmp_path, zenoh_loopback, prefix, agent_factory, launches
+):
+    """A launcher that is gone for good (SIGKILLed, nobody takes over) leaves its
+    processes running for --orphan-grace seconds, then the agent stops them and carries on."""
+    command = sleeper(tmp_path / "ran")
+    agent = agent_factory(tmp_path, prefix, zenoh_loopback, [command], "--orphan-grace", "2")
+    config = write_launch(
+        tmp_path, prefix, zenoh_loopback, [{"name": "napper", "machine": "m1", "command": command}]
+    )
+    first = launches(tmp_path, config)
+    wait_for("napper running", lambda: "m1/napper running" in first.stdout(),
+             procs=(first.proc,))  # fmt: skip
+    pid = first.pid_of("m1/napper")
+    first.proc.kill()
+    first.proc.wait(timeout=10)
+    killed_at = time.monotonic()
+    wait_for("the orphan stopped", lambda: not running(pid), timeout=20, procs=(agent.proc,))
+    assert time.monotonic() - killed_at > 1.5, "stopped before the grace was out"
+    assert re.search(r"launcher \S+ gone for 2 s: stopping its 1 process", agent.output())
+    assert agent.proc.poll() is None, agent.output()[-2000:]  # the agent lives on

@@ -291,8 +291,6 @@ class Agent:
         for lid in orphaned:
             del self._launcher_gone[lid]
         for lid in orphaned:
-            del self._launcher_gone[lid]
-        for lid in orphaned:
             mine = [c for c in self.sup.children.values() if c.launcher == lid]
             if mine:
                 log.warning(
@@ -305,6 +303,10 @@ class Agent:
     def close(self) -> None:
         for child in reversed(list(self.sup.children.values())):
             self.sup.stop(child, 10.0)
+        # Status messages are best effort: say the final states once more before leaving,
+        # for a launcher that missed one.
+        for child in self.sup.children.values():
+            self._publish_state(child, "")
         for token, _proc in self._stand_ins.values():
             token.undeclare()
         self.launch_q.undeclare()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import os
 import signal
@@ -164,6 +165,8 @@ def start(default_name: str, config_cls: type[T], argv: list[str] | None = None)
     args = parser.parse_args(argv)
     die_with_supervisor()
     setup_logging()
+    # `kill -USR1 <pid>` prints every thread's stack to stderr: where a hung process waits.
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     try:
         return open_node(args.name, config_cls, args.config, args.set)
     except ConfigError as exc:

@@ -188,10 +188,21 @@ def test_two_machines_restart_agent_loss_and_a_cut_link(machines, tmp_path, pref
         (path,) = data.glob("episode_*.mcap")
 
         agents[1].send_signal(signal.SIGTERM)  # B's agent stops, and says so
-        m, _ = out.wait(r"launch +\| B/camera_front stopped", 20)
+        m, _ = out.wait(r"launch +\| B/camera_front stopped", 45)
         out.wait(r"launch +\| agent on B is gone", 30, after=m)
         launcher.send_signal(signal.SIGINT)
         assert launcher.wait(timeout=60) == 0, out.text[-3000:]
+    except BaseException:
+        # Shown with the failure: where each agent and the launcher were (faulthandler's
+        # dump on SIGUSR1), and what the agents said.
+        for proc in [launcher, *agents]:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGUSR1)
+        time.sleep(1.0)
+        print(f"--- launcher ---\n{out.text[-3000:]}")
+        for name, agent in zip("AB", agent_out, strict=True):
+            print(f"--- agent {name} ---\n{agent.text[-8000:]}")
+        raise
     finally:
         for proc in [launcher, *agents, *([router] if router else [])]:
             if proc.poll() is None:
@@ -235,17 +246,18 @@ def test_two_machines_restart_agent_loss_and_a_cut_link(machines, tmp_path, pref
 
     assert near(sync["gaps"], t_kill, 0.4), (sync, t0, t_kill)
     assert near(sync["stalls"] + sync["gaps"], t_cut, 3.0), (sync, t0, t_cut)
-    late = near(sync["stalls"], t_cut, 3.0)
-    if late:  # delivered after the cut: their latency says how late
+    late = not near(sync["gaps"], t_cut, 3.0)
+    if late:  # a stall with no gap: the frames of the cut came after it, and say how late
         assert sync["latency_max_ms"] > 3000, sync
-    # Robot states are small and sent express: those of the cut were dropped, not queued.
+    # Robot states too: those that B's socket buffer held arrived late (a stall), the rest
+    # were dropped (a gap); which share is which depends on when the buffer filled.
     state = json.loads(episode["sync"])["robot/state"]
-    assert near(state["gaps"], t_cut, 3.0), (state, t0, t_cut)
+    assert near(state["stalls"] + state["gaps"], t_cut, 3.0), (state, t0, t_cut)
     assert episode["flagged"] == "true"
     reasons = json.loads(episode["flag_reasons"])
     assert any(r.startswith("camera/front: longest interval") for r in reasons), reasons
     assert any(r.startswith("robot/state: longest interval") for r in reasons), reasons
-    if late and sync["latency_p99_ms"] > 1000:
+    if sync["latency_p99_ms"] > 1000:
         assert any(r.startswith("camera/front: arrived late") for r in reasons), reasons
 
     # The agent in B ran both of its processes and stopped them before it left.

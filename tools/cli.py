@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import faulthandler
+import signal
 import sys
 
 from teledemo.tools import (
@@ -67,6 +69,8 @@ def main(argv: list[str] | None = None) -> int:
         module.add_arguments(p)
         p.set_defaults(run=module.run)
     args = parser.parse_args(argv)
+    # `kill -USR1 <pid>` prints every thread's stack to stderr: where a hung command waits.
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     return args.run(args)
 
 

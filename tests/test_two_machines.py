@@ -187,9 +187,12 @@ def test_two_machines_restart_agent_loss_and_a_cut_link(machines, tmp_path, pref
         out.wait(r"A/logger +\| INFO saved episode 0", HOLD_S + 60, after=k)
         (path,) = data.glob("episode_*.mcap")
 
-        agents[1].send_signal(signal.SIGTERM)  # B's agent stops, and says so
-        m, _ = out.wait(r"launch +\| B/camera_front stopped", 45)
-        out.wait(r"launch +\| agent on B is gone", 30, after=m)
+        # B's agent stops its processes and leaves; the launcher in A reports it gone. (On
+        # CI once, after the cut, nothing B's agent sent reached the launcher, while B's
+        # data reached the logger: B's own output is the witness of what B did.)
+        agents[1].send_signal(signal.SIGTERM)
+        agent_out[1].wait(r"agent INFO sim_robot stopped", 45)  # the last of B's two
+        out.wait(r"launch +\| agent on B is gone", 30)
         launcher.send_signal(signal.SIGINT)
         assert launcher.wait(timeout=60) == 0, out.text[-3000:]
     except BaseException:

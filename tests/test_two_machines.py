@@ -188,8 +188,8 @@ def test_two_machines_restart_agent_loss_and_a_cut_link(machines, tmp_path, pref
         (path,) = data.glob("episode_*.mcap")
 
         # B's agent stops its processes and leaves; the launcher in A reports it gone. (On
-        # CI once, after the cut, nothing B's agent sent reached the launcher, while B's
-        # data reached the logger: B's own output is the witness of what B did.)
+        # CI once, nothing from B reached the launcher after this, though B's data had
+        # reached the logger after the cut: B's own output is the witness of what B did.)
         agents[1].send_signal(signal.SIGTERM)
         agent_out[1].wait(r"agent INFO sim_robot stopped", 45)  # the last of B's two
         out.wait(r"launch +\| agent on B is gone", 30)

@@ -165,13 +165,18 @@ def start(default_name: str, config_cls: type[T], argv: list[str] | None = None)
     args = parser.parse_args(argv)
     die_with_supervisor()
     setup_logging()
-    # `kill -USR1 <pid>` prints every thread's stack to stderr: where a hung process waits.
-    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    dump_stacks_on_sigusr1()
     try:
         return open_node(args.name, config_cls, args.config, args.set)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
+
+
+def dump_stacks_on_sigusr1() -> None:
+    """`kill -USR1 <pid>` prints every thread's stack to stderr: where a hung process or
+    command waits."""
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
 
 
 def setup_logging() -> None:

@@ -484,15 +484,9 @@ def test_client_mode_rig_records_an_episode_through_router_and_agent(
 def test_the_launcher_reports_its_agent_gone_and_its_processes_stopped(
     tmp_path, zenoh_loopback, prefix, agent_factory, launches
 ):
-    command = sleeper(tmp_path / "ran")
-    agent = agent_factory(tmp_path, prefix, zenoh_loopback, [command])
-    config = write_launch(
-        tmp_path, prefix, zenoh_loopback, [{"name": "napper", "machine": "m1", "command": command}]
+    agent, _config, launch, pid = napper_on_m1(
+        tmp_path, prefix, zenoh_loopback, agent_factory, launches
     )
-    launch = launches(tmp_path, config)
-    wait_for("napper running", lambda: "m1/napper running" in launch.stdout(),
-             procs=(launch.proc,))  # fmt: skip
-    pid = launch.pid_of("m1/napper")
     assert alive(pid)
     assert agent.stop() == 0
     assert "agent: stopped" in agent.output()
@@ -512,15 +506,9 @@ def test_the_launcher_reports_its_agent_gone_and_its_processes_stopped(
 def test_a_returning_agent_gets_its_processes_again_and_a_killed_one_leaves_none(
     tmp_path, zenoh_loopback, prefix, agent_factory, launches
 ):
-    command = sleeper(tmp_path / "ran")
-    agent = agent_factory(tmp_path, prefix, zenoh_loopback, [command])
-    config = write_launch(
-        tmp_path, prefix, zenoh_loopback, [{"name": "napper", "machine": "m1", "command": command}]
+    agent, _config, launch, first = napper_on_m1(
+        tmp_path, prefix, zenoh_loopback, agent_factory, launches
     )
-    launch = launches(tmp_path, config)
-    wait_for("napper running", lambda: "m1/napper running" in launch.stdout(),
-             procs=(launch.proc,))  # fmt: skip
-    first = launch.pid_of("m1/napper")
     # SIGKILL: the agent cannot stop its command, the kernel does (PR_SET_PDEATHSIG).
     agent.kill()
     wait_for("napper gone with its agent", lambda: not running(first), timeout=5)
@@ -528,7 +516,7 @@ def test_a_returning_agent_gets_its_processes_again_and_a_killed_one_leaves_none
              procs=(launch.proc,))  # fmt: skip
     # A new agent on m1 (the machine rebooted): the launcher starts the napper there again.
     (tmp_path / "again").mkdir()
-    agent_factory(tmp_path / "again", prefix, zenoh_loopback, [command])
+    agent_factory(tmp_path / "again", prefix, zenoh_loopback, [sleeper(tmp_path / "ran")])
     wait_for("agent back", lambda: "agent on m1 is back" in launch.stdout(), timeout=30,
              procs=(launch.proc,))  # fmt: skip
     pids = re.compile(r"m1/napper starting pid (\d+)")
@@ -539,6 +527,20 @@ def test_a_returning_agent_gets_its_processes_again_and_a_killed_one_leaves_none
     launch.proc.send_signal(signal.SIGINT)
     assert launch.wait(timeout=30) == 0, launch.stdout() + launch.stderr()
     assert not running(second)
+
+
+def napper_on_m1(tmp_path, prefix, section, agent_factory, launches, *agent_args, tag="launch"):
+    """An agent m1 allowed to run a sleeper, and a launch that runs it there as `napper`:
+    (agent, launch file, launch, napper's pid) once the launcher shows it running."""
+    command = sleeper(tmp_path / "ran")
+    agent = agent_factory(tmp_path, prefix, section, [command], *agent_args)
+    config = write_launch(
+        tmp_path, prefix, section, [{"name": "napper", "machine": "m1", "command": command}]
+    )
+    launch = launches(tmp_path, config, tag=tag)
+    wait_for("napper running", lambda: "m1/napper running" in launch.stdout(),
+             procs=(launch.proc,))  # fmt: skip
+    return agent, config, launch, launch.pid_of("m1/napper")
 
 
 def running(pid: int) -> bool:
@@ -569,15 +571,9 @@ def test_a_new_launcher_takes_over_from_a_killed_one(
 ):
     """A SIGKILLed launcher leaves its processes on the agent (they outlive it for the
     orphan grace); a new launch of the same rig does not wait that out."""
-    command = sleeper(tmp_path / "ran")
-    agent = agent_factory(tmp_path, prefix, zenoh_loopback, [command])
-    config = write_launch(
-        tmp_path, prefix, zenoh_loopback, [{"name": "napper", "machine": "m1", "command": command}]
+    agent, config, first, old_pid = napper_on_m1(
+        tmp_path, prefix, zenoh_loopback, agent_factory, launches, tag="first"
     )
-    first = launches(tmp_path, config, tag="first")
-    wait_for("napper running", lambda: "m1/napper running" in first.stdout(),
-             procs=(first.proc,))  # fmt: skip
-    old_pid = first.pid_of("m1/napper")
     first.proc.kill()
     first.proc.wait(timeout=10)
     assert running(old_pid)  # an unreachable launcher does not stop anything at once
@@ -597,15 +593,9 @@ def test_an_orphaned_process_is_stopped_after_the_grace(
 ):
     """A launcher that is gone for good (SIGKILLed, nobody takes over) leaves its
     processes running for --orphan-grace seconds, then the agent stops them and carries on."""
-    command = sleeper(tmp_path / "ran")
-    agent = agent_factory(tmp_path, prefix, zenoh_loopback, [command], "--orphan-grace", "2")
-    config = write_launch(
-        tmp_path, prefix, zenoh_loopback, [{"name": "napper", "machine": "m1", "command": command}]
+    agent, _config, first, pid = napper_on_m1(
+        tmp_path, prefix, zenoh_loopback, agent_factory, launches, "--orphan-grace", "2"
     )
-    first = launches(tmp_path, config)
-    wait_for("napper running", lambda: "m1/napper running" in first.stdout(),
-             procs=(first.proc,))  # fmt: skip
-    pid = first.pid_of("m1/napper")
     first.proc.kill()
     first.proc.wait(timeout=10)
     killed_at = time.monotonic()

@@ -136,6 +136,13 @@ class Agent:
         with self._pub_lock:
             self.pm.send(self.status_topic, msg)
 
+    def _say_states_again(self) -> None:
+        """Status messages are best effort: every state is said again now and then, and
+        once more before the agent leaves, so a launcher that missed one (a dropped message,
+        a cut link) catches up."""
+        for child in self.sup.children.values():
+            self._publish_state(child, "")
+
     def _track_launchers(self) -> None:
         for topic, up, _was in self._launchers.take_changes():
             launcher = topic.split("/", 1)[1]
@@ -279,11 +286,8 @@ class Agent:
         now = time.monotonic()
         self._stand_in_for_commands(now)
         if now >= self._next_reminder:
-            # Status messages are best effort: say every state again now and then, so a
-            # launcher that missed one (a dropped message, a cut link) catches up.
             self._next_reminder = now + STATE_REMINDER_S
-            for child in self.sup.children.values():
-                self._publish_state(child, "")
+            self._say_states_again()
         self._track_launchers()
         orphaned = [
             lid for lid, gone in self._launcher_gone.items() if now - gone > self.orphan_grace_s
@@ -303,10 +307,7 @@ class Agent:
     def close(self) -> None:
         for child in reversed(list(self.sup.children.values())):
             self.sup.stop(child, 10.0)
-        # Status messages are best effort: say the final states once more before leaving,
-        # for a launcher that missed one.
-        for child in self.sup.children.values():
-            self._publish_state(child, "")
+        self._say_states_again()  # the final ones, before leaving
         for token, _proc in self._stand_ins.values():
             token.undeclare()
         self.launch_q.undeclare()

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import faulthandler
-import signal
 import sys
 
+from teledemo.common.node import dump_stacks_on_sigusr1
 from teledemo.tools import (
     agent,
     bench,
@@ -69,8 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         module.add_arguments(p)
         p.set_defaults(run=module.run)
     args = parser.parse_args(argv)
-    # `kill -USR1 <pid>` prints every thread's stack to stderr: where a hung command waits.
-    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    dump_stacks_on_sigusr1()
     return args.run(args)
 
 

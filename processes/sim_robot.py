@@ -128,10 +128,6 @@ class ArmSim(MujocoScene):
         self.dofs = np.array([m.jnt_dofadr[j] for j in self.joint_ids])
         self.limits = np.array([m.jnt_range[j] for j in self.joint_ids])
         self.arm_act = [m.actuator(n).id for n in cfg.arm_actuators]
-        kp = m.actuator_gainprm[self.arm_act, 0]
-        self._lag_s = np.where(
-            kp > 0, -m.actuator_biasprm[self.arm_act, 2] / np.maximum(kp, 1e-9), 0
-        )
         self.grip_act = [m.actuator(n).id for n in cfg.gripper_actuators]
         self.grip_qadr = [m.jnt_qposadr[m.actuator_trnid[a, 0]] for a in self.grip_act]
         self.site = m.site(cfg.ee_site).id

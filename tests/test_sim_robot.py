@@ -23,6 +23,34 @@ def test_cartesian_delta_moves_the_end_effector_that_way():
     assert abs(moved[0]) < 0.02 and abs(moved[1]) < 0.02
 
 
+def test_the_arm_holds_still_where_it_is_let_go():
+    """Two links that overlap at rest make the servos fight a contact: the wrist chattered
+    at 0.5 rad/s and the hand crept 2 cm from where the operator let go."""
+    sim = ArmSim(SimRobotConfig())
+    m, d = sim.model, sim.data
+    arm = {
+        m.body(n).id
+        for n in ("waist_link", "upper_arm", "forearm", "forearm_link", "wrist", "hand")
+    }
+    touching = [
+        (m.body(m.geom_bodyid[c.geom1]).name, m.body(m.geom_bodyid[c.geom2]).name)
+        for c in d.contact[: d.ncon]
+        if {m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]} <= arm
+    ]
+    assert touching == []
+    run(sim, RobotCommand(mode="ee_delta", ee_delta=np.array([0.005, 0, 0, 0, 0, 0])), 18)
+    released = sim.state(0).ee_pos
+    still = RobotCommand(mode="ee_delta", ee_delta=np.zeros(6))
+    run(sim, still, 30)
+    settled = sim.state(0).ee_pos
+    assert np.linalg.norm(settled - released) < 0.01
+    for _ in range(60):
+        run(sim, still, 1)
+        state = sim.state(0)
+        assert np.abs(state.joint_vel).max() < 0.01
+        assert np.linalg.norm(state.ee_pos - settled) < 0.0005
+
+
 def test_grasp_and_lift_the_cube():
     sim = ArmSim(SimRobotConfig())
     cube = sim.model.body("cube").id

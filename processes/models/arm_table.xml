@@ -25,9 +25,12 @@
   </asset>
 
   <default>
-    <joint damping="2" armature="0.05"/>
+    <!-- The servos' damping is the joints', not the actuators' kv: MuJoCo integrates joint
+         damping implicitly, while kv inside a clamped forcerange turned a fast stop into a
+         bang-bang limit cycle (the elbow flipping +-150 N m every step and creeping away). -->
+    <joint damping="30" armature="0.05"/>
     <geom condim="4" friction="1.2 0.02 0.001" solref="0.01 1"/>
-    <position kp="1000" kv="150" forcerange="-150 150"/>
+    <position kp="1000" forcerange="-150 150"/>
     <default class="finger">
       <joint type="slide" damping="5" armature="0.01" range="0 0.04"/>
       <position kp="400" kv="20" forcerange="-25 25" ctrlrange="0 0.04"/>
@@ -104,6 +107,8 @@
   </worldbody>
 
   <contact>
+    <!-- the wrist's hub sits inside the forearm's capsule end: they are one joint, not a collision -->
+    <exclude body1="forearm" body2="wrist"/>
     <exclude body1="hand" body2="left_finger"/>
     <exclude body1="hand" body2="right_finger"/>
     <exclude body1="left_finger" body2="right_finger"/>

@@ -14,13 +14,39 @@ from .conftest import process_cmd, zenoh_override
 from .evdev_fifo import EventFifo
 
 
-def ee(sm: SubMaster, settle: float = 0.4) -> np.ndarray:
+def latest(sm: SubMaster, settle: float = 0.4) -> RobotState:
     end = time.monotonic() + settle
     while time.monotonic() < end:
         sm.update(timeout=0.02)
     state = sm[topics.ROBOT_STATE]
     assert isinstance(state, RobotState)
-    return state.ee_pos.copy()
+    return state
+
+
+def ee(sm: SubMaster, settle: float = 0.4) -> np.ndarray:
+    return latest(sm, settle).ee_pos.copy()
+
+
+def until(sm: SubMaster, reached, timeout: float = 10.0) -> RobotState:
+    """The first state for which reached(state) holds; the arm's speed is the sim's,
+    and a loaded machine runs the sim slower than the wall clock."""
+    deadline = time.monotonic() + timeout
+    while not reached(state := latest(sm, 0.02)):
+        assert time.monotonic() < deadline, f"not reached in {timeout} s: {state.ee_pos}"
+    return state
+
+
+def settled(sm: SubMaster, timeout: float = 10.0) -> RobotState:
+    """The state once the end effector has moved under 1 mm in 0.3 s: its servos have
+    caught up with their target. Waited for, not slept on, for the same reason."""
+    deadline = time.monotonic() + timeout
+    before = latest(sm, 0.3)
+    while True:
+        now = latest(sm, 0.3)
+        if np.linalg.norm(now.ee_pos - before.ee_pos) < 0.001:
+            return now
+        assert time.monotonic() < deadline, f"the arm still moves after {timeout} s"
+        before = now
 
 
 def test_left_stick_moves_the_arm_and_releasing_deadman_stops_it(tmp_path, zenoh_loopback, prefix):
@@ -39,24 +65,25 @@ def test_left_stick_moves_the_arm_and_releasing_deadman_stops_it(tmp_path, zenoh
         while sm[topics.ROBOT_STATE] is None:
             assert time.monotonic() < deadline, "no robot state"
             sm.update(timeout=0.1)
-        ee(sm, 1.5)  # the arm settles on its servos after start-up
+        start = settled(sm).ee_pos  # the arm settles on its servos after start-up
         fifo.plug()
-        start = ee(sm)
         fifo.abs(Y=-32768)  # left stick up, dead-man not held: nothing moves
         still = ee(sm, 0.6)
         assert np.linalg.norm(still - start) < 0.003
         fifo.key("TL", True)  # hold LB: the arm moves forward (+x)
-        moved = ee(sm, 0.6)
-        assert moved[0] - still[0] > 0.05
+        moved = until(sm, lambda s: s.ee_pos[0] - still[0] > 0.05).ee_pos
         assert abs(moved[1] - still[1]) < 0.02 and abs(moved[2] - still[2]) < 0.02
         fifo.key("TL", False)  # release: the target stops at once, stick still pushed
-        stopped = ee(sm, 0.8)  # the servos settle onto it (slower on a loaded machine)
-        later = ee(sm, 0.6)
-        assert np.linalg.norm(later - stopped) < 0.005
+        stopped = settled(sm)
+        # it stops within a few control ticks (8 mm each at full stick) and stays stopped
+        assert np.linalg.norm(stopped.ee_pos - moved) < 0.05, "ran on after release"
+        later = latest(sm, 0.6)
+        assert np.abs(later.joint_target - stopped.joint_target).max() < 1e-4
+        assert np.linalg.norm(later.ee_pos - stopped.ee_pos) < 0.002
         fifo.key("TL", True)
         fifo.abs(Y=0, X=32767)  # stick right: -y
-        right = ee(sm, 0.6)
-        assert later[1] - right[1] > 0.05
+        right = until(sm, lambda s: later.ee_pos[1] - s.ee_pos[1] > 0.05).ee_pos
+        assert abs(right[0] - later.ee_pos[0]) < 0.02
     finally:
         fifo.unplug()
         for p in procs:

@@ -53,8 +53,11 @@ class ScriptedConfig:
     )
     wait_timeout_s: float = 60.0
     max_lag_s: float = 0.1
-    """Start only once every wait_for stream is this close to the robot state's stamp: a
+    """Start once every wait_for camera is this close to the robot state's stamp: a
     pipeline still catching up after start-up would miss the episode's first frames."""
+    catch_up_timeout_s: float = 20.0
+    """A camera still behind after this long is on a machine that renders slower than its
+    rate: start anyway, with a warning; the episodes' sync reports flag it."""
     task: str = ""
     """Empty uses rig.task."""
 
@@ -84,19 +87,28 @@ class ScriptedOperator:
         self.statuses += [m for _, _, m in self.sm.drain() if isinstance(m, EpisodeStatus)]
 
     def wait_ready(self) -> bool:
-        deadline = time.monotonic() + self.cfg.wait_timeout_s
-        next_report = time.monotonic() + 5.0
+        started = time.monotonic()
+        deadline = started + self.cfg.wait_timeout_s
+        next_report = started + 5.0
         while self.node.running and time.monotonic() < deadline:
             # 1.5 s: the slowest of them, episode/status, comes once a second.
             missing = [t for t in self.cfg.wait_for if not self.sm.fresh(t, 1.5)]
             state = self.sm[topics.ROBOT_STATE]
             if not missing and state is not None:
-                lag_ns = int(self.cfg.max_lag_s * 1e9)
-                missing = [
-                    f"{t} (behind)"
+                lags = {
+                    t: (state.stamp_ns - self.sm[t].stamp_ns) / 1e9
                     for t in self.cfg.wait_for
-                    if t.startswith("camera/") and state.stamp_ns - self.sm[t].stamp_ns > lag_ns
-                ]
+                    if t.startswith("camera/")
+                }
+                behind = {t: lag for t, lag in lags.items() if lag > self.cfg.max_lag_s}
+                if behind and time.monotonic() - started > self.cfg.catch_up_timeout_s:
+                    self.node.log.warning(
+                        "starting with %s: this machine renders slower than the cameras' "
+                        "rate; the episodes' sync reports will show it",
+                        ", ".join(f"{t} {lag * 1000:.0f} ms behind" for t, lag in behind.items()),
+                    )
+                    return True
+                missing = [f"{t} (behind)" for t in behind]
             if not missing:
                 return True
             if time.monotonic() > next_report:

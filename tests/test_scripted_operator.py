@@ -1,0 +1,82 @@
+"""The scripted operator's start-up wait, against a real input process over Zenoh: a test
+publisher stands in for the robot, the logger and a camera whose frames come late."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from teledemo.common.bus import Bus, PubMaster, SubMaster
+from teledemo.schemas import CameraFrame, EpisodeControl, EpisodeStatus, RobotState, topics
+
+from .conftest import process_cmd, zenoh_override
+
+
+def robot_state(stamp_ns: int) -> RobotState:
+    return RobotState(
+        stamp_ns=stamp_ns,
+        robot_type="test_arm",
+        joint_names=["j"],
+        joint_pos=np.zeros(1),
+        joint_vel=np.zeros(1),
+        ee_pos=np.array([0.4, 0.0, 0.2]),
+        ee_quat=np.array([1.0, 0, 0, 0]),
+        gripper=0.0,
+    )
+
+
+def first_reset_after(camera_lag_s: float, tmp_path, zenoh_section, prefix) -> tuple[float, str]:
+    """Seconds from the input's start to its first episode control, and its log."""
+    log = tmp_path / "input.log"
+    common = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_section)]
+    bus = Bus("test", prefix, zenoh_section)
+    pm = PubMaster(bus)
+    sm = SubMaster(bus, [], queued=[topics.EPISODE_CONTROL])
+    with log.open("w") as out:
+        proc = subprocess.Popen(
+            process_cmd("input", *common, "--set", "input.device=scripted",
+                        "--set", "input.scripted.wait_for=[robot/state,episode/status,camera/front]",
+                        "--set", "input.scripted.catch_up_timeout_s=3",
+                        "--set", "input.scripted.wait_timeout_s=30"),
+            stderr=out,
+        )  # fmt: skip
+    started = time.monotonic()
+    try:
+        tick = 0
+        while time.monotonic() - started < 25:
+            now = time.time_ns()
+            pm.send(topics.ROBOT_STATE, robot_state(now))
+            frame = CameraFrame(stamp_ns=now - int(camera_lag_s * 1e9), camera="front",
+                                width=1, height=1, jpeg=b"", intrinsics=np.zeros(4))  # fmt: skip
+            pm.send(topics.camera_topic("front"), frame)
+            if tick % 30 == 0:
+                pm.send(topics.EPISODE_STATUS, EpisodeStatus(state="idle"))
+            tick += 1
+            sm.update(timeout=1 / 30)
+            if any(isinstance(m, EpisodeControl) for _, _, m in sm.drain()):
+                return time.monotonic() - started, log.read_text()
+        pytest.fail("no episode control in 25 s:\n" + log.read_text())
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+        bus.close()
+
+
+def test_a_camera_in_step_starts_at_once(tmp_path, zenoh_loopback, prefix):
+    seconds, log = first_reset_after(0.0, tmp_path, zenoh_loopback, prefix)
+    assert seconds < 3, log
+    assert "behind" not in log
+
+
+def test_a_camera_that_never_catches_up_starts_after_the_catch_up_time_with_a_warning(
+    tmp_path, zenoh_loopback, prefix
+):
+    """A machine that renders slower than the cameras' rate still records, flagged."""
+    seconds, log = first_reset_after(0.5, tmp_path, zenoh_loopback, prefix)
+    assert seconds >= 3, log
+    behind = re.search(r"starting with camera/front (\d+) ms behind", log)
+    assert behind and 450 <= int(behind[1]) <= 650, log

@@ -189,23 +189,10 @@ class ArmSim(MujocoScene):
             self.hold()  # the operator let go: stop here, not where the servos lag to
         self._moving = moving
         if cmd.mode == "ee_delta":
-            step = np.clip(cmd.ee_delta[:3], -self.cfg.max_ee_step_m, self.cfg.max_ee_step_m)
-            rot = np.clip(
-                cmd.ee_delta[3:], -self.cfg.max_ee_rot_step_rad, self.cfg.max_ee_rot_step_rad
-            )
-            if np.any(step != cmd.ee_delta[:3]) or np.any(rot != cmd.ee_delta[3:]):
-                self.hits["velocity"] += 1
-            wanted = self.target_pos + step
-            self.target_pos = np.clip(wanted, self.ws_min, self.ws_max)
-            if np.any(self.target_pos != wanted):
-                self.hits["workspace"] += 1
-            if np.any(rot):
-                quat = np.zeros(4)
-                mujoco.mju_axisAngle2Quat(quat, rot / np.linalg.norm(rot), np.linalg.norm(rot))
-                dmat = np.zeros(9)
-                mujoco.mju_quat2Mat(dmat, quat)
-                self.target_mat = dmat.reshape(3, 3) @ self.target_mat
-            self._solve_ik()
+            # A still stick leaves the target where it is: re-solving the IK each tick for
+            # a pose at a joint limit made the arm hunt back and forth at 15 Hz.
+            if moving:
+                self._step_ee_target(cmd)
         else:  # joint_target or joint_delta, checked by validate()
             wanted = (
                 cmd.joint_target - self.q_target
@@ -232,6 +219,24 @@ class ArmSim(MujocoScene):
             self._sync_target_to_joints()
         self.gripper_cmd = float(np.clip(cmd.gripper, 0.0, 1.0))
         self._apply_ctrl()
+
+    def _step_ee_target(self, cmd: RobotCommand) -> None:
+        """Move the end-effector target by the clamped delta and solve the IK for it."""
+        step = np.clip(cmd.ee_delta[:3], -self.cfg.max_ee_step_m, self.cfg.max_ee_step_m)
+        rot = np.clip(cmd.ee_delta[3:], -self.cfg.max_ee_rot_step_rad, self.cfg.max_ee_rot_step_rad)
+        if np.any(step != cmd.ee_delta[:3]) or np.any(rot != cmd.ee_delta[3:]):
+            self.hits["velocity"] += 1
+        wanted = self.target_pos + step
+        self.target_pos = np.clip(wanted, self.ws_min, self.ws_max)
+        if np.any(self.target_pos != wanted):
+            self.hits["workspace"] += 1
+        if np.any(rot):
+            quat = np.zeros(4)
+            mujoco.mju_axisAngle2Quat(quat, rot / np.linalg.norm(rot), np.linalg.norm(rot))
+            dmat = np.zeros(9)
+            mujoco.mju_quat2Mat(dmat, quat)
+            self.target_mat = dmat.reshape(3, 3) @ self.target_mat
+        self._solve_ik()
 
     def _solve_ik(self) -> None:
         m, d = self.model, self.ik_data

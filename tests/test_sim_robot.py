@@ -51,6 +51,23 @@ def test_the_arm_holds_still_where_it_is_let_go():
         assert np.linalg.norm(state.ee_pos - settled) < 0.0005
 
 
+def test_a_still_stick_leaves_the_joint_target_alone_even_at_a_joint_limit():
+    """Random fast moves and turns, each let go: with no motion commanded, the target must
+    not change. Re-solving the IK every tick made the arm hunt at a joint limit (seed 2)."""
+    for seed in range(4):
+        sim = ArmSim(SimRobotConfig())
+        sim.reset(seed)
+        rng = np.random.default_rng(seed)
+        still = RobotCommand(mode="ee_delta", ee_delta=np.zeros(6))
+        for _ in range(6):
+            delta = np.r_[rng.uniform(-0.02, 0.02, 3), rng.uniform(-0.1, 0.1, 3)]
+            run(sim, RobotCommand(mode="ee_delta", ee_delta=delta), int(rng.integers(3, 25)))
+            run(sim, still, 1)  # the release: hold() puts the target where the arm is
+            held = sim.q_target.copy()
+            run(sim, still, 15)
+            assert np.array_equal(sim.q_target, held), f"seed {seed}"
+
+
 def test_grasp_and_lift_the_cube():
     sim = ArmSim(SimRobotConfig())
     cube = sim.model.body("cube").id

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -27,7 +28,9 @@ def ee(sm: SubMaster, settle: float = 0.4) -> np.ndarray:
     return latest(sm, settle).ee_pos.copy()
 
 
-def until(sm: SubMaster, reached, timeout: float = 10.0) -> RobotState:
+def until(
+    sm: SubMaster, reached: Callable[[RobotState], bool], timeout: float = 10.0
+) -> RobotState:
     """The first state for which reached(state) holds; the arm's speed is the sim's,
     and a loaded machine runs the sim slower than the wall clock."""
     deadline = time.monotonic() + timeout

@@ -151,6 +151,8 @@ class Smoother:
             # strength is per 1/30 s: the same time constant however fast input arrives
             keep = self.strength ** (dt * 30.0) if dt > 0 else self.strength
             out = keep * prev + (1.0 - keep) * value
+            if abs(out) < 1e-6:  # the tail of a centred stick is a stop, not 600 ticks of
+                out = 0.0  # ever smaller moves (the robot holds only on a zero command)
             self._ema[axis] = out
             return out
         if self.kind == "moving-average":

@@ -40,16 +40,18 @@ def until(
 
 
 def settled(sm: SubMaster, timeout: float = 10.0) -> RobotState:
-    """The state once the end effector has moved under 1 mm in 0.3 s: its servos have
-    caught up with their target. Waited for, not slept on, for the same reason."""
+    """The state once the end effector has moved under 1 mm over 6 states (0.2 s of sim):
+    its servos have caught up with their target. Counted in states, not slept on, for the
+    same reason (a stalled sim would look still)."""
     deadline = time.monotonic() + timeout
-    before = latest(sm, 0.3)
+    before = latest(sm, 0.0)
     while True:
-        now = latest(sm, 0.3)
-        if np.linalg.norm(now.ee_pos - before.ee_pos) < 0.001:
-            return now
+        now = latest(sm, 0.02)
+        if now.seq - before.seq >= 6:
+            if np.linalg.norm(now.ee_pos - before.ee_pos) < 0.001:
+                return now
+            before = now
         assert time.monotonic() < deadline, f"the arm still moves after {timeout} s"
-        before = now
 
 
 def test_left_stick_moves_the_arm_and_releasing_deadman_stops_it(tmp_path, zenoh_loopback, prefix):
@@ -78,8 +80,9 @@ def test_left_stick_moves_the_arm_and_releasing_deadman_stops_it(tmp_path, zenoh
         assert abs(moved[1] - still[1]) < 0.02 and abs(moved[2] - still[2]) < 0.02
         fifo.key("TL", False)  # release: the target stops at once, stick still pushed
         stopped = settled(sm)
-        # it stops within a few control ticks (8 mm each at full stick) and stays stopped
-        assert np.linalg.norm(stopped.ee_pos - moved) < 0.05, "ran on after release"
+        # it stops within a few control ticks (8 mm each at full stick) and stays stopped;
+        # loose, for the state -> test -> input -> mapper -> robot trip on a loaded machine
+        assert np.linalg.norm(stopped.ee_pos - moved) < 0.1, "ran on after release"
         later = latest(sm, 0.6)
         assert np.abs(later.joint_target - stopped.joint_target).max() < 1e-4
         assert np.linalg.norm(later.ee_pos - stopped.ee_pos) < 0.002

@@ -51,6 +51,14 @@ def test_releasing_the_deadman_stops_at_once_despite_smoothing():
     assert first == pytest.approx(0.1 * 0.25 / 30)  # filter restarted, no old state
 
 
+def test_a_centred_stick_comes_to_an_exact_stop_through_the_ema():
+    m = Mapper(MapperConfig(smoothing="ema", smoothing_strength=0.3))
+    for k in range(10):
+        m.command(pad({"ly": 1.0}, lb=True), now=k / 30)
+    tail = [m.command(pad({"ly": 0.0}, lb=True), now=(10 + k) / 30).ee_delta[0] for k in range(30)]
+    assert tail[0] > 0 and tail[-1] == 0.0  # within 1 s, not after 600 ticks of underflow
+
+
 def test_ema_and_moving_average_smooth_a_step():
     ema = Mapper(MapperConfig(smoothing="ema", smoothing_strength=0.5))
     ema.command(keyboard({"x": 0.0}), now=0.0)

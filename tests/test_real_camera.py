@@ -84,7 +84,7 @@ def test_a_video_file_plays_at_its_fps(tmp_path, zenoh_loopback, prefix, listene
     stamps = [m.stamp_ns for m in msgs]
     assert all(b > a for a, b in zip(stamps, stamps[1:], strict=False))  # monotonic
     span = (stamps[-1] - stamps[0]) / 1e9
-    assert (FRAMES - 1) / span == pytest.approx(FPS, rel=0.1)  # played at its fps
+    assert (len(stamps) - 1) / span == pytest.approx(FPS, rel=0.1)  # played at its fps
     assert all(m.stamp_ns <= recv for recv, m in frames)  # stamped at grab, before publish
     first = cv2.imdecode(np.frombuffer(msgs[0].jpeg, np.uint8), cv2.IMREAD_COLOR)
     assert first.shape == (240, 320, 3)

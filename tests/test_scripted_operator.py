@@ -40,7 +40,7 @@ def first_reset_after(camera_lag_s: float, tmp_path, zenoh_section, prefix) -> t
         proc = subprocess.Popen(
             process_cmd("input", *common, "--set", "input.device=scripted",
                         "--set", "input.scripted.wait_for=[robot/state,episode/status,camera/front]",
-                        "--set", "input.scripted.catch_up_timeout_s=3",
+                        "--set", "input.scripted.catch_up_timeout_s=5",
                         "--set", "input.scripted.wait_timeout_s=30"),
             stderr=out,
         )  # fmt: skip
@@ -68,7 +68,7 @@ def first_reset_after(camera_lag_s: float, tmp_path, zenoh_section, prefix) -> t
 
 def test_a_camera_in_step_starts_at_once(tmp_path, zenoh_loopback, prefix):
     seconds, log = first_reset_after(0.0, tmp_path, zenoh_loopback, prefix)
-    assert seconds < 3, log
+    assert seconds < 5, log  # counted from Popen: start-up and discovery included
     assert "behind" not in log
 
 
@@ -77,6 +77,6 @@ def test_a_camera_that_never_catches_up_starts_after_the_catch_up_time_with_a_wa
 ):
     """A machine that renders slower than the cameras' rate still records, flagged."""
     seconds, log = first_reset_after(0.5, tmp_path, zenoh_loopback, prefix)
-    assert seconds >= 3, log
+    assert seconds >= 5, log
     behind = re.search(r"starting with camera/front (\d+) ms behind", log)
     assert behind and 450 <= int(behind[1]) <= 650, log

@@ -56,8 +56,9 @@ class ScriptedConfig:
     """Start once every wait_for camera is this close to the robot state's stamp: a
     pipeline still catching up after start-up would miss the episode's first frames."""
     catch_up_timeout_s: float = 20.0
-    """A camera still behind after this long is on a machine that renders slower than its
-    rate: start anyway, with a warning; the episodes' sync reports flag it."""
+    """A camera still behind this long after every stream is there is on a machine that
+    renders slower than its rate: start anyway, with a warning (the episodes' sync reports
+    flag a camera below its rate)."""
     task: str = ""
     """Empty uses rig.task."""
 
@@ -90,21 +91,25 @@ class ScriptedOperator:
         started = time.monotonic()
         deadline = started + self.cfg.wait_timeout_s
         next_report = started + 5.0
+        present_since = None  # the catch-up time counts from when every stream is there
         while self.node.running and time.monotonic() < deadline:
             # 1.5 s: the slowest of them, episode/status, comes once a second.
             missing = [t for t in self.cfg.wait_for if not self.sm.fresh(t, 1.5)]
             state = self.sm[topics.ROBOT_STATE]
-            if not missing and state is not None:
+            if missing or state is None:
+                present_since = None
+            else:
+                present_since = present_since or time.monotonic()
                 lags = {
                     t: (state.stamp_ns - self.sm[t].stamp_ns) / 1e9
                     for t in self.cfg.wait_for
                     if t.startswith("camera/")
                 }
                 behind = {t: lag for t, lag in lags.items() if lag > self.cfg.max_lag_s}
-                if behind and time.monotonic() - started > self.cfg.catch_up_timeout_s:
+                if behind and time.monotonic() - present_since > self.cfg.catch_up_timeout_s:
                     self.node.log.warning(
                         "starting with %s: this machine renders slower than the cameras' "
-                        "rate; the episodes' sync reports will show it",
+                        "rate; the episodes' sync reports flag a camera below it",
                         ", ".join(f"{t} {lag * 1000:.0f} ms behind" for t, lag in behind.items()),
                     )
                     return True

@@ -215,17 +215,8 @@ def run_rig(args: argparse.Namespace) -> int:
             baseline_s = hdf5_baseline(frames, stamps, data / "baseline.h5")
             baseline_s_per_episode_s = baseline_s / duration
 
-    def after(events: list[int]) -> list[float]:
-        """For each stop, milliseconds until the first such event after it."""
-        out = []
-        for stop_ns in watcher.stop_ns:
-            later = [t for t in events if t >= stop_ns]
-            if later:
-                out.append((min(later) - stop_ns) / 1e6)
-        return out
-
-    waits = after(watcher.stopped)
-    saved_after = after([recv for recv, _ in watcher.saved])
+    waits, waits_unseen = answer_delays(watcher.stop_ns, watcher.stopped)
+    saved_after, saved_unseen = answer_delays(watcher.stop_ns, [r for r, _ in watcher.saved])
     finalize = [st.finalize_ms for _, st in watcher.saved]
     all_ratios = [r for ep in per_episode for r in ep["frame_ratio"].values()]
     per_state_all = [r for ep in per_episode for r in ep["frames_per_sim_state"].values()]
@@ -240,8 +231,12 @@ def run_rig(args: argparse.Namespace) -> int:
         "cpu_percent_of_machine": 100.0 * cpu_s / wall / (os.cpu_count() or 1),
         "stop_to_ready_ms": waits,
         "stop_to_saved_ms": saved_after,
+        "stops_without_a_ready_answer_seen": waits_unseen,
+        "stops_without_a_saved_answer_seen": saved_unseen,
         "logger_finalize_ms": finalize,
         "wall_s": wall,
+        "stop_recv_ns": watcher.stop_ns,
+        "stopped_recv_ns": watcher.stopped,
     }
     print(f"episodes: {len(per_episode)} in {data}")
     for ep in per_episode:
@@ -259,6 +254,9 @@ def run_rig(args: argparse.Namespace) -> int:
         print(f"stop -> episode saved (includes the {launch.section('logger').get('late_window_s', 0.3)} s "
               f"late-frame window): max {max(saved_after):.1f} ms; "
               f"logger finalize max {max(finalize):.1f} ms")  # fmt: skip
+    if waits_unseen or saved_unseen:
+        print(f"stops whose answer this bystander never saw: {waits_unseen} ready, "
+              f"{saved_unseen} saved (a lost status message; left out above)")  # fmt: skip
     if baseline_s is not None:
         result["baseline_hdf5_s"] = baseline_s
         result["baseline_hdf5_s_per_episode_s"] = baseline_s_per_episode_s
@@ -270,6 +268,23 @@ def run_rig(args: argparse.Namespace) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2))
     return 0
+
+
+def answer_delays(
+    stops_ns: list[int], answers_ns: list[int], slack_ns: int = 5_000_000
+) -> tuple[list[float], int]:
+    """For each stop, milliseconds until the first answer seen from 5 ms before it (the
+    answer and the stop come from two publishers, with no order between them on the bus)
+    up to the next stop; and how many stops had none. Matching "the first one after" alone
+    once paired a stop with the next episode's answer: 23 s."""
+    out, unseen = [], 0
+    for stop_ns, next_ns in zip(stops_ns, [*stops_ns[1:], float("inf")], strict=True):
+        seen = [t for t in answers_ns if stop_ns - slack_ns <= t < next_ns]
+        if seen:
+            out.append((min(seen) - stop_ns) / 1e6)
+        else:
+            unseen += 1
+    return out, unseen
 
 
 def _percentiles(values_ns: list[int]) -> dict[str, float]:

@@ -24,10 +24,6 @@ def latest(sm: SubMaster, settle: float = 0.4) -> RobotState:
     return state
 
 
-def ee(sm: SubMaster, settle: float = 0.4) -> np.ndarray:
-    return latest(sm, settle).ee_pos.copy()
-
-
 def until(
     sm: SubMaster, reached: Callable[[RobotState], bool], timeout: float = 10.0
 ) -> RobotState:
@@ -73,7 +69,7 @@ def test_left_stick_moves_the_arm_and_releasing_deadman_stops_it(tmp_path, zenoh
         start = settled(sm).ee_pos  # the arm settles on its servos after start-up
         fifo.plug()
         fifo.abs(Y=-32768)  # left stick up, dead-man not held: nothing moves
-        still = ee(sm, 0.6)
+        still = latest(sm, 0.6).ee_pos
         assert np.linalg.norm(still - start) < 0.003
         fifo.key("TL", True)  # hold LB: the arm moves forward (+x)
         moved = until(sm, lambda s: s.ee_pos[0] - still[0] > 0.05).ee_pos

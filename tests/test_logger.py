@@ -11,7 +11,7 @@ import pytest
 from mcap.reader import make_reader
 
 from teledemo.common.bus import Bus, PubMaster, SubMaster
-from teledemo.schemas import CameraFrame, EpisodeControl, EpisodeStatus, topics
+from teledemo.schemas import CameraFrame, EpisodeControl, EpisodeStatus, RobotState, topics
 
 from .conftest import process_cmd, zenoh_override
 
@@ -78,6 +78,13 @@ def frame(stamp_ns: int, index: int) -> CameraFrame:
     return CameraFrame(
         stamp_ns=stamp_ns, camera="front", width=2, height=2, jpeg=b"\xff\xd8fake",
         intrinsics=np.ones(4), frame_index=index,
+    )  # fmt: skip
+
+
+def state(stamp_ns: int) -> RobotState:
+    return RobotState(
+        stamp_ns=stamp_ns, robot_type="arm", joint_names=["a"], joint_pos=np.zeros(1),
+        joint_vel=np.zeros(1), ee_pos=np.zeros(3), ee_quat=np.array([1.0, 0, 0, 0]), gripper=0.0,
     )  # fmt: skip
 
 

@@ -12,21 +12,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 from mcap.reader import make_reader
 
 from teledemo.common.codec import encode
-from teledemo.schemas import EpisodeControl, RobotState, topics
+from teledemo.schemas import EpisodeControl, topics
 
-from .test_logger import frame, start_logger, stop_logger, wait_status
-
-
-def state(stamp_ns: int) -> RobotState:
-    return RobotState(
-        stamp_ns=stamp_ns, robot_type="arm", joint_names=["a"], joint_pos=np.zeros(1),
-        joint_vel=np.zeros(1), ee_pos=np.zeros(3), ee_quat=np.array([1.0, 0, 0, 0]), gripper=0.0,
-    )  # fmt: skip
+from .test_logger import frame, start_logger, state, stop_logger, wait_status
 
 
 def read(path: Path) -> tuple[dict, list]:

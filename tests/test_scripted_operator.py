@@ -7,26 +7,13 @@ import re
 import subprocess
 import time
 
-import numpy as np
 import pytest
 
 from teledemo.common.bus import Bus, PubMaster, SubMaster
-from teledemo.schemas import CameraFrame, EpisodeControl, EpisodeStatus, RobotState, topics
+from teledemo.schemas import EpisodeControl, EpisodeStatus, topics
 
 from .conftest import process_cmd, zenoh_override
-
-
-def robot_state(stamp_ns: int) -> RobotState:
-    return RobotState(
-        stamp_ns=stamp_ns,
-        robot_type="test_arm",
-        joint_names=["j"],
-        joint_pos=np.zeros(1),
-        joint_vel=np.zeros(1),
-        ee_pos=np.array([0.4, 0.0, 0.2]),
-        ee_quat=np.array([1.0, 0, 0, 0]),
-        gripper=0.0,
-    )
+from .test_logger import frame, state
 
 
 def first_reset_after(camera_lag_s: float, tmp_path, zenoh_section, prefix) -> tuple[float, str]:
@@ -49,10 +36,8 @@ def first_reset_after(camera_lag_s: float, tmp_path, zenoh_section, prefix) -> t
         tick = 0
         while time.monotonic() - started < 25:
             now = time.time_ns()
-            pm.send(topics.ROBOT_STATE, robot_state(now))
-            frame = CameraFrame(stamp_ns=now - int(camera_lag_s * 1e9), camera="front",
-                                width=1, height=1, jpeg=b"", intrinsics=np.zeros(4))  # fmt: skip
-            pm.send(topics.camera_topic("front"), frame)
+            pm.send(topics.ROBOT_STATE, state(now))
+            pm.send(topics.camera_topic("front"), frame(now - int(camera_lag_s * 1e9), tick + 1))
             if tick % 30 == 0:
                 pm.send(topics.EPISODE_STATUS, EpisodeStatus(state="idle"))
             tick += 1

@@ -294,7 +294,6 @@ class Agent:
         ]
         for lid in orphaned:
             del self._launcher_gone[lid]
-        for lid in orphaned:
             mine = [c for c in self.sup.children.values() if c.launcher == lid]
             if mine:
                 log.warning(

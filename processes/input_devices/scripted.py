@@ -100,12 +100,12 @@ class ScriptedOperator:
                 present_since = None
             else:
                 present_since = present_since or time.monotonic()
-                lags = {
-                    t: (state.stamp_ns - self.sm[t].stamp_ns) / 1e9
+                lags = (
+                    (t, (state.stamp_ns - self.sm[t].stamp_ns) / 1e9)
                     for t in self.cfg.wait_for
                     if t.startswith("camera/")
-                }
-                behind = {t: lag for t, lag in lags.items() if lag > self.cfg.max_lag_s}
+                )
+                behind = {t: lag for t, lag in lags if lag > self.cfg.max_lag_s}
                 if behind and time.monotonic() - present_since > self.cfg.catch_up_timeout_s:
                     self.node.log.warning(
                         "starting with %s: this machine renders slower than the cameras' "

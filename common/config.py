@@ -155,14 +155,18 @@ def _merge_default(f: dataclasses.Field, value: Any) -> Any:
 
 
 def build(cls: type[T], data: Any, where: str) -> T:
-    """Build config dataclass `cls` from a YAML map, rejecting unknown keys and bad types."""
+    """Build config dataclass `cls` from a YAML map, rejecting unknown keys and bad types.
+    A class's MOVED_KEYS ({key: where it went}) turns a key that moved into that advice."""
     if data is None:
         data = {}
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected a map, got {_describe(data)}")
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     hints = typing.get_type_hints(cls)
+    moved: dict[str, str] = getattr(cls, "MOVED_KEYS", {})
     for key in data:
+        if key in moved:
+            raise ConfigError(f"{where}.{key}: no longer set here: {moved[key]}")
         if key not in fields:
             known = ", ".join(fields) or "none"
             raise ConfigError(f"{where}.{key}: unknown key (known keys: {known})")

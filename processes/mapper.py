@@ -1,17 +1,19 @@
 """mapper: turns operator input into robot commands and episode events.
 
-Modes (`mapper.mode`):
-- cartesian-delta: end-effector translation and rotation deltas, axis x scale / rate;
+Modes (`mapper.mode`); every command is a velocity, so it means the same whatever the
+mapper's and the robot's rates:
+- cartesian-delta: end-effector linear and angular velocity, axis x pos_scale / rot_scale;
 - diff-drive: base linear and angular velocity, axis x configured maximum (and the
   optional camera pan/tilt from the right stick);
-- joint-delta: device axes move selected joints, axis x joint_scale / rate.
+- joint-delta: device axes move selected joints, axis x joint_scale rad/s.
 
 Bindings say which device axis drives which command axis ("-lx" flips the sign); each
 device has defaults. Then: deadzone, smoothing (EMA or moving average), the dead-man
 switch (on by default for gamepad and spacemouse; releasing it stops motion at once and
 clears the filters), and button edges become episode events. A new input is mapped at
 once, and a command goes out at least `rate_hz` times a second; each carries the
-stamp_ns of the input it came from. Scales can be changed live on mapper/params.
+stamp_ns of the input it came from and how long it stays valid (valid_for_s). Scales can
+be changed live on mapper/params.
 """
 
 from __future__ import annotations
@@ -36,6 +38,11 @@ from teledemo.schemas import (
 )
 
 CARTESIAN_AXES = ("x", "y", "z", "roll", "pitch", "yaw")
+COMMAND_PERIODS_VALID = 3
+MIN_VALID_S = 0.1
+"""A command stays in force for three of the mapper's least periods, and at least 0.1 s:
+one or two lost or late commands do not stop the robot, and it holds soon after the
+mapper stops."""
 DEFAULT_BINDINGS: dict[str, dict[str, dict[str, str]]] = {
     "cartesian-delta": {
         "gamepad": {"x": "ly", "y": "-lx", "z": "ry", "yaw": "-rx"},
@@ -80,10 +87,11 @@ class MapperConfig:
 
     mode: Literal["cartesian-delta", "diff-drive", "joint-delta"] = "cartesian-delta"
     rate_hz: float = 30.0
-    """Least command rate; a new input is mapped as soon as it arrives."""
+    """Least command rate; a new input is mapped as soon as it arrives. Any rate: the
+    robot integrates the velocities at its own. Keep 1 / rate_hz below the robot's
+    command timeout, or it holds between commands."""
     pos_scale: float = 0.25
-    """cartesian-delta: end-effector speed in m/s at full deflection (each command is
-    pos_scale / rate_hz, applied once per control tick: keep rate_hz = the robot's rate)."""
+    """cartesian-delta: end-effector speed in m/s at full deflection."""
     rot_scale: float = 1.0
     """cartesian-delta: angular speed in rad/s at full deflection."""
     linear_max: float = 0.5
@@ -231,7 +239,11 @@ class Mapper:
         now = time.monotonic() if now is None else now
         dt = 0.0 if self._last_t is None else min(now - self._last_t, 0.2)
         self._last_t = now
-        cmd = RobotCommand(mode=MODE_COMMAND[self.cfg.mode], gripper=self.gripper)
+        cmd = RobotCommand(
+            mode=MODE_COMMAND[self.cfg.mode],
+            gripper=self.gripper,
+            valid_for_s=max(COMMAND_PERIODS_VALID / self.cfg.rate_hz, MIN_VALID_S),
+        )
         live = state is not None and state.connected
         if live and self.enabled(state):
             axes = self._axes(state, dt if dt > 0 else 1.0 / self.cfg.rate_hz)
@@ -243,11 +255,10 @@ class Mapper:
                 self._gripper(state, dt)
             cmd.gripper = self.gripper
             cmd.input_stamp_ns = state.stamp_ns
-        step = 1.0 / self.cfg.rate_hz
         if self.cfg.mode == "cartesian-delta":
             vec = np.array([axes.get(a, 0.0) for a in CARTESIAN_AXES])
-            cmd.ee_delta = np.concatenate(
-                [vec[:3] * self.cfg.pos_scale * step, vec[3:] * self.cfg.rot_scale * step]
+            cmd.ee_velocity = np.concatenate(
+                [vec[:3] * self.cfg.pos_scale, vec[3:] * self.cfg.rot_scale]
             )
         elif self.cfg.mode == "diff-drive":
             cmd.base_velocity = np.array(
@@ -258,8 +269,8 @@ class Mapper:
                 self.cfg.pan_tilt_max
             )
         else:
-            delta = np.array([axes.get(str(i), 0.0) for i in range(self.cfg.joints)])
-            cmd.joint_delta = delta * self.cfg.joint_scale * step
+            vec = np.array([axes.get(str(i), 0.0) for i in range(self.cfg.joints)])
+            cmd.joint_velocity = vec * self.cfg.joint_scale
         return cmd
 
     def _gripper(self, state: InputState, dt: float) -> None:
@@ -297,9 +308,9 @@ class Mapper:
 
 
 MODE_COMMAND = {
-    "cartesian-delta": "ee_delta",
+    "cartesian-delta": "ee_velocity",
     "diff-drive": "base_velocity",
-    "joint-delta": "joint_delta",
+    "joint-delta": "joint_velocity",
 }
 
 

@@ -3,19 +3,21 @@
 A driver (sim_robot's ArmSim, or a real arm's driver: one new file) provides:
 - `robot_type`, `rate_hz`;
 - `validate(cmd) -> reason | None`: can this command kind and shape be applied at all;
-- `apply(cmd)`: act on a valid command, enforcing its own joint limits, workspace box and
-  velocity limits, and counting each hit in `hits` (a Counter of limit kinds);
-- `hold()`: stop where it is now (zero velocity for a base);
-- `step()`: one control period (physics substeps in sim; nothing for hardware that runs
-  itself);
+- `apply(cmd)`: take a valid command as the one in force;
+- `hold()`: stop where it is now (zero velocity for a base) until the next command;
+- `step()`: one control period of 1 / rate_hz: integrate the command in force over it,
+  enforcing its own joint limits, workspace and speed limits and counting each hit in
+  `hits` (a Counter of limit kinds), then physics substeps in sim (hardware runs itself);
 - `state(stamp_ns) -> RobotState`, `extra(stamp_ns) -> [(topic, message)]` (the sim state
   for cameras), `reset(seed) -> seed`, `scene() -> (task_success, objects)`, `sim_time`
   (None for hardware).
 
 `run()` is the loop around it, the same for every driver, so the safety rules are
 enforced whatever the mapper sends: NaN or Inf commands are rejected and counted, a
-command watchdog holds position when commands stop, the e-stop topic freezes the robot
-until cleared, and every limit hit is counted and published in robot/status.
+command watchdog holds position once the command in force is no longer valid (its
+valid_for_s, at most command_timeout_s, after it arrived), the e-stop topic freezes the
+robot until cleared, and every limit hit is counted and published in robot/status.
+Commands are velocities, so the sender's rate and the driver's are independent.
 """
 
 from __future__ import annotations
@@ -62,15 +64,25 @@ class LoopSafety:
     """The limits the loop enforces for every driver."""
 
     command_timeout_s: float = 0.2
+    """The longest a command stays in force, whatever its valid_for_s says."""
     status_interval_s: float = 1.0
 
 
 def finite(cmd: RobotCommand) -> bool:
-    arrays = (cmd.ee_delta, cmd.joint_target, cmd.joint_delta, cmd.base_velocity, cmd.pan_tilt)
+    arrays = (cmd.ee_velocity, cmd.joint_velocity, cmd.joint_target, cmd.base_velocity,
+              cmd.pan_tilt)  # fmt: skip
     try:
-        return bool(np.isfinite(cmd.gripper) and all(np.all(np.isfinite(a)) for a in arrays))
+        scalars = np.isfinite(cmd.gripper) and np.isfinite(cmd.valid_for_s)
+        return bool(scalars and all(np.all(np.isfinite(a)) for a in arrays))
     except TypeError:  # not numbers at all
         return False
+
+
+def valid_for_s(cmd: RobotCommand, safety: LoopSafety) -> float:
+    """How long after its arrival the command stays in force."""
+    if cmd.valid_for_s > 0:
+        return min(cmd.valid_for_s, safety.command_timeout_s)
+    return safety.command_timeout_s
 
 
 def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
@@ -85,7 +97,7 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
     watchdog = False
     last_seq = None
     applied = (0, 0)  # (input stamp, receive time) of the last command applied
-    last_applied = 0.0
+    in_force_until_ns = 0  # when the command applied last stops being valid
     moving = False  # the last command was applied (so a rejection must stop the robot)
     seed = driver.reset(None)
     rtf_mark = (time.monotonic(), driver.sim_time)
@@ -113,18 +125,20 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
                 )  # fmt: skip
                 status_dirty = True
         cmd = sm[topics.ROBOT_COMMAND]
-        fresh = sm.fresh(topics.ROBOT_COMMAND, safety.command_timeout_s)
         # The watchdog counts only commands that were applied: a stream of rejected ones
         # must not keep a base driving on its last good velocity.
-        applied_recently = time.monotonic() - last_applied <= safety.command_timeout_s
-        if last_applied and not applied_recently and not watchdog:
-            driver.hold()  # commands stopped coming: hold position
+        if in_force_until_ns and time.time_ns() > in_force_until_ns and not watchdog:
+            driver.hold()  # no valid command any more: hold position
             moving = False
             watchdog = True
             hits["watchdog"] += 1
             status_dirty = True
-            node.log.warning("no command for %.2f s: holding", safety.command_timeout_s)
-        if isinstance(cmd, RobotCommand) and cmd.seq != last_seq and fresh:
+            node.log.warning("no valid command (the last one has expired): holding")
+        if (
+            isinstance(cmd, RobotCommand)
+            and cmd.seq != last_seq
+            and sm.age_s(topics.ROBOT_COMMAND) <= valid_for_s(cmd, safety)
+        ):
             last_seq = cmd.seq
             if estop:
                 hits["estop"] += 1
@@ -143,8 +157,9 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
             else:
                 driver.apply(cmd)
                 moving = True
-                applied = (cmd.input_stamp_ns, sm.recv_ns[topics.ROBOT_COMMAND])
-                last_applied = time.monotonic()
+                recv_ns = sm.recv_ns[topics.ROBOT_COMMAND]
+                applied = (cmd.input_stamp_ns, recv_ns)
+                in_force_until_ns = recv_ns + int(valid_for_s(cmd, safety) * 1e9)
                 if watchdog:
                     watchdog, status_dirty = False, True
         driver.step()

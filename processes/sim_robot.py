@@ -1,29 +1,36 @@
 """sim_robot: a MuJoCo arm at a table, run by the common robot loop (robot_driver.py).
 
-Each control tick (default 30 Hz) the loop hands it the latest valid command; the arm
-moves its end-effector target by the commanded delta (clamped to a workspace box and a
-per-tick step), solves damped-least-squares IK within the joint limits, steps physics
-(default 480 Hz, 16 substeps) and publishes RobotState and SimState with one stamp: the
-time the state was read. Cameras render that SimState, so images and state carry the
-same stamp. Each reset puts the cube at a new random spot from a seed that is published
-(robot/status) and recorded; the scene reports success when the cube is in the bin.
+Each control tick (default 30 Hz; any rate, since commands are velocities) the loop hands
+it the latest valid command; the arm moves its end-effector target at the commanded
+velocity for one control period (within speed limits, a workspace box and what the IK can
+reach: at the edge the hand stops there), solves damped-least-squares IK within the joint
+limits, steps physics (default 480 Hz, 16 substeps) and publishes RobotState and SimState
+with one stamp: the time the state was read. Cameras render that SimState, so images and
+state carry the same stamp. Each reset puts the cube at a new random spot from a seed that
+is published (robot/status) and recorded; the scene reports success when the cube is in
+the bin. The robot's name (robot_type) is the rig's, rig.robot_type.
 """
 
 from __future__ import annotations
 
 import collections
 import dataclasses
-from typing import Literal
+from typing import ClassVar, Literal
 
 import mujoco
 import numpy as np
 
 from teledemo.common import node as node_lib
 from teledemo.common.codec import Message
+from teledemo.common.config import RigConfig
 from teledemo.processes import robot_driver
 from teledemo.processes.sim_model import load_model
 from teledemo.schemas import RobotCommand, RobotState, SceneFrames, SimState, topics
 
+DEFAULT_ROBOT_TYPE = RigConfig.robot_type
+STEP_FRACTIONS = (1.0, 0.5, 0.25)
+"""The parts of an end-effector step tried in turn when the whole is too fast for the
+joints (near the edge of reach)."""
 ARM_JOINTS = ["waist", "shoulder", "elbow", "forearm_roll", "wrist_pitch", "wrist_roll"]
 
 
@@ -34,7 +41,6 @@ class SimRobotConfig:
     robot: Literal["arm", "base"] = "arm"
     """arm: the table scene's arm (ArmSim); base: a diff-drive base (BaseSim)."""
     model: str = "arm_table"
-    robot_type: str = "teledemo_sim_arm"
     rate_hz: float = 30.0
     physics_hz: float = 480.0
     arm_joints: list[str] = dataclasses.field(default_factory=lambda: list(ARM_JOINTS))
@@ -46,13 +52,19 @@ class SimRobotConfig:
     ee_site: str = "ee"
     home_keyframe: str = "home"
     command_timeout_s: float = 0.2
-    max_ee_step_m: float = 0.02
-    max_ee_rot_step_rad: float = 0.1
-    max_joint_step_rad: float = 0.1
+    """The longest a command stays in force (less if its valid_for_s says so)."""
+    max_ee_speed_m_s: float = 0.6
+    """Speed limits, whatever the command asks; each clamp is counted as a velocity hit."""
+    max_ee_rot_speed_rad_s: float = 3.0
+    max_joint_speed_rad_s: float = 3.0
     workspace_min: list[float] = dataclasses.field(default_factory=lambda: [0.1, -0.45, 0.0])
     workspace_max: list[float] = dataclasses.field(default_factory=lambda: [0.7, 0.45, 0.5])
     ik_damping: float = 0.01
     ik_iterations: int = 5
+    ik_tolerance_m: float = 0.002
+    """An end-effector target the IK misses by more than this (or ik_tolerance_rad) is out
+    of the arm's reach: the hand stops short of it."""
+    ik_tolerance_rad: float = 0.02
     object_body: str = "cube"
     """The object the task is about ("" for none): randomized at reset, watched for success."""
     object_xy_range: list[float] = dataclasses.field(default_factory=lambda: [0.05, 0.08])
@@ -67,6 +79,13 @@ class SimRobotConfig:
     max_linear: float = 0.5
     max_angular: float = 1.5
 
+    MOVED_KEYS: ClassVar[dict[str, str]] = {
+        "robot_type": "set rig.robot_type, the one name of the robot",
+        "max_ee_step_m": "max_ee_speed_m_s is the limit in m/s",
+        "max_ee_rot_step_rad": "max_ee_rot_speed_rad_s is the limit in rad/s",
+        "max_joint_step_rad": "max_joint_speed_rad_s is the limit in rad/s",
+    }
+
     def __post_init__(self) -> None:
         if self.rate_hz <= 0 or self.physics_hz < self.rate_hz:
             raise ValueError("need 0 < rate_hz <= physics_hz")
@@ -79,13 +98,13 @@ class MujocoScene:
     """What every MuJoCo driver shares: the model, stepped at physics_hz in whole substeps
     of the control period, its limit counters, and the sim state the cameras render."""
 
-    def __init__(self, cfg: SimRobotConfig):
+    def __init__(self, cfg: SimRobotConfig, robot_type: str):
         self.cfg = cfg
         self.model = load_model(cfg.model)
         self.substeps = max(1, round(cfg.physics_hz / cfg.rate_hz))
         self.model.opt.timestep = 1.0 / (cfg.rate_hz * self.substeps)
         self.data = mujoco.MjData(self.model)
-        self.robot_type = cfg.robot_type
+        self.robot_type = robot_type
         self.rate_hz = cfg.rate_hz
         self.hits: collections.Counter[str] = collections.Counter()
         self.body_names = [
@@ -119,8 +138,8 @@ class MujocoScene:
 class ArmSim(MujocoScene):
     """The MuJoCo model plus a differential-IK end-effector target."""
 
-    def __init__(self, cfg: SimRobotConfig):
-        super().__init__(cfg)
+    def __init__(self, cfg: SimRobotConfig, robot_type: str = DEFAULT_ROBOT_TYPE):
+        super().__init__(cfg, robot_type)
         self.ik_data = mujoco.MjData(self.model)
         m = self.model
         self.joint_ids = [m.joint(n).id for n in cfg.arm_joints]
@@ -161,6 +180,7 @@ class ArmSim(MujocoScene):
         self.target_pos = self.data.site_xpos[self.site].copy()
         self.target_mat = self.data.site_xmat[self.site].reshape(3, 3).copy()
         self.gripper_cmd = 0.0
+        self.command: RobotCommand | None = None
         self._moving = False
         self._apply_ctrl()
         return seed
@@ -179,96 +199,129 @@ class ArmSim(MujocoScene):
     def hold(self) -> None:
         """Hold the arm where it is now, not where its servos were still heading: motion
         stops at once when the operator lets go, the commands stop, or the e-stop is hit."""
+        self.command = None
+        self._moving = False
         self.q_target = self.data.qpos[self.qadr].copy()
         self._sync_target_to_joints()
         self._apply_ctrl()
 
     def apply(self, cmd: RobotCommand) -> None:
-        moving = bool(np.any(getattr(cmd, cmd.mode)))
-        if self._moving and not moving and cmd.mode in ("ee_delta", "joint_delta"):
+        """Make `cmd` the command in force; step() integrates it."""
+        moving = cmd.mode == "joint_target" or bool(np.any(getattr(cmd, cmd.mode)))
+        if self._moving and not moving:
             self.hold()  # the operator let go: stop here, not where the servos lag to
         self._moving = moving
-        if cmd.mode == "ee_delta":
-            # A still stick leaves the target where it is: re-solving the IK each tick for
-            # a pose at a joint limit made the arm hunt back and forth at 15 Hz.
-            if moving:
-                self._step_ee_target(cmd)
-        else:  # joint_target or joint_delta, checked by validate()
-            wanted = (
-                cmd.joint_target - self.q_target
-                if cmd.mode == "joint_target"
-                else (cmd.joint_delta)
-            )
-            limit = self.cfg.max_joint_step_rad  # both joint modes: a speed limit per tick
-            step = np.clip(wanted, -limit, limit)
-            if np.any(step != wanted):
-                self.hits["velocity"] += 1
-            target = self.q_target + step
-            clipped = np.clip(target, self.limits[:, 0], self.limits[:, 1])
-            if np.any(clipped != target):
-                self.hits["joint_limit"] += 1
-            previous = self.q_target
-            self.q_target = clipped
-            self._sync_target_to_joints()
-            inside = np.all(self.target_pos >= self.ws_min) and np.all(
-                self.target_pos <= self.ws_max
-            )
-            if not inside:  # joint moves must keep the end effector in its box too
-                self.hits["workspace"] += 1
-                self.q_target = previous
-            self._sync_target_to_joints()
+        self.command = cmd if moving else None
         self.gripper_cmd = float(np.clip(cmd.gripper, 0.0, 1.0))
         self._apply_ctrl()
 
-    def _step_ee_target(self, cmd: RobotCommand) -> None:
-        """Move the end-effector target by the clamped delta and solve the IK for it."""
-        step = np.clip(cmd.ee_delta[:3], -self.cfg.max_ee_step_m, self.cfg.max_ee_step_m)
-        rot = np.clip(cmd.ee_delta[3:], -self.cfg.max_ee_rot_step_rad, self.cfg.max_ee_rot_step_rad)
-        if np.any(step != cmd.ee_delta[:3]) or np.any(rot != cmd.ee_delta[3:]):
+    def _integrate(self, dt: float) -> None:
+        """Move the targets by the command in force over one control period of dt."""
+        cmd = self.command
+        if cmd is None:
+            # No motion commanded leaves the target where it is: re-solving the IK each
+            # tick for a pose at a joint limit made the arm hunt back and forth.
+            return
+        if cmd.mode == "ee_velocity":
+            self._step_ee_target(cmd.ee_velocity, dt)
+            return
+        wanted = cmd.joint_target - self.q_target if cmd.mode == "joint_target" else (
+            cmd.joint_velocity * dt
+        )  # fmt: skip
+        limit = self.cfg.max_joint_speed_rad_s * dt
+        step = np.clip(wanted, -limit, limit)
+        if np.any(step != wanted):
+            self.hits["velocity"] += 1
+        target = self.q_target + step
+        clipped = np.clip(target, self.limits[:, 0], self.limits[:, 1])
+        if np.any(clipped != target):
+            self.hits["joint_limit"] += 1
+        previous = self.q_target
+        self.q_target = clipped
+        self._sync_target_to_joints()
+        if not self._in_workspace(self.target_pos):  # joint moves keep the tool in its box
+            self.hits["workspace"] += 1
+            self.q_target = previous
+            self._sync_target_to_joints()
+
+    def _in_workspace(self, pos: np.ndarray) -> bool:
+        return bool(np.all(pos >= self.ws_min) and np.all(pos <= self.ws_max))
+
+    def _step_ee_target(self, velocity: np.ndarray, dt: float) -> None:
+        """Move the end-effector target at `velocity` (within the speed limits) for dt,
+        to a pose the IK reaches within the joint speed limit. Near the edge of reach,
+        where the joints must turn ever faster for the same hand speed, the step shrinks
+        (a velocity hit); a part of the move that the box or the arm's reach forbids is
+        dropped (a workspace hit), so at the edge the hand stops and stays there, and
+        slides along the edge with what remains."""
+        lin_max = self.cfg.max_ee_speed_m_s * dt
+        rot_max = self.cfg.max_ee_rot_speed_rad_s * dt
+        step = np.clip(velocity[:3] * dt, -lin_max, lin_max)
+        rot = np.clip(velocity[3:] * dt, -rot_max, rot_max)
+        if np.any(step != velocity[:3] * dt) or np.any(rot != velocity[3:] * dt):
             self.hits["velocity"] += 1
         wanted = self.target_pos + step
-        self.target_pos = np.clip(wanted, self.ws_min, self.ws_max)
-        if np.any(self.target_pos != wanted):
+        move = np.clip(wanted, self.ws_min, self.ws_max) - self.target_pos
+        blocked = bool(np.any(self.target_pos + move != wanted))
+        for fraction in STEP_FRACTIONS:
+            if self._try_target(self.target_pos + fraction * move, fraction * rot, dt):
+                if fraction < 1.0:
+                    self.hits["velocity"] += 1
+                break
+        else:  # out of reach as a whole: keep each part that is reachable
+            blocked = True
+            for k in np.flatnonzero(move):
+                self._try_target(self.target_pos + np.eye(3)[k] * move[k], np.zeros(3), dt)
+            if np.any(rot):
+                self._try_target(self.target_pos, rot, dt)
+        if blocked:
             self.hits["workspace"] += 1
-        if np.any(rot):
-            quat = np.zeros(4)
-            mujoco.mju_axisAngle2Quat(quat, rot / np.linalg.norm(rot), np.linalg.norm(rot))
-            dmat = np.zeros(9)
-            mujoco.mju_quat2Mat(dmat, quat)
-            self.target_mat = dmat.reshape(3, 3) @ self.target_mat
-        self._solve_ik()
 
-    def _solve_ik(self) -> None:
+    def _try_target(self, pos: np.ndarray, rot: np.ndarray, dt: float) -> bool:
+        """Solve the IK for the target moved to pos and turned by rot; take it if the IK
+        reaches it with no joint faster than its speed limit."""
+        mat = _rotated(self.target_mat, rot)
+        q, err_pos, err_rot = self._solve_ik(pos, mat)
+        too_fast = np.abs(q - self.q_target).max() > self.cfg.max_joint_speed_rad_s * dt
+        if too_fast or err_pos > self.cfg.ik_tolerance_m or err_rot > self.cfg.ik_tolerance_rad:
+            return False
+        self.q_target, self.target_pos, self.target_mat = q, pos, mat
+        return True
+
+    def _solve_ik(self, pos: np.ndarray, mat: np.ndarray) -> tuple[np.ndarray, float, float]:
+        """Damped least squares from the current joint target towards the pose, within
+        the joint limits: the joint positions, and the position and rotation error left."""
         m, d = self.model, self.ik_data
         d.qpos[:] = self.data.qpos
         d.qpos[self.qadr] = self.q_target
         jacp = np.zeros((3, m.nv))
         jacr = np.zeros((3, m.nv))
-        quat = np.zeros(4)
-        err_rot = np.zeros(3)
         lam = self.cfg.ik_damping**2 * np.eye(6)
-        clipped = False
         for _ in range(self.cfg.ik_iterations):
             mujoco.mj_kinematics(m, d)
             mujoco.mj_comPos(m, d)
             mujoco.mj_jacSite(m, d, jacp, jacr, self.site)
             jac = np.vstack([jacp[:, self.dofs], jacr[:, self.dofs]])
-            err_pos = self.target_pos - d.site_xpos[self.site]
-            rel = self.target_mat @ d.site_xmat[self.site].reshape(3, 3).T
-            mujoco.mju_mat2Quat(quat, rel.flatten())
-            mujoco.mju_quat2Vel(err_rot, quat, 1.0)
-            err = np.concatenate([err_pos, err_rot])
+            err = self._pose_error(pos, mat, d)
             dq = jac.T @ np.linalg.solve(jac @ jac.T + lam, err)
-            wanted = d.qpos[self.qadr] + dq
-            d.qpos[self.qadr] = np.clip(wanted, self.limits[:, 0], self.limits[:, 1])
-            clipped = clipped or bool(np.any(d.qpos[self.qadr] != wanted))
-        if clipped:
-            self.hits["joint_limit"] += 1
-        self.q_target = d.qpos[self.qadr].copy()
-        # Keep the target reachable: it never runs far ahead of what IK can reach.
+            d.qpos[self.qadr] = np.clip(
+                d.qpos[self.qadr] + dq, self.limits[:, 0], self.limits[:, 1]
+            )
         mujoco.mj_kinematics(m, d)
-        reached = d.site_xpos[self.site]
-        self.target_pos = reached + np.clip(self.target_pos - reached, -0.03, 0.03)
+        err = self._pose_error(pos, mat, d)
+        return (
+            d.qpos[self.qadr].copy(),
+            float(np.linalg.norm(err[:3])),
+            float(np.linalg.norm(err[3:])),
+        )
+
+    def _pose_error(self, pos: np.ndarray, mat: np.ndarray, d: mujoco.MjData) -> np.ndarray:
+        quat = np.zeros(4)
+        err_rot = np.zeros(3)
+        rel = mat @ d.site_xmat[self.site].reshape(3, 3).T
+        mujoco.mju_mat2Quat(quat, rel.flatten())
+        mujoco.mju_quat2Vel(err_rot, quat, 1.0)
+        return np.concatenate([pos - d.site_xpos[self.site], err_rot])
 
     def _sync_target_to_joints(self) -> None:
         d = self.ik_data
@@ -283,15 +336,17 @@ class ArmSim(MujocoScene):
         self.data.ctrl[self.grip_act] = self.cfg.gripper_open * (1.0 - self.gripper_cmd)
 
     def step(self) -> None:
+        self._integrate(1.0 / self.rate_hz)
+        self._apply_ctrl()
         for _ in range(self.substeps):
             mujoco.mj_step(self.model, self.data)
 
     def validate(self, cmd: RobotCommand) -> str | None:
         """Why the command cannot be applied, or None when it can."""
-        if cmd.mode not in ("ee_delta", "joint_target", "joint_delta"):
+        if cmd.mode not in ("ee_velocity", "joint_velocity", "joint_target"):
             return f"mode {cmd.mode!r} is not supported by an arm"
         arr = getattr(cmd, cmd.mode)
-        want = 6 if cmd.mode == "ee_delta" else len(self.qadr)
+        want = 6 if cmd.mode == "ee_velocity" else len(self.qadr)
         if arr.shape != (want,):
             return f"{cmd.mode} has shape {arr.shape}, expected ({want},)"
         return None
@@ -307,7 +362,7 @@ class ArmSim(MujocoScene):
         )
         robot = RobotState(
             stamp_ns=stamp_ns,
-            robot_type=self.cfg.robot_type,
+            robot_type=self.robot_type,
             joint_names=list(self.cfg.arm_joints),
             joint_pos=d.qpos[self.qadr].copy(),
             joint_vel=d.qvel[self.dofs].copy(),
@@ -323,8 +378,8 @@ class ArmSim(MujocoScene):
 class BaseSim(MujocoScene):
     """A differential-drive base: (v, w) commands, unicycle kinematics, real collisions."""
 
-    def __init__(self, cfg: SimRobotConfig):
-        super().__init__(cfg)
+    def __init__(self, cfg: SimRobotConfig, robot_type: str):
+        super().__init__(cfg, robot_type)
         m = self.model
         self.qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in cfg.base_joints])
         self.dofs = np.array([m.jnt_dofadr[m.joint(n).id] for n in cfg.base_joints])
@@ -367,7 +422,7 @@ class BaseSim(MujocoScene):
         quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
         return RobotState(
             stamp_ns=stamp_ns,
-            robot_type=self.cfg.robot_type,
+            robot_type=self.robot_type,
             joint_names=[],
             joint_pos=np.zeros(0),
             joint_vel=np.zeros(0),
@@ -382,11 +437,24 @@ class BaseSim(MujocoScene):
         return None, {}
 
 
+def _rotated(mat: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """mat turned by the rotation vector rot (base frame)."""
+    angle = float(np.linalg.norm(rot))
+    if angle == 0.0:
+        return mat
+    quat = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(quat, rot / angle, angle)
+    dmat = np.zeros(9)
+    mujoco.mju_quat2Mat(dmat, quat)
+    return dmat.reshape(3, 3) @ mat
+
+
 def main(argv: list[str] | None = None) -> None:
     node, cfg = node_lib.start("sim_robot", SimRobotConfig, argv)
     with node:  # closes the bus on any exit, exceptions included
         try:
-            sim = ArmSim(cfg) if cfg.robot == "arm" else BaseSim(cfg)
+            robot = ArmSim if cfg.robot == "arm" else BaseSim
+            sim = robot(cfg, node.launch.rig.robot_type)
         except (KeyError, ValueError, FileNotFoundError) as exc:
             node.log.error("%s: %s: %s", node.launch.path, node.name, exc)  # names a key
             raise SystemExit(2) from None

@@ -23,7 +23,7 @@ from teledemo.schemas.messages import (
     SimState,
 )
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """The version of the whole message set, recorded in episode metadata."""
 
 __all__ = [

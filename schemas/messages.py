@@ -53,35 +53,42 @@ class InputState(Message):
 @register
 @dataclasses.dataclass(kw_only=True)
 class RobotCommand(Message):
-    """What the robot should do next. `mode` says which of the fields is in force.
+    """What the robot should do now. `mode` says which of the fields is in force.
 
-    ee_delta: [dx, dy, dz, droll, dpitch, dyaw] in metres and radians, in the base frame,
-    to add to the end-effector target. gripper: 0 open .. 1 closed. joint_target:
-    absolute joint positions (radians); joint_delta: radians to add to each joint target.
-    base_velocity: [v m/s, w rad/s].
+    Rates, not steps, so the sender and the driver may each run at any rate: the driver
+    integrates them over its own control period. ee_velocity: [vx, vy, vz] m/s and
+    [wx, wy, wz] rad/s of the end effector, in the base frame. joint_velocity: rad/s per
+    joint. joint_target: absolute joint positions (rad), approached within the driver's
+    speed limit. base_velocity: [v m/s, w rad/s]. gripper: 0 open .. 1 closed, absolute.
     """
 
     SCHEMA = "robot_command"
-    VERSION = 2
-    MODES = ("ee_delta", "joint_target", "joint_delta", "base_velocity")
+    VERSION = 3
+    MODES = ("ee_velocity", "joint_velocity", "joint_target", "base_velocity")
 
     mode: str
-    ee_delta: np.ndarray = field(default_factory=lambda: np.zeros(6))
-    gripper: float = 0.0
+    ee_velocity: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    joint_velocity: np.ndarray = field(default_factory=_empty)
     joint_target: np.ndarray = field(default_factory=_empty)
-    joint_delta: np.ndarray = field(default_factory=_empty)
     base_velocity: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    gripper: float = 0.0
     pan_tilt: np.ndarray = field(default_factory=lambda: np.zeros(2))
     """Camera pan and tilt rates in rad/s, for rigs with a pan-tilt head."""
+    valid_for_s: float = 0.0
+    """How long after it arrives the command stays in force; then the driver holds unless
+    a newer one came. 0: until the driver's own command timeout."""
     input_stamp_ns: int = 0
     """stamp_ns of the input state this command was made from: event-to-command latency."""
 
     def check(self) -> str | None:
         if self.mode not in self.MODES:
             return f"mode {self.mode!r} is not one of {', '.join(self.MODES)}"
+        if self.valid_for_s < 0:
+            return f"valid_for_s must not be negative, got {self.valid_for_s}"
         return _numeric_1d(
-            ee_delta=self.ee_delta, joint_target=self.joint_target, joint_delta=self.joint_delta,
-            base_velocity=self.base_velocity, pan_tilt=self.pan_tilt,
+            ee_velocity=self.ee_velocity, joint_velocity=self.joint_velocity,
+            joint_target=self.joint_target, base_velocity=self.base_velocity,
+            pan_tilt=self.pan_tilt,
         )  # fmt: skip
 
 

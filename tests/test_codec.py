@@ -34,7 +34,12 @@ from teledemo.schemas import (
 
 SAMPLES = [
     InputState(device="keyboard", axes={"x": 1.0, "y": -0.5}, buttons={"enable": True}),
-    RobotCommand(mode="ee_delta", ee_delta=np.arange(6, dtype=np.float64) / 7, gripper=0.5),
+    RobotCommand(
+        mode="ee_velocity",
+        ee_velocity=np.arange(6, dtype=np.float64) / 7,
+        gripper=0.5,
+        valid_for_s=0.1,
+    ),
     RobotCommand(mode="joint_target", joint_target=np.array([0.1, -0.2], dtype=np.float32)),
     RobotState(
         robot_type="arm",
@@ -117,8 +122,10 @@ def test_numpy_dtype_and_shape_survive():
     assert np.array_equal(out.qpos, arr)
     with pytest.raises(CodecError, match="qpos must be a 1-D array of numbers"):
         decode(encode(SimState(model="m", sim_time=0.0, qpos=arr.reshape(2, 3, 4))))
-    with pytest.raises(CodecError, match="ee_delta must be a 1-D array of numbers"):
-        decode(encode(RobotCommand(mode="ee_delta", ee_delta=np.array(list("abcdef")))))
+    with pytest.raises(CodecError, match="ee_velocity must be a 1-D array of numbers"):
+        decode(encode(RobotCommand(mode="ee_velocity", ee_velocity=np.array(list("abcdef")))))
+    with pytest.raises(CodecError, match="valid_for_s must not be negative"):
+        decode(encode(RobotCommand(mode="ee_velocity", valid_for_s=-1.0)))
 
 
 def test_truncated_payloads_raise_codec_error():

@@ -149,7 +149,7 @@ def test_robot_state_and_commands_show_the_arm_moved(recorded):
     for ep in recorded["episodes"]:
         states = [body for _, body in ep["topics"]["/robot/state"]]
         commands = [body for _, body in ep["topics"]["/robot/command"]]
-        assert len(commands) > 30 and any(np.any(np.array(c["ee_delta"]) != 0) for c in commands)
+        assert len(commands) > 30 and any(np.any(np.array(c["ee_velocity"]) != 0) for c in commands)
         ee = np.array([s["ee_pos"] for s in states])
         joints = np.array([s["joint_pos"] for s in states])
         assert ee[:, 2].max() - ee[:, 2].min() > 0.1  # it went down to the cube and lifted

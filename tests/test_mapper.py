@@ -23,64 +23,74 @@ def raw(**kw):
 def test_cartesian_signs_and_scales_for_the_gamepad():
     m = Mapper(raw(pos_scale=0.3, rot_scale=0.6, rate_hz=30))
     cmd = m.command(pad({"ly": 1.0, "lx": 0.5, "ry": -1.0, "rx": 1.0}, lb=True))
-    assert cmd.mode == "ee_delta"
-    x, y, z, roll, pitch, yaw = cmd.ee_delta
-    assert x == pytest.approx(0.3 / 30)  # left stick up: forward
-    assert y == pytest.approx(-0.5 * 0.3 / 30)  # left stick right: -y (to the right)
-    assert z == pytest.approx(-0.3 / 30)  # right stick down: down
-    assert yaw == pytest.approx(-0.6 / 30)  # right stick right: turn right
+    assert cmd.mode == "ee_velocity"
+    x, y, z, roll, pitch, yaw = cmd.ee_velocity
+    assert x == pytest.approx(0.3)  # left stick up: forward at pos_scale m/s
+    assert y == pytest.approx(-0.5 * 0.3)  # left stick right: -y (to the right)
+    assert z == pytest.approx(-0.3)  # right stick down: down
+    assert yaw == pytest.approx(-0.6)  # right stick right: turn right at rot_scale rad/s
     assert roll == pitch == 0.0
+
+
+@pytest.mark.parametrize("rate_hz", [10.0, 30.0, 100.0, 250.0])
+def test_a_command_is_a_velocity_whatever_the_mappers_rate(rate_hz):
+    m = Mapper(raw(pos_scale=0.25, rate_hz=rate_hz))
+    cmd = m.command(keyboard({"x": 1.0}))
+    assert cmd.ee_velocity == pytest.approx([0.25, 0, 0, 0, 0, 0])
+    assert cmd.valid_for_s == pytest.approx(max(3 / rate_hz, 0.1))  # a lost command or two
 
 
 def test_deadman_is_on_for_the_gamepad_and_off_for_the_keyboard():
     m = Mapper(raw())
-    assert np.all(m.command(pad({"ly": 1.0}, lb=False)).ee_delta == 0)
-    assert m.command(pad({"ly": 1.0}, lb=True)).ee_delta[0] > 0
-    assert m.command(keyboard({"x": 1.0})).ee_delta[0] > 0
+    assert np.all(m.command(pad({"ly": 1.0}, lb=False)).ee_velocity == 0)
+    assert m.command(pad({"ly": 1.0}, lb=True)).ee_velocity[0] > 0
+    assert m.command(keyboard({"x": 1.0})).ee_velocity[0] > 0
     m = Mapper(raw(deadman={"keyboard": True}))
-    assert np.all(m.command(keyboard({"x": 1.0}, enable=False)).ee_delta == 0)
-    assert m.command(keyboard({"x": 1.0}, enable=True)).ee_delta[0] > 0
+    assert np.all(m.command(keyboard({"x": 1.0}, enable=False)).ee_velocity == 0)
+    assert m.command(keyboard({"x": 1.0}, enable=True)).ee_velocity[0] > 0
 
 
 def test_releasing_the_deadman_stops_at_once_despite_smoothing():
     m = Mapper(MapperConfig(smoothing="ema", smoothing_strength=0.9))
     for k in range(50):
         m.command(pad({"ly": 1.0}, lb=True), now=k / 30)
-    assert np.all(m.command(pad({"ly": 1.0}, lb=False), now=50 / 30).ee_delta == 0)
-    first = m.command(pad({"ly": 1.0}, lb=True), now=51 / 30).ee_delta[0]
-    assert first == pytest.approx(0.1 * 0.25 / 30)  # filter restarted, no old state
+    assert np.all(m.command(pad({"ly": 1.0}, lb=False), now=50 / 30).ee_velocity == 0)
+    first = m.command(pad({"ly": 1.0}, lb=True), now=51 / 30).ee_velocity[0]
+    assert first == pytest.approx(0.1 * 0.25)  # filter restarted, no old state
 
 
 def test_a_centred_stick_comes_to_an_exact_stop_through_the_ema():
     m = Mapper(MapperConfig(smoothing="ema", smoothing_strength=0.3))
     for k in range(10):
         m.command(pad({"ly": 1.0}, lb=True), now=k / 30)
-    tail = [m.command(pad({"ly": 0.0}, lb=True), now=(10 + k) / 30).ee_delta[0] for k in range(30)]
+    tail = [
+        m.command(pad({"ly": 0.0}, lb=True), now=(10 + k) / 30).ee_velocity[0] for k in range(30)
+    ]
     assert tail[0] > 0 and tail[-1] == 0.0  # within 1 s, not after 600 ticks of underflow
 
 
 def test_ema_and_moving_average_smooth_a_step():
     ema = Mapper(MapperConfig(smoothing="ema", smoothing_strength=0.5))
     ema.command(keyboard({"x": 0.0}), now=0.0)
-    values = [ema.command(keyboard({"x": 1.0}), now=k / 30).ee_delta[0] for k in (1, 2, 3)]
-    full = 0.25 / 30
+    values = [ema.command(keyboard({"x": 1.0}), now=k / 30).ee_velocity[0] for k in (1, 2, 3)]
+    full = 0.25
     assert values == pytest.approx([0.5 * full, 0.75 * full, 0.875 * full])
-    # Time-based: input twice as often moves half as far per step, the same per second.
+    # Time-based: input twice as often reaches the same speed at the same time.
     fast = Mapper(MapperConfig(smoothing="ema", smoothing_strength=0.5))
     fast.command(keyboard({"x": 0.0}), now=0.0)
-    halves = [fast.command(keyboard({"x": 1.0}), now=k / 60).ee_delta[0] for k in (1, 2)]
+    halves = [fast.command(keyboard({"x": 1.0}), now=k / 60).ee_velocity[0] for k in (1, 2)]
     assert halves[1] == pytest.approx(0.5 * full)
     ma = Mapper(MapperConfig(smoothing="moving-average", smoothing_window=4))
     ma.command(keyboard({"x": 0.0}))
-    values = [ma.command(keyboard({"x": 1.0})).ee_delta[0] for _ in range(4)]
+    values = [ma.command(keyboard({"x": 1.0})).ee_velocity[0] for _ in range(4)]
     assert values == pytest.approx([0.5 * full, 2 / 3 * full, 0.75 * full, full])
 
 
 def test_deadzone_and_nan():
     m = Mapper(raw(deadzone=0.2))
-    assert m.command(keyboard({"x": 0.15})).ee_delta[0] == 0.0
-    assert m.command(keyboard({"x": 0.6})).ee_delta[0] == pytest.approx(0.5 * 0.25 / 30)
-    assert np.all(m.command(keyboard({"x": math.nan})).ee_delta == 0)
+    assert m.command(keyboard({"x": 0.15})).ee_velocity[0] == 0.0
+    assert m.command(keyboard({"x": 0.6})).ee_velocity[0] == pytest.approx(0.5 * 0.25)
+    assert np.all(m.command(keyboard({"x": math.nan})).ee_velocity == 0)
 
 
 def test_diff_drive_and_joint_delta():
@@ -93,8 +103,8 @@ def test_diff_drive_and_joint_delta():
     assert cmd.base_velocity == pytest.approx([-0.5, 1.5])
     m = Mapper(raw(mode="joint-delta", joint_scale=0.6, rate_hz=30))
     cmd = m.command(keyboard({"x": 1.0, "yaw": -1.0}))
-    assert cmd.mode == "joint_delta"
-    assert cmd.joint_delta == pytest.approx([0.02, 0, 0, 0, 0, -0.02])
+    assert cmd.mode == "joint_velocity"
+    assert cmd.joint_velocity == pytest.approx([0.6, 0, 0, 0, 0, -0.6])
 
 
 def test_triggers_drive_the_gripper_only_with_the_deadman():
@@ -109,7 +119,7 @@ def test_triggers_drive_the_gripper_only_with_the_deadman():
 def test_live_scale_change():
     m = Mapper(raw(pos_scale=0.25))
     assert m.set_params(MapperParams(pos_scale=0.1)) == {"pos_scale": 0.1}
-    assert m.command(keyboard({"x": 1.0})).ee_delta[0] == pytest.approx(0.1 / 30)
+    assert m.command(keyboard({"x": 1.0})).ee_velocity[0] == pytest.approx(0.1)
     assert m.set_params(MapperParams(pos_scale=0.1)) == {}
     with pytest.raises(ValueError, match="rot_scale must be a positive number"):
         m.set_params(MapperParams(pos_scale=0.2, rot_scale=float("nan")))
@@ -141,9 +151,9 @@ def test_keyboard_episode_keys():
 
 def test_stale_or_disconnected_device_gives_zero_motion():
     m = Mapper(raw())
-    assert np.all(m.command(None).ee_delta == 0)
+    assert np.all(m.command(None).ee_velocity == 0)
     state = InputState(device="keyboard", connected=False, axes={"x": 1.0})
-    assert np.all(m.command(state).ee_delta == 0)
+    assert np.all(m.command(state).ee_velocity == 0)
 
 
 def test_command_carries_the_input_stamp():

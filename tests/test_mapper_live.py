@@ -44,7 +44,7 @@ def test_live_scale_change_and_input_stamps(zenoh_loopback, prefix):
     try:
         time.sleep(1.0)
         cmd = command_for(InputState(device="keyboard", axes={"x": 1.0}))
-        assert cmd.ee_delta[0] == pytest.approx(0.3 / 30)
+        assert cmd.ee_velocity[0] == pytest.approx(0.3)
         tune = subprocess.run(
             [sys.executable, "-m", "teledemo.tools.cli", "tune", "pos_scale=0.1",
              "--config", str(LAUNCH), *sets],
@@ -53,7 +53,7 @@ def test_live_scale_change_and_input_stamps(zenoh_loopback, prefix):
         assert tune.returncode == 0, tune.stderr
         assert "pos_scale=0.1" in tune.stdout
         cmd = command_for(InputState(device="keyboard", axes={"x": 1.0}))
-        assert cmd.ee_delta[0] == pytest.approx(0.1 / 30)
+        assert cmd.ee_velocity[0] == pytest.approx(0.1)
         # One press is one event however many states repeat it.
         for _ in range(5):
             command_for(InputState(device="keyboard", buttons={"episode_toggle": True}))

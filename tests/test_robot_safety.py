@@ -30,11 +30,11 @@ class Rig:
             self.sm.update(timeout=0.1)
         self.rk = Ratekeeper(30)
 
-    def drive(self, delta, seconds: float, **kw) -> None:
+    def drive(self, velocity, seconds: float, **kw) -> None:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
-            self.pm.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_delta",
-                         ee_delta=np.asarray(delta, dtype=float), **kw))  # fmt: skip
+            self.pm.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_velocity",
+                         ee_velocity=np.asarray(velocity, dtype=float), **kw))  # fmt: skip
             self.sm.update()
             self.rk.keep_time()
 
@@ -60,7 +60,7 @@ class Rig:
         return err
 
 
-UP = [0, 0, 0.005, 0, 0, 0]
+UP = [0, 0, 0.15, 0, 0, 0]
 
 
 def test_nan_and_inf_are_rejected_and_counted(zenoh_loopback, prefix):
@@ -134,7 +134,7 @@ def test_rejected_commands_do_not_feed_the_watchdog(zenoh_loopback, prefix):
 def test_workspace_clamp_holds(zenoh_loopback, prefix):
     rig = Rig(zenoh_loopback, prefix, "sim_robot.workspace_max=[0.7, 0.45, 0.25]")
     try:
-        rig.drive([0, 0, 0.01, 0, 0, 0], 2.0)
+        rig.drive([0, 0, 0.3, 0, 0, 0], 2.0)
         rig.wait(0.5)
         assert rig.ee[2] < 0.255
         assert rig.status.limit_hits["workspace"] > 10

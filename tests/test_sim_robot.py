@@ -13,14 +13,56 @@ def run(sim, cmd, ticks):
         sim.step()
 
 
-def test_cartesian_delta_moves_the_end_effector_that_way():
+def ee_velocity(*v) -> RobotCommand:
+    return RobotCommand(mode="ee_velocity", ee_velocity=np.array(v, dtype=float))
+
+
+def test_cartesian_velocity_moves_the_end_effector_that_way():
     sim = ArmSim(SimRobotConfig())
     start = sim.state(0)
-    run(sim, RobotCommand(mode="ee_delta", ee_delta=np.array([0, 0, 0.005, 0, 0, 0])), 30)
+    run(sim, ee_velocity(0, 0, 0.15, 0, 0, 0), 30)
     end = sim.state(0)
     moved = end.ee_pos - start.ee_pos
-    assert 0.1 < moved[2] < 0.17  # asked for 30 x 5 mm up
+    assert 0.1 < moved[2] < 0.17  # asked for 1 s at 0.15 m/s up
     assert abs(moved[0]) < 0.02 and abs(moved[1]) < 0.02
+
+
+@pytest.mark.parametrize("rate_hz", [20.0, 30.0, 100.0, 240.0])
+def test_a_velocity_moves_the_hand_as_far_whatever_the_control_rate(rate_hz):
+    """The driver integrates over its own period: 1 s at 0.1 m/s is 10 cm at any rate."""
+    sim = ArmSim(SimRobotConfig(rate_hz=rate_hz))
+    start = sim.state(0).ee_pos
+    run(sim, ee_velocity(0.1, 0, 0, 0, 0, 0), round(rate_hz))
+    assert sim.target_pos[0] - start[0] == pytest.approx(0.1, rel=0.01)
+    run(sim, ee_velocity(0, 0, 0, 0, 0, 0), round(rate_hz / 2))  # let go and settle
+    assert sim.state(0).ee_pos[0] - start[0] == pytest.approx(0.1, rel=0.05)
+
+
+@pytest.mark.parametrize("rate_hz", [30.0, 100.0])
+def test_joint_velocity_turns_the_joint_at_that_rate(rate_hz):
+    sim = ArmSim(SimRobotConfig(rate_hz=rate_hz))
+    start = sim.q_target.copy()
+    speed = np.array([0.5, 0, 0, 0, 0, -0.25])
+    run(sim, RobotCommand(mode="joint_velocity", joint_velocity=speed), round(rate_hz / 2))
+    assert sim.q_target - start == pytest.approx(speed / 2, abs=1e-9)
+
+
+def test_at_the_edge_of_reach_the_hand_stops_and_stays():
+    """Driving forward past what the arm can reach, the hand used to hunt (0.521 -> 0.474 m
+    in 0.1 s) and sag 67 mm. It must stop at the edge, stay there, and count the hit."""
+    sim = ArmSim(SimRobotConfig())
+    start = sim.state(0).ee_pos
+    xs = []
+    for _ in range(4 * 30):  # 4 s of full forward at 0.25 m/s: past the edge after 0.6 s
+        run(sim, ee_velocity(0.25, 0, 0, 0, 0, 0), 1)
+        xs.append(sim.state(0).ee_pos)
+    xs = np.array(xs)
+    assert xs[-1, 0] - start[0] > 0.1  # it did go forward, to the edge
+    assert np.all(np.diff(xs[:, 0]) > -0.001)  # and never back
+    assert np.abs(xs[:, 2] - start[2]).max() < 0.003  # nor down
+    assert np.abs(xs[:, 1] - start[1]).max() < 0.003
+    assert np.ptp(xs[-60:], axis=0).max() < 0.001  # it stays where it stopped
+    assert sim.hits["workspace"] > 30  # each tick at the edge is a workspace hit
 
 
 def test_the_arm_holds_still_where_it_is_let_go():
@@ -38,9 +80,9 @@ def test_the_arm_holds_still_where_it_is_let_go():
         if {m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]} <= arm
     ]
     assert touching == []
-    run(sim, RobotCommand(mode="ee_delta", ee_delta=np.array([0.005, 0, 0, 0, 0, 0])), 18)
+    run(sim, ee_velocity(0.15, 0, 0, 0, 0, 0), 18)
     released = sim.state(0).ee_pos
-    still = RobotCommand(mode="ee_delta", ee_delta=np.zeros(6))
+    still = ee_velocity(0, 0, 0, 0, 0, 0)
     run(sim, still, 30)
     settled = sim.state(0).ee_pos
     assert np.linalg.norm(settled - released) < 0.01
@@ -58,10 +100,10 @@ def test_a_still_stick_leaves_the_joint_target_alone_even_at_a_joint_limit():
         sim = ArmSim(SimRobotConfig())
         sim.reset(seed)
         rng = np.random.default_rng(seed)
-        still = RobotCommand(mode="ee_delta", ee_delta=np.zeros(6))
+        still = ee_velocity(0, 0, 0, 0, 0, 0)
         for _ in range(6):
-            delta = np.r_[rng.uniform(-0.02, 0.02, 3), rng.uniform(-0.1, 0.1, 3)]
-            run(sim, RobotCommand(mode="ee_delta", ee_delta=delta), int(rng.integers(3, 25)))
+            speed = np.r_[rng.uniform(-0.6, 0.6, 3), rng.uniform(-3.0, 3.0, 3)]
+            run(sim, ee_velocity(*speed), int(rng.integers(3, 25)))
             run(sim, still, 1)  # the release: hold() puts the target where the arm is
             held = sim.q_target.copy()
             run(sim, still, 15)
@@ -76,8 +118,10 @@ def test_grasp_and_lift_the_cube():
     def goto(target, grip, ticks):
         for _ in range(ticks):
             ee = sim.state(0).ee_pos
-            step = np.clip(target - ee, -0.008, 0.008)
-            sim.apply(RobotCommand(mode="ee_delta", ee_delta=np.r_[step, 0, 0, 0], gripper=grip))
+            speed = np.clip((target - ee) * 30, -0.24, 0.24)
+            sim.apply(
+                RobotCommand(mode="ee_velocity", ee_velocity=np.r_[speed, 0, 0, 0], gripper=grip)
+            )
             sim.step()
 
     goto(cube_pos + [0, 0, 0.1], 0.0, 40)
@@ -90,43 +134,44 @@ def test_grasp_and_lift_the_cube():
 
 def test_bad_commands_are_rejected_with_a_reason():
     sim = ArmSim(SimRobotConfig())
-    nan = RobotCommand(mode="ee_delta", ee_delta=np.array([np.nan, 0, 0, 0, 0, 0]))
+    nan = ee_velocity(np.nan, 0, 0, 0, 0, 0)
     assert not robot_driver.finite(nan)  # the loop rejects these for every driver
-    assert not robot_driver.finite(RobotCommand(mode="ee_delta", gripper=float("inf")))
-    assert robot_driver.finite(RobotCommand(mode="ee_delta"))
-    assert "shape" in sim.validate(RobotCommand(mode="ee_delta", ee_delta=np.zeros(3)))
+    assert not robot_driver.finite(RobotCommand(mode="ee_velocity", gripper=float("inf")))
+    assert not robot_driver.finite(RobotCommand(mode="ee_velocity", valid_for_s=float("nan")))
+    assert robot_driver.finite(RobotCommand(mode="ee_velocity"))
+    assert "shape" in sim.validate(ee_velocity(0, 0, 0))
     assert "not supported" in sim.validate(RobotCommand(mode="base_velocity"))
 
 
 def test_workspace_and_joint_limits_hold_and_are_counted():
     sim = ArmSim(SimRobotConfig(workspace_max=[0.7, 0.45, 0.3]))
-    run(sim, RobotCommand(mode="ee_delta", ee_delta=np.array([0, 0, 0.02, 0, 0, 0])), 60)
+    run(sim, ee_velocity(0, 0, 0.6, 0, 0, 0), 60)
     assert sim.target_pos[2] <= 0.3 + 1e-9
     assert sim.state(0).ee_pos[2] < 0.31
     assert sim.hits["workspace"] > 0
     sim = ArmSim(SimRobotConfig())
     target = sim.q_target.copy()
     target[5] = 10.0  # the wrist roll (it keeps the tool in its box), far past its limit
-    for _ in range(60):
-        sim.apply(RobotCommand(mode="joint_target", joint_target=target))
+    run(sim, RobotCommand(mode="joint_target", joint_target=target), 60)
     assert sim.q_target[5] == pytest.approx(sim.limits[5, 1])  # clamped, not followed
     assert sim.hits["joint_limit"] > 0 and sim.hits["velocity"] > 0  # and rate-limited
-    before = sim.hits["velocity"]
-    sim.apply(RobotCommand(mode="ee_delta", ee_delta=np.array([0.5, 0, 0, 0, 0, 0])))
-    assert sim.hits["velocity"] == before + 1  # a 50 cm step is clamped to max_ee_step_m
+    before = sim.hits["velocity"], sim.target_pos.copy()
+    run(sim, ee_velocity(-15.0, 0, 0, 0, 0, 0), 1)
+    assert sim.hits["velocity"] > before[0]  # 15 m/s is clamped to max_ee_speed_m_s
+    assert 0 < before[1][0] - sim.target_pos[0] <= 0.6 / 30 + 1e-9  # at most 0.6 m/s
 
 
 def test_ik_follows_deltas_in_several_directions():
     for direction in ([1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, -1], [-1, 0, 0]):
         sim = ArmSim(SimRobotConfig())
         start = sim.state(0).ee_pos
-        step = np.array(direction, dtype=float) * 0.004
-        run(sim, RobotCommand(mode="ee_delta", ee_delta=np.r_[step, 0, 0, 0]), 20)
+        speed = np.array(direction, dtype=float) * 0.12
+        run(sim, ee_velocity(*speed, 0, 0, 0), 20)
         for _ in range(15):  # let the servos settle on the last target
-            sim.apply(RobotCommand(mode="ee_delta"))
+            sim.apply(RobotCommand(mode="ee_velocity"))
             sim.step()
         moved = sim.state(0).ee_pos - start
-        wanted = step * 20
+        wanted = speed * 20 / 30
         # The servos lag a moving target, and letting go holds the arm where it is, so
         # it covers most of the way, in the commanded direction, and stops at its target.
         assert moved @ wanted / (np.linalg.norm(moved) * np.linalg.norm(wanted)) > 0.97
@@ -167,7 +212,7 @@ def test_an_external_mjcf_loads_from_a_path_with_names_from_config(tmp_path):
                                 ee_site="tool0", object_body="box"))  # fmt: skip
     assert sim.state(0).joint_names == joints
     start = sim.state(0).ee_pos
-    run(sim, RobotCommand(mode="ee_delta", ee_delta=np.array([0, 0, 0.004, 0, 0, 0])), 20)
+    run(sim, ee_velocity(0, 0, 0.12, 0, 0, 0), 20)
     assert sim.state(0).ee_pos[2] - start[2] > 0.04
     assert "box" in sim.scene()[1]
 
@@ -176,8 +221,7 @@ def test_joint_moves_that_leave_the_workspace_are_refused():
     sim = ArmSim(SimRobotConfig())
     target = sim.q_target.copy()
     target[0] = 2.5  # swing the waist round: the tool would leave its box
-    for _ in range(60):
-        sim.apply(RobotCommand(mode="joint_target", joint_target=target))
+    run(sim, RobotCommand(mode="joint_target", joint_target=target), 60)
     assert np.all(sim.target_pos >= sim.ws_min - 1e-9) and np.all(
         sim.target_pos <= sim.ws_max + 1e-9
     )

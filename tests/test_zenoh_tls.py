@@ -119,7 +119,7 @@ def commands_from(sm: SubMaster, src: str, n: int, pm: PubMaster, timeout: float
     got = 0
     deadline = time.monotonic() + timeout
     while got < n and time.monotonic() < deadline:
-        pm.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_delta"))
+        pm.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_velocity"))
         sm.update(timeout=0.05)
         got += sum(1 for _, _, m in sm.drain() if m.src == src)
     return got

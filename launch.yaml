@@ -58,7 +58,7 @@ camera_wrist:
 
 mapper:
   mode: cartesian-delta         # cartesian-delta | diff-drive | joint-delta
-  rate_hz: 30                   # = the robot's control rate
+  rate_hz: 30                   # least command rate (any: commands are velocities)
   pos_scale: 0.25               # m/s at full deflection; change live on mapper/params
   rot_scale: 1.0                # rad/s at full deflection
   smoothing: ema                # none | ema | moving-average

@@ -307,3 +307,26 @@ def test_without_lerobot_the_export_says_how_to_install(recorded, tmp_path):
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 1 and "pip install -e '.[lerobot]'" in out.stderr, out.stderr
+
+
+@pytest.mark.parametrize(("kind", "per_frame"), [("ee-velocity", 1.0), ("delta", 1.0 / FPS)])
+def test_velocity_commands_export_as_velocities_or_moves_per_frame(
+    recorded, tmp_path, kind, per_frame
+):
+    """--action ee-velocity is the command in force at each tick; --action delta the move
+    it makes over one dataset frame (velocity / fps), checked against the raw commands."""
+    out = tmp_path / kind
+    run = cli("export", "lerobot", str(recorded), "--out", str(out), "--repo-id", "t/v",
+              "--episodes", "2", "--action", kind)  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    ds = load(out)
+    src = source_streams(recorded / "episode_000002.mcap")
+    rows = expected(src)["rows"]
+    assert ds.meta.total_frames == len(rows)
+    moving = 0
+    for k, row in enumerate(rows):
+        in_force = max((c for c in src["command"] if c[0] <= row["t"]), key=lambda c: c[0])[1]
+        want = [*(np.array(in_force["ee_velocity"]) * per_frame), in_force["gripper"]]
+        assert np.allclose(ds.hf_dataset[k]["action"], want, atol=1e-6), (kind, k)
+        moving += any(in_force["ee_velocity"])
+    assert moving > len(rows) / 2  # the scripted operator moves most of the time

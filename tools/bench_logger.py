@@ -108,7 +108,7 @@ def feeder(config: str, sets: list[str], conn) -> None:
                 joint_pos=np.full(6, tick * 1e-3), joint_vel=np.zeros(6), ee_pos=np.zeros(3),
                 ee_quat=np.array([1.0, 0, 0, 0]), gripper=0.5,
             ))  # fmt: skip
-            pm.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_delta", stamp_ns=now))
+            pm.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_velocity", stamp_ns=now))
             pm.send(
                 topics.input_topic("bench"),
                 InputState(device="bench", axes={"x": 0.5}, stamp_ns=now),
@@ -146,7 +146,7 @@ def tutorial_recorder(
                     cam, data=frames[i], compression="gzip", compression_opts=9
                 )
             actions = group.create_group("actions")
-            actions.create_dataset("ee_delta", data=np.zeros(6))
+            actions.create_dataset("ee_velocity", data=np.zeros(6))
             actions.create_dataset("gripper", data=np.array([0.5]))
             feedback = group.create_group("feedback")
             feedback.attrs["joint_pos"] = np.zeros(6)

@@ -100,7 +100,19 @@ def write_report(path: Path, out: Path, columns: int = 6) -> Path:
     for title, source, fields in (
         ("robot state", state, ("ee_pos", "gripper", "base_pose")),
         ("joint positions (rad)", state, ("joint_pos",)),
-        ("command", command, ("ee_delta", "gripper", "base_velocity", "joint_delta")),
+        # velocities, or per-tick deltas in recordings of message set 3 and before
+        (
+            "command",
+            command,
+            (
+                "ee_velocity",
+                "ee_delta",
+                "gripper",
+                "base_velocity",
+                "joint_velocity",
+                "joint_delta",
+            ),
+        ),  # fmt: skip
     ):
         lines = []
         for field in fields:

@@ -14,8 +14,13 @@ Features:
   named after the robot's joints;
 - observation.ee_pose: end-effector [x, y, z, qw, qx, qy, qz] (arms);
 - action: the command in the robot's action space, named. Cartesian rigs: the joint target
-  the driver servoed to (`--action joint-target`, the default) or the Cartesian delta and
-  gripper (`--action delta`).
+  the driver servoed to (`--action joint-target`, the default), the end-effector move per
+  dataset frame and gripper (`--action delta`), or the end-effector velocity and gripper
+  (`--action ee-velocity`).
+Recordings of both command forms are read: velocities (RobotCommand v3, message set 4 and
+later) and per-control-tick deltas (ee_delta, joint_delta: message set 3 and before).
+`--action delta` is velocity x 1 / fps for the first and the recorded delta for the second,
+the same thing when the rig's control rate was the dataset's fps (30 Hz by default).
 The task comes from each episode's metadata; the success label, the source MCAP file and
 the resampling figures of every episode are in meta/teledemo_episodes.jsonl.
 """
@@ -46,7 +51,8 @@ from teledemo.tools import lerobot_adapter, resample
 SIDECAR = Path("meta") / "teledemo_episodes.jsonl"
 STATE_TOPIC = mcap_topic(topics.ROBOT_STATE)
 COMMAND_TOPIC = mcap_topic(topics.ROBOT_COMMAND)
-ARM_ACTION_KINDS = ("joint-target", "delta")
+ARM_ACTION_KINDS = ("joint-target", "delta", "ee-velocity")
+CARTESIAN_MODES = ("ee_velocity", "ee_delta")  # ee_delta: per-tick, message set 3 and before
 
 
 class ExportError(Exception):
@@ -193,11 +199,13 @@ def read_streams(path: Path, meta: dict[str, str]) -> Streams:
         vels = [r[1].get("base_velocity") or [0.0, 0.0] for r in states]
         state["base_velocity"] = np.array(vels, dtype=float)
     command = {
-        "ee_delta": column(commands, "ee_delta", [0.0] * 6),
         "gripper": column(commands, "gripper", 0.0),
         "base_velocity": column(commands, "base_velocity", [0.0, 0.0]),
     }
-    for key in ("joint_delta", "joint_target"):
+    for key in CARTESIAN_MODES:  # a file holds one form or the other
+        if any(key in r[1] for r in commands):
+            command[key] = column(commands, key, [0.0] * 6)
+    for key in ("joint_velocity", "joint_delta", "joint_target"):
         rows = [r[1].get(key) or [] for r in commands]
         if n and all(len(v) == n for v in rows):
             command[key] = np.array(rows, dtype=float)
@@ -230,7 +238,7 @@ def layout_for(streams: Streams, action_kind: str) -> Layout:
     if not state_names:
         raise ExportError("the robot state has no joints and no base pose: nothing to export")
     mode = streams.mode
-    if mode == "ee_delta":
+    if mode in CARTESIAN_MODES:
         kind = action_kind if action_kind != "auto" else "joint-target"
         if kind == "joint-target" and "joint_target" not in streams.state:
             if action_kind == "joint-target":
@@ -239,13 +247,21 @@ def layout_for(streams: Streams, action_kind: str) -> Layout:
                     "/robot/state (recorded before schema 3); use --action delta"
                 )
             kind = "delta"
+        if kind == "ee-velocity" and mode == "ee_delta":
+            raise ExportError(
+                "--action ee-velocity: this recording's commands are per-tick deltas "
+                "(ee_delta, message set 3 and before) made at a rate it does not record; "
+                "use --action delta or joint-target"
+            )
         if kind == "joint-target":
             action_names = [*names, "gripper"]
+        elif kind == "ee-velocity":
+            action_names = ["vx", "vy", "vz", "wx", "wy", "wz", "gripper"]
         else:
             action_names = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
     elif mode == "base_velocity":
         kind, action_names = "base-velocity", ["v", "w"]
-    elif mode in ("joint_delta", "joint_target"):
+    elif mode in ("joint_velocity", "joint_delta", "joint_target"):
         kind = mode.replace("_", "-")
         if mode not in streams.command:
             raise ExportError(f"the {mode} commands do not have one value per joint")
@@ -331,8 +347,11 @@ def plan_episode(
     if layout.action_kind == "joint-target":
         target = s["joint_target"][resample.latest(st, t)]
         action = np.hstack([target, c["gripper"][now][:, None]])
-    elif layout.action_kind == "delta":
-        action = np.hstack([c["ee_delta"][now], c["gripper"][now][:, None]])
+    elif layout.action_kind == "delta":  # the move over one dataset frame
+        move = c["ee_velocity"][now] / fps if "ee_velocity" in c else c["ee_delta"][now]
+        action = np.hstack([move, c["gripper"][now][:, None]])
+    elif layout.action_kind == "ee-velocity":
+        action = np.hstack([c["ee_velocity"][now], c["gripper"][now][:, None]])
     elif layout.action_kind == "base-velocity":
         action = c["base_velocity"][now]
     else:
@@ -457,7 +476,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--action", choices=["auto", *ARM_ACTION_KINDS], default="auto",
-        help="Cartesian rigs: joint-target (default) or delta (dx..dyaw, gripper)",
+        help="Cartesian rigs: joint-target (default), delta (dx..dyaw per frame, gripper) "
+        "or ee-velocity (vx..wz, gripper)",
     )  # fmt: skip
     p.add_argument(
         "--on-gap", choices=["drop", "hold", "fail"], default="drop",

@@ -1,0 +1,115 @@
+"""Recordings made before commands became velocities still inspect and export.
+
+fixtures/episode_schema3.mcap was recorded by the real rig of message set 3 (RobotCommand
+v2: per-tick ee_delta); fixtures/episode_schema3.launch.yaml is the rig that made it. The
+exports are loaded with LeRobot's own LeRobotDataset and compared with the raw MCAP.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the datasets are local: never ask the hub
+FIXTURE = Path(__file__).resolve().parent / "fixtures" / "episode_schema3.mcap"
+JOINTS = ["waist", "shoulder", "elbow", "forearm_roll", "wrist_pitch", "wrist_roll"]
+
+
+def cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "teledemo.tools.cli", *args],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+
+
+@pytest.fixture
+def data(tmp_path) -> Path:
+    """A data folder holding a copy of the fixture (inspect writes its report beside it)."""
+    folder = tmp_path / "data"
+    folder.mkdir()
+    shutil.copy(FIXTURE, folder / "episode_000000.mcap")
+    return folder
+
+
+def raw(topic: str) -> list[dict]:
+    with open(FIXTURE, "rb") as f:
+        return [json.loads(m.data) for _s, _c, m in make_reader(f).iter_messages(topics=[topic])]
+
+
+def load(root: Path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset("test/old", root=root)
+
+
+def actions(ds) -> np.ndarray:
+    return np.array([np.asarray(ds[i]["action"]) for i in range(len(ds))])
+
+
+def test_the_fixture_is_what_it_says():
+    meta = {}
+    with open(FIXTURE, "rb") as f:
+        meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    assert meta["episode"]["schema_version"] == "3"
+    commands = raw("/robot/command")
+    assert {c["mode"] for c in commands} == {"ee_delta"} and "ee_velocity" not in commands[0]
+    assert sum(any(c["ee_delta"]) for c in commands) > 30
+    assert raw("/robot/state") and json.loads(meta["episode"]["cameras"])["front"]["width"] == 160
+
+
+def test_an_old_recording_inspects_with_its_report(data):
+    out = cli("inspect", str(data / "episode_000000.mcap"), "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert report["topics"]["/robot/command"]["count"] == len(raw("/robot/command"))
+    assert report["cameras"] == ["/camera/front"]
+    png = data / "episode_000000.report.png"
+    assert png.exists() and png.stat().st_size > 10_000
+
+
+def test_an_old_recording_exports_its_joint_targets_by_default(data, tmp_path):
+    out = cli(
+        "export", "lerobot", str(data), "--out", str(tmp_path / "ds"), "--repo-id", "test/old"
+    )
+    assert out.returncode == 0, out.stderr
+    ds = load(tmp_path / "ds")
+    assert ds.meta.total_episodes == 1 and ds.meta.fps == 10  # the camera's rate
+    assert ds.meta.features["action"]["names"] == [*JOINTS, "gripper"]
+    assert len(ds) >= 20  # 2.4 s at 10 fps
+    targets = np.array([s["joint_target"] for s in raw("/robot/state")], dtype=np.float32)
+    for row in actions(ds):  # each is a joint target the driver really servoed to
+        assert np.abs(targets - row[:6]).max(axis=1).min() < 1e-6
+    assert ds[0]["observation.images.front"].shape[-2:] == (120, 160)
+
+
+def test_an_old_recording_exports_its_recorded_deltas(data, tmp_path):
+    out = cli("export", "lerobot", str(data), "--out", str(tmp_path / "ds"), "--repo-id",
+              "test/old", "--action", "delta")  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    ds = load(tmp_path / "ds")
+    assert ds.meta.features["action"]["names"] == [
+        "dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper",
+    ]  # fmt: skip
+    recorded = np.array([[*c["ee_delta"], c["gripper"]] for c in raw("/robot/command")])
+    rows = actions(ds)
+    for row in rows:  # each is one recorded command, as it was: metres per control tick
+        assert np.abs(recorded - row).max(axis=1).min() < 1e-6
+    assert np.abs(rows[:, :3]).max() > 0.002  # and the arm was moving
+    sidecar = (tmp_path / "ds" / "meta" / "teledemo_episodes.jsonl").read_text().splitlines()
+    assert json.loads(sidecar[0])["action"] == "delta"
+
+
+def test_an_old_recording_has_no_velocities_to_export(data, tmp_path):
+    out = cli("export", "lerobot", str(data), "--out", str(tmp_path / "ds"), "--repo-id",
+              "test/old", "--action", "ee-velocity")  # fmt: skip
+    assert out.returncode == 1
+    assert "per-tick deltas" in out.stderr and "--action delta" in out.stderr
+    assert not (tmp_path / "ds").exists()

@@ -98,6 +98,27 @@ def test_watchdog_holds_when_commands_stop(zenoh_loopback, prefix):
         rig.close()
 
 
+def test_a_command_holds_once_its_valid_for_s_has_passed(zenoh_loopback, prefix):
+    """One command at 0.3 m/s, valid for 0.1 s, then silence: the arm moves for 0.1 s
+    (3 cm), not for the 0.2 s command timeout (6 cm), and then holds."""
+    rig = Rig(zenoh_loopback, prefix, "sim_robot.command_timeout_s=0.2")
+    try:
+        rig.wait(1.0)
+        start = rig.ee
+        trips = rig.status.limit_hits.get("watchdog", 0)
+        rig.pm.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_velocity", valid_for_s=0.1,
+                    ee_velocity=np.array([0, 0, 0.3, 0, 0, 0])))  # fmt: skip
+        deadline = time.monotonic() + 3.0
+        while rig.status.limit_hits.get("watchdog", 0) == trips:
+            assert time.monotonic() < deadline, "it never held"
+            rig.sm.update(timeout=0.02)
+        rig.wait(0.5)
+        moved = rig.ee[2] - start[2]
+        assert 0.01 < moved < 0.045, moved
+    finally:
+        rig.close()
+
+
 def test_estop_freezes_until_cleared(zenoh_loopback, prefix):
     rig = Rig(zenoh_loopback, prefix)
     try:

@@ -1,6 +1,6 @@
 """teledemo bench distributed: the rig's latencies across two machines, against one host.
 
-Two "machines" are two Linux network namespaces on this box, joined by a veth pair
+Two "machines" are two Linux network namespaces on one machine, joined by a veth pair
 (tools/netns.py; needs root and iproute2), with Zenoh's default config (peer mode,
 multicast scouting) and no other route. A small real rig (logger, sim_robot,
 camera_front at 640x480 JPEG 30 Hz, mapper, the scripted operator; no monitor, no
@@ -30,8 +30,8 @@ command it applied):
   input -> robot receives it  input stamp to sim_robot receiving that command (input ->
                               mapper -> sim_robot; the second hop crosses the veth).
 
-The namespaces share this box's clock, so the stamps compare with no clock offset; the
-two namespaces also share its 2 (or so) cores, so this measures the network stack and
+The namespaces share the machine's clock, so the stamps compare with no clock offset; the
+two namespaces also share its cores, so this measures the network stack and
 Zenoh across a link, not a wire. Run as root.
 """
 
@@ -41,7 +41,6 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 import shutil
 import signal
 import subprocess
@@ -53,7 +52,14 @@ from pathlib import Path
 import yaml
 from mcap.reader import make_reader
 
-from teledemo.common.config import ConfigError, load_launch
+from teledemo.bench.common import (
+    MOTION_S,
+    BenchError,
+    Progress,
+    command_latencies,
+    percentiles,
+)
+from teledemo.common.config import load_launch
 from teledemo.tools.netns import NetnsError, NetnsPair
 
 SETUPS = ("one_host", "two_machines")
@@ -71,14 +77,7 @@ METRICS = {
 }
 
 
-def add_arguments(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "distributed",
-        help="camera-to-logger and input-to-robot latency across two network namespaces "
-        "vs one host (root)",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("config", nargs="?", default="launch.yaml", help="launch file to start from")
     p.add_argument("--episodes", type=int, default=1, help="episodes per run (default 1)")
     p.add_argument(
@@ -91,7 +90,6 @@ def add_arguments(sub: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--data", help="keep the episodes and logs here (default: a temporary folder)")
-    p.add_argument("--json", help="also write the figures to this JSON file")
 
 
 def launch_file(config: str, sets: list[str], episodes: int, hold_s: float, split: bool) -> dict:
@@ -144,7 +142,7 @@ def run_setup(pair: NetnsPair, setup: str, cfg: Path, data: Path, args) -> tuple
         side = 1 if setup == "two_machines" else 0  # where the camera runs
         with open(data / "listener.log", "w") as log:
             listener = subprocess.Popen(
-                pair.cmd(side, [sys.executable, "-m", "teledemo.tools.bench_distributed",
+                pair.cmd(side, [sys.executable, "-m", "teledemo.bench.distributed",
                                 "listen", str(cfg), str(data / LISTENED)]),
                 stdout=log, stderr=subprocess.STDOUT, env=env,
             )  # fmt: skip
@@ -164,26 +162,22 @@ def run_setup(pair: NetnsPair, setup: str, cfg: Path, data: Path, args) -> tuple
         procs.insert(0, launcher)
         t0 = time.monotonic()
         limit = 90 + args.episodes * (args.episode_s + 60)
-        saved = -1
+        bar = Progress(f"bench distributed, {label}", args.episodes, "episodes saved")
         while launcher.poll() is None:
-            n = len(list(data.glob("episode_*.mcap")))
             elapsed = time.monotonic() - t0
-            if n != saved or int(elapsed) % 10 == 0:
-                saved = n
-                sys.stderr.write(
-                    f"\rbench: {label}: {n}/{args.episodes} episode(s) saved, {elapsed:.0f} s  "
-                )
-                sys.stderr.flush()
+            bar.update(len(list(data.glob("episode_*.mcap"))), f"{elapsed:.0f} s")
             if elapsed > limit:
-                sys.stderr.write(f"\nbench: {label}: no end after {limit:.0f} s, stopping\n")
+                bar.close()
+                sys.stderr.write(f"bench: {label}: no end after {limit:.0f} s, stopping\n")
                 _stop(launcher, signal.SIGINT, 60)
                 break
             time.sleep(1.0)
         rc = launcher.wait()
-        sys.stderr.write(
-            f"\rbench: {label}: {len(list(data.glob('episode_*.mcap')))}/{args.episodes} "
-            f"episode(s) saved, {time.monotonic() - t0:.0f} s, launcher exit {rc}\n"
+        bar.update(
+            len(list(data.glob("episode_*.mcap"))),
+            f"{time.monotonic() - t0:.0f} s, launcher exit {rc}",
         )
+        bar.close()
         return rc, log_path
     finally:
         for proc in procs:
@@ -200,7 +194,6 @@ def episode_latencies(path: Path, listened: dict[int, int]) -> dict[str, list[in
     """Nanosecond samples of every metric in one recorded episode; listened: when the
     listener by the camera received each frame, by its stamp."""
     from teledemo.schemas import RobotCommand, RobotState, topics
-    from teledemo.tools.bench import command_latencies
 
     out: dict[str, list[int]] = {k: [] for k in METRICS}
     commands = []  # (topic, recv_ns, msg), as command_latencies takes them
@@ -260,34 +253,16 @@ def listen(config: str, out: Path) -> int:
     return 0
 
 
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
-
-
-def run(args: argparse.Namespace) -> int:
-    from teledemo.tools.bench import MOTION_S, _percentiles
-
+def run(args: argparse.Namespace) -> tuple[int, dict]:
     if args.episodes < 1 or args.rounds < 1:
-        print("error: --episodes and --rounds: at least 1", file=sys.stderr)
-        return 2
+        raise BenchError("--episodes and --rounds: at least 1")
     hold = max(0.3, args.episode_s - MOTION_S)
-    try:
-        rigs = {s: launch_file(args.config, args.set, args.episodes, hold, s == "two_machines")
-                for s in SETUPS}  # fmt: skip
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    rigs = {s: launch_file(args.config, args.set, args.episodes, hold, s == "two_machines")
+            for s in SETUPS}  # fmt: skip
     try:
         pair = NetnsPair(f"tdbench{os.getpid() % 100000}")
     except NetnsError as exc:
-        print(f"error: bench distributed needs two network namespaces: {exc}", file=sys.stderr)
-        return 2
+        raise BenchError(f"bench distributed needs two network namespaces: {exc}") from None
     samples: dict[str, dict[str, list[int]]] = {s: {k: [] for k in METRICS} for s in SETUPS}
     episodes: dict[str, list[dict]] = {s: [] for s in SETUPS}
     loads: dict[str, list[tuple[float, float]]] = {s: [] for s in SETUPS}
@@ -319,7 +294,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         pair.close()
     wall = time.monotonic() - t0
-    figures = {s: {k: _percentiles(v) for k, v in samples[s].items()} for s in SETUPS}
+    figures = {s: {k: percentiles(v) for k, v in samples[s].items()} for s in SETUPS}
     ratios = {
         k: {q: figures["two_machines"][k][q] / figures["one_host"][k][q] for q in ("p50_ms", "p99_ms")}
         for k in METRICS
@@ -327,9 +302,6 @@ def run(args: argparse.Namespace) -> int:
         and figures["one_host"][k]["p50_ms"] > MIN_RATIO_MS
     }  # fmt: skip
     result = {
-        "date": time.strftime("%Y-%m-%d"),
-        "machine": f"{os.cpu_count()} cores, {cpu_model()}, {platform.machine()}, "
-        f"Python {platform.python_version()}",
         "episodes_per_setup": args.episodes * args.rounds,
         "episode_s": args.episode_s,
         "rounds": args.rounds,
@@ -361,19 +333,17 @@ def run(args: argparse.Namespace) -> int:
     print("load average (1 min) before/after each run: " + "; ".join(
         f"{SETUP_LABEL[s]} " + ", ".join(f"{a:.1f}/{b:.1f}" for a, b in loads[s]) for s in SETUPS
     ))  # fmt: skip
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2))
     if not args.data:
         # keep the logs of a failed run for a look; the episodes are not needed
         if not failed:
             shutil.rmtree(work, ignore_errors=True)
     if failed:
         print(f"error: some runs failed: {'; '.join(failed)}", file=sys.stderr)
-        return 1
-    return 0
+        return 1, result
+    return 0, result
 
 
 if __name__ == "__main__":
     if len(sys.argv) == 4 and sys.argv[1] == "listen":
         sys.exit(listen(sys.argv[2], Path(sys.argv[3])))
-    sys.exit("usage: python -m teledemo.tools.bench_distributed listen CONFIG OUT.json")
+    sys.exit("usage: python -m teledemo.bench.distributed listen CONFIG OUT.json")

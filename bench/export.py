@@ -11,9 +11,6 @@ duration at most 1.0, so the export keeps up with recording.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -22,16 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
-from teledemo.tools import bench_logger
+from teledemo.bench import logger as bench_logger
+from teledemo.bench.common import BenchError
 from teledemo.tools.export_lerobot import read_metadata
 
 CODECS = ("h264", "libsvtav1")
 
 
-def add_arguments(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "export", help="export time / episode duration per codec; LeRobot's recorder as baseline"
-    )
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "config", nargs="?", default="launch.yaml", help="launch file (its zenoh: section)"
     )
@@ -41,7 +36,6 @@ def add_arguments(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episode-s", type=float, default=20.0, help="seconds each (default 20)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--data", help="where episodes and datasets go (default: a temporary folder)")
-    p.add_argument("--json", help="also write the figures to this JSON file")
     p.add_argument("--no-baseline", action="store_true", help="skip LeRobot's recording path")
 
 
@@ -96,7 +90,7 @@ def lerobot_record_baseline(path: Path, root: Path) -> float:
     return time.perf_counter() - t0
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> tuple[int, dict]:
     data = Path(args.data or tempfile.mkdtemp(prefix="teledemo-bench-export-"))
     episodes = data / "episodes"
     episodes.mkdir(parents=True, exist_ok=True)
@@ -104,8 +98,6 @@ def run(args: argparse.Namespace) -> int:
     durations = [float(read_metadata(path)["duration_s"]) for path in rec.files]
     total_s = sum(durations)
     result: dict = {
-        "date": time.strftime("%Y-%m-%d"),
-        "machine": f"{os.cpu_count()} cores, {platform.machine()}, Python {platform.python_version()}",
         "episodes": len(rec.files),
         "episode_s": round(total_s, 2),
         "cameras": len(bench_logger.CAMERAS),
@@ -123,8 +115,7 @@ def run(args: argparse.Namespace) -> int:
         )  # fmt: skip
         wall = time.perf_counter() - t0
         if run_.returncode != 0:
-            print(f"error: export with {codec} failed:\n{run_.stderr[-2000:]}", file=sys.stderr)
-            return 1
+            raise BenchError(f"export with {codec} failed:\n{run_.stderr[-2000:]}", code=1)
         result["export"][codec] = {
             "wall_s": round(wall, 2),
             "ratio_to_duration": round(wall / total_s, 3),
@@ -137,6 +128,4 @@ def run(args: argparse.Namespace) -> int:
         result["baseline_ratio_to_duration"] = round(base / durations[0], 3)
         print(f"baseline, LeRobot's recorder (add_frame + save_episode, lerobot-record defaults): "
               f"{base:.1f} s for a {durations[0]:.1f} s episode: {base / durations[0]:.2f}x")  # fmt: skip
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2))
-    return 0
+    return 0, result

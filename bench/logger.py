@@ -18,10 +18,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import multiprocessing
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -30,7 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from teledemo.common.config import ConfigError, load_launch
+from teledemo.bench.common import Progress
+from teledemo.common.config import load_launch
 from teledemo.common.node import open_bus
 
 CAMERAS = ("front", "wrist", "top")
@@ -38,10 +37,7 @@ FEED_HZ = 100.0
 CAMERA_HZ = 30.0
 
 
-def add_arguments(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "logger", help="logger CPU, frames lost, bytes/s, stop-to-start; HDF5 baseline"
-    )
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "config", nargs="?", default="launch.yaml", help="launch file (its zenoh: section)"
     )
@@ -53,7 +49,6 @@ def add_arguments(sub: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--data", help="where episodes go (default: a temporary folder)")
-    p.add_argument("--json", help="also write the figures to this JSON file")
 
 
 def render_frames(per_camera: int = 30) -> dict[str, list[bytes]]:
@@ -208,6 +203,7 @@ def record(config: str, sets: list[str], data: Path, episodes: int, episode_s: f
                         return recv, msg.episode_index
         raise RuntimeError(f"no {state!r} status from the logger in {timeout} s")
 
+    bar = Progress("bench logger", episodes, "episodes")
     try:
         if parent.recv() != "ready":
             raise RuntimeError("the feeder did not start")
@@ -219,8 +215,7 @@ def record(config: str, sets: list[str], data: Path, episodes: int, episode_s: f
         pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start", task="bench"))
         _, index = wait_for("recording")
         for i in range(episodes):
-            sys.stderr.write(f"\rbench logger: episode {i + 1}/{episodes}")
-            sys.stderr.flush()
+            bar.update(i, f"recording episode {i + 1}")
             t0 = time.monotonic()
             parent.send(episode_s)
             sent.append(parent.recv())
@@ -236,8 +231,9 @@ def record(config: str, sets: list[str], data: Path, episodes: int, episode_s: f
                 raise RuntimeError(f"the logger did not save {episodes} episodes")
             time.sleep(0.05)
         cpu_s = _cpu_s(logger.pid) - cpu0
+        bar.update(episodes, "saved")
     finally:
-        sys.stderr.write("\n")
+        bar.close()
         parent.send(None)
         feed.join(timeout=10)
         logger.terminate()
@@ -250,17 +246,13 @@ def record(config: str, sets: list[str], data: Path, episodes: int, episode_s: f
     )
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> tuple[int, dict]:
     import cv2
     from mcap.reader import make_reader
 
     from teledemo.schemas.recorded import image_jpeg
 
-    try:
-        load_launch(args.config, args.set)  # a bad file fails here, with its name
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    load_launch(args.config, args.set)  # a bad file fails here, with its name
     data = Path(args.data or tempfile.mkdtemp(prefix="teledemo-bench-logger-"))
     data.mkdir(parents=True, exist_ok=True)
     rec = record(args.config, args.set, data, args.episodes, args.episode_s)
@@ -296,8 +288,6 @@ def run(args: argparse.Namespace) -> int:
     baseline_s = tutorial_recorder(data / "baseline_episode_0.h5", 0, base_images, first_stamps)
     baseline_per_tick_ms = 1000 * baseline_s / n_base
     result = {
-        "date": time.strftime("%Y-%m-%d"),
-        "machine": f"{os.cpu_count()} cores, {platform.machine()}, Python {platform.python_version()}",
         "episodes": len(files),
         "recorded_s": round(recorded_s, 2),
         "camera_frames_published": published,
@@ -323,6 +313,4 @@ def run(args: argparse.Namespace) -> int:
     print(f"baseline (tutorial HDF5 recorder, gzip-9): {baseline_per_tick_ms:.1f} ms per tick, "
           f"{result['baseline_hdf5_bytes_per_tick'] / 1e3:.0f} kB per tick; "
           f"write cost ratio baseline/ours: {result['write_cost_ratio_baseline_over_ours']}x")  # fmt: skip
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2))
-    return 0 if lost == 0 else 1
+    return (0 if lost == 0 else 1), result

@@ -1,5 +1,6 @@
-"""teledemo bench rig: run the default rig headless and measure what matters for data.
+"""teledemo bench rig, cameras and input-latency: the rig's own processes, measured.
 
+rig: run the default rig headless and measure what matters for data.
 It launches `teledemo launch` with the scripted operator for N episodes of about
 `--episode-s` seconds each, listens on the bus, then reports:
 - the recorded frame ratio per camera: frames captured between the episode's start and
@@ -11,6 +12,14 @@ It launches `teledemo launch` with the scripted operator for N episodes of about
 - a baseline in the same run: the same episode's frames written the way a typical
   tutorial recorder does it (`bench logger`'s HDF5 recorder: one group per frame, gzip-9
   images, all at stop).
+
+cameras: sim_robot and one camera process per MJCF camera (640x480, 30 Hz): render rate,
+CPU per camera process, the robot loop's jitter and real-time factor; baseline, one camera
+with MuJoCo's default rendering (shadows, reflections, 4x MSAA): CPU per frame.
+
+input-latency: real input (a gamepad read from a FIFO), mapper and sim_robot processes;
+the bench writes evdev reports and times each from the write to the input state, the
+mapper's command, and sim_robot receiving it: p50, p99, max.
 """
 
 from __future__ import annotations
@@ -18,7 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import struct
 import subprocess
 import sys
@@ -32,19 +40,16 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
+from teledemo.bench import logger as bench_logger
+from teledemo.bench.common import MOTION_S, BenchError, Progress, command_latencies, percentiles
 from teledemo.common.bus import SubMaster
-from teledemo.common.config import ConfigError, LaunchConfig, load_launch
+from teledemo.common.config import LaunchConfig, load_launch
 from teledemo.common.node import open_bus
 from teledemo.schemas import EpisodeControl, EpisodeStatus, topics
 from teledemo.schemas.recorded import IMAGE_SCHEMA
-from teledemo.tools import bench_distributed, bench_export, bench_logger
-
-MOTION_S = 2.6  # the scripted reach-grasp-lift before its hold, measured on this rig
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    sub = parser.add_subparsers(dest="bench", required=True, metavar="BENCH")
-    rig = sub.add_parser("rig", help="the default rig: frame ratio, CPU, wait between episodes")
+def add_rig_arguments(rig: argparse.ArgumentParser) -> None:
     rig.add_argument("config", nargs="?", default="launch.yaml", help="launch file")
     rig.add_argument("--episodes", type=int, default=3, help="episodes to record (default 3)")
     rig.add_argument(
@@ -52,28 +57,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     rig.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     rig.add_argument("--data", help="where episodes go (default: a temporary folder)")
-    rig.add_argument("--json", help="also write the figures to this JSON file")
     rig.add_argument("--no-baseline", action="store_true", help="skip the HDF5 baseline")
-    cams = sub.add_parser(
-        "cameras", help="sim camera render rate and CPU with the robot loop; jitter p99"
-    )
+
+
+def add_cameras_arguments(cams: argparse.ArgumentParser) -> None:
     cams.add_argument("config", nargs="?", default="launch.yaml", help="launch file")
     cams.add_argument("--cameras", default="front,wrist,top", help="MJCF cameras, one process each")
     cams.add_argument("--seconds", type=float, default=20.0)
     cams.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    cams.add_argument("--json", help="also write the figures to this JSON file")
-    bench_logger.add_arguments(sub)
-    bench_export.add_arguments(sub)
-    bench_distributed.add_arguments(sub)
-    lat = sub.add_parser(
-        "input-latency",
-        help="gamepad event (FIFO write) to mapper command and to sim_robot: p50, p99",
-    )
+
+
+def add_input_latency_arguments(lat: argparse.ArgumentParser) -> None:
     lat.add_argument("config", nargs="?", default="launch.yaml", help="launch file")
     lat.add_argument("--events", type=int, default=2000, help="gamepad reports (default 2000)")
     lat.add_argument("--rate", type=float, default=100.0, help="reports a second (default 100)")
     lat.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    lat.add_argument("--json", help="also write the figures to this JSON file")
 
 
 class Bystander:
@@ -139,24 +137,8 @@ def hdf5_baseline(frames: dict[str, list[bytes]], stamps: dict[str, list[int]], 
     return bench_logger.tutorial_recorder(out, 0, images, stamps[first])
 
 
-def run(args: argparse.Namespace) -> int:
-    runners = {
-        "rig": run_rig,
-        "input-latency": run_input_latency,
-        "cameras": run_cameras,
-        "logger": bench_logger.run,
-        "export": bench_export.run,
-        "distributed": bench_distributed.run,
-    }
-    return runners[args.bench](args)
-
-
-def run_rig(args: argparse.Namespace) -> int:
-    try:
-        launch = load_launch(args.config, args.set)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+def run_rig(args: argparse.Namespace) -> tuple[int, dict]:
+    launch = load_launch(args.config, args.set)
     data = Path(args.data or tempfile.mkdtemp(prefix="teledemo-bench-"))
     data.mkdir(parents=True, exist_ok=True)
     hold = max(0.3, args.episode_s - MOTION_S)
@@ -179,8 +161,7 @@ def run_rig(args: argparse.Namespace) -> int:
     watcher.close()
     sys.stderr.write("\n")
     if os.waitstatus_to_exitcode(status) != 0:
-        print(f"error: the rig failed, see {log_path}", file=sys.stderr)
-        return 1
+        raise BenchError(f"the rig failed, see {log_path}", code=1)
     cpu_s = usage.ru_utime + usage.ru_stime
 
     camera_rates = {
@@ -221,8 +202,6 @@ def run_rig(args: argparse.Namespace) -> int:
     all_ratios = [r for ep in per_episode for r in ep["frame_ratio"].values()]
     per_state_all = [r for ep in per_episode for r in ep["frames_per_sim_state"].values()]
     result = {
-        "date": time.strftime("%Y-%m-%d"),
-        "machine": f"{os.cpu_count()} cores, {platform.machine()}, Python {platform.python_version()}",
         "episodes": per_episode,
         "frame_ratio_min": min(all_ratios) if all_ratios else 0.0,
         "frame_ratio_mean": float(np.mean(all_ratios)) if all_ratios else 0.0,
@@ -265,9 +244,7 @@ def run_rig(args: argparse.Namespace) -> int:
         print(f"baseline (HDF5, group per frame, gzip-9), first episode: {baseline_s:.1f} s "
               f"({baseline_s_per_episode_s:.2f}x its duration); ours is "
               f"{result['stop_wait_ratio_to_baseline']:.5f}x that")  # fmt: skip
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2))
-    return 0
+    return 0, result
 
 
 def answer_delays(
@@ -287,44 +264,7 @@ def answer_delays(
     return out, unseen
 
 
-def _percentiles(values_ns: list[int]) -> dict[str, float]:
-    ms = np.array(values_ns, dtype=float) / 1e6
-    if ms.size == 0:
-        return {"n": 0}
-    return {
-        "n": int(ms.size),
-        "p50_ms": float(np.percentile(ms, 50)),
-        "p99_ms": float(np.percentile(ms, 99)),
-        "max_ms": float(ms.max()),
-    }
-
-
-def command_latencies(messages, origin: dict[int, int]) -> tuple[list[int], list[int], list[int]]:
-    """Nanoseconds from the origin of each input state (origin: its stamp_ns -> t0) to the
-    first RobotCommand made from it: (the command's stamp, its receive time in
-    `messages`); and to the first RobotState that reports it applied (when the robot
-    received it). messages: (topic, recv_ns, msg), as SubMaster.drain() gives them."""
-    from teledemo.schemas import RobotCommand, RobotState
-
-    to_command, to_receiver, to_robot = [], [], []
-    seen_robot: set[int] = set()
-    seen_command: set[int] = set()
-    for _topic, recv_ns, msg in messages:
-        if isinstance(msg, RobotCommand) and msg.input_stamp_ns in origin:
-            if msg.input_stamp_ns in seen_command:
-                continue  # the same input mapped again on the keepalive tick
-            seen_command.add(msg.input_stamp_ns)
-            t0 = origin[msg.input_stamp_ns]
-            to_command.append(msg.stamp_ns - t0)
-            to_receiver.append(recv_ns - t0)
-        elif isinstance(msg, RobotState) and msg.command_input_stamp_ns in origin:
-            if msg.command_input_stamp_ns not in seen_robot:  # each command once
-                seen_robot.add(msg.command_input_stamp_ns)
-                to_robot.append(msg.command_recv_ns - origin[msg.command_input_stamp_ns])
-    return to_command, to_receiver, to_robot
-
-
-def run_input_latency(args: argparse.Namespace) -> int:
+def run_input_latency(args: argparse.Namespace) -> tuple[int, dict]:
     """Real processes (input with a gamepad on a FIFO, mapper, sim_robot) on the rig's
     bus; the bench writes evdev reports and times them through to the robot."""
     from teledemo.common.rate import Ratekeeper
@@ -332,13 +272,8 @@ def run_input_latency(args: argparse.Namespace) -> int:
     from teledemo.schemas import InputState
 
     if not 0 < args.events <= 20000:
-        print("error: --events: 1 to 20000 (each report has a stick value of its own)")
-        return 2
-    try:
-        launch = load_launch(args.config, args.set)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        raise BenchError("--events: 1 to 20000 (each report has a stick value of its own)")
+    launch = load_launch(args.config, args.set)
     work = Path(tempfile.mkdtemp(prefix="teledemo-latency-"))
     fifo = work / "event0"
     os.mkfifo(fifo)
@@ -366,8 +301,7 @@ def run_input_latency(args: argparse.Namespace) -> int:
                 fd = os.open(fifo, os.O_WRONLY | os.O_NONBLOCK)
             except OSError:
                 if time.monotonic() > deadline or any(p.poll() is not None for p in procs):
-                    print("error: the input process did not open the gamepad", file=sys.stderr)
-                    return 1
+                    raise BenchError("the input process did not open the gamepad", code=1) from None
                 time.sleep(0.05)
         os.set_blocking(fd, True)
 
@@ -384,16 +318,17 @@ def run_input_latency(args: argparse.Namespace) -> int:
         sm.drain()
         writes: dict[float, int] = {}
         rk = Ratekeeper(args.rate)
+        bar = Progress("bench input-latency", args.events, "reports")
         for i in range(args.events):
             raw = 10000 + i  # a stick value of its own, past the deadzone: known downstream
             lx = apply_deadzone(normalize(raw, lo, hi, flip, False), deadzone)
             writes[lx] = report((3, 0, raw))
             rk.keep_time()
             if i % 200 == 0:
-                sys.stderr.write(f"\rbench: {i}/{args.events} reports")
-                sys.stderr.flush()
+                bar.update(i)
         time.sleep(1.0)
-        sys.stderr.write(f"\rbench: {args.events}/{args.events} reports\n")
+        bar.update(args.events)
+        bar.close()
         sm.update()
         messages = sm.drain()
     finally:
@@ -414,14 +349,12 @@ def run_input_latency(args: argparse.Namespace) -> int:
             to_input.append(msg.stamp_ns - writes[lx])
     to_command, to_bystander, to_robot = command_latencies(messages, write_of_input)
     result = {
-        "date": time.strftime("%Y-%m-%d"),
-        "machine": f"{os.cpu_count()} cores, {platform.machine()}, Python {platform.python_version()}",
         "events": args.events,
         "rate_hz": args.rate,
-        "event_to_input_state": _percentiles(to_input),
-        "event_to_mapper_command": _percentiles(to_command),
-        "event_to_command_at_a_bystander": _percentiles(to_bystander),
-        "event_to_command_received_by_sim_robot": _percentiles(to_robot),
+        "event_to_input_state": percentiles(to_input),
+        "event_to_mapper_command": percentiles(to_command),
+        "event_to_command_at_a_bystander": percentiles(to_bystander),
+        "event_to_command_received_by_sim_robot": percentiles(to_robot),
     }
     print(f"{args.events} gamepad reports at {args.rate:g} Hz; latency from the FIFO write:")
     for key in ("event_to_input_state", "event_to_mapper_command",
@@ -432,9 +365,7 @@ def run_input_latency(args: argparse.Namespace) -> int:
                   f"p99 {r['p99_ms']:.2f} ms, max {r['max_ms']:.2f} ms (n={r['n']})")  # fmt: skip
         else:
             print(f"  {key.replace('_', ' ')}: no samples")
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2))
-    return 0 if to_command else 1
+    return (0 if to_command else 1), result
 
 
 def _camera_phase(args, launch, names: list[str], extra: list[str], seconds: float) -> dict:
@@ -459,12 +390,14 @@ def _camera_phase(args, launch, names: list[str], extra: list[str], seconds: flo
     robot_cpu: list[float] = []
     jitter: list[float] = []
     rtf: list[float] = []
+    bar = Progress("bench cameras", seconds, "s")
     try:
         time.sleep(5.0)  # start-up, and llvmpipe compiling its shaders
         sm.update()
         sm.drain()
         end = time.monotonic() + seconds
         while time.monotonic() < end:
+            bar.update(round(seconds - (end - time.monotonic())))
             sm.update(timeout=0.2)
             for _t, _r, msg in sm.drain():
                 if isinstance(msg, CameraHealth) and msg.camera in health:
@@ -475,6 +408,7 @@ def _camera_phase(args, launch, names: list[str], extra: list[str], seconds: flo
                 elif isinstance(msg, Heartbeat):
                     (robot_cpu if msg.process == "sim_robot" else cpu).append(msg.cpu_percent)
     finally:
+        bar.close()
         for p in procs:
             p.terminate()
         for p in procs:
@@ -490,12 +424,8 @@ def _camera_phase(args, launch, names: list[str], extra: list[str], seconds: flo
     }
 
 
-def run_cameras(args: argparse.Namespace) -> int:
-    try:
-        launch = load_launch(args.config, args.set)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+def run_cameras(args: argparse.Namespace) -> tuple[int, dict]:
+    launch = load_launch(args.config, args.set)
     names = [n for n in args.cameras.split(",") if n]
     from teledemo.common.rate import Ratekeeper
 
@@ -516,8 +446,6 @@ def run_cameras(args: argparse.Namespace) -> int:
         min(args.seconds, 10.0),
     )  # fmt: skip
     result = {
-        "date": time.strftime("%Y-%m-%d"),
-        "machine": f"{os.cpu_count()} cores, {platform.machine()}, Python {platform.python_version()}",
         "bare_loop_jitter_p99_ms": floor_p99,
         "ours": ours,
         "baseline_default_rendering_one_camera": base,
@@ -538,6 +466,4 @@ def run_cameras(args: argparse.Namespace) -> int:
     print(f"  baseline ({names[0]} alone, default rendering): {b:.1f} Hz at "
           f"{base['camera_cpu_percent_each']:.0f}% CPU; our CPU per frame is {ratio:.2f}x "
           "the baseline's")  # fmt: skip
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2))
-    return 0
+    return 0, result

@@ -5,52 +5,48 @@ from __future__ import annotations
 import argparse
 import sys
 
-from teledemo.common.node import dump_stacks_on_sigusr1
-from teledemo.tools import (
-    agent,
-    bench,
-    cameras_list,
-    dashboard,
-    episode,
-    export_lerobot,
-    inspect_episodes,
-    launch,
-    recover,
-    router,
-    tune,
-)
+from teledemo.common.subcommands import Command, add_commands
 
+# Each command's module is imported only when it is the one run (common/subcommands.py).
 COMMANDS = {
-    "launch": (
-        launch,
+    "launch": Command(
+        "teledemo.tools.launch",
         "run every process of launch.yaml, restart them by policy, stop them in order",
     ),
-    "agent": (
-        agent,
+    "agent": Command(
+        "teledemo.tools.agent",
         "run, on this machine, the processes a launch on any machine asks for (allow-listed)",
     ),
-    "bench": (
-        bench,
+    "bench": Command(
+        "teledemo.bench",
         "measure the rig: recorded frame ratio, CPU, wait between episodes, with a baseline",
     ),
-    "router": (router, "a Zenoh router, for networks without multicast (client mode)"),
-    "cameras": (cameras_list, "list the cameras (video devices) this machine has"),
-    "episode": (episode, "start, stop, discard or label an episode; relabel a saved one"),
-    "monitor": (
-        dashboard,
+    "router": Command(
+        "teledemo.tools.router", "a Zenoh router, for networks without multicast (client mode)"
+    ),
+    "cameras": Command(
+        "teledemo.tools.cameras_list", "list the cameras (video devices) this machine has"
+    ),
+    "episode": Command(
+        "teledemo.tools.episode", "start, stop, discard or label an episode; relabel a saved one"
+    ),
+    "monitor": Command(
+        "teledemo.tools.dashboard",
         "live dashboard of the rig on this terminal; keys start, stop, label, discard episodes",
     ),
-    "tune": (tune, "change the mapper's scales live (pos_scale, rot_scale, ...)"),
-    "recover": (
-        recover,
+    "tune": Command(
+        "teledemo.tools.tune", "change the mapper's scales live (pos_scale, rot_scale, ...)"
+    ),
+    "recover": Command(
+        "teledemo.tools.recover",
         "turn unfinished episodes (killed logger, power cut, full disk) into valid ones",
     ),
-    "export": (
-        export_lerobot,
+    "export": Command(
+        "teledemo.tools.export_lerobot",
         "export recorded episodes as a LeRobot dataset, resampled onto the fps grid",
     ),
-    "inspect": (
-        inspect_episodes,
+    "inspect": Command(
+        "teledemo.tools.inspect_episodes",
         "show an episode's topics, counts, rates, camera gaps and metadata",
     ),
 }
@@ -61,13 +57,10 @@ def main(argv: list[str] | None = None) -> int:
         prog="teledemo",
         description="Teleoperate a robot and record synchronized demonstration episodes.",
     )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, (module, help_text) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=(module.__doc__ or help_text).strip())
-        p.formatter_class = argparse.RawDescriptionHelpFormatter
-        module.add_arguments(p)
-        p.set_defaults(run=module.run)
+    add_commands(parser, COMMANDS, dest="command", metavar="COMMAND")
     args = parser.parse_args(argv)
+    from teledemo.common.node import dump_stacks_on_sigusr1
+
     dump_stacks_on_sigusr1()
     return args.run(args)
 

@@ -1,0 +1,95 @@
+"""teledemo bench: measure the rig, each bench against a baseline where it has one.
+
+    teledemo bench rig             the default rig: frame ratio, CPU, wait between episodes
+    teledemo bench cameras         sim camera render rate and CPU, robot loop jitter
+    teledemo bench input-latency   gamepad event to mapper command and to sim_robot
+    teledemo bench logger          logger CPU, frames lost, bytes/s; HDF5 recorder baseline
+    teledemo bench export          export time per codec; LeRobot's recorder baseline
+    teledemo bench distributed     latencies across two network namespaces vs one host
+
+Each bench prints a report on stdout and its progress on stderr. With --json it prints
+on stdout one JSON object and nothing else: the bench, date, machine (CPU model, cores),
+versions (Python, teledemo and its key packages), the arguments and the raw figures; the
+report then goes to stderr with the progress. The benches are not part of the product:
+only `teledemo bench` imports this package, and each bench's module only when it runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+from teledemo.bench.common import BenchError, envelope, report_on_stderr
+from teledemo.common.config import ConfigError
+from teledemo.common.subcommands import Command, add_commands
+
+BENCHES = {
+    "rig": Command(
+        "teledemo.bench.rig",
+        "the default rig: frame ratio, CPU, wait between episodes",
+        add_arguments="add_rig_arguments",
+        run="run_rig",
+    ),
+    "cameras": Command(
+        "teledemo.bench.rig",
+        "sim camera render rate and CPU with the robot loop; jitter p99",
+        add_arguments="add_cameras_arguments",
+        run="run_cameras",
+    ),
+    "input-latency": Command(
+        "teledemo.bench.rig",
+        "gamepad event (FIFO write) to mapper command and to sim_robot: p50, p99",
+        add_arguments="add_input_latency_arguments",
+        run="run_input_latency",
+    ),
+    "logger": Command(
+        "teledemo.bench.logger", "logger CPU, frames lost, bytes/s, stop-to-start; HDF5 baseline"
+    ),
+    "export": Command(
+        "teledemo.bench.export",
+        "export time / episode duration per codec; LeRobot's recorder as baseline",
+    ),
+    "distributed": Command(
+        "teledemo.bench.distributed",
+        "camera-to-logger and input-to-robot latency across two network namespaces "
+        "vs one host (root)",
+    ),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = add_commands(parser, BENCHES, dest="bench", metavar="BENCH", run_dest="run_bench")
+    for bench_parser in sub.choices.values():
+        bench_parser.add_argument(
+            "--json",
+            action="store_true",
+            help="print the result as one JSON object on stdout, the report on stderr",
+        )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the picked bench; with --json, print its result, wrapped, as the only stdout."""
+    with report_on_stderr(args.json):
+        try:
+            code, figures = args.run_bench(args)
+        except (BenchError, ConfigError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return getattr(exc, "code", 2)
+    if args.json:
+        arguments = {k: v for k, v in vars(args).items() if not callable(v)}
+        result = envelope(args.bench, arguments, figures)
+        print(json.dumps(_finite(result), indent=2, allow_nan=False))
+    return code
+
+
+def _finite(value):
+    """The value with NaN and infinities as null: JSON has no such numbers."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value

@@ -1,0 +1,156 @@
+"""What the benches share: the JSON envelope of a result, a progress bar on stderr, and
+the latency helpers more than one bench uses."""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import importlib.metadata
+import os
+import platform
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+MOTION_S = 2.6  # the scripted reach-grasp-lift before its hold, measured on the default rig
+
+# The packages whose versions a result records: the bus, the sim, the codecs, the files.
+PACKAGES = ("eclipse-zenoh", "mujoco", "opencv-python-headless", "mcap", "numpy", "h5py",
+            "lerobot", "torch")  # fmt: skip
+
+
+class BenchError(Exception):
+    """A bench could not run or finish (bad arguments, a process that did not start or
+    failed); `code` is the exit code."""
+
+    def __init__(self, message: str, code: int = 2):
+        super().__init__(message)
+        self.code = code
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def machine() -> dict:
+    return {
+        "cpu": cpu_model(),
+        "cores": os.cpu_count(),
+        "arch": platform.machine(),
+        "kernel": platform.release(),
+    }
+
+
+def versions() -> dict:
+    """Python, teledemo (its git commit when run from a checkout) and its key packages;
+    None for a package that is not installed."""
+    out: dict[str, str | None] = {"python": platform.python_version()}
+    for name in ("teledemo", *PACKAGES):
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = None
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent,
+            capture_output=True, text=True, timeout=5,
+        )  # fmt: skip
+        out["teledemo_commit"] = commit.stdout.strip() if commit.returncode == 0 else None
+    except (OSError, subprocess.TimeoutExpired):
+        out["teledemo_commit"] = None
+    return out
+
+
+def envelope(bench: str, arguments: dict, figures: dict) -> dict:
+    """A bench's result as `--json` prints it: when, where, with what, then the figures."""
+    return {
+        "bench": bench,
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "machine": machine(),
+        "versions": versions(),
+        "arguments": arguments,
+        "figures": figures,
+    }
+
+
+@contextlib.contextmanager
+def report_on_stderr(enabled: bool) -> Iterator[None]:
+    """While enabled, whatever the bench and the processes it starts print goes to
+    stderr (file descriptor 1 is pointed at 2), so stdout carries the JSON alone."""
+    if not enabled:
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+class Progress:
+    """A progress bar on stderr, redrawn in place on one line."""
+
+    WIDTH = 30
+
+    def __init__(self, label: str, total: float, unit: str = ""):
+        self.label, self.total, self.unit = label, max(total, 1e-9), unit
+
+    def update(self, done: float, note: str = "") -> None:
+        filled = int(self.WIDTH * min(done / self.total, 1.0))
+        bar = "#" * filled + "." * (self.WIDTH - filled)
+        sys.stderr.write(f"\r{self.label} [{bar}] {done:g}/{self.total:g} {self.unit} {note}  ")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def percentiles(values_ns: list[int]) -> dict[str, float]:
+    ms = np.array(values_ns, dtype=float) / 1e6
+    if ms.size == 0:
+        return {"n": 0}
+    return {
+        "n": int(ms.size),
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "max_ms": float(ms.max()),
+    }
+
+
+def command_latencies(messages, origin: dict[int, int]) -> tuple[list[int], list[int], list[int]]:
+    """Nanoseconds from the origin of each input state (origin: its stamp_ns -> t0) to the
+    first RobotCommand made from it: (the command's stamp, its receive time in
+    `messages`); and to the first RobotState that reports it applied (when the robot
+    received it). messages: (topic, recv_ns, msg), as SubMaster.drain() gives them."""
+    from teledemo.schemas import RobotCommand, RobotState
+
+    to_command, to_receiver, to_robot = [], [], []
+    seen_robot: set[int] = set()
+    seen_command: set[int] = set()
+    for _topic, recv_ns, msg in messages:
+        if isinstance(msg, RobotCommand) and msg.input_stamp_ns in origin:
+            if msg.input_stamp_ns in seen_command:
+                continue  # the same input mapped again on the keepalive tick
+            seen_command.add(msg.input_stamp_ns)
+            t0 = origin[msg.input_stamp_ns]
+            to_command.append(msg.stamp_ns - t0)
+            to_receiver.append(recv_ns - t0)
+        elif isinstance(msg, RobotState) and msg.command_input_stamp_ns in origin:
+            if msg.command_input_stamp_ns not in seen_robot:  # each command once
+                seen_robot.add(msg.command_input_stamp_ns)
+                to_robot.append(msg.command_recv_ns - origin[msg.command_input_stamp_ns])
+    return to_command, to_receiver, to_robot

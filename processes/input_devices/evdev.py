@@ -17,7 +17,7 @@ from collections.abc import Callable, Iterable
 
 import inputs
 
-from teledemo.processes.input_devices import EventFlag
+from teledemo.processes.input_devices import EventFlag, HeldKeys
 
 log = logging.getLogger("input")
 
@@ -188,3 +188,45 @@ class EvdevReader:
 
     def close(self) -> None:
         self._running = False
+
+
+class EvdevDevice:
+    """What the gamepad and the spacemouse share: a reader thread on one event device,
+    the raw values it last reported (under a lock) and the buttons held. A subclass
+    files events in `_on_event` and turns `_snapshot()` into an InputState in `read()`."""
+
+    def __init__(
+        self,
+        section: str,
+        path: str,
+        discover: Callable[[], tuple[list[str], list[str]]],
+        retry_s: float,
+    ):
+        self.quit = False
+        self._lock = threading.Lock()
+        self._raw: dict = {}
+        self.buttons = HeldKeys()
+        self.reader = EvdevReader(
+            section, path, discover, self._on_event, self._on_disconnect, retry_s
+        )
+
+    def _on_event(self, ev_type: str, code: str, value: int) -> None:
+        raise NotImplementedError
+
+    def _on_disconnect(self) -> None:
+        with self._lock:
+            self._raw.clear()
+        self.buttons.clear()
+
+    def _snapshot(self) -> tuple[bool, dict, set[str]]:
+        """(connected, a copy of the raw values, the buttons held or tapped since last)."""
+        connected = self.reader.connected
+        with self._lock:
+            raw = dict(self._raw)
+        return connected, raw, self.buttons.take()
+
+    def wait(self, timeout: float) -> bool:
+        return self.reader.changed.wait(timeout)
+
+    def close(self) -> None:
+        self.reader.close()

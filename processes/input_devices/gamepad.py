@@ -9,11 +9,9 @@ state is all zero with connected=False until the pad comes back.
 from __future__ import annotations
 
 import dataclasses
-import threading
 from typing import Literal
 
-from teledemo.processes.input_devices import HeldKeys
-from teledemo.processes.input_devices.evdev import EvdevReader, find_devices
+from teledemo.processes.input_devices.evdev import EvdevDevice, find_devices
 from teledemo.schemas import InputState
 
 # axis name: (evdev code, raw min, raw max, flip) for each layout
@@ -82,22 +80,16 @@ def normalize(raw: int, lo: int, hi: int, flip: bool, trigger: bool) -> float:
     return -value if flip else value
 
 
-class GamepadDevice:
+class GamepadDevice(EvdevDevice):
     def __init__(self, cfg: GamepadConfig):
         self.cfg = cfg
-        self.quit = False
         self.axes_map = LAYOUTS[cfg.layout]
         self.code_to_axis = {code: name for name, (code, *_r) in self.axes_map.items()}
         self.code_to_button = BUTTONS[cfg.layout] | COMMON_BUTTONS
-        self._lock = threading.Lock()
-        self._raw: dict[str, int] = {}
-        self.buttons = HeldKeys()
-        self.reader = EvdevReader(
+        super().__init__(
             "gamepad",
             cfg.path,
             lambda: find_devices(["*-event-joystick"], ["gamepad", "controller", "x-box", "xbox"]),
-            self._on_event,
-            self._on_disconnect,
             cfg.retry_s,
         )
 
@@ -113,16 +105,8 @@ class GamepadDevice:
                 name = self.code_to_button[code]
                 self.buttons.set(name, value != 0)
 
-    def _on_disconnect(self) -> None:
-        with self._lock:
-            self._raw.clear()
-        self.buttons.clear()
-
     def read(self) -> InputState:
-        connected = self.reader.connected
-        with self._lock:
-            raw = dict(self._raw)
-        held = self.buttons.take()
+        connected, raw, held = self._snapshot()
         axes = {}
         for name, (_code, lo, hi, flip) in self.axes_map.items():
             value = normalize(raw.get(name, self._centre(name)), lo, hi, flip, name in TRIGGERS)
@@ -130,9 +114,3 @@ class GamepadDevice:
         names = set(BUTTONS[self.cfg.layout].values()) | set(COMMON_BUTTONS.values())
         buttons = {b: connected and b in held for b in sorted(names)}
         return InputState(device="gamepad", connected=connected, axes=axes, buttons=buttons)
-
-    def wait(self, timeout: float) -> bool:
-        return self.reader.changed.wait(timeout)
-
-    def close(self) -> None:
-        self.reader.close()

@@ -10,11 +10,9 @@ relative axis that stops reporting for `stale_s` is taken as released.
 from __future__ import annotations
 
 import dataclasses
-import threading
 import time
 
-from teledemo.processes.input_devices import HeldKeys
-from teledemo.processes.input_devices.evdev import EvdevReader, find_devices
+from teledemo.processes.input_devices.evdev import EvdevDevice, find_devices
 from teledemo.processes.input_devices.gamepad import apply_deadzone
 from teledemo.schemas import InputState
 
@@ -53,22 +51,18 @@ class SpacemouseConfig:
     retry_s: float = 1.0
 
 
-class SpacemouseDevice:
+class SpacemouseDevice(EvdevDevice):
+    """Raw values are filed per code as (value, time, relative)."""
+
     def __init__(self, cfg: SpacemouseConfig):
         self.cfg = cfg
-        self.quit = False
-        self._lock = threading.Lock()
-        self._raw: dict[str, tuple[int, float, bool]] = {}  # code -> (value, time, relative)
-        self.buttons = HeldKeys()
-        self.reader = EvdevReader(
+        super().__init__(
             "spacemouse",
             cfg.path,
             lambda: find_devices(
                 ["*3Dconnexion*-event-*", "*SpaceMouse*-event-*"],
                 ["3dconnexion", "spacemouse", "spacenavigator", "space navigator"],
             ),
-            self._on_event,
-            self._on_disconnect,
             cfg.retry_s,
         )
 
@@ -81,17 +75,9 @@ class SpacemouseDevice:
                 name = self.cfg.buttons[code]
                 self.buttons.set(name, value != 0)
 
-    def _on_disconnect(self) -> None:
-        with self._lock:
-            self._raw.clear()
-        self.buttons.clear()
-
     def read(self) -> InputState:
-        connected = self.reader.connected
         now = time.monotonic()
-        with self._lock:
-            raw = dict(self._raw)
-        held = self.buttons.take()
+        connected, raw, held = self._snapshot()
         axes = {}
         for name, axis in self.cfg.axes.items():
             value, stamp, relative = raw.get(axis.code, (0, now, False))
@@ -101,9 +87,3 @@ class SpacemouseDevice:
             axes[name] = apply_deadzone(scaled, self.cfg.deadzone)
         buttons = {b: connected and b in held for b in self.cfg.buttons.values()}
         return InputState(device="spacemouse", connected=connected, axes=axes, buttons=buttons)
-
-    def wait(self, timeout: float) -> bool:
-        return self.reader.changed.wait(timeout)
-
-    def close(self) -> None:
-        self.reader.close()

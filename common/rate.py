@@ -11,7 +11,7 @@ class Ratekeeper:
     """Sleeps so that successive `keep_time()` calls are one period apart.
 
     An iteration that misses its deadline by over 10% of a period is an overrun. A short
-    stall (this VM pauses up to ~80 ms now and then) is caught up by running the next
+    stall (a virtual machine can pause for tens of ms) is caught up by running the next
     ticks back to back, so a 30 Hz loop still gives 30 ticks a second; a stall longer than
     `max_catch_up` periods restarts the schedule from now instead.
     """

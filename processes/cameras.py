@@ -2,9 +2,9 @@
 
 Sim cameras (`source: sim`) render the published sim state offscreen; each frame carries
 the stamp_ns of the SimState it shows, so in simulation an image and the robot state it
-belongs to have the same stamp. Rendering is MuJoCo on EGL (Mesa's CPU driver here) with
-shadows, reflections and multisampling off: with them on, a 640x480 frame costs about ten
-times as much (shared/NOTES.md).
+belongs to have the same stamp. Rendering is MuJoCo on EGL (on a machine with no GPU,
+Mesa's CPU driver) with shadows, reflections and multisampling off: with them on, a 640x480
+frame costs about ten times as much on the CPU.
 
 Real cameras (`source:` a device index, a /dev/video path, a video file or an RTSP/HTTP
 URL) are read by OpenCV on a thread each, stamped when the frame is grabbed, not when it
@@ -312,7 +312,7 @@ def main(argv: list[str] | None = None) -> None:
         for cam in sims:
             node.pm.declare(topics.camera_topic(cam.spec.name), bulk=True)
         reals = [RealCamera(spec, node) for spec in cfg.cameras if not spec.is_sim]
-        # Queued, not latest-only: after a stall (this VM pauses now and then) the backlog is
+        # Queued, not latest-only: after a stall (a busy or paused machine) the backlog is
         # rendered late rather than skipped, so no state goes without its frames.
         sm = SubMaster(
             node.bus, [], queued=[topics.SIM_STATE] if sims else [], queue_size=cfg.max_backlog

@@ -93,7 +93,7 @@ def test_deadzone_and_nan():
     assert np.all(m.command(keyboard({"x": math.nan})).ee_velocity == 0)
 
 
-def test_diff_drive_and_joint_delta():
+def test_diff_drive_and_joint_velocity():
     m = Mapper(raw(mode="diff-drive"))
     cmd = m.command(pad({"ly": 0.5, "lx": -1.0, "rx": 0.5}, lb=True))
     assert cmd.mode == "base_velocity"

@@ -220,7 +220,7 @@ class ArmSim(MujocoScene):
         cmd = self.command
         if cmd is None:
             # No motion commanded leaves the target where it is: re-solving the IK each
-            # tick for a pose at a joint limit made the arm hunt back and forth.
+            # tick for a pose at a joint limit would make the arm hunt back and forth.
             return
         if cmd.mode == "ee_velocity":
             self._step_ee_target(cmd.ee_velocity, dt)

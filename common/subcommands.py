@@ -67,3 +67,17 @@ def add_commands(
     for name, command in commands.items():
         sub.add_parser(name, help=command.help)
     return sub
+
+
+def add_rig_arguments(parser: argparse.ArgumentParser) -> None:
+    """`--config` and `--set`, the same for every command that joins or reads a rig."""
+    parser.add_argument(
+        "--config", default="launch.yaml", help="the rig's launch file (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a launch.yaml key, e.g. --set input.device=gamepad (repeatable)",
+    )

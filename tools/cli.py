@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from teledemo.common.config import ConfigError
 from teledemo.common.subcommands import Command, add_commands
 
 # Each command's module is imported only when it is the one run (common/subcommands.py).
@@ -62,7 +63,11 @@ def main(argv: list[str] | None = None) -> int:
     from teledemo.common.node import dump_stacks_on_sigusr1
 
     dump_stacks_on_sigusr1()
-    return args.run(args)
+    try:
+        return args.run(args)
+    except ConfigError as exc:  # every command's bad config ends here, named and with status 2
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -17,8 +17,9 @@ import time
 
 from teledemo.common.bus import PubMaster, SubMaster
 from teledemo.common.codec import ENVELOPE_FIELDS
-from teledemo.common.config import ConfigError, load_launch
+from teledemo.common.config import load_launch
 from teledemo.common.node import open_bus
+from teledemo.common.subcommands import add_rig_arguments
 from teledemo.schemas import MapperParams, topics
 
 TUNABLE = [f.name for f in dataclasses.fields(MapperParams) if f.name not in ENVELOPE_FIELDS]
@@ -26,8 +27,7 @@ TUNABLE = [f.name for f in dataclasses.fields(MapperParams) if f.name not in ENV
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("values", nargs="+", metavar="NAME=VALUE", help=", ".join(TUNABLE))
-    parser.add_argument("--config", default="launch.yaml", help="launch file (for the bus)")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    add_rig_arguments(parser)
     parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the mapper")
 
 
@@ -49,11 +49,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"error: {item}: must be a positive number", file=sys.stderr)
             return 2
         setattr(params, name, value)
-    try:
-        bus = open_bus("tune", load_launch(args.config, args.set))
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    bus = open_bus("tune", load_launch(args.config, args.set))
     try:
         sm = SubMaster(bus, [], queued=[topics.MAPPER_ACTIVE_PARAMS])
         pm = PubMaster(bus)

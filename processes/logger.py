@@ -21,7 +21,6 @@ import errno
 import fcntl
 import json
 import os
-import re
 import signal
 import socket
 import time
@@ -29,6 +28,7 @@ from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
+from teledemo.common import episode_file
 from teledemo.common import node as node_lib
 from teledemo.common.bus import SubMaster, TopicStats
 from teledemo.common.codec import Message
@@ -45,9 +45,6 @@ from teledemo.schemas import (
     topics,
 )
 
-EPISODE_RE = re.compile(r"^episode_(\d{6})\.mcap(?:(?:\.([a-z-]+))?\.part)?$")
-"""episode_NNNNNN.mcap (finished), .mcap.part (open or unfinished) and .mcap.REASON.part
-(stopped by a write error: disk-full, write-error)."""
 DISK_FULL = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 
 
@@ -59,6 +56,13 @@ class LoggerConfig:
     """Empty uses the rig's data_dir."""
     max_episodes: int = 0
     """Refuse to start an episode once this many are saved in this run; 0 is no limit."""
+    exit_at_limit: bool = False
+    """Exit (code 0) once max_episodes are saved. `teledemo launch --episodes N` sets it
+    and gives the logger's process entry shutdown_on_exit, so that ends the run."""
+    run: str = ""
+    """The launch run this logger records for (set by `teledemo launch --episodes`):
+    written into each episode's metadata as `launch_run`; a logger restarted within the
+    run counts the episodes already saved under it toward max_episodes."""
     chunk_size: int = 1 << 20
     """Largest MCAP chunk. The open chunk lives in memory, so it is also closed every
     flush_interval_s."""
@@ -76,19 +80,6 @@ class LoggerConfig:
 CONFIG_CLASS = LoggerConfig
 
 
-def episode_name(index: int, part: bool = False, reason: str = "") -> str:
-    return (
-        f"episode_{index:06d}.mcap" + (f".{reason}" if reason else "") + (".part" if part else "")
-    )
-
-
-def unfinished_episodes(data_dir: Path) -> list[Path]:
-    """Episode files that were never finished: open ones, crashed ones, stopped ones."""
-    return sorted(
-        p for p in data_dir.glob("episode_*.part") if (m := EPISODE_RE.match(p.name)) and m
-    )
-
-
 class WriteError(Exception):
     """The episode file cannot be written (full disk, I/O error): stop it, keep it."""
 
@@ -98,19 +89,13 @@ class WriteError(Exception):
         super().__init__(f"{exc.strerror or exc} ({self.reason})")
 
 
-def next_index(data_dir: Path) -> int:
-    """One past the highest index in the folder, finished or not."""
-    indices = [int(m.group(1)) for p in data_dir.iterdir() if (m := EPISODE_RE.match(p.name))]
-    return max(indices, default=-1) + 1
-
-
 class Episode:
     """One open MCAP episode file."""
 
     def __init__(self, data_dir: Path, task: str, rig: dict, chunk_size: int):
-        index = next_index(data_dir)
+        index = episode_file.next_index(data_dir)
         while True:  # O_EXCL: two loggers on one folder never share an index
-            part = data_dir / episode_name(index, part=True)
+            part = data_dir / episode_file.episode_name(index, part=True)
             try:
                 fd = os.open(part, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
                 break
@@ -119,7 +104,7 @@ class Episode:
         fcntl.flock(fd, fcntl.LOCK_EX)  # `teledemo recover` leaves a file being written alone
         self.index = index
         self.part_path = part
-        self.final_path = data_dir / episode_name(index)
+        self.final_path = data_dir / episode_file.episode_name(index)
         self.file = os.fdopen(fd, "wb")
         self.task = task
         self.rig = rig
@@ -277,7 +262,9 @@ class Episode:
             self.file.close()
         except OSError:
             pass  # the buffered tail could not be written: the disk said why already
-        marked = self.part_path.with_name(episode_name(self.index, part=True, reason=reason))
+        marked = self.part_path.with_name(
+            episode_file.episode_name(self.index, part=True, reason=reason)
+        )
         try:
             os.rename(self.part_path, marked)
         except OSError:
@@ -311,12 +298,14 @@ class Recorder:
             "robot_type": rig.robot_type,
             "operator": rig.operator,
         }
+        if cfg.run:
+            self.rig_meta["launch_run"] = cfg.run
         self.episode: Episode | None = None
         self.closing: list[Episode] = []
         self.scene: RobotStatus | None = None  # the driver's latest: seed, task success
-        self.kept = 0  # episodes saved in this run (discarded ones do not count)
+        self.kept = self.saved_in_run()  # this run's saved episodes (discarded ones do not count)
         self.rates = expected_rates(node.launch)
-        unfinished = [p.name for p in unfinished_episodes(self.data_dir)]
+        unfinished = [p.name for p in episode_file.unfinished(self.data_dir)]
         if unfinished:
             node.log.warning(
                 "unfinished episodes in %s (kept, not overwritten): %s; "
@@ -325,6 +314,27 @@ class Recorder:
                 ", ".join(unfinished),
                 self.data_dir,
             )
+
+    def saved_in_run(self) -> int:
+        """Episodes in the folder saved under this launch run, by this logger before a
+        restart; 0 with no run."""
+        if not self.cfg.run:
+            return 0
+        count = 0
+        for path in episode_file.finished(self.data_dir):
+            try:
+                with episode_file.EpisodeFile(path) as ep:
+                    count += ep.episode.get("launch_run") == self.cfg.run
+            except episode_file.EpisodeFileError:
+                continue  # not one of ours, whatever it is
+        return count
+
+    @property
+    def done(self) -> bool:
+        """exit_at_limit and the limit is reached, with nothing left to finish."""
+        limit = self.cfg.max_episodes
+        idle = self.episode is None and not self.closing
+        return self.cfg.exit_at_limit and bool(limit) and self.kept >= limit and idle
 
     def status(self, state: str, message: str = "", **kw: object) -> None:
         ep = self.episode
@@ -537,7 +547,7 @@ def main(argv: list[str] | None = None) -> None:
         node.log.info("recording into %s", rec.data_dir.resolve())
         next_flush = next_status = 0.0
         try:
-            while node.running:
+            while node.running and not rec.done:
                 sm.update(timeout=0.02)
                 for topic, recv_ns, msg in sm.drain():
                     rec.dispatch(topic, recv_ns, msg)
@@ -550,9 +560,13 @@ def main(argv: list[str] | None = None) -> None:
                     rec.status("recording" if rec.episode else "idle")
                     next_status = now + cfg.status_interval_s
                 node.heartbeat(invalid_messages=sm.invalid_total)
-            sm.update()
-            for topic, recv_ns, msg in sm.drain():
-                rec.dispatch(topic, recv_ns, msg)
+            if rec.done:
+                node.log.info("%d episodes saved (max_episodes): exiting", rec.kept)
+                rec.status("idle", f"{rec.kept} episodes saved: exiting")
+            else:
+                sm.update()
+                for topic, recv_ns, msg in sm.drain():
+                    rec.dispatch(topic, recv_ns, msg)
         finally:  # whatever happened, close what is open: nothing recorded is lost
             rec.shutdown()
 

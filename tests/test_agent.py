@@ -456,9 +456,11 @@ def test_client_mode_rig_records_an_episode_through_router_and_agent(
         assert "m1/sim_robot running" in out and "m1/camera_front running" in out, out
         assert "m1/logger" in out and f"{HERE}/mapper" in out, out
         assert "stopping (1 episodes saved)" in out, out
-        # Stopped in reverse order across both machines, as the local supervisor does.
+        # The remote logger ended the run by exiting after its episode; the rest then
+        # stopped in reverse order across both machines, as the local supervisor does.
+        assert "m1/logger stopped exited (0) by itself" in out, out
         stopped = re.findall(r"^launch +\| (\S+) stopped", out, re.M)
-        assert stopped == ["input", "mapper", "m1/camera_front", "m1/sim_robot", "m1/logger"], out
+        assert stopped == ["m1/logger", "input", "mapper", "m1/camera_front", "m1/sim_robot"], out
     finally:
         router.terminate()
         router.wait(timeout=20)

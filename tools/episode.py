@@ -20,11 +20,11 @@ import sys
 import time
 from pathlib import Path
 
-from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from teledemo.common.bus import Bus, PubMaster, SubMaster
 from teledemo.common.config import ConfigError, load_launch
+from teledemo.common.episode_file import EpisodeFile, EpisodeFileError
 from teledemo.common.node import open_bus
 from teledemo.schemas import EpisodeControl, EpisodeStatus, RobotStatus, topics
 
@@ -47,39 +47,43 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def relabel(path: Path, success: bool) -> Path:
     """Rewrite `path` with episode.success set; atomic replace."""
     tmp = path.with_name(path.name + ".relabel")
-    with open(path, "rb") as src:
-        reader = make_reader(src)
-        summary = reader.get_summary()
-        if summary is None:
-            raise ValueError(f"{path}: not a finished episode (no summary)")
-        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-        if "episode" not in metadata:
-            raise ValueError(f"{path}: no episode metadata: not a teledemo episode")
-        metadata["episode"]["success"] = "true" if success else "false"
-        metadata["episode"]["success_source"] = "relabel"
-        with open(tmp, "wb") as out:
-            writer = Writer(out, compression=CompressionType.LZ4)
-            writer.start(profile="", library="teledemo")
-            schema_ids = {
-                sid: writer.register_schema(s.name, s.encoding, s.data)
-                for sid, s in summary.schemas.items()
+    try:
+        with EpisodeFile(path) as ep:
+            metadata = dict(ep.metadata)
+            metadata["episode"] = {
+                **ep.require_episode(),
+                "success": "true" if success else "false",
+                "success_source": "relabel",
             }
-            channel_ids = {
-                cid: writer.register_channel(
-                    c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0), dict(c.metadata)
-                )
-                for cid, c in summary.channels.items()
-            }
-            for _schema, channel, message in reader.iter_messages(log_time_order=False):
-                writer.add_message(
-                    channel_ids[channel.id], message.log_time, message.data,
-                    message.publish_time, message.sequence,
-                )  # fmt: skip
-            for name, values in metadata.items():
-                writer.add_metadata(name, values)
-            writer.finish()
-            out.flush()
-            os.fsync(out.fileno())
+            with open(tmp, "wb") as out:
+                writer = Writer(out, compression=CompressionType.LZ4)
+                writer.start(profile="", library="teledemo")
+                schema_ids = {
+                    sid: writer.register_schema(s.name, s.encoding, s.data)
+                    for sid, s in ep.schemas.items()
+                }
+                channel_ids = {
+                    cid: writer.register_channel(
+                        c.topic,
+                        c.message_encoding,
+                        schema_ids.get(c.schema_id, 0),
+                        dict(c.metadata),
+                    )
+                    for cid, c in ep.channels.items()
+                }
+                for _schema, channel, message in ep.messages(log_time_order=False):
+                    writer.add_message(
+                        channel_ids[channel.id], message.log_time, message.data,
+                        message.publish_time, message.sequence,
+                    )  # fmt: skip
+                for name, values in metadata.items():
+                    writer.add_metadata(name, values)
+                writer.finish()
+                out.flush()
+                os.fsync(out.fileno())
+    except BaseException:  # the original stays as it was; no half copy beside it
+        tmp.unlink(missing_ok=True)
+        raise
     os.replace(tmp, path)
     return path
 
@@ -131,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
             return 2
         try:
             relabel(Path(args.path), success)
-        except (OSError, ValueError) as exc:
+        except (OSError, EpisodeFileError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 1
         print(f"{args.path}: success={'true' if success else 'false'}")

@@ -6,9 +6,9 @@ import json
 from pathlib import Path
 
 import numpy as np
-from mcap.reader import make_reader
 
-from teledemo.schemas.recorded import camera_topics, image_jpeg
+from teledemo.common.episode_file import EpisodeFile, EpisodeFileError
+from teledemo.schemas.recorded import JSON_ENCODING
 
 EVENT_COLORS = {"start": "tab:green", "stop": "tab:red", "discard": "tab:gray",
                 "label": "tab:purple", "reset": "tab:orange"}  # fmt: skip
@@ -41,36 +41,66 @@ def _axes_series(rows: list[tuple[float, dict]]) -> dict[str, tuple[list, list]]
     return out
 
 
-def read_episode(path: Path) -> dict:
-    """The JSON streams, events, camera JPEGs and metadata of one episode."""
-    json_rows: dict[str, list[tuple[int, dict]]] = {}
-    jpegs: dict[str, list[tuple[int, bytes]]] = {}
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-        cameras = camera_topics(summary.schemas, summary.channels) if summary else set()
-        for _schema, channel, message in reader.iter_messages():
-            if channel.topic in cameras:
-                jpegs.setdefault(channel.topic, []).append((message.publish_time, message.data))
-            elif channel.message_encoding == "json":
-                json_rows.setdefault(channel.topic, []).append(
-                    (message.publish_time, json.loads(message.data))
-                )
-    return {"json": json_rows, "jpegs": jpegs, "metadata": metadata.get("episode", {})}
+def read_episode(ep: EpisodeFile) -> dict:
+    """The JSON streams and metadata of one episode."""
+    json_topics = [c.topic for c in ep.channels.values() if c.message_encoding == JSON_ENCODING]
+    return {"json": ep.json_rows(json_topics), "metadata": ep.episode}
 
 
-def _frames(jpegs: list[tuple[int, bytes]], columns: int) -> list[tuple[int, np.ndarray]]:
+def start_stamp(ep: EpisodeFile) -> int:
+    """Where an episode's time axis starts: the operator's start as stamped at its source,
+    or (older files) the first camera frame."""
+    start = ep.episode or ep.metadata.get("episode_start", {})
+    if int(start.get("start_stamp_ns") or 0):
+        return int(start["start_stamp_ns"])
+    return min((f.stamp_ns for f in ep.frames()), default=0)
+
+
+def camera_rows(
+    ep: EpisodeFile, t0: int, columns: int = 6, width: int = 320
+) -> dict[str, np.ndarray]:
+    """Camera topic -> one BGR image of `columns` of its frames, evenly spread over the
+    episode, each `width` pixels wide and labelled with its time since t0."""
     import cv2
 
-    picks = np.linspace(0, len(jpegs) - 1, min(columns, len(jpegs))).astype(int)
-    out = []
-    for i in picks:
-        stamp, data = jpegs[i]
-        jpeg = image_jpeg(data)
-        img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
-        if img is not None:
-            out.append((stamp, img[:, :, ::-1]))
+    frames: dict[str, list] = {}
+    for frame in ep.frames():
+        frames.setdefault(frame.topic, []).append(frame)
+    rows = {}
+    for topic in sorted(frames):
+        picks = frames[topic]
+        tiles = []
+        for i in np.linspace(0, len(picks) - 1, min(columns, len(picks))).astype(int):
+            frame = picks[i]
+            img = cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_COLOR)
+            if img is None:
+                continue  # a torn frame: the others still show
+            img = cv2.resize(img, (width, width * img.shape[0] // img.shape[1]))
+            label = f"{frame.camera}  t={(frame.stamp_ns - t0) / 1e9:.2f}s"
+            cv2.putText(img, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3)
+            cv2.putText(img, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
+            tiles.append(img)
+        if tiles:
+            height = min(t.shape[0] for t in tiles)
+            rows[topic] = np.hstack([t[:height] for t in tiles])
+    return rows
+
+
+def write_contact_sheet(path: Path, out: Path, columns: int = 6, width: int = 320) -> Path:
+    """A PNG with `columns` frames of each camera, evenly spread over the episode."""
+    import cv2
+
+    with EpisodeFile(path) as ep:
+        rows = camera_rows(ep, start_stamp(ep), columns, width)
+    if not rows:
+        raise EpisodeFileError(f"{path}: no camera frames to show")
+    wide = max(row.shape[1] for row in rows.values())  # a camera with fewer frames
+    sheet = np.vstack(
+        [np.pad(row, ((0, 0), (0, wide - row.shape[1]), (0, 0))) for row in rows.values()]
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(out), sheet):
+        raise EpisodeFileError(f"{out}: could not write the contact sheet")
     return out
 
 
@@ -81,13 +111,12 @@ def write_report(path: Path, out: Path, columns: int = 6) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ep = read_episode(path)
-    meta = ep["metadata"]
-    rows = ep["json"]
-    starts = [t for topic in rows for t, _ in rows[topic]] + [
-        t for frames in ep["jpegs"].values() for t, _ in frames
-    ]
-    t0 = int(meta.get("start_stamp_ns") or 0) or (min(starts) if starts else 0)
+    with EpisodeFile(path) as ep:
+        data = read_episode(ep)
+        t0 = start_stamp(ep)
+        sheets = camera_rows(ep, t0, columns)
+    meta = data["metadata"]
+    rows = data["json"]
 
     def rel(topic: str) -> list[tuple[float, dict]]:
         return [((t - t0) / 1e9, body) for t, body in rows.get(topic, [])]
@@ -119,7 +148,6 @@ def write_report(path: Path, out: Path, columns: int = 6) -> Path:
         if lines:
             plots.append((f"input {topic}", lines))
 
-    sheets = {cam: _frames(frames, columns) for cam, frames in sorted(ep["jpegs"].items())}
     sync = json.loads(meta.get("sync", "{}") or "{}")
     reasons = json.loads(meta.get("flag_reasons", "[]") or "[]")
 
@@ -149,16 +177,9 @@ def write_report(path: Path, out: Path, columns: int = 6) -> Path:
         ax.grid(alpha=0.3)
     if first_ax is not None:
         first_ax.figure.axes[n_plot - 1].set_xlabel("time since start (s, capture stamps)")
-    for j, (cam, frames) in enumerate(sheets.items()):
+    for j, (cam, sheet) in enumerate(sheets.items()):
         ax = fig.add_subplot(grid[n_plot + j])
-        if frames:
-            h = min(img.shape[0] for _, img in frames)
-            tiles = [img[:h] for _, img in frames]
-            ax.imshow(np.hstack(tiles))
-            w = tiles[0].shape[1]
-            for k, (stamp, _img) in enumerate(frames):
-                ax.text(k * w + 8, 20, f"{(stamp - t0) / 1e9:.2f} s", color="white", fontsize=9,
-                        bbox={"facecolor": "black", "alpha": 0.5, "pad": 1})  # fmt: skip
+        ax.imshow(sheet[:, :, ::-1])
         ax.set_title(cam, fontsize=9, loc="left")
         ax.axis("off")
     ax = fig.add_subplot(grid[-1])

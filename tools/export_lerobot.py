@@ -18,6 +18,11 @@ Features:
   gripper (`--action delta`).
 The task comes from each episode's metadata; the success label, the source MCAP file and
 the resampling figures of every episode are in meta/teledemo_episodes.jsonl.
+
+A recovered episode exports like any other: each camera's size is read from its frames. An
+episode that cannot be exported (unreadable, no metadata, truncated, no state, commands
+or frames) is skipped, and the summary names it and why; with --strict it fails the
+export instead, leaving --out as it was.
 """
 
 from __future__ import annotations
@@ -38,9 +43,11 @@ from pathlib import Path
 
 import numpy as np
 
+from teledemo.common import episode_file
+from teledemo.common.episode_file import EpisodeFile, EpisodeFileError, Frame, camera_name
 from teledemo.common.sync import nearest
 from teledemo.schemas import topics
-from teledemo.schemas.recorded import camera_topics, image_jpeg, mcap_topic
+from teledemo.schemas.recorded import mcap_topic
 from teledemo.tools import lerobot_adapter, resample
 
 SIDECAR = Path("meta") / "teledemo_episodes.jsonl"
@@ -51,6 +58,11 @@ ARM_ACTION_KINDS = ("joint-target", "delta")
 
 class ExportError(Exception):
     pass
+
+
+class BadEpisode(ExportError):
+    """One episode cannot be exported (unreadable, no metadata, truncated, no data): it is
+    skipped with this reason, unless --strict."""
 
 
 @dataclasses.dataclass
@@ -92,17 +104,11 @@ def parse_selection(text: str) -> set[int]:
 
 
 def read_metadata(path: Path) -> dict[str, str]:
-    from mcap.reader import make_reader
-
     try:
-        with open(path, "rb") as f:
-            reader = make_reader(f)
-            meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-    except Exception as exc:
-        raise ExportError(f"{path}: not a readable episode: {exc}") from exc
-    if "episode" not in meta:
-        raise ExportError(f"{path}: no episode metadata (not a teledemo episode)")
-    return meta["episode"]
+        with EpisodeFile(path) as ep:
+            return ep.require_episode()
+    except EpisodeFileError as exc:
+        raise BadEpisode(str(exc)) from exc
 
 
 @dataclasses.dataclass
@@ -127,48 +133,38 @@ class Streams:
     cameras: list[Camera]
 
 
-def read_streams(path: Path, meta: dict[str, str]) -> Streams:
-    """One pass over the file for state, commands and frame stamps; `meta` is its episode
-    metadata, already read when the episode was selected."""
-    from mcap.reader import make_reader
-
+def read_streams(path: Path) -> Streams:
+    """One pass over the file for state, commands and frame stamps; each camera's size
+    comes from its frames."""
     states: list[tuple[int, dict]] = []
     commands: list[tuple[int, dict]] = []
     cams: dict[str, list[int]] = {}
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        if summary is None:
-            raise ExportError(f"{path}: unfinished episode (no summary); run teledemo recover")
-        cam_topics = camera_topics(summary.schemas, summary.channels)
-        wanted = [STATE_TOPIC, COMMAND_TOPIC, *sorted(cam_topics)]
-        for _schema, channel, message in reader.iter_messages(topics=wanted):
-            if channel.topic == STATE_TOPIC:
-                states.append((message.publish_time, json.loads(message.data)))
-            elif channel.topic == COMMAND_TOPIC:
-                commands.append((message.publish_time, json.loads(message.data)))
-            else:
-                cams.setdefault(channel.topic, []).append(message.publish_time)
+    try:
+        with EpisodeFile(path) as ep:
+            sizes = ep.camera_sizes()
+            wanted = [STATE_TOPIC, COMMAND_TOPIC, *ep.camera_topics]
+            for _schema, channel, message in ep.messages(wanted):
+                if channel.topic == STATE_TOPIC:
+                    states.append((message.publish_time, json.loads(message.data)))
+                elif channel.topic == COMMAND_TOPIC:
+                    commands.append((message.publish_time, json.loads(message.data)))
+                else:
+                    cams.setdefault(channel.topic, []).append(message.publish_time)
+    except (EpisodeFileError, ValueError) as exc:
+        raise BadEpisode(str(exc)) from exc
     if not states:
-        raise ExportError(f"{path}: no {STATE_TOPIC} messages")
+        raise BadEpisode(f"{path}: no {STATE_TOPIC} messages")
     if not commands:
-        raise ExportError(f"{path}: no {COMMAND_TOPIC} messages")
+        raise BadEpisode(f"{path}: no {COMMAND_TOPIC} messages")
     if not cams:
-        raise ExportError(f"{path}: no camera frames")
+        raise BadEpisode(f"{path}: no camera frames")
     states.sort(key=lambda r: r[0])
     commands.sort(key=lambda r: r[0])
-    info = json.loads(meta.get("cameras", "{}") or "{}")
     cameras = []
     for topic in sorted(cams):
-        name = topic.rsplit("/", 1)[-1]
-        size = info.get(name, {})
-        if "width" not in size:
-            raise ExportError(f"{path}: no size for camera {name} in the episode metadata")
-        cameras.append(
-            Camera(
-                name, topic, int(size["width"]), int(size["height"]), np.sort(np.array(cams[topic]))
-            )
-        )
+        name = camera_name(topic)
+        width, height = sizes[name]
+        cameras.append(Camera(name, topic, width, height, np.sort(np.array(cams[topic]))))
 
     def column(rows: list[tuple[int, dict]], key: str, default: list | float) -> np.ndarray:
         values = [r[1].get(key, default) for r in rows]
@@ -228,13 +224,13 @@ def layout_for(streams: Streams, action_kind: str) -> Layout:
     if mobile:
         state_names += ["base_x", "base_y", "base_yaw", "base_v", "base_w"]
     if not state_names:
-        raise ExportError("the robot state has no joints and no base pose: nothing to export")
+        raise BadEpisode("the robot state has no joints and no base pose: nothing to export")
     mode = streams.mode
     if mode == "ee_delta":
         kind = action_kind if action_kind != "auto" else "joint-target"
         if kind == "joint-target" and "joint_target" not in streams.state:
             if action_kind == "joint-target":
-                raise ExportError(
+                raise BadEpisode(
                     "--action joint-target: this recording has no joint targets in "
                     "/robot/state (recorded before schema 3); use --action delta"
                 )
@@ -248,10 +244,10 @@ def layout_for(streams: Streams, action_kind: str) -> Layout:
     elif mode in ("joint_delta", "joint_target"):
         kind = mode.replace("_", "-")
         if mode not in streams.command:
-            raise ExportError(f"the {mode} commands do not have one value per joint")
+            raise BadEpisode(f"the {mode} commands do not have one value per joint")
         action_names = [*names, "gripper"]
     else:
-        raise ExportError(f"commands of mode {mode!r} cannot be exported")
+        raise BadEpisode(f"commands of mode {mode!r} cannot be exported")
     features: dict = {
         "observation.state": {
             "dtype": "float32",
@@ -296,7 +292,7 @@ def plan_episode(
     lasts += [int(c.stamps[-1]) for c in streams.cameras]
     ticks = resample.grid(firsts, lasts, fps)
     if not len(ticks):
-        raise ExportError("the streams never all have data at the same time")
+        raise BadEpisode("the streams never all have data at the same time")
     tol_ns = tolerance_s * 1e9
     gap = np.zeros(len(ticks), dtype=bool)
     chosen: dict[str, np.ndarray] = {}
@@ -354,12 +350,17 @@ def plan_episode(
     )
 
 
-def decode_jpeg(message: bytes) -> np.ndarray:
+def decode_jpeg(frame: Frame, camera: Camera) -> np.ndarray:
     import cv2
 
-    bgr = cv2.imdecode(np.frombuffer(image_jpeg(message), np.uint8), cv2.IMREAD_COLOR)
+    bgr = cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
-        raise ExportError("a camera frame is not a readable JPEG")
+        raise BadEpisode(f"{frame.topic}: the frame at {frame.stamp_ns} is not a readable JPEG")
+    if bgr.shape[:2] != (camera.height, camera.width):
+        raise BadEpisode(
+            f"{frame.topic}: a {bgr.shape[1]}x{bgr.shape[0]} frame among "
+            f"{camera.width}x{camera.height} ones (the camera changed size)"
+        )
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
@@ -368,30 +369,31 @@ def frames(
 ) -> Iterator[dict[str, np.ndarray]]:
     """The RGB images of every kept tick, in order, streamed from the file: frames are
     decoded on the pool as they are read, and let go once their last tick is out."""
-    from mcap.reader import make_reader
-
     uses: dict[tuple[str, int], list[int]] = {}
     for name, stamps in plan.frame_stamps.items():
         for k, stamp in enumerate(stamps):
             uses.setdefault((name, int(stamp)), []).append(k)
-    topics = {c.topic: c.name for c in streams.cameras}
+    cameras = {c.topic: c for c in streams.cameras}
     slots: dict[int, dict[str, concurrent.futures.Future]] = {}
     n_cams = len(streams.cameras)
     next_tick = 0
-    with open(path, "rb") as f:
-        for _schema, channel, message in make_reader(f).iter_messages(topics=list(topics)):
-            name = topics[channel.topic]
-            ticks = uses.pop((name, message.publish_time), None)
-            if not ticks:
-                continue
-            future = pool.submit(decode_jpeg, message.data)
-            for k in ticks:
-                slots.setdefault(k, {})[name] = future
-            while next_tick in slots and len(slots[next_tick]) == n_cams:
-                yield {n: fut.result() for n, fut in slots.pop(next_tick).items()}
-                next_tick += 1
+    try:
+        with EpisodeFile(path) as ep:
+            for frame in ep.frames(list(cameras)):
+                camera = cameras[frame.topic]
+                ticks = uses.pop((camera.name, frame.stamp_ns), None)
+                if not ticks:
+                    continue
+                future = pool.submit(decode_jpeg, frame, camera)
+                for k in ticks:
+                    slots.setdefault(k, {})[camera.name] = future
+                while next_tick in slots and len(slots[next_tick]) == n_cams:
+                    yield {n: fut.result() for n, fut in slots.pop(next_tick).items()}
+                    next_tick += 1
+    except EpisodeFileError as exc:
+        raise BadEpisode(str(exc)) from exc
     if next_tick != len(plan.ticks):
-        raise ExportError(f"{path}: {len(plan.ticks) - next_tick} ticks lost their frames")
+        raise BadEpisode(f"{path}: {len(plan.ticks) - next_tick} ticks lost their frames")
 
 
 def _exchange(a: Path, b: Path) -> None:
@@ -466,18 +468,49 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     p.add_argument("--tolerance", type=float, help="seconds (default: half a frame period)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 2, help="JPEG decode threads")
+    p.add_argument(
+        "--strict", action="store_true",
+        help="fail on the first episode that cannot be exported (default: skip it, say why)",
+    )  # fmt: skip
 
 
-def select(args: argparse.Namespace, data_dir: Path) -> tuple[list[Source], list[str]]:
-    files = sorted(data_dir.glob("episode_*.mcap"))
+class Skips:
+    """The episodes left out because they cannot be exported, and why. With --strict the
+    first one ends the export instead."""
+
+    def __init__(self, strict: bool):
+        self.strict = strict
+        self.items: list[tuple[Path, str]] = []
+
+    def add(self, path: Path, exc: BadEpisode) -> None:
+        reason = str(exc).removeprefix(f"{path}: ")
+        if self.strict:
+            raise ExportError(f"{path}: {reason} (--strict)") from exc
+        self.items.append((path, reason))
+        print(f"skipped {path.name}: {reason}", file=sys.stderr)
+
+    def summary(self) -> str:
+        lines = [f"skipped {len(self.items)} episode(s) that cannot be exported:"]
+        lines += [f"  {path.name}: {reason}" for path, reason in self.items]
+        return "\n".join(lines)
+
+
+def select(
+    args: argparse.Namespace, data_dir: Path, skips: Skips
+) -> tuple[list[Source], list[str]]:
+    files = episode_file.finished(data_dir)
     if not files:
         raise ExportError(f"{data_dir}: no episode_*.mcap files")
     chosen = parse_selection(args.episodes) if args.episodes else None
     sources, notes = [], []
     for path in files:
-        src = Source(path, read_metadata(path))
-        index = int(src.meta.get("index", "-1"))
-        if chosen is not None and index not in chosen:
+        name = episode_file.parse(path.name)
+        if chosen is not None and name.index not in chosen:
+            continue
+        try:
+            src = Source(path, read_metadata(path))
+        except BadEpisode as exc:
+            skips.add(path, exc)
             continue
         if src.success is not True and not args.include_failed:
             notes.append(f"skipped {path.name}: success={src.meta.get('success', 'unknown')}")
@@ -488,6 +521,8 @@ def select(args: argparse.Namespace, data_dir: Path) -> tuple[list[Source], list
                 continue
             notes.append(f"warning: {path.name} is flagged: {'; '.join(src.flag_reasons)}")
         sources.append(src)
+    for part in episode_file.unfinished(data_dir):
+        notes.append(f"not exported: {part.name} is unfinished (`teledemo recover {part}`)")
     return sources, notes
 
 
@@ -514,6 +549,29 @@ def run(args: argparse.Namespace) -> int:
         return 130
 
 
+@dataclasses.dataclass
+class Prepared:
+    """An episode read and planned, ready to be added."""
+
+    src: Source
+    streams: Streams
+    layout: Layout
+    plan: Plan
+
+
+def prepare(src: Source, args: argparse.Namespace, fps: int, tolerance: float) -> Prepared:
+    """Everything but the pixels; a BadEpisode if the episode cannot be exported."""
+    streams = read_streams(src.path)
+    layout = layout_for(streams, args.action)
+    plan = plan_episode(streams, layout, fps, tolerance, args.on_gap)
+    if plan.gap_ticks and args.on_gap == "fail":
+        raise ExportError(
+            f"{src.path}: {plan.gap_ticks} ticks have no frame within {tolerance:.3f} s "
+            "(--on-gap fail)"
+        )
+    return Prepared(src, streams, layout, plan)
+
+
 def export(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -521,13 +579,14 @@ def export(args: argparse.Namespace) -> int:
     if not data_dir.is_dir():
         raise ExportError(f"{data_dir}: no such folder")
     lerobot_adapter.dataset_class()  # a clear message now if lerobot is missing
-    sources, notes = select(args, data_dir)
+    skips = Skips(args.strict)
+    sources, notes = select(args, data_dir, skips)
     for note in notes:
         print(note, file=sys.stderr)
     if not sources:
         raise ExportError(
-            f"{data_dir}: no episode selected ({len(notes)} skipped; unlabelled and failed "
-            "episodes need --include-failed)"
+            f"{data_dir}: no episode selected ({len(notes) + len(skips.items)} skipped; "
+            "unlabelled and failed episodes need --include-failed)"
         )
     fps = args.fps or camera_fps(sources[0].meta)
     tolerance = args.tolerance if args.tolerance is not None else 0.5 / fps
@@ -543,64 +602,37 @@ def export(args: argparse.Namespace) -> int:
         shutil.rmtree(stale, ignore_errors=True)  # left by an export that was killed
     staging = out.parent / f".{out.name}.staging-{os.getpid()}"
     out.parent.mkdir(parents=True, exist_ok=True)
-    first_streams = read_streams(todo[0].path, todo[0].meta)
-    layout = layout_for(first_streams, args.action)
-    robot_type = todo[0].meta.get("robot_type", "unknown")
     previous_sigterm = signal.signal(signal.SIGTERM, signal.default_int_handler)
     records: list[dict] = []
+    ds = layout = first = None
+    start_index = 0
     try:
-        if existing:
-            shutil.copytree(out, staging, symlinks=True)
-            ds = lerobot_adapter.open_for_append(args.repo_id, staging, args.codec)
-            check_compatible(ds.meta.features, layout.features, fps, int(ds.meta.fps), out)
-            start_index = ds.meta.total_episodes
-        else:
-            features = copy.deepcopy(layout.features)  # LeRobot adds to the dict it is given
-            ds = lerobot_adapter.create(
-                args.repo_id, staging, fps, features, robot_type, args.codec
-            )
-            start_index = 0
         with concurrent.futures.ThreadPoolExecutor(max(1, args.workers)) as pool:
-            overall = tqdm(todo, desc="episodes", unit="ep", disable=None)
-            for n, src in enumerate(overall):
-                streams = first_streams if n == 0 else read_streams(src.path, src.meta)
-                this = layout_for(streams, args.action)
-                if this.features != layout.features:
-                    raise ExportError(f"{src.path}: its features differ from {todo[0].path.name}'s")
-                plan = plan_episode(streams, layout, fps, tolerance, args.on_gap)
-                if plan.gap_ticks and args.on_gap == "fail":
-                    raise ExportError(
-                        f"{src.path}: {plan.gap_ticks} ticks have no frame within {tolerance:.3f} s "
-                        "(--on-gap fail)"
-                    )
-                task = args.task or src.meta.get("task") or "unknown task"
-                bar = tqdm(
-                    total=len(plan.ticks),
-                    desc=src.path.name,
-                    unit="frame",
-                    leave=False,
-                    disable=None,
-                )
-                for k, images in enumerate(frames(src.path, streams, plan, pool)):
-                    frame = {
-                        "observation.state": plan.state[k],
-                        "action": plan.action[k],
-                        "task": task,
-                    }
-                    if plan.ee_pose is not None:
-                        frame["observation.ee_pose"] = plan.ee_pose[k]
-                    for name, image in images.items():
-                        frame[f"observation.images.{name}"] = image
-                    ds.add_frame(frame)
-                    bar.update()
-                bar.close()
+            for src in tqdm(todo, desc="episodes", unit="ep", disable=None):
+                try:
+                    ready = prepare(src, args, fps, tolerance)
+                    if layout is not None and ready.layout.features != layout.features:
+                        raise BadEpisode(f"its features differ from {first.name}'s")
+                except BadEpisode as exc:
+                    skips.add(src.path, exc)
+                    continue
+                if ds is None:  # the first episode that can be exported sets the features
+                    layout, first = ready.layout, src.path
+                    ds, start_index = open_dataset(args, out, staging, existing, layout, fps, src)
+                try:
+                    add_episode(ds, ready, args, pool)
+                except BadEpisode as exc:
+                    ds.clear_episode_buffer()
+                    skips.add(src.path, exc)
+                    continue
                 ds.save_episode()
+                plan = ready.plan
                 record = {
-                    "episode_index": start_index + n,
+                    "episode_index": start_index + len(records),
                     "source": str(src.path.resolve()),
                     "source_key": src.key,
                     "success": src.success,
-                    "task": task,
+                    "task": args.task or src.meta.get("task") or "unknown task",
                     "frames": len(plan.ticks),
                     "grid_ticks": plan.total_ticks,
                     "gap_ticks": plan.gap_ticks,
@@ -608,6 +640,7 @@ def export(args: argparse.Namespace) -> int:
                     "max_frame_offset_ms": round(plan.max_frame_offset_ms, 3),
                     "flag_reasons": src.flag_reasons,
                     "action": layout.action_kind,
+                    "recovered": src.meta.get("recovered") == "true",
                 }
                 records.append(record)
                 tqdm.write(
@@ -615,6 +648,8 @@ def export(args: argparse.Namespace) -> int:
                     f"{plan.gap_ticks} of {plan.total_ticks} ticks with a camera gap ({args.on_gap})",
                     file=sys.stderr,
                 )
+        if ds is None:
+            raise ExportError(f"{data_dir}: no episode could be exported\n{skips.summary()}")
         ds.finalize()
         with open(staging / SIDECAR, "a") as f:
             for record in records:
@@ -633,4 +668,49 @@ def export(args: argparse.Namespace) -> int:
         f"exported {len(records)} episode(s), {sum(r['frames'] for r in records)} frames at {fps} fps "
         f"into {out} (lerobot {lerobot_adapter.version()}, action: {layout.action_kind})"
     )
+    if skips.items:
+        print(skips.summary())
     return 0
+
+
+def open_dataset(
+    args: argparse.Namespace,
+    out: Path,
+    staging: Path,
+    existing: bool,
+    layout: Layout,
+    fps: int,
+    first: Source,
+) -> tuple[object, int]:
+    """The dataset in staging, new or a copy of the one in `out`; and its next episode
+    index."""
+    if existing:
+        shutil.copytree(out, staging, symlinks=True)
+        ds = lerobot_adapter.open_for_append(args.repo_id, staging, args.codec)
+        check_compatible(ds.meta.features, layout.features, fps, int(ds.meta.fps), out)
+        return ds, ds.meta.total_episodes
+    features = copy.deepcopy(layout.features)  # LeRobot adds to the dict it is given
+    robot_type = first.meta.get("robot_type", "unknown")
+    return lerobot_adapter.create(args.repo_id, staging, fps, features, robot_type, args.codec), 0
+
+
+def add_episode(
+    ds: object, ready: Prepared, args: argparse.Namespace, pool: concurrent.futures.Executor
+) -> None:
+    """Add every kept tick of one episode to the dataset's episode buffer."""
+    from tqdm import tqdm
+
+    src, plan = ready.src, ready.plan
+    task = args.task or src.meta.get("task") or "unknown task"
+    bar = tqdm(total=len(plan.ticks), desc=src.path.name, unit="frame", leave=False, disable=None)
+    try:
+        for k, images in enumerate(frames(src.path, ready.streams, plan, pool)):
+            frame = {"observation.state": plan.state[k], "action": plan.action[k], "task": task}
+            if plan.ee_pose is not None:
+                frame["observation.ee_pose"] = plan.ee_pose[k]
+            for name, image in images.items():
+                frame[f"observation.images.{name}"] = image
+            ds.add_frame(frame)
+            bar.update()
+    finally:
+        bar.close()

@@ -2,12 +2,12 @@
 spot-check a few").
 
 - `inspect EPISODE.mcap` prints its topics, counts, rates, camera gaps, metadata and sync
-  report, and writes a PNG report beside it (or to --report): the state, command and
-  input trajectories with the episode's events marked, a contact sheet of every camera
-  at evenly spaced times, and the sync figures.
+  report. With `--report [PNG]` it also draws its PNG report (beside it by default): the
+  state, command and input trajectories with the episode's events marked, a contact
+  sheet of every camera at evenly spaced times, and the sync figures.
 - `inspect DATA_DIR` prints the dataset: episodes per task, success ratio, total
   duration, and the episodes the sync report flagged, with why.
-`--json` gives the same as JSON for both.
+`--json` gives the same as JSON for both. Only `--report` and `--contact-sheet` write files.
 """
 
 from __future__ import annotations
@@ -17,34 +17,21 @@ import json
 import sys
 from pathlib import Path
 
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
-
-from teledemo.schemas.recorded import camera_topics, image_jpeg
-
-
-class InspectError(Exception):
-    pass
+from teledemo.common import episode_file
+from teledemo.common.episode_file import EpisodeFile, EpisodeFileError
 
 
 def summarize(path: Path) -> dict:
     """Facts about one finished episode file."""
-    try:
-        with open(path, "rb") as f:
-            reader = make_reader(f)
-            summary = reader.get_summary()
-            if summary is None:
-                raise InspectError(f"{path}: no summary section (unfinished episode?)")
-            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-            times: dict[str, list[int]] = {}
-            first = last = None
-            for _schema, channel, message in reader.iter_messages(log_time_order=False):
-                times.setdefault(channel.topic, []).append(message.publish_time)
-                first = message.log_time if first is None else min(first, message.log_time)
-                last = message.log_time if last is None else max(last, message.log_time)
-    except (OSError, McapError, ValueError) as exc:
-        raise InspectError(f"{path}: not a readable MCAP file: {exc}") from exc
-    image_topics = camera_topics(summary.schemas, summary.channels)
+    times: dict[str, list[int]] = {}
+    first = last = None
+    with EpisodeFile(path) as ep:
+        for _schema, channel, message in ep.messages(log_time_order=False):
+            times.setdefault(channel.topic, []).append(message.publish_time)
+            first = message.log_time if first is None else min(first, message.log_time)
+            last = message.log_time if last is None else max(last, message.log_time)
+        metadata = ep.metadata
+        image_topics = ep.camera_topics
     duration = (last - first) / 1e9 if first is not None else 0.0
     topics = {}
     for topic in sorted(times):
@@ -70,53 +57,17 @@ def summarize(path: Path) -> dict:
         "duration_s": round(duration, 3),
         "message_count": sum(t["count"] for t in topics.values()),
         "topics": topics,
-        "cameras": sorted(image_topics),
+        "cameras": image_topics,
         "metadata": metadata,
     }
 
 
-def contact_sheet(path: Path, out: Path, columns: int = 6, width: int = 320) -> Path:
-    """A PNG with `columns` frames of each camera, evenly spread over the episode."""
-    import cv2
-    import numpy as np
-
-    jpegs: dict[str, list[tuple[int, bytes]]] = {}
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        cameras = sorted(camera_topics(summary.schemas, summary.channels)) if summary else []
-        for _schema, channel, message in reader.iter_messages(topics=cameras):
-            jpegs.setdefault(channel.topic, []).append(
-                (message.publish_time, image_jpeg(message.data))
-            )
-    if not jpegs:
-        raise InspectError(f"{path}: no camera frames to show")
-    t0 = min(v[0][0] for v in jpegs.values())
-    rows = []
-    for topic in sorted(jpegs):
-        frames = jpegs[topic]
-        tiles = []
-        for i in np.linspace(0, len(frames) - 1, columns).astype(int):
-            stamp, data = frames[i]
-            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-            img = cv2.resize(img, (width, width * img.shape[0] // img.shape[1]))
-            label = f"{topic}  t={(stamp - t0) / 1e9:.2f}s"
-            cv2.putText(img, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3)
-            cv2.putText(img, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
-            tiles.append(img)
-        rows.append(np.hstack(tiles))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(out), np.vstack(rows)):
-        raise InspectError(f"{out}: could not write the contact sheet")
-    return out
-
-
 def episode_files(path: Path) -> list[Path]:
     if path.is_dir():
-        return sorted(path.glob("episode_*.mcap"))
+        return episode_file.finished(path)
     if path.is_file():
         return [path]
-    raise InspectError(f"{path}: no such file or folder")
+    raise EpisodeFileError(f"{path}: no such file or folder")
 
 
 def format_text(info: dict) -> str:
@@ -222,10 +173,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--report",
         metavar="PNG",
-        help="for one episode: where to write its PNG report "
+        nargs="?",
+        const="",
+        help="for one episode: also draw its PNG report, into PNG "
         "(default: beside it, episode_NNNNNN.report.png)",
     )
-    parser.add_argument("--no-report", action="store_true", help="do not draw the PNG report")
     parser.add_argument(
         "--contact-sheet",
         metavar="OUT",
@@ -236,16 +188,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     path = Path(args.path)
+    if args.report is not None and not path.is_file():
+        print("error: --report draws one episode: give an episode file", file=sys.stderr)
+        return 2
     try:
         files = episode_files(path)
         infos = [summarize(p) for p in files]
-    except InspectError as exc:
+    except EpisodeFileError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     if not infos:
         print(f"error: {args.path}: no episode_*.mcap files", file=sys.stderr)
         return 1
-    unfinished = sorted(path.glob("episode_*.part")) if path.is_dir() else []
+    unfinished = episode_file.unfinished(path) if path.is_dir() else []
     if path.is_file():
         print(json.dumps(infos[0], indent=2) if args.json else format_text(infos[0]))
     else:
@@ -255,17 +210,18 @@ def run(args: argparse.Namespace) -> int:
         else:
             print(format_summary(summary, infos, unfinished))
     try:
-        if path.is_file() and not args.no_report:
-            from teledemo.tools.episode_report import write_report
-
+        if args.report is not None or args.contact_sheet:
+            from teledemo.tools import episode_report
+        if args.report is not None:
             out = Path(args.report) if args.report else path.with_suffix(".report.png")
-            print(f"report: {write_report(path, out)}", file=sys.stderr)
+            print(f"report: {episode_report.write_report(path, out)}", file=sys.stderr)
         if args.contact_sheet:
             out = Path(args.contact_sheet)
             for f in files:
                 target = out if path.is_file() else out / f"{f.name.split('.')[0]}.png"
-                print(f"contact sheet: {contact_sheet(f, target)}", file=sys.stderr)
-    except InspectError as exc:
+                sheet = episode_report.write_contact_sheet(f, target)
+                print(f"contact sheet: {sheet}", file=sys.stderr)
+    except EpisodeFileError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     return 0

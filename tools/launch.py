@@ -6,9 +6,10 @@ the resolved config, remote ones by asking their agent over Zenoh. Every output 
 back prefixed `machine/process`, and every state change (starting, running, restarting,
 failed, stopped) is shown. A process that exits is restarted by its policy (always /
 on-failure / never) with exponential backoff, by the supervisor of its own machine, so a
-cut network does not stop it. On Ctrl-C, SIGTERM, `--duration` or `--episodes`, processes
-are stopped one by one in reverse order, wherever they run, so inputs stop first and the
-logger last, closing any open episode cleanly.
+cut network does not stop it. On Ctrl-C, SIGTERM or `--duration`, processes are stopped
+one by one in reverse order, wherever they run, so inputs stop first and the logger last,
+closing any open episode cleanly. `--episodes N` is the logger's to carry out: it saves N
+episodes and exits, and its exit (shutdown_on_exit) ends the run the same way.
 """
 
 from __future__ import annotations
@@ -50,6 +51,9 @@ from teledemo.schemas import (
 from teledemo.tools.supervise import Child, Supervisor, process_module, wants_restart
 
 AGENT_REPLY_TIMEOUT_S = 10.0
+STATUS_GRACE_S = 2.0
+"""After the logger exits at its episode limit, how long its last statuses may take to
+arrive before the run ends with the count it has."""
 
 
 def validate_sections(launch: LaunchConfig) -> None:
@@ -79,16 +83,28 @@ class Launcher:
     """Starts launch.yaml's processes in order, each on its machine, and stops them in
     reverse. Local ones run under our own Supervisor; the others under their agent's."""
 
-    def __init__(self, launch: LaunchConfig, resolved: Path, bus: Bus, machine: str, out=None):
+    def __init__(
+        self,
+        launch: LaunchConfig,
+        resolved: Path,
+        bus: Bus,
+        machine: str,
+        out=None,
+        launch_id: str = "",
+        episodes_logger: str = "",
+    ):
         self.launch = launch
         self.bus = bus
         self.machine = machine
         self.out = out or sys.stdout
-        self.id = f"{machine}-{os.getpid()}-{secrets.token_hex(3)}"
+        self.id = launch_id or new_launch_id(machine)
         self._out_lock = threading.Lock()
         self.stop_requested = ""
         self.saved: dict[int, str] = {}
         self.logger_saved = 0  # what the logger's own statuses count (it may be remote)
+        self.episodes_logger = episodes_logger
+        """The logger that ends the run at its episode limit (--episodes), by exiting."""
+        self.logger_done_at = 0.0
         # Agents run their processes with their own zenoh: section; ours holds this
         # machine's endpoints and maybe its password, which are no business of theirs.
         self.remote_config = yaml.safe_dump(
@@ -129,10 +145,18 @@ class Launcher:
         self._state_changed(child.spec, child.state, note)
 
     def _state_changed(self, spec: ProcessSpec, state: str, note: str) -> None:
-        """Show it; a shutdown_on_exit process that ended by itself stops the rig."""
+        """Show it; a shutdown_on_exit process that ended by itself stops the rig (the
+        --episodes logger once its last statuses are in: see saved_count)."""
         self.say("launch", f"{self.label(spec)} {state} {note}")
         if state == "stopped" and spec.shutdown_on_exit and not self.stop_requested:
-            self.stop_requested = f"{self.label(spec)} exited"
+            if spec.name == self.episodes_logger:
+                self.logger_done_at = self.logger_done_at or time.monotonic()
+            else:
+                self.stop_requested = f"{self.label(spec)} exited"
+
+    def saved_count(self) -> int:
+        """Episodes saved this run, by the logger's statuses (it may run elsewhere)."""
+        return max(len(self.saved), self.logger_saved)
 
     def agents(self) -> dict[str, bool]:
         """Machine -> whether its agent's token is held now."""
@@ -279,6 +303,17 @@ class Launcher:
                 remote.state, remote.returncode = "stopped", answer.returncode
                 self.say("launch", f"{self.label(spec)} stopped ({answer.returncode})")
 
+    def check_episodes_done(self, wanted: int) -> None:
+        """The logger exited at its limit: end the run once its count is in, or after
+        STATUS_GRACE_S with the count there is."""
+        if not self.logger_done_at or self.stop_requested:
+            return
+        count = self.saved_count()
+        if count >= wanted:
+            self.stop_requested = f"{count} episodes saved"
+        elif time.monotonic() - self.logger_done_at > STATUS_GRACE_S:
+            self.stop_requested = f"the logger exited with {count} of {wanted} episodes saved"
+
     def failed(self) -> list[str]:
         local = [n for n, c in self.local.items() if c.state == "failed"]
         return local + [self.label(r.spec) for r in self.remote.values() if r.state == "failed"]
@@ -288,6 +323,10 @@ class Launcher:
         self._agent_tokens.close()
         self._token.undeclare()
         self.sup.close()
+
+
+def new_launch_id(machine: str) -> str:
+    return f"{machine}-{os.getpid()}-{secrets.token_hex(3)}"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -304,7 +343,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--episodes",
         type=int,
         default=0,
-        help="stop after this many episodes are saved (the logger refuses more)",
+        help="stop after this many episodes are saved: the logger refuses more, exits, "
+        "and that ends the run",
     )
     parser.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds")
     parser.add_argument(
@@ -331,15 +371,23 @@ def run(args: argparse.Namespace) -> int:
     overrides = list(args.set)
     if args.data:
         overrides.append(f"data_dir={args.data}")
+    logger = ""
     try:
         check_name(args.machine, "--machine")
+        launch_id = new_launch_id(args.machine)
         launch = load_launch(args.config, overrides)
         if args.episodes:
-            logger = next((p.name for p in launch.processes if p.module == "logger"), None)
-            if logger is None:
+            # The logger carries it out: it saves N, exits, and its exit ends the run.
+            logger = next((p.name for p in launch.processes if p.module == "logger"), "")
+            if not logger:
                 raise ConfigError(f"{launch.path}: --episodes needs a logger process")
-            overrides.append(f"{logger}.max_episodes={args.episodes}")
+            overrides += [
+                f"{logger}.max_episodes={args.episodes}",
+                f"{logger}.exit_at_limit=true",
+                f"{logger}.run={launch_id}",
+            ]
             launch = load_launch(args.config, overrides)
+            next(p for p in launch.processes if p.name == logger).shutdown_on_exit = True
         validate_sections(launch)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -362,7 +410,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         shutil.rmtree(run_dir, ignore_errors=True)
         return 2
-    launcher = Launcher(launch, resolved, bus, args.machine)
+    launcher = Launcher(
+        launch, resolved, bus, args.machine, launch_id=launch_id, episodes_logger=logger
+    )
 
     def on_signal(signum: int, _frame: object) -> None:
         if not launcher.stop_requested:
@@ -384,7 +434,6 @@ def run(args: argparse.Namespace) -> int:
         bus.close()
         shutil.rmtree(run_dir, ignore_errors=True)
         return 2
-    existing = set(data_dir.glob("episode_*.mcap"))
     try:
         try:
             for spec in launch.processes:
@@ -396,18 +445,10 @@ def run(args: argparse.Namespace) -> int:
             launcher.stop_requested = "a process could not be launched"
             rc = 1
         t0 = time.monotonic()
-        next_scan = 0.0
         while not launcher.stop_requested:
             launcher.poll()
-            if args.episodes and logger_here and time.monotonic() >= next_scan:
-                # Status messages are best effort: the files themselves are the ground truth.
-                next_scan = time.monotonic() + 1.0
-                for path in set(data_dir.glob("episode_*.mcap")) - existing:
-                    launcher.saved.setdefault(int(path.name[8:14]), str(path))
-            saved_count = max(len(launcher.saved), launcher.logger_saved)
-            if args.episodes and saved_count >= args.episodes:
-                launcher.stop_requested = f"{saved_count} episodes saved"
-            elif args.duration and time.monotonic() - t0 >= args.duration:
+            launcher.check_episodes_done(args.episodes)
+            if args.duration and time.monotonic() - t0 >= args.duration:
                 launcher.stop_requested = f"{args.duration:g} s elapsed"
     finally:  # whatever went wrong here, stop the rig in order, everywhere
         launcher.stop_requested = launcher.stop_requested or "an error"
@@ -427,7 +468,7 @@ def run(args: argparse.Namespace) -> int:
     if failed:
         print(f"failed processes: {', '.join(failed)}", file=sys.stderr)
         return 1
-    saved_count = max(len(saved), launcher.logger_saved)
+    saved_count = launcher.saved_count()
     if args.episodes and saved_count < args.episodes:
         print(f"only {saved_count} of {args.episodes} episodes were saved", file=sys.stderr)
         return 1

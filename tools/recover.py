@@ -18,13 +18,12 @@ import sys
 from pathlib import Path
 
 from mcap.exceptions import McapError
-from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
+from teledemo.common import episode_file
 from teledemo.common.sync import SyncThresholds, sync_report
-from teledemo.processes.logger import EPISODE_RE, episode_name, unfinished_episodes
 from teledemo.schemas import recorded, topics
 
 
@@ -50,11 +49,11 @@ def _records(f) -> tuple[list, str]:
 
 def recover(part: Path, thresholds: SyncThresholds | None = None) -> dict:
     """Write part's readable content as a finished episode; returns what was saved."""
-    match = EPISODE_RE.match(part.name)
-    if not match or not part.name.endswith(".part"):
+    name = episode_file.parse(part.name)
+    if name is None or not name.part:
         raise RecoverError(f"{part}: not an unfinished episode (episode_NNNNNN.mcap[.REASON].part)")
-    index, reason = int(match.group(1)), match.group(2) or "crash"
-    final = part.with_name(episode_name(index))
+    index, reason = name.index, name.reason or "crash"
+    final = part.with_name(episode_file.episode_name(index))
     if final.exists():
         raise RecoverError(f"{part}: {final.name} already exists; not overwritten")
     with open(part, "rb") as f:
@@ -135,8 +134,12 @@ def recover(part: Path, thresholds: SyncThresholds | None = None) -> dict:
         writer.finish()
         out.flush()
         os.fsync(out.fileno())
-    with open(tmp, "rb") as f:  # read it back before the original goes
-        n = sum(1 for _ in make_reader(f).iter_messages(log_time_order=False))
+    try:  # read it back before the original goes
+        with episode_file.EpisodeFile(tmp) as copy:
+            n = sum(1 for _ in copy.messages(log_time_order=False))
+    except episode_file.EpisodeFileError as exc:
+        tmp.unlink()
+        raise RecoverError(f"{part}: the recovered copy does not read back: {exc}") from exc
     if n != len(messages):
         tmp.unlink()
         raise RecoverError(f"{part}: the recovered copy reads back {n} of {len(messages)}")
@@ -167,7 +170,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     path = Path(args.path)
     if path.is_dir():
-        parts = unfinished_episodes(path)
+        parts = episode_file.unfinished(path)
         if not parts:
             print(f"{path}: no unfinished episodes", file=sys.stderr)
             return 0

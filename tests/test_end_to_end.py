@@ -376,7 +376,7 @@ def test_inspect_draws_a_contact_sheet(recorded, tmp_path):
     out = tmp_path / "sheet.png"
     subprocess.run(
         [sys.executable, "-m", "teledemo.tools.cli", "inspect", str(recorded["files"][0]),
-         "--contact-sheet", str(out), "--no-report"],
+         "--contact-sheet", str(out)],
         capture_output=True, text=True, timeout=60, check=True,
     )  # fmt: skip
     sheet = cv2.imread(str(out))

@@ -126,20 +126,15 @@ class Frame:
         return jpeg_size(self.jpeg)
 
 
-_READ_ERRORS = (OSError, EOFError, ValueError, KeyError, IndexError)
-
-
 class EpisodeFile:
     """A finished episode, open for reading: its metadata records, channels, camera
     frames and robot state. Use it as a context manager. Every failure to read it is an
     EpisodeFileError naming the file."""
 
     def __init__(self, path: Path | str):
-        from mcap.exceptions import McapError
         from mcap.reader import make_reader
 
         self.path = Path(path)
-        self._errors = (McapError, *_READ_ERRORS)
         self._file: IO[bytes] | None = None
         try:
             self._file = open(self.path, "rb")  # noqa: SIM115 (closed by close())
@@ -157,7 +152,9 @@ class EpisodeFile:
         except EpisodeFileError:
             self.close()
             raise
-        except self._errors as exc:
+        except Exception as exc:
+            # A torn or foreign file fails inside mcap, lz4 or zstd in many ways (McapError,
+            # struct.error, EOFError, decompression errors): each means it cannot be read.
             self.close()
             raise EpisodeFileError(f"{self.path}: not a readable MCAP file: {_why(exc)}") from exc
         self.schemas = summary.schemas
@@ -203,7 +200,7 @@ class EpisodeFile:
         wanted = list(topics) if topics is not None else None
         try:
             yield from self._reader.iter_messages(topics=wanted, log_time_order=log_time_order)
-        except self._errors as exc:
+        except Exception as exc:  # a torn chunk, as in __init__
             raise EpisodeFileError(f"{self.path}: unreadable from a point on: {_why(exc)}") from exc
 
     def frames(self, topics: Iterable[str] | None = None) -> Iterator[Frame]:

@@ -98,6 +98,17 @@ def test_the_reader_on_a_logger_episode_and_inspect_json_writes_nothing(
     assert run.returncode == 0, run.stderr
     assert json.loads(run.stdout)["topics"]["/camera/front"]["count"] == 5
     assert sorted(p.name for p in tmp_path.iterdir()) == before  # no report, nothing
+    # A folder with an unreadable file: the others are still summarized, it is named.
+    (tmp_path / "episode_000009.mcap").write_bytes(b"junk")
+    run = subprocess.run(
+        [sys.executable, "-m", "teledemo.tools.cli", "inspect", str(tmp_path), "--json"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert run.returncode == 1
+    folder = json.loads(run.stdout)
+    assert folder["summary"]["episodes"] == 1
+    [problem] = folder["unreadable"]
+    assert problem.startswith(f"{tmp_path / 'episode_000009.mcap'}: not a readable MCAP file")
 
 
 def test_unreadable_files_are_errors_that_name_them(tmp_path):

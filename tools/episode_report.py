@@ -9,6 +9,7 @@ import numpy as np
 
 from teledemo.common.episode_file import EpisodeFile, EpisodeFileError
 from teledemo.schemas.recorded import JSON_ENCODING
+from teledemo.tools.inspect_episodes import sync_lines
 
 EVENT_COLORS = {"start": "tab:green", "stop": "tab:red", "discard": "tab:gray",
                 "label": "tab:purple", "reset": "tab:orange"}  # fmt: skip
@@ -152,7 +153,9 @@ def write_report(path: Path, out: Path, columns: int = 6) -> Path:
     reasons = json.loads(meta.get("flag_reasons", "[]") or "[]")
 
     n_plot, n_cam = len(plots), len(sheets)
-    heights = [2.2] * n_plot + [1.9] * n_cam + [0.5 + 0.3 * (len(sync) + len(reasons) + 2)]
+    text = sync_lines(sync) if sync else ["sync: no report"]
+    text += [f"FLAG: {reason}" for reason in reasons] or ["not flagged"]
+    heights = [2.2] * n_plot + [1.9] * n_cam + [0.5 + 0.2 * len(text)]
     fig = plt.figure(figsize=(15, sum(heights)), layout="constrained")
     grid = fig.add_gridspec(len(heights), 1, height_ratios=heights)
     title = (
@@ -184,21 +187,7 @@ def write_report(path: Path, out: Path, columns: int = 6) -> Path:
         ax.axis("off")
     ax = fig.add_subplot(grid[-1])
     ax.axis("off")
-    header = f"{'stream':<22}{'frames':>8}{'rate Hz':>9}{'dropped':>9}{'max gap s':>11}"
-    header += f"{'skew mean':>11}{'p99':>8}{'max ms':>8}"
-    lines = ["sync report", header]
-    for topic, r in sorted(sync.items()):
-        skew = (
-            f"{r['skew_mean_ms']:>11.2f}{r['skew_p99_ms']:>8.2f}{r['skew_max_ms']:>8.2f}"
-            if "skew_mean_ms" in r
-            else ""
-        )
-        lines.append(
-            f"{topic:<22}{r['frames']:>8}{r['rate_hz']:>9.2f}{r['dropped']:>9}"
-            f"{r['max_interval_s']:>11.3f}{skew}"
-        )
-    lines += [f"FLAG: {reason}" for reason in reasons] or ["not flagged"]
-    ax.text(0, 1, "\n".join(lines), family="monospace", fontsize=9, va="top")
+    ax.text(0, 1, "\n".join(text), family="monospace", fontsize=9, va="top")
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=80)
     plt.close(fig)

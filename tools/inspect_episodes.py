@@ -70,6 +70,33 @@ def episode_files(path: Path) -> list[Path]:
     raise EpisodeFileError(f"{path}: no such file or folder")
 
 
+def sync_lines(sync: dict) -> list[str]:
+    """The sync report as a table: one row per stream, then its latency, gaps, stalls."""
+    lines = [
+        f"sync: {'stream':<20}{'frames':>7}{'rate Hz':>9}{'dropped':>8}{'max gap s':>10}"
+        f"{'skew mean/p99/max ms':>23}"
+    ]
+    for topic, r in sorted(sync.items()):
+        skew = (
+            f"{r['skew_mean_ms']:.2f} / {r['skew_p99_ms']:.2f} / {r['skew_max_ms']:.2f}"
+            if "skew_mean_ms" in r
+            else ""
+        )
+        lines.append(
+            f"      {topic:<20}{r['frames']:>7}{r['rate_hz']:>9.2f}{r['dropped']:>8}"
+            f"{r['max_interval_s']:>10.3f}{skew:>23}"
+        )
+        if "latency_p50_ms" in r:
+            lines.append(
+                f"      {'':<20}latency p50/p99/max {r['latency_p50_ms']:.1f} / "
+                f"{r['latency_p99_ms']:.1f} / {r['latency_max_ms']:.1f} ms"
+            )
+        for kind, spans in (("gap", r.get("gaps", [])), ("stall", r.get("stalls", []))):
+            for start, length in spans:
+                lines.append(f"      {'':<20}{kind} of {length:.2f} s at {start:.2f} s")
+    return lines
+
+
 def format_text(info: dict) -> str:
     meta = info["metadata"].get("episode", {})
     lines = [
@@ -84,28 +111,7 @@ def format_text(info: dict) -> str:
         lines.append(f"  {topic:<28}{t['count']:>8}{t['rate_hz']:>10.2f}{gap}")
     sync = meta.get("sync")
     if isinstance(sync, dict) and sync:
-        lines.append(
-            f"  sync: {'stream':<20}{'frames':>7}{'rate Hz':>9}{'dropped':>8}{'max gap s':>10}"
-            f"{'skew mean/p99/max ms':>23}"
-        )
-        for topic, r in sorted(sync.items()):
-            skew = (
-                f"{r['skew_mean_ms']:.2f} / {r['skew_p99_ms']:.2f} / {r['skew_max_ms']:.2f}"
-                if "skew_mean_ms" in r
-                else ""
-            )
-            lines.append(
-                f"        {topic:<20}{r['frames']:>7}{r['rate_hz']:>9.2f}{r['dropped']:>8}"
-                f"{r['max_interval_s']:>10.3f}{skew:>23}"
-            )
-            if "latency_p50_ms" in r:
-                lines.append(
-                    f"        {'':<20}latency p50/p99/max {r['latency_p50_ms']:.1f} / "
-                    f"{r['latency_p99_ms']:.1f} / {r['latency_max_ms']:.1f} ms"
-                )
-            for kind, spans in (("gap", r.get("gaps", [])), ("stall", r.get("stalls", []))):
-                for start, length in spans:
-                    lines.append(f"        {'':<20}{kind} of {length:.2f} s at {start:.2f} s")
+        lines += [f"  {line}" for line in sync_lines(sync)]
     for reason in meta.get("flag_reasons") or []:
         lines.append(f"  FLAGGED: {reason}")
     for key, value in meta.items():
@@ -193,22 +199,33 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         files = episode_files(path)
-        infos = [summarize(p) for p in files]
+        if path.is_file():
+            infos = [summarize(path)]
     except EpisodeFileError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    if not infos:
+    if not files:
         print(f"error: {args.path}: no episode_*.mcap files", file=sys.stderr)
         return 1
-    unfinished = episode_file.unfinished(path) if path.is_dir() else []
+    unreadable: list[EpisodeFileError] = []
     if path.is_file():
         print(json.dumps(infos[0], indent=2) if args.json else format_text(infos[0]))
-    else:
+    else:  # one bad file does not hide the others
+        infos = []
+        for f in files:
+            try:
+                infos.append(summarize(f))
+            except EpisodeFileError as exc:
+                unreadable.append(exc)
         summary = dataset_summary(infos)
         if args.json:
-            print(json.dumps({"summary": summary, "episodes": infos}, indent=2))
+            problems = [str(exc) for exc in unreadable]
+            print(json.dumps({"summary": summary, "episodes": infos, "unreadable": problems},
+                             indent=2))  # fmt: skip
         else:
-            print(format_summary(summary, infos, unfinished))
+            print(format_summary(summary, infos, episode_file.unfinished(path)))
+            for exc in unreadable:
+                print(f"  unreadable: {exc}")
     try:
         if args.report is not None or args.contact_sheet:
             from teledemo.tools import episode_report
@@ -217,11 +234,11 @@ def run(args: argparse.Namespace) -> int:
             print(f"report: {episode_report.write_report(path, out)}", file=sys.stderr)
         if args.contact_sheet:
             out = Path(args.contact_sheet)
-            for f in files:
+            for f in [Path(info["path"]) for info in infos]:
                 target = out if path.is_file() else out / f"{f.name.split('.')[0]}.png"
                 sheet = episode_report.write_contact_sheet(f, target)
                 print(f"contact sheet: {sheet}", file=sys.stderr)
     except EpisodeFileError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    return 0
+    return 1 if unreadable else 0

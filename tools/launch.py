@@ -146,7 +146,7 @@ class Launcher:
 
     def _state_changed(self, spec: ProcessSpec, state: str, note: str) -> None:
         """Show it; a shutdown_on_exit process that ended by itself stops the rig (the
-        --episodes logger once its last statuses are in: see saved_count)."""
+        --episodes logger once its last statuses are in: see check_episodes_done)."""
         self.say("launch", f"{self.label(spec)} {state} {note}")
         if state == "stopped" and spec.shutdown_on_exit and not self.stop_requested:
             if spec.name == self.episodes_logger:

@@ -72,6 +72,8 @@ def test_an_old_recording_inspects_with_its_report(data):
     assert report["topics"]["/robot/command"]["count"] == len(raw("/robot/command"))
     assert report["cameras"] == ["/camera/front"]
     png = data / "episode_000000.report.png"
+    out = cli("inspect", str(data / "episode_000000.mcap"), "--report")
+    assert out.returncode == 0, out.stderr
     assert png.exists() and png.stat().st_size > 10_000
 
 

@@ -10,6 +10,11 @@ rig:
   task: pick up the red cube
   operator: ""
 
+# When a stream needs a look: the monitor warns live and the logger flags an episode
+# for review with these same figures (common/sync.py: SyncThresholds).
+sync:
+  max_latency_ms: 1000          # stamp to receipt; past this a stream stalled on its way
+
 # Zenoh's own config keys. Empty: peer mode with multicast scouting, no router needed.
 zenoh: {}
 
@@ -19,6 +24,8 @@ processes:
   - name: logger
     restart: always
   - name: monitor
+    restart: on-failure
+  - name: bridge                # Foxglove live view: ws://127.0.0.1:8765 (bridge.port)
     restart: on-failure
   - name: sim_robot
     restart: on-failure

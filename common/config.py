@@ -7,6 +7,8 @@ Every error names the file and the dotted key, e.g.
 from __future__ import annotations
 
 import dataclasses
+import importlib
+import os
 import re
 import types
 import typing
@@ -15,7 +17,7 @@ from typing import Any, Literal, TypeVar
 
 import yaml
 
-from teledemo.schemas import topics
+from teledemo.common.sync import SyncThresholds
 
 T = TypeVar("T")
 
@@ -64,12 +66,15 @@ class LaunchConfig:
     processes: list[ProcessSpec]
     sections: dict[str, dict]
     raw: dict
+    sync: SyncThresholds = dataclasses.field(default_factory=SyncThresholds)
+    """When a stream is judged slow, late or gappy: by the monitor live and by the
+    logger's sync report for each episode, so the two never disagree."""
 
     def section(self, process: str) -> dict:
         return self.sections.get(process) or {}
 
 
-TOP_LEVEL = ("rig", "zenoh", "data_dir", "processes")
+TOP_LEVEL = ("rig", "zenoh", "data_dir", "sync", "processes")
 _SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
 
 
@@ -276,19 +281,55 @@ def launch_from_dict(data: dict, name: str) -> LaunchConfig:
         if key in seen and value is not None and not isinstance(value, dict):
             raise ConfigError(f"{name}: {key}: a process section must be a map")
     sections = {k: v or {} for k, v in data.items() if k in seen}
-    return LaunchConfig(name, rig, zenoh_section, data_dir, processes, sections, data)
+    sync = build(SyncThresholds, data.get("sync"), f"{name}: sync")
+    return LaunchConfig(name, rig, zenoh_section, data_dir, processes, sections, data, sync)
+
+
+_MODULE_NAME = re.compile(r"[a-z_][a-z0-9_]*")
+
+
+def process_module(name: str, where: str) -> types.ModuleType:
+    """The teledemo process module called `name`, or a ConfigError naming `where`.
+
+    Only modules of teledemo.processes with a main() and a CONFIG_CLASS qualify: this is
+    also what keeps an agent from running anything else."""
+    if not _MODULE_NAME.fullmatch(name):
+        raise ConfigError(f"{where}: {name!r} is not a teledemo process name")
+    env = dict(os.environ)  # a process module may set variables for itself on import
+    try:
+        module = importlib.import_module(f"teledemo.processes.{name}")
+    except ModuleNotFoundError as exc:
+        if exc.name != f"teledemo.processes.{name}":
+            raise
+        raise ConfigError(f"{where}: no process named {name!r}") from None
+    finally:
+        os.environ.clear()
+        os.environ.update(env)  # ... which must not leak into every later child
+    if getattr(module, "CONFIG_CLASS", None) is None or not hasattr(module, "main"):
+        raise ConfigError(f"{where}: {name!r} is not a teledemo process")
+    return module
+
+
+def process_configs(launch: LaunchConfig) -> dict[str, Any]:
+    """Every teledemo process's config as built from its section, by process name (a
+    `command:` entry has none). A bad section is a ConfigError naming the file and key."""
+    configs = {}
+    for i, spec in enumerate(launch.processes):
+        if spec.command:
+            continue  # not ours: its own program checks its arguments
+        module = process_module(spec.module, f"{launch.path}: processes[{i}].module")
+        where = f"{launch.path}: {spec.name}"
+        configs[spec.name] = build(module.CONFIG_CLASS, launch.section(spec.name), where)
+    return configs
 
 
 def expected_rates(launch: LaunchConfig) -> dict[str, float]:
-    """The rate each camera and the robot state should have, from launch.yaml: the logger's
-    sync report and the monitor's rate warnings judge the streams against the same figures."""
-    rates = {}
-    for spec in launch.processes:
-        section = launch.section(spec.name)
-        if spec.module == "cameras":
-            for cam in section.get("cameras") or []:
-                if isinstance(cam, dict) and "name" in cam:
-                    rates[topics.camera_topic(cam["name"])] = float(cam.get("rate_hz", 30))
-        elif spec.module == "sim_robot":
-            rates[topics.ROBOT_STATE] = float(section.get("rate_hz", 30))
+    """Topic -> the rate its publisher is configured for: what each process's config says
+    through its `published_rates()`, whatever its module. The logger's sync report and
+    the monitor's rate warnings judge the streams against these same figures."""
+    rates: dict[str, float] = {}
+    for config in process_configs(launch).values():
+        published = getattr(config, "published_rates", None)
+        if published is not None:
+            rates.update(published())
     return rates

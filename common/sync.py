@@ -13,7 +13,10 @@ import numpy as np
 
 @dataclasses.dataclass
 class SyncThresholds:
-    """When an episode is flagged for review. A camera is judged against the robot state."""
+    """When a stream needs a look: launch.yaml's `sync:` section. The logger flags an
+    episode for review with these, and the monitor warns live with the same figures, so
+    the live view and the episode's flag agree. A camera is judged against the robot
+    state."""
 
     max_interval_s: float = 0.25
     """Longest allowed time between two frames (or states) of one stream."""
@@ -24,9 +27,10 @@ class SyncThresholds:
     min_rate_ratio: float = 0.9
     """Effective rate against the stream's expected rate, where one is known."""
     max_latency_ms: float = 1000.0
-    """p99 of the time from a message's stamp to the logger receiving it: past this the
-    stream stalled on its way (a cut network), even if nothing was lost. A loaded 2-core
-    machine rendering two sim cameras reaches p99s of 200-300 ms without any fault."""
+    """Time from a message's stamp to its receipt (the episode: its p99; the monitor: its
+    recent average): past this the stream stalled on its way (a cut network), even if
+    nothing was lost. Two sim cameras rendering on two loaded cores reach p99s of
+    200-300 ms without any fault, so a lower bound would flag healthy streams."""
 
 
 MAX_GAPS_LISTED = 20

@@ -87,6 +87,10 @@ class CamerasConfig:
     max_backlog: int = 30
     """Sim states waiting to be rendered before the oldest are dropped (and counted)."""
 
+    def published_rates(self) -> dict[str, float]:
+        """Each camera's topic at its configured rate: what the sync checks expect."""
+        return {topics.camera_topic(cam.name): cam.rate_hz for cam in self.cameras}
+
 
 CONFIG_CLASS = CamerasConfig
 

@@ -69,8 +69,6 @@ class LoggerConfig:
     late_window_s: float = 0.3
     """After a stop, how long messages captured before it are still taken into the
     episode (frames on their way from a camera running behind)."""
-    sync: SyncThresholds = dataclasses.field(default_factory=SyncThresholds)
-    """When the sync report flags an episode for review."""
 
 
 CONFIG_CLASS = LoggerConfig
@@ -429,7 +427,9 @@ class Recorder:
 
     def finish(self, ep: Episode) -> None:
         t0 = time.perf_counter()
-        meta = ep.metadata({t: n for t, n in ep.drops.items() if n}, self.cfg.sync, self.rates)
+        meta = ep.metadata(
+            {t: n for t, n in ep.drops.items() if n}, self.node.launch.sync, self.rates
+        )
         try:
             path = ep.finish(meta)
         except WriteError as exc:

@@ -1,75 +1,46 @@
-"""monitor: a live view of the rig: per-topic rate, latency and drops, every process's
-state, the recording and the free disk; on a terminal also the operator's episode keys;
-and a Foxglove WebSocket server that bridges the rig's topics as they happen.
+"""monitor: watches the rig and says what needs the operator: per-topic rate, latency and
+drops, every process's state, the recording and the logger's free disk.
 
-On a terminal (stdout a TTY) it draws a dashboard (rich) that redraws in place, with what
-needs the operator (a camera below its rate, a stale stream, a stalled or dead process, a
-nearly full disk) in bold red; with stdin a TTY too, keys start, stop, label and discard
-episodes through the same events as `teledemo episode` (see KEYS). Under the supervisor
-(no TTY) it prints the same figures as plain text every `log_interval_s`.
+As a supervised process (no terminal) it prints these figures as plain text every
+`log_interval_s` and logs at once each process that comes, stops or dies. `teledemo
+monitor` (tools/dashboard.py) runs the same loop and draws it as a dashboard with the
+operator's keys; the Foxglove live view is the bridge process (processes/bridge.py).
 
-Rates are measured over the last view interval against launch.yaml's (the logger's
-`expected_rates`); latency is receive time minus the message's `stamp_ns` (its capture
+Rates are measured over the last view interval against each publisher's configured rate
+(`expected_rates`); latency is receive time minus the message's `stamp_ns` (its capture
 time at the source; across machines this includes their clock offset); drops are gaps in
-each publisher's seq.
+each publisher's seq. A stream is judged with launch.yaml's `sync:` thresholds, the same
+the logger's sync report flags an episode with.
 
-The Foxglove server (foxglove-sdk, `ws://HOST:8765` by default on 127.0.0.1) sends every
-topic in the same Foxglove schemas the logger writes (schemas/recorded.py), so Foxglove
-connected to it shows the rig live with the shipped layout.
+A process whose liveliness token goes is reported as stopped when its supervisor said so
+(a ProcessStatus: it was being stopped, or it exited with 0), and as died otherwise.
 """
 
 from __future__ import annotations
 
-import collections
-import contextlib
 import dataclasses
 import logging
 import math
-import os
-import re
-import select
-import sys
-import termios
 import time
-import tty
-from typing import Any
-
-from rich import box
-from rich.console import Console, Group
-from rich.live import Live
-from rich.panel import Panel
-from rich.table import Table
-from rich.text import Text
+from typing import Protocol
 
 from teledemo.common import node as node_lib
-from teledemo.common.bus import Bus, Liveliness, PubMaster, SubMaster
+from teledemo.common.bus import Bus, Liveliness, SubMaster
 from teledemo.common.codec import Message
 from teledemo.common.config import LaunchConfig, expected_rates
-from teledemo.schemas import EpisodeStatus, Heartbeat, LogEntry, RobotStatus, recorded, topics
-from teledemo.tools import episode as episode_tool
+from teledemo.schemas import EpisodeStatus, Heartbeat, ProcessStatus, topics
 
-KEYS = (
-    ("s", "start"),
-    ("e", "stop: success"),
-    ("f", "stop: failure"),
-    ("l", "label success/failure"),
-    ("d", "discard (press twice)"),
-    ("t", "task text"),
-    ("r", "reset scene"),
-    ("q", "quit"),
-)
-"""The dashboard's keys, in the order its help line shows them."""
 GIB = 1 << 30
 LATENCY_ALPHA = 0.2
 """Weight of each new message in a topic's smoothed latency (about the last 5 messages)."""
-HIDDEN_PREFIXES = ("heartbeat/", "log/")
-"""Topics the dashboard's topic table leaves out: the process table shows heartbeats,
-the events list shows warnings from the logs."""
+DEATH_GRACE_S = 1.0
+"""How long a vanished token waits for its supervisor's word that the stop was orderly
+(its status and the token travel on different sessions) before it is called a death."""
 
 
 @dataclasses.dataclass
 class MonitorConfig:
-    """Live terminal view of topic rates, drops and the episode state."""
+    """Live view of topic rates, drops, processes and the episode state."""
 
     interval_s: float = 1.0
     """Redraw interval of the dashboard (and the window its rates are measured over)."""
@@ -77,62 +48,40 @@ class MonitorConfig:
     """Print interval when stdout is not a terminal."""
     stale_s: float = 2.0
     """A stream (or heartbeat) older than this is stale (a process: STALLED)."""
-    rate_warn_ratio: float = 0.9
-    """A camera or the robot state below this share of its expected rate is flagged."""
-    latency_warn_ms: float = 200.0
-    """A stream whose smoothed latency (stamp to receive) is above this is flagged."""
     disk_warn_bytes: int = GIB
     """Flag the logger's disk below this many free bytes ..."""
     disk_warn_ratio: float = 0.05
     """... or below this share of its size free (0 turns that test off)."""
-    answer_timeout_s: float = 3.0
-    """How long a key's request waits for the logger's answer before it is reported lost."""
-    foxglove_port: int = 8765
-    """Port of the live Foxglove WebSocket server; 0 turns it off."""
-    foxglove_host: str = "127.0.0.1"
-    """Where it listens: 127.0.0.1 is this machine only; 0.0.0.0 opens it to the LAN."""
 
 
 CONFIG_CLASS = MonitorConfig
 
 
-class FoxgloveBridge:
-    """Forwards bus messages to Foxglove's live server, in the logger's Foxglove schemas."""
-
-    def __init__(self, host: str, port: int, name: str):
-        import foxglove
-
-        self._foxglove = foxglove
-        self.server = foxglove.start_server(name=name, host=host, port=port)
-        self.channels: dict[str, object] = {}
-        self.by_topic: dict[str, list] = {}  # bus topic -> its Foxglove channels
-
-    def forward(self, topic: str, recv_ns: int, msg: Message) -> None:
-        known = self.by_topic.get(topic)
-        if known and not any(ch.has_sinks() for ch in known):
-            return  # nobody subscribed: skip the conversion (a camera frame costs most)
-        out = self.by_topic.setdefault(topic, [])
-        for rec in recorded.records(topic, msg):
-            channel = self.channels.get(rec.topic)
-            if channel is None:
-                channel = self._foxglove.Channel(
-                    rec.topic, schema=rec.schema, message_encoding=rec.message_encoding
-                )
-                self.channels[rec.topic] = channel
-            if channel not in out:
-                out.append(channel)
-            channel.log(rec.data, log_time=recv_ns)
-
-    def close(self) -> None:
-        self.server.stop()
+def orderly(status: ProcessStatus | None) -> bool:
+    """Whether a process's last supervisor status says its exit was meant: it was being
+    stopped, or it ended by itself with status 0."""
+    if status is None:
+        return False
+    if status.state == "stopping":
+        return True
+    return status.state in ("stopped", "restarting") and status.returncode == 0
 
 
 class Presence:
-    """Which processes hold a liveliness token (on any machine), and their comings and
-    goings."""
+    """Which processes hold a liveliness token (on any machine), and their comings,
+    stops and deaths, told apart by what their supervisors publish (ProcessStatus)."""
 
     def __init__(self, bus: Bus):
         self.tokens = Liveliness(bus, topics.ALIVE_ALL)
+        self.status: dict[tuple[str, str], ProcessStatus] = {}
+        self.stopped: set[tuple[str, str]] = set()
+        """Gone, and their supervisor said it was on purpose."""
+        self._gone: dict[tuple[str, str], float] = {}
+        """Gone and not yet judged: when the token went."""
+
+    def observe(self, msg: Message) -> None:
+        if isinstance(msg, ProcessStatus):
+            self.status[(msg.machine, msg.process)] = msg
 
     def snapshot(self) -> dict[tuple[str, str], bool]:
         return {
@@ -141,17 +90,40 @@ class Presence:
             if (key := topics.parse_alive(topic))
         }
 
-    def take_events(self) -> list[str]:
-        """Comings and goings since the last call: logged at once, not with the table."""
+    def gone(self) -> dict[tuple[str, str], str]:
+        """Processes whose token went that did not die: stopped, or leaving (not judged
+        yet: within DEATH_GRACE_S of the token going)."""
+        return {
+            **{key: "leaving" for key in self._gone},
+            **{key: "stopped" for key in self.stopped},
+        }
+
+    def take_events(self) -> list[tuple[int, str]]:
+        """(log level, text) of comings, stops and deaths since the last call: logged at
+        once, not with the table. A death is told DEATH_GRACE_S after the token went,
+        unless its supervisor said the stop was meant."""
         events = []
         for topic, up, was in self.tokens.take_changes():
             key = topics.parse_alive(topic)
             if key is None:
                 continue
-            if up and was is False:
-                events.append(f"process {key[1]} on {key[0]} is back")
-            elif not up:
-                events.append(f"process {key[1]} on {key[0]} died (its liveliness token is gone)")
+            if up:
+                self._gone.pop(key, None)
+                self.stopped.discard(key)
+                if was is False:
+                    events.append((logging.INFO, f"process {key[1]} on {key[0]} is back"))
+            else:
+                self._gone[key] = time.monotonic()
+        now = time.monotonic()
+        for key, since in list(self._gone.items()):
+            if orderly(self.status.get(key)):
+                del self._gone[key]
+                self.stopped.add(key)
+                events.append((logging.INFO, f"process {key[1]} on {key[0]} stopped"))
+            elif now - since >= DEATH_GRACE_S:
+                del self._gone[key]
+                text = f"process {key[1]} on {key[0]} died (its liveliness token is gone)"
+                events.append((logging.WARNING, text))
         return events
 
     def close(self) -> None:
@@ -178,7 +150,8 @@ class ProcessRow:
     process: str
     machine: str
     state: str
-    """alive, STALLED (token held, no heartbeat for stale_s), DIED or "not seen"."""
+    """alive, STALLED (token held, no heartbeat for stale_s), stopped, leaving, DIED or
+    "not seen"."""
     hb_age_s: float | None = None
     cpu_percent: float | None = None
     rss_bytes: int | None = None
@@ -249,6 +222,7 @@ class Watch:
     def __init__(self, launch: LaunchConfig, cfg: MonitorConfig):
         self.cfg = cfg
         self.expected = expected_rates(launch)
+        self.sync = launch.sync
         self.declared = [spec.name for spec in launch.processes]
         self.latency_ms: dict[str, float] = {}
         self._counts: dict[str, int] = {}
@@ -265,8 +239,14 @@ class Watch:
             latency if prev is None else prev + LATENCY_ALPHA * (latency - prev)
         )
 
-    def snapshot(self, sm: SubMaster, alive: dict[tuple[str, str], bool]) -> Snapshot:
-        """Measure one view and start the next interval."""
+    def snapshot(
+        self,
+        sm: SubMaster,
+        alive: dict[tuple[str, str], bool],
+        gone: dict[tuple[str, str], str] | None = None,
+    ) -> Snapshot:
+        """Measure one view and start the next interval. `alive`: each token and whether
+        it is held; `gone`: the state of those not held that did not die (Presence)."""
         cfg = self.cfg
         now = time.monotonic()
         dt = max(now - self._t, 1e-6)
@@ -295,17 +275,17 @@ class Watch:
                         if not st
                         else f"{topic}: STALE, nothing for {row.age_s:.1f} s"
                     )
-                elif row.rate_hz < cfg.rate_warn_ratio * expected:
+                elif row.rate_hz < self.sync.min_rate_ratio * expected:
                     row.problem = "SLOW"
                     warnings.append(f"{topic}: {row.rate_hz:.1f} Hz, expected {expected:g} Hz")
-                elif row.latency_ms is not None and row.latency_ms > cfg.latency_warn_ms:
+                elif row.latency_ms is not None and row.latency_ms > self.sync.max_latency_ms:
                     row.problem = "LATE"
                     warnings.append(f"{topic}: latency {row.latency_ms:.0f} ms")
             rows.append(row)
             self._counts[topic] = received
             self._drops[topic] = dropped
         self._t = now
-        processes = self.processes(sm, alive)
+        processes = self.processes(sm, alive, gone or {})
         for p in processes:
             if p.state in ("STALLED", "DIED"):
                 warnings.append(f"process {p.process} on {p.machine}: {p.state}")
@@ -323,17 +303,25 @@ class Watch:
             warnings=warnings,
         )
 
-    def processes(self, sm: SubMaster, alive: dict[tuple[str, str], bool]) -> list[ProcessRow]:
-        """alive, STALLED (token held, no heartbeat for stale_s: hung or stopped), DIED;
-        a process of launch.yaml that never appeared is "not seen"."""
+    def processes(
+        self,
+        sm: SubMaster,
+        alive: dict[tuple[str, str], bool],
+        gone: dict[tuple[str, str], str],
+    ) -> list[ProcessRow]:
+        """alive, STALLED (token held, no heartbeat for stale_s: hung or stopped), stopped
+        or leaving (see Presence.gone), DIED; a process of launch.yaml that never appeared
+        is "not seen"."""
         rows = []
         for (machine, process), up in sorted(alive.items(), key=lambda kv: kv[0][::-1]):
             hb = sm[topics.heartbeat_topic(process)]
             age = sm.age_s(topics.heartbeat_topic(process))
-            if process == topics.AGENT:  # an agent has no loop to stall: its token says it
-                state = "alive" if up else "DIED"
+            if not up:
+                state = gone.get((machine, process), "DIED")
+            elif process == topics.AGENT:  # an agent has no loop to stall: its token says it
+                state = "alive"
             else:
-                state = "alive" if up and age <= self.cfg.stale_s else "STALLED" if up else "DIED"
+                state = "alive" if age <= self.cfg.stale_s else "STALLED"
             row = ProcessRow(process, machine, state)
             if isinstance(hb, Heartbeat):
                 row.hb_age_s, row.cpu_percent = age, hb.cpu_percent
@@ -345,7 +333,7 @@ class Watch:
         return rows
 
 
-def _num(value: float | None, fmt: str, width: int) -> str:
+def num_text(value: float | None, fmt: str, width: int) -> str:
     return f"{'-':>{width}}" if value is None or math.isinf(value) else f"{value:>{width}{fmt}}"
 
 
@@ -359,8 +347,8 @@ def render(snap: Snapshot) -> str:
     for row in snap.topics:
         lines.append(
             f"{row.topic:<24}{row.rate_hz:>9.1f}{row.dropped:>9}{row.invalid:>9}"
-            f"{_num(row.age_s, '.1f', 8)}{_num(row.latency_ms, '.1f', 8)}"
-            f"{_num(row.expected_hz, 'g', 8)}{'  ' + row.problem if row.problem else ''}"
+            f"{num_text(row.age_s, '.1f', 8)}{num_text(row.latency_ms, '.1f', 8)}"
+            f"{num_text(row.expected_hz, 'g', 8)}{'  ' + row.problem if row.problem else ''}"
         )
     lines.append(
         f"{'process':<16}{'machine':<14}{'state':<9}{'hb age s':>9}{'cpu %':>7}{'rss MB':>8}{'loop Hz':>9}"
@@ -368,355 +356,61 @@ def render(snap: Snapshot) -> str:
     for p in snap.processes:
         mem = None if p.rss_bytes is None else p.rss_bytes / 1e6
         lines.append(
-            f"{p.process:<16}{p.machine:<14}{p.state:<9}{_num(p.hb_age_s, '.1f', 9)}"
-            f"{_num(p.cpu_percent, '.0f', 7)}{_num(mem, '.0f', 8)}{_num(p.loop_hz, '.1f', 9)}"
+            f"{p.process:<16}{p.machine:<14}{p.state:<9}{num_text(p.hb_age_s, '.1f', 9)}"
+            f"{num_text(p.cpu_percent, '.0f', 7)}{num_text(mem, '.0f', 8)}{num_text(p.loop_hz, '.1f', 9)}"
         )
     lines += [f"WARNING {w}" for w in snap.warnings]
     return "\n".join(lines)
 
 
-class EventLog(logging.Handler):
-    """Keeps this process's recent log lines for the dashboard, which owns the screen."""
-
-    def __init__(self, events: collections.deque):
-        super().__init__(logging.INFO)
-        self.events = events
-
-    def emit(self, record: logging.LogRecord) -> None:
-        self.events.append((record.levelno, record.getMessage()))
-
-
-_ESCAPE_SEQUENCE = re.compile(r"\x1b(\[[0-9;?]*[ -/]*[@-~]|O.)")
-
-
-class Dashboard:
-    """The terminal view (rich.live, full screen) and the operator's keys (stdin in
-    cbreak mode, read without blocking from the monitor's loop)."""
-
-    def __init__(
-        self, node: node_lib.Node, cfg: MonitorConfig, task: str = "", keys: bool | None = None
-    ):
-        self.node = node
-        self.cfg = cfg
-        self.console = Console()
-        self.keys_on = _isatty(sys.stdin) if keys is None else keys
-        self.pm: PubMaster = node.pm
-        if self.keys_on:  # declared now, so the first key press is not lost to routing
-            self.pm.declare(topics.EPISODE_CONTROL)
-        self.task = task
-        self.editing: str | None = None
-        """The task text being typed (after `t`), or None."""
-        self.pending: tuple[str, float] | None = None
-        self.answer: tuple[str, str] = ("", "")
-        """The last answer to a key (text, rich style)."""
-        self.label_next = True
-        self.discard_until = 0.0
-        self.reset_seed: int | None = None
-        self.scene_seed: int | None = None
-        self.events: collections.deque = collections.deque(maxlen=6)
-        self.snapshot: Snapshot | None = None
-        self._saved_tty: list | None = None
-        self._live: Any = None
-        self._muted: list[logging.Handler] = []
-        self._event_log = EventLog(self.events)
-
-    def __enter__(self) -> Dashboard:
-        root = logging.getLogger()
-        # Log lines written to the terminal would tear the screen: show them as events.
-        self._muted = [
-            h
-            for h in root.handlers
-            if isinstance(h, logging.StreamHandler) and _isatty(getattr(h, "stream", None))
-        ]
-        for h in self._muted:
-            root.removeHandler(h)
-        root.addHandler(self._event_log)
-        if self.keys_on:
-            fd = sys.stdin.fileno()
-            self._saved_tty = termios.tcgetattr(fd)
-            tty.setcbreak(fd)  # keys one by one, not echoed; Ctrl-C still stops us
-        self._live = Live(
-            self.render(), console=self.console, screen=True, auto_refresh=False,
-            redirect_stdout=False, redirect_stderr=False,
-        )  # fmt: skip
-        self._live.__enter__()
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        try:
-            if self._live is not None:
-                self._live.__exit__(None, None, None)
-        finally:
-            if self._saved_tty is not None:
-                termios.tcsetattr(sys.stdin.fileno(), termios.TCSADRAIN, self._saved_tty)
-            root = logging.getLogger()
-            root.removeHandler(self._event_log)
-            for h in self._muted:
-                root.addHandler(h)
-
-    # -- what arrives and what is pressed --------------------------------------------
+class View(Protocol):
+    """What draws the monitor's figures instead of the plain text (the dashboard)."""
 
     def on_message(self, topic: str, msg: Message) -> bool:
-        """Take the logger's answers and the rig's warnings; True if the view changed."""
-        if isinstance(msg, EpisodeStatus) and topic == topics.EPISODE_STATUS:
-            pending = self.pending[0] if self.pending else ""
-            if pending and pending != "reset" and episode_tool.is_answer(pending, msg):
-                self.pending = None
-            elif msg.state not in ("saved", "discarded", "error") and not msg.message:
-                return False  # the logger's 1 Hz reminder: the recording panel shows it
-            style = "bold red" if msg.state == "error" else "bold green"
-            text = f"{msg.state}: " + (msg.message or f"episode {msg.episode_index}")
-            if msg.state == "saved":
-                text += f" -> {msg.path} (finalized in {msg.finalize_ms:.0f} ms)"
-            self.answer = (text, style)
-            return True
-        if isinstance(msg, RobotStatus):
-            self.scene_seed = msg.scene_seed
-            if self.pending and self.pending[0] == "reset" and msg.scene_seed != self.reset_seed:
-                self.pending = None
-                self.answer = (f"reset: scene seed {msg.scene_seed}", "bold green")
-                return True
-            return False
-        if (
-            isinstance(msg, LogEntry)
-            and msg.level >= logging.WARNING
-            and msg.name != self.node.name
-        ):
-            self.events.append((msg.level, f"{msg.name}: {msg.message}"))
-            return True
-        return False
+        """A message as received; True if the view changed."""
 
     def poll(self) -> bool:
-        """Read what was typed (never waits) and time out a lost request; True if the view
-        changed."""
-        changed = False
-        if self.pending and time.monotonic() > self.pending[1]:
-            action = self.pending[0]
-            self.pending = None
-            who = "robot driver" if action == "reset" else "logger"
-            self.answer = (f"{action}: no answer from the {who} in {self.cfg.answer_timeout_s:g} s",
-                           "bold red")  # fmt: skip
-            changed = True
-        if not self.keys_on:
-            return changed
-        fd = sys.stdin.fileno()
-        while select.select([fd], [], [], 0)[0]:
-            data = os.read(fd, 256).decode(errors="ignore")
-            if not data:  # the terminal is gone
-                self.keys_on = False
-                break
-            if self.editing is None:  # arrows and function keys (End is ESC [ F) are no keys
-                data = _ESCAPE_SEQUENCE.sub("", data)
-            for ch in data:
-                self.key(ch)
-            changed = True
-        return changed
-
-    def key(self, ch: str) -> None:
-        """One key press: an episode request, a step of typing the task, or quit."""
-        if self.editing is not None:
-            if ch in "\r\n":
-                self.task, self.editing = self.editing.strip(), None
-                self.answer = (f"task for the next episode: {self.task_text()}", "bold")
-            elif ch == "\x1b":
-                self.editing = None
-                self.answer = ("task unchanged", "")
-            elif ch in "\x7f\b":
-                self.editing = self.editing[:-1]
-            elif ch.isprintable():
-                self.editing += ch
-            return
-        ch = ch.lower()
-        if ch == "q":
-            self.node.running = False
-        elif ch == "t":
-            self.editing = self.task
-        elif ch == "s":
-            self.label_next = True
-            self.request("start", task=self.task)
-        elif ch == "e":
-            self.request("stop", success=True)
-        elif ch == "f":
-            self.request("stop", success=False)
-        elif ch == "l":
-            self.request("label", success=self.label_next)
-            self.label_next = not self.label_next
-        elif ch == "d":
-            if time.monotonic() < self.discard_until:
-                self.discard_until = 0.0
-                self.request("discard")
-            else:
-                self.discard_until = time.monotonic() + 3.0
-                self.answer = ("press d again within 3 s to discard the episode", "bold yellow")
-        elif ch == "r":
-            self.reset_seed = self.scene_seed
-            self.request("reset")
-
-    def request(self, action: str, task: str = "", success: bool | None = None) -> None:
-        """Send an episode event the way `teledemo episode` does, and wait for its answer
-        (in the loop, not here)."""
-        episode_tool.request(self.pm, action, task, success)
-        self.pending = (action, time.monotonic() + self.cfg.answer_timeout_s)
-        label = "" if success is None else " (success)" if success else " (failure)"
-        self.answer = (f"{action}{label}: sent, waiting for the answer", "yellow")
-
-    def task_text(self) -> str:
-        return self.task or f"{self.node.launch.rig.task} (rig default)"
-
-    # -- drawing ----------------------------------------------------------------------
+        """Called every loop turn (keys, timeouts); True if the view changed."""
 
     def show(self, snapshot: Snapshot | None = None) -> None:
-        if snapshot is not None:
-            self.snapshot = snapshot
-        if self._live is not None:
-            self._live.update(self.render(), refresh=True)
-
-    def render(self) -> Group:
-        rig = self.node.launch.rig
-        snap = self.snapshot
-        header = Text.assemble(
-            ("teledemo monitor", "bold"),
-            f"  rig {rig.name}  prefix {rig.prefix}  {time.strftime('%H:%M:%S')}",
-        )
-        if snap is None:
-            return Group(header, Text("connecting ..."), self.help())
-        status = snap.status
-        rec = recording_line(status, snap.status_recv_ns)
-        rec_style = (
-            "bold red" if rec.startswith("RECORDING") else "yellow" if status is None else ""
-        )
-        lines = [Text(rec, style=rec_style)]
-        if status is not None and status.state != "recording" and status.episode_index >= 0:
-            lines.append(Text(f"last episode {status.episode_index} {status.path}"))
-        disk = disk_line(status)
-        lines.append(
-            Text(disk, style="bold red" if status and disk_problem(status, self.cfg) else "")
-        )
-        lines.append(Text(f"next task: {self.task_text()}"))
-        recording = Panel(Group(*lines), title="recording", box=box.ROUNDED, expand=True)
-
-        table = Table(box=box.SIMPLE_HEAD, pad_edge=False)
-        for name, justify in (("topic", "left"), ("rate Hz", "right"), ("expected", "right"),
-                              ("latency ms", "right"), ("dropped", "right"),
-                              ("invalid", "right"), ("age s", "right"), ("", "left")):  # fmt: skip
-            table.add_column(name, justify=justify)
-        for row in snap.topics:
-            if row.topic.startswith(HIDDEN_PREFIXES):
-                continue
-            style = "bold red" if row.problem else "yellow" if row.new_drops > 0 else ""
-            table.add_row(
-                row.topic, f"{row.rate_hz:.1f}", _num(row.expected_hz, "g", 0),
-                _num(row.latency_ms, ".1f", 0), str(row.dropped), str(row.invalid),
-                _num(row.age_s, ".1f", 0), row.problem, style=style,
-            )  # fmt: skip
-        procs = Table(box=box.SIMPLE_HEAD, pad_edge=False)
-        for name, justify in (("process", "left"), ("machine", "left"), ("state", "left"),
-                              ("heartbeat s", "right"), ("cpu %", "right"),
-                              ("memory MB", "right"), ("loop Hz", "right")):  # fmt: skip
-            procs.add_column(name, justify=justify)
-        for p in snap.processes:
-            style = {"STALLED": "bold red", "DIED": "bold red", "not seen": "yellow"}.get(
-                p.state, ""
-            )
-            mem = None if p.rss_bytes is None else p.rss_bytes / 1e6
-            procs.add_row(
-                p.process, p.machine, p.state, _num(p.hb_age_s, ".1f", 0),
-                _num(p.cpu_percent, ".0f", 0), _num(mem, ".0f", 0), _num(p.loop_hz, ".1f", 0),
-                style=style,
-            )  # fmt: skip
-        parts: list[Any] = [header, recording, table, procs]
-        if snap.warnings:
-            text = Text("\n".join(snap.warnings), style="bold red")
-            parts.append(Panel(text, title="WARNINGS", border_style="bold red", expand=True))
-        if self.events:
-            parts.append(
-                Text("\n".join(m for _lvl, m in self.events), style="dim", overflow="ellipsis")
-            )
-        answer, style = self.answer
-        if answer:
-            parts.append(Text(f"> {answer}", style=style))
-        parts.append(self.help())
-        return Group(*parts)
-
-    def help(self) -> Text:
-        if self.editing is not None:
-            return Text(f"task: {self.editing}_   (Enter sets it, Esc cancels)", style="bold")
-        if not self.keys_on:
-            return Text("keys off: stdin is not a terminal", style="dim")
-        out = Text()
-        for key, what in KEYS:
-            out.append(f"[{key}]", style="bold cyan")
-            out.append(f" {what}  ")
-        return out
+        """Draw a new snapshot, or redraw the last one."""
 
 
-def _isatty(stream: object) -> bool:
-    try:
-        return bool(stream is not None and stream.isatty())  # type: ignore[attr-defined]
-    except (AttributeError, ValueError):
-        return False
-
-
-def start_bridge(node: node_lib.Node, cfg: MonitorConfig) -> FoxgloveBridge | None:
-    """The Foxglove live server, or None if off or its port is taken (logged)."""
-    if not cfg.foxglove_port:
-        return None
-    try:
-        bridge = FoxgloveBridge(cfg.foxglove_host, cfg.foxglove_port, node.launch.rig.name)
-    except Exception as exc:  # a busy port must not take the monitor down
-        node.log.error(
-            "Foxglove live view not started on %s:%d: %s (monitor.foxglove_port)",
-            cfg.foxglove_host, cfg.foxglove_port, exc,
-        )  # fmt: skip
-        return None
-    node.log.info("Foxglove live view: ws://%s:%d", cfg.foxglove_host, bridge.server.port)
-    return bridge
-
-
-def run(node: node_lib.Node, cfg: MonitorConfig, task: str = "") -> None:
-    """The monitor's loop, for the supervised process and `teledemo monitor` alike: the
-    dashboard when stdout is a terminal, else plain text every log_interval_s. `task` is
-    what the start key records (empty: rig.task)."""
-    bridge = start_bridge(node, cfg)
+def run(node: node_lib.Node, cfg: MonitorConfig, view: View | None = None) -> None:
+    """The monitor's loop, for the supervised process and `teledemo monitor` alike: every
+    message is measured; each interval's snapshot goes to `view` (every interval_s) or,
+    without one, out as plain text every log_interval_s."""
     sm = SubMaster(node.bus, ["**"], queued=["**"])
     presence = Presence(node.bus)
     watch = Watch(node.launch, cfg)
-    dash = Dashboard(node, cfg, task) if _isatty(sys.stdout) else None
-    interval = cfg.interval_s if dash else cfg.log_interval_s
+    interval = cfg.interval_s if view else cfg.log_interval_s
     try:
-        with dash if dash else contextlib.nullcontext():
-            next_view = time.monotonic() + interval
-            while node.running:
-                sm.update(timeout=0.02)
-                changed = False
-                for topic, recv_ns, msg in sm.drain():
-                    watch.observe(topic, recv_ns, msg)
-                    if dash:
-                        changed |= dash.on_message(topic, msg)
-                    if bridge:
-                        try:
-                            bridge.forward(topic, recv_ns, msg)
-                        except Exception as exc:  # one odd message must not stop the view
-                            node.log.warning("%s: not forwarded to Foxglove: %s", topic, exc)
-                node.heartbeat(invalid_messages=sm.invalid_total)
-                for event in presence.take_events():
-                    (node.log.info if event.endswith("is back") else node.log.warning)(event)
-                    changed = True
-                if dash:
-                    changed |= dash.poll()
-                if time.monotonic() >= next_view:
-                    next_view = time.monotonic() + interval
-                    snap = watch.snapshot(sm, presence.snapshot())
-                    if dash:
-                        dash.show(snap)
-                    else:
-                        print(render(snap), flush=True)
-                elif changed and dash:
-                    dash.show()
+        next_view = time.monotonic() + interval
+        while node.running:
+            sm.update(timeout=0.02)
+            changed = False
+            for topic, recv_ns, msg in sm.drain():
+                watch.observe(topic, recv_ns, msg)
+                presence.observe(msg)
+                if view:
+                    changed |= view.on_message(topic, msg)
+            node.heartbeat(invalid_messages=sm.invalid_total)
+            for level, event in presence.take_events():
+                node.log.log(level, event)
+                changed = True
+            if view:
+                changed |= view.poll()
+            if time.monotonic() >= next_view:
+                next_view = time.monotonic() + interval
+                snap = watch.snapshot(sm, presence.snapshot(), presence.gone())
+                if view:
+                    view.show(snap)
+                else:
+                    print(render(snap), flush=True)
+            elif changed and view:
+                view.show()
     finally:
         presence.close()
-        if bridge:
-            bridge.close()
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -71,6 +71,10 @@ class SimRobotConfig:
         if self.rate_hz <= 0 or self.physics_hz < self.rate_hz:
             raise ValueError("need 0 < rate_hz <= physics_hz")
 
+    def published_rates(self) -> dict[str, float]:
+        """robot/state goes out once per control tick."""
+        return {topics.ROBOT_STATE: self.rate_hz}
+
 
 CONFIG_CLASS = SimRobotConfig
 

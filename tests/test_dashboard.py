@@ -279,7 +279,8 @@ def test_warnings_for_a_slow_camera_a_stale_stream_and_a_nearly_full_disk():
     from rich.console import Console
 
     from teledemo.common.config import load_launch
-    from teledemo.processes.monitor import Dashboard, MonitorConfig, Watch, render
+    from teledemo.processes.monitor import MonitorConfig, Watch, render
+    from teledemo.tools.dashboard import Dashboard
 
     launch = load_launch(LAUNCH)
     cfg = MonitorConfig()

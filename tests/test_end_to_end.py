@@ -297,7 +297,8 @@ def test_sigint_mid_episode_leaves_a_complete_mcap(tmp_path, zenoh_loopback):
     # The input stopped first and the logger last: the episode's end covers both.
     stopped = re.findall(r"^launch\s+\| (\w+) stopped \((-?\d+)\)$", out, re.MULTILINE)
     assert [name for name, _ in stopped] == [
-        "input", "mapper", "camera_wrist", "camera_front", "sim_robot", "monitor", "logger"
+        "input", "mapper", "camera_wrist", "camera_front", "sim_robot", "bridge", "monitor",
+        "logger",
     ]  # fmt: skip
     assert all(rc == "0" for _, rc in stopped)
 
@@ -316,7 +317,7 @@ def test_a_killed_supervisor_leaves_no_orphans_and_loses_no_episode(tmp_path, ze
     children = subprocess.run(
         ["pgrep", "-P", str(proc.pid)], capture_output=True, text=True
     ).stdout.split()
-    assert len(children) == 7
+    assert len(children) == 8
     proc.kill()  # SIGKILL: the supervisor gets no chance to stop anything itself
     proc.wait()
     deadline = time.monotonic() + 30

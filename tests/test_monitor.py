@@ -1,4 +1,5 @@
-"""The monitor process on a real bus: rates, drops from seq gaps, recording state."""
+"""The monitor and the Foxglove bridge on a real bus: rates, drops from seq gaps,
+recording state, processes that stall, die, come back or are stopped."""
 
 from __future__ import annotations
 
@@ -80,9 +81,9 @@ def test_foxglove_live_server_bridges_cameras_and_joint_states(zenoh_loopback, p
     port = free_port()
     proc = subprocess.Popen(
         process_cmd(
-            "monitor",
+            "bridge",
             "--set", f"rig.prefix={prefix}",
-            "--set", f"monitor.foxglove_port={port}",
+            "--set", f"bridge.port={port}",
             "--set", zenoh_override(zenoh_loopback),
         ),
         stdout=subprocess.DEVNULL,
@@ -160,8 +161,7 @@ def test_monitor_sees_a_process_stall_die_and_come_back(zenoh_loopback, prefix):
 
     common = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
     monitor = subprocess.Popen(
-        process_cmd("monitor", *common, "--set", "monitor.log_interval_s=0.5",
-                    "--set", "monitor.foxglove_port=0"),
+        process_cmd("monitor", *common, "--set", "monitor.log_interval_s=0.5"),
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     lines: list[str] = []

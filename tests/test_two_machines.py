@@ -93,7 +93,7 @@ def two_machine_launch(tmp_path: Path, prefix: str, zenoh_section: dict) -> Path
     data.pop("camera_wrist")
     # 320x240: the rig, two agents and the test share 2 cores; the rate is what is judged.
     data["camera_front"]["cameras"][0].update(width=320, height=240)
-    data["monitor"] = {"foxglove_port": 0, "log_interval_s": 60}
+    data["monitor"] = {"log_interval_s": 60}
     data["input"]["device"] = "scripted"
     data["input"]["scripted"].update(
         episodes=1, hold_s=HOLD_S, wait_for=["robot/state", "episode/status", "camera/front"]

@@ -37,6 +37,7 @@ from teledemo.common.config import (
     check_name,
     launch_from_dict,
     load_launch,
+    process_module,
 )
 from teledemo.common.node import BusLogHandler, machine_name, open_bus
 from teledemo.schemas import (
@@ -48,7 +49,7 @@ from teledemo.schemas import (
     ProcessStop,
     topics,
 )
-from teledemo.tools.supervise import Child, Supervisor, process_module
+from teledemo.tools.supervise import Child, Supervisor
 
 log = logging.getLogger("agent")
 STATE_REMINDER_S = 2.0

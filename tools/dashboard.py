@@ -17,23 +17,354 @@ Keys (the same events as `teledemo episode`; the logger's answer shows on the sc
   d  discard it (press twice) t  type the task for the next episodes (Enter, Esc)
   r  reset the scene (sim)    q  quit (Ctrl-C too)
 
-It runs next to the rig: the monitor that `teledemo launch` starts keeps logging and
-serving Foxglove on port 8765, so this one starts no Foxglove server unless
---foxglove-port is given. Without a terminal it prints the plain-text table instead.
+It runs next to the rig, as one more watcher: it measures with the monitor's own code
+(processes/monitor.py) and draws that as a dashboard (rich, full screen, redrawn in
+place), with what needs the operator in bold red. The Foxglove live view is the rig's
+bridge process. Without a terminal it prints the monitor's plain-text table instead.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
+import collections
+import logging
+import os
+import re
+import select
 import sys
+import termios
+import time
+import tty
+from typing import Any
+
+from rich import box
+from rich.console import Console, Group
+from rich.live import Live
+from rich.panel import Panel
+from rich.table import Table
+from rich.text import Text
 
 from teledemo.common import node as node_lib
+from teledemo.common.bus import PubMaster
+from teledemo.common.codec import Message
 from teledemo.common.config import ConfigError, LaunchConfig
 from teledemo.processes import monitor
+from teledemo.processes.monitor import (
+    MonitorConfig,
+    Snapshot,
+    disk_line,
+    disk_problem,
+    num_text,
+    recording_line,
+)
+from teledemo.schemas import EpisodeStatus, LogEntry, RobotStatus, topics
+from teledemo.tools import episode as episode_tool
 
 NAME = "monitor-cli"
 """Its process name on the bus (heartbeat, liveliness), apart from the rig's monitor."""
+KEYS = (
+    ("s", "start"),
+    ("e", "stop: success"),
+    ("f", "stop: failure"),
+    ("l", "label success/failure"),
+    ("d", "discard (press twice)"),
+    ("t", "task text"),
+    ("r", "reset scene"),
+    ("q", "quit"),
+)
+"""The dashboard's keys, in the order its help line shows them."""
+HIDDEN_PREFIXES = ("heartbeat/", "log/")
+"""Topics the dashboard's topic table leaves out: the process table shows heartbeats,
+the events list shows warnings from the logs."""
+
+
+class EventLog(logging.Handler):
+    """Keeps this process's recent log lines for the dashboard, which owns the screen."""
+
+    def __init__(self, events: collections.deque):
+        super().__init__(logging.INFO)
+        self.events = events
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.events.append((record.levelno, record.getMessage()))
+
+
+_ESCAPE_SEQUENCE = re.compile(r"\x1b(\[[0-9;?]*[ -/]*[@-~]|O.)")
+
+
+class Dashboard:
+    """The terminal view (rich.live, full screen) and the operator's keys (stdin in
+    cbreak mode, read without blocking from the monitor's loop)."""
+
+    def __init__(
+        self,
+        node: node_lib.Node,
+        cfg: MonitorConfig,
+        answer_timeout_s: float = 3.0,
+        task: str = "",
+        keys: bool | None = None,
+    ):
+        self.node = node
+        self.cfg = cfg
+        self.answer_timeout_s = answer_timeout_s
+        """How long a key's request waits for its answer before it is reported lost."""
+        self.console = Console()
+        self.keys_on = _isatty(sys.stdin) if keys is None else keys
+        self.pm: PubMaster = node.pm
+        if self.keys_on:  # declared now, so the first key press is not lost to routing
+            self.pm.declare(topics.EPISODE_CONTROL)
+        self.task = task
+        self.editing: str | None = None
+        """The task text being typed (after `t`), or None."""
+        self.pending: tuple[str, float] | None = None
+        self.answer: tuple[str, str] = ("", "")
+        """The last answer to a key (text, rich style)."""
+        self.label_next = True
+        self.discard_until = 0.0
+        self.reset_seed: int | None = None
+        self.scene_seed: int | None = None
+        self.events: collections.deque = collections.deque(maxlen=6)
+        self.snapshot: Snapshot | None = None
+        self._saved_tty: list | None = None
+        self._live: Any = None
+        self._muted: list[logging.Handler] = []
+        self._event_log = EventLog(self.events)
+
+    def __enter__(self) -> Dashboard:
+        root = logging.getLogger()
+        # Log lines written to the terminal would tear the screen: show them as events.
+        self._muted = [
+            h
+            for h in root.handlers
+            if isinstance(h, logging.StreamHandler) and _isatty(getattr(h, "stream", None))
+        ]
+        for h in self._muted:
+            root.removeHandler(h)
+        root.addHandler(self._event_log)
+        if self.keys_on:
+            fd = sys.stdin.fileno()
+            self._saved_tty = termios.tcgetattr(fd)
+            tty.setcbreak(fd)  # keys one by one, not echoed; Ctrl-C still stops us
+        self._live = Live(
+            self.render(), console=self.console, screen=True, auto_refresh=False,
+            redirect_stdout=False, redirect_stderr=False,
+        )  # fmt: skip
+        self._live.__enter__()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        try:
+            if self._live is not None:
+                self._live.__exit__(None, None, None)
+        finally:
+            if self._saved_tty is not None:
+                termios.tcsetattr(sys.stdin.fileno(), termios.TCSADRAIN, self._saved_tty)
+            root = logging.getLogger()
+            root.removeHandler(self._event_log)
+            for h in self._muted:
+                root.addHandler(h)
+
+    # -- what arrives and what is pressed --------------------------------------------
+
+    def on_message(self, topic: str, msg: Message) -> bool:
+        """Take the logger's answers and the rig's warnings; True if the view changed."""
+        if isinstance(msg, EpisodeStatus) and topic == topics.EPISODE_STATUS:
+            pending = self.pending[0] if self.pending else ""
+            if pending and pending != "reset" and episode_tool.is_answer(pending, msg):
+                self.pending = None
+            elif msg.state not in ("saved", "discarded", "error") and not msg.message:
+                return False  # the logger's 1 Hz reminder: the recording panel shows it
+            style = "bold red" if msg.state == "error" else "bold green"
+            text = f"{msg.state}: " + (msg.message or f"episode {msg.episode_index}")
+            if msg.state == "saved":
+                text += f" -> {msg.path} (finalized in {msg.finalize_ms:.0f} ms)"
+            self.answer = (text, style)
+            return True
+        if isinstance(msg, RobotStatus):
+            self.scene_seed = msg.scene_seed
+            if self.pending and self.pending[0] == "reset" and msg.scene_seed != self.reset_seed:
+                self.pending = None
+                self.answer = (f"reset: scene seed {msg.scene_seed}", "bold green")
+                return True
+            return False
+        if (
+            isinstance(msg, LogEntry)
+            and msg.level >= logging.WARNING
+            and msg.name != self.node.name
+        ):
+            self.events.append((msg.level, f"{msg.name}: {msg.message}"))
+            return True
+        return False
+
+    def poll(self) -> bool:
+        """Read what was typed (never waits) and time out a lost request; True if the view
+        changed."""
+        changed = False
+        if self.pending and time.monotonic() > self.pending[1]:
+            action = self.pending[0]
+            self.pending = None
+            who = "robot driver" if action == "reset" else "logger"
+            self.answer = (f"{action}: no answer from the {who} in {self.answer_timeout_s:g} s",
+                           "bold red")  # fmt: skip
+            changed = True
+        if not self.keys_on:
+            return changed
+        fd = sys.stdin.fileno()
+        while select.select([fd], [], [], 0)[0]:
+            data = os.read(fd, 256).decode(errors="ignore")
+            if not data:  # the terminal is gone
+                self.keys_on = False
+                break
+            if self.editing is None:  # arrows and function keys (End is ESC [ F) are no keys
+                data = _ESCAPE_SEQUENCE.sub("", data)
+            for ch in data:
+                self.key(ch)
+            changed = True
+        return changed
+
+    def key(self, ch: str) -> None:
+        """One key press: an episode request, a step of typing the task, or quit."""
+        if self.editing is not None:
+            if ch in "\r\n":
+                self.task, self.editing = self.editing.strip(), None
+                self.answer = (f"task for the next episode: {self.task_text()}", "bold")
+            elif ch == "\x1b":
+                self.editing = None
+                self.answer = ("task unchanged", "")
+            elif ch in "\x7f\b":
+                self.editing = self.editing[:-1]
+            elif ch.isprintable():
+                self.editing += ch
+            return
+        ch = ch.lower()
+        if ch == "q":
+            self.node.running = False
+        elif ch == "t":
+            self.editing = self.task
+        elif ch == "s":
+            self.label_next = True
+            self.request("start", task=self.task)
+        elif ch == "e":
+            self.request("stop", success=True)
+        elif ch == "f":
+            self.request("stop", success=False)
+        elif ch == "l":
+            self.request("label", success=self.label_next)
+            self.label_next = not self.label_next
+        elif ch == "d":
+            if time.monotonic() < self.discard_until:
+                self.discard_until = 0.0
+                self.request("discard")
+            else:
+                self.discard_until = time.monotonic() + 3.0
+                self.answer = ("press d again within 3 s to discard the episode", "bold yellow")
+        elif ch == "r":
+            self.reset_seed = self.scene_seed
+            self.request("reset")
+
+    def request(self, action: str, task: str = "", success: bool | None = None) -> None:
+        """Send an episode event the way `teledemo episode` does, and wait for its answer
+        (in the loop, not here)."""
+        episode_tool.request(self.pm, action, task, success)
+        self.pending = (action, time.monotonic() + self.answer_timeout_s)
+        label = "" if success is None else " (success)" if success else " (failure)"
+        self.answer = (f"{action}{label}: sent, waiting for the answer", "yellow")
+
+    def task_text(self) -> str:
+        return self.task or f"{self.node.launch.rig.task} (rig default)"
+
+    # -- drawing ----------------------------------------------------------------------
+
+    def show(self, snapshot: Snapshot | None = None) -> None:
+        if snapshot is not None:
+            self.snapshot = snapshot
+        if self._live is not None:
+            self._live.update(self.render(), refresh=True)
+
+    def render(self) -> Group:
+        rig = self.node.launch.rig
+        snap = self.snapshot
+        header = Text.assemble(
+            ("teledemo monitor", "bold"),
+            f"  rig {rig.name}  prefix {rig.prefix}  {time.strftime('%H:%M:%S')}",
+        )
+        if snap is None:
+            return Group(header, Text("connecting ..."), self.help())
+        status = snap.status
+        rec = recording_line(status, snap.status_recv_ns)
+        rec_style = (
+            "bold red" if rec.startswith("RECORDING") else "yellow" if status is None else ""
+        )
+        lines = [Text(rec, style=rec_style)]
+        if status is not None and status.state != "recording" and status.episode_index >= 0:
+            lines.append(Text(f"last episode {status.episode_index} {status.path}"))
+        disk = disk_line(status)
+        lines.append(
+            Text(disk, style="bold red" if status and disk_problem(status, self.cfg) else "")
+        )
+        lines.append(Text(f"next task: {self.task_text()}"))
+        recording = Panel(Group(*lines), title="recording", box=box.ROUNDED, expand=True)
+
+        table = Table(box=box.SIMPLE_HEAD, pad_edge=False)
+        for name, justify in (("topic", "left"), ("rate Hz", "right"), ("expected", "right"),
+                              ("latency ms", "right"), ("dropped", "right"),
+                              ("invalid", "right"), ("age s", "right"), ("", "left")):  # fmt: skip
+            table.add_column(name, justify=justify)
+        for row in snap.topics:
+            if row.topic.startswith(HIDDEN_PREFIXES):
+                continue
+            style = "bold red" if row.problem else "yellow" if row.new_drops > 0 else ""
+            table.add_row(
+                row.topic, f"{row.rate_hz:.1f}", num_text(row.expected_hz, "g", 0),
+                num_text(row.latency_ms, ".1f", 0), str(row.dropped), str(row.invalid),
+                num_text(row.age_s, ".1f", 0), row.problem, style=style,
+            )  # fmt: skip
+        procs = Table(box=box.SIMPLE_HEAD, pad_edge=False)
+        for name, justify in (("process", "left"), ("machine", "left"), ("state", "left"),
+                              ("heartbeat s", "right"), ("cpu %", "right"),
+                              ("memory MB", "right"), ("loop Hz", "right")):  # fmt: skip
+            procs.add_column(name, justify=justify)
+        for p in snap.processes:
+            style = {"STALLED": "bold red", "DIED": "bold red", "not seen": "yellow"}.get(
+                p.state, ""
+            )
+            mem = None if p.rss_bytes is None else p.rss_bytes / 1e6
+            procs.add_row(
+                p.process, p.machine, p.state, num_text(p.hb_age_s, ".1f", 0),
+                num_text(p.cpu_percent, ".0f", 0), num_text(mem, ".0f", 0), num_text(p.loop_hz, ".1f", 0),
+                style=style,
+            )  # fmt: skip
+        parts: list[Any] = [header, recording, table, procs]
+        if snap.warnings:
+            text = Text("\n".join(snap.warnings), style="bold red")
+            parts.append(Panel(text, title="WARNINGS", border_style="bold red", expand=True))
+        if self.events:
+            parts.append(
+                Text("\n".join(m for _lvl, m in self.events), style="dim", overflow="ellipsis")
+            )
+        answer, style = self.answer
+        if answer:
+            parts.append(Text(f"> {answer}", style=style))
+        parts.append(self.help())
+        return Group(*parts)
+
+    def help(self) -> Text:
+        if self.editing is not None:
+            return Text(f"task: {self.editing}_   (Enter sets it, Esc cancels)", style="bold")
+        if not self.keys_on:
+            return Text("keys off: stdin is not a terminal", style="dim")
+        out = Text()
+        for key, what in KEYS:
+            out.append(f"[{key}]", style="bold cyan")
+            out.append(f" {what}  ")
+        return out
+
+
+def _isatty(stream: object) -> bool:
+    try:
+        return bool(stream is not None and stream.isatty())  # type: ignore[attr-defined]
+    except (AttributeError, ValueError):
+        return False
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -51,11 +382,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--task", default="", help="task of the episodes started with `s` (default: rig.task)"
     )
     parser.add_argument(
-        "--foxglove-port",
-        type=int,
-        default=0,
-        help="also serve Foxglove's live view on this port (default: off; the launched "
-        "monitor serves it on 8765)",
+        "--answer-timeout",
+        type=float,
+        default=3.0,
+        help="seconds a key waits for the logger's (or driver's) answer (default: %(default)s)",
     )
 
 
@@ -67,13 +397,14 @@ def run(args: argparse.Namespace) -> int:
         return next((p.name for p in launch.processes if p.module == "monitor"), "monitor")
 
     try:
-        node, cfg = node_lib.open_node(
-            NAME, monitor.MonitorConfig, args.config, args.set, monitor_section
-        )
+        node, cfg = node_lib.open_node(NAME, MonitorConfig, args.config, args.set, monitor_section)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    cfg = dataclasses.replace(cfg, foxglove_port=args.foxglove_port)
     with node:
-        monitor.run(node, cfg, task=args.task)
+        if _isatty(sys.stdout):
+            with Dashboard(node, cfg, args.answer_timeout, task=args.task) as dash:
+                monitor.run(node, cfg, dash)
+        else:
+            monitor.run(node, cfg)
     return 0

@@ -27,15 +27,15 @@ from pathlib import Path
 
 import yaml
 
-from teledemo.common.bus import Bus, Liveliness, SubMaster
+from teledemo.common.bus import Bus, Liveliness, PubMaster, SubMaster
 from teledemo.common.codec import CodecError, Message, decode, encode
 from teledemo.common.config import (
     ConfigError,
     LaunchConfig,
     ProcessSpec,
-    build,
     check_name,
     load_launch,
+    process_configs,
 )
 from teledemo.common.node import machine_name, open_bus
 from teledemo.schemas import (
@@ -47,18 +47,16 @@ from teledemo.schemas import (
     ProcessStop,
     topics,
 )
-from teledemo.tools.supervise import Child, Supervisor, process_module, wants_restart
+from teledemo.tools.rig_check import check_rig
+from teledemo.tools.supervise import Child, Supervisor, wants_restart
 
 AGENT_REPLY_TIMEOUT_S = 10.0
 
 
 def validate_sections(launch: LaunchConfig) -> None:
-    """Build every process's config now, so a bad key fails before anything starts."""
-    for i, spec in enumerate(launch.processes):
-        if spec.command:
-            continue  # not ours: its own program checks its arguments
-        module = process_module(spec.module, f"{launch.path}: processes[{i}].module")
-        build(module.CONFIG_CLASS, launch.section(spec.name), f"{launch.path}: {spec.name}")
+    """Build every process's config now, and check that they agree with each other, so a
+    bad or contradictory key fails before anything starts."""
+    check_rig(launch, process_configs(launch))
 
 
 class LaunchRefused(RuntimeError):
@@ -96,6 +94,11 @@ class Launcher:
         )
         self.local: dict[str, Child] = {}
         self.remote: dict[str, RemoteProcess] = {}
+        # Our own processes' states go out as an agent's do, so that a watcher (the
+        # monitor) tells a process this launcher stopped from one that died.
+        self.status_topic = topics.agent_topic(machine, "status")
+        self.pm = PubMaster(bus, [self.status_topic])
+        self._pub_lock = threading.Lock()
         self.sup = Supervisor(machine, bus, self._on_local_output, self._on_local_state)
         for spec in launch.processes:
             if spec.machine in ("", machine):
@@ -126,6 +129,17 @@ class Launcher:
         self.say(f"{self.machine}/{child.spec.name}", line)
 
     def _on_local_state(self, child: Child, note: str) -> None:
+        msg = ProcessStatus(
+            machine=self.machine,
+            process=child.spec.name,
+            state=child.state,
+            pid=child.pid,
+            returncode=child.returncode,
+            restarts=child.restarts,
+            message=note,
+        )
+        with self._pub_lock:
+            self.pm.send(self.status_topic, msg)
         self._state_changed(child.spec, child.state, note)
 
     def _state_changed(self, spec: ProcessSpec, state: str, note: str) -> None:

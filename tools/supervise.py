@@ -4,15 +4,14 @@
 A process is `starting` until its liveliness token appears on the bus (a teledemo process
 declares one as soon as its session is open), then `running`. One that exits is restarted
 by its policy (always / on-failure / never) with exponential backoff (`restarting`), or
-ends `failed` or `stopped`.
+ends `failed` or `stopped`. One stopped on purpose is `stopping` from just before its
+SIGTERM until it has exited.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -22,35 +21,12 @@ from collections.abc import Callable
 from pathlib import Path
 
 from teledemo.common.bus import Bus, Liveliness
-from teledemo.common.config import ConfigError, ProcessSpec
+from teledemo.common.config import ProcessSpec
 from teledemo.schemas import topics
 
 BACKOFF_MAX_S = 30.0
 HEALTHY_AFTER_S = 10.0  # a process that ran this long starts its backoff afresh
 COMMAND_RUNNING_AFTER_S = 1.0  # a command (no token of its own) counts as running after this
-_MODULE_NAME = re.compile(r"[a-z_][a-z0-9_]*")
-
-
-def process_module(name: str, where: str):
-    """The teledemo process module called `name`, or a ConfigError naming `where`.
-
-    Only modules of teledemo.processes with a main() and a CONFIG_CLASS qualify: this is
-    also what keeps an agent from running anything else."""
-    if not _MODULE_NAME.fullmatch(name):
-        raise ConfigError(f"{where}: {name!r} is not a teledemo process name")
-    env = dict(os.environ)  # a process module may set variables for itself on import
-    try:
-        module = importlib.import_module(f"teledemo.processes.{name}")
-    except ModuleNotFoundError as exc:
-        if exc.name != f"teledemo.processes.{name}":
-            raise
-        raise ConfigError(f"{where}: no process named {name!r}") from None
-    finally:
-        os.environ.clear()
-        os.environ.update(env)  # ... which must not leak into every later child
-    if getattr(module, "CONFIG_CLASS", None) is None or not hasattr(module, "main"):
-        raise ConfigError(f"{where}: {name!r} is not a teledemo process")
-    return module
 
 
 def wants_restart(policy: str, returncode: int | None) -> bool:
@@ -188,6 +164,9 @@ class Supervisor:
             if child.state not in ("failed", "stopped"):
                 self._set(child, "stopped", "was not running")
             return proc.returncode if proc else None
+        # Said before the signal: watchers (the monitor) then know that the liveliness
+        # token about to go is a stop on purpose, not a death.
+        self._set(child, "stopping", "SIGTERM")
         # The whole process group (each child leads its own session): a command that is a
         # shell script takes its own children with it.
         _signal_group(proc, signal.SIGTERM)

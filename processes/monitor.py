@@ -57,14 +57,17 @@ class MonitorConfig:
 CONFIG_CLASS = MonitorConfig
 
 
-def orderly(status: ProcessStatus | None) -> bool:
-    """Whether a process's last supervisor status says its exit was meant: it was being
-    stopped, or it ended by itself with status 0."""
+def exit_kind(status: ProcessStatus | None) -> str:
+    """What a process's last supervisor status says of its exit: "stopped" (it was being
+    stopped, or it ended by itself with status 0), "died" (it ended otherwise), or ""
+    (nothing yet: still running, or no supervisor)."""
     if status is None:
-        return False
+        return ""
     if status.state == "stopping":
-        return True
-    return status.state in ("stopped", "restarting") and status.returncode == 0
+        return "stopped"
+    if status.state in ("stopped", "restarting", "failed"):
+        return "stopped" if status.returncode == 0 else "died"
+    return ""
 
 
 class Presence:
@@ -102,29 +105,36 @@ class Presence:
         """(log level, text) of comings, stops and deaths since the last call: logged at
         once, not with the table. A death is told DEATH_GRACE_S after the token went,
         unless its supervisor said the stop was meant."""
-        events = []
+        events: list[tuple[int, str]] = []
         for topic, up, was in self.tokens.take_changes():
             key = topics.parse_alive(topic)
             if key is None:
                 continue
-            if up:
-                self._gone.pop(key, None)
-                self.stopped.discard(key)
-                if was is False:
-                    events.append((logging.INFO, f"process {key[1]} on {key[0]} is back"))
-            else:
+            if not up:
                 self._gone[key] = time.monotonic()
-        now = time.monotonic()
-        for key, since in list(self._gone.items()):
-            if orderly(self.status.get(key)):
-                del self._gone[key]
-                self.stopped.add(key)
-                events.append((logging.INFO, f"process {key[1]} on {key[0]} stopped"))
-            elif now - since >= DEATH_GRACE_S:
-                del self._gone[key]
-                text = f"process {key[1]} on {key[0]} died (its liveliness token is gone)"
-                events.append((logging.WARNING, text))
+                continue
+            if key in self._gone:  # back before it was judged: restarted at once
+                self._judge(key, events, final=True)
+            self.stopped.discard(key)
+            if was is False:
+                events.append((logging.INFO, f"process {key[1]} on {key[0]} is back"))
+        for key in list(self._gone):
+            self._judge(key, events)
         return events
+
+    def _judge(self, key: tuple[str, str], events: list, final: bool = False) -> None:
+        """A gone token: stopped or died by its supervisor's word, or died once the
+        grace is over (or `final`) without one."""
+        kind = exit_kind(self.status.get(key))
+        if not kind and not final and time.monotonic() - self._gone[key] < DEATH_GRACE_S:
+            return
+        del self._gone[key]
+        if kind == "stopped":
+            self.stopped.add(key)
+            events.append((logging.INFO, f"process {key[1]} on {key[0]} stopped"))
+        else:
+            text = f"process {key[1]} on {key[0]} died (its liveliness token is gone)"
+            events.append((logging.WARNING, text))
 
     def close(self) -> None:
         self.tokens.close()

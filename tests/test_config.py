@@ -1,9 +1,14 @@
+import dataclasses
 import subprocess
 import sys
+import time
+import types
+from pathlib import Path
 
 import pytest
 
 from teledemo.common.config import ConfigError, load_launch
+from teledemo.schemas import topics
 from teledemo.tools.launch import validate_sections
 
 from .conftest import LAUNCH
@@ -89,3 +94,162 @@ def test_process_reports_config_errors():
     )
     assert out.returncode == 2
     assert "mapper: rate_hz must be a positive number" in out.stderr
+
+
+# Rates and thresholds from configuration -------------------------------------------
+
+
+@dataclasses.dataclass
+class OtherArmConfig:
+    """A robot driver no code of the rig knows: it publishes robot/state at its rate."""
+
+    rate_hz: float = 100.0
+
+    def published_rates(self) -> dict[str, float]:
+        return {topics.ROBOT_STATE: self.rate_hz}
+
+
+@pytest.fixture
+def other_arm_module(monkeypatch):
+    """A process module `other_arm` that the launcher finds as it finds any other."""
+    module = types.ModuleType("teledemo.processes.other_arm")
+    module.CONFIG_CLASS = OtherArmConfig
+    module.main = lambda argv=None: None
+    monkeypatch.setitem(sys.modules, "teledemo.processes.other_arm", module)
+    return module
+
+
+def _rig(tmp_path, text: str):
+    return load_launch(write(tmp_path, text))
+
+
+def test_a_new_driver_module_gets_its_expected_rate_and_sync_check(tmp_path, other_arm_module):
+    from teledemo.common.config import expected_rates
+    from teledemo.common.sync import sync_report
+    from teledemo.processes.monitor import MonitorConfig, Watch
+
+    from .test_dashboard import FakeSubMaster
+
+    launch = _rig(
+        tmp_path,
+        "processes:\n  - {name: arm, module: other_arm}\n  - {name: cam, module: cameras}\n"
+        "arm: {rate_hz: 100}\ncam: {cameras: [{name: top, rate_hz: 15}]}\n",
+    )
+    validate_sections(launch)
+    rates = expected_rates(launch)
+    assert rates == {topics.ROBOT_STATE: 100.0, topics.camera_topic("top"): 15.0}
+
+    # The monitor judges the driver's stream at its configured rate: 50 Hz of 100 is slow.
+    watch = Watch(launch, MonitorConfig())
+    watch._started -= 10  # past the start-up grace
+    watch._t = time.monotonic() - 1.0  # a 1 s interval
+    sm = FakeSubMaster()
+    sm.feed(topics.ROBOT_STATE, None, 50)
+    rows = {r.topic: r for r in watch.snapshot(sm, {}).topics}
+    assert rows[topics.ROBOT_STATE].expected_hz == 100.0
+    assert rows[topics.ROBOT_STATE].problem == "SLOW"
+    # So does the logger's sync report.
+    stamps = [i * 20_000_000 for i in range(50)]  # 50 Hz
+    _report, flags = sync_report(
+        {topics.ROBOT_STATE: (stamps, list(range(1, 51)), stamps)},
+        [], topics.ROBOT_STATE, launch.sync, rates,
+    )  # fmt: skip
+    assert any("rate 50.0 Hz < 0.9 x 100.0" in f for f in flags), flags
+
+
+def test_expected_rates_name_no_process_module():
+    """common/config.py finds rates through the configs: no module is known by name."""
+    import teledemo.common.config as config
+
+    source = Path(config.__file__).read_text()
+    for module in sorted(p.stem for p in Path(config.__file__).parents[1].glob("processes/*.py")):
+        if module != "__init__":
+            assert f'"{module}"' not in source and f"'{module}'" not in source, module
+
+
+def test_the_monitor_and_the_sync_report_judge_latency_alike(tmp_path):
+    """One `sync:` section: a stream 500 ms late is fine for both by default, late for
+    both once sync.max_latency_ms is 300."""
+    from teledemo.common.sync import sync_report
+    from teledemo.processes.monitor import MonitorConfig, Watch
+    from teledemo.schemas import EpisodeStatus
+
+    from .test_dashboard import FakeSubMaster
+
+    text = "processes: [{name: sim_robot}]\n"
+    for extra, late in (("", False), ("sync: {max_latency_ms: 300}\n", True)):
+        launch = _rig(tmp_path, text + extra)
+        watch = Watch(launch, MonitorConfig())
+        watch._started -= 10
+        watch._t = time.monotonic() - 1.0
+        sm = FakeSubMaster()
+        sm.feed(topics.ROBOT_STATE, None, 30)
+        now = time.time_ns()
+        msg = EpisodeStatus(stamp_ns=now - 500_000_000, state="idle")  # its stamp is what counts
+        for _ in range(30):
+            watch.observe(topics.ROBOT_STATE, now, msg)
+        row = {r.topic: r for r in watch.snapshot(sm, {}).topics}[topics.ROBOT_STATE]
+        stamps = [i * 33_333_333 for i in range(30)]
+        _report, flags = sync_report(
+            {topics.ROBOT_STATE: (stamps, list(range(1, 31)), [s + 500_000_000 for s in stamps])},
+            [], topics.ROBOT_STATE, launch.sync, {topics.ROBOT_STATE: 30.0},
+        )  # fmt: skip
+        assert (row.problem == "LATE") is late, (extra, row)
+        assert any("arrived late" in f for f in flags) is late, (extra, flags)
+
+
+# Cross-process invariants ------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (
+            ["camera_wrist.model=room_base"],
+            "camera_wrist.model 'room_base' differs from sim_robot.model 'arm_table'",
+        ),
+        (
+            ["mapper.mode=diff-drive"],
+            "mapper.mode 'diff-drive' drives a sim base, but sim_robot.robot is 'arm'",
+        ),
+        (
+            [
+                "sim_robot.robot=base",
+                "sim_robot.model=room_base",
+                "camera_front.model=room_base",
+                "camera_wrist.model=room_base",
+            ],  # fmt: skip
+            "mapper.mode 'cartesian-delta' drives a sim arm, but sim_robot.robot is 'base'",
+        ),
+        (
+            ["input.device=scripted", "camera_wrist.cameras.0.name=hand"],
+            "input.scripted.wait_for waits for camera/wrist, which no camera process "
+            "publishes (their cameras: camera/front, camera/hand)",
+        ),
+    ],
+)
+def test_launch_refuses_processes_that_disagree(overrides, message):
+    with pytest.raises(ConfigError) as err:
+        validate_sections(load_launch(LAUNCH, overrides))
+    assert message in str(err.value)
+    assert str(err.value).startswith(str(LAUNCH))
+
+
+def test_the_readme_base_rig_and_a_real_camera_pass_the_checks():
+    base = ["sim_robot.robot=base", "sim_robot.model=room_base", "mapper.mode=diff-drive",
+            "camera_front.model=room_base", "camera_wrist.model=room_base"]  # fmt: skip
+    validate_sections(load_launch(LAUNCH, base))
+    # A real camera renders no scene: its process's model does not matter.
+    validate_sections(load_launch(LAUNCH, ["camera_wrist.model=room_base",
+                                           "camera_wrist.cameras.0.source=0"]))  # fmt: skip
+
+
+def test_launch_command_names_both_keys_and_starts_nothing(tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-m", "teledemo.tools.cli", "launch", str(LAUNCH),
+         "--set", "camera_front.model=room_base", "--data", str(tmp_path / "data")],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 2, out
+    assert "camera_front.model 'room_base' differs from sim_robot.model 'arm_table'" in out.stderr
+    assert "starting" not in out.stdout

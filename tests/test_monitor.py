@@ -196,3 +196,68 @@ def test_monitor_sees_a_process_stall_die_and_come_back(zenoh_loopback, prefix):
         mapper.wait()
         monitor.terminate()
         monitor.wait(timeout=20)
+
+
+def test_monitor_tells_a_stop_from_a_death_under_the_launcher(tmp_path, zenoh_loopback, prefix):
+    """A supervised process that is SIGKILLed died; the same processes stopped by the
+    launcher's own shutdown (SIGTERM, in reverse order) stopped, and none of them died."""
+    import os
+    import signal
+    import socket
+    import sys
+    import threading
+
+    import yaml
+
+    from .conftest import free_port
+
+    rig = {
+        "rig": {"prefix": prefix},
+        "zenoh": zenoh_loopback,
+        "data_dir": str(tmp_path / "data"),
+        # Stopped in reverse: the mapper, then the bridge (while the monitor still
+        # watches), then the monitor.
+        "processes": [{"name": "monitor"}, {"name": "bridge"}, {"name": "mapper"}],
+        "monitor": {"log_interval_s": 0.5},
+        "bridge": {"port": free_port()},
+    }
+    config = tmp_path / "rig.yaml"
+    config.write_text(yaml.safe_dump(rig))
+    launch = subprocess.Popen(
+        [sys.executable, "-m", "teledemo.tools.cli", "launch", str(config)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+    )  # fmt: skip
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(launch.stdout), daemon=True)
+    reader.start()
+    host = re.escape(socket.gethostname())
+
+    def wait_for(pattern: str, since: int = 0, timeout: float = 30.0) -> tuple[int, re.Match]:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for i in range(since, len(lines)):
+                if m := re.search(pattern, lines[i]):
+                    return i, m
+            assert launch.poll() is None, "".join(lines[-20:])
+            time.sleep(0.1)
+        raise AssertionError(f"never saw {pattern!r}; last lines:\n{''.join(lines[-20:])}")
+
+    try:
+        at, _ = wait_for(rf"/monitor +\| mapper +{host} +alive")
+        wait_for(rf"/monitor +\| bridge +{host} +alive", at)
+        _, m = wait_for(r"^launch +\| mapper (?:starting|running) pid (\d+)")
+        os.kill(int(m.group(1)), signal.SIGKILL)
+        at, _ = wait_for(rf"WARNING process mapper on {host} died", at)
+        at, _ = wait_for(rf"INFO process mapper on {host} is back", at)
+        at, _ = wait_for(rf"/monitor +\| mapper +{host} +alive", at)
+        stop_at = len(lines)
+        os.killpg(launch.pid, signal.SIGINT)
+        assert launch.wait(timeout=60) == 0, "".join(lines[-30:])
+    finally:
+        if launch.poll() is None:
+            os.killpg(launch.pid, signal.SIGKILL)
+            launch.wait()
+    reader.join(timeout=10)  # the last lines
+    after = "".join(lines[stop_at:])
+    assert re.search(rf"INFO process mapper on {host} stopped", after), after
+    assert "died" not in after and "DIED" not in after, after

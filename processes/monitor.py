@@ -45,7 +45,8 @@ class MonitorConfig:
     interval_s: float = 1.0
     """Redraw interval of the dashboard (and the window its rates are measured over)."""
     log_interval_s: float = 10.0
-    """Print interval when stdout is not a terminal."""
+    """Print interval of the plain-text view (the monitor process, and `teledemo monitor`
+    when stdout is not a terminal); its rates are measured over this window."""
     stale_s: float = 2.0
     """A stream (or heartbeat) older than this is stale (a process: STALLED)."""
     disk_warn_bytes: int = GIB
@@ -103,8 +104,8 @@ class Presence:
 
     def take_events(self) -> list[tuple[int, str]]:
         """(log level, text) of comings, stops and deaths since the last call: logged at
-        once, not with the table. A death is told DEATH_GRACE_S after the token went,
-        unless its supervisor said the stop was meant."""
+        once, not with the table. A token that went is judged by its supervisor's last
+        status, or as a death once DEATH_GRACE_S passed without a word."""
         events: list[tuple[int, str]] = []
         for topic, up, was in self.tokens.take_changes():
             key = topics.parse_alive(topic)

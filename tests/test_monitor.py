@@ -13,7 +13,7 @@ from teledemo.common.bus import Bus, PubMaster
 from teledemo.common.rate import Ratekeeper
 from teledemo.schemas import EpisodeStatus, RobotState, topics
 
-from .conftest import process_cmd, zenoh_override
+from .conftest import LAUNCH, process_cmd, zenoh_override
 
 
 def test_monitor_shows_rates_drops_and_recording(zenoh_loopback, prefix):
@@ -261,3 +261,48 @@ def test_monitor_tells_a_stop_from_a_death_under_the_launcher(tmp_path, zenoh_lo
     after = "".join(lines[stop_at:])
     assert re.search(rf"INFO process mapper on {host} stopped", after), after
     assert "died" not in after and "DIED" not in after, after
+
+
+def test_monitor_tells_a_stopped_agent_from_a_killed_one(zenoh_loopback, prefix):
+    import signal
+    import sys
+    import threading
+
+    common = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
+    monitor = subprocess.Popen(
+        process_cmd("monitor", *common, "--set", "monitor.log_interval_s=0.5"),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(monitor.stdout), daemon=True).start()
+
+    def wait_for(pattern: str, timeout: float = 30.0) -> None:
+        deadline = time.monotonic() + timeout
+        while not any(re.search(pattern, line) for line in lines):
+            assert time.monotonic() < deadline, f"never saw {pattern!r}:\n{''.join(lines[-12:])}"
+            time.sleep(0.1)
+
+    def agent(machine: str) -> subprocess.Popen:
+        return subprocess.Popen(
+            [sys.executable, "-m", "teledemo.tools.cli", "agent", "--machine", machine,
+             "--config", str(LAUNCH), *common],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+
+    stopped, killed = agent("mon_stopped"), agent("mon_killed")
+    try:
+        wait_for(r"^agent\s+mon_stopped\s+alive")
+        wait_for(r"^agent\s+mon_killed\s+alive")
+        stopped.send_signal(signal.SIGTERM)
+        assert stopped.wait(timeout=30) == 0
+        killed.kill()
+        killed.wait()
+        wait_for(r"process agent on mon_killed died")
+        wait_for(r"process agent on mon_stopped stopped")
+        wait_for(r"^agent\s+mon_stopped\s+stopped")
+        assert not any("agent on mon_stopped died" in line for line in lines), lines
+    finally:
+        for proc in (stopped, killed, monitor):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()

@@ -308,6 +308,10 @@ class Agent:
         for child in reversed(list(self.sup.children.values())):
             self.sup.stop(child, 10.0)
         self._say_states_again()  # the final ones, before leaving
+        # Our own token goes next: said first, so that a watcher calls it a stop.
+        leaving = ProcessStatus(machine=self.machine, process=topics.AGENT, state="stopping")
+        with self._pub_lock:
+            self.pm.send(self.status_topic, leaving)
         for token, _proc in self._stand_ins.values():
             token.undeclare()
         self.launch_q.undeclare()

@@ -97,7 +97,7 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
     watchdog = False
     last_seq = None
     applied = (0, 0)  # (input stamp, receive time) of the last command applied
-    in_force_until_ns = 0  # when the command applied last stops being valid
+    in_force_until = 0.0  # monotonic time at which the command applied last stops being valid
     moving = False  # the last command was applied (so a rejection must stop the robot)
     seed = driver.reset(None)
     rtf_mark = (time.monotonic(), driver.sim_time)
@@ -127,7 +127,9 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
         cmd = sm[topics.ROBOT_COMMAND]
         # The watchdog counts only commands that were applied: a stream of rejected ones
         # must not keep a base driving on its last good velocity.
-        if in_force_until_ns and time.time_ns() > in_force_until_ns and not watchdog:
+        # Its life runs on the monotonic clock, from when it was applied (within a control
+        # period of its arrival): a step of the wall clock must not extend it.
+        if in_force_until and time.monotonic() > in_force_until and not watchdog:
             driver.hold()  # no valid command any more: hold position
             moving = False
             watchdog = True
@@ -157,9 +159,8 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
             else:
                 driver.apply(cmd)
                 moving = True
-                recv_ns = sm.recv_ns[topics.ROBOT_COMMAND]
-                applied = (cmd.input_stamp_ns, recv_ns)
-                in_force_until_ns = recv_ns + int(valid_for_s(cmd, safety) * 1e9)
+                applied = (cmd.input_stamp_ns, sm.recv_ns[topics.ROBOT_COMMAND])
+                in_force_until = time.monotonic() + valid_for_s(cmd, safety)
                 if watchdog:
                     watchdog, status_dirty = False, True
         driver.step()

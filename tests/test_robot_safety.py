@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -15,12 +17,14 @@ from .conftest import process_cmd, zenoh_override
 
 
 class Rig:
-    def __init__(self, zenoh_section, prefix, *sets):
+    def __init__(self, zenoh_section, prefix, *sets, wrapper: str = "", env=None):
         args = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_section)]
         for s in sets:
             args += ["--set", s]
-        self.proc = subprocess.Popen(process_cmd("sim_robot", *args), stderr=subprocess.PIPE,
-                                     text=True)  # fmt: skip
+        cmd = process_cmd("sim_robot", *args)
+        if wrapper:  # python WRAPPER MODULE ...: the wrapper runs the process's module
+            cmd[1:3] = [wrapper, cmd[2]]
+        self.proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env)
         self.bus = Bus("safety-test", prefix, zenoh_section)
         self.pm = PubMaster(self.bus)
         self.sm = SubMaster(self.bus, [topics.ROBOT_STATE, topics.ROBOT_STATUS])
@@ -94,6 +98,28 @@ def test_watchdog_holds_when_commands_stop(zenoh_loopback, prefix):
         rig.wait(0.6)
         assert np.linalg.norm(rig.ee - held) < 0.005
         assert rig.status.limit_hits["watchdog"] >= 1
+    finally:
+        rig.close()
+
+
+def test_a_wall_clock_step_back_does_not_extend_a_command(zenoh_loopback, prefix, tmp_path):
+    """The wall clock steps back 60 s while the last command is in force: the arm still
+    holds once the command timeout has passed."""
+    flag = tmp_path / "step"
+    env = {**os.environ, "WALL_STEP_FILE": str(flag)}
+    rig = Rig(zenoh_loopback, prefix, "sim_robot.command_timeout_s=0.2",
+              wrapper=str(Path(__file__).with_name("wall_step.py")), env=env)  # fmt: skip
+    try:
+        rig.drive(UP, 0.6)
+        flag.touch()  # within the last command's life
+        t_last = time.monotonic()
+        deadline = t_last + 3.0
+        while not rig.status.watchdog_active:
+            assert time.monotonic() < deadline, "the watchdog never tripped"
+            rig.sm.update(timeout=0.01)
+        held = rig.ee
+        rig.wait(0.6)
+        assert np.linalg.norm(rig.ee - held) < 0.005
     finally:
         rig.close()
 

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from teledemo.common.config import ConfigError, build
 from teledemo.processes import robot_driver
 from teledemo.processes.sim_robot import ArmSim, SimRobotConfig
 from teledemo.schemas import RobotCommand
@@ -226,3 +227,16 @@ def test_joint_moves_that_leave_the_workspace_are_refused():
         sim.target_pos <= sim.ws_max + 1e-9
     )
     assert sim.hits["workspace"] > 0
+
+
+@pytest.mark.parametrize(
+    "key",
+    ["command_timeout_s", "max_ee_speed_m_s", "max_ee_rot_speed_rad_s",
+     "max_joint_speed_rad_s", "ik_tolerance_m", "ik_tolerance_rad"],
+)  # fmt: skip
+@pytest.mark.parametrize("value", [-0.6, 0.0, float("nan"), float("inf")])
+def test_limits_must_be_finite_and_positive(key, value):
+    """A negative speed limit drove the target where nobody asked (np.clip with lo > hi);
+    a NaN one let NaN targets through."""
+    with pytest.raises(ConfigError, match=f"sim_robot: {key} must be a finite number > 0"):
+        build(SimRobotConfig, {key: value}, "launch.yaml: sim_robot")

@@ -249,10 +249,7 @@ class ArmSim(MujocoScene):
         wanted = cmd.joint_target - self.q_target if cmd.mode == "joint_target" else (
             cmd.joint_velocity * dt
         )  # fmt: skip
-        limit = self.cfg.max_joint_speed_rad_s * dt
-        step = np.clip(wanted, -limit, limit)
-        if np.any(step != wanted):
-            self.hits["velocity"] += 1
+        step = self._within_speed(wanted, np.abs(wanted).max(), self.cfg.max_joint_speed_rad_s * dt)
         target = self.q_target + step
         clipped = np.clip(target, self.limits[:, 0], self.limits[:, 1])
         if np.any(clipped != target):
@@ -275,12 +272,10 @@ class ArmSim(MujocoScene):
         (a velocity hit); a part of the move that the box or the arm's reach forbids is
         dropped (a workspace hit), so at the edge the hand stops and stays there, and
         slides along the edge with what remains."""
-        lin_max = self.cfg.max_ee_speed_m_s * dt
-        rot_max = self.cfg.max_ee_rot_speed_rad_s * dt
-        step = np.clip(velocity[:3] * dt, -lin_max, lin_max)
-        rot = np.clip(velocity[3:] * dt, -rot_max, rot_max)
-        if np.any(step != velocity[:3] * dt) or np.any(rot != velocity[3:] * dt):
-            self.hits["velocity"] += 1
+        step = velocity[:3] * dt
+        step = self._within_speed(step, np.linalg.norm(step), self.cfg.max_ee_speed_m_s * dt)
+        rot = velocity[3:] * dt
+        rot = self._within_speed(rot, np.linalg.norm(rot), self.cfg.max_ee_rot_speed_rad_s * dt)
         wanted = self.target_pos + step
         move = np.clip(wanted, self.ws_min, self.ws_max) - self.target_pos
         blocked = bool(np.any(self.target_pos + move != wanted))
@@ -297,6 +292,14 @@ class ArmSim(MujocoScene):
                 self._try_target(self.target_pos, rot, dt)
         if blocked:
             self.hits["workspace"] += 1
+
+    def _within_speed(self, step: np.ndarray, size: float, limit: float) -> np.ndarray:
+        """step scaled down as a whole until its size is within limit, so the direction
+        of motion is kept; a scaled step is a velocity hit."""
+        if size <= limit:
+            return step
+        self.hits["velocity"] += 1
+        return step * (limit / size)
 
     def _try_target(self, pos: np.ndarray, rot: np.ndarray, dt: float) -> bool:
         """Solve the IK for the target moved to pos and turned by rot; take it if the IK

@@ -240,3 +240,24 @@ def test_limits_must_be_finite_and_positive(key, value):
     a NaN one let NaN targets through."""
     with pytest.raises(ConfigError, match=f"sim_robot: {key} must be a finite number > 0"):
         build(SimRobotConfig, {key: value}, "launch.yaml: sim_robot")
+
+
+def test_a_speed_limit_keeps_the_direction_of_motion():
+    """Too fast a command is scaled down as a whole, to the limit: the hand keeps the
+    direction asked for and goes no faster than the limit in any direction."""
+    sim = ArmSim(SimRobotConfig(max_ee_speed_m_s=0.3))
+    start = sim.target_pos.copy()
+    run(sim, ee_velocity(1.0, 1.0, 0.5, 0, 0, 0), 1)
+    moved = sim.target_pos - start
+    assert np.linalg.norm(moved) == pytest.approx(0.3 / 30)
+    assert moved / np.linalg.norm(moved) == pytest.approx(np.array([2, 2, 1]) / 3)
+    assert sim.hits["velocity"] == 1
+
+
+def test_a_joint_speed_limit_keeps_the_joint_space_direction():
+    sim = ArmSim(SimRobotConfig(max_joint_speed_rad_s=1.0))
+    start = sim.q_target.copy()
+    speed = np.array([2.0, 0, 0, 0, 0, -1.0])
+    run(sim, RobotCommand(mode="joint_velocity", joint_velocity=speed), 1)
+    assert sim.q_target - start == pytest.approx(speed / 2 / 30, abs=1e-12)
+    assert sim.hits["velocity"] == 1

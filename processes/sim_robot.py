@@ -279,13 +279,19 @@ class ArmSim(MujocoScene):
         wanted = self.target_pos + step
         move = np.clip(wanted, self.ws_min, self.ws_max) - self.target_pos
         blocked = bool(np.any(self.target_pos + move != wanted))
+        failures = []
         for fraction in STEP_FRACTIONS:
-            if self._try_target(self.target_pos + fraction * move, fraction * rot, dt):
+            failure = self._try_target(self.target_pos + fraction * move, fraction * rot, dt)
+            if failure is None:
                 if fraction < 1.0:
                     self.hits["velocity"] += 1
                 break
-        else:  # out of reach as a whole: keep each part that is reachable
-            blocked = True
+            failures.append(failure)
+        else:  # not as a whole: keep each part that is reachable within the speed limit
+            if all(f == "velocity" for f in failures):
+                self.hits["velocity"] += 1  # reachable, only too fast for the joints
+            else:
+                blocked = True
             for k in np.flatnonzero(move):
                 self._try_target(self.target_pos + np.eye(3)[k] * move[k], np.zeros(3), dt)
             if np.any(rot):
@@ -301,16 +307,18 @@ class ArmSim(MujocoScene):
         self.hits["velocity"] += 1
         return step * (limit / size)
 
-    def _try_target(self, pos: np.ndarray, rot: np.ndarray, dt: float) -> bool:
+    def _try_target(self, pos: np.ndarray, rot: np.ndarray, dt: float) -> str | None:
         """Solve the IK for the target moved to pos and turned by rot; take it if the IK
-        reaches it with no joint faster than its speed limit."""
+        reaches it with no joint faster than its speed limit. Returns why not: "reach"
+        (the IK misses it) or "velocity" (reached, but too fast for a joint)."""
         mat = _rotated(self.target_mat, rot)
         q, err_pos, err_rot = self._solve_ik(pos, mat)
-        too_fast = np.abs(q - self.q_target).max() > self.cfg.max_joint_speed_rad_s * dt
-        if too_fast or err_pos > self.cfg.ik_tolerance_m or err_rot > self.cfg.ik_tolerance_rad:
-            return False
+        if err_pos > self.cfg.ik_tolerance_m or err_rot > self.cfg.ik_tolerance_rad:
+            return "reach"
+        if np.abs(q - self.q_target).max() > self.cfg.max_joint_speed_rad_s * dt:
+            return "velocity"
         self.q_target, self.target_pos, self.target_mat = q, pos, mat
-        return True
+        return None
 
     def _solve_ik(self, pos: np.ndarray, mat: np.ndarray) -> tuple[np.ndarray, float, float]:
         """Damped least squares from the current joint target towards the pose, within

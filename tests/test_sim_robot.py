@@ -261,3 +261,12 @@ def test_a_joint_speed_limit_keeps_the_joint_space_direction():
     run(sim, RobotCommand(mode="joint_velocity", joint_velocity=speed), 1)
     assert sim.q_target - start == pytest.approx(speed / 2 / 30, abs=1e-12)
     assert sim.hits["velocity"] == 1
+
+
+def test_a_move_too_fast_for_the_joints_is_a_velocity_hit_not_a_workspace_hit():
+    """Well inside the box and the arm's reach, a hand move the joints cannot make within
+    their speed limit is held back by that limit, and counted as such."""
+    sim = ArmSim(SimRobotConfig(max_joint_speed_rad_s=0.01))
+    run(sim, ee_velocity(0, 0.1, 0, 0, 0, 0), 10)
+    assert sim.hits["workspace"] == 0
+    assert sim.hits["velocity"] >= 10

@@ -136,25 +136,25 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
             hits["watchdog"] += 1
             status_dirty = True
             node.log.warning("no valid command (the last one has expired): holding")
-        if (
-            isinstance(cmd, RobotCommand)
-            and cmd.seq != last_seq
-            and sm.age_s(topics.ROBOT_COMMAND) <= valid_for_s(cmd, safety)
-        ):
+        if isinstance(cmd, RobotCommand) and cmd.seq != last_seq:
             last_seq = cmd.seq
-            if estop:
+            # A rejected command holds the robot at once, so nothing is left in force for
+            # the watchdog to expire later.
+            if sm.age_s(topics.ROBOT_COMMAND) > valid_for_s(cmd, safety):
+                hits["expired"] += 1  # the one in force, if any, runs out on its own
+            elif estop:
                 hits["estop"] += 1
             elif not finite(cmd):
                 hits["nonfinite"] += 1
                 if moving:
                     driver.hold()  # once: holding again each tick would let it creep
-                    moving = False
+                    moving, in_force_until = False, 0.0
                 node.log.warning("rejected command %d from %s: NaN or Inf", cmd.seq, cmd.src)
             elif problem := driver.validate(cmd):
                 hits["invalid"] += 1
                 if moving:
                     driver.hold()
-                    moving = False
+                    moving, in_force_until = False, 0.0
                 node.log.warning("rejected command %d: %s", cmd.seq, problem)
             else:
                 driver.apply(cmd)

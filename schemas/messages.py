@@ -147,8 +147,9 @@ class RobotStatus(Message):
     """The driver's health, safety and scene, once a second and whenever it changes.
 
     limit_hits counts every time a safety limit changed a command, by kind:
-    nonfinite (rejected), invalid (rejected), estop (ignored while engaged), joint_limit,
-    workspace, velocity (clamped), watchdog (held for lack of commands).
+    nonfinite (rejected), invalid (rejected), estop (ignored while engaged), expired
+    (dropped: it arrived already past its valid_for_s), joint_limit, workspace, velocity
+    (clamped), watchdog (held for lack of commands).
     """
 
     SCHEMA = "robot_status"

@@ -165,15 +165,37 @@ def test_estop_freezes_until_cleared(zenoh_loopback, prefix):
     assert "E-STOP ENGAGED by safety-test: test" in err and "E-STOP cleared" in err
 
 
-def test_rejected_commands_do_not_feed_the_watchdog(zenoh_loopback, prefix):
+def test_a_rejected_command_holds_and_leaves_nothing_for_the_watchdog(zenoh_loopback, prefix):
+    """A stream of bad commands after good ones: the first holds the arm, none keeps it
+    moving, and the watchdog has no command left in force to expire (no spurious hit)."""
     rig = Rig(zenoh_loopback, prefix, "sim_robot.command_timeout_s=0.2")
     try:
         rig.drive(UP, 0.5)
         rig.drive([np.nan, 0, 0, 0, 0, 0], 1.0)  # a stream of bad commands only
         held = rig.ee
         rig.drive([np.nan, 0, 0, 0, 0, 0], 0.6)
+        rig.wait(1.2)  # a status period
         assert np.linalg.norm(rig.ee - held) < 0.005
-        assert rig.status.watchdog_active is True
+        assert rig.status.limit_hits.get("nonfinite", 0) > 10
+        assert rig.status.limit_hits.get("watchdog", 0) == 0
+        assert rig.status.watchdog_active is False
+    finally:
+        rig.close()
+
+
+def test_a_command_that_arrives_expired_is_dropped_and_counted(zenoh_loopback, prefix):
+    """valid_for_s=0.1 ms: each command has expired before the loop (which checks new
+    commands once a control period) sees it."""
+    rig = Rig(zenoh_loopback, prefix)
+    try:
+        rig.wait(1.0)
+        start = rig.ee
+        rig.drive(UP, 1.0, valid_for_s=1e-4)
+        deadline = time.monotonic() + 3.0
+        while rig.status.limit_hits.get("expired", 0) < 10:
+            assert time.monotonic() < deadline, rig.status.limit_hits
+            rig.sm.update(timeout=0.05)
+        assert rig.ee[2] - start[2] < 0.05  # 1 s at 0.15 m/s would be 0.15 m
     finally:
         rig.close()
 

@@ -125,22 +125,28 @@ def test_a_wall_clock_step_back_does_not_extend_a_command(zenoh_loopback, prefix
 
 
 def test_a_command_holds_once_its_valid_for_s_has_passed(zenoh_loopback, prefix):
-    """One command at 0.3 m/s, valid for 0.1 s, then silence: the arm moves for 0.1 s
-    (3 cm), not for the 0.2 s command timeout (6 cm), and then holds."""
-    rig = Rig(zenoh_loopback, prefix, "sim_robot.command_timeout_s=0.2")
+    """A command at 0.3 m/s valid for 0.2 s, sent until robot/state shows it applied, then
+    silence: the arm moves for about 0.2 s (6 cm), not for the 0.6 s command timeout
+    (18 cm), and then holds."""
+    rig = Rig(zenoh_loopback, prefix, "sim_robot.command_timeout_s=0.6")
     try:
         rig.wait(1.0)
         start = rig.ee
         trips = rig.status.limit_hits.get("watchdog", 0)
-        rig.pm.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_velocity", valid_for_s=0.1,
-                    ee_velocity=np.array([0, 0, 0.3, 0, 0, 0])))  # fmt: skip
+        before = rig.sm[topics.ROBOT_STATE].command_recv_ns
         deadline = time.monotonic() + 3.0
+        while rig.sm[topics.ROBOT_STATE].command_recv_ns == before:
+            assert time.monotonic() < deadline, "the command was never applied"
+            rig.pm.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_velocity", valid_for_s=0.2,
+                        ee_velocity=np.array([0, 0, 0.3, 0, 0, 0])))  # fmt: skip
+            rig.sm.update()
+            rig.rk.keep_time()
         while rig.status.limit_hits.get("watchdog", 0) == trips:
             assert time.monotonic() < deadline, "it never held"
             rig.sm.update(timeout=0.02)
         rig.wait(0.5)
         moved = rig.ee[2] - start[2]
-        assert 0.01 < moved < 0.045, moved
+        assert 0.03 < moved < 0.11, moved  # a resend still in flight may add a period
     finally:
         rig.close()
 

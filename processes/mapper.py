@@ -38,11 +38,11 @@ from teledemo.schemas import (
 )
 
 CARTESIAN_AXES = ("x", "y", "z", "roll", "pitch", "yaw")
-COMMAND_PERIODS_VALID = 3
-MIN_VALID_S = 0.1
-"""A command stays in force for three of the mapper's least periods, and at least 0.1 s:
-one or two lost or late commands do not stop the robot, and it holds soon after the
-mapper stops."""
+COMMAND_PERIODS_VALID = 2
+MIN_VALID_S = 0.2
+"""A command stays in force for two of the mapper's least periods, and at least 0.2 s (the
+robot loop's default command timeout, which caps it): a lost or late command, or a
+stalled tick, does not stop the robot, and it holds soon after the mapper stops."""
 DEFAULT_BINDINGS: dict[str, dict[str, dict[str, str]]] = {
     "cartesian-delta": {
         "gamepad": {"x": "ly", "y": "-lx", "z": "ry", "yaw": "-rx"},

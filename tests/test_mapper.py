@@ -5,6 +5,7 @@ import pytest
 
 from teledemo.common.config import ConfigError, build
 from teledemo.processes.mapper import Mapper, MapperConfig
+from teledemo.processes.robot_driver import LoopSafety
 from teledemo.schemas import InputState, MapperParams
 
 
@@ -37,7 +38,8 @@ def test_a_command_is_a_velocity_whatever_the_mappers_rate(rate_hz):
     m = Mapper(raw(pos_scale=0.25, rate_hz=rate_hz))
     cmd = m.command(keyboard({"x": 1.0}))
     assert cmd.ee_velocity == pytest.approx([0.25, 0, 0, 0, 0, 0])
-    assert cmd.valid_for_s == pytest.approx(max(3 / rate_hz, 0.1))  # a lost command or two
+    # A lost command does not stop the robot; the driver's default timeout is not exceeded.
+    assert 2 / rate_hz <= cmd.valid_for_s <= LoopSafety().command_timeout_s
 
 
 def test_deadman_is_on_for_the_gamepad_and_off_for_the_keyboard():

@@ -244,3 +244,36 @@ def test_episode_reset_command_and_estop_refusal(zenoh_loopback, prefix):
     finally:
         err = rig.close()
     assert "reset refused: the e-stop is engaged" in err
+
+
+def test_valid_for_s_beyond_the_command_timeout_is_capped_by_it(zenoh_loopback, prefix):
+    """A command valid for 5 s, then silence: the arm holds after the 0.2 s command
+    timeout (6 cm at 0.3 m/s), not after 5 s."""
+    rig = Rig(zenoh_loopback, prefix, "sim_robot.command_timeout_s=0.2")
+    try:
+        rig.wait(1.0)
+        start = rig.ee
+        trips = rig.status.limit_hits.get("watchdog", 0)
+        before = rig.sm[topics.ROBOT_STATE].command_recv_ns
+        deadline = time.monotonic() + 3.0
+        while rig.sm[topics.ROBOT_STATE].command_recv_ns == before:
+            assert time.monotonic() < deadline, "the command was never applied"
+            rig.pm.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_velocity", valid_for_s=5.0,
+                        ee_velocity=np.array([0, 0, 0.3, 0, 0, 0])))  # fmt: skip
+            rig.sm.update()
+            rig.rk.keep_time()
+        while rig.status.limit_hits.get("watchdog", 0) == trips:
+            assert time.monotonic() < deadline, "it never held"
+            rig.sm.update(timeout=0.02)
+        rig.wait(0.5)
+        moved = rig.ee[2] - start[2]
+        assert 0.02 < moved < 0.09, moved
+    finally:
+        rig.close()
+
+
+def test_robot_type_in_sim_robot_says_where_it_moved():
+    out = subprocess.run(process_cmd("sim_robot", "--set", "sim_robot.robot_type=x"),
+                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert out.returncode != 0
+    assert "sim_robot.robot_type: no longer set here: set rig.robot_type" in out.stderr

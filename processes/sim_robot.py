@@ -23,12 +23,10 @@ import numpy as np
 
 from teledemo.common import node as node_lib
 from teledemo.common.codec import Message
-from teledemo.common.config import RigConfig
 from teledemo.processes import robot_driver
 from teledemo.processes.sim_model import load_model
 from teledemo.schemas import RobotCommand, RobotState, SceneFrames, SimState, topics
 
-DEFAULT_ROBOT_TYPE = RigConfig.robot_type
 STEP_FRACTIONS = (1.0, 0.5, 0.25)
 """The parts of an end-effector step tried in turn when the whole is too fast for the
 joints (near the edge of reach)."""
@@ -159,7 +157,7 @@ class MujocoScene:
 class ArmSim(MujocoScene):
     """The MuJoCo model plus a differential-IK end-effector target."""
 
-    def __init__(self, cfg: SimRobotConfig, robot_type: str = DEFAULT_ROBOT_TYPE):
+    def __init__(self, cfg: SimRobotConfig, robot_type: str):
         super().__init__(cfg, robot_type)
         self.ik_data = mujoco.MjData(self.model)
         m = self.model

@@ -7,6 +7,10 @@ from teledemo.processes.sim_robot import ArmSim, SimRobotConfig
 from teledemo.schemas import RobotCommand
 
 
+def arm(cfg: SimRobotConfig | None = None) -> ArmSim:
+    return ArmSim(cfg or SimRobotConfig(), "test_arm")
+
+
 def run(sim, cmd, ticks):
     for _ in range(ticks):
         assert sim.validate(cmd) is None
@@ -19,7 +23,7 @@ def ee_velocity(*v) -> RobotCommand:
 
 
 def test_cartesian_velocity_moves_the_end_effector_that_way():
-    sim = ArmSim(SimRobotConfig())
+    sim = arm()
     start = sim.state(0)
     run(sim, ee_velocity(0, 0, 0.15, 0, 0, 0), 30)
     end = sim.state(0)
@@ -31,7 +35,7 @@ def test_cartesian_velocity_moves_the_end_effector_that_way():
 @pytest.mark.parametrize("rate_hz", [20.0, 30.0, 100.0, 240.0])
 def test_a_velocity_moves_the_hand_as_far_whatever_the_control_rate(rate_hz):
     """The driver integrates over its own period: 1 s at 0.1 m/s is 10 cm at any rate."""
-    sim = ArmSim(SimRobotConfig(rate_hz=rate_hz))
+    sim = arm(SimRobotConfig(rate_hz=rate_hz))
     start = sim.state(0).ee_pos
     run(sim, ee_velocity(0.1, 0, 0, 0, 0, 0), round(rate_hz))
     assert sim.target_pos[0] - start[0] == pytest.approx(0.1, rel=0.01)
@@ -41,7 +45,7 @@ def test_a_velocity_moves_the_hand_as_far_whatever_the_control_rate(rate_hz):
 
 @pytest.mark.parametrize("rate_hz", [30.0, 100.0])
 def test_joint_velocity_turns_the_joint_at_that_rate(rate_hz):
-    sim = ArmSim(SimRobotConfig(rate_hz=rate_hz))
+    sim = arm(SimRobotConfig(rate_hz=rate_hz))
     start = sim.q_target.copy()
     speed = np.array([0.5, 0, 0, 0, 0, -0.25])
     run(sim, RobotCommand(mode="joint_velocity", joint_velocity=speed), round(rate_hz / 2))
@@ -49,9 +53,10 @@ def test_joint_velocity_turns_the_joint_at_that_rate(rate_hz):
 
 
 def test_at_the_edge_of_reach_the_hand_stops_and_stays():
-    """Driving forward past what the arm can reach, the hand used to hunt (0.521 -> 0.474 m
-    in 0.1 s) and sag 67 mm. It must stop at the edge, stay there, and count the hit."""
-    sim = ArmSim(SimRobotConfig())
+    """Driving forward past what the arm can reach, the hand goes forward to the edge and
+    never back, does not sag or drift sideways, stays where it stopped, and counts each
+    tick at the edge as a workspace hit."""
+    sim = arm()
     start = sim.state(0).ee_pos
     xs = []
     for _ in range(4 * 30):  # 4 s of full forward at 0.25 m/s: past the edge after 0.6 s
@@ -67,18 +72,18 @@ def test_at_the_edge_of_reach_the_hand_stops_and_stays():
 
 
 def test_the_arm_holds_still_where_it_is_let_go():
-    """Two links that overlap at rest make the servos fight a contact: the wrist chattered
-    at 0.5 rad/s and the hand crept 2 cm from where the operator let go."""
-    sim = ArmSim(SimRobotConfig())
+    """Once let go, the hand stays where it was let go and the wrist is still: links
+    that overlap at rest must not make the servos fight a contact."""
+    sim = arm()
     m, d = sim.model, sim.data
-    arm = {
+    arm_bodies = {
         m.body(n).id
         for n in ("waist_link", "upper_arm", "forearm", "forearm_link", "wrist", "hand")
     }
     touching = [
         (m.body(m.geom_bodyid[c.geom1]).name, m.body(m.geom_bodyid[c.geom2]).name)
         for c in d.contact[: d.ncon]
-        if {m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]} <= arm
+        if {m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]} <= arm_bodies
     ]
     assert touching == []
     run(sim, ee_velocity(0.15, 0, 0, 0, 0, 0), 18)
@@ -98,7 +103,7 @@ def test_a_still_stick_leaves_the_joint_target_alone_even_at_a_joint_limit():
     """Random fast moves and turns, each let go: with no motion commanded, the target must
     not change. Re-solving the IK every tick made the arm hunt at a joint limit (seed 2)."""
     for seed in range(4):
-        sim = ArmSim(SimRobotConfig())
+        sim = arm()
         sim.reset(seed)
         rng = np.random.default_rng(seed)
         still = ee_velocity(0, 0, 0, 0, 0, 0)
@@ -112,7 +117,7 @@ def test_a_still_stick_leaves_the_joint_target_alone_even_at_a_joint_limit():
 
 
 def test_grasp_and_lift_the_cube():
-    sim = ArmSim(SimRobotConfig())
+    sim = arm()
     cube = sim.model.body("cube").id
     cube_pos = sim.data.xpos[cube].copy()
 
@@ -134,7 +139,7 @@ def test_grasp_and_lift_the_cube():
 
 
 def test_bad_commands_are_rejected_with_a_reason():
-    sim = ArmSim(SimRobotConfig())
+    sim = arm()
     nan = ee_velocity(np.nan, 0, 0, 0, 0, 0)
     assert not robot_driver.finite(nan)  # the loop rejects these for every driver
     assert not robot_driver.finite(RobotCommand(mode="ee_velocity", gripper=float("inf")))
@@ -145,12 +150,12 @@ def test_bad_commands_are_rejected_with_a_reason():
 
 
 def test_workspace_and_joint_limits_hold_and_are_counted():
-    sim = ArmSim(SimRobotConfig(workspace_max=[0.7, 0.45, 0.3]))
+    sim = arm(SimRobotConfig(workspace_max=[0.7, 0.45, 0.3]))
     run(sim, ee_velocity(0, 0, 0.6, 0, 0, 0), 60)
     assert sim.target_pos[2] <= 0.3 + 1e-9
     assert sim.state(0).ee_pos[2] < 0.31
     assert sim.hits["workspace"] > 0
-    sim = ArmSim(SimRobotConfig())
+    sim = arm()
     target = sim.q_target.copy()
     target[5] = 10.0  # the wrist roll (it keeps the tool in its box), far past its limit
     run(sim, RobotCommand(mode="joint_target", joint_target=target), 60)
@@ -164,7 +169,7 @@ def test_workspace_and_joint_limits_hold_and_are_counted():
 
 def test_ik_follows_deltas_in_several_directions():
     for direction in ([1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, -1], [-1, 0, 0]):
-        sim = ArmSim(SimRobotConfig())
+        sim = arm()
         start = sim.state(0).ee_pos
         speed = np.array(direction, dtype=float) * 0.12
         run(sim, ee_velocity(*speed, 0, 0, 0), 20)
@@ -181,7 +186,7 @@ def test_ik_follows_deltas_in_several_directions():
 
 
 def test_reset_randomizes_the_cube_from_its_seed_and_success_is_detected():
-    sim = ArmSim(SimRobotConfig())
+    sim = arm()
     sim.reset(123)
     first = sim.scene()[1]["cube"]
     sim.reset(124)
@@ -209,7 +214,7 @@ def test_an_external_mjcf_loads_from_a_path_with_names_from_config(tmp_path):
     path = tmp_path / "my_robot.xml"
     path.write_text(xml)
     joints = ["j1", "j2", "j3", "j4", "j5", "j6"]
-    sim = ArmSim(SimRobotConfig(model=str(path), arm_joints=joints, arm_actuators=joints,
+    sim = arm(SimRobotConfig(model=str(path), arm_joints=joints, arm_actuators=joints,
                                 ee_site="tool0", object_body="box"))  # fmt: skip
     assert sim.state(0).joint_names == joints
     start = sim.state(0).ee_pos
@@ -219,7 +224,7 @@ def test_an_external_mjcf_loads_from_a_path_with_names_from_config(tmp_path):
 
 
 def test_joint_moves_that_leave_the_workspace_are_refused():
-    sim = ArmSim(SimRobotConfig())
+    sim = arm()
     target = sim.q_target.copy()
     target[0] = 2.5  # swing the waist round: the tool would leave its box
     run(sim, RobotCommand(mode="joint_target", joint_target=target), 60)
@@ -245,7 +250,7 @@ def test_limits_must_be_finite_and_positive(key, value):
 def test_a_speed_limit_keeps_the_direction_of_motion():
     """Too fast a command is scaled down as a whole, to the limit: the hand keeps the
     direction asked for and goes no faster than the limit in any direction."""
-    sim = ArmSim(SimRobotConfig(max_ee_speed_m_s=0.3))
+    sim = arm(SimRobotConfig(max_ee_speed_m_s=0.3))
     start = sim.target_pos.copy()
     run(sim, ee_velocity(1.0, 1.0, 0.5, 0, 0, 0), 1)
     moved = sim.target_pos - start
@@ -255,7 +260,7 @@ def test_a_speed_limit_keeps_the_direction_of_motion():
 
 
 def test_a_joint_speed_limit_keeps_the_joint_space_direction():
-    sim = ArmSim(SimRobotConfig(max_joint_speed_rad_s=1.0))
+    sim = arm(SimRobotConfig(max_joint_speed_rad_s=1.0))
     start = sim.q_target.copy()
     speed = np.array([2.0, 0, 0, 0, 0, -1.0])
     run(sim, RobotCommand(mode="joint_velocity", joint_velocity=speed), 1)
@@ -266,7 +271,11 @@ def test_a_joint_speed_limit_keeps_the_joint_space_direction():
 def test_a_move_too_fast_for_the_joints_is_a_velocity_hit_not_a_workspace_hit():
     """Well inside the box and the arm's reach, a hand move the joints cannot make within
     their speed limit is held back by that limit, and counted as such."""
-    sim = ArmSim(SimRobotConfig(max_joint_speed_rad_s=0.01))
+    sim = arm(SimRobotConfig(max_joint_speed_rad_s=0.01))
     run(sim, ee_velocity(0, 0.1, 0, 0, 0, 0), 10)
     assert sim.hits["workspace"] == 0
     assert sim.hits["velocity"] >= 10
+
+
+def test_the_robot_type_is_the_one_given():
+    assert arm().state(0).robot_type == "test_arm"

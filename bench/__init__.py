@@ -20,6 +20,9 @@ import argparse
 import json
 import math
 import sys
+from typing import Any
+
+import numpy as np
 
 from teledemo.bench.common import BenchError, envelope, report_on_stderr
 from teledemo.common.config import ConfigError
@@ -80,16 +83,20 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         arguments = {k: v for k, v in vars(args).items() if not callable(v)}
         result = envelope(args.bench, arguments, figures)
-        print(json.dumps(_finite(result), indent=2, allow_nan=False))
+        print(json.dumps(json_ready(result), indent=2, allow_nan=False))
     return code
 
 
-def _finite(value):
-    """The value with NaN and infinities as null: JSON has no such numbers."""
+def json_ready(value: Any) -> Any:
+    """The value as plain JSON data: numpy scalars and arrays as Python numbers and lists
+    (json.dumps refuses np.int64 and np.bool_), NaN and infinities as null (JSON has no
+    such numbers)."""
+    if isinstance(value, np.generic | np.ndarray):
+        value = value.tolist()  # .item() for a scalar, nested lists for an array
     if isinstance(value, float) and not math.isfinite(value):
         return None
     if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
+        return {k: json_ready(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
+        return [json_ready(v) for v in value]
     return value

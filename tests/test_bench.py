@@ -54,3 +54,17 @@ def test_bench_json_prints_one_object_with_date_machine_versions_and_figures(
     assert figures["event_to_mapper_command"]["p50_ms"] > 0
     # the report and the progress bar went to stderr
     assert "latency from the FIFO write" in proc.stderr and "60/60 reports" in proc.stderr
+
+
+def test_figures_with_numpy_scalars_print_as_json():
+    """Figures computed with numpy (np.int64 counts, np.bool_ flags, np.float64 NaN) are
+    plain JSON once through the bench's sanitizer; json.dumps refuses them as they are."""
+    import numpy as np
+
+    from teledemo.bench import json_ready
+
+    figures = {"frames": np.int64(3), "ok": np.bool_(True), "p99": np.float64("nan"),
+               "per_camera": [np.float32(1.5)], "hist": np.array([1, 2])}  # fmt: skip
+    text = json.dumps(json_ready(figures), allow_nan=False)
+    assert json.loads(text) == {"frames": 3, "ok": True, "p99": None, "per_camera": [1.5],
+                                "hist": [1, 2]}  # fmt: skip

@@ -1,6 +1,9 @@
 """Commands are velocities: the mapper and the robot driver may run at different rates and
-the hand still moves at pos_scale. Real mapper and sim_robot processes on a real bus; the
-test plays the keyboard and measures the speed from robot/state."""
+the hand still moves at pos_scale in the robot's own time. Real mapper and sim_robot
+processes on a real bus; the test plays the keyboard, checks the commands carry pos_scale
+whatever the mapper's rate, and measures the speed from robot/state against the sim time
+of the same tick (sim/state, same stamp), so a stalled tick on a loaded machine does not
+count as time the hand stood still."""
 
 from __future__ import annotations
 
@@ -12,13 +15,13 @@ import pytest
 
 from teledemo.common.bus import Bus, PubMaster, SubMaster
 from teledemo.common.rate import Ratekeeper
-from teledemo.schemas import InputState, RobotCommand, RobotState, topics
+from teledemo.schemas import InputState, RobotCommand, RobotState, SimState, topics
 
 from .conftest import process_cmd, zenoh_override
 
 POS_SCALE = 0.12  # m/s: 2.2 s of it along +y stays clear of the edge of reach (y 0.33 m)
 DRIVE_S = 2.2
-WINDOW_S = (0.4, 1.8)  # after the hand starts moving: past the servos' lag, before the stop
+WINDOW_S = (0.4, 1.6)  # sim time after the hand starts moving: past the servos' lag
 INPUT_HZ = 50  # a gamepad's report rate: each new input is mapped at once, so commands go
 # out faster than the mapper's least rate, as they do from a real device
 
@@ -37,7 +40,7 @@ def test_the_hand_moves_at_pos_scale_whatever_the_two_rates(
     ]  # fmt: skip
     bus = Bus("keyboard", prefix, zenoh_loopback)
     pm = PubMaster(bus)
-    sm = SubMaster(bus, [], queued=[topics.ROBOT_STATE, topics.ROBOT_COMMAND])
+    sm = SubMaster(bus, [], queued=[topics.ROBOT_STATE, topics.ROBOT_COMMAND, topics.SIM_STATE])
     rk = Ratekeeper(INPUT_HZ)
     try:
         # Live first: a command made from our own input, and robot states, both arrive.
@@ -50,14 +53,18 @@ def test_the_hand_moves_at_pos_scale_whatever_the_two_rates(
             for _t, _r, msg in sm.drain():
                 heard |= isinstance(msg, RobotCommand) and msg.input_stamp_ns == sent.stamp_ns
                 states += isinstance(msg, RobotState)
-        rows = []
+        ee_at, sim_time_at, commands = {}, {}, []
         end = time.monotonic() + DRIVE_S
         while time.monotonic() < end:
             pm.send("input/keyboard", InputState(device="keyboard", axes={"y": 1.0}))
             sm.update()
-            rows += [
-                (m.stamp_ns, m.ee_pos) for _t, _r, m in sm.drain() if isinstance(m, RobotState)
-            ]
+            for _t, _r, m in sm.drain():
+                if isinstance(m, RobotState):
+                    ee_at[m.stamp_ns] = m.ee_pos
+                elif isinstance(m, SimState):
+                    sim_time_at[m.stamp_ns] = m.sim_time
+                elif isinstance(m, RobotCommand):
+                    commands.append(m.ee_velocity)
             rk.keep_time()
         pm.send("input/keyboard", InputState(device="keyboard", axes={"y": 0.0}))
     finally:
@@ -66,8 +73,12 @@ def test_the_hand_moves_at_pos_scale_whatever_the_two_rates(
         for p in procs:
             p.wait(timeout=20)
         bus.close()
-    t = np.array([r[0] for r in rows]) / 1e9
-    ee = np.array([r[1] for r in rows])
+    driving = np.array([v for v in commands if v[1] > 0])
+    assert len(driving) > 0.5 * INPUT_HZ * DRIVE_S, "too few commands"
+    assert driving == pytest.approx(np.tile([0, POS_SCALE, 0, 0, 0, 0], (len(driving), 1)))
+    stamps = sorted(set(ee_at) & set(sim_time_at))
+    t = np.array([sim_time_at[s] for s in stamps])
+    ee = np.array([ee_at[s] for s in stamps])
     moving = np.flatnonzero(ee[:, 1] - ee[0, 1] > 0.003)
     assert len(moving), f"the hand never moved: {ee[-1]}"
     t0 = t[moving[0]]

@@ -33,11 +33,13 @@ from teledemo.common import node as node_lib
 from teledemo.common.bus import SubMaster, TopicStats
 from teledemo.common.codec import Message
 from teledemo.common.config import expected_rates
+from teledemo.common.episode_client import Answerer
 from teledemo.common.sync import SyncThresholds, sync_report
 from teledemo.schemas import (
     SCHEMA_VERSION,
     CameraFrame,
     EpisodeControl,
+    EpisodeReply,
     EpisodeStatus,
     RobotState,
     RobotStatus,
@@ -89,12 +91,19 @@ def unfinished_episodes(data_dir: Path) -> list[Path]:
     )
 
 
+def write_reason(exc: OSError) -> str:
+    """The reply's reason code for a failed write: disk_full or write_error."""
+    return "disk_full" if exc.errno in DISK_FULL else "write_error"
+
+
 class WriteError(Exception):
     """The episode file cannot be written (full disk, I/O error): stop it, keep it."""
 
     def __init__(self, episode: Episode, exc: OSError):
         self.episode = episode
-        self.reason = "disk-full" if exc.errno in DISK_FULL else "write-error"
+        self.code = write_reason(exc)
+        self.reason = self.code.replace("_", "-")
+        """As it appears in the kept file's name: episode_NNNNNN.mcap.disk-full.part."""
         super().__init__(f"{exc.strerror or exc} ({self.reason})")
 
 
@@ -292,12 +301,17 @@ class Episode:
         self.part_path.unlink(missing_ok=True)
 
     @property
+    def writable(self) -> bool:
+        return not self.file.closed
+
+    @property
     def duration_s(self) -> float:
         return ((self.end_ns or time.time_ns()) - self.start_ns) / 1e9
 
 
 class Recorder:
-    """The episode state machine: answers every control event with a status."""
+    """The episode state machine: answers every request with one reply, and publishes
+    its state on episode/status when it changes (and each status_interval_s)."""
 
     def __init__(self, node: node_lib.Node, cfg: LoggerConfig, sm: SubMaster):
         self.node = node
@@ -315,6 +329,10 @@ class Recorder:
         self.closing: list[Episode] = []
         self.scene: RobotStatus | None = None  # the driver's latest: seed, task success
         self.kept = 0  # episodes saved in this run (discarded ones do not count)
+        self.reply_seq = 0
+        self.failure: tuple[Episode, str, str, str] | None = None
+        """The last write error since the last start (episode, reason code, message, the
+        kept file): a stop or a label that finds nothing recording is answered with it."""
         self.rates = expected_rates(node.launch)
         unfinished = [p.name for p in unfinished_episodes(self.data_dir)]
         if unfinished:
@@ -354,54 +372,98 @@ class Recorder:
         stats: dict[str, TopicStats] = self.sm.stats
         return {t: s.dropped + s.overflow + s.invalid for t, s in stats.items()}
 
-    def handle(self, ctl: EpisodeControl) -> None:
+    def handle(self, ctl: EpisodeControl, recv_ns: int) -> EpisodeReply:
+        """Act on one request and answer it. The request and its reply go into the
+        episode the request opens or closes (else the one recording)."""
         action = ctl.action
-        if action == "reset":
-            return  # for the sim, not for us
+        if action == "toggle":
+            action = "stop" if self.episode else "start"
+        elif action == "stop_if_recording" and self.episode:
+            action = "stop"
+        target: Episode | None = None
         if action == "start":
-            if self.episode:
-                self.status("error", f"episode {self.episode.index} is already recording")
-                return
-            if self.cfg.max_episodes and self.kept + len(self.closing) >= self.cfg.max_episodes:
-                self.status("error", f"episode limit reached ({self.cfg.max_episodes})")
-                return
-            task = ctl.task or self.node.launch.rig.task
-            try:
-                ep = Episode(self.data_dir, task, self.rig_meta, self.cfg.chunk_size)
-            except OSError as exc:
-                self.status("error", f"cannot create an episode in {self.data_dir}: {exc}")
-                return
-            except WriteError as exc:
-                self.fail(exc)
-                return
-            ep.drops_at_start = self._drops()
-            ep.scene_seed = self.scene.scene_seed if self.scene else -1
-            ep.start_stamp_ns = ctl.stamp_ns
-            self.episode = ep
-            try:
-                ep.begin()
-            except WriteError as exc:
-                self.fail(exc)
-                return
-            self.node.log.info("recording episode %d: %s", ep.index, task)
-            self.status("recording")
-            return
+            reply, target = self.start(ctl)
+        elif action == "stop_if_recording":
+            reply = self.reply(ctl, "ok", message="no episode was recording")
+        elif action in ("stop", "discard", "label"):
+            reply, target = self.end(ctl, action)
+        else:
+            reply = self.reply(ctl, "refused", "bad_request", f"unknown action {ctl.action!r}; "
+                               f"one of {', '.join(EpisodeControl.ACTIONS)}")  # fmt: skip
+        if reply.result != "ok":
+            self.node.log.warning("%s from %s refused: %s", ctl.action, ctl.src, reply.message)
+        target = target or self.episode
+        if target is not None and target.writable:
+            self.write_to(target, topics.EPISODE_REQUEST, recv_ns, ctl)
+            self.write_to(target, topics.EPISODE_REPLY, reply.stamp_ns, reply)
+        return reply
+
+    def reply(
+        self, ctl: EpisodeControl, result: str, reason: str = "", message: str = "",
+        ep: Episode | None = None, path: str = "",
+    ) -> EpisodeReply:  # fmt: skip
+        """The answer to `ctl`, with the state after it and the episode it concerns."""
+        ep = ep or self.episode
+        self.reply_seq += 1
+        return EpisodeReply(
+            request_id=ctl.request_id, action=ctl.action, result=result, reason=reason,
+            message=message, state="recording" if self.episode else "idle",
+            episode_index=ep.index if ep else -1, path=path or (str(ep.part_path) if ep else ""),
+            seq=self.reply_seq, stamp_ns=time.time_ns(), src=self.node.name,
+        )  # fmt: skip
+
+    def start(self, ctl: EpisodeControl) -> tuple[EpisodeReply, Episode | None]:
+        if self.episode:
+            why = f"episode {self.episode.index} is already recording"
+            return self.reply(ctl, "refused", "already_recording", why), None
+        if self.cfg.max_episodes and self.kept + len(self.closing) >= self.cfg.max_episodes:
+            why = f"episode limit reached ({self.cfg.max_episodes})"
+            return self.reply(ctl, "refused", "episode_limit", why), None
+        task = ctl.task or self.node.launch.rig.task
+        try:
+            ep = Episode(self.data_dir, task, self.rig_meta, self.cfg.chunk_size)
+        except OSError as exc:
+            why = f"cannot create an episode in {self.data_dir}: {exc}"
+            return self.reply(ctl, "error", write_reason(exc), why), None
+        except WriteError as exc:
+            return self.fail(exc, ctl), None
+        ep.drops_at_start = self._drops()
+        ep.scene_seed = self.scene.scene_seed if self.scene else -1
+        ep.start_stamp_ns = ctl.stamp_ns
+        self.episode = ep
+        self.failure = None
+        try:
+            ep.begin()
+        except WriteError as exc:
+            return self.fail(exc, ctl), None
+        self.node.log.info("recording episode %d: %s", ep.index, task)
+        self.status("recording")
+        return self.reply(ctl, "ok", message=f"task {task!r}"), ep
+
+    def end(self, ctl: EpisodeControl, action: str) -> tuple[EpisodeReply, Episode | None]:
+        """stop, discard or label (label also the episode still finishing after a stop)."""
         target = self.episode or (self.closing[-1] if self.closing and action == "label" else None)
+        if target is None and self.failure is not None:
+            ep, code, message, path = self.failure
+            return self.reply(ctl, "error", code, message, ep, path), None
         if target is None:
-            self.status("error", f"{action}: no episode is recording")
-            return
+            why = f"{ctl.action}: no episode is recording"
+            return self.reply(ctl, "refused", "not_recording", why), None
         if ctl.success is not None:
             target.success = ctl.success
             target.success_source = "operator"
         if action == "stop":
             self.stop(ctl.stamp_ns)
-        elif action == "discard":
+            message = "stopped, finishing"
+            return self.reply(ctl, "ok", message=message, ep=target), target
+        if action == "discard":
             self.episode = None
             target.discard()
             self.node.log.info("discarded episode %d", target.index)
             self.status("discarded", episode_index=target.index, path=str(target.part_path))
-        elif action == "label":
-            self.status("recording" if self.episode else "idle", f"labelled success={ctl.success}")
+            return self.reply(ctl, "ok", message="discarded", ep=target), None
+        self.status("recording" if self.episode else "idle", f"labelled success={ctl.success}")
+        return self.reply(ctl, "ok", message=f"labelled success={ctl.success}", ep=target), target
 
     def stop(self, stop_stamp_ns: int) -> None:
         """End the episode now; it stays open `late_window_s` more for messages captured
@@ -459,8 +521,9 @@ class Recorder:
             finalize_ms=finalize_ms,
         )
 
-    def fail(self, err: WriteError) -> None:
-        """A write error: stop that episode, keep what is on disk, marked, and stay up."""
+    def fail(self, err: WriteError, ctl: EpisodeControl | None = None) -> EpisodeReply | None:
+        """A write error: stop that episode, keep what is on disk, marked, and stay up.
+        The reply to `ctl`, the request that met it, if one did."""
         ep = err.episode
         if self.episode is ep:
             self.episode = None
@@ -472,12 +535,10 @@ class Recorder:
             "free space, then `teledemo recover %s`",
             ep.index, ep.part_path, err, path, path,
         )  # fmt: skip
-        self.status(
-            "error",
-            f"episode {ep.index} stopped by a write error: {err}; kept as {path}",
-            episode_index=ep.index,
-            path=str(path),
-        )
+        message = f"episode {ep.index} stopped by a write error: {err}; kept as {path}"
+        self.failure = (ep, err.code, message, str(path))
+        self.status("error", message, episode_index=ep.index, path=str(path))
+        return None if ctl is None else self.reply(ctl, "error", err.code, message, ep, str(path))
 
     def flush(self) -> None:
         for ep in [e for e in (self.episode, *self.closing) if e]:
@@ -487,18 +548,23 @@ class Recorder:
                 self.fail(exc)
 
     def dispatch(self, topic: str, recv_ns: int, msg: Message) -> None:
-        """Record a message; handle it too if it is an episode control event. The event
-        itself goes into the episode it opens or closes."""
+        """Record a message; the driver's status also gives the episode its scene."""
         if isinstance(msg, RobotStatus):
             self.scene = msg
             if self.episode and self.episode.scene_seed < 0:
                 self.episode.scene_seed = msg.scene_seed
-        control = isinstance(msg, EpisodeControl) and topic == topics.EPISODE_CONTROL
-        if control and msg.action == "start":
-            self.handle(msg)
         self.record(topic, recv_ns, msg)
-        if control and msg.action != "start":
-            self.handle(msg)
+
+    def write_to(self, ep: Episode, topic: str, recv_ns: int, msg: Message) -> None:
+        """Write into this episode, whatever the message's stamp."""
+        try:
+            ep.write(topic, recv_ns, msg)
+        except WriteError as exc:
+            self.fail(exc)
+        except Exception as exc:  # a message we cannot convert must not stop the recording
+            ep.write_errors[topic] = ep.write_errors.get(topic, 0) + 1
+            if ep.write_errors[topic] == 1:
+                self.node.log.warning("%s: message not recordable, dropped: %s", topic, exc)
 
     def record(self, topic: str, recv_ns: int, msg: Message) -> None:
         target = self.episode
@@ -508,16 +574,8 @@ class Recorder:
             if msg.stamp_ns <= ep.stop_stamp_ns:
                 target = ep
                 break
-        if target is None:
-            return
-        try:
-            target.write(topic, recv_ns, msg)
-        except WriteError as exc:
-            self.fail(exc)
-        except Exception as exc:  # a message we cannot convert must not stop the recording
-            target.write_errors[topic] = target.write_errors.get(topic, 0) + 1
-            if target.write_errors[topic] == 1:
-                self.node.log.warning("%s: message not recordable, dropped: %s", topic, exc)
+        if target is not None:
+            self.write_to(target, topic, recv_ns, msg)
 
     def shutdown(self) -> None:
         if self.episode:
@@ -534,11 +592,15 @@ def main(argv: list[str] | None = None) -> None:
     with node:  # closes the bus on any exit, exceptions included
         sm = SubMaster(node.bus, [], queued=["**"])
         rec = Recorder(node, cfg, sm)
+        requests = Answerer(node.bus, topics.EPISODE_REQUEST, rec.handle)
         node.log.info("recording into %s", rec.data_dir.resolve())
         next_flush = next_status = 0.0
         try:
             while node.running:
                 sm.update(timeout=0.02)
+                # Requests first: a start then takes what was captured from its stamp on,
+                # and a stop what was captured up to its stamp (see record()).
+                requests.answer()
                 for topic, recv_ns, msg in sm.drain():
                     rec.dispatch(topic, recv_ns, msg)
                 rec.finish_due()

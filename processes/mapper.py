@@ -9,7 +9,9 @@ Modes (`mapper.mode`):
 Bindings say which device axis drives which command axis ("-lx" flips the sign); each
 device has defaults. Then: deadzone, smoothing (EMA or moving average), the dead-man
 switch (on by default for gamepad and spacemouse; releasing it stops motion at once and
-clears the filters), and button edges become episode events. A new input is mapped at
+clears the filters), and button edges become episode requests to the logger, each press
+with ids of its own, sent in order without waiting (a refusal is logged when its reply
+comes). A new input is mapped at
 once, and a command goes out at least `rate_hz` times a second; each carries the
 stamp_ns of the input it came from. Scales can be changed live on mapper/params.
 """
@@ -26,9 +28,9 @@ import numpy as np
 
 from teledemo.common import node as node_lib
 from teledemo.common.bus import SubMaster
+from teledemo.common.episode_client import EpisodeClient, NoAnswer, new_request_id
 from teledemo.schemas import (
     EpisodeControl,
-    EpisodeStatus,
     InputState,
     MapperParams,
     RobotCommand,
@@ -63,6 +65,8 @@ DEFAULT_EVENTS: dict[str, dict[str, str]] = {
     },
 }
 EVENT_ACTIONS = {
+    "toggle": [("toggle", None)],
+    "stop_if_recording": [("stop_if_recording", None)],
     "start": [("start", None)],
     "stop": [("stop", None)],
     "stop_success": [("stop", True)],
@@ -126,7 +130,7 @@ class MapperConfig:
             raise ValueError(f"smoothing_strength must be in [0, 1), got {self.smoothing_strength}")
         for device, events in self.events.items():
             for button, action in events.items():
-                if action not in EVENT_ACTIONS and action not in ("toggle", "stop_if_recording"):
+                if action not in EVENT_ACTIONS:
                     raise ValueError(f"events.{device}.{button}: unknown action {action!r}")
 
 
@@ -178,7 +182,6 @@ class Mapper:
     def __init__(self, cfg: MapperConfig):
         self.cfg = cfg
         self.gripper = 0.0
-        self.recording = False
         self.smoother = Smoother(cfg.smoothing, cfg.smoothing_strength, cfg.smoothing_window)
         self._prev_buttons: dict[str, dict[str, bool]] = {}
         self._last_t: float | None = None
@@ -273,8 +276,9 @@ class Mapper:
                 self.gripper = min(1.0, max(0.0, self.gripper + rate * self.cfg.gripper_speed * dt))
 
     def events(self, state: InputState | None) -> list[EpisodeControl]:
-        """Episode events from buttons that went down since this device's last state:
-        one press is one event, however fast the device is polled."""
+        """Episode requests from buttons that went down since this device's last state:
+        one press is one request (a rerecord two), each with its own id, however fast
+        the device is polled. What toggle and stop_if_recording do is the logger's call."""
         if state is None:
             return []
         prev = self._prev_buttons.get(state.device, {})
@@ -285,14 +289,10 @@ class Mapper:
         table = self.cfg.events.get(state.device) or _per_device(DEFAULT_EVENTS, state.device)
         out = []
         for button in pressed:
-            action = table.get(button)
-            if action == "toggle":
-                steps = [("stop" if self.recording else "start", None)]
-            elif action == "stop_if_recording":
-                steps = [("stop", None)] if self.recording else []
-            else:
-                steps = EVENT_ACTIONS.get(action, [])
-            out += [EpisodeControl(action=a, success=s) for a, s in steps]
+            steps = EVENT_ACTIONS.get(table.get(button, ""), [])
+            out += [
+                EpisodeControl(action=a, success=s, request_id=new_request_id()) for a, s in steps
+            ]
         return out
 
 
@@ -317,17 +317,13 @@ def main(argv: list[str] | None = None) -> None:
     node, cfg = node_lib.start("mapper", MapperConfig, argv)
     with node:
         mapper = Mapper(cfg)
-        sm = SubMaster(
-            node.bus, ["input/*", topics.EPISODE_STATUS], queued=["input/*", topics.MAPPER_PARAMS]
-        )
+        sm = SubMaster(node.bus, ["input/*"], queued=["input/*", topics.MAPPER_PARAMS])
+        episodes = EpisodeClient(node.bus)
         period = 1.0 / cfg.rate_hz
         next_command = time.monotonic()
         node.pm.send(topics.MAPPER_ACTIVE_PARAMS, mapper.active_params())
         while node.running:
             sm.update(timeout=max(0.0, next_command - time.monotonic()))
-            status = sm[topics.EPISODE_STATUS]
-            if isinstance(status, EpisodeStatus):
-                mapper.recording = status.state == "recording"
             fresh_input = False
             for topic, _recv, msg in sm.drain():
                 if isinstance(msg, MapperParams) and topic == topics.MAPPER_PARAMS:
@@ -340,8 +336,16 @@ def main(argv: list[str] | None = None) -> None:
                     node.pm.send(topics.MAPPER_ACTIVE_PARAMS, mapper.active_params())
                 elif isinstance(msg, InputState):
                     for event in mapper.events(msg):  # every state, so no press is missed
-                        node.pm.send(topics.EPISODE_CONTROL, event)
+                        episodes.send(event.action, success=event.success,
+                                      request_id=event.request_id)  # fmt: skip
                     fresh_input = True
+            for request, reply in episodes.replies():
+                if isinstance(reply, NoAnswer):
+                    node.log.warning("%s button: %s", request.action, reply)
+                elif not reply.ok:
+                    node.log.warning(
+                        "%s button %s: %s", request.action, reply.result, reply.message
+                    )
             now = time.monotonic()
             if fresh_input or now >= next_command:
                 state = freshest_input(sm, cfg.input_timeout_s)

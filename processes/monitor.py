@@ -5,7 +5,8 @@ and a Foxglove WebSocket server that bridges the rig's topics as they happen.
 On a terminal (stdout a TTY) it draws a dashboard (rich) that redraws in place, with what
 needs the operator (a camera below its rate, a stale stream, a stalled or dead process, a
 nearly full disk) in bold red; with stdin a TTY too, keys start, stop, label and discard
-episodes through the same events as `teledemo episode` (see KEYS). Under the supervisor
+episodes with the same requests as `teledemo episode` (see KEYS), and show each reply.
+Under the supervisor
 (no TTY) it prints the same figures as plain text every `log_interval_s`.
 
 Rates are measured over the last view interval against launch.yaml's (the logger's
@@ -42,11 +43,18 @@ from rich.table import Table
 from rich.text import Text
 
 from teledemo.common import node as node_lib
-from teledemo.common.bus import Bus, Liveliness, PubMaster, SubMaster
+from teledemo.common.bus import Bus, Liveliness, SubMaster
 from teledemo.common.codec import Message
 from teledemo.common.config import LaunchConfig, expected_rates
-from teledemo.schemas import EpisodeStatus, Heartbeat, LogEntry, RobotStatus, recorded, topics
-from teledemo.tools import episode as episode_tool
+from teledemo.common.episode_client import EpisodeClient, NoAnswer, describe
+from teledemo.schemas import (
+    EpisodeReply,
+    EpisodeStatus,
+    Heartbeat,
+    LogEntry,
+    recorded,
+    topics,
+)
 
 KEYS = (
     ("s", "start"),
@@ -400,19 +408,14 @@ class Dashboard:
         self.cfg = cfg
         self.console = Console()
         self.keys_on = _isatty(sys.stdin) if keys is None else keys
-        self.pm: PubMaster = node.pm
-        if self.keys_on:  # declared now, so the first key press is not lost to routing
-            self.pm.declare(topics.EPISODE_CONTROL)
+        self.episodes = EpisodeClient(node.bus)
         self.task = task
         self.editing: str | None = None
         """The task text being typed (after `t`), or None."""
-        self.pending: tuple[str, float] | None = None
         self.answer: tuple[str, str] = ("", "")
         """The last answer to a key (text, rich style)."""
         self.label_next = True
         self.discard_until = 0.0
-        self.reset_seed: int | None = None
-        self.scene_seed: int | None = None
         self.events: collections.deque = collections.deque(maxlen=6)
         self.snapshot: Snapshot | None = None
         self._saved_tty: list | None = None
@@ -457,26 +460,17 @@ class Dashboard:
     # -- what arrives and what is pressed --------------------------------------------
 
     def on_message(self, topic: str, msg: Message) -> bool:
-        """Take the logger's answers and the rig's warnings; True if the view changed."""
+        """Take what the logger saved or lost and the rig's warnings; True if the view
+        changed. (Replies to the keys come in poll().)"""
         if isinstance(msg, EpisodeStatus) and topic == topics.EPISODE_STATUS:
-            pending = self.pending[0] if self.pending else ""
-            if pending and pending != "reset" and episode_tool.is_answer(pending, msg):
-                self.pending = None
-            elif msg.state not in ("saved", "discarded", "error") and not msg.message:
-                return False  # the logger's 1 Hz reminder: the recording panel shows it
-            style = "bold red" if msg.state == "error" else "bold green"
-            text = f"{msg.state}: " + (msg.message or f"episode {msg.episode_index}")
             if msg.state == "saved":
-                text += f" -> {msg.path} (finalized in {msg.finalize_ms:.0f} ms)"
-            self.answer = (text, style)
-            return True
-        if isinstance(msg, RobotStatus):
-            self.scene_seed = msg.scene_seed
-            if self.pending and self.pending[0] == "reset" and msg.scene_seed != self.reset_seed:
-                self.pending = None
-                self.answer = (f"reset: scene seed {msg.scene_seed}", "bold green")
+                text = f"saved: episode {msg.episode_index} -> {msg.path} "
+                self.answer = (text + f"(finalized in {msg.finalize_ms:.0f} ms)", "bold green")
                 return True
-            return False
+            if msg.state == "error":
+                self.answer = (f"error: {msg.message}", "bold red")
+                return True
+            return False  # the recording panel shows the rest
         if (
             isinstance(msg, LogEntry)
             and msg.level >= logging.WARNING
@@ -487,15 +481,11 @@ class Dashboard:
         return False
 
     def poll(self) -> bool:
-        """Read what was typed (never waits) and time out a lost request; True if the view
-        changed."""
+        """Read what was typed and the replies to earlier keys (never waits); True if the
+        view changed."""
         changed = False
-        if self.pending and time.monotonic() > self.pending[1]:
-            action = self.pending[0]
-            self.pending = None
-            who = "robot driver" if action == "reset" else "logger"
-            self.answer = (f"{action}: no answer from the {who} in {self.cfg.answer_timeout_s:g} s",
-                           "bold red")  # fmt: skip
+        for _request, reply in self.episodes.replies():
+            self.answer = reply_line(reply)
             changed = True
         if not self.keys_on:
             return changed
@@ -549,14 +539,14 @@ class Dashboard:
                 self.discard_until = time.monotonic() + 3.0
                 self.answer = ("press d again within 3 s to discard the episode", "bold yellow")
         elif ch == "r":
-            self.reset_seed = self.scene_seed
-            self.request("reset")
+            self.episodes.send_reset(timeout_s=self.cfg.answer_timeout_s)
+            self.answer = ("reset: sent, waiting for the answer", "yellow")
 
     def request(self, action: str, task: str = "", success: bool | None = None) -> None:
-        """Send an episode event the way `teledemo episode` does, and wait for its answer
-        (in the loop, not here)."""
-        episode_tool.request(self.pm, action, task, success)
-        self.pending = (action, time.monotonic() + self.cfg.answer_timeout_s)
+        """Send an episode request the way `teledemo episode` does; its reply is shown
+        when it comes (poll())."""
+        self.episodes.send(action, task=task, success=success,
+                           timeout_s=self.cfg.answer_timeout_s)  # fmt: skip
         label = "" if success is None else " (success)" if success else " (failure)"
         self.answer = (f"{action}{label}: sent, waiting for the answer", "yellow")
 
@@ -648,6 +638,13 @@ class Dashboard:
             out.append(f"[{key}]", style="bold cyan")
             out.append(f" {what}  ")
         return out
+
+
+def reply_line(reply: EpisodeReply | NoAnswer) -> tuple[str, str]:
+    """A reply to a key as the dashboard shows it: text and rich style."""
+    if isinstance(reply, NoAnswer):
+        return str(reply), "bold red"
+    return describe(reply), "bold green" if reply.ok else "bold red"
 
 
 def _isatty(stream: object) -> bool:

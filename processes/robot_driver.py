@@ -15,7 +15,9 @@ A driver (sim_robot's ArmSim, or a real arm's driver: one new file) provides:
 `run()` is the loop around it, the same for every driver, so the safety rules are
 enforced whatever the mapper sends: NaN or Inf commands are rejected and counted, a
 command watchdog holds position when commands stop, the e-stop topic freezes the robot
-until cleared, and every limit hit is counted and published in robot/status.
+until cleared, and every limit hit is counted and published in robot/status. A reset is
+a request on robot/reset, answered from the loop with the new scene seed (refused while
+the e-stop is engaged).
 """
 
 from __future__ import annotations
@@ -29,9 +31,18 @@ import numpy as np
 
 from teledemo.common.bus import SubMaster
 from teledemo.common.codec import Message
+from teledemo.common.episode_client import Answerer
 from teledemo.common.node import Node
 from teledemo.common.rate import Ratekeeper
-from teledemo.schemas import EpisodeControl, EStop, RobotCommand, RobotState, RobotStatus, topics
+from teledemo.schemas import (
+    EpisodeControl,
+    EpisodeReply,
+    EStop,
+    RobotCommand,
+    RobotState,
+    RobotStatus,
+    topics,
+)
 
 
 class RobotDriver(Protocol):
@@ -74,11 +85,7 @@ def finite(cmd: RobotCommand) -> bool:
 
 
 def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
-    sm = SubMaster(
-        node.bus,
-        [topics.ROBOT_COMMAND],
-        queued=[topics.EPISODE_CONTROL, topics.ROBOT_ESTOP],
-    )
+    sm = SubMaster(node.bus, [topics.ROBOT_COMMAND], queued=[topics.ROBOT_ESTOP])
     rk = Ratekeeper(driver.rate_hz)
     hits = driver.hits
     estop = False
@@ -93,17 +100,27 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
     next_status = 0.0
     status_dirty = True
     last_success = None
+
+    def reset(req: EpisodeControl, _recv_ns: int) -> EpisodeReply:
+        nonlocal seed, status_dirty
+        answer = {"request_id": req.request_id, "action": req.action}
+        if req.action != "reset":
+            return EpisodeReply(**answer, result="refused", reason="bad_request", scene_seed=seed,
+                                message=f"{req.action!r}: robot/reset takes only reset")  # fmt: skip
+        if estop:
+            node.log.warning("reset from %s refused: the e-stop is engaged", req.src)
+            return EpisodeReply(**answer, result="refused", reason="estop", scene_seed=seed,
+                                message="reset refused: the e-stop is engaged")  # fmt: skip
+        seed = driver.reset(None)
+        node.log.info("scene reset (seed %d)", seed)
+        status_dirty = True
+        return EpisodeReply(**answer, result="ok", message=f"scene seed {seed}", scene_seed=seed)
+
+    resets = Answerer(node.bus, topics.ROBOT_RESET, reset)
     while node.running:
         sm.update()
         for _topic, _recv, msg in sm.drain():
-            if isinstance(msg, EpisodeControl) and msg.action == "reset":
-                if estop:
-                    node.log.warning("reset refused: the e-stop is engaged")
-                    continue
-                seed = driver.reset(None)
-                node.log.info("scene reset (seed %d)", seed)
-                status_dirty = True
-            elif isinstance(msg, EStop) and msg.engaged != estop:
+            if isinstance(msg, EStop) and msg.engaged != estop:
                 estop = msg.engaged
                 if estop:
                     driver.hold()
@@ -112,6 +129,7 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
                     f": {msg.reason}" if msg.reason else "",
                 )  # fmt: skip
                 status_dirty = True
+        resets.answer()  # after the e-stop events: a reset is refused while it is engaged
         cmd = sm[topics.ROBOT_COMMAND]
         fresh = sm.fresh(topics.ROBOT_COMMAND, safety.command_timeout_s)
         # The watchdog counts only commands that were applied: a stream of rejected ones

@@ -6,6 +6,7 @@ from teledemo.schemas.messages import (
     CameraFrame,
     CameraHealth,
     EpisodeControl,
+    EpisodeReply,
     EpisodeStatus,
     EStop,
     Heartbeat,
@@ -23,7 +24,7 @@ from teledemo.schemas.messages import (
     SimState,
 )
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """The version of the whole message set, recorded in episode metadata."""
 
 __all__ = [
@@ -32,6 +33,7 @@ __all__ = [
     "CameraFrame",
     "CameraHealth",
     "EpisodeControl",
+    "EpisodeReply",
     "EStop",
     "EpisodeStatus",
     "Heartbeat",

@@ -280,16 +280,20 @@ class CameraHealth(Message):
 @register
 @dataclasses.dataclass(kw_only=True)
 class EpisodeControl(Message):
-    """A request to the logger (and the sim, for reset).
+    """A request to the logger (a query on episode/request), answered by one EpisodeReply.
 
-    action: start | stop | discard | label | reset. success labels the episode for
-    stop and label; None leaves it unlabelled.
+    action: start | stop | discard | label | toggle (stop if recording, else start) |
+    stop_if_recording (stop, and ok when nothing is recording). success labels the episode
+    for stop and label; None leaves it unlabelled. request_id names the request: the
+    logger answers a repeated id with the reply it gave, without acting again.
     """
 
     SCHEMA = "episode_control"
-    VERSION = 1
+    VERSION = 2  # 2: request_id, toggle and stop_if_recording; reset moved to robot/reset
+    ACTIONS = ("start", "stop", "discard", "label", "toggle", "stop_if_recording")
 
     action: str
+    request_id: str
     task: str = ""
     success: bool | None = None
 
@@ -434,3 +438,40 @@ class ProcessOutput(Message):
     machine: str
     process: str
     lines: list[str] = field(default_factory=list)
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class EpisodeReply(Message):
+    """The one answer to an EpisodeControl (from the logger) or to a reset (from the
+    robot driver), sent to the asker only.
+
+    result: ok | refused (the request was understood and not carried out: `reason` says
+    why) | error (it failed: a write error, a full disk). reason is a code for programs:
+    already_recording, not_recording, episode_limit, disk_full, write_error, estop,
+    bad_request; message says it for people. state is the logger's after the request:
+    idle | recording. scene_seed: the scene's new seed, for a reset.
+    """
+
+    SCHEMA = "episode_reply"
+    VERSION = 1
+    RESULTS = ("ok", "refused", "error")
+
+    request_id: str
+    action: str
+    result: str
+    reason: str = ""
+    message: str = ""
+    state: str = ""
+    episode_index: int = -1
+    path: str = ""
+    scene_seed: int = -1
+
+    @property
+    def ok(self) -> bool:
+        return self.result == "ok"
+
+    def check(self) -> str | None:
+        if self.result not in self.RESULTS:
+            return f"result {self.result!r} is not one of {', '.join(self.RESULTS)}"
+        return None

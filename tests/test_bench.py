@@ -1,19 +1,16 @@
-"""The bench's pairing of episode stops with the logger's answers, on recorded timelines."""
+"""The bench's stop figures: each stop paired with its own reply and saved status."""
 
-from teledemo.tools.bench import answer_delays
+from teledemo.tools.bench import stop_delays
 
 MS = 1_000_000
 
 
-def test_each_stop_gets_its_own_answer_even_one_seen_a_hair_before_it():
-    stops = [0, 23_000 * MS, 46_000 * MS]
-    answers = [1 * MS, 23_000 * MS - 20_000, 46_000 * MS + 2 * MS]  # the 2nd seen 20 us early
-    delays, unseen = answer_delays(stops, answers)
-    assert delays == [1.0, -0.02, 2.0] and unseen == 0
+def test_each_stop_is_timed_to_its_own_reply_and_its_own_saved_status():
+    stops = {3: (0, 1 * MS), 4: (23_000 * MS, 23_002 * MS)}  # request and reply stamps
+    saved = {4: 23_400 * MS, 3: 350 * MS}
+    assert stop_delays(stops, saved) == ([1.0, 2.0], [350.0, 400.0], 0)
 
 
-def test_a_stop_whose_answer_was_lost_is_counted_not_matched_to_the_next_episode():
-    stops = [0, 23_000 * MS, 46_000 * MS]
-    answers = [1 * MS, 46_000 * MS + 2 * MS]
-    delays, unseen = answer_delays(stops, answers)
-    assert delays == [1.0, 2.0] and unseen == 1
+def test_a_saved_status_never_seen_is_counted_not_matched_to_another_episode():
+    stops = {3: (0, 1 * MS), 4: (23_000 * MS, 23_002 * MS)}
+    assert stop_delays(stops, {4: 23_400 * MS}) == ([1.0, 2.0], [400.0], 1)

@@ -15,6 +15,7 @@ from teledemo.schemas import (
     CameraFrame,
     CameraHealth,
     EpisodeControl,
+    EpisodeReply,
     EpisodeStatus,
     EStop,
     Heartbeat,
@@ -54,8 +55,16 @@ SAMPLES = [
         jpeg=os.urandom(100),
         intrinsics=np.array([500.0, 500.0, 2.0, 1.0]),
     ),
-    EpisodeControl(action="stop", success=True),
-    EpisodeControl(action="start", task="pick", success=None),
+    EpisodeControl(action="stop", request_id="r1", success=True),
+    EpisodeControl(action="start", request_id="r2", task="pick", success=None),
+    EpisodeReply(
+        request_id="r2",
+        action="start",
+        result="refused",
+        reason="already_recording",
+        state="recording",
+        episode_index=3,
+    ),  # fmt: skip
     EpisodeStatus(state="saved", episode_index=3, path="/x.mcap", finalize_ms=2.5),
     Heartbeat(
         process="p", pid=1, loop_hz=30.0, overruns=0, jitter_ms=0.1, cpu_percent=1.0, rss_bytes=9
@@ -211,7 +220,7 @@ def test_seq_gaps_are_counted_as_drops(zenoh_loopback, prefix):
     sm = SubMaster(bus, ["t"], queued=["t"])
     pm = PubMaster(bus)
     time.sleep(0.3)
-    msg = EpisodeControl(action="reset")
+    msg = EpisodeControl(action="reset", request_id="r")
     for i in range(10):
         pm._seq["t"] = pm._seq.get("t", 0) + (2 if i == 5 else 0)  # skip one seq number
         pm.send("t", msg)
@@ -234,7 +243,7 @@ def test_drain_keeps_arrival_order_across_topics(zenoh_loopback, prefix):
     pm = PubMaster(bus, ["a", "b"])
     time.sleep(0.3)
     for i in range(6):
-        pm.send("a" if i % 2 == 0 else "b", EpisodeControl(action="reset"))
+        pm.send("a" if i % 2 == 0 else "b", EpisodeControl(action="reset", request_id="r"))
         time.sleep(0.01)
     time.sleep(0.3)
     sm.update()

@@ -206,6 +206,10 @@ def test_dashboard_keys_start_label_stop_and_discard(rig_factory, zenoh_loopback
         assert started.task == "stack the cubes" and started.episode_index == 0
         wait_file(rig.data / "episode_000000.mcap.part", True)
         rig.wait_screen("RECORDING episode 0", lambda t: "RECORDING episode 0" in t)
+        rig.press("s")  # again: the logger's reply says why not
+        rig.wait_screen(
+            "the refusal", lambda t: "> start refused (already_recording): episode 0 is" in t
+        )
 
         rig.press("l")  # label: success
         wait_status(lambda st: "labelled success=True" in st.message, "label answer")
@@ -308,7 +312,7 @@ def test_warnings_for_a_slow_camera_a_stale_stream_and_a_nearly_full_disk():
     assert "robot/state" not in text
     assert "WARNING disk nearly full" in render(snap)  # the plain-text log says it too
 
-    node = SimpleNamespace(launch=launch, name="monitor-cli", pm=None, running=True)
+    node = SimpleNamespace(launch=launch, name="monitor-cli", bus=None, running=True)
     dash = Dashboard(node, cfg, keys=False)
     dash.snapshot = snap
     console = Console(record=True, width=160, force_terminal=True, color_system="standard")

@@ -8,10 +8,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 from mcap.reader import make_reader
 
 from teledemo.common.bus import Bus, PubMaster, SubMaster
-from teledemo.schemas import CameraFrame, EpisodeControl, EpisodeStatus, RobotState, topics
+from teledemo.common.codec import decode, encode
+from teledemo.common.episode_client import EpisodeClient, new_request_id
+from teledemo.schemas import (
+    CameraFrame,
+    EpisodeControl,
+    EpisodeReply,
+    EpisodeStatus,
+    RobotState,
+    topics,
+)
 
 from .conftest import process_cmd, zenoh_override
 
@@ -40,6 +50,21 @@ def start_logger(data: Path, zenoh_section: dict, prefix: str, *sets: str, **pop
         sm.update(timeout=0.1)
     sm.drain()
     return proc, bus, pm, sm
+
+
+def ask(pm: PubMaster, action: str, **kw) -> EpisodeReply:
+    """One episode request from the tester's bus, and the logger's reply."""
+    return EpisodeClient(pm.bus).request(action, timeout_s=5.0, **kw)
+
+
+def every_reply(bus: Bus, request: EpisodeControl, timeout: float = 3.0) -> list[EpisodeReply]:
+    """Every reply to one query sent to all the queryables on episode/request, none held
+    back or merged, collected until the query ends."""
+    replies = bus.session.get(
+        bus.key(topics.EPISODE_REQUEST), payload=encode(request), timeout=timeout,
+        target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
+    )  # fmt: skip
+    return [decode(r.ok.payload.to_bytes(), EpisodeReply) for r in replies if r.ok is not None]
 
 
 def stop_logger(proc: subprocess.Popen, bus: Bus, data: Path) -> str:
@@ -97,24 +122,26 @@ def frames_in(path: Path) -> list[int]:
 
 def test_lifecycle_late_frames_and_indices(logger):
     pm, sm, data = logger
-    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start", task="t1"))
+    ask(pm, "start", task="t1")
     _, rec = wait_status(sm, "recording")
     assert rec.episode_index == 5  # continues after episode_000004 already in the folder
     now = time.time_ns()
     for i in range(5):
         pm.send(topics.camera_topic("front"), frame(now + i * 1000, i))
-    stop = pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop", success=False))
+    before_stop_ns = time.time_ns()
+    stop = ask(pm, "stop", success=False)
     t_stop = time.monotonic()
+    assert stop.ok and stop.episode_index == 5 and stop.state == "idle"
     # Captured just before the stop, arriving just after it: still part of episode 5.
-    pm.send(topics.camera_topic("front"), frame(stop.stamp_ns - 1, 5))
-    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start", task="t2"))
+    pm.send(topics.camera_topic("front"), frame(before_stop_ns, 5))
+    ask(pm, "start", task="t2")
     t_next, nxt = wait_status(sm, "recording", index=6)
     assert t_next - t_stop < 1.0  # the next episode did not wait for the first to finish
     pm.send(topics.camera_topic("front"), frame(time.time_ns(), 6))  # after the stop: not 5
     _, saved = wait_status(sm, "saved")
     assert saved.episode_index == 5
     assert frames_in(Path(saved.path)) == [1, 2, 3, 4, 5, 6]  # seq numbers of frames 0..5
-    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="discard"))
+    ask(pm, "discard")
     _, gone = wait_status(sm, "discarded")
     assert gone.episode_index == 6
     assert not (data / "episode_000006.mcap.part").exists()
@@ -126,16 +153,16 @@ def test_lifecycle_late_frames_and_indices(logger):
 
 def test_errors_are_answered(logger):
     pm, sm, _data = logger
-    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop"))
-    _, err = wait_status(sm, "error")
+    err = ask(pm, "stop")
+    assert (err.result, err.reason) == ("refused", "not_recording")
     assert "no episode is recording" in err.message
     for _ in range(3):
-        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
+        ask(pm, "start")
         wait_status(sm, "recording")
-        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop"))
+        ask(pm, "stop")
         wait_status(sm, "saved")
-    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
-    _, err = wait_status(sm, "error")
+    err = ask(pm, "start")
+    assert (err.result, err.reason) == ("refused", "episode_limit")
     assert "episode limit reached (3)" in err.message
 
 
@@ -188,25 +215,27 @@ def test_episode_command_controls_the_logger_and_relabels(logger, zenoh_loopback
     assert json.loads(meta["message_counts"])
     out = episode("stop")
     assert out.returncode == 1 and "no episode is recording" in out.stderr
+    assert "refused (not_recording)" in out.stderr
 
 
 def test_two_loggers_on_one_folder_never_share_an_index(tmp_path, zenoh_loopback, prefix):
     first = start_logger(tmp_path, zenoh_loopback, prefix)
     second = start_logger(tmp_path, zenoh_loopback, prefix, "--name", "logger2")
-    _proc, _bus, pm, sm = first
+    _proc, bus, _pm, _sm = first
+
+    def both(action: str) -> list[EpisodeReply]:
+        request = EpisodeControl(action=action, request_id=new_request_id())
+        deadline = time.monotonic() + 10
+        while len(replies := every_reply(bus, request)) < 2:  # until both are known
+            assert time.monotonic() < deadline, replies
+        return replies
+
     try:
-        for _ in range(3):  # both loggers hear every start: each must take its own index
-            pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
-            recording = set()
-            deadline = time.monotonic() + 10
-            while len(recording) < 2 and time.monotonic() < deadline:
-                sm.update(timeout=0.05)
-                recording |= {
-                    (m.src, m.episode_index) for _t, _r, m in sm.drain() if m.state == "recording"
-                }
-            assert len({index for _src, index in recording}) == 2, recording
-            pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop"))
-            time.sleep(0.5)
+        for _ in range(3):  # both loggers take every start: each must take its own index
+            started = both("start")
+            assert [r.result for r in started] == ["ok", "ok"], started
+            assert len({r.episode_index for r in started}) == 2, started
+            both("stop")
     finally:
         stop_logger(*second[:2], tmp_path)
         stop_logger(*first[:2], tmp_path)
@@ -237,12 +266,12 @@ def test_client_mode_through_our_own_router(tmp_path):
             "scouting": {"multicast": {"enabled": False}},
         }
         proc, bus, pm, sm = start_logger(tmp_path, client, "teledemo/test/client_mode")
-        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
+        ask(pm, "start")
         _, rec = wait_status(sm, "recording")
         now = time.time_ns()
         for i in range(5):
             pm.send(topics.camera_topic("front"), frame(now + i, i))
-        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop"))
+        ask(pm, "stop")
         _, saved = wait_status(sm, "saved", index=rec.episode_index)
         assert frames_in(Path(saved.path)) == [1, 2, 3, 4, 5]
         stop_logger(proc, bus, tmp_path)
@@ -300,7 +329,7 @@ def test_without_the_credentials_a_peer_cannot_publish(tmp_path):
             commands.update(timeout=0.1)
         assert commands.stats[topics.ROBOT_COMMAND].invalid == 1  # it arrived (and was refused)
         good.close()
-        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
+        ask(pm, "start")
         wait_status(sm, "recording")  # the authenticated rig works through the same router
         assert not [m for m in commands.drain() if isinstance(m[2], RobotCommand)]
         commands.close()

@@ -16,9 +16,9 @@ import pytest
 from mcap.reader import make_reader
 
 from teledemo.common.codec import encode
-from teledemo.schemas import EpisodeControl, topics
+from teledemo.schemas import topics
 
-from .test_logger import frame, start_logger, state, stop_logger, wait_status
+from .test_logger import ask, frame, start_logger, state, stop_logger, wait_status
 
 
 def read(path: Path) -> tuple[dict, list]:
@@ -31,7 +31,7 @@ def read(path: Path) -> tuple[dict, list]:
 
 def record_episode(pm, sm, seconds: float, big: bytes = b"") -> tuple[int, list[int]]:
     """Start, send frames and states at 30 Hz, stop; returns (index, frame stamps)."""
-    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
+    ask(pm, "start")
     _, rec = wait_status(sm, "recording")
     stamps = []
     for i in range(int(seconds * 30)):
@@ -42,7 +42,7 @@ def record_episode(pm, sm, seconds: float, big: bytes = b"") -> tuple[int, list[
         pm.send(topics.camera_topic("front"), f)
         stamps.append(now)
         time.sleep(1 / 30)
-    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop"))
+    ask(pm, "stop")
     wait_status(sm, "saved", index=rec.episode_index)
     return rec.episode_index, stamps
 
@@ -61,7 +61,7 @@ def test_sigkill_mid_episode_is_recovered(tmp_path, zenoh_loopback, prefix):
         i: hashlib.sha256((tmp_path / f"episode_{i:06d}.mcap").read_bytes()).digest()
         for i in earlier
     }
-    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
+    ask(pm, "start")
     _, rec = wait_status(sm, "recording")
     kill_after = random.uniform(2.0, 4.0)
     sent: list[int] = []
@@ -98,7 +98,7 @@ def test_sigkill_mid_episode_is_recovered(tmp_path, zenoh_loopback, prefix):
 
     bus.close()
     proc, bus, pm, sm = start_logger(tmp_path, zenoh_loopback, prefix)
-    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
+    ask(pm, "start")
     _, nxt = wait_status(sm, "recording")
     assert nxt.episode_index == rec.episode_index + 1
     stop_logger(proc, bus, tmp_path)
@@ -109,7 +109,7 @@ def test_logger_start_names_unfinished_episodes_and_recover_refuses_an_open_one(
 ):
     (tmp_path / "episode_000002.mcap.part").write_bytes(b"\x89MCAP0\r\n")  # a crashed run's
     proc, bus, pm, sm = start_logger(tmp_path, zenoh_loopback, prefix)
-    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
+    ask(pm, "start")
     _, rec = wait_status(sm, "recording")
     assert rec.episode_index == 3
     out = recover_cmd(str(tmp_path / "episode_000003.mcap.part"))
@@ -136,7 +136,7 @@ def test_full_disk_stops_the_episode_keeps_it_and_the_logger_stays_up(
     first_path = tmp_path / f"episode_{first:06d}.mcap"
     digest = hashlib.sha256(first_path.read_bytes()).digest()
 
-    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
+    ask(pm, "start")
     _, rec = wait_status(sm, "recording")
     big = random.randbytes(100_000)  # 3 MB/s that LZ4 cannot shrink: the limit is hit in 1 s
     error = None
@@ -157,10 +157,13 @@ def test_full_disk_stops_the_episode_keeps_it_and_the_logger_stays_up(
     assert error.path == str(marked) and marked.exists()
     assert proc.poll() is None  # still up
     assert hashlib.sha256(first_path.read_bytes()).digest() == digest
+    stop = ask(pm, "stop")  # the operator's stop learns why there is nothing to stop
+    assert (stop.result, stop.reason, stop.path) == ("error", "disk_full", str(marked)), stop
+    assert stop.episode_index == rec.episode_index and "disk-full" in stop.message
 
-    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))  # still answers
+    ask(pm, "start")  # still answers
     _, again = wait_status(sm, "recording")
-    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop"))
+    ask(pm, "stop")
     wait_status(sm, "saved", index=again.episode_index)
     log = stop_logger(proc, bus, tmp_path)
     assert "File too large" in log
@@ -176,7 +179,7 @@ def test_sync_report_shows_a_known_drop_pattern_and_delay(tmp_path, zenoh_loopba
     proc, bus, pm, sm = start_logger(tmp_path, zenoh_loopback, prefix)
     camera = bus.session.declare_publisher(bus.key(topics.camera_topic("front")))
     time.sleep(0.3)
-    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
+    ask(pm, "start")
     _, rec = wait_status(sm, "recording")
     delay_ns = 5_000_000
     sent_frames = 0
@@ -192,7 +195,7 @@ def test_sync_report_shows_a_known_drop_pattern_and_delay(tmp_path, zenoh_loopba
             camera.put(encode(f))
             sent_frames += 1
         time.sleep(1 / 30)
-    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop"))
+    ask(pm, "stop")
     _, saved = wait_status(sm, "saved", index=rec.episode_index)
     stop_logger(proc, bus, tmp_path)
     meta = read(Path(saved.path))[0]["episode"]

@@ -128,15 +128,18 @@ def test_gamepad_episode_buttons_one_event_per_press():
 
 
 def test_keyboard_episode_keys():
+    """toggle and stop_if_recording go to the logger as they are: the mapper does not know
+    whether an episode is recording."""
     m = Mapper(raw())
-    assert [e.action for e in m.events(keyboard(episode_toggle=True))] == ["start"]
-    m.recording = True
+    assert [e.action for e in m.events(keyboard(episode_toggle=True))] == ["toggle"]
     assert [e.action for e in m.events(keyboard(episode_end=True))] == ["stop"]
-    assert [e.action for e in m.events(keyboard(episode_rerecord=True))] == ["discard", "start"]
-    assert [e.action for e in m.events(keyboard(quit=True))] == ["stop"]
-    m.recording = False
+    rerecord = m.events(keyboard(episode_rerecord=True))
+    assert [e.action for e in rerecord] == ["discard", "start"]
+    assert [e.action for e in m.events(keyboard(quit=True))] == ["stop_if_recording"]
     m.events(keyboard())
-    assert m.events(keyboard(quit=True)) == []
+    again = m.events(keyboard(episode_toggle=True)) + m.events(keyboard())
+    ids = [e.request_id for e in [*rerecord, *again]]
+    assert all(ids) and len(set(ids)) == 3  # every request has an id of its own
 
 
 def test_stale_or_disconnected_device_gives_zero_motion():

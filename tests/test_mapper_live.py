@@ -9,7 +9,8 @@ import time
 import pytest
 
 from teledemo.common.bus import Bus, PubMaster, SubMaster
-from teledemo.schemas import EpisodeControl, InputState, RobotCommand, topics
+from teledemo.common.episode_client import Answerer
+from teledemo.schemas import EpisodeControl, EpisodeReply, InputState, RobotCommand, topics
 
 from .conftest import LAUNCH, process_cmd, zenoh_override
 
@@ -23,18 +24,23 @@ def test_live_scale_change_and_input_stamps(zenoh_loopback, prefix):
     )  # fmt: skip
     bus = Bus("keyboard", prefix, zenoh_loopback)
     pm = PubMaster(bus)
-    sm = SubMaster(bus, [], queued=[topics.ROBOT_COMMAND, topics.EPISODE_CONTROL])
+    sm = SubMaster(bus, [], queued=[topics.ROBOT_COMMAND])
     controls: list[EpisodeControl] = []
+
+    def logger(req: EpisodeControl, _recv_ns: int) -> EpisodeReply:  # stands in for one
+        controls.append(req)
+        return EpisodeReply(request_id=req.request_id, action=req.action, result="ok")
+
+    requests = Answerer(bus, topics.EPISODE_REQUEST, logger)
 
     def command_for(state: InputState, timeout: float = 10.0) -> RobotCommand:
         deadline = time.monotonic() + timeout
         sent = pm.send("input/keyboard", state)
         while time.monotonic() < deadline:
             sm.update(timeout=0.05)
+            requests.answer()
             found = None
             for _t, _r, msg in sm.drain():
-                if isinstance(msg, EpisodeControl):
-                    controls.append(msg)
                 if isinstance(msg, RobotCommand) and msg.input_stamp_ns == sent.stamp_ns:
                     found = msg
             if found is not None:
@@ -58,9 +64,8 @@ def test_live_scale_change_and_input_stamps(zenoh_loopback, prefix):
         for _ in range(5):
             command_for(InputState(device="keyboard", buttons={"episode_toggle": True}))
         time.sleep(0.3)
-        sm.update()
-        controls += [m for _t, _r, m in sm.drain() if isinstance(m, EpisodeControl)]
-        assert [e.action for e in controls] == ["start"]
+        requests.answer()
+        assert [e.action for e in controls] == ["toggle"]
     finally:
         mapper.terminate()
         _, err = mapper.communicate(timeout=20)

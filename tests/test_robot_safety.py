@@ -8,6 +8,7 @@ import time
 import numpy as np
 
 from teledemo.common.bus import Bus, PubMaster, SubMaster
+from teledemo.common.episode_client import EpisodeClient
 from teledemo.common.rate import Ratekeeper
 from teledemo.schemas import EStop, RobotCommand, RobotState, RobotStatus, topics
 
@@ -142,12 +143,13 @@ def test_workspace_clamp_holds(zenoh_loopback, prefix):
         rig.close()
 
 
-def test_episode_reset_command_and_estop_refusal(zenoh_loopback, prefix):
+def test_reset_replies_with_the_new_seed_and_is_refused_under_estop(zenoh_loopback, prefix):
     import sys
 
     from .conftest import LAUNCH
 
     rig = Rig(zenoh_loopback, prefix)
+    client = EpisodeClient(rig.bus)
 
     def reset() -> subprocess.CompletedProcess:
         return subprocess.run(
@@ -159,13 +161,27 @@ def test_episode_reset_command_and_estop_refusal(zenoh_loopback, prefix):
 
     try:
         seed = rig.status.scene_seed
+        reply = client.reset(timeout_s=4.0)
+        assert (reply.result, reply.action) == ("ok", "reset")
+        assert reply.scene_seed >= 0 and reply.scene_seed != seed
+        deadline = time.monotonic() + 3
+        while rig.status.scene_seed != reply.scene_seed:  # the scene the reply promised
+            assert time.monotonic() < deadline, "robot/status never showed the new seed"
+            rig.sm.update(timeout=0.05)
         out = reset()
         assert out.returncode == 0, out.stderr
-        assert "reset: scene seed" in out.stdout and str(seed) not in out.stdout
+        new_seed = int(out.stdout.split("reset: scene seed")[1])
+        assert new_seed not in (seed, reply.scene_seed)
         rig.pm.send(topics.ROBOT_ESTOP, EStop(engaged=True))
-        rig.wait(0.5)
+        deadline = time.monotonic() + 3
+        while not rig.status.estop:
+            assert time.monotonic() < deadline, "the e-stop was not engaged"
+            rig.sm.update(timeout=0.05)
+        refused = client.reset(timeout_s=4.0)
+        assert (refused.result, refused.reason) == ("refused", "estop")
+        assert refused.scene_seed == new_seed  # the scene stays as it is
         out = reset()
-        assert out.returncode == 1 and "did not reset" in out.stderr
+        assert out.returncode == 1 and "e-stop is engaged" in out.stderr
     finally:
         err = rig.close()
-    assert "reset refused: the e-stop is engaged" in err
+    assert "refused: the e-stop is engaged" in err

@@ -9,20 +9,27 @@ import time
 
 import pytest
 
-from teledemo.common.bus import Bus, PubMaster, SubMaster
-from teledemo.schemas import EpisodeControl, EpisodeStatus, topics
+from teledemo.common.bus import Bus, PubMaster
+from teledemo.common.episode_client import Answerer
+from teledemo.schemas import EpisodeControl, EpisodeReply, EpisodeStatus, topics
 
 from .conftest import process_cmd, zenoh_override
 from .test_logger import frame, state
 
 
 def first_reset_after(camera_lag_s: float, tmp_path, zenoh_section, prefix) -> tuple[float, str]:
-    """Seconds from the input's start to its first episode control, and its log."""
+    """Seconds from the input's start to its first request (the reset), and its log."""
     log = tmp_path / "input.log"
     common = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_section)]
     bus = Bus("test", prefix, zenoh_section)
     pm = PubMaster(bus)
-    sm = SubMaster(bus, [], queued=[topics.EPISODE_CONTROL])
+    resets: list[EpisodeControl] = []
+
+    def driver(req: EpisodeControl, _recv_ns: int) -> EpisodeReply:  # stands in for one
+        resets.append(req)
+        return EpisodeReply(request_id=req.request_id, action=req.action, result="ok")
+
+    reset_requests = Answerer(bus, topics.ROBOT_RESET, driver)
     with log.open("w") as out:
         proc = subprocess.Popen(
             process_cmd("input", *common, "--set", "input.device=scripted",
@@ -41,10 +48,11 @@ def first_reset_after(camera_lag_s: float, tmp_path, zenoh_section, prefix) -> t
             if tick % 30 == 0:
                 pm.send(topics.EPISODE_STATUS, EpisodeStatus(state="idle"))
             tick += 1
-            sm.update(timeout=1 / 30)
-            if any(isinstance(m, EpisodeControl) for _, _, m in sm.drain()):
+            time.sleep(1 / 30)
+            reset_requests.answer()
+            if resets:
                 return time.monotonic() - started, log.read_text()
-        pytest.fail("no episode control in 25 s:\n" + log.read_text())
+        pytest.fail("no reset request in 25 s:\n" + log.read_text())
     finally:
         proc.terminate()
         proc.wait(timeout=20)

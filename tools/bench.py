@@ -5,9 +5,10 @@ It launches `teledemo launch` with the scripted operator for N episodes of about
 - the recorded frame ratio per camera: frames captured between the episode's start and
   stop and recorded, over camera rate x episode duration;
 - the whole supervisor tree's CPU use (supervisor plus every process it started);
-- the wait between episodes: from the stop event to the logger's answer that it stopped
-  (it then takes a start), as seen by a bystander on the bus; also stop to "saved", which
-  includes the late-frame window, and the logger's own finalize time;
+- the wait between episodes: from the stop request to the logger's reply (it then takes a
+  start), both as recorded in the episode, paired by request id; also stop to "saved" (the
+  logger's status, seen by a bystander on the bus), which includes the late-frame window,
+  and the logger's own finalize time;
 - a baseline in the same run: the same episode's frames written the way a typical
   tutorial recorder does it (`bench logger`'s HDF5 recorder: one group per frame, gzip-9
   images, all at stop).
@@ -35,7 +36,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from teledemo.common.bus import SubMaster
 from teledemo.common.config import ConfigError, LaunchConfig, load_launch
 from teledemo.common.node import open_bus
-from teledemo.schemas import EpisodeControl, EpisodeStatus, topics
+from teledemo.schemas import EpisodeStatus, topics
 from teledemo.schemas.recorded import IMAGE_SCHEMA
 from teledemo.tools import bench_distributed, bench_export, bench_logger
 
@@ -77,14 +78,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 class Bystander:
-    """Watches episode control and status on the bus from its own session."""
+    """Watches the logger's status on the bus from its own session: when each episode
+    was saved."""
 
     def __init__(self, launch: LaunchConfig):
         self.bus = open_bus("bench", launch)
-        self.sm = SubMaster(self.bus, [], queued=[topics.EPISODE_CONTROL, topics.EPISODE_STATUS])
-        self.stop_ns: list[int] = []
+        self.sm = SubMaster(self.bus, [], queued=[topics.EPISODE_STATUS])
         self.saved: list[tuple[int, EpisodeStatus]] = []
-        self.stopped: list[int] = []  # the logger's answer to a stop: ready for a start
         self.running = True
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
@@ -93,11 +93,7 @@ class Bystander:
         while self.running:
             self.sm.update(timeout=0.05)
             for _topic, recv_ns, msg in self.sm.drain():
-                if isinstance(msg, EpisodeControl) and msg.action == "stop":
-                    self.stop_ns.append(recv_ns)
-                elif isinstance(msg, EpisodeStatus) and "stopped, finishing" in msg.message:
-                    self.stopped.append(recv_ns)
-                elif isinstance(msg, EpisodeStatus) and msg.state == "saved":
+                if isinstance(msg, EpisodeStatus) and msg.state == "saved":
                     self.saved.append((recv_ns, msg))
                     sys.stderr.write(
                         f"\rbench: {len(self.saved)} episode(s) saved, last {msg.duration_s:.1f} s"
@@ -128,6 +124,24 @@ def episode_frames(path: Path) -> tuple[dict, dict[str, list[bytes]], dict[str, 
                 frames.setdefault(channel.topic, []).append(bytes(image.data))
                 stamps.setdefault(channel.topic, []).append(message.publish_time)
     return meta, frames, stamps
+
+
+def stop_exchange(path: Path) -> tuple[int, int] | None:
+    """The stamps of the request that stopped this episode and of the logger's reply to
+    it (both recorded in the episode, paired by request id), or None if it has none."""
+    requests: dict[str, dict] = {}
+    with open(path, "rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            if channel.topic == "/episode/request":
+                body = json.loads(message.data)
+                requests[body["request_id"]] = body
+            elif channel.topic == "/episode/reply":
+                reply = json.loads(message.data)
+                request = requests.get(reply["request_id"])
+                stopped = reply["result"] == "ok" and reply["state"] == "idle"
+                if request is not None and stopped:
+                    return request["stamp_ns"], reply["stamp_ns"]
+    return None
 
 
 def hdf5_baseline(frames: dict[str, list[bytes]], stamps: dict[str, list[int]], out: Path) -> float:
@@ -192,8 +206,11 @@ def run_rig(args: argparse.Namespace) -> int:
     files = sorted(data.glob("episode_*.mcap"))
     per_episode = []
     baseline_s = None
+    stops: dict[int, tuple[int, int]] = {}  # episode index: stop request and reply stamps
     for i, path in enumerate(files):
         meta, frames, stamps = episode_frames(path)
+        if exchange := stop_exchange(path):
+            stops[int(meta["index"])] = exchange
         start, end = int(meta["start_time_ns"]), int(meta["end_time_ns"])
         duration = (end - start) / 1e9
         cams = json.loads(meta["cameras"])
@@ -215,8 +232,9 @@ def run_rig(args: argparse.Namespace) -> int:
             baseline_s = hdf5_baseline(frames, stamps, data / "baseline.h5")
             baseline_s_per_episode_s = baseline_s / duration
 
-    waits, waits_unseen = answer_delays(watcher.stop_ns, watcher.stopped)
-    saved_after, saved_unseen = answer_delays(watcher.stop_ns, [r for r, _ in watcher.saved])
+    saved_ns = {st.episode_index: recv for recv, st in watcher.saved}
+    waits, saved_after, saved_unseen = stop_delays(stops, saved_ns)
+    waits_unseen = len(files) - len(stops)
     finalize = [st.finalize_ms for _, st in watcher.saved]
     all_ratios = [r for ep in per_episode for r in ep["frame_ratio"].values()]
     per_state_all = [r for ep in per_episode for r in ep["frames_per_sim_state"].values()]
@@ -231,12 +249,11 @@ def run_rig(args: argparse.Namespace) -> int:
         "cpu_percent_of_machine": 100.0 * cpu_s / wall / (os.cpu_count() or 1),
         "stop_to_ready_ms": waits,
         "stop_to_saved_ms": saved_after,
-        "stops_without_a_ready_answer_seen": waits_unseen,
+        "episodes_without_a_stop_reply": waits_unseen,
         "stops_without_a_saved_answer_seen": saved_unseen,
         "logger_finalize_ms": finalize,
         "wall_s": wall,
-        "stop_recv_ns": watcher.stop_ns,
-        "stopped_recv_ns": watcher.stopped,
+        "stop_request_and_reply_ns": {str(i): list(ex) for i, ex in sorted(stops.items())},
     }
     print(f"episodes: {len(per_episode)} in {data}")
     for ep in per_episode:
@@ -248,15 +265,17 @@ def run_rig(args: argparse.Namespace) -> int:
     print(f"supervisor tree CPU: {result['cpu_percent_of_one_core']:.0f}% of one core "
           f"({result['cpu_percent_of_machine']:.0f}% of the machine)")  # fmt: skip
     if waits:
-        print(f"stop -> logger ready for the next start (bystander on the bus): "
+        print(f"stop request -> the logger's reply, ready for the next start: "
               f"max {max(waits):.1f} ms, mean {np.mean(waits):.1f} ms")  # fmt: skip
     if saved_after:
         print(f"stop -> episode saved (includes the {launch.section('logger').get('late_window_s', 0.3)} s "
               f"late-frame window): max {max(saved_after):.1f} ms; "
               f"logger finalize max {max(finalize):.1f} ms")  # fmt: skip
-    if waits_unseen or saved_unseen:
-        print(f"stops whose answer this bystander never saw: {waits_unseen} ready, "
-              f"{saved_unseen} saved (a lost status message; left out above)")  # fmt: skip
+    if waits_unseen:
+        print(f"episodes with no stop request and reply recorded: {waits_unseen}")
+    if saved_unseen:
+        print(f"stops whose saved status this bystander never saw: {saved_unseen} "
+              f"(a lost status message; left out above)")  # fmt: skip
     if baseline_s is not None:
         result["baseline_hdf5_s"] = baseline_s
         result["baseline_hdf5_s_per_episode_s"] = baseline_s_per_episode_s
@@ -270,21 +289,16 @@ def run_rig(args: argparse.Namespace) -> int:
     return 0
 
 
-def answer_delays(
-    stops_ns: list[int], answers_ns: list[int], slack_ns: int = 5_000_000
-) -> tuple[list[float], int]:
-    """For each stop, milliseconds until the first answer seen from 5 ms before it (the
-    answer and the stop come from two publishers, with no order between them on the bus)
-    up to the next stop; and how many stops had none. Matching "the first one after" alone
-    once paired a stop with the next episode's answer: 23 s."""
-    out, unseen = [], 0
-    for stop_ns, next_ns in zip(stops_ns, [*stops_ns[1:], float("inf")], strict=True):
-        seen = [t for t in answers_ns if stop_ns - slack_ns <= t < next_ns]
-        if seen:
-            out.append((min(seen) - stop_ns) / 1e6)
-        else:
-            unseen += 1
-    return out, unseen
+def stop_delays(
+    stops: dict[int, tuple[int, int]], saved_ns: dict[int, int]
+) -> tuple[list[float], list[float], int]:
+    """Per episode, by index: milliseconds from the stop request to the logger's reply,
+    and from the stop request to the "saved" status seen on the bus; and how many
+    stopped episodes had no "saved" status seen (a lost status message)."""
+    ready = [(reply - request) / 1e6 for _i, (request, reply) in sorted(stops.items())]
+    saved = [(saved_ns[i] - request) / 1e6 for i, (request, _) in sorted(stops.items())
+             if i in saved_ns]  # fmt: skip
+    return ready, saved, len(stops) - len(saved)
 
 
 def _percentiles(values_ns: list[int]) -> dict[str, float]:

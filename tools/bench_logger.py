@@ -175,8 +175,7 @@ class Recording:
 def record(config: str, sets: list[str], data: Path, episodes: int, episode_s: float) -> Recording:
     """Record `episodes` back-to-back episodes of the feeder's three cameras with a real
     logger into `data`."""
-    from teledemo.common.bus import PubMaster, SubMaster
-    from teledemo.schemas import EpisodeControl, EpisodeStatus, topics
+    from teledemo.common.episode_client import EpisodeClient, NoAnswer
 
     launch = load_launch(config, sets)
     set_args = [a for s in sets for a in ("--set", s)]
@@ -191,33 +190,29 @@ def record(config: str, sets: list[str], data: Path, episodes: int, episode_s: f
     feed = ctx.Process(target=feeder, args=(config, sets, child), daemon=True)
     feed.start()
     bus = open_bus("bench", launch)
-    pm = PubMaster(bus)
-    sm = SubMaster(bus, [], queued=[topics.EPISODE_STATUS])
+    client = EpisodeClient(bus)
 
-    def wait_for(state: str, after_index: int = -1, timeout: float = 30.0) -> tuple[int, int]:
-        """Receive time and episode index of the logger's next status in `state` about
-        an episode past `after_index` (its 1 Hz reminders repeat the current one)."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if logger.poll() is not None:
-                raise RuntimeError(f"the logger exited ({logger.returncode}); see {log.name}")
-            sm.update(timeout=0.005)
-            for _t, recv, msg in sm.drain():
-                if isinstance(msg, EpisodeStatus) and msg.state == state:
-                    if msg.episode_index > after_index or state == "idle":
-                        return recv, msg.episode_index
-        raise RuntimeError(f"no {state!r} status from the logger in {timeout} s")
+    def ask(action: str, timeout: float = 30.0) -> int:
+        """The episode index of the logger's ok reply to `action`."""
+        if logger.poll() is not None:
+            raise RuntimeError(f"the logger exited ({logger.returncode}); see {log.name}")
+        try:
+            reply = client.request(action, task="bench", timeout_s=timeout)
+        except NoAnswer as exc:
+            raise RuntimeError(f"{exc}; see {log.name}") from exc
+        if not reply.ok:
+            raise RuntimeError(f"the logger refused {action}: {reply.message}")
+        return reply.episode_index
 
     try:
         if parent.recv() != "ready":
             raise RuntimeError("the feeder did not start")
-        wait_for("idle")
+        ask("stop_if_recording")  # answered once the logger is up: count its CPU from here
         cpu0 = _cpu_s(logger.pid)
         sent: list[dict[str, list[int]]] = []
         start_after_stop_ms: list[float] = []
         recorded_s = 0.0
-        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start", task="bench"))
-        _, index = wait_for("recording")
+        ask("start")
         for i in range(episodes):
             sys.stderr.write(f"\rbench logger: episode {i + 1}/{episodes}")
             sys.stderr.flush()
@@ -225,11 +220,11 @@ def record(config: str, sets: list[str], data: Path, episodes: int, episode_s: f
             parent.send(episode_s)
             sent.append(parent.recv())
             recorded_s += time.monotonic() - t0
-            stop = pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop"))
+            stop_sent = time.perf_counter()
+            ask("stop")
             if i + 1 < episodes:  # the next one at once, as an operator would
-                pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start", task="bench"))
-                recv, index = wait_for("recording", after_index=index)
-                start_after_stop_ms.append((recv - stop.stamp_ns) / 1e6)
+                ask("start")
+                start_after_stop_ms.append((time.perf_counter() - stop_sent) * 1000)
         deadline = time.monotonic() + 30
         while len(list(data.glob("episode_*.mcap"))) < episodes:
             if time.monotonic() > deadline:
@@ -242,7 +237,6 @@ def record(config: str, sets: list[str], data: Path, episodes: int, episode_s: f
         feed.join(timeout=10)
         logger.terminate()
         logger.wait(timeout=30)
-        sm.close()
         bus.close()
 
     return Recording(

@@ -7,6 +7,10 @@
     teledemo episode label --success | --failure          the episode being recorded
     teledemo episode label PATH --success | --failure     a saved episode, after the fact
 
+Each request is a query to the logger (reset: to the robot driver) and gets one reply:
+ok, or refused / error with a reason code. When nobody answers within --timeout the
+command says which key it asked on and exits 1.
+
 Relabelling a saved file rewrites it with the new label in its metadata (every message,
 schema and channel copied as is), then replaces the original atomically, so a crash
 midway leaves the original untouched.
@@ -17,19 +21,14 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 from pathlib import Path
 
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from teledemo.common.bus import Bus, PubMaster, SubMaster
 from teledemo.common.config import ConfigError, load_launch
+from teledemo.common.episode_client import EpisodeClient, NoAnswer, describe
 from teledemo.common.node import open_bus
-from teledemo.schemas import EpisodeControl, EpisodeStatus, RobotStatus, topics
-
-ANSWERS = {"start": {"recording"}, "stop": {"idle", "saved"}, "discard": {"discarded"},
-           "label": {"recording", "idle"}}  # fmt: skip
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,7 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", default="", help="start: the task description")
     parser.add_argument("--config", default="launch.yaml", help="launch file (for the bus)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the logger")
+    parser.add_argument(
+        "--timeout", type=float, default=2.0, help="seconds to wait for the answer (default 2)"
+    )
 
 
 def relabel(path: Path, success: bool) -> Path:
@@ -84,42 +85,6 @@ def relabel(path: Path, success: bool) -> Path:
     return path
 
 
-def request(pm: PubMaster, action: str, task: str = "", success: bool | None = None) -> None:
-    """Send one episode control event to the logger. This command and the monitor's keys
-    both go through here, so the logger sees the same events from either."""
-    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action=action, task=task, success=success))
-
-
-def is_answer(action: str, msg: EpisodeStatus) -> bool:
-    """Whether `msg` answers a request for `action` (an error always does), rather than
-    being the logger's 1 Hz reminder of its state."""
-    if msg.state == "error":
-        return True
-    answered = msg.state in ("discarded", "saved") or bool(msg.message) or action == "start"
-    return msg.state in ANSWERS.get(action, ()) and answered
-
-
-def reset(bus: Bus, timeout: float) -> int:
-    """Ask the robot driver for a reset; wait for its status with a new scene seed."""
-    sm = SubMaster(bus, [topics.ROBOT_STATUS])
-    deadline = time.monotonic() + timeout
-    while sm[topics.ROBOT_STATUS] is None and time.monotonic() < deadline:
-        sm.update(timeout=0.1)
-    before = sm[topics.ROBOT_STATUS]
-    if not isinstance(before, RobotStatus):
-        print(f"error: no robot driver on {bus.key(topics.ROBOT_STATUS)}", file=sys.stderr)
-        return 1
-    PubMaster(bus).send(topics.EPISODE_CONTROL, EpisodeControl(action="reset"))
-    while time.monotonic() < deadline:
-        sm.update(timeout=0.1)
-        now = sm[topics.ROBOT_STATUS]
-        if isinstance(now, RobotStatus) and now.scene_seed != before.scene_seed:
-            print(f"reset: scene seed {now.scene_seed}")
-            return 0
-    print("error: the robot did not reset (e-stop engaged?)", file=sys.stderr)
-    return 1
-
-
 def run(args: argparse.Namespace) -> int:
     success = True if args.success else False if args.failure else None
     if args.action == "label" and success is None:
@@ -141,28 +106,19 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    client = EpisodeClient(bus)
     try:
         if args.action == "reset":
-            return reset(bus, args.timeout)
-        sm = SubMaster(bus, [], queued=[topics.EPISODE_STATUS])
-        pm = PubMaster(bus)
-        time.sleep(0.5)  # let the subscription meet the logger
-        request(pm, args.action, args.task, success)
-        deadline = time.monotonic() + args.timeout
-        while time.monotonic() < deadline:
-            sm.update(timeout=0.1)
-            for _t, _r, msg in sm.drain():
-                if not isinstance(msg, EpisodeStatus):
-                    continue
-                if msg.state == "error":
-                    print(f"error: logger: {msg.message}", file=sys.stderr)
-                    return 1
-                if is_answer(args.action, msg):
-                    print(f"{msg.state}: episode {msg.episode_index} {msg.message}".rstrip())
-                    return 0
-        print(
-            f"error: no answer from a logger on {bus.key(topics.EPISODE_STATUS)}", file=sys.stderr
-        )
+            reply = client.reset(timeout_s=args.timeout)
+        else:
+            reply = client.request(
+                args.action, task=args.task, success=success, timeout_s=args.timeout
+            )
+    except NoAnswer as exc:
+        print(f"error: {exc}", file=sys.stderr)
         return 1
+    else:
+        print(describe(reply), file=sys.stdout if reply.ok else sys.stderr)
+        return 0 if reply.ok else 1
     finally:
         bus.close()

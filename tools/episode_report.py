@@ -94,7 +94,12 @@ def write_report(path: Path, out: Path, columns: int = 6) -> Path:
 
     state, command = rel("/robot/state"), rel("/robot/command")
     inputs = {t: rel(t) for t in rows if t.startswith("/input/")}
-    events = [(t, b.get("action", "?"), b.get("success")) for t, b in rel("/episode/control")]
+    # The operator's requests: on /episode/request, or /episode/control in recordings
+    # made before episode control had replies (EpisodeControl version 1).
+    events = [
+        (t, b.get("action", "?"), b.get("success"))
+        for t, b in rel("/episode/request") + rel("/episode/control")
+    ]
 
     plots: list[tuple[str, list[tuple[str, np.ndarray, np.ndarray]]]] = []
     for title, source, fields in (

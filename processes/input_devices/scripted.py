@@ -3,8 +3,8 @@
 It watches robot/state like a person watching the arm, takes the cube's and the bin's
 positions from robot/status after each reset (the sim randomizes the cube), steers the
 end effector above the cube, down, closed, up, over the bin and lets go, takes the
-scene's success verdict (cube in the bin), and sends the episode reset, start and stop
-events itself.
+scene's success verdict (cube in the bin), and asks for the reset (robot driver), the
+start and the stop (logger) itself: one request each, one reply.
 """
 
 from __future__ import annotations
@@ -15,16 +15,10 @@ import time
 import numpy as np
 
 from teledemo.common.bus import SubMaster
+from teledemo.common.episode_client import EpisodeClient, NoAnswer
 from teledemo.common.node import Node
 from teledemo.common.rate import Ratekeeper
-from teledemo.schemas import (
-    EpisodeControl,
-    EpisodeStatus,
-    InputState,
-    RobotState,
-    RobotStatus,
-    topics,
-)
+from teledemo.schemas import EpisodeStatus, InputState, RobotState, RobotStatus, topics
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 
@@ -77,7 +71,8 @@ class ScriptedOperator:
             queued=[topics.EPISODE_STATUS],
         )
         self.topic = topics.input_topic("scripted")
-        self.statuses: list[EpisodeStatus] = []
+        self.episodes = EpisodeClient(node.bus)
+        self.saved: set[int] = set()
 
     def tick(self, axes: dict[str, float]) -> None:
         full = {a: 0.0 for a in AXES} | axes
@@ -85,7 +80,11 @@ class ScriptedOperator:
         self.node.heartbeat(self.rk, self.sm.invalid_total)
         self.rk.keep_time()
         self.sm.update()
-        self.statuses += [m for _, _, m in self.sm.drain() if isinstance(m, EpisodeStatus)]
+        self.saved |= {
+            m.episode_index
+            for _, _, m in self.sm.drain()
+            if isinstance(m, EpisodeStatus) and m.state == "saved"
+        }
 
     def wait_ready(self) -> bool:
         started = time.monotonic()
@@ -143,19 +142,14 @@ class ScriptedOperator:
             self.tick({"x": axes[0], "y": axes[1], "z": axes[2], "gripper": gripper})
         return False
 
-    def control(self, action: str, **kw: object) -> None:
-        self.node.pm.send(topics.EPISODE_CONTROL, EpisodeControl(action=action, **kw))
-
-    def wait_status(self, states: set[str], timeout: float) -> EpisodeStatus | None:
+    def wait(self, done, timeout: float) -> bool:
+        """Keep the input stream going (the mapper holds the arm still) until done()."""
         end = time.monotonic() + timeout
-        while self.node.running and time.monotonic() < end:
-            for i, st in enumerate(self.statuses):
-                if st.state in states:
-                    del self.statuses[: i + 1]
-                    return st
-            self.statuses.clear()
+        while self.node.running and not done():
+            if time.monotonic() > end:
+                return False
             self.tick({"gripper": 0.0})
-        return None
+        return self.node.running
 
     def scene(self) -> RobotStatus | None:
         status = self.sm[topics.ROBOT_STATUS]
@@ -170,31 +164,30 @@ class ScriptedOperator:
         return np.array(status.objects[name], dtype=float)
 
     def episode(self) -> bool:
-        """One reset, start, reach-grasp-lift(-place), stop. False when the logger refused."""
-        seed_before = self.scene().scene_seed if self.scene() else None
-        self.control("reset")
+        """One reset, start, reach-grasp-lift(-place), stop. False when a request was
+        refused or nobody answered it (logged)."""
+        try:
+            reset = self.episodes.reset()
+        except NoAnswer as exc:
+            self.node.log.warning("no reset: %s", exc)
+            return False
+        if not reset.ok:
+            self.node.log.warning("reset refused (%s): %s", reset.reason, reset.message)
+            return False
         self.hold(self.cfg.pause_s, 0.0)
-        deadline = time.monotonic() + 3.0  # the sim's status after the reset: the new cube
-        while self.node.running and self.scene() and self.scene().scene_seed == seed_before:
-            if time.monotonic() > deadline:
-                break
-            self.tick({"gripper": 0.0})
+        # The cube's new place comes in robot/status, with the seed the reply carries.
+        self.wait(lambda: getattr(self.scene(), "scene_seed", None) == reset.scene_seed, 3.0)
         cube = self.object_pos("cube", self.cfg.cube_pos)
         if cube is None:
             self.node.log.error("no cube position: set input.scripted.cube_pos")
             return False
-        answer = None
-        for _attempt in range(5):  # control events ride a best-effort bus: ask again
-            self.statuses.clear()
-            self.control("start", task=self.task)
-            answer = self.wait_status({"recording", "error"}, 1.5)
-            if answer is not None:
-                break
-        if answer is not None and "already recording" in answer.message:
-            answer.state = "recording"  # an earlier attempt got through
-        if answer is None or answer.state != "recording":
-            why = answer.message if answer else "no answer from the logger"
-            self.node.log.warning("episode not started: %s", why)
+        try:
+            started = self.episodes.request("start", task=self.task)
+        except NoAnswer as exc:
+            self.node.log.warning("episode not started: %s", exc)
+            return False
+        if not started.ok:
+            self.node.log.warning("episode not started (%s): %s", started.reason, started.message)
             return False
         ok = self.move_to(cube + [0, 0, self.cfg.hover_height], 0.0)
         ok &= self.move_to(cube, 0.0)
@@ -218,12 +211,15 @@ class ScriptedOperator:
             success = bool(status and status.task_success)  # the scene's verdict
         if not self.node.running:
             return False
-        for _attempt in range(3):  # a lost stop would merge two demonstrations
-            self.statuses.clear()
-            self.control("stop", success=success)
-            if self.wait_status({"idle", "saved", "error"}, 1.5):
-                break
-        self.wait_status({"saved"}, 5.0)
+        try:
+            stopped = self.episodes.request("stop", success=success)
+        except NoAnswer as exc:
+            self.node.log.warning("episode not stopped: %s", exc)
+            return False
+        if not stopped.ok:
+            self.node.log.warning("episode not stopped (%s): %s", stopped.reason, stopped.message)
+            return False
+        self.wait(lambda: stopped.episode_index in self.saved, 5.0)
         self.node.log.info("episode done: reached=%s holding=%s success=%s", ok, holding, success)
         return True
 

@@ -55,6 +55,9 @@ class ScriptedConfig:
     flag a camera below its rate)."""
     task: str = ""
     """Empty uses rig.task."""
+    request_timeout_s: float = 10.0
+    """How long a reset, start or stop waits for its reply: a logger or driver that the
+    supervisor is restarting answers once it is back (the same request, acted on once)."""
 
 
 class ScriptedOperator:
@@ -164,25 +167,27 @@ class ScriptedOperator:
         return np.array(status.objects[name], dtype=float)
 
     def episode(self) -> bool:
-        """One reset, start, reach-grasp-lift(-place), stop. False when a request was
-        refused or nobody answered it (logged)."""
+        """One reset, start, reach-grasp-lift(-place), stop. False when the start was
+        refused or nobody answered it (logged): no more episodes then."""
+        timeout = self.cfg.request_timeout_s
         try:
-            reset = self.episodes.reset()
+            reset = self.episodes.reset(timeout_s=timeout)
         except NoAnswer as exc:
-            self.node.log.warning("no reset: %s", exc)
-            return False
-        if not reset.ok:
+            reset = None
+            self.node.log.warning("no reset, the scene stays as it is: %s", exc)
+        if reset is not None and not reset.ok:
             self.node.log.warning("reset refused (%s): %s", reset.reason, reset.message)
-            return False
         self.hold(self.cfg.pause_s, 0.0)
-        # The cube's new place comes in robot/status, with the seed the reply carries.
-        self.wait(lambda: getattr(self.scene(), "scene_seed", None) == reset.scene_seed, 3.0)
+        if reset is not None and reset.ok:
+            # The cube's new place comes in robot/status, with the seed the reply carries.
+            seed = reset.scene_seed
+            self.wait(lambda: getattr(self.scene(), "scene_seed", None) == seed, 3.0)
         cube = self.object_pos("cube", self.cfg.cube_pos)
         if cube is None:
             self.node.log.error("no cube position: set input.scripted.cube_pos")
             return False
         try:
-            started = self.episodes.request("start", task=self.task)
+            started = self.episodes.request("start", task=self.task, timeout_s=timeout)
         except NoAnswer as exc:
             self.node.log.warning("episode not started: %s", exc)
             return False
@@ -211,14 +216,14 @@ class ScriptedOperator:
             success = bool(status and status.task_success)  # the scene's verdict
         if not self.node.running:
             return False
-        try:
-            stopped = self.episodes.request("stop", success=success)
+        try:  # refused or not, this demonstration is over: on to the next
+            stopped = self.episodes.request("stop", success=success, timeout_s=timeout)
         except NoAnswer as exc:
             self.node.log.warning("episode not stopped: %s", exc)
-            return False
-        if not stopped.ok:
+            return True
+        if not stopped.ok:  # a logger restarted mid-episode has lost it (recover keeps it)
             self.node.log.warning("episode not stopped (%s): %s", stopped.reason, stopped.message)
-            return False
+            return True
         self.wait(lambda: stopped.episode_index in self.saved, 5.0)
         self.node.log.info("episode done: reached=%s holding=%s success=%s", ok, holding, success)
         return True

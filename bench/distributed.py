@@ -4,8 +4,8 @@ Two "machines" are two Linux network namespaces on one machine, joined by a veth
 (tools/netns.py; needs root and iproute2), with Zenoh's default config (peer mode,
 multicast scouting) and no other route. A small real rig (logger, sim_robot,
 camera_front at 640x480 JPEG 30 Hz, mapper, the scripted operator; no monitor, no
-wrist camera) records --episodes episodes in each setup, the setups alternating
---rounds times in the same command:
+Foxglove bridge, no wrist camera) records --episodes episodes in each setup, the setups
+alternating --rounds times in the same command:
 
   one host      every process in namespace a, under `teledemo launch` there;
   two machines  sim_robot and camera_front in namespace b, run by `teledemo agent
@@ -93,17 +93,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def launch_file(config: str, sets: list[str], episodes: int, hold_s: float, split: bool) -> dict:
-    """The rig for one setup, from the repo's launch file: no wrist camera, no monitor,
-    the scripted operator; sim_robot and camera_front on machine b when split."""
+    """The rig for one setup, from the repo's launch file: no wrist camera, no monitor or
+    bridge, the scripted operator; sim_robot and camera_front on machine b when split."""
     launch = load_launch(config, sets)  # checks the file and applies --set
     data = launch.raw
-    keep = [p for p in data["processes"] if p["name"] not in ("camera_wrist", "monitor")]
+    dropped = ("camera_wrist", "monitor", "bridge")
+    keep = [p for p in data["processes"] if p["name"] not in dropped]
     for p in keep:
         p.pop("machine", None)
         if split and p["name"] in REMOTE:
             p["machine"] = "b"
     data["processes"] = keep
-    for unused in ("camera_wrist", "monitor"):
+    for unused in dropped:
         data.pop(unused, None)
     scripted = data.setdefault("input", {}).setdefault("scripted", {})
     data["input"]["device"] = "scripted"

@@ -10,7 +10,15 @@ rig:
   task: pick up the red cube
   operator: ""
 
-# Zenoh's own config keys. Empty: peer mode with multicast scouting, no router needed.
+# Who can reach the rig (README: Several machines).
+#   local: this machine only. Every process listens on 127.0.0.1; they meet on
+#          tcp/127.0.0.1:7448, with no multicast and no router.
+#   lan:   other machines too, as `zenoh:` says; needs credentials in `zenoh:`
+#          (transport.auth.usrpwd, or mutual TLS), or allow_unauthenticated: true.
+network: local
+
+# Zenoh's own config keys. With network: local, what is left unset here is the loopback
+# meeting point above; with network: lan, Zenoh's defaults (peer mode, multicast scouting).
 zenoh: {}
 
 data_dir: data

@@ -22,6 +22,7 @@ from collections.abc import Iterable
 import zenoh
 
 from teledemo.common.codec import CodecError, Message, decode, encode
+from teledemo.common.network import meeting_candidates
 
 MSGPACK = zenoh.Encoding("application/msgpack")
 TX_QUEUE_DEFAULTS = {
@@ -35,10 +36,8 @@ class BusConfigError(ValueError):
 
 
 def zenoh_config(section: dict | None) -> zenoh.Config:
-    """Build a Zenoh config from launch.yaml's `zenoh:` map (Zenoh's own JSON5 keys).
-
-    Empty means Zenoh's default: peer mode with multicast scouting, no router needed.
-    """
+    """Build a Zenoh config from a `zenoh:` map (Zenoh's own JSON5 keys), as given: a
+    launch file's is first made by its `network:` key (LaunchConfig.zenoh)."""
     cfg = zenoh.Config()
     # Room for bursts: an express put takes a whole batch of the transmit queue (Zenoh's
     # default is 2 batches), and a publisher catching up after a stall sends several at
@@ -56,6 +55,18 @@ def zenoh_config(section: dict | None) -> zenoh.Config:
     return cfg
 
 
+def open_session(section: dict) -> zenoh.Session:
+    """A Zenoh session; on a local rig's meeting point, holding the first free meeting
+    port (a taken one fails the open at once, and the next is tried)."""
+    *candidates, last = meeting_candidates(section)
+    for candidate in candidates:
+        try:
+            return zenoh.open(zenoh_config(candidate))
+        except zenoh.ZError:
+            continue  # that port is held, by another process of the rig or anything else
+    return zenoh.open(zenoh_config(last))
+
+
 def _has_path(section: dict, path: list[str]) -> bool:
     node: object = section
     for part in path:
@@ -71,7 +82,7 @@ class Bus:
     def __init__(self, process: str, prefix: str, zenoh_section: dict | None = None):
         self.process = process
         self.prefix = prefix.strip("/")
-        self.session = zenoh.open(zenoh_config(zenoh_section))
+        self.session = open_session(zenoh_section or {})
         self._submasters: list[SubMaster] = []
         self._closed = False
         # Subscriber callbacks run on non-daemon Zenoh threads that live until the session

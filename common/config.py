@@ -15,6 +15,7 @@ from typing import Any, Literal, TypeVar
 
 import yaml
 
+from teledemo.common.network import NetworkError, session_section
 from teledemo.schemas import topics
 
 T = TypeVar("T")
@@ -60,6 +61,9 @@ class LaunchConfig:
     path: str
     rig: RigConfig
     zenoh: dict
+    """The Zenoh config every session of the rig opens with: `zenoh:` as `network:` makes it."""
+    network: str
+    allow_unauthenticated: bool
     data_dir: str
     processes: list[ProcessSpec]
     sections: dict[str, dict]
@@ -69,7 +73,9 @@ class LaunchConfig:
         return self.sections.get(process) or {}
 
 
-TOP_LEVEL = ("rig", "zenoh", "data_dir", "processes")
+NETWORK_KEYS = ("network", "allow_unauthenticated", "zenoh")
+"""How a machine joins the rig: its own, never sent to another machine's agent."""
+TOP_LEVEL = ("rig", "network", "allow_unauthenticated", "zenoh", "data_dir", "processes")
 _SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
 
 
@@ -254,6 +260,14 @@ def launch_from_dict(data: dict, name: str) -> LaunchConfig:
     zenoh_section = data.get("zenoh") or {}
     if not isinstance(zenoh_section, dict):
         raise ConfigError(f"{name}: zenoh: expected a map of Zenoh config keys")
+    network = _convert(data.get("network", "local"), Literal["local", "lan"], f"{name}: network")
+    allow = _convert(
+        data.get("allow_unauthenticated", False), bool, f"{name}: allow_unauthenticated"
+    )
+    try:
+        session = session_section(zenoh_section, network, allow)
+    except NetworkError as exc:
+        raise ConfigError(f"{name}: {exc}") from exc
     data_dir = _convert(data.get("data_dir", "data"), str, f"{name}: data_dir")
     procs_raw = data.get("processes")
     if not isinstance(procs_raw, list) or not procs_raw:
@@ -276,7 +290,7 @@ def launch_from_dict(data: dict, name: str) -> LaunchConfig:
         if key in seen and value is not None and not isinstance(value, dict):
             raise ConfigError(f"{name}: {key}: a process section must be a map")
     sections = {k: v or {} for k, v in data.items() if k in seen}
-    return LaunchConfig(name, rig, zenoh_section, data_dir, processes, sections, data)
+    return LaunchConfig(name, rig, session, network, allow, data_dir, processes, sections, data)
 
 
 def expected_rates(launch: LaunchConfig) -> dict[str, float]:

@@ -19,6 +19,7 @@ import zenoh
 from teledemo.common.bus import Bus, BusConfigError, PubMaster
 from teledemo.common.config import ConfigError, LaunchConfig, build, load_launch
 from teledemo.common.deathsig import die_with_supervisor
+from teledemo.common.network import warn_if_open
 from teledemo.common.rate import Ratekeeper
 from teledemo.schemas import Heartbeat, LogEntry, topics
 
@@ -34,7 +35,9 @@ def machine_name() -> str:
 
 def open_bus(name: str, launch: LaunchConfig) -> Bus:
     """A Zenoh session on the rig of `launch`, for a process or a tool; a bad `zenoh:`
-    section is a ConfigError that names the file and key."""
+    section is a ConfigError that names the file and key. A `lan` rig without
+    credentials is warned about on stderr, once per process."""
+    warn_if_open(launch.zenoh, launch.network, launch.path)
     try:
         return Bus(name, launch.rig.prefix, launch.zenoh)
     except BusConfigError as exc:

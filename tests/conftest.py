@@ -16,6 +16,7 @@ import pytest
 import zenoh
 
 from teledemo.common.bus import zenoh_config
+from teledemo.tools.netns import NetnsError, NetnsPair
 
 REPO = Path(__file__).resolve().parent.parent
 LAUNCH = REPO / "launch.yaml"
@@ -85,6 +86,20 @@ def xvfb():
     yield display
     proc.terminate()
     proc.wait(timeout=5)
+
+
+@pytest.fixture
+def machines():
+    """Two network namespaces joined by a veth pair (tools/netns.py). As root, where they
+    can be made, failing to make them is a failure, not a skip."""
+    try:
+        pair = NetnsPair(f"td{os.getpid() % 100000}")
+    except NetnsError as exc:
+        if os.geteuid() == 0:
+            pytest.fail(f"network namespaces cannot be made, as root: {exc}")
+        pytest.skip(f"network namespaces cannot be made here: {exc}")
+    yield pair
+    pair.close()
 
 
 def process_cmd(module: str, *args: str) -> list[str]:

@@ -20,24 +20,10 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
-from teledemo.tools.netns import NetnsError, NetnsPair
-
 from .conftest import LAUNCH
 
 HOLD_S = 20.0  # the scripted operator holds the cube this long: the episode spans the test
 CAMERA = "/camera/front"
-
-
-@pytest.fixture
-def machines():
-    try:
-        pair = NetnsPair(f"td{os.getpid() % 100000}")
-    except NetnsError as exc:
-        if os.environ.get("CI"):  # CI here is root with iproute2: a skip would hide a fault
-            pytest.fail(f"network namespaces cannot be made on CI: {exc}")
-        pytest.skip(f"network namespaces cannot be made here: {exc}")
-    yield pair
-    pair.close()
 
 
 class Output:

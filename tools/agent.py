@@ -32,6 +32,7 @@ import zenoh
 from teledemo.common.bus import Liveliness, PubMaster
 from teledemo.common.codec import CodecError, decode, encode
 from teledemo.common.config import (
+    NETWORK_KEYS,
     ConfigError,
     ProcessSpec,
     check_name,
@@ -84,14 +85,14 @@ class Agent:
         machine: str,
         allow: list[list[str]],
         orphan_grace_s: float,
-        zenoh_section: dict | None = None,
+        network: dict | None = None,
     ):
         self.bus = bus
         self.machine = machine
         self.allow = allow
-        # Its processes join the rig as the agent did: the launcher's `zenoh:` holds the
-        # endpoints, credentials and certificate paths of the launcher's machine.
-        self.zenoh_section = zenoh_section
+        # Its processes join the rig as the agent did: the launcher's network keys hold
+        # the endpoints, credentials and certificate paths of the launcher's machine.
+        self.network = network
         self.orphan_grace_s = orphan_grace_s
         self.run_dir = Path(tempfile.mkdtemp(prefix=f"teledemo-agent-{machine}-"))
         self._pub_lock = threading.Lock()
@@ -192,8 +193,8 @@ class Agent:
             data = yaml.safe_load(req.config_yaml) if req.config_yaml else None
             if not req.command:
                 data = data if isinstance(data, dict) else {}
-                if self.zenoh_section is not None:
-                    data["zenoh"] = self.zenoh_section
+                if self.network is not None:
+                    data.update(self.network)
                 launch_from_dict(data, "the launch request")
                 config_yaml = yaml.safe_dump(data, sort_keys=False)
             else:
@@ -384,7 +385,8 @@ def run(args: argparse.Namespace) -> int:
         bus.close()
         return 2
     logging.getLogger().addHandler(BusLogHandler(bus, bus.process))  # refusals reach the rig
-    agent = Agent(bus, args.machine, allow, args.orphan_grace, launch.zenoh)
+    network = {k: launch.raw[k] for k in NETWORK_KEYS if k in launch.raw}
+    agent = Agent(bus, args.machine, allow, args.orphan_grace, network)
     print(
         f"agent: machine {args.machine} ready on rig {launch.rig.prefix} "
         f"({len(allow)} allowed command(s))",

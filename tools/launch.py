@@ -30,6 +30,7 @@ import yaml
 from teledemo.common.bus import Bus, Liveliness, SubMaster
 from teledemo.common.codec import CodecError, Message, decode, encode
 from teledemo.common.config import (
+    NETWORK_KEYS,
     ConfigError,
     LaunchConfig,
     ProcessSpec,
@@ -89,10 +90,10 @@ class Launcher:
         self.stop_requested = ""
         self.saved: dict[int, str] = {}
         self.logger_saved = 0  # what the logger's own statuses count (it may be remote)
-        # Agents run their processes with their own zenoh: section; ours holds this
+        # Agents run their processes with their own network keys; ours hold this
         # machine's endpoints and maybe its password, which are no business of theirs.
         self.remote_config = yaml.safe_dump(
-            {k: v for k, v in launch.raw.items() if k != "zenoh"}, sort_keys=False
+            {k: v for k, v in launch.raw.items() if k not in NETWORK_KEYS}, sort_keys=False
         )
         self.local: dict[str, Child] = {}
         self.remote: dict[str, RemoteProcess] = {}

@@ -147,7 +147,7 @@ def unauthenticated(zenoh_section: dict) -> str:
     if isinstance(usrpwd, dict) and usrpwd.get("user") and usrpwd.get("password"):
         return ""
     if _get(tree, "transport/link/tls/enable_mtls") is not True:
-        return "zenoh: has neither transport.auth.usrpwd nor transport.link.tls.enable_mtls"
+        return "zenoh: has no transport.auth.usrpwd user and password, nor transport.link.tls.enable_mtls"
     mode = tree.get("mode", "peer")
     if mode != "client" and "listen" not in tree:
         return "zenoh.listen.endpoints is unset, so Zenoh also listens on plain tcp"

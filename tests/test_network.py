@@ -5,6 +5,7 @@ by its own processes and tools with no flags, and by nothing in the other namesp
 
 from __future__ import annotations
 
+import json
 import os
 import queue
 import re
@@ -15,10 +16,12 @@ import threading
 import time
 
 import pytest
+import yaml
 
+from teledemo.common.config import ConfigError, load_launch
 from teledemo.common.network import MEETING_PORTS
 
-from .conftest import REPO
+from .conftest import LAUNCH, REPO
 
 CLI = [sys.executable, "-m", "teledemo.tools.cli"]
 LISTENER = [sys.executable, "-m", "tests.bus_listener"]
@@ -172,3 +175,130 @@ def test_a_default_rig_is_reachable_from_its_own_machine_only(machines):
     finally:
         for proc in reversed(procs):
             proc.stop()
+
+
+def lan_sets(users: str | None, user: str = "rig", password: str = "s3cret") -> list[str]:
+    """`--set`s for a lan rig of peers with Zenoh's defaults (multicast scouting over the
+    veth), each admitting only the users of `users` and presenting one of them."""
+    auth = {"usrpwd": {"user": user, "password": password}}
+    if users:
+        auth["usrpwd"]["dictionary_file"] = users
+    return ["--set", "network=lan", "--set", "zenoh=" + json.dumps({"transport": {"auth": auth}})]
+
+
+def test_a_lan_rig_with_credentials_works_across_namespaces_for_who_has_them(machines, tmp_path):
+    users = tmp_path / "users.txt"
+    users.write_text("rig:s3cret\n")
+    a, b = 0, 1
+    procs: list[Proc] = []
+
+    def start(side: int, argv: list[str]) -> Proc:
+        procs.append(Proc(machines.cmd(side, argv)))
+        return procs[-1]
+
+    state = "teledemo/default/robot/state"
+    try:
+        intruder = start(b, [*LISTENER, "**", "zenoh", "{}"])
+        # A stranger who guessed the user name: it has no copy of the rig's users file.
+        wrong = start(b, [*LISTENER, state, "launch", *lan_sets(None, password="nope")])
+        start(a, [sys.executable, "-m", "teledemo.processes.sim_robot", *lan_sets(str(users))])
+        member = start(b, [*LISTENER, state, "launch", *lan_sets(str(users))])
+        heard = wait_count(member, 60)  # across the veth, authenticated
+        deadline = time.monotonic() + 10
+        while member.count() < heard + 60 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert member.count() >= heard + 60, member.lines[-5:]  # 2 s more of robot/state
+        wrong.wait_for("^ready", 5)
+        assert wrong.count() == 0, wrong.lines[-5:]
+        assert intruder.count() == 0, intruder.lines[-5:]
+        # It is reachable from b: the robot listens beyond loopback, as a lan rig does.
+        assert [s for s in sockets(machines, a, "-t") if s[0] not in ("127.0.0.1", "::1")]
+    finally:
+        for proc in reversed(procs):
+            proc.stop()
+
+
+def test_a_lan_rig_needs_credentials_or_says_it_is_open(tmp_path, zenoh_loopback, prefix):
+    """Refused with the keys named; allowed with allow_unauthenticated: true, and then
+    every process (the launcher and the mapper here) warns once."""
+    with pytest.raises(ConfigError) as refused:
+        load_launch(LAUNCH, ["network=lan"])
+    for key in ("network: lan", "zenoh.transport.auth.usrpwd", "enable_mtls",
+                "allow_unauthenticated: true"):  # fmt: skip
+        assert key in str(refused.value), refused.value
+    rig = {
+        "rig": {"prefix": prefix},
+        "network": "lan",
+        "allow_unauthenticated": True,
+        "zenoh": zenoh_loopback,
+        "processes": [{"name": "mapper"}],
+    }
+    path = tmp_path / "open.yaml"
+    path.write_text(yaml.safe_dump(rig))
+    run = subprocess.run(
+        [*CLI, "launch", str(path), "--duration", "4"],
+        cwd=REPO, env=ENV, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stdout + run.stderr
+    warning = "ANYONE on the network can join this rig"
+    assert run.stderr.count(warning) == 1, run.stderr
+    mapper_lines = [line for line in run.stdout.splitlines() if "/mapper" in line]
+    assert sum(warning in line for line in mapper_lines) == 1, run.stdout
+
+
+@pytest.mark.parametrize(
+    ("zenoh", "message"),
+    [
+        ({"listen": {"endpoints": ["tcp/0.0.0.0:7447"]}}, "tcp/0.0.0.0:7447 is not loopback"),
+        ({"connect/endpoints": ["tcp/10.0.0.5:7447"]}, "tcp/10.0.0.5:7447 is not loopback"),
+        ({"scouting": {"multicast": {"enabled": True}}}, "multicast.enabled: true"),
+    ],
+)
+def test_a_local_rig_refuses_zenoh_keys_that_reach_other_machines(zenoh, message):
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        load_launch(LAUNCH, ["zenoh=" + json.dumps(zenoh)])
+
+
+def test_a_local_rig_keeps_loopback_zenoh_keys_as_given(zenoh_loopback):
+    launch = load_launch(LAUNCH, ["zenoh=" + json.dumps(zenoh_loopback)])
+    assert launch.zenoh == zenoh_loopback
+
+
+TLS = {
+    "root_ca_certificate": "ca.pem",
+    "connect_certificate": "c.pem",
+    "connect_private_key": "c.key",
+}
+
+
+@pytest.mark.parametrize(
+    ("zenoh", "refused"),
+    [
+        ({"transport/auth/usrpwd/user": "rig", "transport/auth/usrpwd/password": "x"}, ""),
+        ({"transport": {"auth": {"usrpwd": {"user": "rig"}}}}, "no transport.auth.usrpwd user and password"),
+        ({"transport": {"link": {"tls": TLS}}}, "nor transport.link.tls.enable_mtls"),  # TLS, but not mutual
+        (
+            {"mode": "client", "connect": {"endpoints": ["tls/10.0.0.5:7447"]},
+             "transport": {"link": {"tls": {**TLS, "enable_mtls": True}}}},
+            "",
+        ),
+        (
+            {"mode": "client", "connect": {"endpoints": ["tcp/10.0.0.5:7447"]},
+             "transport": {"link": {"tls": {**TLS, "enable_mtls": True}}}},
+            "tcp/10.0.0.5:7447 in zenoh.listen or zenoh.connect is not tls/",
+        ),
+        ({"transport": {"link": {"tls": {**TLS, "enable_mtls": True}}}}, "zenoh.listen.endpoints is unset"),
+        (
+            {"listen": {"endpoints": ["tls/0.0.0.0:7447"]},
+             "transport": {"link": {"tls": {**TLS, "enable_mtls": True}}}},
+            "zenoh.scouting.multicast is on",
+        ),
+    ],
+)  # fmt: skip
+def test_what_counts_as_credentials_on_a_lan_rig(zenoh, refused):
+    sets = ["network=lan", "zenoh=" + json.dumps(zenoh)]
+    if not refused:
+        assert load_launch(LAUNCH, sets).zenoh == zenoh
+        return
+    with pytest.raises(ConfigError, match=re.escape(refused)):
+        load_launch(LAUNCH, sets)

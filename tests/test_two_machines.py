@@ -1,7 +1,9 @@
 """Two machines in one box: network namespaces A and B joined by a veth pair, an agent in
 each, one launch. The sim robot and its camera run in B; the logger, mapper and scripted
-input in A. Zenoh runs with its default config (peer mode, multicast scouting): the
-namespaces' only route is the veth pair, so no packet leaves them."""
+input in A. The rig is `network: lan` with usrpwd credentials: in peer mode Zenoh's
+default topology (multicast scouting), each process holding the rig's users file; in
+client mode through `teledemo router --users`. The namespaces' only route is the veth
+pair, so no packet leaves them."""
 
 from __future__ import annotations
 
@@ -67,6 +69,7 @@ class Output:
 def two_machine_launch(tmp_path: Path, prefix: str, zenoh_section: dict) -> Path:
     data = yaml.safe_load(LAUNCH.read_text())
     data["rig"]["prefix"] = prefix
+    data["network"] = "lan"
     data["zenoh"] = zenoh_section
     data["processes"] = [
         {"name": "logger", "machine": "A", "restart": "always"},
@@ -121,15 +124,19 @@ def test_two_machines_restart_agent_loss_and_a_cut_link(machines, tmp_path, pref
     """peer: Zenoh's default, multicast scouting over the veth. client: no multicast, every
     session connects to `teledemo router` in A by its explicit endpoint."""
     router = None
-    section: dict = {}
+    users = tmp_path / "users.txt"
+    users.write_text("rig:s3cret\n")
+    usrpwd = {"user": "rig", "password": "s3cret"}
+    section: dict = {"transport": {"auth": {"usrpwd": {**usrpwd, "dictionary_file": str(users)}}}}
     if mode == "client":
         endpoint = f"tcp/{machines.addresses[0]}:7447"
-        router = spawn(machines.cmd(0, cli("router", "--listen", endpoint)))
+        router = spawn(machines.cmd(0, cli("router", "--listen", endpoint, "--users", str(users))))
         assert "router: listening on" in router.stdout.readline()
         section = {
             "mode": "client",
             "connect": {"endpoints": [endpoint]},
             "scouting": {"multicast": {"enabled": False}},
+            "transport": {"auth": {"usrpwd": usrpwd}},
         }
     launch_file = two_machine_launch(tmp_path, prefix, section)
     data = tmp_path / "data"

@@ -2,7 +2,8 @@
 
 Two "machines" are two Linux network namespaces on this box, joined by a veth pair
 (tools/netns.py; needs root and iproute2), with Zenoh's default config (peer mode,
-multicast scouting) and no other route. A small real rig (logger, sim_robot,
+multicast scouting: `network: lan`, `allow_unauthenticated: true`, as no one else is on
+the bench's own veth) and no other route. A small real rig (logger, sim_robot,
 camera_front at 640x480 JPEG 30 Hz, mapper, the scripted operator; no monitor, no
 wrist camera) records --episodes episodes in each setup, the setups alternating
 --rounds times in the same command:
@@ -99,6 +100,7 @@ def launch_file(config: str, sets: list[str], episodes: int, hold_s: float, spli
     the scripted operator; sim_robot and camera_front on machine b when split."""
     launch = load_launch(config, sets)  # checks the file and applies --set
     data = launch.raw
+    data.update(network="lan", allow_unauthenticated=True)
     keep = [p for p in data["processes"] if p["name"] not in ("camera_wrist", "monitor")]
     for p in keep:
         p.pop("machine", None)

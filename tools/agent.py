@@ -1,8 +1,9 @@
 """teledemo agent: runs, on this machine, the processes that a `teledemo launch` on any
 machine of the rig asks for, over the Zenoh network the rig already uses.
 
-Start one on every machine (`teledemo agent --machine robot-pc`) with the same `zenoh:`
-section and rig prefix as launch.yaml; processes there name it with `machine: robot-pc`.
+Start one on every machine (`teledemo agent --machine robot-pc`) with the rig prefix of
+launch.yaml and that machine's `network:` and `zenoh:` keys (a rig across machines is
+`network: lan`); processes there name it with `machine: robot-pc`.
 The agent announces itself with a liveliness token (alive/<machine>/agent), restarts its
 processes by their policy on its own (a network cut does not stop them), streams their
 output and states back, and stops them when asked, or when their launcher has been gone

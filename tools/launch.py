@@ -378,7 +378,13 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"error: {launch.path}: no agent answered within {args.agent_timeout:g} s on: "
             f"{', '.join(missing)} (run `teledemo agent --machine NAME` there, with the same "
-            "zenoh: section)",
+            "network: and zenoh: keys"
+            + (
+                "; with network: local only agents on this machine can answer"
+                if launch.network == "local"
+                else ""
+            )
+            + ")",
             file=sys.stderr,
         )
         launcher.close()

@@ -1,10 +1,11 @@
 """teledemo router: a Zenoh router for networks without multicast (there is no zenohd on
 PyPI; a Python session in router mode is one).
 
-Peer mode with multicast scouting (the default `zenoh: {}`) needs no router: use it on one
-host or a LAN that passes multicast. Where multicast is blocked (many Wi-Fi and office
-networks, VPNs, cloud), run `teledemo router` on one machine and give every process
-`mode: client` (or `peer`) with `connect/endpoints` naming it; `listen` makes it reachable.
+A rig on one machine (`network: local`) needs no router, and neither does a `network: lan`
+rig in Zenoh's peer mode with multicast scouting on a LAN that passes multicast. Where
+multicast is blocked (many Wi-Fi and office networks, VPNs, cloud), run `teledemo router`
+on one machine and give every process `mode: client` (or `peer`) with `connect/endpoints`
+naming it; `listen` makes it reachable.
 
 `--users` turns on Zenoh's usrpwd authentication; `--tls-cert`/`--tls-key` serve `tls/`
 endpoints (Zenoh's `transport/link/tls` keys), and `--mtls` with `--tls-ca` also demands a

@@ -29,7 +29,7 @@ _RETRY = "retry_period_init_ms=250;retry_period_max_ms=1000"
 LOCAL_LISTEN = {"endpoints": ["tcp/127.0.0.1:0"]}
 LOCAL_CONNECT = {"endpoints": [f"tcp/127.0.0.1:{port}#{_RETRY}" for port in MEETING_PORTS]}
 NETWORKS = ("local", "lan")
-_LOCAL_PROTOCOLS = ("unixsock-stream", "unixpipe", "vsock", "shm")
+_LOCAL_PROTOCOLS = ("unixsock-stream", "unixpipe")  # files on this machine
 _ENCRYPTED_PROTOCOLS = ("tls", "quic")
 
 log = logging.getLogger("teledemo.network")

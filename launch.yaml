@@ -10,9 +10,14 @@ rig:
   task: pick up the red cube
   operator: ""
 
+# When a stream needs a look: the monitor warns live and the logger flags an episode
+# for review with these same figures (common/sync.py: SyncThresholds).
+sync:
+  max_latency_ms: 1000          # stamp to receipt; past this a stream stalled on its way
+
 # Who can reach the rig (README: Several machines).
-#   local: this machine only. Every process listens on 127.0.0.1; they meet on
-#          tcp/127.0.0.1:7448, with no multicast and no router.
+#   local: this machine only. Every process listens on 127.0.0.1; they meet on the
+#          loopback ports 7448-7455, with no multicast and no router.
 #   lan:   other machines too, as `zenoh:` says; needs credentials in `zenoh:`
 #          (transport.auth.usrpwd, or mutual TLS), or allow_unauthenticated: true.
 network: local
@@ -27,6 +32,8 @@ processes:
   - name: logger
     restart: always
   - name: monitor
+    restart: on-failure
+  - name: bridge                # Foxglove live view: ws://127.0.0.1:8765 (bridge.port)
     restart: on-failure
   - name: sim_robot
     restart: on-failure

@@ -1,4 +1,5 @@
-"""The monitor process on a real bus: rates, drops from seq gaps, recording state."""
+"""The monitor and the Foxglove bridge on a real bus: rates, drops from seq gaps,
+recording state, processes that stall, die, come back or are stopped."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from teledemo.common.bus import Bus, PubMaster
 from teledemo.common.rate import Ratekeeper
 from teledemo.schemas import EpisodeStatus, RobotState, topics
 
-from .conftest import process_cmd, zenoh_override
+from .conftest import LAUNCH, process_cmd, zenoh_override
 
 
 def test_monitor_shows_rates_drops_and_recording(zenoh_loopback, prefix):
@@ -80,9 +81,9 @@ def test_foxglove_live_server_bridges_cameras_and_joint_states(zenoh_loopback, p
     port = free_port()
     proc = subprocess.Popen(
         process_cmd(
-            "monitor",
+            "bridge",
             "--set", f"rig.prefix={prefix}",
-            "--set", f"monitor.foxglove_port={port}",
+            "--set", f"bridge.port={port}",
             "--set", zenoh_override(zenoh_loopback),
         ),
         stdout=subprocess.DEVNULL,
@@ -160,8 +161,7 @@ def test_monitor_sees_a_process_stall_die_and_come_back(zenoh_loopback, prefix):
 
     common = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
     monitor = subprocess.Popen(
-        process_cmd("monitor", *common, "--set", "monitor.log_interval_s=0.5",
-                    "--set", "monitor.foxglove_port=0"),
+        process_cmd("monitor", *common, "--set", "monitor.log_interval_s=0.5"),
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     lines: list[str] = []
@@ -196,3 +196,113 @@ def test_monitor_sees_a_process_stall_die_and_come_back(zenoh_loopback, prefix):
         mapper.wait()
         monitor.terminate()
         monitor.wait(timeout=20)
+
+
+def test_monitor_tells_a_stop_from_a_death_under_the_launcher(tmp_path, zenoh_loopback, prefix):
+    """A supervised process that is SIGKILLed died; the same processes stopped by the
+    launcher's own shutdown (SIGTERM, in reverse order) stopped, and none of them died."""
+    import os
+    import signal
+    import socket
+    import sys
+    import threading
+
+    import yaml
+
+    from .conftest import free_port
+
+    rig = {
+        "rig": {"prefix": prefix},
+        "zenoh": zenoh_loopback,
+        "data_dir": str(tmp_path / "data"),
+        # Stopped in reverse: the mapper, then the bridge (while the monitor still
+        # watches), then the monitor.
+        "processes": [{"name": "monitor"}, {"name": "bridge"}, {"name": "mapper"}],
+        "monitor": {"log_interval_s": 0.5},
+        "bridge": {"port": free_port()},
+    }
+    config = tmp_path / "rig.yaml"
+    config.write_text(yaml.safe_dump(rig))
+    launch = subprocess.Popen(
+        [sys.executable, "-m", "teledemo.tools.cli", "launch", str(config)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+    )  # fmt: skip
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(launch.stdout), daemon=True)
+    reader.start()
+    host = re.escape(socket.gethostname())
+
+    def wait_for(pattern: str, since: int = 0, timeout: float = 30.0) -> tuple[int, re.Match]:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for i in range(since, len(lines)):
+                if m := re.search(pattern, lines[i]):
+                    return i, m
+            assert launch.poll() is None, "".join(lines[-20:])
+            time.sleep(0.1)
+        raise AssertionError(f"never saw {pattern!r}; last lines:\n{''.join(lines[-20:])}")
+
+    try:
+        at, _ = wait_for(rf"/monitor +\| mapper +{host} +alive")
+        wait_for(rf"/monitor +\| bridge +{host} +alive", at)
+        _, m = wait_for(r"^launch +\| mapper (?:starting|running) pid (\d+)")
+        os.kill(int(m.group(1)), signal.SIGKILL)
+        at, _ = wait_for(rf"WARNING process mapper on {host} died", at)
+        at, _ = wait_for(rf"INFO process mapper on {host} is back", at)
+        at, _ = wait_for(rf"/monitor +\| mapper +{host} +alive", at)
+        stop_at = len(lines)
+        os.killpg(launch.pid, signal.SIGINT)
+        assert launch.wait(timeout=60) == 0, "".join(lines[-30:])
+    finally:
+        if launch.poll() is None:
+            os.killpg(launch.pid, signal.SIGKILL)
+            launch.wait()
+    reader.join(timeout=10)  # the last lines
+    after = "".join(lines[stop_at:])
+    assert re.search(rf"INFO process mapper on {host} stopped", after), after
+    assert "died" not in after and "DIED" not in after, after
+
+
+def test_monitor_tells_a_stopped_agent_from_a_killed_one(zenoh_loopback, prefix):
+    import signal
+    import sys
+    import threading
+
+    common = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
+    monitor = subprocess.Popen(
+        process_cmd("monitor", *common, "--set", "monitor.log_interval_s=0.5"),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(monitor.stdout), daemon=True).start()
+
+    def wait_for(pattern: str, timeout: float = 30.0) -> None:
+        deadline = time.monotonic() + timeout
+        while not any(re.search(pattern, line) for line in lines):
+            assert time.monotonic() < deadline, f"never saw {pattern!r}:\n{''.join(lines[-12:])}"
+            time.sleep(0.1)
+
+    def agent(machine: str) -> subprocess.Popen:
+        return subprocess.Popen(
+            [sys.executable, "-m", "teledemo.tools.cli", "agent", "--machine", machine,
+             "--config", str(LAUNCH), *common],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+
+    stopped, killed = agent("mon_stopped"), agent("mon_killed")
+    try:
+        wait_for(r"^agent\s+mon_stopped\s+alive")
+        wait_for(r"^agent\s+mon_killed\s+alive")
+        stopped.send_signal(signal.SIGTERM)
+        assert stopped.wait(timeout=30) == 0
+        killed.kill()
+        killed.wait()
+        wait_for(r"process agent on mon_killed died")
+        wait_for(r"process agent on mon_stopped stopped")
+        wait_for(r"^agent\s+mon_stopped\s+stopped")
+        assert not any("agent on mon_stopped died" in line for line in lines), lines
+    finally:
+        for proc in (stopped, killed, monitor):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()

@@ -29,7 +29,7 @@ BENCHES = {
     "rig": Command(
         "teledemo.bench.rig",
         "the default rig: frame ratio, CPU, wait between episodes",
-        add_arguments="add_rig_arguments",
+        add_arguments="add_bench_rig_arguments",
         run="run_rig",
     ),
     "cameras": Command(

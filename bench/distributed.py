@@ -61,6 +61,7 @@ from teledemo.bench.common import (
     percentiles,
 )
 from teledemo.common.config import load_launch
+from teledemo.common.subcommands import add_rig_arguments
 from teledemo.tools.netns import NetnsError, NetnsPair
 
 SETUPS = ("one_host", "two_machines")
@@ -79,7 +80,7 @@ METRICS = {
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("config", nargs="?", default="launch.yaml", help="launch file to start from")
+    add_rig_arguments(p, positional=True)
     p.add_argument("--episodes", type=int, default=1, help="episodes per run (default 1)")
     p.add_argument(
         "--episode-s", type=float, default=20.0, help="length of each episode (default 20 s)"
@@ -89,7 +90,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="run both setups this many times, alternating, so that a busy spell of the "
         "machine hits both alike; samples are pooled (default 3)",
     )  # fmt: skip
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--data", help="keep the episodes and logs here (default: a temporary folder)")
 
 

@@ -21,20 +21,18 @@ import numpy as np
 
 from teledemo.bench import logger as bench_logger
 from teledemo.bench.common import BenchError
+from teledemo.common.subcommands import add_rig_arguments
 from teledemo.tools.export_lerobot import read_metadata
 
 CODECS = ("h264", "libsvtav1")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "config", nargs="?", default="launch.yaml", help="launch file (its zenoh: section)"
-    )
+    add_rig_arguments(p, positional=True)
     p.add_argument(
         "--episodes", type=int, default=3, help="episodes to record and export (default 3)"
     )
     p.add_argument("--episode-s", type=float, default=20.0, help="seconds each (default 20)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--data", help="where episodes and datasets go (default: a temporary folder)")
     p.add_argument("--no-baseline", action="store_true", help="skip LeRobot's recording path")
 

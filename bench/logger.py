@@ -31,6 +31,7 @@ import numpy as np
 from teledemo.bench.common import Progress
 from teledemo.common.config import load_launch
 from teledemo.common.node import open_bus
+from teledemo.common.subcommands import add_rig_arguments
 
 CAMERAS = ("front", "wrist", "top")
 FEED_HZ = 100.0
@@ -38,16 +39,13 @@ CAMERA_HZ = 30.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "config", nargs="?", default="launch.yaml", help="launch file (its zenoh: section)"
-    )
+    add_rig_arguments(p, positional=True)
     p.add_argument("--episodes", type=int, default=3, help="back-to-back episodes (default 3)")
     p.add_argument("--episode-s", type=float, default=10.0, help="seconds each (default 10)")
     p.add_argument(
         "--baseline-ticks", type=int, default=90,
         help="camera ticks the HDF5 baseline writes (default 90: 3 s; it is slow)",
     )  # fmt: skip
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--data", help="where episodes go (default: a temporary folder)")
 
 

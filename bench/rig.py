@@ -45,33 +45,31 @@ from teledemo.bench.common import MOTION_S, BenchError, Progress, command_latenc
 from teledemo.common.bus import SubMaster
 from teledemo.common.config import LaunchConfig, load_launch
 from teledemo.common.node import open_bus
+from teledemo.common.subcommands import add_rig_arguments
 from teledemo.schemas import EpisodeControl, EpisodeStatus, topics
 from teledemo.schemas.recorded import IMAGE_SCHEMA
 
 
-def add_rig_arguments(rig: argparse.ArgumentParser) -> None:
-    rig.add_argument("config", nargs="?", default="launch.yaml", help="launch file")
+def add_bench_rig_arguments(rig: argparse.ArgumentParser) -> None:
+    add_rig_arguments(rig, positional=True)
     rig.add_argument("--episodes", type=int, default=3, help="episodes to record (default 3)")
     rig.add_argument(
         "--episode-s", type=float, default=20.0, help="length of each episode (default 20 s)"
     )
-    rig.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     rig.add_argument("--data", help="where episodes go (default: a temporary folder)")
     rig.add_argument("--no-baseline", action="store_true", help="skip the HDF5 baseline")
 
 
 def add_cameras_arguments(cams: argparse.ArgumentParser) -> None:
-    cams.add_argument("config", nargs="?", default="launch.yaml", help="launch file")
+    add_rig_arguments(cams, positional=True)
     cams.add_argument("--cameras", default="front,wrist,top", help="MJCF cameras, one process each")
     cams.add_argument("--seconds", type=float, default=20.0)
-    cams.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
 
 
 def add_input_latency_arguments(lat: argparse.ArgumentParser) -> None:
-    lat.add_argument("config", nargs="?", default="launch.yaml", help="launch file")
+    add_rig_arguments(lat, positional=True)
     lat.add_argument("--events", type=int, default=2000, help="gamepad reports (default 2000)")
     lat.add_argument("--rate", type=float, default=100.0, help="reports a second (default 100)")
-    lat.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
 
 
 class Bystander:

@@ -21,6 +21,7 @@ from teledemo.common.config import ConfigError, LaunchConfig, build, load_launch
 from teledemo.common.deathsig import die_with_supervisor
 from teledemo.common.network import warn_if_open
 from teledemo.common.rate import Ratekeeper
+from teledemo.common.subcommands import add_rig_arguments
 from teledemo.schemas import Heartbeat, LogEntry, topics
 
 T = TypeVar("T")
@@ -156,14 +157,9 @@ def start(default_name: str, config_cls: type[T], argv: list[str] | None = None)
         if config_cls.__doc__
         else None,
     )
-    parser.add_argument(
-        "--config", default="launch.yaml", help="launch file (default: %(default)s)"
-    )
+    add_rig_arguments(parser)
     parser.add_argument(
         "--name", default=default_name, help="process name: its section in the file"
-    )
-    parser.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a setting"
     )
     args = parser.parse_args(argv)
     die_with_supervisor()

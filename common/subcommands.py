@@ -69,10 +69,13 @@ def add_commands(
     return sub
 
 
-def add_rig_arguments(parser: argparse.ArgumentParser) -> None:
-    """`--config` and `--set`, the same for every command that joins or reads a rig."""
+def add_rig_arguments(parser: argparse.ArgumentParser, positional: bool = False) -> None:
+    """The launch file and `--set`, the same for every command that joins or reads a rig.
+    `positional`: the file is the first argument (`teledemo launch FILE`), else `--config`."""
+    names = ["config"] if positional else ["--config"]
+    extra = {"nargs": "?"} if positional else {}
     parser.add_argument(
-        "--config", default="launch.yaml", help="the rig's launch file (default: %(default)s)"
+        *names, default="launch.yaml", help="the rig's launch file (default: %(default)s)", **extra
     )
     parser.add_argument(
         "--set",

@@ -79,3 +79,27 @@ def test_each_command_help_shows_its_description_and_arguments(name):
     assert "options:" in help_text and "-h, --help" in help_text
     description = help_text.split("\n\n")[1]  # after the usage block
     assert description.strip() and not description.startswith("options:")
+
+
+RIG_COMMANDS = [
+    ["launch", "{cfg}"],
+    ["agent", "--config", "{cfg}"],
+    ["monitor", "--config", "{cfg}"],
+    ["tune", "pos_scale=0.1", "--config", "{cfg}"],
+    ["bench", "rig", "{cfg}"],
+]
+
+
+@pytest.mark.parametrize("argv", RIG_COMMANDS, ids=lambda a: " ".join(a[:2]))
+def test_a_bad_launch_file_ends_every_rig_command_with_its_name_and_status_2(argv, tmp_path):
+    cfg = tmp_path / "broken.yaml"
+    cfg.write_text("rig: {name: x}\nprocesses: [{name: logger, restart: sometimes}]\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "teledemo.tools.cli", *(a.format(cfg=cfg) for a in argv)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.startswith(f"error: {cfg}: processes[0].restart: 'sometimes'"), proc.stderr
+    assert "Traceback" not in proc.stderr

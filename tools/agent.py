@@ -42,6 +42,7 @@ from teledemo.common.config import (
     process_module,
 )
 from teledemo.common.node import BusLogHandler, machine_name, open_bus
+from teledemo.common.subcommands import add_rig_arguments
 from teledemo.schemas import (
     AgentReply,
     Heartbeat,
@@ -346,14 +347,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=machine_name(),
         help="this machine's name, as launch.yaml's `machine:` keys name it (default: hostname)",
     )
-    parser.add_argument(
-        "--config",
-        default="launch.yaml",
-        help="launch file whose rig prefix and zenoh: section the agent uses (default: %(default)s)",
-    )
-    parser.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a setting"
-    )
+    add_rig_arguments(parser)  # the rig's prefix and network settings
     parser.add_argument(
         "--allow",
         metavar="FILE",
@@ -371,14 +365,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="agent %(levelname)s %(message)s")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)  # imported by the process check
-    try:
-        check_name(args.machine, "--machine")
-        launch = load_launch(args.config, args.set)
-        allow = load_allow_list(args.allow)
-        bus = open_bus(f"agent-{args.machine}", launch)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    check_name(args.machine, "--machine")
+    launch = load_launch(args.config, args.set)
+    allow = load_allow_list(args.allow)
+    bus = open_bus(f"agent-{args.machine}", launch)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())

@@ -47,7 +47,8 @@ from rich.text import Text
 from teledemo.common import node as node_lib
 from teledemo.common.bus import PubMaster
 from teledemo.common.codec import Message
-from teledemo.common.config import ConfigError, LaunchConfig
+from teledemo.common.config import LaunchConfig
+from teledemo.common.subcommands import add_rig_arguments
 from teledemo.processes import monitor
 from teledemo.processes.monitor import (
     MonitorConfig,
@@ -368,16 +369,7 @@ def _isatty(stream: object) -> bool:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--config", default="launch.yaml", help="launch file of the rig (default: %(default)s)"
-    )
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a setting by its dotted key, as for `teledemo launch` (repeatable)",
-    )
+    add_rig_arguments(parser)
     parser.add_argument(
         "--task", default="", help="task of the episodes started with `s` (default: rig.task)"
     )
@@ -396,11 +388,7 @@ def run(args: argparse.Namespace) -> int:
         """The rig's monitor section (thresholds, intervals), if launch.yaml has a monitor."""
         return next((p.name for p in launch.processes if p.module == "monitor"), "monitor")
 
-    try:
-        node, cfg = node_lib.open_node(NAME, MonitorConfig, args.config, args.set, monitor_section)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    node, cfg = node_lib.open_node(NAME, MonitorConfig, args.config, args.set, monitor_section)
     with node:
         if _isatty(sys.stdout):
             with Dashboard(node, cfg, args.answer_timeout, task=args.task) as dash:

@@ -40,6 +40,7 @@ from teledemo.common.config import (
     process_configs,
 )
 from teledemo.common.node import machine_name, open_bus
+from teledemo.common.subcommands import add_rig_arguments
 from teledemo.schemas import (
     AgentReply,
     EpisodeStatus,
@@ -345,14 +346,7 @@ def new_launch_id(machine: str) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("config", nargs="?", default="launch.yaml", help="launch file")
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override any setting by its dotted key, e.g. input.device=scripted (repeatable)",
-    )
+    add_rig_arguments(parser, positional=True)
     parser.add_argument("--data", help="folder for episodes (overrides data_dir)")
     parser.add_argument(
         "--episodes",
@@ -421,10 +415,9 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         bus = open_bus("launch", launch)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except ConfigError:
         shutil.rmtree(run_dir, ignore_errors=True)
-        return 2
+        raise
     launcher = Launcher(
         launch, resolved, bus, args.machine, launch_id=launch_id, episodes_logger=logger
     )

@@ -128,15 +128,7 @@ class Agent:
         self._publish_state(child, note)
 
     def _publish_state(self, child: Child, note: str) -> None:
-        msg = ProcessStatus(
-            machine=self.machine,
-            process=child.spec.name,
-            state=child.state,
-            pid=child.pid,
-            returncode=child.returncode,
-            restarts=child.restarts,
-            message=note,
-        )
+        msg = child.status(self.machine, note)
         with self._pub_lock:
             self.pm.send(self.status_topic, msg)
 

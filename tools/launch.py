@@ -147,15 +147,7 @@ class Launcher:
         self.say(f"{self.machine}/{child.spec.name}", line)
 
     def _on_local_state(self, child: Child, note: str) -> None:
-        msg = ProcessStatus(
-            machine=self.machine,
-            process=child.spec.name,
-            state=child.state,
-            pid=child.pid,
-            returncode=child.returncode,
-            restarts=child.restarts,
-            message=note,
-        )
+        msg = child.status(self.machine, note)
         with self._pub_lock:
             self.pm.send(self.status_topic, msg)
         self._state_changed(child.spec, child.state, note)

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from teledemo.common.bus import Bus, Liveliness
 from teledemo.common.config import ProcessSpec
-from teledemo.schemas import topics
+from teledemo.schemas import ProcessStatus, topics
 
 BACKOFF_MAX_S = 30.0
 HEALTHY_AFTER_S = 10.0  # a process that ran this long starts its backoff afresh
@@ -50,6 +50,18 @@ class Child:
     @property
     def pid(self) -> int:
         return self.proc.pid if self.proc else 0
+
+    def status(self, machine: str, note: str) -> ProcessStatus:
+        """This process's state as the launcher and the agents publish it."""
+        return ProcessStatus(
+            machine=machine,
+            process=self.spec.name,
+            state=self.state,
+            pid=self.pid,
+            returncode=self.returncode,
+            restarts=self.restarts,
+            message=note,
+        )
 
 
 Hook = Callable[[Child, str], None]

@@ -2,7 +2,8 @@
 
 Two "machines" are two Linux network namespaces on one machine, joined by a veth pair
 (tools/netns.py; needs root and iproute2), with Zenoh's default config (peer mode,
-multicast scouting) and no other route. A small real rig (logger, sim_robot,
+multicast scouting: `network: lan`, `allow_unauthenticated: true`, as no one else is on
+the bench's own veth) and no other route. A small real rig (logger, sim_robot,
 camera_front at 640x480 JPEG 30 Hz, mapper, the scripted operator; no monitor, no
 Foxglove bridge, no wrist camera) records --episodes episodes in each setup, the setups
 alternating --rounds times in the same command:
@@ -60,6 +61,7 @@ from teledemo.bench.common import (
     percentiles,
 )
 from teledemo.common.config import load_launch
+from teledemo.common.subcommands import add_rig_arguments
 from teledemo.tools.netns import NetnsError, NetnsPair
 
 SETUPS = ("one_host", "two_machines")
@@ -78,7 +80,7 @@ METRICS = {
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("config", nargs="?", default="launch.yaml", help="launch file to start from")
+    add_rig_arguments(p, positional=True)
     p.add_argument("--episodes", type=int, default=1, help="episodes per run (default 1)")
     p.add_argument(
         "--episode-s", type=float, default=20.0, help="length of each episode (default 20 s)"
@@ -88,7 +90,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="run both setups this many times, alternating, so that a busy spell of the "
         "machine hits both alike; samples are pooled (default 3)",
     )  # fmt: skip
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--data", help="keep the episodes and logs here (default: a temporary folder)")
 
 
@@ -97,6 +98,7 @@ def launch_file(config: str, sets: list[str], episodes: int, hold_s: float, spli
     bridge, the scripted operator; sim_robot and camera_front on machine b when split."""
     launch = load_launch(config, sets)  # checks the file and applies --set
     data = launch.raw
+    data.update(network="lan", allow_unauthenticated=True)
     dropped = ("camera_wrist", "monitor", "bridge")
     keep = [p for p in data["processes"] if p["name"] not in dropped]
     for p in keep:

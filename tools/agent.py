@@ -1,8 +1,9 @@
 """teledemo agent: runs, on this machine, the processes that a `teledemo launch` on any
 machine of the rig asks for, over the Zenoh network the rig already uses.
 
-Start one on every machine (`teledemo agent --machine robot-pc`) with the same `zenoh:`
-section and rig prefix as launch.yaml; processes there name it with `machine: robot-pc`.
+Start one on every machine (`teledemo agent --machine robot-pc`) with the rig prefix of
+launch.yaml and that machine's `network:` and `zenoh:` keys (a rig across machines is
+`network: lan`); processes there name it with `machine: robot-pc`.
 The agent announces itself with a liveliness token (alive/<machine>/agent), restarts its
 processes by their policy on its own (a network cut does not stop them), streams their
 output and states back, and stops them when asked, or when their launcher has been gone
@@ -32,6 +33,7 @@ import zenoh
 from teledemo.common.bus import Liveliness, PubMaster
 from teledemo.common.codec import CodecError, decode, encode
 from teledemo.common.config import (
+    NETWORK_KEYS,
     ConfigError,
     ProcessSpec,
     check_name,
@@ -40,6 +42,7 @@ from teledemo.common.config import (
     process_module,
 )
 from teledemo.common.node import BusLogHandler, machine_name, open_bus
+from teledemo.common.subcommands import add_rig_arguments
 from teledemo.schemas import (
     AgentReply,
     Heartbeat,
@@ -85,14 +88,14 @@ class Agent:
         machine: str,
         allow: list[list[str]],
         orphan_grace_s: float,
-        zenoh_section: dict | None = None,
+        network: dict | None = None,
     ):
         self.bus = bus
         self.machine = machine
         self.allow = allow
-        # Its processes join the rig as the agent did: the launcher's `zenoh:` holds the
-        # endpoints, credentials and certificate paths of the launcher's machine.
-        self.zenoh_section = zenoh_section
+        # Its processes join the rig as the agent did: the launcher's network keys hold
+        # the endpoints, credentials and certificate paths of the launcher's machine.
+        self.network = network
         self.orphan_grace_s = orphan_grace_s
         self.run_dir = Path(tempfile.mkdtemp(prefix=f"teledemo-agent-{machine}-"))
         self._pub_lock = threading.Lock()
@@ -125,15 +128,7 @@ class Agent:
         self._publish_state(child, note)
 
     def _publish_state(self, child: Child, note: str) -> None:
-        msg = ProcessStatus(
-            machine=self.machine,
-            process=child.spec.name,
-            state=child.state,
-            pid=child.pid,
-            returncode=child.returncode,
-            restarts=child.restarts,
-            message=note,
-        )
+        msg = child.status(self.machine, note)
         with self._pub_lock:
             self.pm.send(self.status_topic, msg)
 
@@ -193,8 +188,8 @@ class Agent:
             data = yaml.safe_load(req.config_yaml) if req.config_yaml else None
             if not req.command:
                 data = data if isinstance(data, dict) else {}
-                if self.zenoh_section is not None:
-                    data["zenoh"] = self.zenoh_section
+                if self.network is not None:
+                    data.update(self.network)
                 launch_from_dict(data, "the launch request")
                 config_yaml = yaml.safe_dump(data, sort_keys=False)
             else:
@@ -344,14 +339,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=machine_name(),
         help="this machine's name, as launch.yaml's `machine:` keys name it (default: hostname)",
     )
-    parser.add_argument(
-        "--config",
-        default="launch.yaml",
-        help="launch file whose rig prefix and zenoh: section the agent uses (default: %(default)s)",
-    )
-    parser.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a setting"
-    )
+    add_rig_arguments(parser)  # the rig's prefix and network settings
     parser.add_argument(
         "--allow",
         metavar="FILE",
@@ -369,14 +357,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="agent %(levelname)s %(message)s")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)  # imported by the process check
-    try:
-        check_name(args.machine, "--machine")
-        launch = load_launch(args.config, args.set)
-        allow = load_allow_list(args.allow)
-        bus = open_bus(f"agent-{args.machine}", launch)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    check_name(args.machine, "--machine")
+    launch = load_launch(args.config, args.set)
+    allow = load_allow_list(args.allow)
+    bus = open_bus(f"agent-{args.machine}", launch)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -389,7 +373,8 @@ def run(args: argparse.Namespace) -> int:
         bus.close()
         return 2
     logging.getLogger().addHandler(BusLogHandler(bus, bus.process))  # refusals reach the rig
-    agent = Agent(bus, args.machine, allow, args.orphan_grace, launch.zenoh)
+    network = {k: launch.raw[k] for k in NETWORK_KEYS if k in launch.raw}
+    agent = Agent(bus, args.machine, allow, args.orphan_grace, network)
     print(
         f"agent: machine {args.machine} ready on rig {launch.rig.prefix} "
         f"({len(allow)} allowed command(s))",

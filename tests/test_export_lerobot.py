@@ -39,12 +39,18 @@ def cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
     )  # fmt: skip
 
 
-def kill_wrist_camera_in_second_episode(prefix: str, data: Path, stop: threading.Event) -> None:
+def kill_wrist_camera_in_second_episode(
+    prefix: str, data: Path, stop: threading.Event, killed: list[int]
+) -> None:
     """SIGKILL the wrist camera once episode 1 has been recording 2 s: the supervisor
     restarts it, and until then that camera captures nothing (a real gap). A SIGSTOP
-    would not do: a sim camera renders the states it missed once it runs again."""
+    would not do: a sim camera renders the states it missed once it runs again.
+    The pids killed go into `killed`, for the main thread to check (an assert here, in a
+    thread, would only be a warning)."""
     while not stop.is_set() and not (data / "episode_000001.mcap.part").exists():
         time.sleep(0.05)
+    if stop.is_set():
+        return
     time.sleep(2.0)
     # The supervisor's command line names the prefix; its children only their --name.
     sup = subprocess.run(["pgrep", "-f", f"cli launch .*{prefix}"], capture_output=True, text=True)
@@ -53,9 +59,9 @@ def kill_wrist_camera_in_second_episode(prefix: str, data: Path, stop: threading
         out = subprocess.run(["pgrep", "-P", parent, "-f", "name camera_wrist$"],
                              capture_output=True, text=True)  # fmt: skip
         pids += [int(p) for p in out.stdout.split()]
-    assert pids, "no wrist camera process to kill"
     for pid in pids:
         os.kill(pid, signal.SIGKILL)
+        killed.append(pid)
 
 
 @pytest.fixture(scope="module")
@@ -65,8 +71,9 @@ def recorded(tmp_path_factory):
     section = next(gen)
     prefix = f"teledemo/test/export_{free_port()}"
     stop = threading.Event()
+    killed: list[int] = []
     freezer = threading.Thread(
-        target=kill_wrist_camera_in_second_episode, args=(prefix, data, stop)
+        target=kill_wrist_camera_in_second_episode, args=(prefix, data, stop, killed)
     )
     freezer.start()
     try:
@@ -77,6 +84,7 @@ def recorded(tmp_path_factory):
         freezer.join()
         next(gen, None)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
+    assert killed, "no wrist camera process was killed in episode 1"
     files = sorted(data.glob("episode_*.mcap"))
     assert len(files) == 3
     out = cli("episode", "label", str(files[0]), "--failure")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import random
 import resource
 import signal
@@ -54,7 +55,16 @@ def recover_cmd(*args: str) -> subprocess.CompletedProcess:
     )  # fmt: skip
 
 
+def kill_time_rng() -> random.Random:
+    """The random source of the kill moment, seeded and said, so a failure can be re-run
+    with the same moment: TELEDEMO_CRASH_SEED=<seed> pytest ..."""
+    seed = int(os.environ.get("TELEDEMO_CRASH_SEED") or random.SystemRandom().randrange(2**32))
+    print(f"kill moment seed: TELEDEMO_CRASH_SEED={seed}")
+    return random.Random(seed)
+
+
 def test_sigkill_mid_episode_is_recovered(tmp_path, zenoh_loopback, prefix):
+    rng = kill_time_rng()
     proc, bus, pm, sm = start_logger(tmp_path, zenoh_loopback, prefix)
     earlier = [record_episode(pm, sm, 1.0)[0] for _ in range(2)]
     digests = {
@@ -63,7 +73,8 @@ def test_sigkill_mid_episode_is_recovered(tmp_path, zenoh_loopback, prefix):
     }
     pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
     _, rec = wait_status(sm, "recording")
-    kill_after = random.uniform(2.0, 4.0)
+    kill_after = rng.uniform(2.0, 4.0)
+    print(f"killing the logger {kill_after:.3f} s into the episode")
     sent: list[int] = []
     t0 = time.monotonic()
     while time.monotonic() - t0 < kill_after:

@@ -261,7 +261,15 @@ def test_publisher_does_not_block_on_a_hung_subscriber(zenoh_loopback, prefix):
         camera="front", width=640, height=480, jpeg=os.urandom(900_000), intrinsics=np.ones(4)
     )
     try:
-        time.sleep(3.0)  # the monitor is up and subscribed to everything
+        # A put with no matching subscriber has nothing to block on: first see the monitor
+        # subscribed to what we send (Zenoh's own matching status for this publisher).
+        pub = pm.declare("camera/front")
+        deadline = time.monotonic() + 30
+        while not pub.matching_status.matching:
+            assert time.monotonic() < deadline and sub.poll() is None, (
+                "the monitor never subscribed"
+            )
+            time.sleep(0.05)
         sub.send_signal(signal.SIGSTOP)
         t0 = time.monotonic()
         worst = 0.0

@@ -254,7 +254,10 @@ def test_client_mode_through_our_own_router(tmp_path):
 def test_without_the_credentials_a_peer_cannot_publish(tmp_path):
     """Zenoh usrpwd auth through `teledemo router --users`: the rig's processes carry the
     credentials in their `zenoh:` section; a session without them, or with a wrong
-    password, is refused and cannot publish a robot command."""
+    password, is refused. A peer with a wrong password still gets a session (peers keep
+    trying to connect): it publishes valid robot commands, and none reaches the rig or the
+    recording, while the same commands from an authenticated session do."""
+    import json
     import sys
 
     import zenoh
@@ -283,26 +286,53 @@ def test_without_the_credentials_a_peer_cannot_publish(tmp_path):
             section["transport"] = {"auth": {"usrpwd": {"user": user, "password": password}}}
         return section
 
+    prefix = "teledemo/test/auth"
     try:
         assert "router: listening on" in router.stdout.readline()
         data = tmp_path / "data"
         data.mkdir()
-        proc, bus, pm, sm = start_logger(data, client("rig", "s3cret"), "teledemo/test/auth")
+        proc, bus, pm, sm = start_logger(data, client("rig", "s3cret"), prefix)
         commands = SubMaster(bus, [], queued=[topics.ROBOT_COMMAND])
         for section in (client(None), client("rig", "wrong"), client("intruder", "s3cret")):
             with pytest.raises(zenoh.ZError):
                 zenoh.open(zenoh_config(section))
         good = zenoh.open(zenoh_config(client("rig", "s3cret")))  # the control: it works
         time.sleep(0.5)
-        good.put(f"teledemo/test/auth/{topics.ROBOT_COMMAND}", b"not even msgpack")
+        good.put(f"{prefix}/{topics.ROBOT_COMMAND}", b"not even msgpack")
         deadline = time.monotonic() + 5
         while not commands.stats[topics.ROBOT_COMMAND].invalid and time.monotonic() < deadline:
             commands.update(timeout=0.1)
         assert commands.stats[topics.ROBOT_COMMAND].invalid == 1  # it arrived (and was refused)
         good.close()
+
+        intruder = Bus("intruder", prefix, {**client("rig", "wrong"), "mode": "peer"})
+        operator = Bus("operator", prefix, client("rig", "s3cret"))
         pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
-        wait_status(sm, "recording")  # the authenticated rig works through the same router
-        assert not [m for m in commands.drain() if isinstance(m[2], RobotCommand)]
+        _, rec = wait_status(sm, "recording")  # the authenticated rig works through the router
+        commands.drain()
+        heard: list[RobotCommand] = []
+        deadline = time.monotonic() + 15
+        # Both publish the same valid command, interleaved, until the operator's have
+        # arrived: the intruder's, sent alongside, would have arrived with them.
+        intruder_pm, operator_pm = PubMaster(intruder), PubMaster(operator)
+        while sum(c.src == "operator" for c in heard) < 20:
+            assert time.monotonic() < deadline, f"the operator's commands did not arrive: {heard}"
+            for sender in (intruder_pm, operator_pm):
+                sender.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_delta", gripper=0.5))
+            commands.update(timeout=0.05)
+            heard += [m for _t, _r, m in commands.drain() if isinstance(m, RobotCommand)]
+        assert {c.src for c in heard} == {"operator"}
+        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop"))
+        _, saved = wait_status(sm, "saved", index=rec.episode_index)
+        with open(saved.path, "rb") as f:
+            recorded = [
+                json.loads(m.data)["src"]
+                for _s, c, m in make_reader(f).iter_messages()
+                if c.topic == "/robot/command"
+            ]
+        assert recorded.count("operator") >= 20 and set(recorded) == {"operator"}
+        operator.close()
+        intruder.close()
         commands.close()
         stop_logger(proc, bus, data)
     finally:

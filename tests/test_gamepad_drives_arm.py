@@ -9,7 +9,7 @@ from collections.abc import Callable
 import numpy as np
 
 from teledemo.common.bus import Bus, SubMaster
-from teledemo.schemas import RobotState, topics
+from teledemo.schemas import InputState, RobotState, topics
 
 from .conftest import process_cmd, zenoh_override
 from .evdev_fifo import EventFifo
@@ -50,6 +50,24 @@ def settled(sm: SubMaster, timeout: float = 10.0) -> RobotState:
         assert time.monotonic() < deadline, f"the arm still moves after {timeout} s"
 
 
+def applied(
+    sm: SubMaster, inputs: SubMaster, shows: Callable[[InputState], bool], timeout: float = 10.0
+) -> RobotState:
+    """The first robot state that applied a command made from an input state for which
+    shows(input) holds: input -> mapper -> robot is live and has that input. A window that
+    watches for nothing to happen starts from here, not from a guess."""
+    deadline = time.monotonic() + timeout
+    stamp = None
+    while stamp is None:
+        assert time.monotonic() < deadline, f"the input never showed it in {timeout} s"
+        inputs.update(timeout=0.02)
+        stamp = next(
+            (m.stamp_ns for _t, _r, m in inputs.drain() if isinstance(m, InputState) and shows(m)),
+            None,
+        )
+    return until(sm, lambda s: s.command_input_stamp_ns >= stamp, timeout)
+
+
 def test_left_stick_moves_the_arm_and_releasing_deadman_stops_it(tmp_path, zenoh_loopback, prefix):
     fifo = EventFifo(tmp_path / "event0")
     common = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
@@ -61,6 +79,7 @@ def test_left_stick_moves_the_arm_and_releasing_deadman_stops_it(tmp_path, zenoh
     ]  # fmt: skip
     bus = Bus("test", prefix, zenoh_loopback)
     sm = SubMaster(bus, [topics.ROBOT_STATE])
+    inputs = SubMaster(bus, [], queued=["input/gamepad"])
     try:
         deadline = time.monotonic() + 30
         while sm[topics.ROBOT_STATE] is None:
@@ -69,12 +88,14 @@ def test_left_stick_moves_the_arm_and_releasing_deadman_stops_it(tmp_path, zenoh
         start = settled(sm).ee_pos  # the arm settles on its servos after start-up
         fifo.plug()
         fifo.abs(Y=-32768)  # left stick up, dead-man not held: nothing moves
+        applied(sm, inputs, lambda s: s.axes["ly"] == 1.0 and not s.buttons["lb"])
         still = latest(sm, 0.6).ee_pos
         assert np.linalg.norm(still - start) < 0.003
         fifo.key("TL", True)  # hold LB: the arm moves forward (+x)
         moved = until(sm, lambda s: s.ee_pos[0] - still[0] > 0.05).ee_pos
         assert abs(moved[1] - still[1]) < 0.02 and abs(moved[2] - still[2]) < 0.02
         fifo.key("TL", False)  # release: the target stops at once, stick still pushed
+        applied(sm, inputs, lambda s: s.axes["ly"] == 1.0 and not s.buttons["lb"])
         stopped = settled(sm)
         # it stops within a few control ticks (8 mm each at full stick) and stays stopped;
         # loose, for the state -> test -> input -> mapper -> robot trip on a loaded machine

@@ -54,13 +54,18 @@ def test_live_scale_change_and_input_stamps(zenoh_loopback, prefix):
         assert "pos_scale=0.1" in tune.stdout
         cmd = command_for(InputState(device="keyboard", axes={"x": 1.0}))
         assert cmd.ee_delta[0] == pytest.approx(0.1 / 30)
-        # One press is one event however many states repeat it.
+        # One press is one event however many states repeat it. Then another button's
+        # press: its event, on the same topic from the same publisher, comes after any
+        # the repeats made, so once it is here nothing from them is still on the way.
         for _ in range(5):
             command_for(InputState(device="keyboard", buttons={"episode_toggle": True}))
-        time.sleep(0.3)
-        sm.update()
-        controls += [m for _t, _r, m in sm.drain() if isinstance(m, EpisodeControl)]
-        assert [e.action for e in controls] == ["start"]
+        command_for(InputState(device="keyboard", buttons={"episode_discard": True}))
+        deadline = time.monotonic() + 10
+        while "discard" not in [e.action for e in controls]:
+            assert time.monotonic() < deadline, f"no discard event: {controls}"
+            sm.update(timeout=0.05)
+            controls += [m for _t, _r, m in sm.drain() if isinstance(m, EpisodeControl)]
+        assert [e.action for e in controls] == ["start", "discard"]
     finally:
         mapper.terminate()
         _, err = mapper.communicate(timeout=20)

@@ -155,3 +155,21 @@ def test_command_carries_the_input_stamp():
 def test_bad_event_action_is_a_config_error():
     with pytest.raises(ConfigError, match="events.gamepad.a: unknown action 'begin'"):
         build(MapperConfig, {"events": {"gamepad": {"a": "begin"}}}, "launch.yaml: mapper")
+
+
+def test_bindings_from_the_config_remap_axes_and_flip_signs():
+    """mapper.bindings as written in launch.yaml: per device, command axis -> device axis,
+    a leading '-' flips the sign, and the device's defaults are replaced, not merged."""
+    cfg = build(
+        MapperConfig,
+        {"smoothing": "none", "pos_scale": 0.3, "rate_hz": 30,
+         "bindings": {"gamepad": {"x": "-ry", "z": "lx"}, "keyboard": {"y": "-x"}}},
+        "launch.yaml: mapper",
+    )  # fmt: skip
+    m = Mapper(cfg)
+    x, y, z, *_rot = m.command(pad({"ry": 1.0, "lx": -0.5, "ly": 1.0}, lb=True)).ee_delta
+    assert x == pytest.approx(-0.3 / 30)  # -ry: flipped
+    assert z == pytest.approx(-0.5 * 0.3 / 30)  # lx, as it is
+    assert y == 0.0  # ly drove x by default: the defaults are gone
+    x, y, *_ = Mapper(cfg).command(keyboard({"x": 1.0})).ee_delta
+    assert x == 0.0 and y == pytest.approx(-0.3 / 30)

@@ -174,8 +174,24 @@ def test_foxglove_3d_channels_follow_the_robot(recorded):
         children = {t.child_frame_id: t for t in tf[-1].transforms}
         assert {"hand", "cube", "bin"} <= set(children)
         assert all(t.parent_frame_id == "world" for t in tf[-1].transforms)
-        lifted = [t.transforms[0] for t in tf]  # the frames move as the arm does
-        assert len({round(t.translation.z, 4) for t in tf for t in t.transforms}) > 10, lifted[:1]
+        # The frames move as the arm does: the hand's frame, message by message, keeps the
+        # ee site's fixed 0.09 m from the robot state of the same stamp, and so travels
+        # as far as the end effector (a frozen /tf keeps the first pose and fails both).
+        by_stamp = {m.publish_time: body for m, body in ep["topics"]["/robot/state"]}
+        hand_z, offsets = [], []
+        for message, frames in ep["topics"]["/tf"]:
+            hand = next(t for t in frames.transforms if t.child_frame_id == "hand")
+            stamp = hand.timestamp.seconds * 10**9 + hand.timestamp.nanos
+            assert stamp == message.publish_time
+            if stamp in by_stamp:
+                p = hand.translation
+                offsets.append(
+                    np.linalg.norm([p.x, p.y, p.z] - np.array(by_stamp[stamp]["ee_pos"]))
+                )
+                hand_z.append(p.z)
+        assert len(offsets) >= 0.95 * len(tf)
+        assert np.allclose(offsets, 0.09, atol=1e-3), (min(offsets), max(offsets))
+        assert max(hand_z) - min(hand_z) > 0.1
         logs = [body for _, body in ep["topics"]["/log"]]
         assert any("recording episode" in log.message and log.name == "logger" for log in logs)
 

@@ -124,6 +124,32 @@ def test_lifecycle_late_frames_and_indices(logger):
     assert meta["task"] == "t1" and meta["success"] == "false" and meta["index"] == "5"
 
 
+def test_the_scene_pre_labels_what_the_operator_did_not(logger):
+    """The driver's robot/status says whether the task succeeded: an episode stopped
+    without a label takes it (success_source: scene); the operator's own label wins."""
+    from teledemo.schemas import RobotStatus
+
+    pm, sm, _data = logger
+
+    def episode(task_success: bool | None, **stop) -> dict[str, str]:
+        # One publisher: the status arrives before the start, the start before the stop.
+        pm.send(topics.ROBOT_STATUS, RobotStatus(robot_type="arm", scene_seed=7,
+                                                 task_success=task_success))  # fmt: skip
+        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
+        _, rec = wait_status(sm, "recording")
+        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop", **stop))
+        _, saved = wait_status(sm, "saved", index=rec.episode_index)
+        with open(saved.path, "rb") as f:
+            return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}["episode"]
+
+    meta = episode(True)
+    assert (meta["success"], meta["success_source"], meta["scene_seed"]) == ("true", "scene", "7")
+    meta = episode(True, success=False)
+    assert (meta["success"], meta["success_source"]) == ("false", "operator")
+    meta = episode(None)
+    assert meta["success_source"] == "none" and meta["success"] not in ("true", "false")
+
+
 def test_errors_are_answered(logger):
     pm, sm, _data = logger
     pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop"))
@@ -292,49 +318,50 @@ def test_without_the_credentials_a_peer_cannot_publish(tmp_path):
         data = tmp_path / "data"
         data.mkdir()
         proc, bus, pm, sm = start_logger(data, client("rig", "s3cret"), prefix)
-        commands = SubMaster(bus, [], queued=[topics.ROBOT_COMMAND])
-        for section in (client(None), client("rig", "wrong"), client("intruder", "s3cret")):
-            with pytest.raises(zenoh.ZError):
-                zenoh.open(zenoh_config(section))
-        good = zenoh.open(zenoh_config(client("rig", "s3cret")))  # the control: it works
-        time.sleep(0.5)
-        good.put(f"{prefix}/{topics.ROBOT_COMMAND}", b"not even msgpack")
-        deadline = time.monotonic() + 5
-        while not commands.stats[topics.ROBOT_COMMAND].invalid and time.monotonic() < deadline:
-            commands.update(timeout=0.1)
-        assert commands.stats[topics.ROBOT_COMMAND].invalid == 1  # it arrived (and was refused)
-        good.close()
+        try:
+            commands = SubMaster(bus, [], queued=[topics.ROBOT_COMMAND])
+            for section in (client(None), client("rig", "wrong"), client("intruder", "s3cret")):
+                with pytest.raises(zenoh.ZError):
+                    zenoh.open(zenoh_config(section))
+            good = zenoh.open(zenoh_config(client("rig", "s3cret")))  # the control: it works
+            time.sleep(0.5)
+            good.put(f"{prefix}/{topics.ROBOT_COMMAND}", b"not even msgpack")
+            deadline = time.monotonic() + 5
+            while not commands.stats[topics.ROBOT_COMMAND].invalid and time.monotonic() < deadline:
+                commands.update(timeout=0.1)
+            assert commands.stats[topics.ROBOT_COMMAND].invalid == 1  # it arrived (and was refused)
+            good.close()
 
-        intruder = Bus("intruder", prefix, {**client("rig", "wrong"), "mode": "peer"})
-        operator = Bus("operator", prefix, client("rig", "s3cret"))
-        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
-        _, rec = wait_status(sm, "recording")  # the authenticated rig works through the router
-        commands.drain()
-        heard: list[RobotCommand] = []
-        deadline = time.monotonic() + 15
-        # Both publish the same valid command, interleaved, until the operator's have
-        # arrived: the intruder's, sent alongside, would have arrived with them.
-        intruder_pm, operator_pm = PubMaster(intruder), PubMaster(operator)
-        while sum(c.src == "operator" for c in heard) < 20:
-            assert time.monotonic() < deadline, f"the operator's commands did not arrive: {heard}"
-            for sender in (intruder_pm, operator_pm):
-                sender.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_delta", gripper=0.5))
-            commands.update(timeout=0.05)
-            heard += [m for _t, _r, m in commands.drain() if isinstance(m, RobotCommand)]
-        assert {c.src for c in heard} == {"operator"}
-        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop"))
-        _, saved = wait_status(sm, "saved", index=rec.episode_index)
-        with open(saved.path, "rb") as f:
-            recorded = [
-                json.loads(m.data)["src"]
-                for _s, c, m in make_reader(f).iter_messages()
-                if c.topic == "/robot/command"
-            ]
-        assert recorded.count("operator") >= 20 and set(recorded) == {"operator"}
-        operator.close()
-        intruder.close()
-        commands.close()
-        stop_logger(proc, bus, data)
+            intruder = Bus("intruder", prefix, {**client("rig", "wrong"), "mode": "peer"})
+            operator = Bus("operator", prefix, client("rig", "s3cret"))
+            pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
+            _, rec = wait_status(sm, "recording")  # the authenticated rig works through the router
+            commands.drain()
+            heard: list[RobotCommand] = []
+            deadline = time.monotonic() + 15
+            # Both publish the same valid command, interleaved, until the operator's have
+            # arrived: the intruder's, sent alongside, would have arrived with them.
+            intruder_pm, operator_pm = PubMaster(intruder), PubMaster(operator)
+            while sum(c.src == "operator" for c in heard) < 20:
+                assert time.monotonic() < deadline, (
+                    f"the operator's commands did not arrive: {heard}"
+                )
+                for sender in (intruder_pm, operator_pm):
+                    sender.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_delta", gripper=0.5))
+                commands.update(timeout=0.05)
+                heard += [m for _t, _r, m in commands.drain() if isinstance(m, RobotCommand)]
+            assert {c.src for c in heard} == {"operator"}
+            pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop"))
+            _, saved = wait_status(sm, "saved", index=rec.episode_index)
+            with open(saved.path, "rb") as f:
+                recorded = [
+                    json.loads(m.data)["src"]
+                    for _s, c, m in make_reader(f).iter_messages()
+                    if c.topic == "/robot/command"
+                ]
+            assert recorded.count("operator") >= 20 and set(recorded) == {"operator"}
+        finally:
+            stop_logger(proc, bus, data)  # closes the tester bus and its subscribers
     finally:
         router.terminate()
         router.wait(timeout=20)

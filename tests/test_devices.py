@@ -192,3 +192,22 @@ def test_terminal_backend_through_a_pty(zenoh_loopback, prefix):
         dev.stop()
         os.close(master)
         os.close(slave)
+
+
+def test_spacemouse_absolute_axes(fifo, zenoh_loopback, prefix):
+    """Newer spacemice report ABS_X..ABS_RZ: the same axes, signs and scale as REL, but an
+    absolute value stands until the device reports another; silence is not a release."""
+    dev = InputProcess("spacemouse", zenoh_loopback, prefix, f"input.spacemouse.path={fifo.path}")
+    try:
+        fifo.plug()
+        pushed = fifo.abs(Y=-350, RX=175)  # push forward, tilt half
+        s = dev.wait_for(lambda s: s.axes["x"] == 1.0)
+        assert s.axes["pitch"] == pytest.approx(-(0.5 - 0.05) / 0.95, abs=0.02)
+        assert s.axes["y"] == s.axes["z"] == 0.0
+        # A state published well after stale_s (0.1 s) with no report since: still pushed.
+        held = dev.wait_for(lambda s: s.stamp_ns > pushed + 500_000_000)
+        assert held.axes["x"] == 1.0 and held.axes["pitch"] == s.axes["pitch"]
+        fifo.abs(Y=0, RX=0)  # let go: the device reports the centre
+        dev.wait_for(lambda s: s.axes["x"] == 0.0 and s.axes["pitch"] == 0.0)
+    finally:
+        dev.stop()

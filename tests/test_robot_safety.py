@@ -6,6 +6,7 @@ import subprocess
 import time
 
 import numpy as np
+import pytest
 
 from teledemo.common.bus import Bus, PubMaster, SubMaster
 from teledemo.common.rate import Ratekeeper
@@ -169,3 +170,97 @@ def test_episode_reset_command_and_estop_refusal(zenoh_loopback, prefix):
     finally:
         err = rig.close()
     assert "reset refused: the e-stop is engaged" in err
+
+
+def test_a_restarted_driver_starts_with_its_estop_cleared(zenoh_loopback, prefix):
+    """The e-stop is held in the driver process: a driver killed while engaged and started
+    again comes up cleared and moves, whatever the e-stop topic last carried."""
+    rig = Rig(zenoh_loopback, prefix)
+    try:
+        rig.pm.send(topics.ROBOT_ESTOP, EStop(engaged=True, reason="test"))
+        deadline = time.monotonic() + 10
+        while not rig.status.estop:
+            assert time.monotonic() < deadline, "the e-stop was never engaged"
+            rig.wait(0.05)
+        rig.proc.kill()
+        rig.proc.wait(timeout=10)
+    finally:
+        rig.close()
+    again = Rig(zenoh_loopback, prefix)
+    try:
+        assert again.status.estop is False  # its first status
+        start = again.ee
+        again.drive(UP, 0.8)
+        assert again.ee[2] - start[2] > 0.05
+        assert again.status.estop is False and not again.status.limit_hits.get("estop")
+    finally:
+        again.close()
+
+
+def test_status_real_time_factor_and_jitter_match_the_published_states(zenoh_loopback, prefix):
+    """robot/status's real-time factor and p99 loop jitter, checked against what the
+    driver's own sim/state and robot/state stamps show, before and after the test stalls
+    the driver (SIGSTOP) five times for 0.3 s."""
+    import os
+    import signal
+
+    from teledemo.schemas import SimState
+
+    rig = Rig(zenoh_loopback, prefix)
+    log = SubMaster(rig.bus, [], queued=[topics.SIM_STATE, topics.ROBOT_STATE, topics.ROBOT_STATUS])
+    try:
+        rig.wait(3.5)
+        first_stall_ns = time.time_ns()
+        for _ in range(5):
+            os.kill(rig.proc.pid, signal.SIGSTOP)
+            time.sleep(0.3)
+            os.kill(rig.proc.pid, signal.SIGCONT)
+            rig.wait(0.3)
+        rig.wait(6.0)  # until the last 300 periods are all after the test subscribed
+        log.update()
+        msgs = [m for _t, _r, m in log.drain()]
+    finally:
+        rig.close()
+    sim_time = {m.stamp_ns: m.sim_time for m in msgs if isinstance(m, SimState)}
+    states = [m for m in msgs if isinstance(m, RobotState)]
+    statuses = [m for m in msgs if isinstance(m, RobotStatus)]
+    assert all(b.seq == a.seq + 1 for a, b in zip(states, states[1:], strict=False))
+
+    # Real-time factor: sim time gained over wall time between the statuses that close
+    # a window (a status more than 0.5 s after the last such one; others repeat it). The
+    # driver reads its clock just after the stamp: a window with an end whose tick was
+    # itself stalled (the next state over 0.1 s later) is not compared.
+    following = {a.stamp_ns: b.stamp_ns for a, b in zip(states, states[1:], strict=False)}
+
+    def clean(status: RobotStatus) -> bool:
+        return following.get(status.stamp_ns, 0) - status.stamp_ns < 100_000_000
+
+    mark, checked, slowest = statuses[0], 0, 1.0
+    for status in statuses[1:]:
+        wall = (status.stamp_ns - mark.stamp_ns) / 1e9
+        if wall <= 0.5:
+            continue
+        want = (sim_time[status.stamp_ns] - sim_time[mark.stamp_ns]) / wall
+        if clean(mark) and clean(status):
+            assert status.real_time_factor == pytest.approx(want, abs=0.03), (status, wall)
+            checked, slowest = checked + 1, min(slowest, want)
+        mark = status
+    assert checked >= 5 and slowest < 0.85  # the stalls show
+
+    # p99 jitter: how far each of the last 300 periods between robot states strayed from
+    # 1/30 s, its 99th percentile, at each status. Compared before the stalls (all small)
+    # and once the test has seen a whole window of 300 (then it is the driver's window).
+    stamp_index = {s.stamp_ns: k for k, s in enumerate(states)}
+    before, after = [], []
+    for status in statuses:
+        k = stamp_index[status.stamp_ns]
+        if k < 30 or (status.stamp_ns > first_stall_ns and k < 300):
+            continue
+        stamps = np.array([s.stamp_ns for s in states[k - min(k, 300) : k + 1]]) / 1e9
+        errors = np.sort(np.abs(np.diff(stamps) - 1 / 30))
+        want = 1000 * errors[min(len(errors) - 1, int(0.99 * len(errors)))]
+        assert status.loop_jitter_p99_ms == pytest.approx(want, abs=10), (k, want)
+        (before if status.stamp_ns < first_stall_ns else after).append(want)
+    assert before and max(before) < 20  # steady
+    assert after and min(after) > 200  # the 0.3 s stalls, in every full window since
+    assert 29 < statuses[2].loop_hz < 31

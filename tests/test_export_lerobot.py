@@ -17,6 +17,7 @@ import subprocess
 import sys
 import threading
 import time
+from fractions import Fraction
 from pathlib import Path
 
 import cv2
@@ -109,36 +110,94 @@ def source_streams(path: Path) -> dict:
     return out
 
 
-def expected(src: dict, on_gap: str = "drop") -> dict:
-    """The ticks, state, action and source frame of each tick, computed here, by loops."""
-    st = np.array([t for t, _ in src["state"]])
-    ct = np.array([t for t, _ in src["command"]])
-    cams = {n: np.array([t for t, _ in v]) for n, v in sorted(src["frames"].items())}
-    start = max([st[0], ct[0]] + [c[0] for c in cams.values()])
-    end = min([st[-1], ct[-1]] + [c[-1] for c in cams.values()])
-    n = int((end - start) * FPS // 1_000_000_000) + 1
-    ticks = [int(start) + int(k * 1_000_000_000 / FPS) for k in range(n)]  # exact ints
-    rows = []
-    gaps = 0
-    for t in ticks:
+def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of quaternions w, x, y, z."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ])  # fmt: skip
+
+
+def rotate_part_way(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
+    """The orientation a fraction w of the shorter rotation from a to b: a times the
+    relative rotation raised to the power w (axis and angle), not a slerp formula."""
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    rel = qmul(a * [1, -1, -1, -1], b)
+    rel = -rel if rel[0] < 0 else rel
+    half = np.arccos(min(1.0, rel[0]))
+    if half < 1e-9:
+        return a
+    axis = rel[1:] / np.sin(half)
+    return qmul(a, np.array([np.cos(w * half), *(np.sin(w * half) * axis)]))
+
+
+def expected(
+    src: dict, on_gap: str = "drop", tolerance_s: float | None = None, action: str = "joint-target"
+) -> dict:
+    """What the export must write, by brute force over every raw message, to the rule
+    tools/export_lerobot.py states (and tools/resample.py implements):
+    - ticks k/FPS s after the latest first message of state, command and each camera, as
+      long as they are not after the earliest last one (stamp: start + floor(k 1e9/FPS) ns);
+    - per camera, the frame whose stamp is nearest the tick among all its frames (a tie
+      to the earlier); further than the tolerance (default half a period) is a gap, and
+      a tick with a gap is left out;
+    - joint positions and ee position linear between the last state at or before the
+      tick and the first after it, the orientation turned the same fraction of the way;
+      the gripper of the last state at or before;
+    - action: that state's joint target and the last command's gripper at or before the
+      tick (`delta`: that command's ee_delta and gripper).
+    """
+    tol = Fraction(1, 2 * FPS) if tolerance_s is None else Fraction(tolerance_s)
+    firsts = [src["state"][0][0], src["command"][0][0]] + [v[0][0] for v in src["frames"].values()]
+    lasts = [src["state"][-1][0], src["command"][-1][0]] + [
+        v[-1][0] for v in src["frames"].values()
+    ]
+    start, end = max(firsts), min(lasts)
+    rows, gaps, grid = [], 0, 0
+    k = 0
+    while k * 10**9 <= (end - start) * FPS:
+        t = start + k * 10**9 // FPS
+        k += 1
+        grid += 1
         chosen, gap = {}, False
-        for name, stamps in cams.items():
-            i = int(np.argmin(np.abs(stamps - t)))
-            gap |= abs(int(stamps[i]) - t) > 0.5e9 / FPS
+        for name, frames in sorted(src["frames"].items()):
+            i = min(range(len(frames)), key=lambda j: (abs(frames[j][0] - t), frames[j][0]))
+            gap |= Fraction(abs(frames[i][0] - t), 10**9) > tol
             chosen[name] = i
         gaps += gap
         if gap and on_gap == "drop":
             continue
-        after = int(np.searchsorted(st, t, side="right"))
-        lo, hi = max(after - 1, 0), min(after, len(st) - 1)
-        w = 0.0 if hi == lo else (t - st[lo]) / (st[hi] - st[lo])
-        q = np.array(src["state"][lo][1]["joint_pos"]) * (1 - w)
-        q += np.array(src["state"][hi][1]["joint_pos"]) * w
-        state = [*q, src["state"][lo][1]["gripper"]]
-        cmd = src["command"][max(int(np.searchsorted(ct, t, side="right")) - 1, 0)][1]
-        action = [*src["state"][lo][1]["joint_target"], cmd["gripper"]]
-        rows.append({"t": t, "state": state, "action": action, "frames": chosen})
-    return {"rows": rows, "gaps": gaps, "grid": n}
+        at_or_before = [r for r in src["state"] if r[0] <= t]
+        after = [r for r in src["state"] if r[0] > t]
+        t0, s0 = max(at_or_before, key=lambda r: r[0])
+        t1, s1 = min(after, key=lambda r: r[0]) if after else (t0, s0)
+        w = 0.0 if t1 == t0 else (t - t0) / (t1 - t0)
+
+        def between(key: str, s0=s0, s1=s1, w=w) -> np.ndarray:
+            return np.array(s0[key]) + (np.array(s1[key]) - np.array(s0[key])) * w
+
+        cmd = max((r for r in src["command"] if r[0] <= t), key=lambda r: r[0])[1]
+        if action == "delta":
+            act = [*cmd["ee_delta"], cmd["gripper"]]
+        else:
+            act = [*s0["joint_target"], cmd["gripper"]]
+        rows.append({
+            "t": t,
+            "state": [*between("joint_pos"), s0["gripper"]],
+            "action": act,
+            "ee_pos": between("ee_pos"),
+            "ee_quat": rotate_part_way(np.array(s0["ee_quat"]), np.array(s1["ee_quat"]), w),
+            "frames": chosen,
+        })  # fmt: skip
+    return {"rows": rows, "gaps": gaps, "grid": grid}
+
+
+def same_orientation(a, b) -> bool:
+    return min(np.abs(np.asarray(a) - b).max(), np.abs(np.asarray(a) + b).max()) < 1e-4
 
 
 def load(root: Path, **kwargs):
@@ -201,6 +260,9 @@ def test_state_action_and_images_match_the_mcap_at_every_tick(recorded, exported
             item = ds.hf_dataset[int(starts[ep] + k)]
             assert np.allclose(item["observation.state"], row["state"], atol=1e-5), (ep, k)
             assert np.allclose(item["action"], row["action"], atol=1e-5), (ep, k)
+            pose = item["observation.ee_pose"].numpy()
+            assert np.allclose(pose[:3], row["ee_pos"], atol=1e-5), (ep, k)
+            assert same_orientation(pose[3:], row["ee_quat"]), (ep, k)
         for k in np.linspace(0, len(want["rows"]) - 1, 5).astype(int):
             item = ds[int(starts[ep] + k)]
             for cam, i in want["rows"][k]["frames"].items():
@@ -315,3 +377,41 @@ def test_without_lerobot_the_export_says_how_to_install(recorded, tmp_path):
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 1 and "pip install -e '.[lerobot]'" in out.stderr, out.stderr
+
+
+def test_action_delta_task_tolerance_and_skip_flagged(recorded, tmp_path):
+    """--action delta, --task and --tolerance change what is written as the rule says
+    (checked against the brute-force expectation); --skip-flagged leaves out the episode
+    whose camera was killed, which its sync report flagged."""
+    source = recorded / "episode_000001.mcap"
+    out = tmp_path / "delta"
+    run = cli("export", "lerobot", str(recorded), "--out", str(out), "--repo-id", "t/delta",
+              "--episodes", "1", "--action", "delta", "--task", "put it in the bin",
+              "--tolerance", "0.1", "--codec", "h264")  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    ds = load(out)
+    assert ds.meta.features["action"]["names"] == ["dx", "dy", "dz", "droll", "dpitch", "dyaw",
+                                                   "gripper"]  # fmt: skip
+    assert set(ds.meta.tasks.index) == {"put it in the bin"}
+    want = expected(source_streams(source), tolerance_s=0.1, action="delta")
+    default = expected(source_streams(source))
+    assert want["gaps"] < default["gaps"]  # a 0.1 s tolerance bridges part of the camera gap
+    (record,) = [
+        json.loads(x) for x in (out / "meta/teledemo_episodes.jsonl").read_text().splitlines()
+    ]
+    assert record["gap_ticks"] == want["gaps"] and record["frames"] == len(want["rows"])
+    assert record["task"] == "put it in the bin" and record["action"] == "delta"
+    assert len(ds.hf_dataset) == len(want["rows"])
+    for k, row in enumerate(want["rows"]):
+        item = ds.hf_dataset[k]
+        assert np.allclose(item["action"], row["action"], atol=1e-6), k
+        assert np.allclose(item["observation.state"], row["state"], atol=1e-5), k
+    assert any(np.any(np.array(r["action"][:6]) != 0) for r in want["rows"])
+
+    with open(source, "rb") as f:
+        meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}["episode"]
+    assert meta["flagged"] == "true"
+    skip = cli("export", "lerobot", str(recorded), "--out", str(tmp_path / "s"), "--repo-id", "t/s",
+               "--episodes", "1", "--skip-flagged")  # fmt: skip
+    assert skip.returncode == 1 and "skipped episode_000001.mcap: flagged" in skip.stderr
+    assert not (tmp_path / "s").exists()

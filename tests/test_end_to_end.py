@@ -149,7 +149,7 @@ def test_robot_state_and_commands_show_the_arm_moved(recorded):
     for ep in recorded["episodes"]:
         states = [body for _, body in ep["topics"]["/robot/state"]]
         commands = [body for _, body in ep["topics"]["/robot/command"]]
-        assert len(commands) > 30 and any(np.any(np.array(c["ee_delta"]) != 0) for c in commands)
+        assert len(commands) > 30 and any(np.any(np.array(c["ee_velocity"]) != 0) for c in commands)
         ee = np.array([s["ee_pos"] for s in states])
         joints = np.array([s["joint_pos"] for s in states])
         assert ee[:, 2].max() - ee[:, 2].min() > 0.1  # it went down to the cube and lifted
@@ -313,7 +313,8 @@ def test_sigint_mid_episode_leaves_a_complete_mcap(tmp_path, zenoh_loopback):
     # The input stopped first and the logger last: the episode's end covers both.
     stopped = re.findall(r"^launch\s+\| (\w+) stopped \((-?\d+)\)$", out, re.MULTILINE)
     assert [name for name, _ in stopped] == [
-        "input", "mapper", "camera_wrist", "camera_front", "sim_robot", "monitor", "logger"
+        "input", "mapper", "camera_wrist", "camera_front", "sim_robot", "bridge", "monitor",
+        "logger",
     ]  # fmt: skip
     assert all(rc == "0" for _, rc in stopped)
 
@@ -332,7 +333,7 @@ def test_a_killed_supervisor_leaves_no_orphans_and_loses_no_episode(tmp_path, ze
     children = subprocess.run(
         ["pgrep", "-P", str(proc.pid)], capture_output=True, text=True
     ).stdout.split()
-    assert len(children) == 7
+    assert len(children) == 8
     proc.kill()  # SIGKILL: the supervisor gets no chance to stop anything itself
     proc.wait()
     deadline = time.monotonic() + 30
@@ -392,7 +393,7 @@ def test_inspect_draws_a_contact_sheet(recorded, tmp_path):
     out = tmp_path / "sheet.png"
     subprocess.run(
         [sys.executable, "-m", "teledemo.tools.cli", "inspect", str(recorded["files"][0]),
-         "--contact-sheet", str(out), "--no-report"],
+         "--contact-sheet", str(out)],
         capture_output=True, text=True, timeout=60, check=True,
     )  # fmt: skip
     sheet = cv2.imread(str(out))

@@ -149,7 +149,8 @@ def expected(
       tick and the first after it, the orientation turned the same fraction of the way;
       the gripper of the last state at or before;
     - action: that state's joint target and the last command's gripper at or before the
-      tick (`delta`: that command's ee_delta and gripper).
+      tick (`delta`: that command's move over one frame, its ee_velocity / FPS, or its
+      ee_delta in recordings made before commands carried velocities; and its gripper).
     """
     tol = Fraction(1, 2 * FPS) if tolerance_s is None else Fraction(tolerance_s)
     firsts = [src["state"][0][0], src["command"][0][0]] + [v[0][0] for v in src["frames"].values()]
@@ -182,7 +183,10 @@ def expected(
 
         cmd = max((r for r in src["command"] if r[0] <= t), key=lambda r: r[0])[1]
         if action == "delta":
-            act = [*cmd["ee_delta"], cmd["gripper"]]
+            move = (
+                [v / FPS for v in cmd["ee_velocity"]] if "ee_velocity" in cmd else cmd["ee_delta"]
+            )
+            act = [*move, cmd["gripper"]]
         else:
             act = [*s0["joint_target"], cmd["gripper"]]
         rows.append({
@@ -415,3 +419,26 @@ def test_action_delta_task_tolerance_and_skip_flagged(recorded, tmp_path):
                "--episodes", "1", "--skip-flagged")  # fmt: skip
     assert skip.returncode == 1 and "skipped episode_000001.mcap: flagged" in skip.stderr
     assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize(("kind", "per_frame"), [("ee-velocity", 1.0), ("delta", 1.0 / FPS)])
+def test_velocity_commands_export_as_velocities_or_moves_per_frame(
+    recorded, tmp_path, kind, per_frame
+):
+    """--action ee-velocity is the command in force at each tick; --action delta the move
+    it makes over one dataset frame (velocity / fps), checked against the raw commands."""
+    out = tmp_path / kind
+    run = cli("export", "lerobot", str(recorded), "--out", str(out), "--repo-id", "t/v",
+              "--episodes", "2", "--action", kind)  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    ds = load(out)
+    src = source_streams(recorded / "episode_000002.mcap")
+    rows = expected(src)["rows"]
+    assert ds.meta.total_frames == len(rows)
+    moving = 0
+    for k, row in enumerate(rows):
+        in_force = max((c for c in src["command"] if c[0] <= row["t"]), key=lambda c: c[0])[1]
+        want = [*(np.array(in_force["ee_velocity"]) * per_frame), in_force["gripper"]]
+        assert np.allclose(ds.hf_dataset[k]["action"], want, atol=1e-6), (kind, k)
+        moving += any(in_force["ee_velocity"])
+    assert moving > len(rows) / 2  # the scripted operator moves most of the time

@@ -31,11 +31,11 @@ class Rig:
             self.sm.update(timeout=0.1)
         self.rk = Ratekeeper(30)
 
-    def drive(self, delta, seconds: float, **kw) -> None:
+    def drive(self, velocity, seconds: float, **kw) -> None:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
-            self.pm.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_delta",
-                         ee_delta=np.asarray(delta, dtype=float), **kw))  # fmt: skip
+            self.pm.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_velocity",
+                         ee_velocity=np.asarray(velocity, dtype=float), **kw))  # fmt: skip
             self.sm.update()
             self.rk.keep_time()
 
@@ -61,7 +61,7 @@ class Rig:
         return err
 
 
-UP = [0, 0, 0.005, 0, 0, 0]
+UP = [0, 0, 0.15, 0, 0, 0]
 
 
 def test_nan_and_inf_are_rejected_and_counted(zenoh_loopback, prefix):
@@ -95,6 +95,27 @@ def test_watchdog_holds_when_commands_stop(zenoh_loopback, prefix):
         rig.wait(0.6)
         assert np.linalg.norm(rig.ee - held) < 0.005
         assert rig.status.limit_hits["watchdog"] >= 1
+    finally:
+        rig.close()
+
+
+def test_a_command_holds_once_its_valid_for_s_has_passed(zenoh_loopback, prefix):
+    """One command at 0.3 m/s, valid for 0.1 s, then silence: the arm moves for 0.1 s
+    (3 cm), not for the 0.2 s command timeout (6 cm), and then holds."""
+    rig = Rig(zenoh_loopback, prefix, "sim_robot.command_timeout_s=0.2")
+    try:
+        rig.wait(1.0)
+        start = rig.ee
+        trips = rig.status.limit_hits.get("watchdog", 0)
+        rig.pm.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_velocity", valid_for_s=0.1,
+                    ee_velocity=np.array([0, 0, 0.3, 0, 0, 0])))  # fmt: skip
+        deadline = time.monotonic() + 3.0
+        while rig.status.limit_hits.get("watchdog", 0) == trips:
+            assert time.monotonic() < deadline, "it never held"
+            rig.sm.update(timeout=0.02)
+        rig.wait(0.5)
+        moved = rig.ee[2] - start[2]
+        assert 0.01 < moved < 0.045, moved
     finally:
         rig.close()
 
@@ -135,7 +156,7 @@ def test_rejected_commands_do_not_feed_the_watchdog(zenoh_loopback, prefix):
 def test_workspace_clamp_holds(zenoh_loopback, prefix):
     rig = Rig(zenoh_loopback, prefix, "sim_robot.workspace_max=[0.7, 0.45, 0.25]")
     try:
-        rig.drive([0, 0, 0.01, 0, 0, 0], 2.0)
+        rig.drive([0, 0, 0.3, 0, 0, 0], 2.0)
         rig.wait(0.5)
         assert rig.ee[2] < 0.255
         assert rig.status.limit_hits["workspace"] > 10

@@ -37,6 +37,7 @@ from teledemo.common.config import (
     check_name,
     launch_from_dict,
     load_launch,
+    process_module,
 )
 from teledemo.common.node import BusLogHandler, machine_name, open_bus
 from teledemo.schemas import (
@@ -48,7 +49,7 @@ from teledemo.schemas import (
     ProcessStop,
     topics,
 )
-from teledemo.tools.supervise import Child, Supervisor, process_module
+from teledemo.tools.supervise import Child, Supervisor
 
 log = logging.getLogger("agent")
 STATE_REMINDER_S = 2.0
@@ -307,6 +308,10 @@ class Agent:
         for child in reversed(list(self.sup.children.values())):
             self.sup.stop(child, 10.0)
         self._say_states_again()  # the final ones, before leaving
+        # Our own token goes next: said first, so that a watcher calls it a stop.
+        leaving = ProcessStatus(machine=self.machine, process=topics.AGENT, state="stopping")
+        with self._pub_lock:
+            self.pm.send(self.status_topic, leaving)
         for token, _proc in self._stand_ins.values():
             token.undeclare()
         self.launch_q.undeclare()

@@ -347,7 +347,7 @@ def test_without_the_credentials_a_peer_cannot_publish(tmp_path):
                     f"the operator's commands did not arrive: {heard}"
                 )
                 for sender in (intruder_pm, operator_pm):
-                    sender.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_delta", gripper=0.5))
+                    sender.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_velocity", gripper=0.5))
                 commands.update(timeout=0.05)
                 heard += [m for _t, _r, m in commands.drain() if isinstance(m, RobotCommand)]
             assert {c.src for c in heard} == {"operator"}

@@ -210,6 +210,10 @@ def test_a_restarted_driver_starts_with_its_estop_cleared(zenoh_loopback, prefix
     again = Rig(zenoh_loopback, prefix)
     try:
         assert again.status.estop is False  # its first status
+        deadline = time.monotonic() + 10
+        while again.sm[topics.ROBOT_STATE] is None:
+            assert time.monotonic() < deadline, "no robot state from the new driver"
+            again.sm.update(timeout=0.05)
         start = again.ee
         again.drive(UP, 0.8)
         assert again.ee[2] - start[2] > 0.05

@@ -31,6 +31,7 @@ import yaml
 from teledemo.common.bus import Bus, Liveliness, PubMaster, SubMaster
 from teledemo.common.codec import CodecError, Message, decode, encode
 from teledemo.common.config import (
+    NETWORK_KEYS,
     ConfigError,
     LaunchConfig,
     ProcessSpec,
@@ -39,6 +40,7 @@ from teledemo.common.config import (
     process_configs,
 )
 from teledemo.common.node import machine_name, open_bus
+from teledemo.common.subcommands import add_rig_arguments
 from teledemo.schemas import (
     AgentReply,
     EpisodeStatus,
@@ -103,10 +105,10 @@ class Launcher:
         self.episodes_logger = episodes_logger
         """The logger that ends the run at its episode limit (--episodes), by exiting."""
         self.logger_done_at = 0.0
-        # Agents run their processes with their own zenoh: section; ours holds this
+        # Agents run their processes with their own network keys; ours hold this
         # machine's endpoints and maybe its password, which are no business of theirs.
         self.remote_config = yaml.safe_dump(
-            {k: v for k, v in launch.raw.items() if k != "zenoh"}, sort_keys=False
+            {k: v for k, v in launch.raw.items() if k not in NETWORK_KEYS}, sort_keys=False
         )
         self.local: dict[str, Child] = {}
         self.remote: dict[str, RemoteProcess] = {}
@@ -145,15 +147,7 @@ class Launcher:
         self.say(f"{self.machine}/{child.spec.name}", line)
 
     def _on_local_state(self, child: Child, note: str) -> None:
-        msg = ProcessStatus(
-            machine=self.machine,
-            process=child.spec.name,
-            state=child.state,
-            pid=child.pid,
-            returncode=child.returncode,
-            restarts=child.restarts,
-            message=note,
-        )
+        msg = child.status(self.machine, note)
         with self._pub_lock:
             self.pm.send(self.status_topic, msg)
         self._state_changed(child.spec, child.state, note)
@@ -344,14 +338,7 @@ def new_launch_id(machine: str) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("config", nargs="?", default="launch.yaml", help="launch file")
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override any setting by its dotted key, e.g. input.device=scripted (repeatable)",
-    )
+    add_rig_arguments(parser, positional=True)
     parser.add_argument("--data", help="folder for episodes (overrides data_dir)")
     parser.add_argument(
         "--episodes",
@@ -420,10 +407,9 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         bus = open_bus("launch", launch)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except ConfigError:
         shutil.rmtree(run_dir, ignore_errors=True)
-        return 2
+        raise
     launcher = Launcher(
         launch, resolved, bus, args.machine, launch_id=launch_id, episodes_logger=logger
     )
@@ -441,7 +427,13 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"error: {launch.path}: no agent answered within {args.agent_timeout:g} s on: "
             f"{', '.join(missing)} (run `teledemo agent --machine NAME` there, with the same "
-            "zenoh: section)",
+            "network: and zenoh: keys"
+            + (
+                "; with network: local only agents on this machine can answer"
+                if launch.network == "local"
+                else ""
+            )
+            + ")",
             file=sys.stderr,
         )
         launcher.close()

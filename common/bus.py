@@ -2,7 +2,7 @@
 
 Keys are `<rig prefix>/<topic>`, so two rigs share a LAN without hearing each other.
 Publishers use CongestionControl.DROP: a real-time publisher must never block on a slow or
-hung subscriber (a BLOCK put waited 5 s on a SIGSTOPped peer, see shared/NOTES.md).
+hung subscriber (a BLOCK put to a SIGSTOPped peer waits for seconds).
 Consumers see what was lost as gaps in `seq`.
 
 Zenoh callbacks run on Zenoh's threads and must not block, so they only append the raw

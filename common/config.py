@@ -17,6 +17,7 @@ from typing import Any, Literal, TypeVar
 
 import yaml
 
+from teledemo.common.network import NetworkError, session_section
 from teledemo.common.sync import SyncThresholds
 
 T = TypeVar("T")
@@ -62,6 +63,9 @@ class LaunchConfig:
     path: str
     rig: RigConfig
     zenoh: dict
+    """The Zenoh config every session of the rig opens with: `zenoh:` as `network:` makes it."""
+    network: str
+    allow_unauthenticated: bool
     data_dir: str
     processes: list[ProcessSpec]
     sections: dict[str, dict]
@@ -74,7 +78,17 @@ class LaunchConfig:
         return self.sections.get(process) or {}
 
 
-TOP_LEVEL = ("rig", "zenoh", "data_dir", "sync", "processes")
+NETWORK_KEYS = ("network", "allow_unauthenticated", "zenoh")
+"""How a machine joins the rig: its own, never sent to another machine's agent."""
+TOP_LEVEL = (
+    "rig",
+    "network",
+    "allow_unauthenticated",
+    "zenoh",
+    "data_dir",
+    "sync",
+    "processes",
+)
 _SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
 
 
@@ -263,6 +277,14 @@ def launch_from_dict(data: dict, name: str) -> LaunchConfig:
     zenoh_section = data.get("zenoh") or {}
     if not isinstance(zenoh_section, dict):
         raise ConfigError(f"{name}: zenoh: expected a map of Zenoh config keys")
+    network = _convert(data.get("network", "local"), Literal["local", "lan"], f"{name}: network")
+    allow = _convert(
+        data.get("allow_unauthenticated", False), bool, f"{name}: allow_unauthenticated"
+    )
+    try:
+        session = session_section(zenoh_section, network, allow)
+    except NetworkError as exc:
+        raise ConfigError(f"{name}: {exc}") from exc
     data_dir = _convert(data.get("data_dir", "data"), str, f"{name}: data_dir")
     procs_raw = data.get("processes")
     if not isinstance(procs_raw, list) or not procs_raw:
@@ -286,7 +308,9 @@ def launch_from_dict(data: dict, name: str) -> LaunchConfig:
             raise ConfigError(f"{name}: {key}: a process section must be a map")
     sections = {k: v or {} for k, v in data.items() if k in seen}
     sync = build(SyncThresholds, data.get("sync"), f"{name}: sync")
-    return LaunchConfig(name, rig, zenoh_section, data_dir, processes, sections, data, sync)
+    return LaunchConfig(
+        name, rig, session, network, allow, data_dir, processes, sections, data, sync
+    )
 
 
 _MODULE_NAME = re.compile(r"[a-z_][a-z0-9_]*")

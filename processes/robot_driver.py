@@ -17,7 +17,9 @@ enforced whatever the mapper sends: NaN or Inf commands are rejected and counted
 command watchdog holds position once the command in force is no longer valid (its
 valid_for_s, at most command_timeout_s, after it arrived), the e-stop topic freezes the
 robot until cleared, and every limit hit is counted and published in robot/status.
-Commands are velocities, so the sender's rate and the driver's are independent.
+Commands are velocities, so the sender's rate and the driver's are independent. A reset
+is a request on robot/reset, answered from the loop with the new scene seed (refused
+while the e-stop is engaged).
 """
 
 from __future__ import annotations
@@ -31,9 +33,18 @@ import numpy as np
 
 from teledemo.common.bus import SubMaster
 from teledemo.common.codec import Message
+from teledemo.common.episode_client import Answerer
 from teledemo.common.node import Node
 from teledemo.common.rate import Ratekeeper
-from teledemo.schemas import EpisodeControl, EStop, RobotCommand, RobotState, RobotStatus, topics
+from teledemo.schemas import (
+    EpisodeControl,
+    EpisodeReply,
+    EStop,
+    RobotCommand,
+    RobotState,
+    RobotStatus,
+    topics,
+)
 
 
 class RobotDriver(Protocol):
@@ -86,11 +97,7 @@ def valid_for_s(cmd: RobotCommand, safety: LoopSafety) -> float:
 
 
 def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
-    sm = SubMaster(
-        node.bus,
-        [topics.ROBOT_COMMAND],
-        queued=[topics.EPISODE_CONTROL, topics.ROBOT_ESTOP],
-    )
+    sm = SubMaster(node.bus, [topics.ROBOT_COMMAND], queued=[topics.ROBOT_ESTOP])
     rk = Ratekeeper(driver.rate_hz)
     hits = driver.hits
     estop = False
@@ -105,17 +112,27 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
     next_status = 0.0
     status_dirty = True
     last_success = None
+
+    def reset(req: EpisodeControl, _recv_ns: int) -> EpisodeReply:
+        nonlocal seed, status_dirty
+        answer = {"request_id": req.request_id, "action": req.action}
+        if req.action != "reset":
+            return EpisodeReply(**answer, result="refused", reason="bad_request", scene_seed=seed,
+                                message=f"{req.action!r}: robot/reset takes only reset")  # fmt: skip
+        if estop:
+            node.log.warning("reset from %s refused: the e-stop is engaged", req.src)
+            return EpisodeReply(**answer, result="refused", reason="estop", scene_seed=seed,
+                                message="reset refused: the e-stop is engaged")  # fmt: skip
+        seed = driver.reset(None)
+        node.log.info("scene reset (seed %d)", seed)
+        status_dirty = True
+        return EpisodeReply(**answer, result="ok", message=f"scene seed {seed}", scene_seed=seed)
+
+    resets = Answerer(node.bus, topics.ROBOT_RESET, reset)
     while node.running:
         sm.update()
         for _topic, _recv, msg in sm.drain():
-            if isinstance(msg, EpisodeControl) and msg.action == "reset":
-                if estop:
-                    node.log.warning("reset refused: the e-stop is engaged")
-                    continue
-                seed = driver.reset(None)
-                node.log.info("scene reset (seed %d)", seed)
-                status_dirty = True
-            elif isinstance(msg, EStop) and msg.engaged != estop:
+            if isinstance(msg, EStop) and msg.engaged != estop:
                 estop = msg.engaged
                 if estop:
                     driver.hold()
@@ -124,6 +141,7 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
                     f": {msg.reason}" if msg.reason else "",
                 )  # fmt: skip
                 status_dirty = True
+        resets.answer()  # after the e-stop events: a reset is refused while it is engaged
         cmd = sm[topics.ROBOT_COMMAND]
         # The watchdog counts only commands that were applied: a stream of rejected ones
         # must not keep a base driving on its last good velocity.

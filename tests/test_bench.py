@@ -1,5 +1,5 @@
-"""The benches: the pairing of episode stops with the logger's answers, on recorded
-timelines; and the JSON a bench prints."""
+"""The benches: each stop timed to its own reply and saved status; and the JSON a bench
+prints."""
 
 import datetime
 import json
@@ -8,25 +8,22 @@ import platform
 import subprocess
 import sys
 
-from teledemo.bench.rig import answer_delays
+from teledemo.bench.rig import stop_delays
 
 from .conftest import LAUNCH, zenoh_override
 
 MS = 1_000_000
 
 
-def test_each_stop_gets_its_own_answer_even_one_seen_a_hair_before_it():
-    stops = [0, 23_000 * MS, 46_000 * MS]
-    answers = [1 * MS, 23_000 * MS - 20_000, 46_000 * MS + 2 * MS]  # the 2nd seen 20 us early
-    delays, unseen = answer_delays(stops, answers)
-    assert delays == [1.0, -0.02, 2.0] and unseen == 0
+def test_each_stop_is_timed_to_its_own_reply_and_its_own_saved_status():
+    stops = {3: (0, 1 * MS), 4: (23_000 * MS, 23_002 * MS)}  # request and reply stamps
+    saved = {4: 23_400 * MS, 3: 350 * MS}
+    assert stop_delays(stops, saved) == ([1.0, 2.0], [350.0, 400.0], 0)
 
 
-def test_a_stop_whose_answer_was_lost_is_counted_not_matched_to_the_next_episode():
-    stops = [0, 23_000 * MS, 46_000 * MS]
-    answers = [1 * MS, 46_000 * MS + 2 * MS]
-    delays, unseen = answer_delays(stops, answers)
-    assert delays == [1.0, 2.0] and unseen == 1
+def test_a_saved_status_never_seen_is_counted_not_matched_to_another_episode():
+    stops = {3: (0, 1 * MS), 4: (23_000 * MS, 23_002 * MS)}
+    assert stop_delays(stops, {4: 23_400 * MS}) == ([1.0, 2.0], [400.0], 1)
 
 
 def test_bench_json_prints_one_object_with_date_machine_versions_and_figures(

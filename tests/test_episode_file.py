@@ -14,9 +14,9 @@ import pytest
 
 from teledemo.common import episode_file
 from teledemo.common.episode_file import EpisodeFile, EpisodeFileError, EpisodeName
-from teledemo.schemas import CameraFrame, EpisodeControl, topics
+from teledemo.schemas import CameraFrame, topics
 
-from .test_logger import start_logger, state, stop_logger, wait_status
+from .test_logger import ask, start_logger, state, stop_logger, wait_status
 
 
 def test_names_parse_back_and_others_do_not():
@@ -56,7 +56,7 @@ def jpeg(width: int, height: int, value: int) -> bytes:
 
 def record_one(pm, sm, frames: int = 5) -> str:
     """One episode of frames (real 48x32 JPEGs) and states; its path."""
-    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start", task="t"))
+    ask(pm, "start", task="t")
     _, rec = wait_status(sm, "recording")
     for i in range(frames):
         now = time.time_ns()
@@ -67,7 +67,7 @@ def record_one(pm, sm, frames: int = 5) -> str:
                         intrinsics=np.ones(4), frame_index=i),
         )  # fmt: skip
         time.sleep(0.02)
-    pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop", success=True))
+    ask(pm, "stop", success=True)
     _, saved = wait_status(sm, "saved", index=rec.episode_index)
     return saved.path
 
@@ -138,13 +138,13 @@ def test_a_logger_told_to_exit_at_its_limit_exits_by_itself(tmp_path, zenoh_loop
         "--set", "logger.max_episodes=2", "--set", "logger.run=r1",
     )  # fmt: skip
     try:
-        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
+        ask(pm, "start")
         _, rec = wait_status(sm, "recording")
-        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="stop"))
+        ask(pm, "stop")
         _, saved = wait_status(sm, "saved", index=rec.episode_index)
         assert saved.saved_this_run == 2
-        pm.send(topics.EPISODE_CONTROL, EpisodeControl(action="start"))
-        _, refused = wait_status(sm, "error")
+        refused = ask(pm, "start")
+        assert (refused.result, refused.reason) == ("refused", "episode_limit")
         assert "episode limit reached (2)" in refused.message
     finally:
         stop_logger(proc, bus, tmp_path)

@@ -140,15 +140,18 @@ def test_gamepad_episode_buttons_one_event_per_press():
 
 
 def test_keyboard_episode_keys():
+    """toggle and stop_if_recording go to the logger as they are: the mapper does not know
+    whether an episode is recording."""
     m = Mapper(raw())
-    assert [e.action for e in m.events(keyboard(episode_toggle=True))] == ["start"]
-    m.recording = True
+    assert [e.action for e in m.events(keyboard(episode_toggle=True))] == ["toggle"]
     assert [e.action for e in m.events(keyboard(episode_end=True))] == ["stop"]
-    assert [e.action for e in m.events(keyboard(episode_rerecord=True))] == ["discard", "start"]
-    assert [e.action for e in m.events(keyboard(quit=True))] == ["stop"]
-    m.recording = False
+    rerecord = m.events(keyboard(episode_rerecord=True))
+    assert [e.action for e in rerecord] == ["discard", "start"]
+    assert [e.action for e in m.events(keyboard(quit=True))] == ["stop_if_recording"]
     m.events(keyboard())
-    assert m.events(keyboard(quit=True)) == []
+    again = m.events(keyboard(episode_toggle=True)) + m.events(keyboard())
+    ids = [e.request_id for e in [*rerecord, *again]]
+    assert all(ids) and len(set(ids)) == 3  # every request has an id of its own
 
 
 def test_stale_or_disconnected_device_gives_zero_motion():
@@ -167,3 +170,21 @@ def test_command_carries_the_input_stamp():
 def test_bad_event_action_is_a_config_error():
     with pytest.raises(ConfigError, match="events.gamepad.a: unknown action 'begin'"):
         build(MapperConfig, {"events": {"gamepad": {"a": "begin"}}}, "launch.yaml: mapper")
+
+
+def test_bindings_from_the_config_remap_axes_and_flip_signs():
+    """mapper.bindings as written in launch.yaml: per device, command axis -> device axis,
+    a leading '-' flips the sign, and the device's defaults are replaced, not merged."""
+    cfg = build(
+        MapperConfig,
+        {"smoothing": "none", "pos_scale": 0.3, "rate_hz": 30,
+         "bindings": {"gamepad": {"x": "-ry", "z": "lx"}, "keyboard": {"y": "-x"}}},
+        "launch.yaml: mapper",
+    )  # fmt: skip
+    m = Mapper(cfg)
+    x, y, z, *_rot = m.command(pad({"ry": 1.0, "lx": -0.5, "ly": 1.0}, lb=True)).ee_velocity
+    assert x == pytest.approx(-0.3)  # -ry: flipped
+    assert z == pytest.approx(-0.5 * 0.3)  # lx, as it is
+    assert y == 0.0  # ly drove x by default: the defaults are gone
+    x, y, *_ = Mapper(cfg).command(keyboard({"x": 1.0})).ee_velocity
+    assert x == 0.0 and y == pytest.approx(-0.3)

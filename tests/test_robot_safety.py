@@ -361,7 +361,6 @@ def test_status_real_time_factor_and_jitter_match_the_published_states(zenoh_loo
     assert 29 < statuses[2].loop_hz < 31
 
 
-
 def test_valid_for_s_beyond_the_command_timeout_is_capped_by_it(zenoh_loopback, prefix):
     """A command valid for 5 s, then silence: the arm holds after the 0.2 s command
     timeout (6 cm at 0.3 m/s), not after 5 s."""
@@ -393,3 +392,16 @@ def test_robot_type_in_sim_robot_says_where_it_moved():
                          capture_output=True, text=True, timeout=60)  # fmt: skip
     assert out.returncode != 0
     assert "sim_robot.robot_type: no longer set here: set rig.robot_type" in out.stderr
+
+
+def test_the_rigs_robot_type_reaches_robot_state_and_status(zenoh_loopback, prefix):
+    rig = Rig(zenoh_loopback, prefix, "rig.robot_type=test_bot")
+    try:
+        deadline = time.monotonic() + 10
+        while rig.sm[topics.ROBOT_STATE] is None:
+            assert time.monotonic() < deadline, "no robot/state"
+            rig.sm.update(timeout=0.1)
+        assert rig.sm[topics.ROBOT_STATE].robot_type == "test_bot"
+        assert rig.status.robot_type == "test_bot"
+    finally:
+        rig.close()

@@ -159,11 +159,18 @@ def test_the_scene_pre_labels_what_the_operator_did_not(logger):
     pm, sm, _data = logger
 
     def episode(task_success: bool | None, **stop) -> dict[str, str]:
-        # One session, one link: the status reaches the logger before the start request.
-        pm.send(topics.ROBOT_STATUS, RobotStatus(robot_type="arm", scene_seed=7,
-                                                 task_success=task_success))  # fmt: skip
+        # Published as a driver does, again and again: a request (a query) may overtake
+        # a put, so the status is on the logger's side before the start and the stop.
+        def scene() -> None:
+            for _ in range(5):
+                pm.send(topics.ROBOT_STATUS, RobotStatus(robot_type="arm", scene_seed=7,
+                                                         task_success=task_success))  # fmt: skip
+                sm.update(timeout=0.05)
+
+        scene()
         rec = ask(pm, "start")
         assert rec.result == "ok", rec
+        scene()
         assert ask(pm, "stop", **stop).result == "ok"
         _, saved = wait_status(sm, "saved", index=rec.episode_index)
         with open(saved.path, "rb") as f:

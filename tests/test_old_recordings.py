@@ -92,7 +92,26 @@ def test_an_old_recording_exports_its_joint_targets_by_default(data, tmp_path):
     assert ds[0]["observation.images.front"].shape[-2:] == (120, 160)
 
 
-def test_an_old_recording_exports_its_recorded_deltas(data, tmp_path):
+CONTROL_HZ = 30  # sim_robot.rate_hz in fixtures/episode_schema3.launch.yaml
+FPS = 10  # its camera's rate: the export's default fps
+
+
+def recorded_velocities() -> np.ndarray:
+    """Each recorded command as a velocity and its gripper: the old rig applied one
+    ee_delta per control tick, so a delta times the control rate is the velocity."""
+    rows = [[*np.multiply(c["ee_delta"], CONTROL_HZ), c["gripper"]] for c in raw("/robot/command")]
+    return np.array(rows)
+
+
+def assert_each_row_is_a_recorded_command(rows: np.ndarray, recorded: np.ndarray) -> None:
+    """Every exported row matches one recorded command, within 1% (the control rate is
+    read from the state stream's median interval) and float32's precision."""
+    for row in rows:
+        error = np.abs(recorded - row) - 0.01 * np.abs(recorded) - 1e-6
+        assert error.max(axis=1).min() <= 0, row
+
+
+def test_an_old_recording_exports_its_deltas_as_moves_per_dataset_frame(data, tmp_path):
     out = cli("export", "lerobot", str(data), "--out", str(tmp_path / "ds"), "--repo-id",
               "test/old", "--action", "delta")  # fmt: skip
     assert out.returncode == 0, out.stderr
@@ -100,18 +119,33 @@ def test_an_old_recording_exports_its_recorded_deltas(data, tmp_path):
     assert ds.meta.features["action"]["names"] == [
         "dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper",
     ]  # fmt: skip
-    recorded = np.array([[*c["ee_delta"], c["gripper"]] for c in raw("/robot/command")])
+    per_frame = recorded_velocities()
+    per_frame[:, :6] /= FPS  # 3 control ticks' deltas per dataset frame
     rows = actions(ds)
-    for row in rows:  # each is one recorded command, as it was: metres per control tick
-        assert np.abs(recorded - row).max(axis=1).min() < 1e-6
-    assert np.abs(rows[:, :3]).max() > 0.002  # and the arm was moving
+    assert_each_row_is_a_recorded_command(rows, per_frame)
+    assert np.abs(rows[:, :3]).max() > 0.006  # and the arm was moving
     sidecar = (tmp_path / "ds" / "meta" / "teledemo_episodes.jsonl").read_text().splitlines()
     assert json.loads(sidecar[0])["action"] == "delta"
 
 
-def test_an_old_recording_has_no_velocities_to_export(data, tmp_path):
+def test_an_old_recording_exports_its_commands_as_velocities(data, tmp_path):
     out = cli("export", "lerobot", str(data), "--out", str(tmp_path / "ds"), "--repo-id",
               "test/old", "--action", "ee-velocity")  # fmt: skip
-    assert out.returncode == 1
-    assert "per-tick deltas" in out.stderr and "--action delta" in out.stderr
-    assert not (tmp_path / "ds").exists()
+    assert out.returncode == 0, out.stderr
+    rows = actions(load(tmp_path / "ds"))
+    assert_each_row_is_a_recorded_command(rows, recorded_velocities())
+    assert np.abs(rows[:, :3]).max() > 0.06  # m/s: the arm was moving
+
+
+def test_an_export_is_not_appended_to_a_dataset_of_another_action_kind(data, tmp_path):
+    ds = tmp_path / "ds"
+    args = ["export", "lerobot", str(data), "--out", str(ds), "--repo-id", "test/old"]
+    assert cli(*args).returncode == 0
+    # The same names in other units: as if the dataset came from a joint-velocity rig.
+    sidecar = ds / "meta" / "teledemo_episodes.jsonl"
+    rows = [json.loads(line) for line in sidecar.read_text().splitlines()]
+    sidecar.write_text("".join(json.dumps(r | {"action": "joint-velocity", "source_key": "x"})
+                               + "\n" for r in rows))  # fmt: skip
+    out = cli(*args)
+    assert out.returncode != 0
+    assert "action is joint-velocity" in out.stderr and "joint-target" in out.stderr, out.stderr

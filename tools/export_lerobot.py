@@ -18,9 +18,9 @@ Features:
   dataset frame and gripper (`--action delta`), or the end-effector velocity and gripper
   (`--action ee-velocity`).
 Recordings of both command forms are read: velocities (RobotCommand v3, message set 4 and
-later) and per-control-tick deltas (ee_delta, joint_delta: message set 3 and before).
-`--action delta` is velocity x 1 / fps for the first and the recorded delta for the second,
-the same thing when the rig's control rate was the dataset's fps (30 Hz by default).
+later) and per-control-tick deltas (ee_delta, joint_delta: message set 3 and before), which
+are turned into velocities with the recording's control rate (one robot state per tick), so
+an action means the same whichever rig recorded it. `--action delta` is velocity x 1 / fps.
 The task comes from each episode's metadata; the success label, the source MCAP file and
 the resampling figures of every episode are in meta/teledemo_episodes.jsonl.
 
@@ -205,15 +205,36 @@ def read_streams(path: Path) -> Streams:
         rows = [r[1].get(key) or [] for r in commands]
         if n and all(len(v) == n for v in rows):
             command[key] = np.array(rows, dtype=float)
+    state_t = np.array([r[0] for r in states], dtype=np.int64)
+    mode = max(set(modes), key=modes.count)
+    if mode in OLD_DELTA_MODES:
+        mode = as_velocities(command, mode, state_t)
     return Streams(
         joint_names=joint_names,
-        state_t=np.array([r[0] for r in states], dtype=np.int64),
+        state_t=state_t,
         state=state,
         command_t=np.array([r[0] for r in commands], dtype=np.int64),
         command=command,
-        mode=max(set(modes), key=modes.count),
+        mode=mode,
         cameras=cameras,
     )
+
+
+OLD_DELTA_MODES = {"ee_delta": "ee_velocity", "joint_delta": "joint_velocity"}
+"""Message set 3 and before commanded a move per control tick; read as velocities."""
+
+
+def as_velocities(command: dict[str, np.ndarray], mode: str, state_t: np.ndarray) -> str:
+    """Turn an old recording's per-control-tick deltas into velocities, in place, and
+    return the velocity mode. The driver applied one delta per control tick and published
+    one robot state per tick, so the control rate is the state stream's median rate."""
+    if len(state_t) < 2:
+        raise BadEpisode(f"{mode} commands: too few robot states to tell the control rate")
+    rate_hz = 1e9 / float(np.median(np.diff(state_t)))
+    velocity = OLD_DELTA_MODES[mode]
+    if mode in command:
+        command[velocity] = command.pop(mode) * rate_hz
+    return velocity
 
 
 @dataclasses.dataclass
@@ -243,12 +264,6 @@ def layout_for(streams: Streams, action_kind: str) -> Layout:
                     "/robot/state (recorded before schema 3); use --action delta"
                 )
             kind = "delta"
-        if kind == "ee-velocity" and mode == "ee_delta":
-            raise ExportError(
-                "--action ee-velocity: this recording's commands are per-tick deltas "
-                "(ee_delta, message set 3 and before) made at a rate it does not record; "
-                "use --action delta or joint-target"
-            )
         if kind == "joint-target":
             action_names = [*names, "gripper"]
         elif kind == "ee-velocity":
@@ -257,7 +272,7 @@ def layout_for(streams: Streams, action_kind: str) -> Layout:
             action_names = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
     elif mode == "base_velocity":
         kind, action_names = "base-velocity", ["v", "w"]
-    elif mode in ("joint_velocity", "joint_delta", "joint_target"):
+    elif mode in ("joint_velocity", "joint_target"):
         kind = mode.replace("_", "-")
         if mode not in streams.command:
             raise BadEpisode(f"the {mode} commands do not have one value per joint")
@@ -344,7 +359,7 @@ def plan_episode(
         target = s["joint_target"][resample.latest(st, t)]
         action = np.hstack([target, c["gripper"][now][:, None]])
     elif layout.action_kind == "delta":  # the move over one dataset frame
-        move = c["ee_velocity"][now] / fps if "ee_velocity" in c else c["ee_delta"][now]
+        move = c["ee_velocity"][now] / fps
         action = np.hstack([move, c["gripper"][now][:, None]])
     elif layout.action_kind == "ee-velocity":
         action = np.hstack([c["ee_velocity"][now], c["gripper"][now][:, None]])
@@ -708,6 +723,12 @@ def open_dataset(
         shutil.copytree(out, staging, symlinks=True)
         ds = lerobot_adapter.open_for_append(args.repo_id, staging, args.codec)
         check_compatible(ds.meta.features, layout.features, fps, int(ds.meta.fps), out)
+        kinds = {e.get("action") for e in read_sidecar(out)} - {None, layout.action_kind}
+        if kinds:  # same names, other units (joint targets against joint velocities)
+            raise ExportError(
+                f"{out}: the dataset's action is {', '.join(sorted(kinds))}, this export's "
+                f"{layout.action_kind} (--action)"
+            )
         return ds, ds.meta.total_episodes
     features = copy.deepcopy(layout.features)  # LeRobot adds to the dict it is given
     robot_type = first.meta.get("robot_type", "unknown")

@@ -255,6 +255,10 @@ class SubMaster:
             stats.dropped += msg.seq - last - 1
         self._last_seq[key] = msg.seq
 
+    def wake(self) -> None:
+        """End a waiting update() now: something else for its caller has arrived."""
+        self._wake.set()
+
     def drain(self) -> list[tuple[str, int, Message]]:
         """Every queued-topic message since the last drain, in arrival order."""
         out = list(self._queue)

@@ -171,8 +171,10 @@ def _reply(reply: zenoh.Reply, where: str) -> EpisodeReply:
 class Answerer:
     """The serving end: a queryable whose queries are answered from the owner's loop.
 
-    Zenoh callbacks must not block or call Zenoh, so queries wait in a FIFO channel and
-    `answer()` (called each loop turn) takes them, acts through `handle(request,
+    Zenoh callbacks must not block or call Zenoh, so the callback only keeps the query
+    (at most `backlog`; an older one left over times out at its client) and calls `wake`,
+    which lets the owner's loop wait on its own events and still answer at once.
+    `answer()` (called each loop turn) takes the queries, acts through `handle(request,
     recv_ns)` and replies. Each request gets exactly one reply with its id; a repeated id
     gets the reply it got before, and `handle` is not called again."""
 
@@ -182,20 +184,28 @@ class Answerer:
         topic: str,
         handle: Callable[[EpisodeControl, int], EpisodeReply],
         remember: int = 256,
+        wake: Callable[[], None] | None = None,
+        backlog: int = 256,
     ):
         self.bus = bus
         self.handle = handle
         self.remember = remember
-        self._queryable = bus.session.declare_queryable(
-            bus.key(topic), zenoh.handlers.FifoChannel(256)
-        )
+        self._queries: collections.deque[zenoh.Query] = collections.deque(maxlen=backlog)
+
+        def on_query(query: zenoh.Query) -> None:  # a Zenoh thread: keep it, wake, return
+            self._queries.append(query)
+            if wake is not None:
+                wake()
+
+        self._queryable = bus.session.declare_queryable(bus.key(topic), on_query)
         self._replies: collections.OrderedDict[str, EpisodeReply] = collections.OrderedDict()
         self._seq = 0
 
     def answer(self) -> int:
         """Answer every query that arrived; how many."""
         n = 0
-        while (query := self._queryable.try_recv()) is not None:
+        while self._queries:
+            query = self._queries.popleft()
             recv_ns = time.time_ns()
             reply = self._reply_to(query.payload.to_bytes() if query.payload else b"", recv_ns)
             query.reply(query.key_expr, encode(reply))

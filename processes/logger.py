@@ -602,7 +602,7 @@ def main(argv: list[str] | None = None) -> None:
     with node:  # closes the bus on any exit, exceptions included
         sm = SubMaster(node.bus, [], queued=["**"])
         rec = Recorder(node, cfg, sm)
-        requests = Answerer(node.bus, topics.EPISODE_REQUEST, rec.handle)
+        requests = Answerer(node.bus, topics.EPISODE_REQUEST, rec.handle, wake=sm.wake)
         node.log.info("recording into %s", rec.data_dir.resolve())
         next_flush = next_status = 0.0
         try:

@@ -51,7 +51,6 @@ import time
 from pathlib import Path
 
 import yaml
-from mcap.reader import make_reader
 
 from teledemo.bench.common import (
     MOTION_S,
@@ -61,6 +60,7 @@ from teledemo.bench.common import (
     percentiles,
 )
 from teledemo.common.config import load_launch
+from teledemo.common.episode_file import EpisodeFile
 from teledemo.common.subcommands import add_rig_arguments
 from teledemo.tools.netns import NetnsError, NetnsPair
 
@@ -201,10 +201,9 @@ def episode_latencies(path: Path, listened: dict[int, int]) -> dict[str, list[in
     out: dict[str, list[int]] = {k: [] for k in METRICS}
     commands = []  # (topic, recv_ns, msg), as command_latencies takes them
     inputs: dict[int, int] = {}
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        wanted = [CAMERA, "/robot/state", "/robot/command", "/input/scripted"]
-        for _schema, channel, message in reader.iter_messages(topics=wanted):
+    wanted = [CAMERA, "/robot/state", "/robot/command", "/input/scripted"]
+    with EpisodeFile(path) as ep:
+        for _schema, channel, message in ep.messages(wanted):
             if channel.topic == CAMERA:
                 out["camera_stamp_to_logger"].append(message.log_time - message.publish_time)
                 if message.publish_time in listened:

@@ -21,8 +21,8 @@ import numpy as np
 
 from teledemo.bench import logger as bench_logger
 from teledemo.bench.common import BenchError
+from teledemo.common.episode_file import EpisodeFile
 from teledemo.common.subcommands import add_rig_arguments
-from teledemo.tools.export_lerobot import read_metadata
 
 CODECS = ("h264", "libsvtav1")
 
@@ -37,20 +37,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-baseline", action="store_true", help="skip LeRobot's recording path")
 
 
+def camera_jpegs(path: Path) -> dict[str, list[bytes]]:
+    """The JPEG of every frame of the feeder's cameras in one episode file, by camera
+    name, in log-time order."""
+    frames: dict[str, list[bytes]] = {}
+    with EpisodeFile(path) as ep:
+        for frame in ep.frames([f"/camera/{c}" for c in bench_logger.CAMERAS]):
+            frames.setdefault(frame.camera, []).append(frame.jpeg)
+    return frames
+
+
+def episode_duration_s(path: Path) -> float:
+    """The duration the logger wrote into the episode's metadata, in seconds."""
+    with EpisodeFile(path) as ep:
+        return float(ep.require_episode()["duration_s"])
+
+
 def lerobot_record_baseline(path: Path, root: Path) -> float:
     """Seconds LeRobot's own recorder takes for the frames of one episode file."""
     import cv2
-    from mcap.reader import make_reader
 
-    from teledemo.schemas.recorded import image_jpeg
     from teledemo.tools import lerobot_adapter
 
-    frames: dict[str, list[bytes]] = {}
-    with open(path, "rb") as f:
-        for _s, channel, message in make_reader(f).iter_messages(
-            topics=[f"/camera/{c}" for c in bench_logger.CAMERAS]
-        ):
-            frames.setdefault(channel.topic.rsplit("/", 1)[1], []).append(image_jpeg(message.data))
+    frames = camera_jpegs(path)
     n = min(len(v) for v in frames.values())
     features = {
         "observation.state": {"dtype": "float32", "shape": (7,), "names": None},
@@ -93,7 +102,7 @@ def run(args: argparse.Namespace) -> tuple[int, dict]:
     episodes = data / "episodes"
     episodes.mkdir(parents=True, exist_ok=True)
     rec = bench_logger.record(args.config, args.set, episodes, args.episodes, args.episode_s)
-    durations = [float(read_metadata(path)["duration_s"]) for path in rec.files]
+    durations = [episode_duration_s(path) for path in rec.files]
     total_s = sum(durations)
     result: dict = {
         "episodes": len(rec.files),

@@ -240,9 +240,8 @@ def record(config: str, sets: list[str], data: Path, episodes: int, episode_s: f
 
 def run(args: argparse.Namespace) -> tuple[int, dict]:
     import cv2
-    from mcap.reader import make_reader
 
-    from teledemo.schemas.recorded import image_jpeg
+    from teledemo.common.episode_file import EpisodeFile
 
     load_launch(args.config, args.set)  # a bad file fails here, with its name
     data = Path(args.data or tempfile.mkdtemp(prefix="teledemo-bench-logger-"))
@@ -256,20 +255,15 @@ def run(args: argparse.Namespace) -> tuple[int, dict]:
     first_images: dict[str, list[np.ndarray]] = {}
     first_stamps: list[int] = []
     for k, path in enumerate(files):
-        with open(path, "rb") as f:
-            reader = make_reader(f)
-            got: dict[str, set[int]] = {}
-            for _s, channel, message in reader.iter_messages(
-                topics=[f"/camera/{c}" for c in CAMERAS]
-            ):
-                got.setdefault(channel.topic.lstrip("/"), set()).add(message.publish_time)
-                if k == 0 and len(first_images.get(channel.topic, [])) < args.baseline_ticks:
-                    img = cv2.imdecode(
-                        np.frombuffer(image_jpeg(message.data), np.uint8), cv2.IMREAD_COLOR
-                    )
-                    first_images.setdefault(channel.topic, []).append(img)
-                    if channel.topic == "/camera/front":
-                        first_stamps.append(message.publish_time)
+        got: dict[str, set[int]] = {}
+        with EpisodeFile(path) as ep:
+            for frame in ep.frames([f"/camera/{c}" for c in CAMERAS]):
+                got.setdefault(frame.topic.lstrip("/"), set()).add(frame.stamp_ns)
+                if k == 0 and len(first_images.get(frame.topic, [])) < args.baseline_ticks:
+                    img = cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_COLOR)
+                    first_images.setdefault(frame.topic, []).append(img)
+                    if frame.topic == "/camera/front":
+                        first_stamps.append(frame.stamp_ns)
         for topic, stamps in sent[k].items():
             published += len(stamps)
             lost += len(set(stamps) - got.get(topic, set()))

@@ -38,17 +38,16 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from mcap.reader import make_reader
-from mcap_protobuf.decoder import DecoderFactory
 
 from teledemo.bench import logger as bench_logger
 from teledemo.bench.common import MOTION_S, BenchError, Progress, command_latencies, percentiles
 from teledemo.common.bus import SubMaster
 from teledemo.common.config import LaunchConfig, load_launch
+from teledemo.common.episode_file import EpisodeFile
 from teledemo.common.node import open_bus
 from teledemo.common.subcommands import add_rig_arguments
 from teledemo.schemas import EpisodeStatus, topics
-from teledemo.schemas.recorded import IMAGE_SCHEMA
+from teledemo.schemas.recorded import image_jpeg
 
 
 def add_bench_rig_arguments(rig: argparse.ArgumentParser) -> None:
@@ -108,17 +107,12 @@ def episode_frames(path: Path) -> tuple[dict, dict[str, list[bytes]], dict[str, 
     sim state's stamps too, under /sim/state, with no bytes)."""
     frames: dict[str, list[bytes]] = {}
     stamps: dict[str, list[int]] = {}
-    decoders = DecoderFactory()
-    with open(path, "rb") as f:
-        reader = make_reader(f, decoder_factories=[decoders])
-        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}["episode"]
-        for schema, channel, message in reader.iter_messages():
-            if channel.topic == "/sim/state":
-                stamps.setdefault(channel.topic, []).append(message.publish_time)
-            if schema and schema.name == IMAGE_SCHEMA.name:
-                image = decoders.decoder_for("protobuf", schema)(message.data)
-                frames.setdefault(channel.topic, []).append(bytes(image.data))
-                stamps.setdefault(channel.topic, []).append(message.publish_time)
+    with EpisodeFile(path) as ep:
+        meta = ep.require_episode()
+        for _schema, channel, message in ep.messages([*ep.camera_topics, "/sim/state"]):
+            stamps.setdefault(channel.topic, []).append(message.publish_time)
+            if channel.topic in ep.camera_topics:
+                frames.setdefault(channel.topic, []).append(image_jpeg(message.data))
     return meta, frames, stamps
 
 
@@ -126,12 +120,13 @@ def stop_exchange(path: Path) -> tuple[int, int] | None:
     """The stamps of the request that stopped this episode and of the logger's reply to
     it (both recorded in the episode, paired by request id), or None if it has none."""
     requests: dict[str, dict] = {}
-    with open(path, "rb") as f:
-        for _schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+    exchange = ["/episode/request", "/episode/reply"]
+    with EpisodeFile(path) as ep:
+        for _schema, channel, message in ep.messages(exchange, log_time_order=False):
             if channel.topic == "/episode/request":
                 body = json.loads(message.data)
                 requests[body["request_id"]] = body
-            elif channel.topic == "/episode/reply":
+            else:
                 reply = json.loads(message.data)
                 request = requests.get(reply["request_id"])
                 stopped = reply["result"] == "ok" and reply["state"] == "idle"

@@ -1,16 +1,26 @@
-"""The benches: each stop timed to its own reply and saved status; and the JSON a bench
-prints."""
+"""The benches: each stop timed to its own reply and saved status; what they read from a
+recorded episode; and the JSON a bench prints."""
 
 import datetime
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
+from pathlib import Path
 
-from teledemo.bench.rig import stop_delays
+import cv2
+import numpy as np
+
+from teledemo.bench import distributed, export
+from teledemo.bench.rig import episode_frames, stop_delays, stop_exchange
+from teledemo.common.episode_file import EpisodeFile
+from teledemo.schemas import EpisodeControl, EpisodeReply, topics
 
 from .conftest import LAUNCH, zenoh_override
+
+FIXTURE = Path(__file__).parent / "fixtures" / "episode_schema3.mcap"
 
 MS = 1_000_000
 
@@ -65,3 +75,71 @@ def test_figures_with_numpy_scalars_print_as_json():
     text = json.dumps(json_ready(figures), allow_nan=False)
     assert json.loads(text) == {"frames": 3, "ok": True, "p99": None, "per_camera": [1.5],
                                 "hist": [1, 2]}  # fmt: skip
+
+
+def _episode(tmp_path):
+    """The recorded fixture episode (one 160x120 camera, 2.4 s), copied to tmp_path."""
+    return Path(shutil.copy(FIXTURE, tmp_path / "episode_000000.mcap"))
+
+
+def test_rig_reads_the_episode_metadata_camera_jpegs_and_stamps(tmp_path):
+    path = _episode(tmp_path)
+    meta, frames, stamps = episode_frames(path)
+    assert meta["index"] == "0" and meta["duration_s"] == "2.401"
+    counts = json.loads(meta["message_counts"])
+    assert list(frames) == ["/camera/front"]
+    assert len(frames["/camera/front"]) == counts["/camera/front"] == 24
+    image = cv2.imdecode(np.frombuffer(frames["/camera/front"][0], np.uint8), cv2.IMREAD_COLOR)
+    assert image.shape == (120, 160, 3)
+    assert len(stamps["/sim/state"]) == counts["/sim/state"] == 72
+    with EpisodeFile(path) as ep:
+        assert stamps["/camera/front"] == [f.stamp_ns for f in ep.frames()]
+
+
+def test_rig_pairs_the_stop_with_its_own_ok_reply(tmp_path):
+    """An episode written by the logger's own writer: the start, a stop that failed, a
+    reply to a request not in the file, then the stop that ended the episode."""
+    from teledemo.processes.logger import Episode
+
+    ep = Episode(tmp_path, "task", {"rig": "bench"}, chunk_size=1 << 16)
+    ep.begin()
+    exchange = [
+        (EpisodeControl(action="start", request_id="r1", stamp_ns=100),
+         EpisodeReply(request_id="r1", action="start", result="ok", state="recording", stamp_ns=110)),
+        (EpisodeControl(action="stop", request_id="r2", stamp_ns=200),
+         EpisodeReply(request_id="r2", action="stop", result="error", state="idle", stamp_ns=210)),
+        (None,
+         EpisodeReply(request_id="r9", action="stop", result="ok", state="idle", stamp_ns=250)),
+        (EpisodeControl(action="stop", request_id="r3", stamp_ns=300),
+         EpisodeReply(request_id="r3", action="stop", result="ok", state="idle", stamp_ns=310)),
+    ]  # fmt: skip
+    for request, reply in exchange:
+        if request is not None:
+            ep.write(topics.EPISODE_REQUEST, request.stamp_ns, request)
+        ep.write(topics.EPISODE_REPLY, reply.stamp_ns, reply)
+    path = ep.finish(ep.start_metadata())
+    assert stop_exchange(path) == (300, 310)
+    (tmp_path / "old").mkdir()
+    assert stop_exchange(_episode(tmp_path / "old")) is None  # recorded before requests
+
+
+def test_distributed_latencies_of_a_recorded_episode(tmp_path):
+    path = _episode(tmp_path)
+    with EpisodeFile(path) as ep:
+        first = next(ep.frames())
+        state_rows = len(ep.robot_state())
+    listened = {first.stamp_ns: first.log_time_ns - 3_000_000}  # heard 3 ms before the logger
+    got = distributed.episode_latencies(path, listened)
+    assert len(got["camera_stamp_to_logger"]) == 24
+    assert all(v > 0 for v in got["camera_stamp_to_logger"])
+    assert got["camera_listener_to_logger"] == [3_000_000]
+    assert len(got["robot_state_to_logger"]) == state_rows == 72
+    assert got["input_to_mapper_command"] and got["input_to_robot_receive"]
+
+
+def test_export_bench_reads_the_camera_jpegs_and_the_duration(tmp_path):
+    path = _episode(tmp_path)
+    jpegs = export.camera_jpegs(path)
+    assert list(jpegs) == ["front"] and len(jpegs["front"]) == 24
+    assert all(j[:2] == b"\xff\xd8" for j in jpegs["front"])
+    assert export.episode_duration_s(path) == 2.401

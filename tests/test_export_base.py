@@ -30,9 +30,14 @@ from .conftest import LAUNCH, zenoh_override
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the datasets are local: never ask the hub
 FPS = 10
 ROBOT_TYPE = "teledemo_sim_base"
-# (seconds, linear axis, angular axis): straight on, an arc, then a turn on the spot that
-# takes the yaw past pi, where the export wraps it.
-DRIVE = [(1.0, 0.8, 0.0), (1.0, 0.5, 0.6), (2.5, 0.0, 0.9)]
+DRIVE_S = 4.5
+
+
+def drive_axes(t: float) -> dict[str, float]:
+    """Keyboard axes t s into the episode: always changing, so each command differs from
+    the one before, and turning enough (about 4 rad) to take the yaw past pi, where the
+    export wraps it."""
+    return {"x": 0.5 * math.cos(0.7 * t), "y": 0.6 + 0.3 * math.sin(3 * t)}
 
 
 def base_rig(path: Path, prefix: str, zenoh_section: dict) -> Path:
@@ -62,7 +67,7 @@ def wait_for_streams(sm: SubMaster, launch: subprocess.Popen, timeout_s: float =
 
 
 def drive_one_episode(prefix: str, zenoh_section: dict, launch: subprocess.Popen) -> None:
-    """Start an episode, publish the DRIVE axes at 30 Hz as a keyboard would, stop it."""
+    """Start an episode, publish drive_axes at 30 Hz as a keyboard would, stop it."""
     bus = Bus("keyboard", prefix, zenoh_section)
     try:
         pm = PubMaster(bus)
@@ -70,14 +75,10 @@ def drive_one_episode(prefix: str, zenoh_section: dict, launch: subprocess.Popen
         episodes = EpisodeClient(bus)
         started = episodes.request("start", task="drive around the room", timeout_s=20)
         assert started.ok, started
-        for seconds, linear, angular in DRIVE:
-            until = time.monotonic() + seconds
-            while time.monotonic() < until:
-                pm.send(
-                    "input/keyboard",
-                    InputState(device="keyboard", axes={"x": linear, "y": angular}),
-                )
-                time.sleep(1 / 30)
+        begun = time.monotonic()
+        while (t := time.monotonic() - begun) < DRIVE_S:
+            pm.send("input/keyboard", InputState(device="keyboard", axes=drive_axes(t)))
+            time.sleep(1 / 30)
         for _ in range(10):  # at rest for the last moment of the episode
             pm.send("input/keyboard", InputState(device="keyboard", axes={}))
             time.sleep(1 / 30)
@@ -195,6 +196,6 @@ def test_base_episode_exports_pose_velocity_and_commands(recorded, tmp_path):
         turning += abs(row["action"][1]) > 0.1
     # The base really was driven, and the export tracks where it went.
     assert driving > FPS and turning > FPS
-    (x0, y0, _), (x1, y1, _) = src["state"][0][1]["base_pose"], src["state"][-1][1]["base_pose"]
-    assert math.hypot(x1 - x0, y1 - y0) > 0.3
+    path = np.diff([s["base_pose"][:2] for _t, s in src["state"]], axis=0)
+    assert np.hypot(path[:, 0], path[:, 1]).sum() > 0.3
     assert max(abs(s["base_pose"][2]) for _t, s in src["state"]) > math.pi + 0.3

@@ -25,6 +25,8 @@ from teledemo.schemas import EpisodeControl, EpisodeReply, topics
 RETRY_S = 0.05
 """How soon a blocking request asks again after a query ended with no reply (a session
 that has only just opened may not know the serving process yet)."""
+GIVE_UP_POLL_S = 0.25
+"""With `give_up`, how long one query may wait before the request asks `give_up` again."""
 
 
 class NoAnswer(Exception):
@@ -57,15 +59,19 @@ class EpisodeClient:
         success: bool | None = None,
         request_id: str | None = None,
         timeout_s: float = 2.0,
+        give_up: Callable[[], bool] | None = None,
     ) -> EpisodeReply:
-        """Ask the logger; its reply (ok, refused or error), or NoAnswer after timeout_s."""
+        """Ask the logger; its reply (ok, refused or error), or NoAnswer after timeout_s,
+        or as soon as `give_up()` is true (a process asked to stop must not wait)."""
         req = self._control(action, task, success, request_id)
-        return self._ask(topics.EPISODE_REQUEST, req, timeout_s, "logger")
+        return self._ask(topics.EPISODE_REQUEST, req, timeout_s, "logger", give_up)
 
-    def reset(self, timeout_s: float = 2.0) -> EpisodeReply:
+    def reset(
+        self, timeout_s: float = 2.0, give_up: Callable[[], bool] | None = None
+    ) -> EpisodeReply:
         """Ask the robot driver for a new scene; the reply carries its scene_seed."""
         req = self._control("reset", "", None, None)
-        return self._ask(topics.ROBOT_RESET, req, timeout_s, "robot driver")
+        return self._ask(topics.ROBOT_RESET, req, timeout_s, "robot driver", give_up)
 
     def send(
         self,
@@ -122,11 +128,22 @@ class EpisodeClient:
             success=success, seq=self._seq, stamp_ns=time.time_ns(), src=self.bus.process,
         )  # fmt: skip
 
-    def _ask(self, topic: str, req: EpisodeControl, timeout_s: float, who: str) -> EpisodeReply:
+    def _ask(
+        self,
+        topic: str,
+        req: EpisodeControl,
+        timeout_s: float,
+        who: str,
+        give_up: Callable[[], bool] | None,
+    ) -> EpisodeReply:
         key = self.bus.key(topic)
         payload = encode(req)
         deadline = time.monotonic() + timeout_s
         while (left := deadline - time.monotonic()) > 0:
+            if give_up is not None:
+                if give_up():
+                    raise NoAnswer(f"gave up waiting for a {who} on {key}")
+                left = min(left, GIVE_UP_POLL_S)  # then ask again: the same id, acted on once
             replies = self.bus.session.get(
                 key, payload=payload, timeout=left, consolidation=zenoh.ConsolidationMode.NONE
             )  # a reply as soon as it comes, not held back to the query's end

@@ -8,6 +8,7 @@ import subprocess
 import time
 
 import pytest
+import zenoh
 
 from teledemo.common.bus import Bus, PubMaster
 from teledemo.common.episode_client import Answerer
@@ -73,3 +74,48 @@ def test_a_camera_that_never_catches_up_starts_after_the_catch_up_time_with_a_wa
     assert seconds >= 5, log
     behind = re.search(r"starting with camera/front (\d+) ms behind", log)
     assert behind and 450 <= int(behind[1]) <= 650, log
+
+
+def test_a_stopped_operator_does_not_wait_out_a_request_nobody_answers(
+    tmp_path, zenoh_loopback, prefix
+):
+    """SIGTERM while the operator's reset waits for a reply (a driver that takes the query
+    and never answers, as a hung one would): the input process exits at once, not after
+    request_timeout_s (10 s)."""
+    common = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
+    bus = Bus("test", prefix, zenoh_loopback)
+    pm = PubMaster(bus)
+    hung = bus.session.declare_queryable(
+        bus.key(topics.ROBOT_RESET), zenoh.handlers.FifoChannel(64)
+    )
+    held = []  # kept unanswered: the query stays open until the asker's own timeout
+    log = tmp_path / "input.log"
+    with log.open("w") as out:
+        proc = subprocess.Popen(
+            process_cmd("input", *common, "--set", "input.device=scripted",
+                        "--set", "input.scripted.wait_for=[robot/state,episode/status]"),
+            stderr=out,
+        )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 25
+        tick = 0
+        while not held:
+            assert time.monotonic() < deadline, "no reset request:\n" + log.read_text()
+            pm.send(topics.ROBOT_STATE, state(time.time_ns()))
+            if tick % 30 == 0:
+                pm.send(topics.EPISODE_STATUS, EpisodeStatus(state="idle"))
+            tick += 1
+            time.sleep(1 / 30)
+            while (query := hung.try_recv()) is not None:
+                held.append(query)
+        terminated = time.monotonic()
+        proc.terminate()
+        proc.wait(timeout=20)
+        took = time.monotonic() - terminated
+        assert took < 3.0, f"{took:.1f} s to stop:\n" + log.read_text()
+        assert "gave up waiting for a robot driver" in log.read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        hung.undeclare()
+        bus.close()

@@ -166,12 +166,16 @@ class ScriptedOperator:
             return None
         return np.array(status.objects[name], dtype=float)
 
+    def stopping(self) -> bool:
+        """Asked to stop (SIGTERM): a request still waiting for its reply gives up."""
+        return not self.node.running
+
     def episode(self) -> bool:
         """One reset, start, reach-grasp-lift(-place), stop. False when the start was
         refused or nobody answered it (logged): no more episodes then."""
         timeout = self.cfg.request_timeout_s
         try:
-            reset = self.episodes.reset(timeout_s=timeout)
+            reset = self.episodes.reset(timeout_s=timeout, give_up=self.stopping)
         except NoAnswer as exc:
             reset = None
             self.node.log.warning("no reset, the scene stays as it is: %s", exc)
@@ -187,7 +191,9 @@ class ScriptedOperator:
             self.node.log.error("no cube position: set input.scripted.cube_pos")
             return False
         try:
-            started = self.episodes.request("start", task=self.task, timeout_s=timeout)
+            started = self.episodes.request(
+                "start", task=self.task, timeout_s=timeout, give_up=self.stopping
+            )
         except NoAnswer as exc:
             self.node.log.warning("episode not started: %s", exc)
             return False
@@ -217,7 +223,9 @@ class ScriptedOperator:
         if not self.node.running:
             return False
         try:  # refused or not, this demonstration is over: on to the next
-            stopped = self.episodes.request("stop", success=success, timeout_s=timeout)
+            stopped = self.episodes.request(
+                "stop", success=success, timeout_s=timeout, give_up=self.stopping
+            )
         except NoAnswer as exc:
             self.node.log.warning("episode not stopped: %s", exc)
             return True

@@ -8,6 +8,7 @@ A device is a path: /dev/input/eventN, a /dev/input/by-id link, or (in tests) a 
 
 from __future__ import annotations
 
+import abc
 import glob
 import logging
 import os
@@ -190,7 +191,7 @@ class EvdevReader:
         self._running = False
 
 
-class EvdevDevice:
+class EvdevDevice(abc.ABC):
     """What the gamepad and the spacemouse share: a reader thread on one event device,
     the raw values it last reported (under a lock) and the buttons held. A subclass
     files events in `_on_event` and turns `_snapshot()` into an InputState in `read()`."""
@@ -210,8 +211,9 @@ class EvdevDevice:
             section, path, discover, self._on_event, self._on_disconnect, retry_s
         )
 
+    @abc.abstractmethod
     def _on_event(self, ev_type: str, code: str, value: int) -> None:
-        raise NotImplementedError
+        """File one decoded event; runs on the reader thread, so take `_lock` for `_raw`."""
 
     def _on_disconnect(self) -> None:
         with self._lock:

@@ -89,6 +89,14 @@ def finite(cmd: RobotCommand) -> bool:
         return False
 
 
+def joint_names_problem(cmd: RobotCommand, names: list[str]) -> str | None:
+    """Why a joint command's joint_names do not fit a driver's joints (empty names mean
+    the driver's order), or None."""
+    if cmd.joint_names and list(cmd.joint_names) != list(names):
+        return f"{cmd.mode} is for joints {list(cmd.joint_names)}, this robot's are {list(names)}"
+    return None
+
+
 def valid_for_s(cmd: RobotCommand, safety: LoopSafety) -> float:
     """How long after its arrival the command stays in force."""
     if cmd.valid_for_s > 0:

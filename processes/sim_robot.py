@@ -379,6 +379,8 @@ class ArmSim(MujocoScene):
         want = 6 if cmd.mode == "ee_velocity" else len(self.qadr)
         if arr.shape != (want,):
             return f"{cmd.mode} has shape {arr.shape}, expected ({want},)"
+        if cmd.mode != "ee_velocity":
+            return robot_driver.joint_names_problem(cmd, self.cfg.arm_joints)
         return None
 
     def state(self, stamp_ns: int) -> RobotState:
@@ -394,6 +396,7 @@ class ArmSim(MujocoScene):
             stamp_ns=stamp_ns,
             robot_type=self.robot_type,
             joint_names=list(self.cfg.arm_joints),
+            joint_units=["rad"] * len(self.cfg.arm_joints),
             joint_pos=d.qpos[self.qadr].copy(),
             joint_vel=d.qvel[self.dofs].copy(),
             joint_effort=d.actuator_force[self.arm_act].copy(),

@@ -57,13 +57,15 @@ class RobotCommand(Message):
 
     Rates, not steps, so the sender and the driver may each run at any rate: the driver
     integrates them over its own control period. ee_velocity: [vx, vy, vz] m/s and
-    [wx, wy, wz] rad/s of the end effector, in the base frame. joint_velocity: rad/s per
-    joint. joint_target: absolute joint positions (rad), approached within the driver's
-    speed limit. base_velocity: [v m/s, w rad/s]. gripper: 0 open .. 1 closed, absolute.
+    [wx, wy, wz] rad/s of the end effector, in the base frame. joint_velocity: per joint,
+    in the robot's joint units (RobotState.joint_units) per second. joint_target: absolute
+    joint positions in those units, approached within the driver's speed limit.
+    base_velocity: [v m/s, w rad/s]. gripper: 0 open .. 1 closed, absolute; a robot whose
+    gripper is one of its joints (LeRobot arms) takes it in the joint arrays instead.
     """
 
     SCHEMA = "robot_command"
-    VERSION = 3
+    VERSION = 4  # 4: joint_names
     MODES = ("ee_velocity", "joint_velocity", "joint_target", "base_velocity")
 
     mode: str
@@ -79,12 +81,18 @@ class RobotCommand(Message):
     a newer one came. 0: until the driver's own command timeout."""
     input_stamp_ns: int = 0
     """stamp_ns of the input state this command was made from: event-to-command latency."""
+    joint_names: list[str] = field(default_factory=list)
+    """The joint each value of joint_velocity / joint_target is for, in order (RobotState's
+    joint_names); empty: the driver's own order. A driver rejects a joint command whose
+    names are not its own, so a command made for another robot never moves this one."""
 
     def check(self) -> str | None:
         if self.mode not in self.MODES:
             return f"mode {self.mode!r} is not one of {', '.join(self.MODES)}"
         if self.valid_for_s < 0:
             return f"valid_for_s must not be negative, got {self.valid_for_s}"
+        if not all(isinstance(n, str) for n in self.joint_names):
+            return "joint_names must be strings"
         return _numeric_1d(
             ee_velocity=self.ee_velocity, joint_velocity=self.joint_velocity,
             joint_target=self.joint_target, base_velocity=self.base_velocity,
@@ -98,14 +106,19 @@ class RobotState(Message):
     """Measured robot state, stamped when it was read. ee_quat is [w, x, y, z].
 
     base_pose is [x, y, yaw] for mobile robots and empty for fixed ones (in sim it is the
-    true pose, which is also the odometry).
+    true pose, which is also the odometry). A robot without kinematics in teledemo (LeRobot
+    arms) reports ee_pos zeros and ee_quat [1, 0, 0, 0].
     """
 
     SCHEMA = "robot_state"
-    VERSION = 3
+    VERSION = 4  # 4: joint_units
 
     robot_type: str
     joint_names: list[str]
+    joint_units: list[str] = field(default_factory=list)
+    """The unit of each joint's position, one per joint name: "rad" (sim arm), "deg",
+    "-100..100" or "0..100" (LeRobot's normalized ranges); velocities are in it per second.
+    Empty: not stated."""
     joint_pos: np.ndarray
     joint_vel: np.ndarray
     ee_pos: np.ndarray
@@ -138,6 +151,10 @@ class RobotState(Message):
             return "ee_pos must have 3 values and ee_quat 4"
         if self.joint_target.size and self.joint_target.shape != (n,):
             return f"joint_target must be empty or have one value per joint name ({n})"
+        if self.joint_units and len(self.joint_units) != n:
+            return f"joint_units must be empty or have one unit per joint name ({n})"
+        if not all(isinstance(u, str) for u in [*self.joint_names, *self.joint_units]):
+            return "joint_names and joint_units must be strings"
         return None
 
 

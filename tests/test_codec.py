@@ -45,6 +45,7 @@ SAMPLES = [
     RobotState(
         robot_type="arm",
         joint_names=["a", "b"],
+        joint_units=["deg", "0..100"],
         joint_pos=np.array([0.5, -1.25]),
         joint_vel=np.zeros(2),
         ee_pos=np.array([0.3, 0.0, 0.2]),
@@ -95,6 +96,11 @@ SAMPLES = [
     ProcessStatus(machine="b", process="camera_front", state="restarting", returncode=-9),
     ProcessStatus(machine="b", process="camera_front", state="running", pid=7),
     ProcessOutput(machine="b", process="camera_front", lines=["INFO one", "INFO two"]),
+    RobotCommand(
+        mode="joint_velocity",
+        joint_velocity=np.array([5.0, -2.5]),
+        joint_names=["shoulder_pan.pos", "gripper.pos"],
+    ),
 ]
 
 
@@ -175,6 +181,10 @@ def test_values_that_would_crash_a_consumer_are_refused():
         decode(bad(SAMPLES[0], "stamp_ns", -1, where="env"))
     with pytest.raises(CodecError, match="axes must be numbers"):
         decode(bad(SAMPLES[0], "axes", {"x": "a"}))
+    with pytest.raises(CodecError, match="one unit per joint name"):
+        decode(bad(SAMPLES[3], "joint_units", ["deg"]))
+    with pytest.raises(CodecError, match="joint_names must be strings"):
+        decode(bad(SAMPLES[1], "joint_names", [1, 2]))
     frame = encode(SAMPLES[5])
     env = msgpack.unpackb(frame, ext_hook=lambda c, d: msgpack.ExtType(c, d))
     env["body"]["intrinsics"] = msgpack.unpackb(

@@ -149,6 +149,20 @@ def test_bad_commands_are_rejected_with_a_reason():
     assert "not supported" in sim.validate(RobotCommand(mode="base_velocity"))
 
 
+def test_a_joint_command_for_other_joints_is_rejected():
+    sim = arm()
+    names = sim.state(0).joint_names
+    assert sim.state(0).joint_units == ["rad"] * len(names)
+    target = sim.q_target.copy()
+    assert sim.validate(RobotCommand(mode="joint_target", joint_target=target)) is None
+    named = RobotCommand(mode="joint_target", joint_target=target, joint_names=names)
+    assert sim.validate(named) is None
+    swapped = [names[1], names[0], *names[2:]]
+    for mode in ("joint_target", "joint_velocity"):
+        cmd = RobotCommand(mode=mode, joint_names=swapped, **{mode: target})
+        assert f"this robot's are {names}" in sim.validate(cmd)
+
+
 def test_workspace_and_joint_limits_hold_and_are_counted():
     sim = arm(SimRobotConfig(workspace_max=[0.7, 0.45, 0.3]))
     run(sim, ee_velocity(0, 0, 0.6, 0, 0, 0), 60)

@@ -175,23 +175,30 @@ def _merge_default(f: dataclasses.Field, value: Any) -> Any:
 
 def build(cls: type[T], data: Any, where: str) -> T:
     """Build config dataclass `cls` from a YAML map, rejecting unknown keys and bad types.
-    A class's MOVED_KEYS ({key: where it went}) turns a key that moved into that advice."""
+    A class's MOVED_KEYS ({key: where it went}) turns a key that moved into that advice.
+    A class's PASS_THROUGH names a map field that takes every key the class does not have
+    as it is: the keys of another library's config, which that class checks itself."""
     if data is None:
         data = {}
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected a map, got {_describe(data)}")
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    passthrough: str = getattr(cls, "PASS_THROUGH", "")
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.name != passthrough}
     hints = typing.get_type_hints(cls)
     moved: dict[str, str] = getattr(cls, "MOVED_KEYS", {})
     for key in data:
         if key in moved:
             raise ConfigError(f"{where}.{key}: no longer set here: {moved[key]}")
-        if key not in fields:
+        if key not in fields and not passthrough:
             known = ", ".join(fields) or "none"
             raise ConfigError(f"{where}.{key}: unknown key (known keys: {known})")
     kwargs = {
-        k: _convert(_merge_default(fields[k], v), hints[k], f"{where}.{k}") for k, v in data.items()
+        k: _convert(_merge_default(fields[k], v), hints[k], f"{where}.{k}")
+        for k, v in data.items()
+        if k in fields
     }
+    if passthrough:
+        kwargs[passthrough] = {str(k): v for k, v in data.items() if k not in fields}
     missing = [
         name
         for name, f in fields.items()

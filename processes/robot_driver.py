@@ -5,12 +5,17 @@ A driver (sim_robot's ArmSim, or a real arm's driver: one new file) provides:
 - `validate(cmd) -> reason | None`: can this command kind and shape be applied at all;
 - `apply(cmd)`: take a valid command as the one in force;
 - `hold()`: stop where it is now (zero velocity for a base) until the next command;
+- `estop(engaged)`: the e-stop was engaged (hold; a real arm may also free its motors)
+  or cleared;
+- `connected`: whether it can reach the robot now (always, in sim); while it cannot, it
+  keeps trying to reconnect in step() and commands are not applied;
 - `step()`: one control period of 1 / rate_hz: integrate the command in force over it,
   enforcing its own joint limits, workspace and speed limits and counting each hit in
   `hits` (a Counter of limit kinds), then physics substeps in sim (hardware runs itself);
-- `state(stamp_ns) -> RobotState`, `extra(stamp_ns) -> [(topic, message)]` (the sim state
-  for cameras), `reset(seed) -> seed`, `scene() -> (task_success, objects)`, `sim_time`
-  (None for hardware).
+- `state(stamp_ns) -> RobotState | None` (None: nothing was read this tick, e.g. the port
+  is gone, and no robot/state goes out, so the gap shows in the recording's sync report),
+  `extra(stamp_ns) -> [(topic, message)]` (the sim state for cameras), `reset(seed) ->
+  seed`, `scene() -> (task_success, objects)`, `sim_time` (None for hardware).
 
 `run()` is the loop around it, the same for every driver, so the safety rules are
 enforced whatever the mapper sends: NaN or Inf commands are rejected and counted, a
@@ -52,6 +57,7 @@ class RobotDriver(Protocol):
     rate_hz: float
     hits: collections.Counter
     sim_time: float | None
+    connected: bool
 
     def validate(self, cmd: RobotCommand) -> str | None: ...
 
@@ -59,9 +65,11 @@ class RobotDriver(Protocol):
 
     def hold(self) -> None: ...
 
+    def estop(self, engaged: bool) -> None: ...
+
     def step(self) -> None: ...
 
-    def state(self, stamp_ns: int) -> RobotState: ...
+    def state(self, stamp_ns: int) -> RobotState | None: ...
 
     def extra(self, stamp_ns: int) -> list[tuple[str, Message]]: ...
 
@@ -120,6 +128,7 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
     next_status = 0.0
     status_dirty = True
     last_success = None
+    connected = driver.connected
 
     def reset(req: EpisodeControl, _recv_ns: int) -> EpisodeReply:
         nonlocal seed, status_dirty
@@ -142,8 +151,7 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
         for _topic, _recv, msg in sm.drain():
             if isinstance(msg, EStop) and msg.engaged != estop:
                 estop = msg.engaged
-                if estop:
-                    driver.hold()
+                driver.estop(estop)
                 node.log.warning(
                     "E-STOP %s by %s%s", "ENGAGED" if estop else "cleared", msg.src,
                     f": {msg.reason}" if msg.reason else "",
@@ -162,12 +170,18 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
             hits["watchdog"] += 1
             status_dirty = True
             node.log.warning("no valid command (the last one has expired): holding")
+        if driver.connected != connected:
+            connected, status_dirty = driver.connected, True
+            if not connected:  # the driver dropped the command in force with the port
+                moving, in_force_until = False, 0.0
         if isinstance(cmd, RobotCommand) and cmd.seq != last_seq:
             last_seq = cmd.seq
             # A rejected command holds the robot at once, so nothing is left in force for
             # the watchdog to expire later.
             if sm.age_s(topics.ROBOT_COMMAND) > valid_for_s(cmd, safety):
                 hits["expired"] += 1  # the one in force, if any, runs out on its own
+            elif not connected:
+                hits["disconnected"] += 1  # nothing to apply it to
             elif estop:
                 hits["estop"] += 1
             elif not finite(cmd):
@@ -192,9 +206,10 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
         driver.step()
         stamp = time.time_ns()
         robot = driver.state(stamp)
-        robot.rejected_commands = hits["nonfinite"] + hits["invalid"] + hits["estop"]
-        robot.command_input_stamp_ns, robot.command_recv_ns = applied
-        node.pm.send(topics.ROBOT_STATE, robot)
+        if robot is not None:
+            robot.rejected_commands = hits["nonfinite"] + hits["invalid"] + hits["estop"]
+            robot.command_input_stamp_ns, robot.command_recv_ns = applied
+            node.pm.send(topics.ROBOT_STATE, robot)
         for topic, msg in driver.extra(stamp):
             node.pm.send(topic, msg)
         now = time.monotonic()
@@ -213,6 +228,7 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
                     stamp_ns=stamp,
                     robot_type=driver.robot_type,
                     estop=estop,
+                    connected=connected,
                     watchdog_active=watchdog,
                     limit_hits=dict(hits),
                     real_time_factor=rtf,

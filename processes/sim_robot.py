@@ -131,9 +131,17 @@ class MujocoScene:
             for i in range(1, self.model.nbody)
         ]
 
+    connected = True  # a sim is always there
+
     @property
     def sim_time(self) -> float:
         return float(self.data.time)
+
+    def estop(self, engaged: bool) -> None:
+        """Freeze at once on the e-stop; clearing it leaves the robot held until the
+        next command."""
+        if engaged:
+            self.hold()
 
     def extra(self, stamp_ns: int) -> list[tuple[str, Message]]:
         """The sim state the cameras render, with the robot state's stamp."""

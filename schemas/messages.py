@@ -165,15 +165,20 @@ class RobotStatus(Message):
 
     limit_hits counts every time a safety limit changed a command, by kind:
     nonfinite (rejected), invalid (rejected), estop (ignored while engaged), expired
-    (dropped: it arrived already past its valid_for_s), joint_limit, workspace, velocity
-    (clamped), watchdog (held for lack of commands).
+    (dropped: it arrived already past its valid_for_s), disconnected (ignored: the robot
+    could not be reached), joint_limit, workspace, velocity (clamped), watchdog (held for
+    lack of commands); and what went wrong on a real robot's bus: bus_error (a read or
+    write failed), port_lost (the robot went away; the driver keeps reconnecting).
     """
 
     SCHEMA = "robot_status"
-    VERSION = 1
+    VERSION = 2  # 2: connected
 
     robot_type: str
     estop: bool = False
+    connected: bool = True
+    """False while the driver cannot reach the robot (its port is gone): it publishes no
+    robot/state then, and reconnects when the robot returns."""
     watchdog_active: bool = False
     limit_hits: dict[str, int] = field(default_factory=dict)
     real_time_factor: float = 1.0

@@ -2,6 +2,9 @@
 # need on a fresh Debian machine (system packages when run as root, then a venv).
 VENV ?= .venv
 PY := $(VENV)/bin/python
+# The newest LeRobot needs Python 3.12: its own venv, where the LeRobot-facing tests run again.
+PYTHON312 ?= $(shell command -v python3.12 || echo python3.12)
+VENV312 ?= .venv312
 APT_PACKAGES := xvfb xdotool libegl1 libgl1-mesa-dri iproute2 ffmpeg tmux openssl
 export MUJOCO_GL ?= egl
 
@@ -24,15 +27,24 @@ $(VENV)/.lerobot: $(VENV)/.installed
 	$(PY) -m pip install -e '.[test,bench,lerobot]'
 	touch $@
 
+$(VENV312)/.installed: pyproject.toml
+	@$(PYTHON312) -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null || \
+		{ echo "make test needs Python 3.12 for the newest LeRobot: set PYTHON312=/path/to/python3.12" >&2; exit 1; }
+	$(PYTHON312) -m venv $(VENV312)
+	$(VENV312)/bin/python -m pip install --upgrade pip
+	$(VENV312)/bin/python -m pip install -e '.[test,bench,lerobot]'
+	touch $@
+
 venv: $(VENV)/.installed
 
 demo: system-deps venv
 	$(VENV)/bin/teledemo launch launch.yaml --set input.device=scripted --episodes 3 --data data
 
-test: system-deps venv $(VENV)/.lerobot
+test: system-deps venv $(VENV)/.lerobot $(VENV312)/.installed
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest -q
+	$(VENV312)/bin/python -m pytest -q -m lerobot
 
 bench: system-deps venv
 	$(VENV)/bin/teledemo bench rig

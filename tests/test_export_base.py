@@ -166,6 +166,7 @@ def expected_rows(src: dict) -> list[dict]:
     return rows
 
 
+@pytest.mark.lerobot
 def test_base_episode_exports_pose_velocity_and_commands(recorded, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

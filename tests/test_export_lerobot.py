@@ -29,6 +29,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from .conftest import free_port, zenoh_loopback  # noqa: F401
 from .test_end_to_end import launch_cmd
 
+pytestmark = pytest.mark.lerobot
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the datasets are local: never ask the hub
 FPS = 30
 

@@ -126,6 +126,7 @@ def test_episodes_n_is_carried_out_by_the_logger(recorded):
     assert "episode_000000.mcap" in out and "episode_000002.mcap" in out
 
 
+@pytest.mark.lerobot
 def test_a_folder_holding_a_recovered_episode_exports_it_too(recorded, tmp_path):
     out = tmp_path / "ds"
     run = cli("export", "lerobot", str(recorded["data"]), "--out", str(out),
@@ -148,6 +149,7 @@ def test_a_folder_holding_a_recovered_episode_exports_it_too(recorded, tmp_path)
     assert "skipped" not in run.stdout
 
 
+@pytest.mark.lerobot
 def test_an_unreadable_file_is_skipped_and_named_and_strict_fails(recorded, tmp_path):
     data = tmp_path / "data"
     data.mkdir()

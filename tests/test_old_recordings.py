@@ -77,6 +77,7 @@ def test_an_old_recording_inspects_with_its_report(data):
     assert png.exists() and png.stat().st_size > 10_000
 
 
+@pytest.mark.lerobot
 def test_an_old_recording_exports_its_joint_targets_by_default(data, tmp_path):
     out = cli(
         "export", "lerobot", str(data), "--out", str(tmp_path / "ds"), "--repo-id", "test/old"
@@ -111,6 +112,7 @@ def assert_each_row_is_a_recorded_command(rows: np.ndarray, recorded: np.ndarray
         assert error.max(axis=1).min() <= 0, row
 
 
+@pytest.mark.lerobot
 def test_an_old_recording_exports_its_deltas_as_moves_per_dataset_frame(data, tmp_path):
     out = cli("export", "lerobot", str(data), "--out", str(tmp_path / "ds"), "--repo-id",
               "test/old", "--action", "delta")  # fmt: skip
@@ -128,6 +130,7 @@ def test_an_old_recording_exports_its_deltas_as_moves_per_dataset_frame(data, tm
     assert json.loads(sidecar[0])["action"] == "delta"
 
 
+@pytest.mark.lerobot
 def test_an_old_recording_exports_its_commands_as_velocities(data, tmp_path):
     out = cli("export", "lerobot", str(data), "--out", str(tmp_path / "ds"), "--repo-id",
               "test/old", "--action", "ee-velocity")  # fmt: skip
@@ -137,6 +140,7 @@ def test_an_old_recording_exports_its_commands_as_velocities(data, tmp_path):
     assert np.abs(rows[:, :3]).max() > 0.06  # m/s: the arm was moving
 
 
+@pytest.mark.lerobot
 def test_an_export_is_not_appended_to_a_dataset_of_another_action_kind(data, tmp_path):
     ds = tmp_path / "ds"
     args = ["export", "lerobot", str(data), "--out", str(ds), "--repo-id", "test/old"]

@@ -104,3 +104,7 @@ def machines():
 
 def process_cmd(module: str, *args: str) -> list[str]:
     return [sys.executable, "-m", f"teledemo.processes.{module}", "--config", str(LAUNCH), *args]
+
+
+# Emulated SO-101 arms on ptys and their LeRobot calibration files, for any test to name.
+from tests.servo_rig import calibration_dir, emulated_follower, emulated_leader  # noqa: E402, F401

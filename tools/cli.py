@@ -46,6 +46,10 @@ COMMANDS = {
         "teledemo.tools.export_lerobot",
         "export recorded episodes as a LeRobot dataset, resampled onto the fps grid",
     ),
+    "emulate-arm": Command(
+        "teledemo.tools.servo_emulator",
+        "emulate an SO-101 arm's Feetech servo bus on a pty (leader, follower or both)",
+    ),
     "inspect": Command(
         "teledemo.tools.inspect_episodes",
         "show an episode's topics, counts, rates, camera gaps and metadata",

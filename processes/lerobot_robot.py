@@ -29,7 +29,9 @@ import dataclasses
 import logging
 import math
 import os
+import termios
 import time
+from collections.abc import Callable
 from typing import Any, ClassVar
 
 import numpy as np
@@ -44,10 +46,11 @@ from teledemo.schemas import RobotCommand, RobotState, topics
 __all__ = ["CONFIG_CLASS", "LeRobotArm", "LeRobotRobotConfig", "lerobot_joint_names", "main"]
 
 JOINT_MODES = ("joint_target", "joint_velocity")
-BUS_ERRORS = (OSError, RuntimeError)
-"""What LeRobot's buses raise when a read or write fails: ConnectionError (an OSError) and
-pyserial's SerialException (an OSError) when the port is gone or a servo is silent,
-RuntimeError when a servo answers with an error status."""
+BUS_ERRORS = (OSError, RuntimeError, termios.error)
+"""What LeRobot's buses raise when a read or write fails: ConnectionError (an OSError) when
+a servo is silent, pyserial's SerialException (an OSError) or termios.error (0.4.4's
+scservo_sdk flushes the port with tcdrain) when the port is gone, RuntimeError when a servo
+answers with an error status."""
 
 
 @dataclasses.dataclass
@@ -134,11 +137,18 @@ class LeRobotArm:
     sim_time = None
 
     def __init__(
-        self, cfg: LeRobotRobotConfig, robot: Any, where: str, log: logging.Logger | None = None
+        self,
+        cfg: LeRobotRobotConfig,
+        make_robot: Callable[[], Any],
+        where: str,
+        log: logging.Logger | None = None,
     ):
+        """`make_robot` builds LeRobot's robot object (opening no port): once now, and
+        again for each reconnect, so nothing of a lost port's state is carried over."""
         self.cfg = cfg
         self.log = log or logging.getLogger("lerobot_robot")
-        self.robot = robot
+        self.make_robot = make_robot
+        robot = self.robot = make_robot()
         self.robot_type = cfg.type
         self.rate_hz = cfg.rate_hz
         self.hits: collections.Counter[str] = collections.Counter()
@@ -242,8 +252,9 @@ class LeRobotArm:
         if self.port and not os.path.exists(self.port):
             return
         try:
+            self.robot = self.make_robot()
             self.connect()
-        except BUS_ERRORS as exc:
+        except (*BUS_ERRORS, ConfigError) as exc:
             self.log.warning("%s: reconnecting failed: %s", self.port, " ".join(str(exc).split()))
             return
         self.log.info("%s is back: holding where the arm is", self.port)
@@ -389,9 +400,13 @@ def build_arm(cfg: LeRobotRobotConfig, where: str, log: logging.Logger | None = 
     """The driver of the robot `cfg` names, its calibration file checked; no port opened.
     A bad key, type or a missing calibration: a ConfigError naming `where`.KEY."""
     config = cfg.device_config(where)
-    robot = lerobot_devices.make_device("robot", cfg.type, config, where)
-    lerobot_devices.require_calibration("robot", cfg.type, config, robot, where)
-    return LeRobotArm(cfg, robot, where, log)
+
+    def make_robot() -> Any:
+        robot = lerobot_devices.make_device("robot", cfg.type, config, where)
+        lerobot_devices.require_calibration("robot", cfg.type, config, robot, where)
+        return robot
+
+    return LeRobotArm(cfg, make_robot, where, log)
 
 
 def main(argv: list[str] | None = None) -> None:

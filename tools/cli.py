@@ -50,6 +50,10 @@ COMMANDS = {
         "teledemo.tools.servo_emulator",
         "emulate an SO-101 arm's Feetech servo bus on a pty (leader, follower or both)",
     ),
+    "calibrate": Command(
+        "teledemo.tools.calibrate",
+        "calibrate a LeRobot robot or leader arm with LeRobot's own flow, in this terminal",
+    ),
     "inspect": Command(
         "teledemo.tools.inspect_episodes",
         "show an episode's topics, counts, rates, camera gaps and metadata",

@@ -287,10 +287,12 @@ class LeRobotArm:
         self.command = cmd
 
     def hold(self) -> None:
-        """Hold where the arm is now (its last reading), not where it was heading."""
+        """Hold where the arm is now (its last reading), not where it was heading; even
+        outside its limits (moved there by hand), so holding never jumps: the next command
+        brings it back at the speed limit."""
         self.command = None
         if self.position is not None:
-            self.goal = np.clip(self.position, self.limits[:, 0], self.limits[:, 1])
+            self.goal = self.position.copy()
 
     def estop(self, engaged: bool) -> None:
         self.estopped = engaged

@@ -18,7 +18,7 @@ from teledemo.common.bus import Bus, PubMaster, SubMaster
 from teledemo.common.config import ConfigError, build
 from teledemo.common.episode_client import EpisodeClient
 from teledemo.processes.lerobot_robot import LeRobotRobotConfig, build_arm, lerobot_joint_names
-from teledemo.schemas import EStop, RobotCommand, RobotState, RobotStatus, topics
+from teledemo.schemas import EpisodeStatus, EStop, RobotCommand, RobotState, RobotStatus, topics
 from teledemo.tools.servo_emulator import (
     SO101_CALIBRATION,
     SO101_MOTORS,
@@ -204,8 +204,9 @@ class DriverRig:
         self.bus = Bus("driver-test", prefix, zenoh_section)
         self.pm = PubMaster(self.bus)
         self.sm = SubMaster(self.bus, [topics.ROBOT_STATE, topics.ROBOT_STATUS, topics.EPISODE_STATUS],
-                            queued=[topics.ROBOT_STATE])  # fmt: skip
+                            queued=[topics.ROBOT_STATE, topics.EPISODE_STATUS])  # fmt: skip
         self.states: list[tuple[float, RobotState]] = []
+        self.episodes: list[EpisodeStatus] = []
         self.wait_for(lambda: self.state is not None and self.status is not None, 90,
                       "no robot/state and robot/status from the driver")  # fmt: skip
 
@@ -218,8 +219,17 @@ class DriverRig:
 
     def update(self, timeout: float = 0.01) -> None:
         self.sm.update(timeout=timeout)
-        for _topic, _recv, msg in self.sm.drain():
-            self.states.append((time.monotonic(), msg))
+        for topic, _recv, msg in self.sm.drain():
+            if topic == topics.ROBOT_STATE:
+                self.states.append((time.monotonic(), msg))
+            else:
+                self.episodes.append(msg)
+
+    def pause(self, seconds: float) -> None:
+        """Take in what arrives for `seconds`."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.update()
 
     def wait_for(self, condition, seconds: float, what: str) -> None:
         deadline = time.monotonic() + seconds
@@ -304,11 +314,11 @@ def test_the_driver_follows_joint_commands_within_its_limits(driver, emulated_fo
     speed = np.array([0, 0, 0, 0, 20.0, 0])
     rig.send(1.0, mode="joint_velocity", joint_velocity=speed, valid_for_s=0.05)
     rig.wait_for(lambda: rig.status.watchdog_active, 3.0, "the watchdog never held the arm")
-    rig.update(0.3)
+    rig.pause(0.3)
     moved = rig.state.joint_pos - before
     assert moved[4] == pytest.approx(21.0, abs=3.0) and np.abs(moved[:4]).max() < 0.5
     held = rig.state.joint_pos.copy()
-    rig.update(0.5)
+    rig.pause(0.5)
     assert np.abs(rig.state.joint_pos - held).max() < 0.2  # the watchdog holds it there
 
     # Past the calibrated range: the goal stops at its end, and the hit is counted.
@@ -327,7 +337,7 @@ def test_the_driver_follows_joint_commands_within_its_limits(driver, emulated_fo
              joint_names=["waist", *JOINTS[1:]])  # fmt: skip
     rig.send(0.5, mode="ee_velocity", ee_velocity=np.ones(6) * 0.1)
     rig.send(0.3, mode="joint_velocity", joint_velocity=np.full(6, np.nan))
-    rig.update(0.3)
+    rig.pause(0.3)
     rig.wait_for(lambda: rig.hits("invalid") >= invalid + 20 and rig.hits("nonfinite") >= 5,
                  2.0, "rejections not counted")  # fmt: skip
     assert np.abs(rig.state.joint_pos - still).max() < 0.5
@@ -336,26 +346,54 @@ def test_the_driver_follows_joint_commands_within_its_limits(driver, emulated_fo
     assert "this robot's are ['shoulder_pan.pos'" in log
 
 
-def test_the_estop_holds_and_can_free_the_motors(driver, emulated_follower):
-    rig = driver(estop_disables_torque=True)
+@pytest.mark.parametrize("frees", [False, True], ids=["torque-on", "torque-off"])
+def test_the_estop_stops_the_arm_where_it_is_and_can_free_the_motors(
+    driver, emulated_follower, frees
+):
+    rig = driver(estop_disables_torque=frees, max_joint_speed=30.0)
     torque = lambda: [emulated_follower.register(i, "Torque_Enable") for i in range(1, 7)]  # noqa: E731
     assert torque() == [1] * 6
     start = rig.state.joint_pos.copy()
+    target = start + [40.0, 0, 0, 0, 0, 0]
+    rig.send(0.5, mode="joint_target", joint_target=target)  # on its way, at 30 deg/s
     rig.pm.send(topics.ROBOT_ESTOP, EStop(engaged=True, reason="test"))
     rig.wait_for(lambda: rig.status.estop, 3.0, "the e-stop was not engaged")
-    assert torque() == [0] * 6  # freed, on the bus itself
+    at_estop = rig.state.joint_pos.copy()
+    rig.pause(0.5)  # the servo settles on the last position read
+    stopped = rig.state.joint_pos.copy()
+    assert 5.0 < stopped[0] - start[0] < 35.0  # it was moving and had not arrived
+    assert np.abs(stopped - at_estop).max() < 1.0
+    assert torque() == [0 if frees else 1] * 6  # freed or holding, on the bus itself
     estop_hits = rig.hits("estop")
-    rig.send(0.5, mode="joint_target", joint_target=start + 20)
+    rig.send(0.5, mode="joint_target", joint_target=target)
     rig.wait_for(lambda: rig.hits("estop") > estop_hits, 2.0, "commands were not refused")
-    assert np.abs(rig.state.joint_pos - start).max() < 0.2
+    assert np.abs(rig.state.joint_pos - stopped).max() < 0.3  # stopped where it was
     rig.pm.send(topics.ROBOT_ESTOP, EStop(engaged=False))
     rig.wait_for(lambda: not rig.status.estop, 3.0, "the e-stop did not clear")
     assert torque() == [1] * 6
-    rig.update(0.5)
-    assert np.abs(rig.state.joint_pos - start).max() < 0.2  # torque back: held, no jump
-    assert np.abs(rig.state.joint_target - rig.state.joint_pos).max() < 0.2
+    rig.pause(0.5)
+    assert np.abs(rig.state.joint_pos - stopped).max() < 0.3  # cleared: held, no jump
+    assert np.abs(rig.state.joint_target - rig.state.joint_pos).max() < 0.3
     log = rig.close()
-    assert "e-stop: torque off" in log and "torque on, holding" in log
+    assert ("e-stop: torque off" in log and "torque on, holding" in log) == frees
+
+
+def test_a_servo_that_stops_answering_counts_as_lost_until_it_answers_again(
+    driver, emulated_follower
+):
+    rig = driver(reconnect_interval_s=0.3, bus_errors_until_lost=5)
+    emulated_follower.set_fault("missing", ids=[4])
+    rig.wait_for(lambda: rig.status.connected is False, 10.0, "the silent servo went unnoticed")
+    assert rig.hits("bus_error") >= 5 and rig.hits("port_lost") == 1
+    rig.pause(0.2)
+    states = len(rig.states)
+    rig.pause(1.0)
+    assert len(rig.states) == states  # nothing read, nothing published
+    emulated_follower.clear_faults()
+    rig.wait_for(lambda: rig.status.connected and len(rig.states) > states, 10.0,
+                 "the driver did not come back with the servo")  # fmt: skip
+    log = rig.close()
+    assert "5 failed ticks in a row" in log and "is back: holding where the arm is" in log
 
 
 def test_a_vanished_port_is_reported_held_and_reconnected_and_the_episode_shows_the_gap(
@@ -371,7 +409,7 @@ def test_a_vanished_port_is_reported_held_and_reconnected_and_the_episode_shows_
         target = start + [20.0, 0, 0, 0, 0, 0]
         rig.send(3.0, lambda: abs(rig.state.joint_pos[0] - target[0]) < 0.5,
                  mode="joint_target", joint_target=target)  # fmt: skip
-        rig.update(0.5)
+        rig.pause(0.5)
 
         emulated_follower.unplug()
         unplugged = time.monotonic()
@@ -381,7 +419,7 @@ def test_a_vanished_port_is_reported_held_and_reconnected_and_the_episode_shows_
         reported = time.monotonic() - unplugged
         rig.send(1.5, mode="joint_target", joint_target=target + 30)  # gone: not applied
         rig.wait_for(lambda: rig.hits("disconnected") > 10, 2.0, "ignored commands not counted")
-        last_before = max(t for t, s in rig.states if isinstance(s, RobotState))
+        last_before = max(t for t, _s in rig.states)
         emulated_follower.replug()
         replugged = time.monotonic()
         rig.wait_for(lambda: rig.status.connected, 10.0, "the driver did not reconnect")
@@ -389,14 +427,14 @@ def test_a_vanished_port_is_reported_held_and_reconnected_and_the_episode_shows_
         back = min(t for t, s in rig.states if t > replugged)
         assert back - last_before > 1.5  # no robot/state while the port was gone
         assert last_before - unplugged < 0.3
-        rig.update(0.5)
+        rig.pause(0.5)
         # Held where the arm was: the commands sent while it was gone were dropped.
         assert np.abs(rig.state.joint_pos - target).max() < 0.5
         assert np.abs(arm_degrees(emulated_follower) - target).max() < 0.5
         reply = episodes.request("stop", timeout_s=10)
         assert reply.result == "ok", reply
-        rig.wait_for(lambda: rig.sm[topics.EPISODE_STATUS].state == "saved", 15, "not saved")
-        saved = rig.sm[topics.EPISODE_STATUS].path
+        rig.wait_for(lambda: any(e.state == "saved" for e in rig.episodes), 15, "not saved")
+        saved = next(e.path for e in rig.episodes if e.state == "saved")
     finally:
         log = rig.close()
     assert "lost" in log and "is back: holding where the arm is" in log

@@ -176,8 +176,9 @@ def test_send_action_moves_the_servos_over_time(emulated_follower, calibration_d
         }
         sent = robot.send_action(goal)
         assert sent == goal
-        writes = emulated_follower.goal_writes
-        assert writes and set(writes[-1][1]) == set(range(1, 7))
+        # A sync write has no reply: the emulator logs it once it has read it off the port.
+        writes = wait_for(lambda: emulated_follower.goal_writes, 1.0, "the goal write")
+        assert set(writes[-1][1]) == set(range(1, 7))
         first = robot.get_observation()
         # 30° is about 340 ticks: at most 3000 ticks/s, it takes longer than 0.1 s.
         assert angle_error_deg(first["shoulder_pan.pos"], start["shoulder_pan.pos"]) < 20
@@ -220,19 +221,24 @@ def test_leader_get_action_follows_the_script(emulated_leader, calibration_dir):
 
 
 @pytest.mark.lerobot
-def test_no_reply_and_corrupt_checksum(emulated_follower, calibration_dir):
+@pytest.mark.parametrize("fault", ["no_reply", "corrupt_checksum"])
+def test_lost_or_corrupt_status(emulated_follower, calibration_dir, fault):
     robot = follower(emulated_follower.path, calibration_dir)
     robot.connect(calibrate=False)
     try:
-        emulated_follower.set_fault("no_reply", ids=[3], count=1)
-        with pytest.raises(ConnectionError):
+        # One spoiled status packet: 0.4.4 reads once and raises; 0.7.1 tries again
+        # (num_read_retries, 2 by default) and gets the position.
+        emulated_follower.set_fault(fault, ids=[3], count=1)
+        if LEROBOT_0_4:
+            with pytest.raises(ConnectionError):
+                robot.get_observation()
+        else:
+            assert set(robot.get_observation()) == {f"{j}.pos" for j in JOINTS}
+        # A servo whose every status is spoiled fails the read under both.
+        emulated_follower.set_fault(fault, ids=[3])
+        with pytest.raises(ConnectionError, match="sync read"):
             robot.get_observation()
-        robot.get_observation()  # the fault was for one packet
-
-        emulated_follower.set_fault("corrupt_checksum", ids=[2], count=1)
-        with pytest.raises(ConnectionError):
-            robot.get_observation()
-        time.sleep(0.06)  # let the corrupt packet's stragglers go by before the next read
+        emulated_follower.clear_faults()
         robot.get_observation()
     finally:
         emulated_follower.clear_faults()

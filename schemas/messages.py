@@ -30,21 +30,27 @@ def _numeric_1d(**arrays: np.ndarray) -> str | None:
 @register
 @dataclasses.dataclass(kw_only=True)
 class InputState(Message):
-    """One device's state. Axes are normalized to [-1, 1]; buttons are held (True) or not."""
+    """One device's state. Axes are normalized to [-1, 1]; buttons are held (True) or not.
+
+    joints: a leader arm's joint positions as its driver reports them (LeRobot's
+    `get_action()` keys and units, e.g. `shoulder_pan.pos` in degrees); empty for others.
+    """
 
     SCHEMA = "input_state"
-    VERSION = 1
+    VERSION = 2  # 2: joints
 
     device: str
     connected: bool = True
     axes: dict[str, float] = field(default_factory=dict)
     buttons: dict[str, bool] = field(default_factory=dict)
+    joints: dict[str, float] = field(default_factory=dict)
 
     def check(self) -> str | None:
-        if not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) for v in self.axes.values()
-        ):
-            return "axes must be numbers"
+        for name, values in (("axes", self.axes), ("joints", self.joints)):
+            if not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in values.values()
+            ):
+                return f"{name} must be numbers"
         if not all(isinstance(v, bool) for v in self.buttons.values()):
             return "buttons must be true or false"
         return None

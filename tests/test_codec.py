@@ -95,6 +95,7 @@ SAMPLES = [
     ProcessStatus(machine="b", process="camera_front", state="restarting", returncode=-9),
     ProcessStatus(machine="b", process="camera_front", state="running", pid=7),
     ProcessOutput(machine="b", process="camera_front", lines=["INFO one", "INFO two"]),
+    InputState(device="leader", joints={"shoulder_pan.pos": 12.5, "gripper.pos": 40.0}),
 ]
 
 
@@ -175,6 +176,8 @@ def test_values_that_would_crash_a_consumer_are_refused():
         decode(bad(SAMPLES[0], "stamp_ns", -1, where="env"))
     with pytest.raises(CodecError, match="axes must be numbers"):
         decode(bad(SAMPLES[0], "axes", {"x": "a"}))
+    with pytest.raises(CodecError, match="joints must be numbers"):
+        decode(bad(SAMPLES[0], "joints", {"shoulder_pan.pos": "a"}))
     frame = encode(SAMPLES[5])
     env = msgpack.unpackb(frame, ext_hook=lambda c, d: msgpack.ExtType(c, d))
     env["body"]["intrinsics"] = msgpack.unpackb(

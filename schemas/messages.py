@@ -63,13 +63,15 @@ class RobotCommand(Message):
 
     Rates, not steps, so the sender and the driver may each run at any rate: the driver
     integrates them over its own control period. ee_velocity: [vx, vy, vz] m/s and
-    [wx, wy, wz] rad/s of the end effector, in the base frame. joint_velocity: rad/s per
-    joint. joint_target: absolute joint positions (rad), approached within the driver's
-    speed limit. base_velocity: [v m/s, w rad/s]. gripper: 0 open .. 1 closed, absolute.
+    [wx, wy, wz] rad/s of the end effector, in the base frame. joint_velocity: per joint,
+    in the robot's joint units (RobotState.joint_units) per second. joint_target: absolute
+    joint positions in those units, approached within the driver's speed limit.
+    base_velocity: [v m/s, w rad/s]. gripper: 0 open .. 1 closed, absolute; a robot whose
+    gripper is one of its joints (LeRobot arms) takes it in the joint arrays instead.
     """
 
     SCHEMA = "robot_command"
-    VERSION = 3
+    VERSION = 4  # 4: joint_names
     MODES = ("ee_velocity", "joint_velocity", "joint_target", "base_velocity")
 
     mode: str
@@ -85,12 +87,18 @@ class RobotCommand(Message):
     a newer one came. 0: until the driver's own command timeout."""
     input_stamp_ns: int = 0
     """stamp_ns of the input state this command was made from: event-to-command latency."""
+    joint_names: list[str] = field(default_factory=list)
+    """The joint each value of joint_velocity / joint_target is for, in order (RobotState's
+    joint_names); empty: the driver's own order. A driver rejects a joint command whose
+    names are not its own, so a command made for another robot never moves this one."""
 
     def check(self) -> str | None:
         if self.mode not in self.MODES:
             return f"mode {self.mode!r} is not one of {', '.join(self.MODES)}"
         if self.valid_for_s < 0:
             return f"valid_for_s must not be negative, got {self.valid_for_s}"
+        if not all(isinstance(n, str) for n in self.joint_names):
+            return "joint_names must be strings"
         return _numeric_1d(
             ee_velocity=self.ee_velocity, joint_velocity=self.joint_velocity,
             joint_target=self.joint_target, base_velocity=self.base_velocity,

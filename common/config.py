@@ -175,7 +175,9 @@ def _merge_default(f: dataclasses.Field, value: Any) -> Any:
 
 def build(cls: type[T], data: Any, where: str) -> T:
     """Build config dataclass `cls` from a YAML map, rejecting unknown keys and bad types.
-    A class's MOVED_KEYS ({key: where it went}) turns a key that moved into that advice."""
+    A class's MOVED_KEYS ({key: where it went}) turns a key that moved into that advice.
+    A class's EXTRA_KEYS names a map field that takes every key it does not know, for a
+    library's own config that the process checks itself (LeRobot's, by type)."""
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -183,6 +185,12 @@ def build(cls: type[T], data: Any, where: str) -> T:
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     hints = typing.get_type_hints(cls)
     moved: dict[str, str] = getattr(cls, "MOVED_KEYS", {})
+    extra_field = getattr(cls, "EXTRA_KEYS", "")
+    if extra_field:
+        extra = {k: v for k, v in data.items() if k not in fields}
+        data = {k: v for k, v in data.items() if k in fields and k != extra_field}
+        if extra:
+            data[extra_field] = extra
     for key in data:
         if key in moved:
             raise ConfigError(f"{where}.{key}: no longer set here: {moved[key]}")

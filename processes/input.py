@@ -1,7 +1,8 @@
 """input: reads one operator device and publishes its state on input/<device>.
 
 `input.device` picks the backend (processes/input_devices/): keyboard (X11), terminal
-(termios, works over SSH), gamepad and spacemouse (Linux evdev), or scripted. A state is
+(termios, works over SSH), gamepad and spacemouse (Linux evdev), a LeRobot leader arm
+(any LeRobot teleoperator type), or scripted. A state is
 published as soon as the device reports something, and at least `rate_hz` times a second
 so that consumers can tell a live device from a dead one.
 """
@@ -13,10 +14,12 @@ import time
 from typing import Literal
 
 from teledemo.common import node as node_lib
+from teledemo.common.config import ConfigError
 from teledemo.common.node import Node
 from teledemo.processes.input_devices import InputDevice
 from teledemo.processes.input_devices.gamepad import GamepadConfig, GamepadDevice
 from teledemo.processes.input_devices.keyboard import KeyboardConfig, KeyboardDevice
+from teledemo.processes.input_devices.leader import LeaderConfig, LeaderDevice
 from teledemo.processes.input_devices.scripted import ScriptedConfig, ScriptedOperator
 from teledemo.processes.input_devices.spacemouse import SpacemouseConfig, SpacemouseDevice
 from teledemo.processes.input_devices.terminal import TerminalConfig, TerminalDevice
@@ -27,6 +30,7 @@ DEVICES = {
     "terminal": TerminalDevice,
     "gamepad": GamepadDevice,
     "spacemouse": SpacemouseDevice,
+    "leader": LeaderDevice,
 }
 
 
@@ -34,7 +38,9 @@ DEVICES = {
 class InputConfig:
     """Operator input device: which backend, and each backend's settings."""
 
-    device: Literal["keyboard", "terminal", "gamepad", "spacemouse", "scripted"] = "keyboard"
+    device: Literal["keyboard", "terminal", "gamepad", "spacemouse", "leader", "scripted"] = (
+        "keyboard"
+    )
     rate_hz: float = 30.0
     """Least publish rate; device events are published as they come."""
     keyboard: KeyboardConfig = dataclasses.field(default_factory=KeyboardConfig)
@@ -42,6 +48,7 @@ class InputConfig:
     gamepad: GamepadConfig = dataclasses.field(default_factory=GamepadConfig)
     spacemouse: SpacemouseConfig = dataclasses.field(default_factory=SpacemouseConfig)
     scripted: ScriptedConfig = dataclasses.field(default_factory=ScriptedConfig)
+    leader: LeaderConfig = dataclasses.field(default_factory=LeaderConfig)
 
 
 CONFIG_CLASS = InputConfig
@@ -70,6 +77,9 @@ def main(argv: list[str] | None = None) -> None:
             return
         try:
             dev = DEVICES[cfg.device](getattr(cfg, cfg.device))
+        except ConfigError as exc:  # the leader's LeRobot keys, or its calibration file
+            node.log.error("%s: %s", node.launch.path, exc)
+            raise SystemExit(2) from None
         except RuntimeError as exc:
             node.log.error("%s", exc)
             raise SystemExit(1) from None

@@ -5,7 +5,15 @@ mapper's and the robot's rates:
 - cartesian-delta: end-effector linear and angular velocity, axis x pos_scale / rot_scale;
 - diff-drive: base linear and angular velocity, axis x configured maximum (and the
   optional camera pan/tilt from the right stick);
-- joint-delta: device axes move selected joints, axis x joint_scale rad/s.
+- joint-delta: device axes move selected joints, axis x joint_scale in the robot's joint
+  units per second (rad/s on the sim arm); with `joint_names` (a LeRobot arm) the
+  command names its joints and the gripper is one of them, moved by the triggers;
+- joint-target: a leader arm (input device `leader`) sets the follower's joint targets by
+  name, with optional offsets and signs. It engages safely: directly when every joint is
+  within `engage_distance` of the leader, else by moving the target from the follower's
+  pose to the leader's at `engage_speed`; a leader that stops reporting, or a follower
+  whose state stops, makes it stop sending (the driver holds) until both are back, when
+  it engages again by the same rule.
 
 Bindings say which device axis drives which command axis ("-lx" flips the sign); each
 device has defaults. Then: deadzone, smoothing (EMA or moving average), the dead-man
@@ -36,6 +44,7 @@ from teledemo.schemas import (
     InputState,
     MapperParams,
     RobotCommand,
+    RobotState,
     topics,
 )
 
@@ -59,6 +68,9 @@ DEFAULT_BINDINGS: dict[str, dict[str, dict[str, str]]] = {
         "*": {str(i): a for i, a in enumerate(CARTESIAN_AXES)},
     },
 }
+DEFAULT_GRIPPER_BINDING = {"gamepad": "triggers"}
+"""joint-delta with joint_names: what moves gripper_joint unless the bindings say, per
+device; other devices move it with its index's binding like any joint."""
 DEFAULT_EVENTS: dict[str, dict[str, str]] = {
     "gamepad": {"a": "start", "b": "stop_success", "x": "discard", "y": "label_failure"},
     "*": {
@@ -89,7 +101,9 @@ EVENT_ACTIONS = {
 class MapperConfig:
     """Input-to-command mapping: mode, scales, bindings, smoothing, dead-man switch."""
 
-    mode: Literal["cartesian-delta", "diff-drive", "joint-delta"] = "cartesian-delta"
+    mode: Literal["cartesian-delta", "diff-drive", "joint-delta", "joint-target"] = (
+        "cartesian-delta"
+    )
     rate_hz: float = 30.0
     """Least command rate; a new input is mapped as soon as it arrives. Any rate: the
     robot integrates the velocities at its own. Keep 1 / rate_hz below the robot's
@@ -101,9 +115,34 @@ class MapperConfig:
     linear_max: float = 0.5
     angular_max: float = 1.5
     joint_scale: float = 1.0
-    """joint-delta: joint speed in rad/s at full deflection."""
+    """joint-delta: joint speed at full deflection, in the robot's joint units per second
+    (rad/s on the sim arm, deg/s on a LeRobot arm with use_degrees)."""
     joints: int = 6
-    """joint-delta: how many joints the command has."""
+    """joint-delta without joint_names: how many joints the command has."""
+    joint_names: list[str] = dataclasses.field(default_factory=list)
+    """joint-delta: the robot's joint names (RobotState.joint_names), sent with every
+    command; bindings may name them, and an index binding means the i-th name. Empty: the
+    sim arm, `joints` joints in its own order, gripper as the separate 0..1 value."""
+    gripper_joint: str = "gripper.pos"
+    """joint-delta with joint_names: the joint the gamepad's triggers move (RT up, LT
+    down: the axis `triggers`, rt - lt) when the bindings do not say otherwise."""
+    joint_map: dict[str, str] = dataclasses.field(default_factory=dict)
+    """joint-target: {follower joint: leader joint} where the names differ; others match
+    by the same name."""
+    joint_offsets: dict[str, float] = dataclasses.field(default_factory=dict)
+    """joint-target: {follower joint: value} added to the leader's (after the sign)."""
+    joint_signs: dict[str, float] = dataclasses.field(default_factory=dict)
+    """joint-target: {follower joint: 1 or -1}, for a joint mounted the other way round."""
+    engage_distance: float = 5.0
+    """joint-target: follow at once only when every joint is this close to the leader, in
+    the follower's joint units (degrees on a LeRobot arm with use_degrees)."""
+    engage_speed: float = 20.0
+    """joint-target: otherwise the target moves from the follower's pose to the leader at
+    this speed (joint units per second, every joint), then follows."""
+    leader_timeout_s: float = 0.1
+    """joint-target: no new leader reading for this long: stop sending, the driver holds."""
+    robot_timeout_s: float = 0.25
+    """joint-target: no follower state for this long: stop sending, engage again after."""
     pan_tilt_max: float = 1.0
     gripper_speed: float = 1.5
     """Gripper travel per second while a trigger is fully pressed (0 open .. 1 closed)."""
@@ -130,12 +169,26 @@ class MapperConfig:
 
     def __post_init__(self) -> None:
         for key in ("rate_hz", "pos_scale", "rot_scale", "linear_max", "angular_max",
-                    "joint_scale", "input_timeout_s"):  # fmt: skip
+                    "joint_scale", "input_timeout_s", "engage_distance", "engage_speed",
+                    "leader_timeout_s", "robot_timeout_s"):  # fmt: skip
             value = getattr(self, key)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{key} must be a positive number, got {value}")
         if not 0.0 <= self.smoothing_strength < 1.0:
             raise ValueError(f"smoothing_strength must be in [0, 1), got {self.smoothing_strength}")
+        for joint, sign in self.joint_signs.items():
+            if sign not in (1.0, -1.0):
+                raise ValueError(f"joint_signs.{joint} must be 1 or -1, got {sign}")
+        if len(set(self.joint_names)) != len(self.joint_names):
+            raise ValueError(f"joint_names has a name twice: {self.joint_names}")
+        if self.mode == "joint-delta" and self.joint_names:
+            for device, bindings in self.bindings.items():
+                for joint in bindings:
+                    if not joint.isdigit() and joint not in self.joint_names:
+                        raise ValueError(
+                            f"bindings.{device}.{joint}: not one of joint_names "
+                            f"({', '.join(self.joint_names)})"
+                        )
         for device, events in self.events.items():
             for button, action in events.items():
                 if action not in EVENT_ACTIONS:
@@ -193,6 +246,7 @@ class Mapper:
         self.smoother = Smoother(cfg.smoothing, cfg.smoothing_strength, cfg.smoothing_window)
         self._prev_buttons: dict[str, dict[str, bool]] = {}
         self._last_t: float | None = None
+        self.follower = LeaderFollower(cfg)
 
     def set_params(self, params: MapperParams) -> dict[str, float]:
         """Apply the non-None values that are positive and finite; return what changed."""
@@ -218,14 +272,33 @@ class Mapper:
             joint_scale=self.cfg.joint_scale,
         )
 
-    def _axes(self, state: InputState, dt: float) -> dict[str, float]:
-        bindings = self.cfg.bindings.get(state.device) or _per_device(
-            DEFAULT_BINDINGS[self.cfg.mode], state.device
-        )
+    def bindings(self, device: str) -> dict[str, str]:
+        """{command axis: "[-]device axis"} for this device; in joint-delta with
+        joint_names the command axes are joint names (an index binding: the i-th name)."""
+        given = self.cfg.bindings.get(device)
+        bindings = given or _per_device(DEFAULT_BINDINGS[self.cfg.mode], device)
+        names = self.cfg.joint_names
+        if self.cfg.mode != "joint-delta" or not names:
+            return bindings
         out = {}
-        for target, source in bindings.items():
+        for joint, source in bindings.items():
+            if not joint.isdigit():
+                out[joint] = source
+            elif int(joint) < len(names):
+                out[names[int(joint)]] = source
+        if not given and self.cfg.gripper_joint in names and device in DEFAULT_GRIPPER_BINDING:
+            out[self.cfg.gripper_joint] = DEFAULT_GRIPPER_BINDING[device]
+        return out
+
+    def _axes(self, state: InputState, dt: float) -> dict[str, float]:
+        out = {}
+        for target, source in self.bindings(state.device).items():
             sign = -1.0 if source.startswith("-") else 1.0
-            raw = state.axes.get(source.lstrip("-"), 0.0)
+            name = source.lstrip("-")
+            if name == "triggers":  # one axis from two: RT up, LT down
+                raw = state.axes.get("rt", 0.0) - state.axes.get("lt", 0.0)
+            else:
+                raw = state.axes.get(name, 0.0)
             value = sign * raw if math.isfinite(raw) else 0.0
             value = max(-1.0, min(1.0, value))
             out[target] = self.smoother(target, deadzone(value, self.cfg.deadzone), dt)
@@ -237,15 +310,28 @@ class Mapper:
         button = _per_device(self.cfg.enable_button, state.device, "enable")
         return bool(state.buttons.get(button, False))
 
-    def command(self, state: InputState | None, now: float | None = None) -> RobotCommand:
-        """The command for this moment; zero motion without a live, enabled device."""
+    def robot_state(self, state: RobotState, now: float | None = None) -> None:
+        """The follower's pose, for joint-target's engage."""
+        self.follower.robot_state(state, time.monotonic() if now is None else now)
+
+    def take_notes(self) -> list[str]:
+        """What joint-target did since the last call (engaged how, held why), for the log."""
+        return self.follower.take_notes()
+
+    def command(self, state: InputState | None, now: float | None = None) -> RobotCommand | None:
+        """The command for this moment; zero motion without a live, enabled device. In
+        joint-target mode None while not engaged: nothing is sent, so the driver holds."""
         now = time.monotonic() if now is None else now
+        if self.cfg.mode == "joint-target":
+            if state is not None:
+                self.follower.leader_state(state, now)
+            return self.follower.command(now)
         dt = 0.0 if self._last_t is None else min(now - self._last_t, 0.2)
         self._last_t = now
         cmd = RobotCommand(
             mode=MODE_COMMAND[self.cfg.mode],
             gripper=self.gripper,
-            valid_for_s=max(COMMAND_PERIODS_VALID / self.cfg.rate_hz, MIN_VALID_S),
+            valid_for_s=command_valid_for_s(self.cfg),
         )
         live = state is not None and state.connected
         if live and self.enabled(state):
@@ -271,6 +357,10 @@ class Mapper:
             cmd.pan_tilt = np.array([axes.get("pan", 0.0), axes.get("tilt", 0.0)]) * (
                 self.cfg.pan_tilt_max
             )
+        elif self.cfg.joint_names:
+            cmd.joint_names = list(self.cfg.joint_names)
+            vec = np.array([axes.get(name, 0.0) for name in self.cfg.joint_names])
+            cmd.joint_velocity = vec * self.cfg.joint_scale
         else:
             vec = np.array([axes.get(str(i), 0.0) for i in range(self.cfg.joints)])
             cmd.joint_velocity = vec * self.cfg.joint_scale
@@ -311,7 +401,136 @@ MODE_COMMAND = {
     "cartesian-delta": "ee_velocity",
     "diff-drive": "base_velocity",
     "joint-delta": "joint_velocity",
+    "joint-target": "joint_target",
 }
+
+
+def command_valid_for_s(cfg: MapperConfig) -> float:
+    return max(COMMAND_PERIODS_VALID / cfg.rate_hz, MIN_VALID_S)
+
+
+class LeaderFollower:
+    """joint-target without the bus: the leader's joints in, the follower's targets out.
+
+    Phases: waiting (nothing sent: no live leader or follower state, or just lost one),
+    ramping (the target moves from the follower's pose toward the leader at
+    engage_speed, never more than engage_speed / rate_hz a command), following (the
+    target is the leader's mapped pose).
+    """
+
+    def __init__(self, cfg: MapperConfig):
+        self.cfg = cfg
+        self.phase: Literal["waiting", "ramping", "following"] = "waiting"
+        self.robot: RobotState | None = None
+        self.robot_at = -math.inf
+        self.leader: InputState | None = None
+        self.leader_at = -math.inf
+        self.target = np.zeros(0)
+        self._ramp_t = 0.0
+        self._ramp_started = 0.0
+        self._notes: list[str] = []
+        self._last_hold = ""
+
+    def _note(self, text: str) -> None:
+        self._notes.append(text)
+
+    def take_notes(self) -> list[str]:
+        notes, self._notes = self._notes, []
+        return notes
+
+    def robot_state(self, state: RobotState, now: float) -> None:
+        self.robot, self.robot_at = state, now
+
+    def leader_state(self, state: InputState, now: float) -> None:
+        """A new reading (a stamp not seen before) keeps the leader live; a repeat of the
+        last one, as a keepalive carries, does not."""
+        if not state.connected:
+            self.leader, self.leader_at = None, -math.inf
+        elif state.joints and (self.leader is None or state.stamp_ns != self.leader.stamp_ns):
+            self.leader, self.leader_at = state, now
+
+    def leader_target(self) -> np.ndarray | str:
+        """The follower's target from the leader's pose, in the follower's joint order,
+        or why there is none."""
+        assert self.robot is not None and self.leader is not None
+        out = []
+        for joint in self.robot.joint_names:
+            source = self.cfg.joint_map.get(joint, joint)
+            if source not in self.leader.joints:
+                return f"the leader has no joint {source!r} for the follower's {joint!r}"
+            value = self.leader.joints[source] * self.cfg.joint_signs.get(joint, 1.0)
+            out.append(value + self.cfg.joint_offsets.get(joint, 0.0))
+        return np.array(out, dtype=np.float64)
+
+    def _hold_reason(self, now: float) -> str:
+        if self.robot is None:
+            return "no follower state yet"
+        if now - self.robot_at > self.cfg.robot_timeout_s:
+            return f"no follower state for {now - self.robot_at:.2f} s"
+        if self.leader is None:
+            return "the leader is not connected"
+        if now - self.leader_at > self.cfg.leader_timeout_s:
+            return f"no leader reading for {now - self.leader_at:.2f} s"
+        return ""
+
+    def _hold(self, why: str) -> None:
+        if self.phase != "waiting" or why != self._last_hold:
+            self._note(f"joint-target: holding: {why}")
+        self.phase, self._last_hold = "waiting", why
+
+    def command(self, now: float) -> RobotCommand | None:
+        why = self._hold_reason(now)
+        desired = None if why else self.leader_target()
+        if isinstance(desired, str):
+            why = desired
+        if why:
+            self._hold(why)
+            return None
+        assert self.robot is not None and self.leader is not None and desired is not None
+        names = list(self.robot.joint_names)
+        if self.phase == "waiting":
+            self._engage(desired, np.asarray(self.robot.joint_pos, dtype=np.float64), names, now)
+        if self.phase == "ramping":
+            dt = min(max(0.0, now - self._ramp_t), 1.0 / self.cfg.rate_hz)
+            self._ramp_t = now
+            step = self.cfg.engage_speed * dt
+            self.target = self.target + np.clip(desired - self.target, -step, step)
+            if np.all(self.target == desired):
+                self.phase = "following"
+                self._note(
+                    f"joint-target: engaged after a {now - self._ramp_started:.2f} s ramp: "
+                    "following the leader"
+                )
+        else:
+            self.target = desired
+        return RobotCommand(
+            mode="joint_target",
+            joint_target=self.target.copy(),
+            joint_names=names,
+            valid_for_s=command_valid_for_s(self.cfg),
+            input_stamp_ns=self.leader.stamp_ns,
+        )
+
+    def _engage(self, desired: np.ndarray, pose: np.ndarray, names: list[str], now: float):
+        """Follow at once if the leader is close to the follower, else ramp from its pose."""
+        self._last_hold = ""
+        gap = np.abs(desired - pose)
+        worst = int(np.argmax(gap))
+        if gap[worst] <= self.cfg.engage_distance:
+            self.phase = "following"
+            self._note(
+                f"joint-target: engaged directly: every joint within engage_distance "
+                f"{self.cfg.engage_distance:g} of the leader (largest gap {gap[worst]:.2f} "
+                f"on {names[worst]})"
+            )
+            return
+        self.phase, self.target = "ramping", pose.copy()
+        self._ramp_t = self._ramp_started = now
+        self._note(
+            f"joint-target: the leader is {gap[worst]:.2f} from the follower on "
+            f"{names[worst]} (engage_distance {self.cfg.engage_distance:g}): moving there "
+            f"at engage_speed {self.cfg.engage_speed:g}/s, then following"
+        )
 
 
 def freshest_input(sm: SubMaster, max_age_s: float) -> InputState | None:
@@ -328,7 +547,10 @@ def main(argv: list[str] | None = None) -> None:
     node, cfg = node_lib.start("mapper", MapperConfig, argv)
     with node:
         mapper = Mapper(cfg)
-        sm = SubMaster(node.bus, ["input/*"], queued=["input/*", topics.MAPPER_PARAMS])
+        queued = ["input/*", topics.MAPPER_PARAMS]
+        if cfg.mode == "joint-target":  # the follower's pose, for the engage
+            queued.append(topics.ROBOT_STATE)
+        sm = SubMaster(node.bus, ["input/*"], queued=queued)
         episodes = EpisodeClient(node.bus)
         period = 1.0 / cfg.rate_hz
         next_command = time.monotonic()
@@ -350,6 +572,8 @@ def main(argv: list[str] | None = None) -> None:
                         episodes.send(event.action, success=event.success,
                                       request_id=event.request_id)  # fmt: skip
                     fresh_input = True
+                elif isinstance(msg, RobotState) and topic == topics.ROBOT_STATE:
+                    mapper.robot_state(msg)
             for request, reply in episodes.replies():
                 if isinstance(reply, NoAnswer):
                     node.log.warning("%s button: %s", request.action, reply)
@@ -360,7 +584,11 @@ def main(argv: list[str] | None = None) -> None:
             now = time.monotonic()
             if fresh_input or now >= next_command:
                 state = freshest_input(sm, cfg.input_timeout_s)
-                node.pm.send(topics.ROBOT_COMMAND, mapper.command(state, now))
+                command = mapper.command(state, now)
+                for note in mapper.take_notes():
+                    node.log.info("%s", note)
+                if command is not None:
+                    node.pm.send(topics.ROBOT_COMMAND, command)
                 next_command = max(next_command + period, now) if not fresh_input else now + period
             node.heartbeat(invalid_messages=sm.invalid_total)
 

@@ -6,7 +6,7 @@ import pytest
 from teledemo.common.config import ConfigError, build
 from teledemo.processes.mapper import Mapper, MapperConfig
 from teledemo.processes.robot_driver import LoopSafety
-from teledemo.schemas import InputState, MapperParams
+from teledemo.schemas import InputState, MapperParams, RobotState
 
 
 def pad(axes=None, **buttons):
@@ -188,3 +188,148 @@ def test_bindings_from_the_config_remap_axes_and_flip_signs():
     assert y == 0.0  # ly drove x by default: the defaults are gone
     x, y, *_ = Mapper(cfg).command(keyboard({"x": 1.0})).ee_velocity
     assert x == 0.0 and y == pytest.approx(-0.3)
+
+
+SO101 = ["shoulder_pan.pos", "shoulder_lift.pos", "elbow_flex.pos", "wrist_flex.pos",
+         "wrist_roll.pos", "gripper.pos"]  # fmt: skip
+
+
+def test_joint_delta_names_a_lerobot_arms_joints_and_moves_its_gripper_with_the_triggers():
+    m = Mapper(raw(mode="joint-delta", joint_scale=45.0, joint_names=SO101))
+    cmd = m.command(pad({"lx": 1.0, "ly": -0.5, "dpad_x": 1.0, "rt": 0.5, "lt": 0.0}, lb=True))
+    assert cmd.mode == "joint_velocity" and cmd.joint_names == SO101
+    assert cmd.joint_velocity == pytest.approx([45.0, -22.5, 0, 0, 0, 22.5])  # dpad_x: not it
+    cmd = m.command(pad({"lt": 1.0}, lb=True))
+    assert cmd.joint_velocity[5] == pytest.approx(-45.0)  # LT: the other way
+    assert np.all(m.command(pad({"lx": 1.0, "rt": 1.0}, lb=False)).joint_velocity == 0)
+    # the keyboard moves the gripper joint with its index's axis, like any other joint
+    cmd = m.command(keyboard({"yaw": -1.0}))
+    assert cmd.joint_velocity == pytest.approx([0, 0, 0, 0, 0, -45.0])
+    # bindings may name joints; a name the arm lacks is refused
+    m = Mapper(raw(mode="joint-delta", joint_names=SO101,
+                   bindings={"gamepad": {"gripper.pos": "-triggers", "0": "rx"}}))  # fmt: skip
+    assert m.command(pad({"rt": 1.0, "rx": 0.5}, lb=True)).joint_velocity == pytest.approx(
+        [0.5, 0, 0, 0, 0, -1.0]
+    )
+    with pytest.raises(ValueError, match="bindings.gamepad.wrist.pos: not one of joint_names"):
+        MapperConfig(
+            mode="joint-delta", joint_names=SO101, bindings={"gamepad": {"wrist.pos": "rx"}}
+        )
+    # the sim arm (no joint_names) keeps its positional command and 0..1 gripper
+    cmd = Mapper(raw(mode="joint-delta")).command(pad({"rt": 1.0}, lb=True), now=0.0)
+    assert cmd.joint_names == [] and len(cmd.joint_velocity) == 6
+
+
+def follower(pos, names=SO101, **kw):
+    return RobotState(
+        robot_type="so101_follower", joint_names=list(names), joint_pos=np.array(pos, float),
+        joint_vel=np.zeros(len(names)), ee_pos=np.zeros(3), ee_quat=np.array([1.0, 0, 0, 0]),
+        gripper=0.0, **kw,
+    )  # fmt: skip
+
+
+class Leader:
+    """A leader arm's readings, each with a stamp of its own."""
+
+    def __init__(self, names=SO101):
+        self.names, self.stamp = list(names), 0
+
+    def __call__(self, pos, connected=True):
+        self.stamp += 1
+        return InputState(device="leader", connected=connected, stamp_ns=self.stamp,
+                          joints=dict(zip(self.names, map(float, pos), strict=True)))  # fmt: skip
+
+
+def target_mapper(**kw):
+    cfg = dict(mode="joint-target", rate_hz=100.0, engage_distance=5.0, engage_speed=20.0)
+    return Mapper(MapperConfig(**{**cfg, **kw}))
+
+
+def test_joint_target_engages_directly_when_the_leader_is_within_engage_distance():
+    m, lead = target_mapper(), Leader()
+    m.robot_state(follower([0, 10, 20, 30, 40, 50]), now=0.0)
+    cmd = m.command(lead([4, 6, 24, 26, 44, 54.9]), now=0.01)
+    assert cmd.mode == "joint_target" and cmd.joint_names == SO101
+    assert cmd.joint_target == pytest.approx([4, 6, 24, 26, 44, 54.9])  # the leader at once
+    assert cmd.input_stamp_ns == lead.stamp
+    (note,) = m.take_notes()
+    assert "engaged directly" in note and "gripper.pos" in note
+
+
+def test_joint_target_ramps_from_the_follower_pose_with_no_step_over_the_bound():
+    m, lead = target_mapper(engage_speed=20.0, rate_hz=100.0), Leader()
+    pose = np.array([0.0, 0, 0, 0, 0, 0])
+    leader_pose = np.array([30.0, -12, 3, 0, 0, 60])
+    m.robot_state(follower(pose), now=0.0)
+    targets, t = [], 0.0
+    while t < 5.0:
+        t += 0.01
+        m.robot_state(follower(pose), now=t)
+        cmd = m.command(lead(leader_pose), now=t)
+        targets.append(cmd.joint_target)
+    moving, engaged = m.take_notes()
+    assert "moving there at engage_speed 20/s" in moving and "engaged after a 3.0" in engaged
+    steps = np.abs(np.diff(np.vstack([pose, *targets]), axis=0))
+    assert targets[0] == pytest.approx(pose)  # starts where the follower is: no jump
+    assert steps.max() <= 20.0 * 0.01 + 1e-9  # never faster than engage_speed
+    assert targets[-1] == pytest.approx(leader_pose)  # 60 at 20/s: there after 3 s
+    assert m.follower.phase == "following"
+    # once engaged the target is the leader's pose itself
+    assert m.command(lead(leader_pose + 1.0), now=t + 0.01).joint_target == pytest.approx(
+        leader_pose + 1.0
+    )
+
+
+def test_a_late_command_does_not_make_the_ramp_jump():
+    m, lead = target_mapper(engage_speed=20.0, rate_hz=50.0), Leader()
+    m.robot_state(follower(np.zeros(6)), now=0.0)
+    first = m.command(lead(np.full(6, 50.0)), now=0.0).joint_target
+    m.robot_state(follower(np.zeros(6)), now=0.09)
+    later = m.command(lead(np.full(6, 50.0)), now=0.09).joint_target  # 90 ms late (in time)
+    assert np.abs(later - first).max() == pytest.approx(20.0 / 50.0)  # one period's worth
+
+
+def test_joint_target_holds_when_the_leader_goes_stale_or_disconnects_and_engages_again():
+    m, lead = target_mapper(leader_timeout_s=0.1), Leader()
+    m.robot_state(follower(np.zeros(6)), now=0.0)
+    reading = lead(np.ones(6))
+    assert m.command(reading, now=0.0) is not None
+    assert m.command(reading, now=0.05) is not None  # a keepalive repeat, still fresh
+    m.robot_state(follower(np.zeros(6)), now=0.2)
+    assert m.command(reading, now=0.2) is None  # the same reading 0.2 s on: stale
+    assert any("no leader reading" in n for n in m.take_notes())
+    # back, but 40 away now: the engage rule again, from the follower's pose
+    cmd = m.command(lead(np.full(6, 40.0)), now=0.21)
+    assert cmd.joint_target == pytest.approx(np.zeros(6))
+    assert "moving there" in m.take_notes()[0]
+    assert m.command(lead(np.full(6, 40.0), connected=False), now=0.22) is None
+    assert "not connected" in m.take_notes()[0]
+    # a follower whose state stops: hold too
+    m, lead = target_mapper(robot_timeout_s=0.25), Leader()
+    m.robot_state(follower(np.zeros(6)), now=0.0)
+    assert m.command(lead(np.zeros(6)), now=0.1) is not None
+    assert m.command(lead(np.zeros(6)), now=0.3) is None
+    assert "no follower state" in m.take_notes()[-1]
+    assert target_mapper().command(lead(np.zeros(6)), now=0.0) is None  # none yet
+
+
+def test_joint_target_offsets_signs_and_name_map():
+    leader_names = ["pan", "lift", "elbow", "wrist", "roll", "grip"]
+    m = target_mapper(
+        joint_map=dict(zip(SO101, leader_names, strict=True)),
+        joint_signs={"wrist_roll.pos": -1},
+        joint_offsets={"shoulder_lift.pos": 2.5, "wrist_roll.pos": 1.0},
+        engage_distance=100.0,
+    )
+    lead = Leader(leader_names)
+    m.robot_state(follower(np.zeros(6)), now=0.0)
+    cmd = m.command(lead([1, 2, 3, 4, 5, 6]), now=0.01)
+    assert cmd.joint_names == SO101  # the follower's names, in its order
+    assert cmd.joint_target == pytest.approx([1, 4.5, 3, 4, -4.0, 6])
+    # a leader without a mapped joint: nothing is sent, and the log says which
+    m = target_mapper(joint_map={"gripper.pos": "jaw"}, engage_distance=100.0)
+    m.robot_state(follower(np.zeros(6)), now=0.0)
+    assert m.command(Leader()(np.zeros(6)), now=0.01) is None
+    assert "no joint 'jaw' for the follower's 'gripper.pos'" in m.take_notes()[0]
+    with pytest.raises(ValueError, match="joint_signs.gripper.pos must be 1 or -1"):
+        MapperConfig(mode="joint-target", joint_signs={"gripper.pos": 2.0})

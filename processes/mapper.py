@@ -39,6 +39,7 @@ import numpy as np
 from teledemo.common import node as node_lib
 from teledemo.common.bus import SubMaster
 from teledemo.common.episode_client import EpisodeClient, NoAnswer, new_request_id
+from teledemo.processes.input_devices.leader import DEVICE as LEADER_DEVICE
 from teledemo.schemas import (
     EpisodeControl,
     InputState,
@@ -310,6 +311,12 @@ class Mapper:
         button = _per_device(self.cfg.enable_button, state.device, "enable")
         return bool(state.buttons.get(button, False))
 
+    def leader_state(self, state: InputState, now: float | None = None) -> None:
+        """A leader arm's reading, for joint-target: every one, whichever device's state
+        is the freshest (a second input may send the episode keys)."""
+        if state.device == LEADER_DEVICE:
+            self.follower.leader_state(state, time.monotonic() if now is None else now)
+
     def robot_state(self, state: RobotState, now: float | None = None) -> None:
         """The follower's pose, for joint-target's engage."""
         self.follower.robot_state(state, time.monotonic() if now is None else now)
@@ -324,7 +331,7 @@ class Mapper:
         now = time.monotonic() if now is None else now
         if self.cfg.mode == "joint-target":
             if state is not None:
-                self.follower.leader_state(state, now)
+                self.leader_state(state, now)
             return self.follower.command(now)
         dt = 0.0 if self._last_t is None else min(now - self._last_t, 0.2)
         self._last_t = now
@@ -571,6 +578,8 @@ def main(argv: list[str] | None = None) -> None:
                     for event in mapper.events(msg):  # every state, so no press is missed
                         episodes.send(event.action, success=event.success,
                                       request_id=event.request_id)  # fmt: skip
+                    if cfg.mode == "joint-target":
+                        mapper.leader_state(msg)
                     fresh_input = True
                 elif isinstance(msg, RobotState) and topic == topics.ROBOT_STATE:
                     mapper.robot_state(msg)

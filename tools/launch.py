@@ -349,6 +349,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds")
     parser.add_argument(
+        "--check",
+        action="store_true",
+        help="check the file, the overrides and every process's config (and that they fit "
+        "each other: robot type, joint names, mapper mode), then exit without starting anything",
+    )
+    parser.add_argument(
         "--stop-timeout",
         type=float,
         default=10.0,
@@ -393,6 +399,10 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if args.check:
+        names = ", ".join(spec.name for spec in launch.processes)
+        print(f"{launch.path}: ok ({len(launch.processes)} processes: {names})")
+        return 0
     data_dir = Path(launch.data_dir).expanduser()
     logger_here = any(
         p.module == "logger" and p.machine in ("", args.machine) for p in launch.processes

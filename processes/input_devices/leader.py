@@ -31,6 +31,7 @@ from teledemo.schemas import InputState
 
 log = logging.getLogger(__name__)
 DEVICE = "leader"
+"""The device name (topic input/leader) whose joints the mapper's joint-target follows."""
 
 
 @dataclasses.dataclass

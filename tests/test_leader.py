@@ -1,0 +1,69 @@
+"""The leader arm input and the rig check for LeRobot rigs (no processes here)."""
+
+import pytest
+
+from teledemo.common.config import ConfigError, build
+from teledemo.processes.input import InputConfig
+from teledemo.processes.mapper import MapperConfig
+from teledemo.tools.rig_check import Joints, lerobot_fit_problems
+
+SO101 = ["shoulder_pan.pos", "shoulder_lift.pos", "elbow_flex.pos", "wrist_flex.pos",
+         "wrist_roll.pos", "gripper.pos"]  # fmt: skip
+DEG = ["deg"] * 5 + ["0..100"]
+FOLLOWER = Joints("lerobot_robot", "so101_follower", SO101, DEG)
+LEADER = Joints("input.leader", "so101_leader", SO101, DEG)
+
+
+def problems(leader=LEADER, robot=FOLLOWER, **mapper):
+    return lerobot_fit_problems("rig.yaml", "mapper", MapperConfig(**mapper), robot, leader)
+
+
+def test_a_leader_and_follower_with_the_same_joints_fit():
+    assert problems(mode="joint-target") == []
+    assert problems(mode="joint-target", joint_signs={"wrist_roll.pos": -1}) == []
+    assert problems(mode="joint-delta", joint_names=SO101, leader=None) == []
+
+
+def test_modes_a_lerobot_arm_cannot_take_are_refused_naming_the_keys():
+    (cartesian,) = problems(mode="cartesian-delta", leader=None)
+    assert cartesian.startswith("rig.yaml: mapper.mode 'cartesian-delta' does not fit ")
+    assert "lerobot_robot.type 'so101_follower': it has no kinematics" in cartesian
+    assert "joint-delta or joint-target" in cartesian
+    (base,) = problems(mode="diff-drive", leader=None)
+    assert "mapper.mode 'diff-drive' does not fit lerobot_robot.type" in base
+    (names,) = problems(mode="joint-delta", leader=None)  # joint_names left empty
+    assert (
+        "mapper.joint_names [] are not the joints of lerobot_robot.type 'so101_follower'" in names
+    )
+    assert "set mapper.joint_names to [shoulder_pan.pos, " in names
+    (alone,) = problems(mode="joint-target", leader=None)
+    assert "no input process has device: leader" in alone
+
+
+def test_a_leader_whose_joints_do_not_fit_the_follower_is_refused_naming_the_keys():
+    koch = Joints("input.leader", "koch_leader", ["shoulder_pan.pos", "shoulder_lift.pos",
+                  "elbow_flex.pos", "wrist_flex.pos", "wrist_roll.pos", "jaw.pos"], DEG)  # fmt: skip
+    (gripper,) = problems(mode="joint-target", leader=koch)
+    assert (
+        "input.leader.type 'koch_leader' has no joint 'gripper.pos' for lerobot_robot's" in gripper
+    )
+    assert "map one to it with mapper.joint_map.gripper.pos" in gripper
+    assert problems(mode="joint-target", leader=koch, joint_map={"gripper.pos": "jaw.pos"}) == []
+    (wrong,) = problems(mode="joint-target", joint_map={"gripper.pos": "claw.pos"})
+    assert "no joint 'claw.pos'" in wrong and "mapper.joint_map.gripper.pos names it" in wrong
+    (key,) = problems(mode="joint-target", joint_offsets={"elbow.pos": 3.0})
+    assert "mapper.joint_offsets.elbow.pos: lerobot_robot.type 'so101_follower' has no joint" in key
+    ranged = Joints("input.leader", "so101_leader", SO101, ["-100..100"] * 5 + ["0..100"])
+    units = problems(mode="joint-target", leader=ranged)
+    assert len(units) == 5
+    assert "lerobot_robot's 'shoulder_pan.pos' is in 'deg' and input.leader's " in units[0]
+    assert "(lerobot_robot.use_degrees, input.leader.use_degrees)" in units[0]
+
+
+def test_the_leaders_lerobot_keys_pass_through_and_its_own_are_checked():
+    cfg = build(InputConfig, {"device": "leader", "leader": {"type": "koch_leader",
+                "port": "/dev/ttyUSB0", "id": "left", "rate_hz": 200}}, "rig.yaml: input")  # fmt: skip
+    assert cfg.leader.type == "koch_leader" and cfg.leader.rate_hz == 200
+    assert cfg.leader.lerobot == {"port": "/dev/ttyUSB0", "id": "left"}
+    with pytest.raises(ConfigError, match=r"rig.yaml: input.leader: rate_hz must be a positive"):
+        build(InputConfig, {"leader": {"rate_hz": 0}}, "rig.yaml: input")

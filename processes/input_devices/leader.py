@@ -176,8 +176,11 @@ class LeaderDevice:
         log.info("leader %s connected on %s", self.cfg.type, self.port)
 
     def _disconnect(self) -> None:
-        with contextlib.suppress(Exception):  # a port that is gone fails to close, too
+        """Let the port go; the next connect starts from a new teleoperator, since one
+        whose port vanished fails to disconnect and stays "connected" to it."""
+        with contextlib.suppress(Exception):
             self.teleop.disconnect()
+        self.teleop = make_teleop(self.cfg)
         self.connected = False
 
     def wait(self, timeout: float) -> bool:

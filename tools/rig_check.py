@@ -102,11 +102,14 @@ def lerobot_fit_problems(where: str, mapper_name: str, mapper: Any, robot: Joint
     return problems
 
 
-def lerobot_joints(kind: str, section: str, type_name: str, options: dict[str, Any]) -> Joints:
-    """A LeRobot robot's or teleoperator's joints from its config alone (no port opened)."""
-    from teledemo.processes.lerobot_robot import lerobot_joint_names
+def lerobot_joints(
+    where: str, kind: str, section: str, type_name: str, options: dict[str, Any]
+) -> Joints:
+    """A LeRobot robot's or teleoperator's joints from its config alone (no port opened);
+    a bad type or key is a ConfigError naming `where`: `section`.KEY."""
+    from teledemo.processes.lerobot_devices import lerobot_joint_names
 
-    names, units = lerobot_joint_names(kind, type_name, **options)
+    names, units = lerobot_joint_names(kind, type_name, where=f"{where}: {section}", **options)
     return Joints(section, type_name, list(names), list(units))
 
 
@@ -130,9 +133,9 @@ def _lerobot_problems(launch: LaunchConfig, configs: dict[str, Any]) -> list[str
     if leaders:
         input_name, inp = leaders[0]
         section = f"{input_name}.leader"
-        leader = lerobot_joints("teleop", section, inp.leader.type, inp.leader.lerobot)
+        leader = lerobot_joints(where, "teleop", section, inp.leader.type, inp.leader.lerobot)
     for robot_name, robot in _of(configs, "lerobot_robot"):
-        joints = lerobot_joints("robot", robot_name, robot.type, robot.lerobot)
+        joints = lerobot_joints(where, "robot", robot_name, robot.type, robot.lerobot)
         for mapper_name, mapper in mappers:
             problems += lerobot_fit_problems(where, mapper_name, mapper, joints, leader)
     return problems

@@ -17,16 +17,13 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import importlib
 import logging
 import math
 import os
-import pkgutil
 import time
-from pathlib import Path
 from typing import Any, ClassVar
 
-from teledemo.common.config import ConfigError
+from teledemo.processes import lerobot_devices
 from teledemo.schemas import InputState
 
 log = logging.getLogger(__name__)
@@ -39,7 +36,7 @@ class LeaderConfig:
     """A LeRobot teleoperator: its type, teledemo's read loop keys, and LeRobot's own keys
     (every other key of the section, passed to that type's config unchanged)."""
 
-    EXTRA_KEYS: ClassVar[str] = "lerobot"
+    PASS_THROUGH: ClassVar[str] = "lerobot"
 
     type: str = "so101_leader"
     """LeRobot teleoperator type name, as `lerobot-teleoperate --teleop.type` takes it."""
@@ -49,8 +46,8 @@ class LeaderConfig:
     """Reads failing in a row before the leader counts as gone (connected=False, reconnect)."""
     reconnect_interval_s: float = 1.0
     lerobot: dict[str, Any] = dataclasses.field(default_factory=dict)
-    """LeRobot's keys for this type (port, id, calibration_dir, ...), gathered from the
-    section: write them next to `type`, not under `lerobot:`."""
+    """Every other key of the section, as LeRobot's config of `type` names it (port, id,
+    calibration_dir, use_degrees, ...)."""
 
     def __post_init__(self) -> None:
         for key in ("rate_hz", "reconnect_interval_s"):
@@ -61,72 +58,14 @@ class LeaderConfig:
             raise ValueError(f"max_read_failures must be at least 1, got {self.max_read_failures}")
 
 
-def _teleop_config_base() -> Any:
-    """LeRobot's TeleoperatorConfig with every teleoperator package imported, so that each
-    type has registered its config (a package whose own dependencies are missing is
-    skipped: its type is then unknown, which the caller reports)."""
-    import lerobot.teleoperators as teleoperators
-    from lerobot.teleoperators import TeleoperatorConfig
-
-    for module in pkgutil.iter_modules(teleoperators.__path__):
-        if module.ispkg:
-            with contextlib.suppress(Exception):
-                importlib.import_module(f"{teleoperators.__name__}.{module.name}")
-    return TeleoperatorConfig
-
-
-def teleop_config(type_name: str, options: dict[str, Any], where: str) -> Any:
-    """LeRobot's config object for teleoperator `type_name` from `options`; a ConfigError
-    naming `where`.KEY for an unknown type or key, or a bad value."""
-    base = _teleop_config_base()
-    try:
-        cls = base.get_choice_class(type_name)
-    except KeyError:
-        known = ", ".join(sorted(base.get_known_choices()))
-        raise ConfigError(
-            f"{where}.type: {type_name!r} is not a LeRobot teleoperator type (known: {known})"
-        ) from None
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
-    for key in options:
-        if key not in fields:
-            raise ConfigError(
-                f"{where}.{key}: not a key of LeRobot's {type_name} config "
-                f"(its keys: {', '.join(fields)})"
-            )
-    missing = [
-        n
-        for n, f in fields.items()
-        if n not in options
-        and f.default is dataclasses.MISSING
-        and f.default_factory is dataclasses.MISSING
-    ]
-    if missing:
-        raise ConfigError(f"{where}.{missing[0]}: required by LeRobot's {type_name} config")
-    values = dict(options)
-    if values.get("calibration_dir") is not None:
-        values["calibration_dir"] = Path(values["calibration_dir"]).expanduser()
-    if values.get("id") is not None:
-        values["id"] = str(values["id"])
-    try:
-        return cls(**values)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{where}: LeRobot's {type_name} config refused it: {exc}") from exc
-
-
 def make_teleop(cfg: LeaderConfig, where: str = "input.leader") -> Any:
     """The LeRobot teleoperator, not yet connected (building it opens no port), with its
-    calibration file checked: a missing one is a ConfigError naming it."""
-    from lerobot.teleoperators import make_teleoperator_from_config
-
-    teleop = make_teleoperator_from_config(teleop_config(cfg.type, cfg.lerobot, where))
-    if hasattr(teleop, "bus") and not Path(teleop.calibration_fpath).is_file():
-        port = cfg.lerobot.get("port", "PORT")
-        raise ConfigError(
-            f"{where}: no LeRobot calibration for {cfg.type} id {teleop.id!r}: "
-            f"{teleop.calibration_fpath} does not exist; make it with "
-            f"`teledemo calibrate --teleop {cfg.type} --port {port} --id {teleop.id}`"
-            + (" (and set the same calibration_dir)" if cfg.lerobot.get("calibration_dir") else "")
-        )
+    calibration file checked: a bad key or type, or a missing file, is a ConfigError
+    naming `where`.KEY or the file and the command that makes it."""
+    config = lerobot_devices.lerobot_config("teleop", cfg.type, cfg.lerobot, where)
+    teleop = lerobot_devices.make_device("teleop", cfg.type, config, where)
+    if getattr(teleop, "bus", None) is not None:  # a motor bus: LeRobot's calibration file
+        lerobot_devices.require_calibration("teleop", cfg.type, config, teleop, where)
     return teleop
 
 

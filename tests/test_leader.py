@@ -1,5 +1,7 @@
 """The leader arm input and the rig check for LeRobot rigs (no processes here)."""
 
+import time
+
 import pytest
 
 from teledemo.common.config import ConfigError, build
@@ -67,3 +69,73 @@ def test_the_leaders_lerobot_keys_pass_through_and_its_own_are_checked():
     assert cfg.leader.lerobot == {"port": "/dev/ttyUSB0", "id": "left"}
     with pytest.raises(ConfigError, match=r"rig.yaml: input.leader: rate_hz must be a positive"):
         build(InputConfig, {"leader": {"rate_hz": 0}}, "rig.yaml: input")
+
+
+def leader_config(port, rig, **extra):
+    from teledemo.processes.input_devices.leader import LeaderConfig
+
+    options = {"port": str(port), "id": rig.leader_id, "calibration_dir": str(rig.leader_dir)}
+    return LeaderConfig(type="so101_leader", lerobot={**options, **extra})
+
+
+def readings(dev, seconds):
+    """Every new reading the device takes in `seconds`, driven as the input loop does."""
+    out, end = [], time.monotonic() + seconds
+    while time.monotonic() < end:
+        if dev.wait(0.05):
+            state = dev.read()
+            if not out or state.stamp_ns != out[-1].stamp_ns:
+                out.append(state)
+    return out
+
+
+def wait_until(dev, condition, timeout, what):
+    deadline = time.monotonic() + timeout
+    while not condition(dev.read()):
+        assert time.monotonic() < deadline, f"timed out after {timeout} s waiting for {what}"
+        dev.wait(0.05)
+    return dev.read()
+
+
+@pytest.mark.lerobot
+def test_the_leader_reads_lerobots_joints_at_its_rate_and_reconnects(
+    emulated_leader, calibration_dir
+):
+    from teledemo.processes.input_devices.leader import LeaderDevice
+
+    dev = LeaderDevice(leader_config(emulated_leader.path, calibration_dir))
+    try:
+        states = readings(dev, 2.0)
+        assert all(s.connected and s.device == "leader" for s in states)
+        assert list(states[-1].joints) == SO101  # LeRobot's get_action() keys, as they are
+        rate = (len(states) - 1) / ((states[-1].stamp_ns - states[0].stamp_ns) / 1e9)
+        assert 60 <= rate <= 101, rate  # as fast as the bus answers, up to rate_hz 100
+        pans = [s.joints["shoulder_pan.pos"] for s in states]
+        assert max(pans) - min(pans) > 10  # the scripted hand moves the leader
+        emulated_leader.unplug()
+        lost_at = time.monotonic()
+        lost = wait_until(dev, lambda s: not s.connected, 2.0, "connected=False")
+        assert lost.joints == {} and time.monotonic() - lost_at < 0.5
+        emulated_leader.replug()
+        wait_until(dev, lambda s: s.connected and s.joints, 10.0, "the leader to reconnect")
+        assert len(readings(dev, 0.5)) > 20  # and it reads again at its rate
+    finally:
+        dev.close()
+
+
+@pytest.mark.lerobot
+def test_a_missing_leader_calibration_names_the_file_and_the_command(
+    emulated_leader, calibration_dir
+):
+    from teledemo.processes.input_devices.leader import LeaderDevice
+
+    cfg = leader_config(emulated_leader.path, calibration_dir, id="nobody")
+    expected = calibration_dir.leader_dir / "nobody.json"
+    with pytest.raises(ConfigError) as err:
+        LeaderDevice(cfg)
+    message = str(err.value)
+    assert f"{expected} does not exist" in message
+    assert (
+        f"teledemo calibrate --teleop so101_leader --port {emulated_leader.path} --id nobody"
+        in message
+    )

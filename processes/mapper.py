@@ -10,8 +10,8 @@ mapper's and the robot's rates:
   command names its joints and the gripper is one of them, moved by the triggers;
 - joint-target: a leader arm (input device `leader`) sets the follower's joint targets by
   name, with optional offsets and signs. It engages safely: directly when every joint is
-  within `engage_distance` of the leader, else by moving the target from the follower's
-  pose to the leader's at `engage_speed`; a leader that stops reporting, or a follower
+  within `engage_distance` of the leader, else from the follower's pose, closing the gap
+  to the leader at `engage_speed`; a leader that stops reporting, or a follower
   whose state stops, makes it stop sending (the driver holds) until both are back, when
   it engages again by the same rule.
 
@@ -138,8 +138,8 @@ class MapperConfig:
     """joint-target: follow at once only when every joint is this close to the leader, in
     the follower's joint units (degrees on a LeRobot arm with use_degrees)."""
     engage_speed: float = 20.0
-    """joint-target: otherwise the target moves from the follower's pose to the leader at
-    this speed (joint units per second, every joint), then follows."""
+    """joint-target: otherwise the target starts at the follower's pose and the gap to the
+    leader closes at this speed (joint units per second, each joint), then it follows."""
     leader_timeout_s: float = 0.1
     """joint-target: no new leader reading for this long: stop sending, the driver holds."""
     robot_timeout_s: float = 0.25
@@ -420,9 +420,11 @@ class LeaderFollower:
     """joint-target without the bus: the leader's joints in, the follower's targets out.
 
     Phases: waiting (nothing sent: no live leader or follower state, or just lost one),
-    ramping (the target moves from the follower's pose toward the leader at
-    engage_speed, never more than engage_speed / rate_hz a command), following (the
-    target is the leader's mapped pose).
+    ramping, following (the target is the leader's mapped pose). Ramping starts at the
+    follower's pose: the target is the leader's pose plus the gap there was, and that gap
+    closes at engage_speed per joint (never more than engage_speed / rate_hz a command).
+    So a leader held still is reached at engage_speed, a moving one is followed at once
+    with the gap closing on top, and either is reached in the same time, gap / speed.
     """
 
     def __init__(self, cfg: MapperConfig):
@@ -433,6 +435,8 @@ class LeaderFollower:
         self.leader: InputState | None = None
         self.leader_at = -math.inf
         self.target = np.zeros(0)
+        self.gap = np.zeros(0)
+        """Ramping: the follower's target minus the leader's mapped pose, closing to 0."""
         self._ramp_t = 0.0
         self._ramp_started = 0.0
         self._notes: list[str] = []
@@ -501,8 +505,9 @@ class LeaderFollower:
             dt = min(max(0.0, now - self._ramp_t), 1.0 / self.cfg.rate_hz)
             self._ramp_t = now
             step = self.cfg.engage_speed * dt
-            self.target = self.target + np.clip(desired - self.target, -step, step)
-            if np.all(self.target == desired):
+            self.gap = self.gap - np.clip(self.gap, -step, step)
+            self.target = desired + self.gap
+            if not np.any(self.gap):
                 self.phase = "following"
                 self._note(
                     f"joint-target: engaged after a {now - self._ramp_started:.2f} s ramp: "
@@ -531,11 +536,11 @@ class LeaderFollower:
                 f"on {names[worst]})"
             )
             return
-        self.phase, self.target = "ramping", pose.copy()
+        self.phase, self.gap = "ramping", pose - desired
         self._ramp_t = self._ramp_started = now
         self._note(
             f"joint-target: the leader is {gap[worst]:.2f} from the follower on "
-            f"{names[worst]} (engage_distance {self.cfg.engage_distance:g}): moving there "
+            f"{names[worst]} (engage_distance {self.cfg.engage_distance:g}): closing the gap "
             f"at engage_speed {self.cfg.engage_speed:g}/s, then following"
         )
 

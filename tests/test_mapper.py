@@ -268,7 +268,7 @@ def test_joint_target_ramps_from_the_follower_pose_with_no_step_over_the_bound()
         cmd = m.command(lead(leader_pose), now=t)
         targets.append(cmd.joint_target)
     moving, engaged = m.take_notes()
-    assert "moving there at engage_speed 20/s" in moving and "engaged after a 3.0" in engaged
+    assert "closing the gap at engage_speed 20/s" in moving and "engaged after a 3.0" in engaged
     steps = np.abs(np.diff(np.vstack([pose, *targets]), axis=0))
     assert targets[0] == pytest.approx(pose)  # starts where the follower is: no jump
     assert steps.max() <= 20.0 * 0.01 + 1e-9  # never faster than engage_speed
@@ -278,6 +278,25 @@ def test_joint_target_ramps_from_the_follower_pose_with_no_step_over_the_bound()
     assert m.command(lead(leader_pose + 1.0), now=t + 0.01).joint_target == pytest.approx(
         leader_pose + 1.0
     )
+
+
+def test_a_moving_leader_is_followed_at_once_with_the_gap_closing_at_engage_speed():
+    m, lead = target_mapper(engage_speed=20.0, rate_hz=100.0), Leader()
+    pose = np.zeros(6)
+    m.robot_state(follower(pose), now=0.0)
+    t, targets, leaders = 0.0, [], []
+    while m.follower.phase != "following" or not targets:
+        leader_pose = 30.0 + 40.0 * np.sin(2 * np.pi * t / np.array([3.5, 4, 4.5, 5, 5.5, 6]))
+        m.robot_state(follower(pose), now=t)
+        targets.append(m.command(lead(leader_pose), now=t).joint_target)
+        leaders.append(leader_pose)
+        engaged_at, t = t, t + 0.01
+        assert t < 10, "never engaged"
+    gaps = np.array(targets) - np.array(leaders)
+    assert targets[0] == pytest.approx(pose)  # starts where the follower is
+    assert np.abs(np.diff(gaps, axis=0)).max() <= 20.0 * 0.01 + 1e-9  # closes at engage_speed
+    assert np.all(np.abs(gaps[-1]) == 0)
+    assert engaged_at == pytest.approx(30.0 / 20.0, abs=0.015)  # largest gap / engage_speed
 
 
 def test_a_late_command_does_not_make_the_ramp_jump():
@@ -301,7 +320,7 @@ def test_joint_target_holds_when_the_leader_goes_stale_or_disconnects_and_engage
     # back, but 40 away now: the engage rule again, from the follower's pose
     cmd = m.command(lead(np.full(6, 40.0)), now=0.21)
     assert cmd.joint_target == pytest.approx(np.zeros(6))
-    assert "moving there" in m.take_notes()[0]
+    assert "closing the gap" in m.take_notes()[0]
     assert m.command(lead(np.full(6, 40.0), connected=False), now=0.22) is None
     assert "not connected" in m.take_notes()[0]
     # a follower whose state stops: hold too

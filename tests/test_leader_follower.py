@@ -1,0 +1,241 @@
+"""Leader-follower on real processes: `teledemo launch rigs/so101_leader.yaml` with two
+emulated SO-101 arms (Feetech buses on ptys), LeRobot's own SOLeader and SOFollower driving
+them, a video file as the OpenCV camera. The follower engages by the ramp with no step over
+the bound, holds while the leader is unplugged and engages again after; it tracks a moving
+leader, and an episode is recorded, exported with `teledemo export lerobot` and loaded by
+LeRobot.
+"""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from teledemo.common.bus import Bus, SubMaster
+from teledemo.common.episode_client import EpisodeClient
+from teledemo.schemas import InputState, LogEntry, RobotState, topics
+from teledemo.tools.servo_emulator import SCRIPTS, ArmProcess
+
+from .conftest import REPO, zenoh_override
+from .servo_rig import CALIBRATION, FOLLOWER_ID, LEADER_ID, LEADER_SCRIPT, ticks_to_lerobot
+
+RIG = REPO / "rigs" / "so101_leader.yaml"
+ENGAGE_SPEED = 30.0  # deg/s (gripper: 0..100 units/s)
+DRIVER_HZ = 100.0
+START_OFFSET_TICKS = {1: 700, 2: -600, 3: 500}
+"""Where the follower starts, from the middle of each range: 40-60 degrees from anything
+the leader's wave reaches there, so the engage has to ramp."""
+
+
+def write_video(path: Path) -> None:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (320, 240))
+    for i in range(30):
+        writer.write(np.full((240, 320, 3), i * 8, np.uint8))
+    writer.release()
+
+
+def follower_start() -> dict[int, float]:
+    """Encoder ticks the follower's servos start at."""
+    return {
+        i: (cal.range_min + cal.range_max) / 2 + cal.homing_offset + START_OFFSET_TICKS.get(i, 0)
+        for i, cal in CALIBRATION.items()
+    }
+
+
+class Watch:
+    """Everything the test listens to on the rig's bus, in arrival order."""
+
+    def __init__(self, bus: Bus):
+        self.sm = SubMaster(
+            bus, [], queued=[topics.ROBOT_STATE, topics.input_topic("leader"), "log/mapper"]
+        )
+        self.states: list[RobotState] = []
+        self.leader: list[InputState] = []
+        self.notes: list[tuple[int, str]] = []
+        """The mapper's joint-target log lines: (stamp_ns, message)."""
+
+    def pump(self, seconds: float = 0.02) -> None:
+        self.sm.update(timeout=seconds)
+        for _topic, _recv, msg in self.sm.drain():
+            if isinstance(msg, RobotState):
+                self.states.append(msg)
+            elif isinstance(msg, InputState):
+                self.leader.append(msg)
+            elif isinstance(msg, LogEntry) and msg.message.startswith("joint-target"):
+                self.notes.append((msg.stamp_ns, msg.message))
+
+    def until(self, condition, timeout: float, what: str):
+        deadline = time.monotonic() + timeout
+        while not (found := condition()):
+            assert time.monotonic() < deadline, f"timed out after {timeout} s: {what}"
+            self.pump()
+        return found
+
+    def note(self, text: str, after: int = 0) -> int:
+        """Index of the first mapper note from `after` on that contains `text`."""
+        return (
+            self.until(
+                lambda: next(
+                    (i + 1 for i, (_, n) in enumerate(self.notes) if i >= after and text in n), 0
+                ),
+                30.0,
+                f"the mapper to log {text!r} (it logged {self.notes})",
+            )
+            - 1
+        )
+
+
+class Rig:
+    """rigs/so101_leader.yaml launched on two emulated arms, and the test's view of its bus."""
+
+    def __init__(self, tmp_path, zenoh_loopback, prefix, script, follower_positions=None):
+        self.follower = ArmProcess(tmp_path / "follower", calibration=CALIBRATION,
+                                   positions=follower_positions).start()  # fmt: skip
+        self.leader = ArmProcess(tmp_path / "leader", script=script, calibration=CALIBRATION)
+        self.leader.start()
+        video = tmp_path / "front.avi"
+        write_video(video)
+        self.data = tmp_path / "data"
+        camera = (
+            f"{{name: front, source: '{video}', width: 320, height: 240, rate_hz: 30, loop: true}}"
+        )
+        self.launch = subprocess.Popen(
+            [sys.executable, "-m", "teledemo.tools.cli", "launch", str(RIG), "--data", str(self.data),
+             "--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback),
+             "--set", f"lerobot_robot.port={self.follower.path}",
+             "--set", f"lerobot_robot.id={FOLLOWER_ID}",
+             "--set", f"input.leader.port={self.leader.path}", "--set", f"input.leader.id={LEADER_ID}",
+             "--set", f"mapper.engage_speed={ENGAGE_SPEED}",
+             "--set", f"camera_front.cameras=[{camera}]"],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+        self.bus = Bus("test", prefix, zenoh_loopback)
+        self.watch = Watch(self.bus)
+        self.output = ""
+
+    def stop(self) -> int:
+        self.launch.send_signal(signal.SIGINT)
+        self.output, _ = self.launch.communicate(timeout=60)
+        self.bus.close()
+        self.follower.stop()
+        self.leader.stop()
+        return self.launch.returncode
+
+
+def leader_degrees(script: str, t_s: float) -> np.ndarray:
+    """The leader's joints in LeRobot's units t_s after its emulator started, by its script."""
+    hands = SCRIPTS[script](CALIBRATION)
+    out = []
+    for i, cal in CALIBRATION.items():
+        ticks = (hands[i](t_s) - cal.homing_offset) % 4096
+        out.append(ticks_to_lerobot(i, ticks))
+    return np.array(out)
+
+
+@pytest.mark.lerobot
+def test_engage_ramps_with_no_step_over_the_bound_and_a_lost_leader_holds(
+    tmp_path, zenoh_loopback, prefix, calibration_dir
+):
+    """The leader is held still, 40-60 degrees from where the follower starts."""
+    rig = Rig(tmp_path, zenoh_loopback, prefix, "still", follower_start())
+    watch = rig.watch
+    try:
+        ramp = watch.note("closing the gap at engage_speed")
+        engaged = watch.note("engaged after", after=ramp)
+        ramp_from, ramp_to = watch.notes[ramp][0], watch.notes[engaged][0]
+        assert (ramp_to - ramp_from) / 1e9 > 1.0  # 40-60 degrees at 30 deg/s: not a jump
+        watch.pump(1.0)  # the follower settles on the leader
+        states = watch.states
+        goals = np.array([s.joint_target for s in states])
+        positions = np.array([s.joint_pos for s in states])
+        stamps = np.array([s.stamp_ns for s in states]) / 1e9
+        # No step over the bound, from the first state on: engage_speed for the time
+        # between two states, plus one driver period for a state published late.
+        bound = ENGAGE_SPEED * (np.diff(stamps) + 1.0 / DRIVER_HZ)
+        for name, series in (("goal", goals), ("position", positions)):
+            steps = np.abs(np.diff(series, axis=0)).max(axis=1)
+            worst = int(np.argmax(steps - bound))
+            assert steps[worst] <= bound[worst] + 0.05, (name, steps[worst], bound[worst])
+        assert np.abs(positions[-1] - leader_degrees("still", 0.0)).max() <= 2.0
+        # The leader goes: nothing more is sent, the follower holds where it is.
+        rig.leader.unplug()
+        hold = watch.note("holding", after=engaged)
+        held_from = len(watch.states)
+        watch.until(lambda: len(watch.states) - held_from > 50, 5.0, "follower states")
+        held = np.array([s.joint_target for s in watch.states[held_from:]])
+        assert np.abs(held - held[0]).max() < 0.1
+        # It returns: the same rule again, and the follower is where the leader is now.
+        rig.leader.replug()
+        watch.note("engaged directly", after=hold)
+    finally:
+        returncode = rig.stop()
+    assert returncode == 0, rig.output[-4000:]
+
+
+@pytest.mark.lerobot
+def test_the_follower_tracks_a_moving_leader_and_the_episode_exports(
+    tmp_path, zenoh_loopback, prefix, calibration_dir
+):
+    rig = Rig(tmp_path, zenoh_loopback, prefix, LEADER_SCRIPT)
+    watch = rig.watch
+    # The monotonic clock the emulator stamps with, against the wall clock messages carry.
+    wall_minus_mono_ns = time.time_ns() - time.monotonic_ns()
+    try:
+        watch.note("engaged")
+        watch.pump(1.0)  # settled
+        client = EpisodeClient(rig.bus)
+        assert client.request("start", timeout_s=10).ok
+        first = len(watch.states)
+        watch.until(lambda: len(watch.states) - first > 400, 20.0, "4 s of follower states")
+        assert client.request("stop", success=True, timeout_s=10).ok
+        recorded = watch.states[first:]
+        times = [(s.stamp_ns - wall_minus_mono_ns - rig.leader.started_ns) / 1e9 for s in recorded]
+        goals = np.array([s.joint_target for s in recorded])
+        positions = np.array([s.joint_pos for s in recorded])
+
+        def p99_error(series: np.ndarray, lag_s: float) -> np.ndarray:
+            """p99 over the episode of |series - the leader lag_s earlier|, per joint."""
+            leader = np.array([leader_degrees(LEADER_SCRIPT, t - lag_s) for t in times])
+            return np.percentile(np.abs(series - leader), 99, axis=0)
+
+        # What teledemo writes (the goal) is the leader's pose of a few ms ago: within 2
+        # degrees of the leader at the same moment, at up to 95 deg/s.
+        goal_p99 = p99_error(goals, 0.0)
+        # The servo reaches its goal later (its own dynamics, and the driver reads it right
+        # after writing): behind the leader by a steady delay, and within 2 degrees of it
+        # once that delay is taken out.
+        lags = np.arange(0.0, 0.1, 0.005)
+        by_lag = [p99_error(positions, lag).max() for lag in lags]
+        best = int(np.argmin(by_lag))
+        print(f"goal vs leader p99 {np.round(goal_p99, 2)}; position vs leader p99 "
+              f"{np.round(p99_error(positions, 0.0), 2)} at the same time, "
+              f"{by_lag[best]:.2f} max over joints {lags[best] * 1e3:.0f} ms later")  # fmt: skip
+        assert np.all(goal_p99 <= 2.0), goal_p99  # degrees; the gripper in its 0..100
+        assert by_lag[best] <= 2.0 and lags[best] <= 0.06, (by_lag[best], lags[best])
+    finally:
+        returncode = rig.stop()
+    assert returncode == 0, rig.output[-4000:]
+    (episode,) = sorted(rig.data.glob("episode_*.mcap"))
+    dataset = tmp_path / "dataset"
+    run = subprocess.run(
+        [sys.executable, "-m", "teledemo.tools.cli", "export", "lerobot", str(rig.data),
+         "--out", str(dataset), "--repo-id", "test/so101_leader"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset("test/so101_leader", root=dataset)
+    assert ds.num_episodes == 1 and ds.meta.robot_type == "so101_follower"
+    # 4 s recorded; the export drops the ticks where the camera had a gap (its log says how
+    # many), so a loaded machine's slow video decode costs frames, never the episode.
+    assert f"{ds.num_frames} frames" in run.stdout and ds.num_frames >= ds.fps
+    assert "observation.images.front" in ds.features
+    assert ds[ds.num_frames // 2]["observation.state"].shape[-1] >= 6

@@ -1,12 +1,16 @@
 """The leader arm input and the rig check for LeRobot rigs (no processes here)."""
 
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import pytest
 
-from teledemo.common.config import ConfigError, build
+from teledemo.common.config import ConfigError, build, load_launch
 from teledemo.processes.input import InputConfig
 from teledemo.processes.mapper import MapperConfig
+from teledemo.tools.launch import validate_sections
 from teledemo.tools.rig_check import Joints, lerobot_fit_problems
 
 SO101 = ["shoulder_pan.pos", "shoulder_lift.pos", "elbow_flex.pos", "wrist_flex.pos",
@@ -139,3 +143,51 @@ def test_a_missing_leader_calibration_names_the_file_and_the_command(
         f"teledemo calibrate --teleop so101_leader --port {emulated_leader.path} --id nobody"
         in message
     )
+
+
+RIGS = Path(__file__).resolve().parent.parent / "rigs"
+
+
+@pytest.mark.lerobot
+@pytest.mark.parametrize("rig", ["so101_leader.yaml", "so101_gamepad.yaml"])
+def test_the_rig_files_pass_the_launch_check(rig):
+    validate_sections(load_launch(RIGS / rig, ["lerobot_robot.port=/dev/ttyACM5"]))
+    run = subprocess.run(
+        [sys.executable, "-m", "teledemo.tools.cli", "launch", str(RIGS / rig), "--check",
+         "--set", "lerobot_robot.id=mine"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    assert f"{RIGS / rig}: ok (6 processes: logger, monitor, lerobot_robot" in run.stdout
+
+
+@pytest.mark.lerobot
+@pytest.mark.parametrize(
+    ("rig", "overrides", "message"),
+    [
+        ("so101_gamepad.yaml", ["mapper.mode=cartesian-delta"],
+         "mapper.mode 'cartesian-delta' does not fit lerobot_robot.type 'so101_follower'"),
+        ("so101_gamepad.yaml", ["mapper.joint_names=[a.pos, b.pos]"],
+         "mapper.joint_names ['a.pos', 'b.pos'] are not the joints of lerobot_robot.type"),
+        ("so101_leader.yaml", ["input.leader.type=koch_leader"],
+         "input.leader.use_degrees: not a key of LeRobot's koch_leader config"),
+        ("so101_leader.yaml", ["input.leader.use_degrees=false"],
+         "lerobot_robot's 'shoulder_pan.pos' is in 'deg' and input.leader's 'shoulder_pan.pos' "
+         "in '-100..100'"),
+        ("so101_leader.yaml", ["mapper.joint_map={gripper.pos: jaw.pos}"],
+         "input.leader.type 'so101_leader' has no joint 'jaw.pos' for lerobot_robot's "
+         "'gripper.pos' (mapper.joint_map.gripper.pos names it"),
+        ("so101_leader.yaml", ["mapper.joint_signs={elbow.pos: -1}"],
+         "mapper.joint_signs.elbow.pos: lerobot_robot.type 'so101_follower' has no joint"),
+        ("so101_leader.yaml", ["mapper.mode=joint-delta"],
+         "input.device 'leader' sends a leader arm's joints, which only mapper.mode "
+         "joint-target follows"),
+        ("so101_leader.yaml", ["input.device=gamepad"],
+         "mapper.mode 'joint-target' follows a leader arm, and no input process has device: leader"),
+    ],
+)  # fmt: skip
+def test_the_launch_check_refuses_a_rig_that_does_not_fit_naming_the_keys(rig, overrides, message):
+    with pytest.raises(ConfigError) as err:
+        validate_sections(load_launch(RIGS / rig, overrides))
+    assert message in str(err.value)
+    assert str(RIGS / rig) in str(err.value)

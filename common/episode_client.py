@@ -67,10 +67,15 @@ class EpisodeClient:
         return self._ask(topics.EPISODE_REQUEST, req, timeout_s, "logger", give_up)
 
     def reset(
-        self, timeout_s: float = 2.0, give_up: Callable[[], bool] | None = None
+        self,
+        timeout_s: float = 2.0,
+        give_up: Callable[[], bool] | None = None,
+        seed: int | None = None,
     ) -> EpisodeReply:
-        """Ask the robot driver for a new scene; the reply carries its scene_seed."""
+        """Ask the robot driver for a new scene (from `seed`, or a random one); the reply
+        carries its scene_seed."""
         req = self._control("reset", "", None, None)
+        req.seed = seed
         return self._ask(topics.ROBOT_RESET, req, timeout_s, "robot driver", give_up)
 
     def send(

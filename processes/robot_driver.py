@@ -18,8 +18,8 @@ command watchdog holds position once the command in force is no longer valid (it
 valid_for_s, at most command_timeout_s, after it arrived), the e-stop topic freezes the
 robot until cleared, and every limit hit is counted and published in robot/status.
 Commands are velocities, so the sender's rate and the driver's are independent. A reset
-is a request on robot/reset, answered from the loop with the new scene seed (refused
-while the e-stop is engaged).
+is a request on robot/reset, answered from the loop with the new scene seed (the one the
+request names, to set up a recorded scene again; refused while the e-stop is engaged).
 """
 
 from __future__ import annotations
@@ -123,7 +123,10 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
             node.log.warning("reset from %s refused: the e-stop is engaged", req.src)
             return EpisodeReply(**answer, result="refused", reason="estop", scene_seed=seed,
                                 message="reset refused: the e-stop is engaged")  # fmt: skip
-        seed = driver.reset(None)
+        if req.seed is not None and req.seed < 0:
+            return EpisodeReply(**answer, result="refused", reason="bad_request", scene_seed=seed,
+                                message=f"reset: seed {req.seed} is negative")  # fmt: skip
+        seed = driver.reset(req.seed)
         node.log.info("scene reset (seed %d)", seed)
         status_dirty = True
         return EpisodeReply(**answer, result="ok", message=f"scene seed {seed}", scene_seed=seed)

@@ -293,17 +293,21 @@ class EpisodeControl(Message):
     action: start | stop | discard | label | toggle (stop if recording, else start) |
     stop_if_recording (stop, and ok when nothing is recording). success labels the episode
     for stop and label; None leaves it unlabelled. request_id names the request: the
-    logger answers a repeated id with the reply it gave, without acting again.
+    logger answers a repeated id with the reply it gave, without acting again. The same
+    message, action reset, asks the robot driver (robot/reset) for a new scene.
     """
 
     SCHEMA = "episode_control"
-    VERSION = 2  # 2: request_id, toggle and stop_if_recording; reset moved to robot/reset
+    VERSION = 3  # 2: request_id, toggle, stop_if_recording (reset on robot/reset); 3: seed
     ACTIONS = ("start", "stop", "discard", "label", "toggle", "stop_if_recording")
 
     action: str
     request_id: str
     task: str = ""
     success: bool | None = None
+    seed: int | None = None
+    """reset: the scene seed to set up (a recorded episode's, to replay it); None: a new
+    random one."""
 
 
 @register

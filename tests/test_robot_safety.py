@@ -263,6 +263,33 @@ def test_reset_replies_with_the_new_seed_and_is_refused_under_estop(zenoh_loopba
     assert "refused: the e-stop is engaged" in err
 
 
+def test_a_reset_with_a_seed_sets_up_that_scene_again(zenoh_loopback, prefix):
+    """A recorded episode's seed puts the cube where it was; a negative one is refused."""
+    rig = Rig(zenoh_loopback, prefix)
+    client = EpisodeClient(rig.bus)
+
+    def cube_after_reset(seed: int | None) -> tuple[int, list[float]]:
+        reply = client.reset(timeout_s=4.0, seed=seed)
+        assert reply.ok, reply.message
+        deadline = time.monotonic() + 3
+        while rig.status.scene_seed != reply.scene_seed:
+            assert time.monotonic() < deadline, "robot/status never showed the new seed"
+            rig.sm.update(timeout=0.05)
+        return reply.scene_seed, rig.status.objects["cube"]
+
+    try:
+        seed, cube = cube_after_reset(1234)
+        assert seed == 1234
+        other_seed, other_cube = cube_after_reset(None)
+        assert other_seed != 1234 and other_cube != cube
+        assert cube_after_reset(1234) == (1234, cube)
+        refused = client.reset(timeout_s=4.0, seed=-5)
+        assert (refused.result, refused.reason) == ("refused", "bad_request")
+        assert refused.scene_seed == 1234 and "negative" in refused.message
+    finally:
+        rig.close()
+
+
 def test_a_restarted_driver_starts_with_its_estop_cleared(zenoh_loopback, prefix):
     """The e-stop is held in the driver process: a driver killed while engaged and started
     again comes up cleared and moves, whatever the e-stop topic last carried."""

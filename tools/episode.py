@@ -3,7 +3,7 @@
     teledemo episode start [--task T]       start recording (answers with the index)
     teledemo episode stop [--success | --failure]
     teledemo episode discard
-    teledemo episode reset                  home the robot, new object positions (sim)
+    teledemo episode reset [--seed N]       home the robot, new object positions (sim)
     teledemo episode label --success | --failure          the episode being recorded
     teledemo episode label PATH --success | --failure     a saved episode, after the fact
 
@@ -38,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     label.add_argument("--success", action="store_true", help="label it a success")
     label.add_argument("--failure", action="store_true", help="label it a failure")
     parser.add_argument("--task", default="", help="start: the task description")
+    parser.add_argument(
+        "--seed", type=int, help="reset: this scene seed (a recorded episode's), not a new one"
+    )
     parser.add_argument("--config", default="launch.yaml", help="launch file (for the bus)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument(
@@ -94,6 +97,9 @@ def run(args: argparse.Namespace) -> int:
     if args.action == "label" and success is None:
         print("error: label needs --success or --failure", file=sys.stderr)
         return 2
+    if args.seed is not None and args.action != "reset":
+        print("error: only reset takes --seed", file=sys.stderr)
+        return 2
     if args.path:
         if args.action != "label":
             print("error: only label takes a PATH", file=sys.stderr)
@@ -113,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     client = EpisodeClient(bus)
     try:
         if args.action == "reset":
-            reply = client.reset(timeout_s=args.timeout)
+            reply = client.reset(timeout_s=args.timeout, seed=args.seed)
         else:
             reply = client.request(
                 args.action, task=args.task, success=success, timeout_s=args.timeout

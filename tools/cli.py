@@ -46,6 +46,10 @@ COMMANDS = {
         "teledemo.tools.export_lerobot",
         "export recorded episodes as a LeRobot dataset, resampled onto the fps grid",
     ),
+    "replay": Command(
+        "teledemo.tools.replay",
+        "play an episode's recorded actions on the running rig's robot; how closely it followed",
+    ),
     "inspect": Command(
         "teledemo.tools.inspect_episodes",
         "show an episode's topics, counts, rates, camera gaps and metadata",

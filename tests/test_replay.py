@@ -22,20 +22,18 @@ from teledemo.common.episode_file import EpisodeFile
 from teledemo.schemas import EStop, RobotCommand, topics
 from teledemo.tools import replay
 
-from .conftest import LAUNCH, free_port, zenoh_loopback, zenoh_override  # noqa: F401
+from .conftest import LAUNCH, REPO, free_port, zenoh_loopback, zenoh_override  # noqa: F401
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "episode_schema3.mcap"
 
 
-def rig_file(path: Path, keep: list[str], **sections: dict) -> Path:
-    """launch.yaml with only the processes `keep` (and their sections, updated)."""
+def rig_file(path: Path, keep: list[str]) -> Path:
+    """launch.yaml with only the processes `keep` and their sections."""
     data = yaml.safe_load(LAUNCH.read_text())
     names = {p["name"] for p in data["processes"]}
     data["processes"] = [p for p in data["processes"] if p["name"] in keep]
     for name in names - set(keep):
         data.pop(name, None)
-    for name, values in sections.items():
-        data[name] = {**(data.get(name) or {}), **values}
     path.write_text(yaml.safe_dump(data))
     return path
 
@@ -45,15 +43,18 @@ def cli(*args: str) -> list[str]:
 
 
 class SimRig:
-    """`teledemo launch` of the sim arm alone, on this test's prefix, and a bus to watch it."""
+    """`teledemo launch rigs/sim_replay.yaml` (the sim arm alone) on this test's prefix,
+    and a bus to watch it."""
 
-    def __init__(self, tmp: Path, zenoh_section: dict, prefix: str, **sim_robot):
-        self.launch = rig_file(tmp / "replay_rig.yaml", ["sim_robot"], sim_robot=sim_robot)
+    def __init__(self, tmp: Path, zenoh_section: dict, prefix: str, *sets: str):
+        self.launch = REPO / "rigs" / "sim_replay.yaml"
         self.sets = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_section)]
         self.log = (tmp / "rig.log").open("w")
         self.proc = subprocess.Popen(
-            cli("launch", str(self.launch), *self.sets), stdout=self.log, stderr=self.log
-        )
+            cli("launch", str(self.launch), *self.sets, "--set", "bridge.port=0",
+                *[arg for s in sets for arg in ("--set", s)]),
+            stdout=self.log, stderr=self.log,
+        )  # fmt: skip
         self.bus = Bus("replay-test", prefix, zenoh_section)
         self.pm = PubMaster(self.bus)
         self.sm = SubMaster(self.bus, [topics.ROBOT_STATE, topics.ROBOT_STATUS],
@@ -195,7 +196,8 @@ def test_a_robot_whose_joint_names_differ_is_refused(episode, tmp_path, zenoh_lo
     """The same arm, its joints listed in another order: a recording's targets would go
     to the wrong joints."""
     order = ["shoulder", "waist", "elbow", "forearm_roll", "wrist_pitch", "wrist_roll"]
-    sim = SimRig(tmp_path, zenoh_loopback, prefix, arm_joints=order, arm_actuators=order)
+    sim = SimRig(tmp_path, zenoh_loopback, prefix,
+                 f"sim_robot.arm_joints={order}", f"sim_robot.arm_actuators={order}")  # fmt: skip
     try:
         out = subprocess.run(sim.replay(episode), capture_output=True, text=True, timeout=60)
         assert out.returncode == 2, out.stdout + out.stderr
@@ -218,9 +220,8 @@ def test_a_rig_whose_mapper_commands_the_robot_is_refused(episode, rig):
 
 
 def test_no_rig_answering_is_a_clear_error(episode, tmp_path, zenoh_loopback, prefix):
-    launch = rig_file(tmp_path / "rig.yaml", ["sim_robot"])
     out = subprocess.run(
-        cli("replay", str(episode), "--launch", str(launch), "--set", f"rig.prefix={prefix}",
+        cli("replay", str(episode), "--launch", str(REPO / "rigs" / "sim_replay.yaml"), "--set", f"rig.prefix={prefix}",
             "--set", zenoh_override(zenoh_loopback), "--timeout", "1"),
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip

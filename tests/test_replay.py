@@ -25,6 +25,7 @@ from teledemo.tools import replay
 from .conftest import LAUNCH, REPO, free_port, zenoh_loopback, zenoh_override  # noqa: F401
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "episode_schema3.mcap"
+JOINTS = ["waist", "shoulder", "elbow", "forearm_roll", "wrist_pitch", "wrist_roll"]
 
 
 def rig_file(path: Path, keep: list[str]) -> Path:
@@ -136,14 +137,14 @@ def test_a_replay_on_a_fresh_rig_reproduces_the_success_and_follows_the_recordin
     assert report["actions"]["sent"] >= 0.95 * report["actions"]["recorded"]
     error = report["joint_error"]
     assert error["states"] >= 0.9 * len(rec.times_s)
-    assert list(error["per_joint"]) == rec.joint_names and report["units"] == "rad"
+    assert list(error["per_joint"]) == rec.joint_names and report["units"] == ["rad"] * 6
     # The replayed arm runs behind the recording by the time a command takes to be
     # applied: the driver's next tick, plus up to one more for the phase between our
     # clock and its ticks. So no joint may be farther off than two control periods of
     # the recording's fastest motion (measured: p99 0.019 rad, 0.6 of one period's).
     fastest_step = float(np.abs(np.diff(rec.joint_pos, axis=0)).max())
     assert 0.005 < fastest_step  # the arm really moved
-    assert error["overall"]["p99"] <= 2 * fastest_step, (error, fastest_step)
+    assert error["overall"]["rad"]["p99"] <= 2 * fastest_step, (error, fastest_step)
     assert plot.stat().st_size > 20_000
 
 
@@ -279,15 +280,16 @@ def test_an_old_recording_reads_as_a_replay():
 
 
 def test_ease_in_is_bounded_and_arrives():
+    """Each joint within its own speed (its unit's), all arriving together."""
     start, goal = np.array([0.0, 1.0, -1.0]), np.array([1.0, 0.5, -1.0])
-    speed = 0.5
-    assert replay.ease_in_duration(start, goal, speed) == 2.0
-    times = np.linspace(0, 2.5, 251)
+    speed = np.array([0.5, 0.1, 0.5])  # the second joint's 0.5 takes longest: 5 s
+    assert replay.ease_in_duration(start, goal, speed) == 5.0
+    times = np.linspace(0, 6, 601)
     path = np.array([replay.ease_in(start, goal, speed, t) for t in times])
     steps = np.abs(np.diff(path, axis=0)) / np.diff(times)[:, None]
-    assert steps.max() <= speed + 1e-9
+    assert np.all(steps.max(axis=0) <= speed + 1e-9)
     assert np.array_equal(path[0], start) and np.array_equal(path[-1], goal)
-    assert np.allclose(replay.ease_in(start, goal, speed, 1.0), [0.5, 0.75, -1.0])
+    assert np.allclose(replay.ease_in(start, goal, speed, 2.5), [0.5, 0.75, -1.0])
 
 
 def test_the_joint_error_is_taken_at_the_same_episode_time():
@@ -297,11 +299,15 @@ def test_the_joint_error_is_taken_at_the_same_episode_time():
     late = np.column_stack(
         [np.interp(times - lag, rec.times_s, rec.joint_pos[:, j]) for j in range(6)]
     )
-    report = replay.follow_report(rec, times, late)
-    speed = np.abs(np.diff(rec.joint_pos, axis=0) / np.diff(rec.times_s)[:, None]).max()
-    assert 0 < report["overall"]["max"] <= speed * lag * 1.01
-    exact = replay.follow_report(rec, rec.times_s, rec.joint_pos)
-    assert exact["overall"]["max"] == 0 and exact["states"] == len(rec.times_s)
-    assert replay.follow_report(rec, rec.times_s + 1e3, rec.joint_pos) == {"states": 0}
+    units = ["rad"] * 5 + ["deg"]  # two units: each has its own overall figures
+    report = replay.follow_report(rec, times, late, units)
+    speed = np.abs(np.diff(rec.joint_pos, axis=0) / np.diff(rec.times_s)[:, None]).max(axis=0)
+    assert 0 < report["overall"]["rad"]["max"] <= speed[:5].max() * lag * 1.01
+    assert report["overall"]["deg"] == {k: v for k, v in report["per_joint"][JOINTS[5]].items()
+                                        if k != "unit"}  # fmt: skip
+    assert [report["per_joint"][j]["unit"] for j in JOINTS] == units
+    exact = replay.follow_report(rec, rec.times_s, rec.joint_pos, units)
+    assert exact["overall"]["rad"]["max"] == 0 and exact["states"] == len(rec.times_s)
+    assert replay.follow_report(rec, rec.times_s + 1e3, rec.joint_pos, units) == {"states": 0}
     assert replay.due_index(rec, 0.0, 1.0) == 0
     assert replay.due_index(rec, rec.times_s[5] / 2, 2.0) == 5

@@ -147,20 +147,20 @@ def fit_problem(rec: Recording, state: RobotState) -> str | None:
             f"the robot's joints {list(state.joint_names)} differ from the recording's "
             f"{rec.joint_names} ({rec.path})"
         )
-    units = list(getattr(state, "joint_units", None) or [])
+    units = list(state.joint_units)
     if units and rec.joint_units and units != rec.joint_units:
         return f"the robot's joint units {units} differ from the recording's {rec.joint_units}"
     return None
 
 
-def ease_in_duration(start: np.ndarray, goal: np.ndarray, speed: float) -> float:
-    """Seconds from start to goal with no joint faster than `speed` (units/s)."""
-    return float(np.abs(goal - start).max()) / speed
+def ease_in_duration(start: np.ndarray, goal: np.ndarray, speed: np.ndarray | float) -> float:
+    """Seconds from start to goal with no joint faster than its `speed` (units/s)."""
+    return float((np.abs(goal - start) / speed).max())
 
 
-def ease_in(start: np.ndarray, goal: np.ndarray, speed: float, t: float) -> np.ndarray:
-    """The target t seconds into a straight move from start to goal: the joint with the
-    farthest to go moves at `speed`, the others keep pace, so all arrive together."""
+def ease_in(start: np.ndarray, goal: np.ndarray, speed: np.ndarray | float, t: float) -> np.ndarray:
+    """The target t seconds into a straight move from start to goal: the joint that takes
+    longest moves at its `speed`, the others keep pace, so all arrive together."""
     duration = ease_in_duration(start, goal, speed)
     if duration <= 0 or t >= duration:
         return goal.copy()
@@ -180,10 +180,13 @@ def _stats(errors: np.ndarray) -> dict[str, float]:
     }
 
 
-def follow_report(rec: Recording, times_s: np.ndarray, joint_pos: np.ndarray) -> dict[str, Any]:
+def follow_report(
+    rec: Recording, times_s: np.ndarray, joint_pos: np.ndarray, units: list[str]
+) -> dict[str, Any]:
     """Joint error of the replayed positions (at episode times `times_s`) against the
-    recorded ones at the same times (linear between recorded states), per joint and
-    over all joints; only the replayed states within the recording's span count."""
+    recorded ones at the same times (linear between recorded states), per joint (with
+    its unit) and over all joints of each unit (an arm's gripper may have its own);
+    only the replayed states within the recording's span count."""
     inside = (times_s >= 0) & (times_s <= rec.duration_s)
     times_s, joint_pos = times_s[inside], joint_pos[inside]
     if not len(times_s):
@@ -192,15 +195,19 @@ def follow_report(rec: Recording, times_s: np.ndarray, joint_pos: np.ndarray) ->
         [np.interp(times_s, rec.times_s, rec.joint_pos[:, j]) for j in range(len(rec.joint_names))]
     )
     errors = np.abs(joint_pos - expected)
+    by_unit = {u: [j for j, unit in enumerate(units) if unit == u] for u in dict.fromkeys(units)}
     return {
         "states": int(len(times_s)),
-        "per_joint": {name: _stats(errors[:, j]) for j, name in enumerate(rec.joint_names)},
-        "overall": _stats(errors.ravel()),
+        "per_joint": {
+            name: {"unit": units[j], **_stats(errors[:, j])}
+            for j, name in enumerate(rec.joint_names)
+        },
+        "overall": {u: _stats(errors[:, js].ravel()) for u, js in by_unit.items()},
     }
 
 
 def write_plot(
-    rec: Recording, times_s: np.ndarray, joint_pos: np.ndarray, units: str, out: Path
+    rec: Recording, times_s: np.ndarray, joint_pos: np.ndarray, units: list[str], out: Path
 ) -> None:
     """Recorded and replayed joint positions against episode time, one panel per joint."""
     import matplotlib
@@ -213,7 +220,7 @@ def write_plot(
     for j, (ax, name) in enumerate(zip(axes[:, 0], rec.joint_names, strict=True)):
         ax.plot(rec.times_s, rec.joint_pos[:, j], label="recorded", linewidth=1.5)
         ax.plot(times_s, joint_pos[:, j], "--", label="replayed", linewidth=1.2)
-        ax.set_ylabel(f"{name}\n({units})", fontsize=8)
+        ax.set_ylabel(f"{name}\n({units[j]})", fontsize=8)
         ax.grid(alpha=0.3)
         if j == 0:
             ax.legend(loc="upper right", fontsize=8)
@@ -267,7 +274,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--ease-speed", type=float, default=0.0,
-        help="ease-in speed, joint units/s (default: 0.5 rad/s, 30 deg/s, 30 for -100..100)",
+        help="ease-in speed of every joint, in its units/s (default per unit: 0.5 rad/s, "
+        "30 deg/s, 30 for -100..100, 15 for 0..100)",
     )  # fmt: skip
     parser.add_argument(
         "--settle", type=float, default=0.5,
@@ -347,9 +355,9 @@ class Session:
         if not self.sm.fresh(topics.ROBOT_STATE, robot_timeout_s):
             raise Stopped(f"robot lost: no {topics.ROBOT_STATE} for {robot_timeout_s:g} s")
 
-    def send(self, target: np.ndarray, gripper: float) -> None:
+    def send(self, names: list[str], target: np.ndarray, gripper: float) -> None:
         self.pm.send(topics.ROBOT_COMMAND, RobotCommand(
-            mode="joint_target", joint_target=np.asarray(target, dtype=float),
+            mode="joint_target", joint_names=names, joint_target=np.asarray(target, dtype=float),
             gripper=float(gripper), valid_for_s=COMMAND_VALID_S,
         ))  # fmt: skip
 
@@ -405,7 +413,8 @@ def replay(session: Session, rec: Recording, args: argparse.Namespace) -> dict[s
         )
     if status.estop:
         raise ReplayError("the e-stop is engaged: clear it to replay")
-    units = (list(getattr(state, "joint_units", None) or []) or rec.joint_units or ["rad"])[0]
+    # A robot that does not say (a driver older than joint units) is taken in its own.
+    units = list(state.joint_units) or rec.joint_units or ["?"] * len(rec.joint_names)
     report["units"] = units
     judges = status.task_success is not None
     report["scene"] = {"judges_success": judges, "recorded_seed": rec.scene_seed}
@@ -413,15 +422,18 @@ def replay(session: Session, rec: Recording, args: argparse.Namespace) -> dict[s
         report["scene"]["reset"] = _reset_scene(session, rec, args.timeout)
     hits_before = dict(session.status.limit_hits)
 
-    speed = args.ease_speed or EASE_SPEED.get(units, EASE_SPEED["rad"])
+    speed = np.array([args.ease_speed or EASE_SPEED.get(u, EASE_SPEED["rad"]) for u in units])
     start = session.state.joint_pos.copy()
     goal = rec.targets[0]
     ease_s = ease_in_duration(start, goal, speed)
-    report["ease_in"] = {"seconds": round(ease_s, 3), "speed": speed,
-                         "distance_max": float(np.abs(goal - start).max())}  # fmt: skip
+    distance = np.abs(goal - start)
+    report["ease_in"] = {
+        "seconds": round(ease_s, 3), "joints": rec.joint_names, "distance": distance.tolist(),
+        "speed": speed.tolist(), "slowest": int(np.argmax(distance / speed)),
+    }  # fmt: skip
     t0, t0_ns, sent = time.monotonic(), time.time_ns(), 0
     try:
-        _ease_in(session, start, goal, speed, rec.gripper[0], ease_s + args.settle)
+        _ease_in(session, rec, start, speed, ease_s + args.settle)
         t0, t0_ns = time.monotonic(), time.time_ns()
         session.recording_states = True
         sent = _play(session, rec, args.speed, t0, args.settle)
@@ -436,7 +448,7 @@ def replay(session: Session, rec: Recording, args: argparse.Namespace) -> dict[s
     states = [s for s in session.states if list(s.joint_names) == rec.joint_names]
     times = np.array([(s.stamp_ns - t0_ns) / 1e9 * args.speed for s in states])
     positions = np.array([s.joint_pos for s in states]).reshape(len(states), len(rec.joint_names))
-    report["joint_error"] = follow_report(rec, times, positions)
+    report["joint_error"] = follow_report(rec, times, positions, units)
     if args.plot:
         write_plot(rec, times, positions, units, Path(args.plot))
         report["plot"] = args.plot
@@ -458,14 +470,13 @@ def replay(session: Session, rec: Recording, args: argparse.Namespace) -> dict[s
 
 
 def _ease_in(
-    session: Session, start: np.ndarray, goal: np.ndarray, speed: float, gripper: float,
-    seconds: float,
-) -> None:  # fmt: skip
+    session: Session, rec: Recording, start: np.ndarray, speed: np.ndarray, seconds: float
+) -> None:
     """Move to the first recorded target at `speed`, then hold it until `seconds`."""
     began = time.monotonic()
     while (t := time.monotonic() - began) < seconds:
         session.check()
-        session.send(ease_in(start, goal, speed, t), gripper)
+        session.send(rec.joint_names, ease_in(start, rec.targets[0], speed, t), rec.gripper[0])
         session.update(timeout=SEND_PERIOD_S / 2)
 
 
@@ -479,7 +490,7 @@ def _play(session: Session, rec: Recording, speed: float, t0: float, settle_s: f
         session.check()
         i = due_index(rec, now - t0, speed)
         if i != index or now - last_send >= SEND_PERIOD_S:
-            session.send(rec.targets[i], rec.gripper[i])
+            session.send(rec.joint_names, rec.targets[i], rec.gripper[i])
             sent += i != index
             index, last_send = i, now
         next_due = t0 + rec.times_s[i + 1] / speed if i < last else end
@@ -488,7 +499,6 @@ def _play(session: Session, rec: Recording, speed: float, t0: float, settle_s: f
 
 
 def format_text(report: dict[str, Any]) -> str:
-    units = report.get("units", "")
     lines = [f"replay of {report['episode']} at speed {report['speed']:g}"]
     scene = report.get("scene", {})
     if "reset" in scene:
@@ -497,9 +507,11 @@ def format_text(report: dict[str, Any]) -> str:
         lines.append("the episode has no scene seed: replayed on the scene as it is")
     ease = report.get("ease_in", {})
     if ease:
+        far = ease["slowest"]
+        unit = report["units"][far]
         lines.append(
-            f"ease-in: {ease['distance_max']:.3g} {units} at {ease['speed']:g} {units}/s "
-            f"({ease['seconds']:.2f} s)"
+            f"ease-in: {ease['seconds']:.2f} s ({ease['joints'][far]} the longest: "
+            f"{ease['distance'][far]:.3g} {unit} at {ease['speed'][far]:g} {unit}/s)"
         )
     lines.append(
         f"{report['actions']['sent']} of {report['actions']['recorded']} actions sent, "
@@ -507,12 +519,14 @@ def format_text(report: dict[str, Any]) -> str:
     )
     err = report.get("joint_error", {})
     if err.get("states"):
-        lines.append(f"joint error ({units}) over {err['states']} robot states:")
-        width = max(len(n) for n in err["per_joint"])
-        for name, s in [*err["per_joint"].items(), ("all joints", err["overall"])]:
+        lines.append(f"joint error over {err['states']} robot states:")
+        rows = [(name, s["unit"], s) for name, s in err["per_joint"].items()]
+        rows += [("all joints", unit, s) for unit, s in err["overall"].items()]
+        width = max(len(name) for name, _, _ in rows)
+        for name, unit, s in rows:
             lines.append(
-                f"  {name:<{max(width, 10)}}  p50 {s['p50']:.4f}  p99 {s['p99']:.4f}"
-                f"  max {s['max']:.4f}"
+                f"  {name:<{width}}  p50 {s['p50']:.4f}  p99 {s['p99']:.4f}"
+                f"  max {s['max']:.4f}  {unit}"
             )
     else:
         lines.append("joint error: no robot state within the replayed span")

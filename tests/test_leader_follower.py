@@ -218,6 +218,14 @@ def test_the_follower_tracks_a_moving_leader_and_the_episode_exports(
               f"{np.round(p99_error(positions, 0.0), 2)} at the same time, "
               f"{by_lag[best]:.2f} max over joints {lags[best] * 1e3:.0f} ms later")  # fmt: skip
         assert np.all(goal_p99 <= 2.0), goal_p99  # degrees; the gripper in its 0..100
+        # The leader is read as fast as its bus allows, capped at its rate_hz of 100.
+        readings = {m.stamp_ns for m in watch.leader if recorded[0].stamp_ns <= m.stamp_ns}
+        span_s = (recorded[-1].stamp_ns - recorded[0].stamp_ns) / 1e9
+        ages_ms = [(s.stamp_ns - s.command_input_stamp_ns) / 1e6 for s in recorded]
+        print(f"leader {len(readings) / span_s:.1f} readings/s; leader reading to the goal "
+              f"written from it p50 {np.median(ages_ms):.1f} ms p99 "
+              f"{np.percentile(ages_ms, 99):.1f} ms")  # fmt: skip
+        assert len(readings) / span_s >= 60
         assert by_lag[best] <= 2.0 and lags[best] <= 0.06, (by_lag[best], lags[best])
     finally:
         returncode = rig.stop()

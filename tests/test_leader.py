@@ -13,6 +13,8 @@ from teledemo.processes.mapper import MapperConfig
 from teledemo.tools.launch import validate_sections
 from teledemo.tools.rig_check import Joints, lerobot_fit_problems
 
+from .conftest import zenoh_override
+
 SO101 = ["shoulder_pan.pos", "shoulder_lift.pos", "elbow_flex.pos", "wrist_flex.pos",
          "wrist_roll.pos", "gripper.pos"]  # fmt: skip
 DEG = ["deg"] * 5 + ["0..100"]
@@ -191,3 +193,22 @@ def test_the_launch_check_refuses_a_rig_that_does_not_fit_naming_the_keys(rig, o
         validate_sections(load_launch(RIGS / rig, overrides))
     assert message in str(err.value)
     assert str(RIGS / rig) in str(err.value)
+
+
+@pytest.mark.lerobot
+def test_the_input_process_exits_2_naming_a_missing_calibration_file(
+    tmp_path, zenoh_loopback, prefix, calibration_dir
+):
+    run = subprocess.run(
+        [sys.executable, "-m", "teledemo.processes.input", "--config", str(RIGS / "so101_leader.yaml"),
+         "--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback),
+         "--set", f"input.leader.port={tmp_path / 'leader'}", "--set", "input.leader.id=nobody"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert run.returncode == 2, run.stderr
+    expected = calibration_dir.root / "teleoperators" / "so_leader" / "nobody.json"
+    assert (
+        f"so101_leader.yaml: input.leader: no calibration for so101_leader id 'nobody': {expected}"
+        in run.stderr
+    )
+    assert "teledemo calibrate --teleop so101_leader" in run.stderr

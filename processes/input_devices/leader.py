@@ -81,7 +81,6 @@ class LeaderDevice:
         self.joints: dict[str, float] = {}
         self.stamp_ns = 0
         self.failures = 0
-        self.reads = 0
         self._next_read = time.monotonic()
         self._next_connect = time.monotonic()
         self._said = ""
@@ -123,8 +122,8 @@ class LeaderDevice:
         self.connected = False
 
     def wait(self, timeout: float) -> bool:
-        """Sleep until the next read is due (at most `timeout`), then read the bus once:
-        True when a reading was taken."""
+        """Sleep until the next read (or reconnect) is due, at most `timeout`, then read
+        the bus once: True when there is something new to publish."""
         now = time.monotonic()
         due = self._next_read if self.connected else self._next_connect
         if due - now > timeout:
@@ -134,7 +133,8 @@ class LeaderDevice:
             time.sleep(due - now)
         if not self.connected:
             self._connect()
-            return self.connected
+            if not self.connected:
+                return False
         self._next_read = max(self._next_read + 1.0 / self.cfg.rate_hz, time.monotonic())
         try:
             action = self.teleop.get_action()
@@ -151,7 +151,6 @@ class LeaderDevice:
             return False
         self.stamp_ns = time.time_ns()
         self.failures = 0
-        self.reads += 1
         self.joints = {str(k): float(v) for k, v in action.items()}
         return True
 
@@ -165,4 +164,5 @@ class LeaderDevice:
 
     def close(self) -> None:
         if self.connected:
-            self._disconnect()
+            with contextlib.suppress(Exception):  # the port may be gone already
+                self.teleop.disconnect()

@@ -18,8 +18,9 @@ import pytest
 import yaml
 
 from teledemo.common.bus import Bus, PubMaster, SubMaster
+from teledemo.common.episode_client import EpisodeClient
 from teledemo.common.episode_file import EpisodeFile
-from teledemo.schemas import EStop, RobotCommand, topics
+from teledemo.schemas import EStop, RobotCommand, RobotState, topics
 from teledemo.tools import replay
 
 from .conftest import LAUNCH, REPO, free_port, zenoh_loopback, zenoh_override  # noqa: F401
@@ -311,3 +312,140 @@ def test_the_joint_error_is_taken_at_the_same_episode_time():
     assert replay.follow_report(rec, rec.times_s + 1e3, rec.joint_pos, units) == {"states": 0}
     assert replay.due_index(rec, 0.0, 1.0) == 0
     assert replay.due_index(rec, rec.times_s[5] / 2, 2.0) == 5
+
+
+def follower_rig(path: Path, port: Path, calibration, *processes: str) -> Path:
+    """An emulated SO-101 follower driven through LeRobot's SOFollower, in degrees."""
+    data = {
+        "rig": {"name": "so101_replay", "robot_type": "so101_follower", "task": "wave"},
+        "processes": [{"name": p} for p in processes],
+        "lerobot_robot": {
+            "type": "so101_follower", "port": str(port), "id": calibration.follower_id,
+            "calibration_dir": str(calibration.follower_dir), "use_degrees": True,
+        },
+    }  # fmt: skip
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def wave(t: float, start: np.ndarray) -> np.ndarray:
+    """A slow wave of every joint about where it started: 15 deg (the gripper 15 of its
+    0..100) at 0.4 Hz, each joint a little out of phase."""
+    phases = np.arange(len(start)) * 0.5
+    return start + 15.0 * np.sin(2 * np.pi * 0.4 * t + phases) * np.minimum(1.0, t)
+
+
+@pytest.mark.lerobot
+def test_an_emulated_so101_follower_follows_a_recorded_episode(
+    tmp_path, zenoh_loopback, prefix, calibration_dir
+):
+    """An episode recorded by the real logger from the real LeRobot driver (the test sends
+    the joint targets a mapper would) is replayed on a fresh emulated follower: every joint
+    within 2 degrees at p99 (the gripper within 2 of its 0..100)."""
+    from teledemo.tools.servo_emulator import ArmProcess
+
+    from .servo_rig import CALIBRATION
+
+    sets = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
+    bus = Bus("replay-test", prefix, zenoh_loopback)
+    pm = PubMaster(bus)
+    sm = SubMaster(bus, [topics.ROBOT_STATE, topics.EPISODE_STATUS], queued=[topics.EPISODE_STATUS])
+    arm = ArmProcess(tmp_path / "follower", calibration=CALIBRATION).start()
+    record = follower_rig(tmp_path / "record.yaml", arm.path, calibration_dir,
+                          "logger", "lerobot_robot")  # fmt: skip
+    log = (tmp_path / "record.log").open("w")
+    rig = subprocess.Popen(cli("launch", str(record), "--data", str(tmp_path / "data"), *sets),
+                           stdout=log, stderr=log)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 60
+        while (
+            not isinstance(sm[topics.ROBOT_STATE], RobotState) or sm[topics.EPISODE_STATUS] is None
+        ):
+            assert time.monotonic() < deadline, (tmp_path / "record.log").read_text()
+            sm.update(timeout=0.1)
+        state = sm[topics.ROBOT_STATE]
+        names, start = list(state.joint_names), state.joint_pos.copy()
+        assert state.joint_units == ["deg"] * 5 + ["0..100"]
+        client = EpisodeClient(bus)
+        assert client.request("start", timeout_s=5).ok
+        began = time.monotonic()
+        while (t := time.monotonic() - began) < 5.0:
+            pm.send(topics.ROBOT_COMMAND, RobotCommand(
+                mode="joint_target", joint_names=names, joint_target=wave(t, start)))  # fmt: skip
+            sm.update(timeout=0.01)
+        assert client.request("stop", success=True, timeout_s=5).ok
+        deadline = time.monotonic() + 20
+        while not list((tmp_path / "data").glob("episode_*.mcap")):
+            assert time.monotonic() < deadline, "the episode was never saved"
+            sm.update(timeout=0.1)
+    finally:
+        rig.terminate()
+        rig.wait(timeout=30)
+        arm.stop()
+        log.close()
+    (episode,) = sorted((tmp_path / "data").glob("episode_*.mcap"))
+    rec = replay.load_recording(episode)
+    assert rec.joint_names == names and rec.joint_units == ["deg"] * 5 + ["0..100"]
+    assert np.ptp(rec.joint_pos, axis=0).min() > 20  # every joint really moved
+
+    fresh = ArmProcess(tmp_path / "fresh_follower", calibration=CALIBRATION).start()
+    launch = follower_rig(tmp_path / "replay.yaml", fresh.path, calibration_dir, "lerobot_robot")
+    log = (tmp_path / "replay_rig.log").open("w")
+    rig = subprocess.Popen(cli("launch", str(launch), *sets), stdout=log, stderr=log)
+    states = SubMaster(bus, [], queued=[topics.ROBOT_STATE, topics.ROBOT_COMMAND])
+    try:
+        # The arm left 20 away from where the episode starts: the replay eases in first.
+        away = start + 20.0
+        deadline = time.monotonic() + 60
+        while (state := states[topics.ROBOT_STATE]) is None or (
+            np.abs(state.joint_pos - away).max() > 1.0
+        ):
+            assert time.monotonic() < deadline, (tmp_path / "replay_rig.log").read_text()
+            pm.send(topics.ROBOT_COMMAND, RobotCommand(
+                mode="joint_target", joint_names=names, joint_target=away))  # fmt: skip
+            states.update(timeout=0.02)
+        time.sleep(0.5)  # our commands have expired: the driver holds there
+        states.update()
+        states.drain()
+        proc = subprocess.Popen(cli("replay", str(episode), "--launch", str(launch), *sets,
+                                    "--json", "--timeout", "30"),
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+        sent: list[RobotCommand] = []
+        while proc.poll() is None:
+            states.update(timeout=0.05)
+            sent += [m for _, _, m in states.drain()
+                     if isinstance(m, RobotCommand) and m.src == "replay"]  # fmt: skip
+        out, err = proc.communicate()
+    finally:
+        rig.terminate()
+        rig.wait(timeout=30)
+        fresh.stop()
+        log.close()
+        bus.close()
+    assert proc.returncode == 0, out + err + (tmp_path / "replay_rig.log").read_text()
+    report = json.loads(out)
+    assert report["stopped_by"] == "end" and "success" not in report
+    assert "reset" not in report["scene"]  # a real arm has no scene to reset
+    ease = report["ease_in"]
+    assert ease["speed"] == [30.0] * 5 + [15.0]  # deg/s and 0..100/s: the defaults
+    assert np.allclose(ease["distance"], 20.0, atol=1.5) and ease["seconds"] > 1.2
+    # The replay's targets on the way, over every 0.1 s or more: no joint faster than its
+    # ease-in speed, give or take 20 ms between making a target and stamping it.
+    easing = [c for c in sent if c.stamp_ns <= sent[0].stamp_ns + ease["seconds"] * 1e9]
+    assert len(easing) > 10
+    t = np.array([c.stamp_ns for c in easing]) / 1e9
+    targets = np.array([c.joint_target for c in easing])
+    later = np.searchsorted(t, t + 0.1)
+    pairs = np.flatnonzero(later < len(t))
+    moved = np.abs(targets[later[pairs]] - targets[pairs])
+    allowed = np.outer(t[later[pairs]] - t[pairs] + 0.02, ease["speed"])
+    assert np.all(moved <= allowed), (moved / allowed).max(axis=0)
+    assert np.abs(targets[0] - away).max() < 1.5  # from where the arm was
+    error = report["joint_error"]
+    assert error["states"] >= 0.9 * len(rec.times_s)
+    assert {name: s["unit"] for name, s in error["per_joint"].items()} == dict(
+        zip(names, rec.joint_units, strict=True)
+    )
+    # Measured: p99 0.34 deg, max 0.44 (about one 100 Hz tick of the wave's 38 deg/s).
+    for name, stats in error["per_joint"].items():
+        assert stats["p99"] <= 2.0, (name, error)

@@ -19,8 +19,8 @@ was reproduced. The robot runs one control period or two behind the recording (a
 is applied at the driver's next tick), so the error grows with the joints' speed.
 
 Nothing else may command the robot meanwhile: a rig whose mapper is running (it sends
-commands even when its input is idle) is refused. Run the robot without input and mapper,
-e.g. `teledemo launch launch.yaml --set 'processes=[{name: sim_robot}]'`.
+commands even when its input is idle) is refused. Run the robot without input and mapper:
+`teledemo launch rigs/sim_replay.yaml` is the sim arm alone.
 
 Exit status: 0 played to the end (and the success reproduced, where the scene judges it);
 1 stopped early, success not reproduced, or no rig answering; 2 a bad episode or a robot
@@ -39,11 +39,13 @@ import sys
 import termios
 import time
 import tty
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from teledemo.common.bus import Bus, PubMaster, SubMaster
 from teledemo.common.config import ConfigError, load_launch
 from teledemo.common.episode_client import EpisodeClient, NoAnswer
 from teledemo.common.episode_file import EpisodeFile, EpisodeFileError
@@ -83,6 +85,7 @@ class Recording:
     """-1: none recorded."""
     success: bool | None
     robot_type: str
+    """As the episode's metadata names it (rig.robot_type)."""
 
     @property
     def duration_s(self) -> float:
@@ -301,9 +304,7 @@ class Session:
     """The replay's side of the rig: the robot's state and status, the e-stop, the
     commands anyone else sends, and ours."""
 
-    def __init__(self, bus, keys: TerminalKeys, interrupted: list[str]):
-        from teledemo.common.bus import PubMaster, SubMaster
-
+    def __init__(self, bus: Bus, keys: TerminalKeys, interrupted: list[str]):
         self.bus = bus
         self.keys = keys
         self.interrupted = interrupted
@@ -361,7 +362,8 @@ class Session:
             gripper=float(gripper), valid_for_s=COMMAND_VALID_S,
         ))  # fmt: skip
 
-    def wait(self, until, timeout_s: float) -> bool:
+    def wait(self, until: Callable[[], bool], timeout_s: float) -> bool:
+        """Until `until()` or timeout_s; whether it came."""
         deadline = time.monotonic() + timeout_s
         while not until():
             if time.monotonic() > deadline:
@@ -392,9 +394,10 @@ def _reset_scene(session: Session, rec: Recording, timeout_s: float) -> dict[str
 
 def replay(session: Session, rec: Recording, args: argparse.Namespace) -> dict[str, Any]:
     """Reset (sim), ease in, play; the report, with `stopped_by` saying how it ended."""
-    report: dict[str, Any] = {"episode": str(rec.path), "speed": args.speed}
+    report: dict[str, Any] = {"episode": str(rec.path), "speed": args.speed,
+                              "robot_type": rec.robot_type}  # fmt: skip
     key = session.bus.key(topics.ROBOT_STATE)
-    # Half a second at least: a mapper's idle commands (>= 2 Hz) show up within it.
+    # Listen half a second at least: a mapper sends at its rate_hz (default 30) even idle.
     listen_until = time.monotonic() + 0.5
     if not session.wait(lambda: session.state is not None and session.status is not None,
                         args.timeout):  # fmt: skip
@@ -408,8 +411,8 @@ def replay(session: Session, rec: Recording, args: argparse.Namespace) -> dict[s
     if session.others:
         raise ReplayError(
             f"{', '.join(sorted(session.others))} already sends on "
-            f"{session.bus.key(topics.ROBOT_COMMAND)}: run the robot without the rig's input "
-            f"and mapper to replay (e.g. --set 'processes=[{{name: sim_robot}}]')"
+            f"{session.bus.key(topics.ROBOT_COMMAND)}: replay on a rig without input and "
+            f"mapper (the sim arm alone: rigs/sim_replay.yaml)"
         )
     if status.estop:
         raise ReplayError("the e-stop is engaged: clear it to replay")

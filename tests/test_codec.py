@@ -101,6 +101,7 @@ SAMPLES = [
         joint_velocity=np.array([5.0, -2.5]),
         joint_names=["shoulder_pan.pos", "gripper.pos"],
     ),
+    InputState(device="leader", joints={"shoulder_pan.pos": 12.5, "gripper.pos": 40.0}),
 ]
 
 
@@ -181,6 +182,8 @@ def test_values_that_would_crash_a_consumer_are_refused():
         decode(bad(SAMPLES[0], "stamp_ns", -1, where="env"))
     with pytest.raises(CodecError, match="axes must be numbers"):
         decode(bad(SAMPLES[0], "axes", {"x": "a"}))
+    with pytest.raises(CodecError, match="joints must be numbers"):
+        decode(bad(SAMPLES[0], "joints", {"shoulder_pan.pos": "a"}))
     with pytest.raises(CodecError, match="one unit per joint name"):
         decode(bad(SAMPLES[3], "joint_units", ["deg"]))
     with pytest.raises(CodecError, match="joint_names must be strings"):

@@ -17,6 +17,13 @@ Features:
   the driver servoed to (`--action joint-target`, the default), the end-effector move per
   dataset frame and gripper (`--action delta`), or the end-effector velocity and gripper
   (`--action ee-velocity`).
+A robot LeRobot knows (the episode's robot_type is a LeRobot type, e.g. so101_follower)
+gets the features lerobot-record would write for it instead: observation.state and action
+exactly as LeRobot declares them (`hw_to_dataset_features` of the robot's
+observation_features and action_features: for the SO-101, float32 (6,) named
+shoulder_pan.pos ... gripper.pos), the state being the joint positions the driver read and
+the action the goal it wrote (RobotState.joint_target), so a policy sees the same columns
+in either dataset; no ee_pose.
 Recordings of both command forms are read: velocities (RobotCommand v3, message set 4 and
 later) and per-control-tick deltas (ee_delta, joint_delta: message set 3 and before), which
 are turned into velocities with the recording's control rate (one robot state per tick), so
@@ -37,6 +44,7 @@ import concurrent.futures
 import copy
 import ctypes
 import dataclasses
+import functools
 import json
 import os
 import re
@@ -131,6 +139,7 @@ class Streams:
     """Everything but the pixels of one episode, in capture-stamp order."""
 
     joint_names: list[str]
+    joint_units: list[str]
     state_t: np.ndarray
     state: dict[str, np.ndarray]
     command_t: np.ndarray
@@ -211,6 +220,7 @@ def read_streams(path: Path) -> Streams:
         mode = as_velocities(command, mode, state_t)
     return Streams(
         joint_names=joint_names,
+        joint_units=list(states[0][1].get("joint_units") or []),
         state_t=state_t,
         state=state,
         command_t=np.array([r[0] for r in commands], dtype=np.int64),
@@ -244,9 +254,60 @@ class Layout:
     features: dict
     action_kind: str
     mobile: bool
+    lerobot_declared: bool = False
+    """observation.state and action are LeRobot's declaration for the robot: the joints
+    alone (the gripper is one of them), no ee_pose."""
+    joint_units: tuple[str, ...] = ()
 
 
-def layout_for(streams: Streams, action_kind: str) -> Layout:
+def lerobot_layout(streams: Streams, action_kind: str, robot_type: str, declared: dict) -> Layout:
+    """The layout of a robot LeRobot declares: its own observation.state and action, then
+    the cameras."""
+    state, action = declared["observation.state"], declared["action"]
+    if action_kind not in ("auto", "joint-target"):
+        raise ExportError(
+            f"--action {action_kind}: LeRobot's {robot_type} has joint-position actions "
+            f"({', '.join(action['names'])}); export it with --action joint-target"
+        )
+    for key, ft in (("observation.state", state), ("action", action)):
+        if list(ft["names"]) != streams.joint_names:
+            raise BadEpisode(
+                f"robot_type {robot_type}: LeRobot's {key} is {list(ft['names'])}, the recorded "
+                f"joint_names are {streams.joint_names}"
+            )
+        if ft["dtype"] != "float32":
+            raise ExportError(
+                f"LeRobot declares {key} of {robot_type} as {ft['dtype']}, not float32"
+            )
+    if "joint_target" not in streams.state:
+        raise BadEpisode(
+            "/robot/state has no joint_target (the goal the driver wrote): there is no action "
+            f"to export for LeRobot's {robot_type}"
+        )
+    features = {key: copy.deepcopy(ft) for key, ft in declared.items()}
+    for cam in streams.cameras:
+        features[f"observation.images.{cam.name}"] = camera_feature(cam)
+    return Layout(
+        features, "joint-target", mobile=False, lerobot_declared=True,
+        joint_units=tuple(streams.joint_units),
+    )  # fmt: skip
+
+
+def camera_feature(cam: Camera) -> dict:
+    return {
+        "dtype": "video",
+        "shape": (cam.height, cam.width, 3),
+        "names": ["height", "width", "channels"],
+    }
+
+
+def layout_for(
+    streams: Streams, action_kind: str, robot_type: str = "", declared: dict | None = None
+) -> Layout:
+    """The dataset's layout for one episode. `declared`: LeRobot's own features for
+    `robot_type` (lerobot_adapter.robot_features), where LeRobot knows that robot."""
+    if declared is not None:
+        return lerobot_layout(streams, action_kind, robot_type, declared)
     mobile = "base_pose" in streams.state
     names = list(streams.joint_names)
     state_names = [*names, "gripper"] if names else []
@@ -292,12 +353,8 @@ def layout_for(streams: Streams, action_kind: str) -> Layout:
             "dtype": "float32", "shape": (7,), "names": ["x", "y", "z", "qw", "qx", "qy", "qz"],
         }  # fmt: skip
     for cam in streams.cameras:
-        features[f"observation.images.{cam.name}"] = {
-            "dtype": "video",
-            "shape": (cam.height, cam.width, 3),
-            "names": ["height", "width", "channels"],
-        }
-    return Layout(features, kind, mobile)
+        features[f"observation.images.{cam.name}"] = camera_feature(cam)
+    return Layout(features, kind, mobile, joint_units=tuple(streams.joint_units))
 
 
 @dataclasses.dataclass
@@ -341,10 +398,9 @@ def plan_episode(
     st, s = streams.state_t, streams.state
     parts = []
     if streams.joint_names:
-        parts += [
-            resample.linear(st, s["joint_pos"], t),
-            s["gripper"][resample.latest(st, t)][:, None],
-        ]
+        parts.append(resample.linear(st, s["joint_pos"], t))
+        if not layout.lerobot_declared:
+            parts.append(s["gripper"][resample.latest(st, t)][:, None])
     if layout.mobile:
         pose = s["base_pose"]
         parts += [
@@ -356,8 +412,9 @@ def plan_episode(
     ct, c = streams.command_t, streams.command
     now = resample.latest(ct, t)
     if layout.action_kind == "joint-target":
-        target = s["joint_target"][resample.latest(st, t)]
-        action = np.hstack([target, c["gripper"][now][:, None]])
+        action = s["joint_target"][resample.latest(st, t)]
+        if not layout.lerobot_declared:
+            action = np.hstack([action, c["gripper"][now][:, None]])
     elif layout.action_kind == "delta":  # the move over one dataset frame
         move = c["ee_velocity"][now] / fps
         action = np.hstack([move, c["gripper"][now][:, None]])
@@ -369,7 +426,7 @@ def plan_episode(
         key = layout.action_kind.replace("-", "_")
         action = np.hstack([c[key][now], c["gripper"][now][:, None]])
     ee = None
-    if streams.joint_names:
+    if streams.joint_names and not layout.lerobot_declared:
         ee = np.hstack([resample.linear(st, s["ee_pos"], t), resample.slerp(st, s["ee_quat"], t)])
     kept_offsets = np.max(np.vstack(offsets), axis=0)[keep] if offsets else np.zeros(0)
     return Plan(
@@ -594,10 +651,22 @@ class Prepared:
     plan: Plan
 
 
+@functools.cache
+def declared_features(robot_type: str) -> dict | None:
+    """LeRobot's observation.state and action for `robot_type`, or None if LeRobot has
+    no robot of that name."""
+    try:
+        return lerobot_adapter.robot_features(robot_type)
+    except ValueError as exc:
+        raise ExportError(str(exc)) from exc
+
+
 def prepare(src: Source, args: argparse.Namespace, fps: int, tolerance: float) -> Prepared:
     """Everything but the pixels; a BadEpisode if the episode cannot be exported."""
     streams = read_streams(src.path)
-    layout = layout_for(streams, args.action)
+    robot_type = src.meta.get("robot_type", "")
+    declared = declared_features(robot_type) if robot_type else None
+    layout = layout_for(streams, args.action, robot_type, declared)
     plan = plan_episode(streams, layout, fps, tolerance, args.on_gap)
     if plan.gap_ticks and args.on_gap == "fail":
         raise ExportError(
@@ -648,6 +717,11 @@ def export(args: argparse.Namespace) -> int:
                     ready = prepare(src, args, fps, tolerance)
                     if layout is not None and ready.layout.features != layout.features:
                         raise BadEpisode(f"its features differ from {first.name}'s")
+                    if layout is not None and ready.layout.joint_units != layout.joint_units:
+                        raise BadEpisode(
+                            f"its joint units {list(ready.layout.joint_units)} differ from "
+                            f"{first.name}'s {list(layout.joint_units)}"
+                        )
                 except BadEpisode as exc:
                     skips.add(src.path, exc)
                     continue
@@ -675,6 +749,7 @@ def export(args: argparse.Namespace) -> int:
                     "max_frame_offset_ms": round(plan.max_frame_offset_ms, 3),
                     "flag_reasons": src.flag_reasons,
                     "action": layout.action_kind,
+                    "joint_units": list(layout.joint_units),
                     "recovered": src.meta.get("recovered") == "true",
                 }
                 records.append(record)
@@ -728,6 +803,12 @@ def open_dataset(
             raise ExportError(
                 f"{out}: the dataset's action is {', '.join(sorted(kinds))}, this export's "
                 f"{layout.action_kind} (--action)"
+            )
+        units = {tuple(e["joint_units"]) for e in read_sidecar(out) if "joint_units" in e}
+        if units - {layout.joint_units}:  # same names, other units (degrees against -100..100)
+            raise ExportError(
+                f"{out}: the dataset's joint units are {list(units.pop())}, this export's "
+                f"{list(layout.joint_units)}"
             )
         return ds, ds.meta.total_episodes
     features = copy.deepcopy(layout.features)  # LeRobot adds to the dict it is given

@@ -1,12 +1,22 @@
-"""The one place where LeRobot versions differ for us: 0.4.4 (Python 3.11) takes
-`vcodec=`, 0.6.x (Python 3.12+) takes `rgb_encoder=RGBEncoderConfig(vcodec=...)`.
-Both get streaming encoding when they have it: frames go to the encoder as they are
-added, with no PNG round-trip and no wait in save_episode().
+"""The one place where LeRobot versions differ for us:
+- 0.4.4 (Python 3.11) takes `vcodec=`, 0.6 and later (Python 3.12+)
+  `rgb_encoder=RGBEncoderConfig(vcodec=...)`;
+- `hw_to_dataset_features` is in `lerobot.datasets.utils` in 0.4.4 and in
+  `lerobot.utils.feature_utils` from 0.5.
+Both get streaming encoding: frames go to the encoder as they are added, with no PNG
+round-trip and no wait in save_episode(). An export is not live capture, so a frame waits
+for the encoder rather than being dropped where the version lets us say so
+(`encoder_drop_on_full=False`); and each camera's encoder runs on one thread, since three
+encoders that each spread over every core spend their time contending for them.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import importlib
 import inspect
+import pkgutil
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -73,3 +83,68 @@ def create(
 def open_for_append(repo_id: str, root: Path, codec: str) -> Any:
     cls = dataset_class()
     return cls(repo_id, root=root, **_encoder_kwargs(cls.__init__, codec))
+
+
+def _hw_to_dataset_features() -> Any:
+    try:
+        from lerobot.utils.feature_utils import hw_to_dataset_features  # 0.5 and later
+    except ImportError:
+        from lerobot.datasets.utils import hw_to_dataset_features  # 0.4
+    return hw_to_dataset_features
+
+
+def robot_config_class(robot_type: str) -> type | None:
+    """LeRobot's robot config class registered as `robot_type`, or None if LeRobot has no
+    robot of that name. A type is registered when its subpackage is imported, so they are
+    imported until it is known; those whose optional dependencies are missing are skipped."""
+    from lerobot.robots import RobotConfig
+
+    if robot_type not in RobotConfig.get_known_choices():
+        import lerobot.robots
+
+        for module in pkgutil.iter_modules(lerobot.robots.__path__):
+            if not module.ispkg:
+                continue
+            try:
+                importlib.import_module(f"lerobot.robots.{module.name}")
+            except ImportError:
+                continue  # an extra this install lacks
+            if robot_type in RobotConfig.get_known_choices():
+                break
+    if robot_type not in RobotConfig.get_known_choices():
+        return None
+    return RobotConfig.get_choice_class(robot_type)
+
+
+def robot_features(robot_type: str) -> dict | None:
+    """What LeRobot declares as `observation.state` and `action` for `robot_type`, the
+    features lerobot-record writes (`hw_to_dataset_features` of the robot's
+    observation_features and action_features, cameras left out: ours are teledemo's), or
+    None if LeRobot has no robot of that name. The robot is built without a port being
+    opened, with a calibration folder of its own so nothing is written elsewhere."""
+    cls = robot_config_class(robot_type)
+    if cls is None:
+        return None
+    from lerobot.robots.utils import make_robot_from_config
+
+    fields = {f.name for f in dataclasses.fields(cls)}
+    with tempfile.TemporaryDirectory(prefix="teledemo-export-") as calibration_dir:
+        options: dict[str, Any] = {
+            "id": "teledemo_export",
+            "calibration_dir": Path(calibration_dir),
+        }
+        if "port" in fields:
+            options["port"] = "unopened"
+        try:
+            robot = make_robot_from_config(cls(**options))
+        except (TypeError, ValueError, ImportError) as exc:
+            raise ValueError(
+                f"LeRobot's {robot_type} cannot be built to read its features: {exc}"
+            ) from exc
+        cameras = set(getattr(robot.config, "cameras", {}) or {})
+        observation = {k: v for k, v in robot.observation_features.items() if k not in cameras}
+        to_features = _hw_to_dataset_features()
+        return {
+            **to_features(observation, "observation"),
+            **to_features(robot.action_features, "action"),
+        }

@@ -761,6 +761,12 @@ def export(args: argparse.Namespace) -> int:
         if ds is None:
             raise ExportError(f"{data_dir}: no episode could be exported\n{skips.summary()}")
         ds.finalize()
+        short = lerobot_adapter.short_videos(args.repo_id, staging, fps, start_index)
+        if short:
+            raise ExportError(
+                "LeRobot's video encoder dropped frames, the dataset in --out is as it was "
+                "before; export again on a less busy machine:\n  " + "\n  ".join(short)
+            )
         with open(staging / SIDECAR, "a") as f:
             for record in records:
                 f.write(json.dumps(record) + "\n")

@@ -23,6 +23,10 @@ from typing import Any
 INSTALL_HINT = "install it with: pip install -e '.[lerobot]' (from the teledemo checkout)"
 
 
+ENCODER_THREADS = 1
+"""Threads per camera encoder: one each, the cameras' encoders side by side use the cores."""
+
+
 class LeRobotMissing(ImportError):
     pass
 
@@ -57,6 +61,10 @@ def _encoder_kwargs(func: Any, codec: str) -> dict:
         kwargs["vcodec"] = codec
     if "streaming_encoding" in params:
         kwargs["streaming_encoding"] = True
+    if "encoder_drop_on_full" in params:
+        kwargs["encoder_drop_on_full"] = False
+    if "encoder_threads" in params:
+        kwargs["encoder_threads"] = ENCODER_THREADS
     return kwargs
 
 
@@ -148,3 +156,24 @@ def robot_features(robot_type: str) -> dict | None:
             **to_features(observation, "observation"),
             **to_features(robot.action_features, "action"),
         }
+
+
+def short_videos(repo_id: str, root: Path, fps: int, first_episode: int) -> list[str]:
+    """Every episode from `first_episode` on whose video of some camera holds fewer frames
+    than its length (a streaming encoder that dropped frames), as 'episode N: KEY has F
+    of L frames'. Read from the dataset's own episode metadata, as LeRobot's loader reads it."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    short = []
+    for row in meta.episodes:
+        if row["episode_index"] < first_episode:
+            continue
+        for key in meta.video_keys:
+            span = row[f"videos/{key}/to_timestamp"] - row[f"videos/{key}/from_timestamp"]
+            frames = round(span * fps)
+            if frames < row["length"]:
+                short.append(
+                    f"episode {row['episode_index']}: {key} has {frames} of {row['length']} frames"
+                )
+    return short

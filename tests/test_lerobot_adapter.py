@@ -1,0 +1,45 @@
+"""The dataset the export writes through lerobot_adapter, under the installed LeRobot:
+frames are encoded as they are added (no PNG per frame), and none is dropped when they
+come faster than the encoder takes them (an export is not live capture)."""
+
+from __future__ import annotations
+
+import av
+import numpy as np
+import pytest
+
+from teledemo.tools import lerobot_adapter
+
+pytestmark = pytest.mark.lerobot
+CAMERAS = ("front", "wrist", "top")
+FRAMES = 90
+
+
+def test_frames_stream_to_the_encoder_and_none_is_dropped(tmp_path):
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (1,), "names": ["j"]},
+        "action": {"dtype": "float32", "shape": (1,), "names": ["j"]},
+        **{
+            f"observation.images.{cam}": {"dtype": "video", "shape": (480, 640, 3),
+                                          "names": ["height", "width", "channels"]}
+            for cam in CAMERAS
+        },
+    }  # fmt: skip
+    root = tmp_path / "ds"
+    ds = lerobot_adapter.create("test/adapter", root, 30, features, "test", "libsvtav1")
+    rng = np.random.default_rng(0)
+    noise = [rng.integers(0, 256, (480, 640, 3), dtype=np.uint8) for _ in range(8)]
+    for i in range(FRAMES):  # noise: the encoder's slowest input, fed as fast as it goes
+        frame = {"observation.state": np.zeros(1, np.float32), "task": "t",
+                 "action": np.zeros(1, np.float32)}  # fmt: skip
+        for k, cam in enumerate(CAMERAS):
+            frame[f"observation.images.{cam}"] = noise[(i + k) % len(noise)]
+        ds.add_frame(frame)
+        assert not list(root.rglob("*.png")), f"frame {i} went through a PNG file"
+    ds.save_episode()
+    ds.finalize()
+    assert lerobot_adapter.short_videos("test/adapter", root, 30, 0) == []
+    for cam in CAMERAS:
+        (path,) = (root / "videos" / f"observation.images.{cam}").rglob("*.mp4")
+        with av.open(str(path)) as container:
+            assert sum(1 for _ in container.decode(video=0)) == FRAMES

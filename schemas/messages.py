@@ -30,21 +30,27 @@ def _numeric_1d(**arrays: np.ndarray) -> str | None:
 @register
 @dataclasses.dataclass(kw_only=True)
 class InputState(Message):
-    """One device's state. Axes are normalized to [-1, 1]; buttons are held (True) or not."""
+    """One device's state. Axes are normalized to [-1, 1]; buttons are held (True) or not.
+
+    joints: a leader arm's joint positions as its driver reports them (LeRobot's
+    `get_action()` keys and units, e.g. `shoulder_pan.pos` in degrees); empty for others.
+    """
 
     SCHEMA = "input_state"
-    VERSION = 1
+    VERSION = 2  # 2: joints
 
     device: str
     connected: bool = True
     axes: dict[str, float] = field(default_factory=dict)
     buttons: dict[str, bool] = field(default_factory=dict)
+    joints: dict[str, float] = field(default_factory=dict)
 
     def check(self) -> str | None:
-        if not all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) for v in self.axes.values()
-        ):
-            return "axes must be numbers"
+        for name, values in (("axes", self.axes), ("joints", self.joints)):
+            if not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in values.values()
+            ):
+                return f"{name} must be numbers"
         if not all(isinstance(v, bool) for v in self.buttons.values()):
             return "buttons must be true or false"
         return None
@@ -57,13 +63,15 @@ class RobotCommand(Message):
 
     Rates, not steps, so the sender and the driver may each run at any rate: the driver
     integrates them over its own control period. ee_velocity: [vx, vy, vz] m/s and
-    [wx, wy, wz] rad/s of the end effector, in the base frame. joint_velocity: rad/s per
-    joint. joint_target: absolute joint positions (rad), approached within the driver's
-    speed limit. base_velocity: [v m/s, w rad/s]. gripper: 0 open .. 1 closed, absolute.
+    [wx, wy, wz] rad/s of the end effector, in the base frame. joint_velocity: per joint,
+    in the robot's joint units (RobotState.joint_units) per second. joint_target: absolute
+    joint positions in those units, approached within the driver's speed limit.
+    base_velocity: [v m/s, w rad/s]. gripper: 0 open .. 1 closed, absolute; a robot whose
+    gripper is one of its joints (LeRobot arms) takes it in the joint arrays instead.
     """
 
     SCHEMA = "robot_command"
-    VERSION = 3
+    VERSION = 4  # 4: joint_names
     MODES = ("ee_velocity", "joint_velocity", "joint_target", "base_velocity")
 
     mode: str
@@ -79,12 +87,18 @@ class RobotCommand(Message):
     a newer one came. 0: until the driver's own command timeout."""
     input_stamp_ns: int = 0
     """stamp_ns of the input state this command was made from: event-to-command latency."""
+    joint_names: list[str] = field(default_factory=list)
+    """The joint each value of joint_velocity / joint_target is for, in order (RobotState's
+    joint_names); empty: the driver's own order. A driver rejects a joint command whose
+    names are not its own, so a command made for another robot never moves this one."""
 
     def check(self) -> str | None:
         if self.mode not in self.MODES:
             return f"mode {self.mode!r} is not one of {', '.join(self.MODES)}"
         if self.valid_for_s < 0:
             return f"valid_for_s must not be negative, got {self.valid_for_s}"
+        if not all(isinstance(n, str) for n in self.joint_names):
+            return "joint_names must be strings"
         return _numeric_1d(
             ee_velocity=self.ee_velocity, joint_velocity=self.joint_velocity,
             joint_target=self.joint_target, base_velocity=self.base_velocity,
@@ -98,14 +112,19 @@ class RobotState(Message):
     """Measured robot state, stamped when it was read. ee_quat is [w, x, y, z].
 
     base_pose is [x, y, yaw] for mobile robots and empty for fixed ones (in sim it is the
-    true pose, which is also the odometry).
+    true pose, which is also the odometry). A robot without kinematics in teledemo (LeRobot
+    arms) reports ee_pos zeros and ee_quat [1, 0, 0, 0].
     """
 
     SCHEMA = "robot_state"
-    VERSION = 3
+    VERSION = 4  # 4: joint_units
 
     robot_type: str
     joint_names: list[str]
+    joint_units: list[str] = field(default_factory=list)
+    """The unit of each joint's position, one per joint name: "rad" (sim arm), "deg",
+    "-100..100" or "0..100" (LeRobot's normalized ranges); velocities are in it per second.
+    Empty: not stated."""
     joint_pos: np.ndarray
     joint_vel: np.ndarray
     ee_pos: np.ndarray
@@ -138,6 +157,10 @@ class RobotState(Message):
             return "ee_pos must have 3 values and ee_quat 4"
         if self.joint_target.size and self.joint_target.shape != (n,):
             return f"joint_target must be empty or have one value per joint name ({n})"
+        if self.joint_units and len(self.joint_units) != n:
+            return f"joint_units must be empty or have one unit per joint name ({n})"
+        if not all(isinstance(u, str) for u in [*self.joint_names, *self.joint_units]):
+            return "joint_names and joint_units must be strings"
         return None
 
 
@@ -148,15 +171,20 @@ class RobotStatus(Message):
 
     limit_hits counts every time a safety limit changed a command, by kind:
     nonfinite (rejected), invalid (rejected), estop (ignored while engaged), expired
-    (dropped: it arrived already past its valid_for_s), joint_limit, workspace, velocity
-    (clamped), watchdog (held for lack of commands).
+    (dropped: it arrived already past its valid_for_s), disconnected (ignored: the robot
+    could not be reached), joint_limit, workspace, velocity (clamped), watchdog (held for
+    lack of commands); and what went wrong on a real robot's bus: bus_error (a read or
+    write failed), port_lost (the robot went away; the driver keeps reconnecting).
     """
 
     SCHEMA = "robot_status"
-    VERSION = 1
+    VERSION = 2  # 2: connected
 
     robot_type: str
     estop: bool = False
+    connected: bool = True
+    """False while the driver cannot reach the robot (its port is gone): it publishes no
+    robot/state then, and reconnects when the robot returns."""
     watchdog_active: bool = False
     limit_hits: dict[str, int] = field(default_factory=dict)
     real_time_factor: float = 1.0
@@ -293,17 +321,21 @@ class EpisodeControl(Message):
     action: start | stop | discard | label | toggle (stop if recording, else start) |
     stop_if_recording (stop, and ok when nothing is recording). success labels the episode
     for stop and label; None leaves it unlabelled. request_id names the request: the
-    logger answers a repeated id with the reply it gave, without acting again.
+    logger answers a repeated id with the reply it gave, without acting again. The same
+    message, action reset, asks the robot driver (robot/reset) for a new scene.
     """
 
     SCHEMA = "episode_control"
-    VERSION = 2  # 2: request_id, toggle and stop_if_recording; reset moved to robot/reset
+    VERSION = 3  # 2: request_id, toggle, stop_if_recording (reset on robot/reset); 3: seed
     ACTIONS = ("start", "stop", "discard", "label", "toggle", "stop_if_recording")
 
     action: str
     request_id: str
     task: str = ""
     success: bool | None = None
+    seed: int | None = None
+    """reset: the scene seed to set up (a recorded episode's, to replay it); None: a new
+    random one."""
 
 
 @register

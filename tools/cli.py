@@ -46,6 +46,14 @@ COMMANDS = {
         "teledemo.tools.export_lerobot",
         "export recorded episodes as a LeRobot dataset, resampled onto the fps grid",
     ),
+    "replay": Command(
+        "teledemo.tools.replay",
+        "play an episode's recorded actions on the running rig's robot; how closely it followed",
+    ),
+    "emulate-arm": Command(
+        "teledemo.tools.servo_emulator",
+        "emulate an SO-101 arm's Feetech servo bus on a pty (leader, follower or both)",
+    ),
     "inspect": Command(
         "teledemo.tools.inspect_episodes",
         "show an episode's topics, counts, rates, camera gaps and metadata",

@@ -34,10 +34,11 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the datasets are local: never as
 ROBOT_TYPE = "so101_follower"
 MOTORS = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")
 NAMES = [f"{m}.pos" for m in MOTORS]
+UNITS = ["-100..100"] * 5 + ["0..100"]  # LeRobot's SO-101 without use_degrees
 FPS = 30
 STATE_HZ = 100
 EPISODE_S = 2.0
-SLOPE = np.array([10.0, -20.0, 5.0, 40.0, -7.5, 25.0])  # degrees (gripper: 0..100) per second
+SLOPE = np.array([10.0, -20.0, 5.0, 40.0, -7.5, 25.0])  # units per second
 
 
 def lerobot_declaration() -> dict:
@@ -78,12 +79,12 @@ def publish_episode(pm) -> None:
         pos = 20.0 + SLOPE * dt
         target = np.full(len(NAMES), float(i))
         pm.send(topics.ROBOT_STATE, RobotState(
-            stamp_ns=now, robot_type=ROBOT_TYPE, joint_names=NAMES, joint_pos=pos,
+            stamp_ns=now, robot_type=ROBOT_TYPE, joint_names=NAMES, joint_units=UNITS, joint_pos=pos,
             joint_vel=SLOPE.copy(), ee_pos=np.zeros(3), ee_quat=np.array([1.0, 0, 0, 0]),
             gripper=0.0, joint_target=target,
         ))  # fmt: skip
         pm.send(topics.ROBOT_COMMAND, RobotCommand(
-            stamp_ns=now, mode="joint_target", joint_target=target + 0.5,
+            stamp_ns=now, mode="joint_target", joint_names=NAMES, joint_target=target + 0.5,
         ))  # fmt: skip
         if now - t0 >= next_frame * 1e9 / FPS:
             pm.send(topics.camera_topic("front"), CameraFrame(
@@ -172,6 +173,8 @@ def test_so101_export_has_lerobots_own_state_and_action(recorded, tmp_path):
         np.testing.assert_allclose(item["observation.state"].numpy(), read, atol=1e-3)
         np.testing.assert_array_equal(item["action"].numpy(), written.astype(np.float32))
         assert tuple(item["observation.images.front"].shape) == (3, 48, 64)
+    (record,) = [json.loads(line) for line in (out / "meta/teledemo_episodes.jsonl").open()]
+    assert record["joint_units"] == UNITS and record["action"] == "joint-target"
 
 
 def test_so101_export_refuses_an_action_lerobot_does_not_declare(recorded, tmp_path):

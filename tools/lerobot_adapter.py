@@ -13,9 +13,7 @@ encoders that each spread over every core spend their time contending for them.
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import inspect
-import pkgutil
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -101,51 +99,29 @@ def _hw_to_dataset_features() -> Any:
     return hw_to_dataset_features
 
 
-def robot_config_class(robot_type: str) -> type | None:
-    """LeRobot's robot config class registered as `robot_type`, or None if LeRobot has no
-    robot of that name. A type is registered when its subpackage is imported, so they are
-    imported until it is known; those whose optional dependencies are missing are skipped."""
-    from lerobot.robots import RobotConfig
-
-    if robot_type not in RobotConfig.get_known_choices():
-        import lerobot.robots
-
-        for module in pkgutil.iter_modules(lerobot.robots.__path__):
-            if not module.ispkg:
-                continue
-            try:
-                importlib.import_module(f"lerobot.robots.{module.name}")
-            except ImportError:
-                continue  # an extra this install lacks
-            if robot_type in RobotConfig.get_known_choices():
-                break
-    if robot_type not in RobotConfig.get_known_choices():
-        return None
-    return RobotConfig.get_choice_class(robot_type)
-
-
 def robot_features(robot_type: str) -> dict | None:
     """What LeRobot declares as `observation.state` and `action` for `robot_type`, the
     features lerobot-record writes (`hw_to_dataset_features` of the robot's
     observation_features and action_features, cameras left out: ours are teledemo's), or
     None if LeRobot has no robot of that name. The robot is built without a port being
     opened, with a calibration folder of its own so nothing is written elsewhere."""
-    cls = robot_config_class(robot_type)
-    if cls is None:
-        return None
-    from lerobot.robots.utils import make_robot_from_config
+    from teledemo.common.config import ConfigError
+    from teledemo.processes import lerobot_devices
 
+    where = f"robot_type {robot_type}"
+    try:
+        cls = lerobot_devices.config_class("robot", robot_type, where)
+    except ConfigError:
+        return None  # not a LeRobot robot: teledemo's own features
     fields = {f.name for f in dataclasses.fields(cls)}
     with tempfile.TemporaryDirectory(prefix="teledemo-export-") as calibration_dir:
-        options: dict[str, Any] = {
-            "id": "teledemo_export",
-            "calibration_dir": Path(calibration_dir),
-        }
+        options = {"id": "teledemo_export", "calibration_dir": calibration_dir}
         if "port" in fields:
-            options["port"] = "unopened"
+            options["port"] = ""  # building the robot opens nothing
         try:
-            robot = make_robot_from_config(cls(**options))
-        except (TypeError, ValueError, ImportError) as exc:
+            config = lerobot_devices.lerobot_config("robot", robot_type, options, where)
+            robot = lerobot_devices.make_device("robot", robot_type, config, where)
+        except ConfigError as exc:
             raise ValueError(
                 f"LeRobot's {robot_type} cannot be built to read its features: {exc}"
             ) from exc

@@ -1,16 +1,28 @@
-"""The one place where LeRobot versions differ for us: 0.4.4 (Python 3.11) takes
-`vcodec=`, 0.6.x (Python 3.12+) takes `rgb_encoder=RGBEncoderConfig(vcodec=...)`.
-Both get streaming encoding when they have it: frames go to the encoder as they are
-added, with no PNG round-trip and no wait in save_episode().
+"""The one place where LeRobot versions differ for us:
+- 0.4.4 (Python 3.11) takes `vcodec=`, 0.6 and later (Python 3.12+)
+  `rgb_encoder=RGBEncoderConfig(vcodec=...)`;
+- `hw_to_dataset_features` is in `lerobot.datasets.utils` in 0.4.4 and in
+  `lerobot.utils.feature_utils` from 0.5.
+Both get streaming encoding: frames go to the encoder as they are added, with no PNG
+round-trip and no wait in save_episode(). An export is not live capture, so a frame waits
+for the encoder rather than being dropped where the version lets us say so
+(`encoder_drop_on_full=False`); and each camera's encoder runs on one thread, since three
+encoders that each spread over every core spend their time contending for them.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
+import tempfile
 from pathlib import Path
 from typing import Any
 
 INSTALL_HINT = "install it with: pip install -e '.[lerobot]' (from the teledemo checkout)"
+
+
+ENCODER_THREADS = 1
+"""Threads per camera encoder: one each, the cameras' encoders side by side use the cores."""
 
 
 class LeRobotMissing(ImportError):
@@ -47,6 +59,10 @@ def _encoder_kwargs(func: Any, codec: str) -> dict:
         kwargs["vcodec"] = codec
     if "streaming_encoding" in params:
         kwargs["streaming_encoding"] = True
+    if "encoder_drop_on_full" in params:
+        kwargs["encoder_drop_on_full"] = False
+    if "encoder_threads" in params:
+        kwargs["encoder_threads"] = ENCODER_THREADS
     return kwargs
 
 
@@ -73,3 +89,67 @@ def create(
 def open_for_append(repo_id: str, root: Path, codec: str) -> Any:
     cls = dataset_class()
     return cls(repo_id, root=root, **_encoder_kwargs(cls.__init__, codec))
+
+
+def _hw_to_dataset_features() -> Any:
+    try:
+        from lerobot.utils.feature_utils import hw_to_dataset_features  # 0.5 and later
+    except ImportError:
+        from lerobot.datasets.utils import hw_to_dataset_features  # 0.4
+    return hw_to_dataset_features
+
+
+def robot_features(robot_type: str) -> dict | None:
+    """What LeRobot declares as `observation.state` and `action` for `robot_type`, the
+    features lerobot-record writes (`hw_to_dataset_features` of the robot's
+    observation_features and action_features, cameras left out: ours are teledemo's), or
+    None if LeRobot has no robot of that name. The robot is built without a port being
+    opened, with a calibration folder of its own so nothing is written elsewhere."""
+    from teledemo.common.config import ConfigError
+    from teledemo.processes import lerobot_devices
+
+    where = f"robot_type {robot_type}"
+    try:
+        cls = lerobot_devices.config_class("robot", robot_type, where)
+    except ConfigError:
+        return None  # not a LeRobot robot: teledemo's own features
+    fields = {f.name for f in dataclasses.fields(cls)}
+    with tempfile.TemporaryDirectory(prefix="teledemo-export-") as calibration_dir:
+        options = {"id": "teledemo_export", "calibration_dir": calibration_dir}
+        if "port" in fields:
+            options["port"] = ""  # building the robot opens nothing
+        try:
+            config = lerobot_devices.lerobot_config("robot", robot_type, options, where)
+            robot = lerobot_devices.make_device("robot", robot_type, config, where)
+        except ConfigError as exc:
+            raise ValueError(
+                f"LeRobot's {robot_type} cannot be built to read its features: {exc}"
+            ) from exc
+        cameras = set(getattr(robot.config, "cameras", {}) or {})
+        observation = {k: v for k, v in robot.observation_features.items() if k not in cameras}
+        to_features = _hw_to_dataset_features()
+        return {
+            **to_features(observation, "observation"),
+            **to_features(robot.action_features, "action"),
+        }
+
+
+def short_videos(repo_id: str, root: Path, fps: int, first_episode: int) -> list[str]:
+    """Every episode from `first_episode` on whose video of some camera holds fewer frames
+    than its length (a streaming encoder that dropped frames), as 'episode N: KEY has F
+    of L frames'. Read from the dataset's own episode metadata, as LeRobot's loader reads it."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    short = []
+    for row in meta.episodes:
+        if row["episode_index"] < first_episode:
+            continue
+        for key in meta.video_keys:
+            span = row[f"videos/{key}/to_timestamp"] - row[f"videos/{key}/from_timestamp"]
+            frames = round(span * fps)
+            if frames < row["length"]:
+                short.append(
+                    f"episode {row['episode_index']}: {key} has {frames} of {row['length']} frames"
+                )
+    return short

@@ -274,3 +274,44 @@ def test_port_vanishes_and_returns(emulated_follower, calibration_dir):
         again.get_observation()
     finally:
         again.disconnect()
+
+
+@pytest.mark.lerobot
+def test_emulate_arm_command(tmp_path):
+    """`teledemo emulate-arm` serves a pair and the matching calibration until SIGTERM."""
+    import signal
+    import subprocess
+    import sys
+
+    calibration = tmp_path / "calibration"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "teledemo.tools.cli", "emulate-arm", "--dir", str(tmp_path)]
+        + ["--calibration-dir", str(calibration), "--robot-id", "f1", "--teleop-id", "l1"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        lines = [proc.stdout.readline() for _ in range(4)]
+        assert any(
+            line.startswith(f"follower: {tmp_path / 'follower'} -> /dev/pts/") for line in lines
+        )
+        assert any(line.startswith(f"leader: {tmp_path / 'leader'} -> /dev/pts/") for line in lines)
+        rig = RigCalibration(
+            calibration,
+            calibration / "robots" / "so_follower",
+            calibration / "teleoperators" / "so_leader",
+            "f1",
+            "l1",
+        )
+        robot, teleop = follower(tmp_path / "follower", rig), leader(tmp_path / "leader", rig)
+        robot.connect(calibrate=False)
+        teleop.connect(calibrate=False)
+        assert robot.is_calibrated and teleop.is_calibrated
+        robot.send_action(teleop.get_action())
+        robot.disconnect()
+        teleop.disconnect()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+    assert not os.path.lexists(tmp_path / "follower")
+    assert not os.path.lexists(tmp_path / "leader")

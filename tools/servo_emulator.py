@@ -25,16 +25,21 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
+import fcntl
 import json
 import math
 import os
 import select
 import signal
-import termios
+import socket
+import struct
+import subprocess
+import sys
 import threading
 import time
 import tty
 from collections.abc import Callable, Iterable, Mapping
+from multiprocessing.connection import Connection
 from pathlib import Path
 
 # Instructions (Feetech protocol 0, the Dynamixel protocol 1 framing).
@@ -415,6 +420,7 @@ class EmulatedArm:
         )
         self.requests = 0
         self._faults: list[Fault] = []
+        self._baud: int | None = None
         self._lock = threading.Lock()
         self.started_ns = time.monotonic_ns()
         """When the hands' trajectories start (time.monotonic_ns())."""
@@ -499,11 +505,15 @@ class EmulatedArm:
 
     # -- the bus, in the serving thread ---------------------------------------------------
 
-    def handle(self, packet: bytes, now_ns: int | None = None) -> list[bytes]:
-        """Carry out one instruction packet (checksum already verified); return the status
-        packets the servos send back, in bus order."""
+    def handle(
+        self, packet: bytes, now_ns: int | None = None, baud: int | None = None
+    ) -> list[bytes]:
+        """Carry out one instruction packet (checksum already verified) sent at `baud` (None:
+        whatever the servos are set to); return the status packets the servos send back, in
+        bus order. A servo set to another baud rate sees noise, not a packet."""
         now_ns = time.monotonic_ns() if now_ns is None else now_ns
         with self._lock:
+            self._baud = baud
             self.requests += 1
             self._advance(now_ns / 1e9)
             return self._handle(packet, now_ns)
@@ -592,6 +602,8 @@ class EmulatedArm:
         servo = self.servos.get(servo_id)
         if servo is None or self._fault("missing", servo_id):
             return None
+        if self._baud is not None and BAUD_RATES.get(servo.get("Baud_Rate")) != self._baud:
+            return None
         return servo
 
     def _fault(self, kind: str, servo_id: int) -> bool:
@@ -651,9 +663,13 @@ class EmulatedArm:
         self._master = None
 
     def _host_baud(self) -> int | None:
-        """The baud rate the host set on its end of the pty."""
-        speed = termios.tcgetattr(self._master)[5]
-        return _TERMIOS_BAUDS.get(speed)
+        """The baud rate the host set on its end of the pty (None if it cannot be read).
+        TCGETS2 gives the rate as a number, custom rates (BOTHER: 250k, 128k) included."""
+        try:
+            termios2 = fcntl.ioctl(self._master, _TCGETS2, bytes(44))
+        except OSError:
+            return None
+        return struct.unpack_from("I", termios2, 40)[0]
 
     def _serve(self) -> None:
         buffer = bytearray()
@@ -708,11 +724,7 @@ class EmulatedArm:
             pass  # the host closed the port between its request and our reply
 
 
-_TERMIOS_BAUDS = {
-    getattr(termios, f"B{rate}"): rate
-    for rate in (1_000_000, 500_000, 250_000, 115_200, 57_600, 38_400, 19_200, 9600, 4800)
-    if hasattr(termios, f"B{rate}")
-}
+_TCGETS2 = 0x802C542A  # Linux ioctl: struct termios2 (44 bytes), c_ospeed at offset 40
 
 
 def _split_packets(buffer: bytearray) -> list[bytes]:
@@ -795,9 +807,11 @@ def leader_arm(
 # -- an arm served from a process of its own ------------------------------------------------
 
 
-def _serve_arm(conn, path: str, script: str | None, kwargs: dict) -> None:
-    """The child of `ArmProcess`: serves the arm and carries out its parent's calls."""
+def _serve_arm(conn: Connection) -> None:
+    """The child of `ArmProcess`: serves the arm and carries out its parent's calls until
+    it says stop or goes away."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent's Ctrl-C is the parent's
+    path, script, kwargs = conn.recv()
     arm = (leader_arm(path, script, **kwargs) if script else EmulatedArm(path, **kwargs)).start()
     conn.send(arm.started_ns)
     while True:
@@ -822,18 +836,21 @@ class ArmProcess:
     its own. `script` names a leader's hand trajectory (`SCRIPTS`); None: a follower."""
 
     def __init__(self, path: str | os.PathLike, script: str | None = None, **kwargs) -> None:
-        import multiprocessing
-
         self.path = Path(path)
-        context = multiprocessing.get_context("spawn")
-        self._conn, child = context.Pipe()
-        self._process = context.Process(
-            target=_serve_arm, args=(child, str(self.path), script, kwargs), daemon=True
-        )
+        self._setup = (str(self.path), script, kwargs)
+        self._conn: Connection | None = None
+        self._process: subprocess.Popen | None = None
         self._lock = threading.Lock()
 
     def start(self) -> ArmProcess:
-        self._process.start()
+        ours, theirs = socket.socketpair()
+        self._process = subprocess.Popen(
+            [sys.executable, "-m", __name__, "--control-fd", str(theirs.fileno())],
+            pass_fds=[theirs.fileno()],
+        )
+        theirs.close()
+        self._conn = Connection(ours.detach())
+        self._conn.send(self._setup)
         if not self._conn.poll(30):
             raise TimeoutError(f"emulated arm at {self.path} did not start")
         self.started_ns: int = self._conn.recv()
@@ -841,14 +858,20 @@ class ArmProcess:
         return self
 
     def stop(self) -> None:
-        if self._process.is_alive():
+        if self._process is None:
+            return
+        if self._process.poll() is None:
             try:
                 self._call("stop")
             except (EOFError, OSError):
                 pass
-        self._process.join(timeout=5)
-        if self._process.is_alive():
+        try:
+            self._process.wait(timeout=5)
+        except subprocess.TimeoutExpired:
             self._process.kill()
+            self._process.wait()
+        self._conn.close()
+        self._process = None
 
     def __enter__(self) -> ArmProcess:
         return self.start()
@@ -950,10 +973,7 @@ def run(args: argparse.Namespace) -> int:
             written = write_lerobot_calibration(root / kind / name / f"{ident}.json")
             print(f"calibration: {written}", flush=True)
     for role, arm in arms:
-        print(
-            f"{role}: {arm.path.resolve(strict=False).parent / arm.path.name} -> {arm.device}",
-            flush=True,
-        )
+        print(f"{role}: {arm.path.absolute()} -> {arm.device}", flush=True)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
@@ -962,3 +982,9 @@ def run(args: argparse.Namespace) -> int:
     for _, arm in arms:
         arm.stop()
     return 0
+
+
+if __name__ == "__main__":  # the process of an ArmProcess
+    from teledemo.tools.servo_emulator import _serve_arm as serve
+
+    serve(Connection(int(sys.argv[sys.argv.index("--control-fd") + 1])))

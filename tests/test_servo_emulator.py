@@ -12,8 +12,10 @@ from importlib.metadata import version
 import pytest
 
 from teledemo.tools.servo_emulator import (
+    ACTION,
     PING,
     READ,
+    REG_WRITE,
     SYNC_READ,
     SYNC_WRITE,
     WRITE,
@@ -315,3 +317,23 @@ def test_emulate_arm_command(tmp_path):
         assert proc.wait(timeout=10) == 0
     assert not os.path.lexists(tmp_path / "follower")
     assert not os.path.lexists(tmp_path / "leader")
+
+
+def test_reg_write_action_broadcast_ping_and_baud():
+    arm = EmulatedArm("/nonexistent/bus", ids=[1, 2, 3], calibration=CALIBRATION)
+    # Reg write holds a write until Action.
+    assert arm.handle(instruction_packet(2, REG_WRITE, bytes([7, 9]))) == [status_packet(2, 0)]
+    assert arm.register(2, "Return_Delay_Time") == 0
+    assert arm.handle(instruction_packet(0xFE, ACTION)) == []
+    assert arm.register(2, "Return_Delay_Time") == 9
+    # A broadcast ping: every servo answers, in id order; a missing one does not.
+    arm.set_fault("missing", ids=[2])
+    assert arm.handle(instruction_packet(0xFE, PING)) == [status_packet(1, 0), status_packet(3, 0)]
+    arm.clear_faults()
+    # A servo at another baud rate sees noise.
+    arm.handle(instruction_packet(3, WRITE, bytes([6, 1])))  # Baud_Rate 1: 500 kbaud
+    assert arm.handle(instruction_packet(3, PING), baud=1_000_000) == []
+    assert arm.handle(instruction_packet(3, PING), baud=500_000) == [status_packet(3, 0)]
+    # A new ID: the status still comes from the old one.
+    assert arm.handle(instruction_packet(1, WRITE, bytes([5, 9]))) == [status_packet(1, 0)]
+    assert arm.handle(instruction_packet(9, PING)) == [status_packet(9, 0)]

@@ -6,6 +6,7 @@
     teledemo bench logger          logger CPU, frames lost, bytes/s; HDF5 recorder baseline
     teledemo bench export          export time per codec; LeRobot's recorder baseline
     teledemo bench distributed     latencies across two network namespaces vs one host
+    teledemo bench leader-follower emulated SO-101 leader read to follower goal write, rate
 
 Each bench prints a report on stdout and its progress on stderr. With --json it prints
 on stdout one JSON object and nothing else: the bench, date, machine (CPU model, cores),
@@ -53,6 +54,11 @@ BENCHES = {
     "export": Command(
         "teledemo.bench.export",
         "export time / episode duration per codec; LeRobot's recorder as baseline",
+    ),
+    "leader-follower": Command(
+        "teledemo.bench.leader_follower",
+        "emulated SO-101 arms: leader read to follower goal write p50/p99, control rate; "
+        "LeRobot's own loop as baseline",
     ),
     "distributed": Command(
         "teledemo.bench.distributed",

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 from teledemo.bench import distributed, export
 from teledemo.bench.rig import episode_frames, stop_delays, stop_exchange
@@ -143,3 +144,32 @@ def test_export_bench_reads_the_camera_jpegs_and_the_duration(tmp_path):
     assert list(jpegs) == ["front"] and len(jpegs["front"]) == 24
     assert all(j[:2] == b"\xff\xd8" for j in jpegs["front"])
     assert export.episode_duration_s(path) == 2.401
+
+
+def test_leader_follower_latency_pairs_each_goal_with_the_read_it_carries():
+    from teledemo.bench.leader_follower import match_latencies
+
+    reads = [(10 * MS, {1: 100, 2: 500}), (20 * MS, {1: 104, 2: 500}), (30 * MS, {1: 108, 2: 501})]
+    writes = [
+        (21 * MS, {1: 103, 2: 500}),  # the read at 20 ms, one tick off from LeRobot's rounding
+        (35 * MS, {1: 104, 2: 500}),  # still the read at 20 ms: 15 ms late
+        (36 * MS, {1: 150, 2: 500}),  # no read carried this
+    ]
+    assert match_latencies(reads, writes) == ([1 * MS, 15 * MS], 1)
+
+
+@pytest.mark.lerobot
+def test_leader_follower_bench_json_has_the_baseline_loop(tmp_path):
+    run = subprocess.run(
+        [sys.executable, "-m", "teledemo.tools.cli", "bench", "leader-follower", "--json",
+         "--duration", "2", "--data", str(tmp_path)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    result = json.loads(run.stdout)
+    assert result["bench"] == "leader-follower"
+    baseline = result["figures"]["baseline_lerobot_loop"]
+    assert baseline["latency"]["n"] > 100
+    assert baseline["unmatched_goal_writes"] <= 2
+    assert 50 < baseline["rate_hz"] <= 101
+    assert "leader read -> follower goal write" in run.stderr

@@ -209,8 +209,13 @@ def test_leader_get_action_follows_the_script(emulated_leader, calibration_dir):
         reads = emulated_leader.position_reads[-20:]
         assert len(reads) == 20
         for action, (stamp, answered) in zip(actions, reads, strict=True):
-            scripted = leader_positions((stamp - emulated_leader.started_ns) / 1e9)
-            assert answered == scripted
+            # The answer is stamped when it went out, the position sampled when the read came
+            # in: the script's value some time in the 5 ms before the stamp.
+            t = (stamp - emulated_leader.started_ns) / 1e9
+            assert any(leader_positions(t - k * 1e-4) == answered for k in range(50)), (
+                answered,
+                leader_positions(t),
+            )
             assert_close(action, as_lerobot(answered), 0.01)
         # The hand moves: one second of the script spans many degrees.
         pan = [a["shoulder_pan.pos"] for a in actions]

@@ -387,8 +387,9 @@ class EmulatedArm:
 
     `start()` opens the pty and serves it from a thread until `stop()`. `hands` makes servos
     follow a human trajectory while their torque is off (a leader arm). Every goal a host
-    writes is logged in `goal_writes` and every Present_Position a host reads in
-    `position_reads`, each as (time.monotonic_ns(), {id: present-position ticks}).
+    writes is logged in `goal_writes` (stamped when the write arrived) and every
+    Present_Position a host reads in `position_reads` (stamped when the answer was written),
+    each as (time.monotonic_ns(), {id: present-position ticks}).
     """
 
     def __init__(
@@ -701,14 +702,8 @@ class EmulatedArm:
                 self._answer(packet, arrived)
 
     def _answer(self, packet: bytes, arrived: float) -> None:
-        baud = self._host_baud()
-        if (
-            baud is not None
-            and baud != 1_000_000
-            and baud not in (BAUD_RATES.get(s.get("Baud_Rate")) for s in self.servos.values())
-        ):
-            return  # at another baud rate the servos see noise, not a packet
-        replies = self.handle(packet, int(arrived * 1e9))
+        arrived_ns = int(arrived * 1e9)
+        replies = self.handle(packet, arrived_ns, self._host_baud())
         if not replies:
             return
         reply = b"".join(replies)
@@ -721,7 +716,11 @@ class EmulatedArm:
         try:
             os.write(self._master, reply)
         except OSError:
-            pass  # the host closed the port between its request and our reply
+            return  # the host closed the port between its request and our reply
+        with self._lock:
+            # A position read is stamped with when its answer went out, not when it came.
+            if self.position_reads and self.position_reads[-1][0] == arrived_ns:
+                self.position_reads[-1] = (time.monotonic_ns(), self.position_reads[-1][1])
 
 
 _TCGETS2 = 0x802C542A  # Linux ioctl: struct termios2 (44 bytes), c_ospeed at offset 40
@@ -785,8 +784,30 @@ def wave_script(calibration: Mapping[int, ServoCalibration]) -> dict[int, HandTr
     return hands
 
 
+def sweep_script(calibration: Mapping[int, ServoCalibration]) -> dict[int, HandTrajectory]:
+    """Hands that sweep each joint back and forth at a constant 400 ticks/s over a quarter of
+    its range (at most 600 ticks), each joint a fraction of a sweep behind the one before:
+    some joint is always moving, so every read of the arm differs from the one 10 ms earlier
+    (what `bench leader-follower` needs to tell which read a follower goal came from)."""
+    hands = {}
+    for servo_id, cal in calibration.items():
+        centre, span = _centre_and_span(cal)
+        amplitude = min(span / 4, 600.0)
+        period = 4 * amplitude / 400.0
+        phase = period * (servo_id - 1) / (2 * len(calibration))
+        base = centre + cal.homing_offset
+
+        def hand(t: float, b=base, a=amplitude, p=period, f=phase) -> float:
+            x = ((t + f) / p) % 1.0  # triangle: centre, up to +a, down to -a, back
+            return b + a * (4 * x if x < 0.25 else 2 - 4 * x if x < 0.75 else 4 * x - 4)
+
+        hands[servo_id] = hand
+    return hands
+
+
 SCRIPTS: dict[str, Callable[[Mapping[int, ServoCalibration]], dict[int, HandTrajectory]]] = {
     "wave": wave_script,
+    "sweep": sweep_script,
     "still": still_script,
 }
 """Named human trajectories for a leader arm, built from its calibration."""

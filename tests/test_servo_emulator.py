@@ -12,8 +12,10 @@ from importlib.metadata import version
 import pytest
 
 from teledemo.tools.servo_emulator import (
+    ACTION,
     PING,
     READ,
+    REG_WRITE,
     SYNC_READ,
     SYNC_WRITE,
     WRITE,
@@ -207,8 +209,13 @@ def test_leader_get_action_follows_the_script(emulated_leader, calibration_dir):
         reads = emulated_leader.position_reads[-20:]
         assert len(reads) == 20
         for action, (stamp, answered) in zip(actions, reads, strict=True):
-            scripted = leader_positions((stamp - emulated_leader.started_ns) / 1e9)
-            assert answered == scripted
+            # The answer is stamped when it went out, the position sampled when the read came
+            # in: the script's value some time in the 5 ms before the stamp.
+            t = (stamp - emulated_leader.started_ns) / 1e9
+            assert any(leader_positions(t - k * 1e-4) == answered for k in range(50)), (
+                answered,
+                leader_positions(t),
+            )
             assert_close(action, as_lerobot(answered), 0.01)
         # The hand moves: one second of the script spans many degrees.
         pan = [a["shoulder_pan.pos"] for a in actions]
@@ -274,3 +281,64 @@ def test_port_vanishes_and_returns(emulated_follower, calibration_dir):
         again.get_observation()
     finally:
         again.disconnect()
+
+
+@pytest.mark.lerobot
+def test_emulate_arm_command(tmp_path):
+    """`teledemo emulate-arm` serves a pair and the matching calibration until SIGTERM."""
+    import signal
+    import subprocess
+    import sys
+
+    calibration = tmp_path / "calibration"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "teledemo.tools.cli", "emulate-arm", "--dir", str(tmp_path)]
+        + ["--calibration-dir", str(calibration), "--robot-id", "f1", "--teleop-id", "l1"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        lines = [proc.stdout.readline() for _ in range(4)]
+        assert any(
+            line.startswith(f"follower: {tmp_path / 'follower'} -> /dev/pts/") for line in lines
+        )
+        assert any(line.startswith(f"leader: {tmp_path / 'leader'} -> /dev/pts/") for line in lines)
+        rig = RigCalibration(
+            calibration,
+            calibration / "robots" / "so_follower",
+            calibration / "teleoperators" / "so_leader",
+            "f1",
+            "l1",
+        )
+        robot, teleop = follower(tmp_path / "follower", rig), leader(tmp_path / "leader", rig)
+        robot.connect(calibrate=False)
+        teleop.connect(calibrate=False)
+        assert robot.is_calibrated and teleop.is_calibrated
+        robot.send_action(teleop.get_action())
+        robot.disconnect()
+        teleop.disconnect()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+    assert not os.path.lexists(tmp_path / "follower")
+    assert not os.path.lexists(tmp_path / "leader")
+
+
+def test_reg_write_action_broadcast_ping_and_baud():
+    arm = EmulatedArm("/nonexistent/bus", ids=[1, 2, 3], calibration=CALIBRATION)
+    # Reg write holds a write until Action.
+    assert arm.handle(instruction_packet(2, REG_WRITE, bytes([7, 9]))) == [status_packet(2, 0)]
+    assert arm.register(2, "Return_Delay_Time") == 0
+    assert arm.handle(instruction_packet(0xFE, ACTION)) == []
+    assert arm.register(2, "Return_Delay_Time") == 9
+    # A broadcast ping: every servo answers, in id order; a missing one does not.
+    arm.set_fault("missing", ids=[2])
+    assert arm.handle(instruction_packet(0xFE, PING)) == [status_packet(1, 0), status_packet(3, 0)]
+    arm.clear_faults()
+    # A servo at another baud rate sees noise.
+    arm.handle(instruction_packet(3, WRITE, bytes([6, 1])))  # Baud_Rate 1: 500 kbaud
+    assert arm.handle(instruction_packet(3, PING), baud=1_000_000) == []
+    assert arm.handle(instruction_packet(3, PING), baud=500_000) == [status_packet(3, 0)]
+    # A new ID: the status still comes from the old one.
+    assert arm.handle(instruction_packet(1, WRITE, bytes([5, 9]))) == [status_packet(1, 0)]
+    assert arm.handle(instruction_packet(9, PING)) == [status_packet(9, 0)]

@@ -96,7 +96,9 @@ def test_a_leader_is_calibrated_by_lerobots_flow(tmp_path, emulated_leader):
             assert (cal["range_min"], cal["range_max"]) == (0, 4095)
         else:  # 2 s of a swing from where ENTER made it a half turn (2047 after homing)
             assert cal["range_min"] < 2047 + 50 and cal["range_max"] > 2047 - 50
-            assert cal["range_max"] - cal["range_min"] > 300
+            # The least any joint swings in 2 s, its window centred on a turning point, is
+            # the gripper's: half its 339-tick amplitude.
+            assert cal["range_max"] - cal["range_min"] > 150
 
 
 def test_an_existing_file_kept_at_the_prompt_is_written_to_the_robot(tmp_path, emulated_follower):

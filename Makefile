@@ -3,7 +3,12 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 # The newest LeRobot needs Python 3.12: its own venv, where the LeRobot-facing tests run again.
-PYTHON312 ?= $(shell command -v python3.12 || echo python3.12)
+# python3.12 on the PATH, else pyenv's newest 3.12 (pyenv's shim for a version that is not
+# selected does not run), as the real interpreter's path.
+FIND_PYTHON312 := import sys; sys.version_info[:2] == (3, 12) and print(sys.executable)
+PYTHON312 ?= $(or $(shell python3.12 -c '$(FIND_PYTHON312)' 2>/dev/null),$(shell \
+	PYENV_VERSION=$$(pyenv versions --bare 2>/dev/null | grep '^3\.12' | tail -1) \
+	python3 -c '$(FIND_PYTHON312)' 2>/dev/null),python3.12)
 VENV312 ?= .venv312
 APT_PACKAGES := xvfb xdotool libegl1 libgl1-mesa-dri iproute2 ffmpeg tmux openssl
 export MUJOCO_GL ?= egl

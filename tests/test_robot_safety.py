@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -15,7 +16,7 @@ from teledemo.common.episode_client import EpisodeClient
 from teledemo.common.rate import Ratekeeper
 from teledemo.schemas import EStop, RobotCommand, RobotState, RobotStatus, topics
 
-from .conftest import process_cmd, zenoh_override
+from .conftest import LAUNCH, process_cmd, zenoh_override
 
 
 class Rig:
@@ -171,6 +172,44 @@ def test_estop_freezes_until_cleared(zenoh_loopback, prefix):
     finally:
         err = rig.close()
     assert "E-STOP ENGAGED by safety-test: test" in err and "E-STOP cleared" in err
+
+
+def estop_cli(zenoh_section, prefix: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "teledemo.tools.cli", "estop", *args, "--config", str(LAUNCH),
+         "--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_section)],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+
+
+def test_teledemo_estop_holds_the_robot_until_cleared_and_waits_for_the_driver(
+    zenoh_loopback, prefix
+):
+    rig = Rig(zenoh_loopback, prefix)
+    try:
+        engage = estop_cli(zenoh_loopback, prefix, "--reason", "cli test")
+        assert engage.returncode == 0, engage.stderr
+        assert "e-stop ENGAGED" in engage.stdout
+        rig.wait(0.2)
+        assert rig.status.estop is True
+        frozen = rig.ee
+        rig.drive(UP, 0.6)
+        assert np.linalg.norm(rig.ee - frozen) < 0.005
+        clear = estop_cli(zenoh_loopback, prefix, "--clear")
+        assert clear.returncode == 0, clear.stderr
+        assert "e-stop cleared" in clear.stdout
+        rig.wait(0.2)
+        rig.drive(UP, 0.8)
+        assert rig.ee[2] - frozen[2] > 0.05
+    finally:
+        err = rig.close()
+    assert "E-STOP ENGAGED by estop: cli test" in err
+
+
+def test_teledemo_estop_with_no_driver_says_so_and_exits_1(zenoh_loopback, prefix):
+    run = estop_cli(zenoh_loopback, prefix, "--timeout", "1")
+    assert run.returncode == 1
+    assert f"no robot driver confirmed the e-stop on {prefix}/robot/status" in run.stderr
 
 
 def test_a_rejected_command_holds_and_leaves_nothing_for_the_watchdog(zenoh_loopback, prefix):

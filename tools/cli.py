@@ -50,6 +50,10 @@ COMMANDS = {
         "teledemo.tools.replay",
         "play an episode's recorded actions on the running rig's robot; how closely it followed",
     ),
+    "estop": Command(
+        "teledemo.tools.estop",
+        "engage (or --clear) the robot's emergency stop; waits for the driver",
+    ),
     "emulate-arm": Command(
         "teledemo.tools.servo_emulator",
         "emulate an SO-101 arm's Feetech servo bus on a pty (leader, follower or both)",

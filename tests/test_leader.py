@@ -151,8 +151,11 @@ RIGS = Path(__file__).resolve().parent.parent / "rigs"
 
 
 @pytest.mark.lerobot
-@pytest.mark.parametrize("rig", ["so101_leader.yaml", "so101_gamepad.yaml"])
-def test_the_rig_files_pass_the_launch_check(rig):
+@pytest.mark.parametrize(
+    ("rig", "processes"),
+    [("so101_leader.yaml", 6), ("so101_gamepad.yaml", 6), ("so101_replay.yaml", 3)],
+)
+def test_the_rig_files_pass_the_launch_check(rig, processes):
     validate_sections(load_launch(RIGS / rig, ["lerobot_robot.port=/dev/ttyACM5"]))
     run = subprocess.run(
         [sys.executable, "-m", "teledemo.tools.cli", "launch", str(RIGS / rig), "--check",
@@ -160,7 +163,7 @@ def test_the_rig_files_pass_the_launch_check(rig):
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert run.returncode == 0, run.stderr
-    assert f"{RIGS / rig}: ok (6 processes: logger, monitor, lerobot_robot" in run.stdout
+    assert f"{RIGS / rig}: ok ({processes} processes: logger, monitor, lerobot_robot" in run.stdout
 
 
 @pytest.mark.lerobot

@@ -4,8 +4,8 @@ It records episodes of three 640x480 JPEG cameras at 30 Hz with a real logger (t
 of `bench logger`), then times `teledemo export lerobot` for each codec. In the same run
 the baseline is LeRobot's own recording path on the same frames: `add_frame` for every
 frame and `save_episode`, with lerobot-record's defaults (4 image-writer threads per
-camera, PNG frames, then libsvtav1 video at save time). Goal: export time / episode
-duration at most 1.0, so the export keeps up with recording.
+camera, PNG frames, then libsvtav1 video at save time). Goal: AV1 export time / episode
+duration at most 0.7, so the export keeps up with recording with room to spare.
 """
 
 from __future__ import annotations

@@ -45,6 +45,7 @@ import copy
 import ctypes
 import dataclasses
 import functools
+import gc
 import json
 import os
 import re
@@ -442,17 +443,22 @@ def plan_episode(
 
 
 def decode_jpeg(frame: Frame, camera: Camera) -> np.ndarray:
+    """The frame as a contiguous HxWx3 uint8 RGB array, the layout LeRobot's encoder takes
+    as it is. OpenCV 4.11 and later decode straight to RGB (IMREAD_COLOR_RGB); older ones
+    decode to BGR, then swap the channels: the same pixels either way."""
     import cv2
 
-    bgr = cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None:
+    rgb_flag = getattr(cv2, "IMREAD_COLOR_RGB", None)
+    data = np.frombuffer(frame.jpeg, np.uint8)
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR if rgb_flag is None else rgb_flag)
+    if image is None:
         raise BadEpisode(f"{frame.topic}: the frame at {frame.stamp_ns} is not a readable JPEG")
-    if bgr.shape[:2] != (camera.height, camera.width):
+    if image.shape[:2] != (camera.height, camera.width):
         raise BadEpisode(
-            f"{frame.topic}: a {bgr.shape[1]}x{bgr.shape[0]} frame among "
+            f"{frame.topic}: a {image.shape[1]}x{image.shape[0]} frame among "
             f"{camera.width}x{camera.height} ones (the camera changed size)"
         )
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB) if rgb_flag is None else image
 
 
 def frames(
@@ -676,6 +682,29 @@ def prepare(src: Source, args: argparse.Namespace, fps: int, tolerance: float) -
     return Prepared(src, streams, layout, plan)
 
 
+def read_ahead(
+    todo: list[Source],
+    reader: concurrent.futures.Executor,
+    args: argparse.Namespace,
+    fps: int,
+    tolerance: float,
+) -> Iterator[tuple[Source, concurrent.futures.Future]]:
+    """Each episode with its prepare() running on `reader`: the first is submitted at once,
+    each next one before this one is handed out, so the next episode is read while this one
+    is encoded and the encoders do not wait for it between episodes."""
+    first = reader.submit(prepare, todo[0], args, fps, tolerance) if todo else None
+
+    def items() -> Iterator[tuple[Source, concurrent.futures.Future]]:
+        pending = first
+        for i, src in enumerate(todo):
+            current = pending
+            if i + 1 < len(todo):
+                pending = reader.submit(prepare, todo[i + 1], args, fps, tolerance)
+            yield src, current
+
+    return items()
+
+
 def export(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -711,10 +740,19 @@ def export(args: argparse.Namespace) -> int:
     ds = layout = first = None
     start_index = 0
     try:
-        with concurrent.futures.ThreadPoolExecutor(max(1, args.workers)) as pool:
-            for src in tqdm(todo, desc="episodes", unit="ep", disable=None):
+        with (
+            concurrent.futures.ThreadPoolExecutor(max(1, args.workers)) as pool,
+            concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="prepare") as reader,
+        ):
+            for robot_type in sorted({s.meta.get("robot_type", "") for s in todo} - {""}):
+                declared_features(robot_type)  # LeRobot's robot imports, here and not on reader
+            gc.freeze()  # what the imports made lives to the end: no collection walks it again
+            ahead = read_ahead(todo, reader, args, fps, tolerance)
+            for src, pending in tqdm(
+                ahead, total=len(todo), desc="episodes", unit="ep", disable=None
+            ):
                 try:
-                    ready = prepare(src, args, fps, tolerance)
+                    ready = pending.result()
                     if layout is not None and ready.layout.features != layout.features:
                         raise BadEpisode(f"its features differ from {first.name}'s")
                     if layout is not None and ready.layout.joint_units != layout.joint_units:

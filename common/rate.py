@@ -47,6 +47,10 @@ class Ratekeeper:
         self._last = tick
         return lagged
 
+    def time_left(self) -> float:
+        """Seconds until the next tick's deadline (negative when it has passed)."""
+        return self._next - time.monotonic()
+
     @property
     def mean_period(self) -> float:
         return sum(self._periods) / len(self._periods) if self._periods else self.period

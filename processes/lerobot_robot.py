@@ -6,8 +6,10 @@ this section that teledemo does not know are that type's config keys (port, id,
 calibration_dir, max_relative_target, use_degrees, ...). Its `cameras` stay empty: cameras
 are teledemo camera processes.
 
-Each control tick (default 100 Hz) the goal of the command in force is written, then the
-joints are read: RobotState carries LeRobot's names (`shoulder_pan.pos`, ...), its units
+Each control tick (default 100 Hz) the goal of the command in force is written if it
+changed, then the joints are read; a command that arrives between ticks has its goal
+written at once (`act_now`), so a leader's reading reaches the follower without waiting for
+the tick. RobotState carries LeRobot's names (`shoulder_pan.pos`, ...), its units
 (`joint_units`: deg, -100..100 or 0..100) and, as joint_target, the goal last written.
 Commands are joint targets or joint velocities in those units; every goal is kept within
 the calibrated range (converted to the robot's units) and moves at most max_joint_speed per
@@ -67,7 +69,8 @@ class LeRobotRobotConfig:
     """The longest a command stays in force, in s (less if its valid_for_s says so)."""
     max_joint_speed: float = 180.0
     """The fastest any joint's goal moves, in the robot's joint units per s (deg/s with
-    use_degrees; the gripper's 0..100 per s); each clamp is counted as a velocity hit."""
+    use_degrees; the gripper's 0..100 per s; a goal written between ticks may use what
+    the last period left unused); each clamp is counted as a velocity hit."""
     max_joint_speeds: dict[str, float] = dataclasses.field(default_factory=dict)
     """Per joint by LeRobot name (`gripper.pos`: 100), in place of max_joint_speed."""
     estop_disables_torque: bool = False
@@ -165,13 +168,18 @@ class LeRobotArm:
                 f"{where}.max_joint_speeds: no joint {sorted(unknown)} (joints: {self.names})"
             )
         self.limits = calibrated_limits(robot, self.names)
-        self.max_step = np.array(
-            [cfg.max_joint_speeds.get(n, cfg.max_joint_speed) / cfg.rate_hz for n in self.names]
+        self.max_speed = np.array(
+            [cfg.max_joint_speeds.get(n, cfg.max_joint_speed) for n in self.names]
         )
         self.connected = False
         self.position: np.ndarray | None = None  # the last joint reading, None: none this tick
         self.velocity = np.zeros(len(self.names))
         self.goal = np.zeros(len(self.names))
+        self.written: np.ndarray | None = None  # the goal on the motors, None: not known
+        # How far each joint's goal may still move now: a speed-limit bucket that fills at
+        # max_joint_speed up to one period's worth and empties by each step taken.
+        self.allowance = self.max_speed / cfg.rate_hz
+        self._allowance_at = time.monotonic()
         self.command: RobotCommand | None = None
         self.estopped = False
         self.torque_off = False
@@ -208,6 +216,7 @@ class LeRobotArm:
         self.connected = True
         self._failures = 0
         self.command = None
+        self.written = None
         self._read()
         if self.position is not None:
             self.goal = self.position.copy()
@@ -286,6 +295,13 @@ class LeRobotArm:
     def apply(self, cmd: RobotCommand) -> None:
         self.command = cmd
 
+    def act_now(self) -> None:
+        """Write the goal of the command just applied, between ticks (no reading: that
+        stays at the tick)."""
+        if self.connected and not self.torque_off:
+            self.goal = self._next_goal()
+            self._write_goal()
+
     def hold(self) -> None:
         """Hold where the arm is now (its last reading), not where it was heading; even
         outside its limits (moved there by hand), so holding never jumps: the next command
@@ -308,6 +324,7 @@ class LeRobotArm:
                 # The arm may have been moved by hand: hold there, then take the torque.
                 self._read()
                 self.hold()
+                self.written = None  # the motors' goal is stale: write it before the torque
                 self._write_goal()
                 self.robot.bus.enable_torque()
                 self.torque_off = False
@@ -329,22 +346,35 @@ class LeRobotArm:
             self._read()
 
     def _next_goal(self) -> np.ndarray:
+        """The command's goal within the limits, moved from the last goal by no more than
+        the speed limit allows: over any time T a joint's goal moves at most
+        max_joint_speed * T plus one period's worth, whether it is written at the tick or
+        at once."""
+        now = time.monotonic()
+        dt = min(now - self._allowance_at, 1.0 / self.rate_hz)
+        self._allowance_at = now
+        period_worth = self.max_speed / self.rate_hz
+        self.allowance = np.minimum(self.allowance + self.max_speed * dt, period_worth)
         cmd = self.command
         if cmd is None:
             return self.goal
         if cmd.mode == "joint_target":
             wanted = cmd.joint_target.astype(float)
         else:
-            wanted = self.goal + cmd.joint_velocity * (1.0 / self.rate_hz)
+            wanted = self.goal + cmd.joint_velocity * dt
         inside = np.clip(wanted, self.limits[:, 0], self.limits[:, 1])
         if np.any(inside != wanted):
             self.hits["joint_limit"] += 1
-        step = np.clip(inside - self.goal, -self.max_step, self.max_step)
+        step = np.clip(inside - self.goal, -self.allowance, self.allowance)
         if np.any(step != inside - self.goal):
             self.hits["velocity"] += 1
+        self.allowance = np.maximum(self.allowance - np.abs(step), 0.0)
         return self.goal + step
 
     def _write_goal(self) -> bool:
+        """Send the goal unless the motors already have it (a write carries news only)."""
+        if self.written is not None and np.array_equal(self.goal, self.written):
+            return True
         action = dict(zip(self.names, self.goal.tolist(), strict=True))
         try:
             sent = self.robot.send_action(action)
@@ -353,6 +383,7 @@ class LeRobotArm:
             return False
         # max_relative_target (LeRobot's own) may have moved it closer to the arm
         self.goal = np.array([sent.get(n, action[n]) for n in self.names], dtype=float)
+        self.written = self.goal.copy()
         return True
 
     def _read(self) -> None:

@@ -12,6 +12,9 @@ A driver (sim_robot's ArmSim, or a real arm's driver: one new file) provides:
 - `step()`: one control period of 1 / rate_hz: integrate the command in force over it,
   enforcing its own joint limits, workspace and speed limits and counting each hit in
   `hits` (a Counter of limit kinds), then physics substeps in sim (hardware runs itself);
+- optionally `act_now()`: send the command just applied to the robot at once, between
+  ticks (hardware, whose goal write is cheap); a driver with it gets each command as it
+  arrives instead of at its next tick (sim drivers have none: physics steps at the tick);
 - `state(stamp_ns) -> RobotState | None` (None: nothing was read this tick, e.g. the port
   is gone, and no robot/state goes out, so the gap shows in the recording's sync report),
   `extra(stamp_ns) -> [(topic, message)]` (the sim state for cameras), `reset(seed) ->
@@ -112,31 +115,111 @@ def valid_for_s(cmd: RobotCommand, safety: LoopSafety) -> float:
     return safety.command_timeout_s
 
 
+class CommandGate:
+    """What the loop lets through to the driver: the e-stop and the newest command, each
+    command checked (expired, disconnected, e-stopped, NaN, invalid) before it is applied,
+    and the watchdog that holds once the command in force is no longer valid."""
+
+    def __init__(self, node: Node, driver: RobotDriver, safety: LoopSafety):
+        self.node, self.driver, self.safety = node, driver, safety
+        self.hits = driver.hits
+        self.estop = False
+        self.watchdog = False
+        self.last_seq: int | None = None
+        self.applied = (0, 0)  # (input stamp, receive time) of the last command applied
+        self.in_force_until = 0.0  # monotonic time at which the last applied command expires
+        self.moving = False  # the last command was applied (so a rejection must stop the robot)
+        self.connected = driver.connected
+        self.changed = True  # something robot/status shows changed
+
+    def take(self, sm: SubMaster) -> bool:
+        """Take in the e-stop events and the newest command of `sm`; True when a command
+        was applied."""
+        hits, driver, log = self.hits, self.driver, self.node.log
+        for _topic, _recv, msg in sm.drain():
+            if isinstance(msg, EStop) and msg.engaged != self.estop:
+                self.estop = msg.engaged
+                driver.estop(self.estop)
+                log.warning(
+                    "E-STOP %s by %s%s", "ENGAGED" if self.estop else "cleared", msg.src,
+                    f": {msg.reason}" if msg.reason else "",
+                )  # fmt: skip
+                self.changed = True
+        if driver.connected != self.connected:
+            self.connected, self.changed = driver.connected, True
+            if not self.connected:  # the driver dropped the command in force with the port
+                self.moving, self.in_force_until = False, 0.0
+        cmd = sm[topics.ROBOT_COMMAND]
+        if not isinstance(cmd, RobotCommand) or cmd.seq == self.last_seq:
+            return False
+        self.last_seq = cmd.seq
+        # A rejected command holds the robot at once, so nothing is left in force for the
+        # watchdog to expire later.
+        if sm.age_s(topics.ROBOT_COMMAND) > valid_for_s(cmd, self.safety):
+            hits["expired"] += 1  # the one in force, if any, runs out on its own
+        elif not self.connected:
+            hits["disconnected"] += 1  # nothing to apply it to
+        elif self.estop:
+            hits["estop"] += 1
+        elif not finite(cmd):
+            hits["nonfinite"] += 1
+            self._stop()
+            log.warning("rejected command %d from %s: NaN or Inf", cmd.seq, cmd.src)
+        elif problem := driver.validate(cmd):
+            hits["invalid"] += 1
+            self._stop()
+            log.warning("rejected command %d: %s", cmd.seq, problem)
+        else:
+            driver.apply(cmd)
+            self.moving = True
+            self.applied = (cmd.input_stamp_ns, sm.recv_ns[topics.ROBOT_COMMAND])
+            self.in_force_until = time.monotonic() + valid_for_s(cmd, self.safety)
+            if self.watchdog:
+                self.watchdog, self.changed = False, True
+            return True
+        return False
+
+    def _stop(self) -> None:
+        if self.moving:
+            self.driver.hold()  # once: holding again each tick would let it creep
+            self.moving, self.in_force_until = False, 0.0
+
+    def expire(self) -> None:
+        """Hold once the command in force is no longer valid. Only applied commands count:
+        a stream of rejected ones must not keep a base driving on its last good velocity.
+        Its life runs on the monotonic clock, from when it was applied: a step of the wall
+        clock must not extend it."""
+        if self.in_force_until and time.monotonic() > self.in_force_until and not self.watchdog:
+            self.driver.hold()  # no valid command any more: hold position
+            self.moving = False
+            self.watchdog = True
+            self.hits["watchdog"] += 1
+            self.changed = True
+            self.node.log.warning("no valid command (the last one has expired): holding")
+
+    @property
+    def rejected(self) -> int:
+        return self.hits["nonfinite"] + self.hits["invalid"] + self.hits["estop"]
+
+
 def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
     sm = SubMaster(node.bus, [topics.ROBOT_COMMAND], queued=[topics.ROBOT_ESTOP])
     rk = Ratekeeper(driver.rate_hz)
-    hits = driver.hits
-    estop = False
-    watchdog = False
-    last_seq = None
-    applied = (0, 0)  # (input stamp, receive time) of the last command applied
-    in_force_until = 0.0  # monotonic time at which the command applied last stops being valid
-    moving = False  # the last command was applied (so a rejection must stop the robot)
+    gate = CommandGate(node, driver, safety)
+    act_now = getattr(driver, "act_now", None)
     seed = driver.reset(None)
     rtf_mark = (time.monotonic(), driver.sim_time)
     rtf = 1.0
     next_status = 0.0
-    status_dirty = True
     last_success = None
-    connected = driver.connected
 
     def reset(req: EpisodeControl, _recv_ns: int) -> EpisodeReply:
-        nonlocal seed, status_dirty
+        nonlocal seed
         answer = {"request_id": req.request_id, "action": req.action}
         if req.action != "reset":
             return EpisodeReply(**answer, result="refused", reason="bad_request", scene_seed=seed,
                                 message=f"{req.action!r}: robot/reset takes only reset")  # fmt: skip
-        if estop:
+        if gate.estop:
             node.log.warning("reset from %s refused: the e-stop is engaged", req.src)
             return EpisodeReply(**answer, result="refused", reason="estop", scene_seed=seed,
                                 message="reset refused: the e-stop is engaged")  # fmt: skip
@@ -145,81 +228,30 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
                                 message=f"reset: seed {req.seed} is negative")  # fmt: skip
         seed = driver.reset(req.seed)
         node.log.info("scene reset (seed %d)", seed)
-        status_dirty = True
+        gate.changed = True
         return EpisodeReply(**answer, result="ok", message=f"scene seed {seed}", scene_seed=seed)
 
     resets = Answerer(node.bus, topics.ROBOT_RESET, reset)
+    node.ready()
     while node.running:
         sm.update()
-        for _topic, _recv, msg in sm.drain():
-            if isinstance(msg, EStop) and msg.engaged != estop:
-                estop = msg.engaged
-                driver.estop(estop)
-                node.log.warning(
-                    "E-STOP %s by %s%s", "ENGAGED" if estop else "cleared", msg.src,
-                    f": {msg.reason}" if msg.reason else "",
-                )  # fmt: skip
-                status_dirty = True
+        gate.take(sm)
         resets.answer()  # after the e-stop events: a reset is refused while it is engaged
-        cmd = sm[topics.ROBOT_COMMAND]
-        # The watchdog counts only commands that were applied: a stream of rejected ones
-        # must not keep a base driving on its last good velocity.
-        # Its life runs on the monotonic clock, from when it was applied (within a control
-        # period of its arrival): a step of the wall clock must not extend it.
-        if in_force_until and time.monotonic() > in_force_until and not watchdog:
-            driver.hold()  # no valid command any more: hold position
-            moving = False
-            watchdog = True
-            hits["watchdog"] += 1
-            status_dirty = True
-            node.log.warning("no valid command (the last one has expired): holding")
-        if driver.connected != connected:
-            connected, status_dirty = driver.connected, True
-            if not connected:  # the driver dropped the command in force with the port
-                moving, in_force_until = False, 0.0
-        if isinstance(cmd, RobotCommand) and cmd.seq != last_seq:
-            last_seq = cmd.seq
-            # A rejected command holds the robot at once, so nothing is left in force for
-            # the watchdog to expire later.
-            if sm.age_s(topics.ROBOT_COMMAND) > valid_for_s(cmd, safety):
-                hits["expired"] += 1  # the one in force, if any, runs out on its own
-            elif not connected:
-                hits["disconnected"] += 1  # nothing to apply it to
-            elif estop:
-                hits["estop"] += 1
-            elif not finite(cmd):
-                hits["nonfinite"] += 1
-                if moving:
-                    driver.hold()  # once: holding again each tick would let it creep
-                    moving, in_force_until = False, 0.0
-                node.log.warning("rejected command %d from %s: NaN or Inf", cmd.seq, cmd.src)
-            elif problem := driver.validate(cmd):
-                hits["invalid"] += 1
-                if moving:
-                    driver.hold()
-                    moving, in_force_until = False, 0.0
-                node.log.warning("rejected command %d: %s", cmd.seq, problem)
-            else:
-                driver.apply(cmd)
-                moving = True
-                applied = (cmd.input_stamp_ns, sm.recv_ns[topics.ROBOT_COMMAND])
-                in_force_until = time.monotonic() + valid_for_s(cmd, safety)
-                if watchdog:
-                    watchdog, status_dirty = False, True
+        gate.expire()
         driver.step()
         stamp = time.time_ns()
         robot = driver.state(stamp)
         if robot is not None:
-            robot.rejected_commands = hits["nonfinite"] + hits["invalid"] + hits["estop"]
-            robot.command_input_stamp_ns, robot.command_recv_ns = applied
+            robot.rejected_commands = gate.rejected
+            robot.command_input_stamp_ns, robot.command_recv_ns = gate.applied
             node.pm.send(topics.ROBOT_STATE, robot)
         for topic, msg in driver.extra(stamp):
             node.pm.send(topic, msg)
         now = time.monotonic()
         success, objects = driver.scene()
         if success != last_success:
-            last_success, status_dirty = success, True
-        if status_dirty or now >= next_status:
+            last_success, gate.changed = success, True
+        if gate.changed or now >= next_status:
             wall0, sim0 = rtf_mark
             if driver.sim_time is not None and sim0 is not None and now - wall0 > 0.5:
                 if driver.sim_time >= sim0:  # (a reset sends sim time back to zero)
@@ -230,10 +262,10 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
                 RobotStatus(
                     stamp_ns=stamp,
                     robot_type=driver.robot_type,
-                    estop=estop,
-                    connected=connected,
-                    watchdog_active=watchdog,
-                    limit_hits=dict(hits),
+                    estop=gate.estop,
+                    connected=gate.connected,
+                    watchdog_active=gate.watchdog,
+                    limit_hits=dict(driver.hits),
                     real_time_factor=rtf,
                     loop_hz=rk.rate_hz,
                     loop_jitter_p99_ms=rk.jitter_p99_ms,
@@ -244,6 +276,11 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
                 ),
             )
             next_status = now + safety.status_interval_s
-            status_dirty = False
+            gate.changed = False
         node.heartbeat(rk, sm.invalid_total)
+        # A driver that can act between ticks (hardware) takes each command as it arrives
+        # instead of at the next tick: the wait for the tick is a wait for messages.
+        while act_now is not None and node.running and (left := rk.time_left()) > 0:
+            if sm.update(timeout=left) and gate.take(sm):
+                act_now()
         rk.keep_time()

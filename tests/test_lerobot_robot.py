@@ -298,14 +298,20 @@ def test_the_driver_follows_joint_commands_within_its_limits(driver, emulated_fo
     )
     assert np.abs(start.joint_pos - arm_degrees(emulated_follower)).max() < 0.2
 
-    # A joint target: reached, at no more than 90 deg/s (0.9 deg per 100 Hz tick).
+    # A joint target: reached, at no more than 90 deg/s.
     target = start.joint_pos + [30.0, -20.0, 25.0, 10.0, 40.0, 30.0]
     rig.send(5.0, lambda: np.abs(rig.state.joint_pos - target).max() < 0.5, mode="joint_target",
              joint_target=target, joint_names=JOINTS)  # fmt: skip
     assert np.abs(rig.state.joint_pos - target).max() < 0.5
     assert np.abs(arm_degrees(emulated_follower) - target).max() < 0.5  # the arm itself
     goals = np.array([s.joint_target for _t, s in rig.states])
-    assert np.abs(np.diff(goals, axis=0)).max() <= 0.9 + 1e-6
+    stamps = np.array([s.stamp_ns for _t, s in rig.states]) / 1e9
+    # No goal faster than 90 deg/s over any ten states, with 0.9 deg (10 ms) for how much
+    # more a state's stamp may lag its goal than another's (the joint read between them).
+    moved = np.abs(goals[10:] - goals[:-10]).max(axis=1)
+    spans = stamps[10:] - stamps[:-10]
+    assert np.all(moved <= 90.0 * spans + 0.9), np.max(moved - 90.0 * spans)
+    assert moved.max() > 7.0  # it did move at the bound: 9 deg in ten ticks
     rig.wait_for(lambda: rig.hits("velocity") > 0, 2.0, "no velocity hit counted")
 
     # A joint velocity: 20 deg/s on the wrist roll for 1 s (each command in force for

@@ -58,14 +58,18 @@ def run_device(node: Node, dev: InputDevice, name: str, rate_hz: float) -> None:
     topic = topics.input_topic(name)
     period = 1.0 / rate_hz
     next_keepalive = time.monotonic()
+    node.ready()
     while node.running:
         fired = dev.wait(max(0.0, next_keepalive - time.monotonic()))
-        node.pm.send(topic, dev.read())
+        now = time.monotonic()
+        # Each new reading goes out at once; with none for a period, the last one again,
+        # so the rate never falls below rate_hz (and a device at that rate sends no copies).
+        if fired or now >= next_keepalive:
+            node.pm.send(topic, dev.read())
+            next_keepalive = now + period
         if dev.quit:
             node.log.info("quit key pressed")
             break
-        if not fired:
-            next_keepalive = max(next_keepalive + period, time.monotonic())
         node.heartbeat()
 
 

@@ -37,6 +37,7 @@ processes:
     restart: on-failure
   - name: sim_robot
     restart: on-failure
+    realtime: {priority: 60}  # real-time: the control path preempts cameras, logger and the rest
   - name: camera_front          # one process per camera: each renders on its own core
     module: cameras
     restart: on-failure
@@ -45,8 +46,10 @@ processes:
     restart: on-failure
   - name: mapper
     restart: on-failure
+    realtime: {priority: 55}
   - name: input
     restart: on-failure
+    realtime: {priority: 50}
     shutdown_on_exit: true      # Esc on the keyboard ends the session
 
 logger:

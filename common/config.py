@@ -18,6 +18,7 @@ from typing import Any, Literal, TypeVar
 import yaml
 
 from teledemo.common.network import NetworkError, session_section
+from teledemo.common.realtime import RealtimeConfig
 from teledemo.common.sync import SyncThresholds
 
 T = TypeVar("T")
@@ -52,6 +53,9 @@ class ProcessSpec:
     restart: Literal["always", "on-failure", "never"] = "on-failure"
     shutdown_on_exit: bool = False
     """When this process exits by itself (the operator pressed Esc), stop the whole rig."""
+    realtime: RealtimeConfig = dataclasses.field(default_factory=RealtimeConfig)
+    """Its scheduling: SCHED_FIFO priority, CPUs, nice (common/realtime.py), applied by
+    the process itself before it opens its bus."""
 
     def __post_init__(self) -> None:
         if not self.command:

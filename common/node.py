@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import faulthandler
+import gc
 import logging
 import os
 import signal
@@ -16,6 +17,7 @@ from typing import TypeVar
 
 import zenoh
 
+from teledemo.common import realtime
 from teledemo.common.bus import Bus, BusConfigError, PubMaster
 from teledemo.common.config import ConfigError, LaunchConfig, build, load_launch
 from teledemo.common.deathsig import die_with_supervisor
@@ -81,9 +83,10 @@ class BusLogHandler(logging.Handler):
 class Node:
     """A running process. `running` turns False on SIGTERM or SIGINT; loops check it."""
 
-    def __init__(self, name: str, launch: LaunchConfig):
+    def __init__(self, name: str, launch: LaunchConfig, scheduling: realtime.Applied | None = None):
         self.name = name
         self.launch = launch
+        self.scheduling = scheduling or realtime.Applied(False, realtime.current())
         self.log = logging.getLogger(name)
         self.running = True
         signal.signal(signal.SIGTERM, self._stop)
@@ -127,8 +130,19 @@ class Node:
                 cpu_percent=cpu_percent,
                 rss_bytes=rss,
                 invalid_messages=invalid_messages,
+                realtime=self.scheduling.realtime,
+                scheduling=self.scheduling.summary,
+                scheduling_refused=self.scheduling.refused,
             ),
         )
+
+    def ready(self) -> None:
+        """Start-up is over (imports, connections): move every object made so far out of
+        the garbage collector's reach, so a full collection in the loop walks only what
+        the loop made. With LeRobot and torch imported one takes about 175 ms here, far
+        longer than a control period."""
+        gc.collect()
+        gc.freeze()
 
     def close(self) -> None:
         if not self._closed:
@@ -199,4 +213,11 @@ def open_node(
     launch = load_launch(config_path, overrides)
     section = section_of(launch) if section_of else name
     config = build(config_cls, launch.section(section), f"{launch.path}: {section}")
-    return Node(name, launch), config
+    spec = next((p for p in launch.processes if p.name == name), None)
+    scheduling = realtime.apply(spec.realtime if spec else realtime.RealtimeConfig())
+    node = Node(name, launch, scheduling)  # opens the bus: Zenoh's threads inherit the policy
+    if scheduling.refused:
+        node.log.warning("%s; running with %s", scheduling.refused, scheduling.summary)
+    else:
+        node.log.info("scheduling: %s", scheduling.summary)
+    return node, config

@@ -567,6 +567,7 @@ def main(argv: list[str] | None = None) -> None:
         period = 1.0 / cfg.rate_hz
         next_command = time.monotonic()
         node.pm.send(topics.MAPPER_ACTIVE_PARAMS, mapper.active_params())
+        node.ready()
         while node.running:
             sm.update(timeout=max(0.0, next_command - time.monotonic()))
             fresh_input = False

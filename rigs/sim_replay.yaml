@@ -18,6 +18,7 @@ processes:
     restart: on-failure
   - name: sim_robot
     restart: on-failure
+    realtime: {priority: 60}  # real-time: the control path preempts cameras, logger and the rest
 
 sim_robot:                      # as in launch.yaml, the rig the episodes were recorded on
   model: arm_table

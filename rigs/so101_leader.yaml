@@ -32,13 +32,20 @@ processes:
     restart: on-failure
   - name: lerobot_robot         # the follower, driven through LeRobot's own SOFollower
     restart: on-failure
+    # Not SCHED_FIFO: LeRobot 0.4.4's Feetech bus (scservo_sdk) polls the port while it
+    # waits for a reply, and a real-time process polling there would keep the kernel's
+    # tty work, which delivers the reply, off the CPU. A nice of -15 puts it ahead of
+    # the cameras and the logger without that.
+    realtime: {nice: -15}
   - name: camera_front
     module: cameras
     restart: on-failure
   - name: mapper
     restart: on-failure
+    realtime: {priority: 55}
   - name: input                 # the leader arm
     restart: on-failure
+    realtime: {nice: -15}         # as lerobot_robot: LeRobot's bus code
 
 lerobot_robot:
   type: so101_follower          # any LeRobot robot type; the keys below it are LeRobot's own

@@ -23,6 +23,11 @@ processes:
     restart: on-failure
   - name: lerobot_robot
     restart: on-failure
+    # Not SCHED_FIFO: LeRobot 0.4.4's Feetech bus (scservo_sdk) polls the port while it
+    # waits for a reply, and a real-time process polling there would keep the kernel's
+    # tty work, which delivers the reply, off the CPU. A nice of -15 puts it ahead of
+    # the cameras and the logger without that.
+    realtime: {nice: -15}
 
 lerobot_robot:                  # as in the rig the episodes were recorded on
   type: so101_follower

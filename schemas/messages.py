@@ -389,7 +389,7 @@ class Heartbeat(Message):
     """Once a second from every process: is it alive, and is its loop keeping time."""
 
     SCHEMA = "heartbeat"
-    VERSION = 1
+    VERSION = 2
 
     process: str
     pid: int
@@ -399,6 +399,12 @@ class Heartbeat(Message):
     cpu_percent: float
     rss_bytes: int
     invalid_messages: int = 0
+    realtime: bool = False
+    """SCHED_FIFO is in force (launch.yaml's `realtime.priority`)."""
+    scheduling: str = ""
+    """What the process runs with: 'SCHED_FIFO 50, CPUs [0, 1]', 'normal nice 5, ...'."""
+    scheduling_refused: str = ""
+    """What of its `realtime:` the OS refused, and how to allow it; empty when none."""
 
 
 @register

@@ -828,10 +828,25 @@ def leader_arm(
 # -- an arm served from a process of its own ------------------------------------------------
 
 
+HARDWARE_PRIORITY = 70
+"""SCHED_FIFO priority of an emulator, above every process of a rig (launch.yaml's highest
+is 60): the servos it stands for have processors of their own, so a real-time process
+waiting on them (LeRobot's bus code polls for the reply) must not starve them."""
+
+
+def run_as_hardware() -> None:
+    """Take HARDWARE_PRIORITY where the OS allows; else stay a normal process."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(HARDWARE_PRIORITY))
+    except OSError:
+        pass  # not allowed here: a normal process, as the rig's may be too
+
+
 def _serve_arm(conn: Connection) -> None:
     """The child of `ArmProcess`: serves the arm and carries out its parent's calls until
     it says stop or goes away."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent's Ctrl-C is the parent's
+    run_as_hardware()
     path, script, kwargs = conn.recv()
     arm = (leader_arm(path, script, **kwargs) if script else EmulatedArm(path, **kwargs)).start()
     conn.send(arm.started_ns)
@@ -975,6 +990,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    run_as_hardware()
     folder = Path(args.dir)
     folder.mkdir(parents=True, exist_ok=True)
     roles = ["follower", "leader"] if args.role == "pair" else [args.role]

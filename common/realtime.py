@@ -1,0 +1,132 @@
+"""Real-time scheduling for a process: SCHED_FIFO priority, CPU affinity, nice.
+
+Applied before the process opens its Zenoh session, so the threads Zenoh's runtime starts
+then inherit it (Linux threads take their creator's policy and affinity). Where the OS
+refuses (no root or CAP_SYS_NICE, RLIMIT_RTPRIO 0, a container), the process runs as a
+normal one and says once what would allow it. A kernel without RT throttling
+(sched_rt_runtime_us = -1) is refused too: there a real-time process that spins could lock
+out the rest of the machine, which the throttle's 5% for normal tasks prevents.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import resource
+import sys
+from pathlib import Path
+
+RT_RUNTIME = Path("/proc/sys/kernel/sched_rt_runtime_us")
+HOW_TO_ALLOW = (
+    "to allow it: run as root, or `sudo setcap cap_sys_nice+ep {python}`, or add "
+    "'{user} - rtprio 99' to /etc/security/limits.conf and log in again (`ulimit -r` then "
+    "shows 99)"
+)
+
+
+@dataclasses.dataclass
+class RealtimeConfig:
+    """A process entry's `realtime:` in launch.yaml."""
+
+    priority: int = 0
+    """SCHED_FIFO priority, 1 (lowest) to 99; 0 runs the process with normal scheduling."""
+    cpus: list[int] = dataclasses.field(default_factory=list)
+    """CPUs the process may run on (its threads too); empty: any."""
+    nice: int = 0
+    """Nice value for a process with normal scheduling, -20 to 19: lower takes more of
+    the CPU (below 0 needs the same rights as a priority). For a process whose libraries
+    busy-wait, where SCHED_FIFO would keep the kernel's own work (the tty layer that
+    delivers a serial reply) off the CPU it spins on."""
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.priority <= 99:
+            raise ValueError(f"priority must be 0 (off) to 99, not {self.priority}")
+        if not -20 <= self.nice <= 19:
+            raise ValueError(f"nice must be -20 to 19, not {self.nice}")
+        if self.priority and self.nice:
+            raise ValueError("nice applies to normal scheduling only: set priority 0 or nice 0")
+        if any(c < 0 for c in self.cpus):
+            raise ValueError(f"cpus must be CPU numbers, not {self.cpus}")
+
+    def describe(self) -> str:
+        what = f"SCHED_FIFO priority {self.priority}" if self.priority else "normal scheduling"
+        if self.nice:
+            what += f", nice {self.nice}"
+        if self.cpus:
+            what += f", CPUs {self.cpus}"
+        return what
+
+
+@dataclasses.dataclass
+class Applied:
+    """What the process got: `realtime` True when SCHED_FIFO is in force."""
+
+    realtime: bool
+    summary: str
+    """One line for the log and the heartbeat."""
+    refused: str = ""
+    """Why some of it was refused, with the fix; empty when all was applied."""
+
+
+def apply(cfg: RealtimeConfig) -> Applied:
+    """Apply `cfg` to the calling thread (and every thread it starts from now on)."""
+    refused = []
+    if cfg.cpus:
+        try:
+            os.sched_setaffinity(0, cfg.cpus)
+        except OSError as exc:
+            refused.append(f"CPUs {cfg.cpus} refused ({exc.strerror})")
+    if cfg.nice:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, cfg.nice)
+        except OSError as exc:
+            refused.append(f"nice {cfg.nice} refused ({exc.strerror}; {_how_to_allow()})")
+    realtime = False
+    if cfg.priority:
+        problem = _realtime_problem(cfg.priority)
+        if not problem:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(cfg.priority))
+                realtime = True
+            except OSError as exc:
+                problem = f"{exc.strerror}; " + _how_to_allow()
+        if problem:
+            refused.append(f"SCHED_FIFO priority {cfg.priority} refused ({problem})")
+    return Applied(realtime=realtime, summary=current(), refused="; ".join(refused))
+
+
+def _realtime_problem(priority: int) -> str:
+    """Why SCHED_FIFO at `priority` cannot or must not be had here, or ''."""
+    try:
+        if int(RT_RUNTIME.read_text()) < 0:
+            return (
+                f"{RT_RUNTIME} is -1: the kernel's RT throttling is off, and a spinning "
+                "real-time process could lock out the machine; write 950000 to it"
+            )
+    except (OSError, ValueError):
+        pass  # not Linux's /proc: let the call say
+    if os.geteuid() != 0:
+        soft, _hard = resource.getrlimit(resource.RLIMIT_RTPRIO)
+        if soft != resource.RLIM_INFINITY and soft < priority:
+            return f"RLIMIT_RTPRIO is {soft} (`ulimit -r`); " + _how_to_allow()
+    return ""
+
+
+def _how_to_allow() -> str:
+    user = os.environ.get("USER") or str(os.geteuid())
+    return HOW_TO_ALLOW.format(python=os.path.realpath(sys.executable), user=user)
+
+
+def current() -> str:
+    """This thread's scheduling now, as one line: 'SCHED_FIFO 50, CPUs [0, 1]'."""
+    policy = os.sched_getscheduler(0)
+    if policy == os.SCHED_FIFO:
+        what = f"SCHED_FIFO {os.sched_getparam(0).sched_priority}"
+    elif policy == os.SCHED_RR:
+        what = f"SCHED_RR {os.sched_getparam(0).sched_priority}"
+    else:
+        what = "normal"
+        nice = os.getpriority(os.PRIO_PROCESS, 0)
+        if nice:
+            what += f" nice {nice}"
+    return f"{what}, CPUs {sorted(os.sched_getaffinity(0))}"

@@ -159,7 +159,9 @@ def test_leader_follower_latency_pairs_each_goal_with_the_read_it_carries():
 
 
 @pytest.mark.lerobot
-def test_leader_follower_bench_json_has_the_baseline_loop(tmp_path):
+def test_leader_follower_bench_measures_the_rig_and_lerobots_loop(tmp_path):
+    """Both halves, shortened: the rig engages, records an episode with two cameras, and
+    each goal write on the follower's bus is traced to the leader read it carries."""
     run = subprocess.run(
         [sys.executable, "-m", "teledemo.tools.cli", "bench", "leader-follower", "--json",
          "--duration", "2", "--data", str(tmp_path)],
@@ -168,8 +170,11 @@ def test_leader_follower_bench_json_has_the_baseline_loop(tmp_path):
     assert run.returncode == 0, run.stderr[-3000:]
     result = json.loads(run.stdout)
     assert result["bench"] == "leader-follower"
-    baseline = result["figures"]["baseline_lerobot_loop"]
-    assert baseline["latency"]["n"] > 100
-    assert baseline["unmatched_goal_writes"] <= 2
-    assert 50 < baseline["rate_hz"] <= 101
-    assert "leader read -> follower goal write" in run.stderr
+    for half in ("teledemo", "baseline_lerobot_loop"):
+        figures = result["figures"][half]
+        assert figures["latency"]["n"] > 100, half
+        assert figures["unmatched_goal_writes"] <= 2, half
+        assert 50 < figures["rate_hz"] <= 101, half
+    assert result["figures"]["teledemo"]["episodes_recorded"] == 1
+    assert result["figures"]["teledemo"]["cameras"] == 2
+    assert "teledemo rig (2 cameras recording): leader read -> follower goal write" in run.stderr

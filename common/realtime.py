@@ -1,7 +1,8 @@
 """Real-time scheduling for a process: SCHED_FIFO priority, CPU affinity, nice.
 
-Applied before the process opens its Zenoh session, so the threads Zenoh's runtime starts
-then inherit it (Linux threads take their creator's policy and affinity). Where the OS
+Applied to every thread the process has (numpy's BLAS pool starts at import) before it
+opens its Zenoh session, so the threads Zenoh's runtime starts then inherit it (Linux
+threads take their creator's policy, priority, nice and affinity). Where the OS
 refuses (no root or CAP_SYS_NICE, RLIMIT_RTPRIO 0, a container), the process runs as a
 normal one and says once what would allow it. A kernel without RT throttling
 (sched_rt_runtime_us = -1) is refused too: there a real-time process that spins could lock
@@ -68,17 +69,29 @@ class Applied:
     """Why some of it was refused, with the fix; empty when all was applied."""
 
 
+def threads() -> list[int]:
+    """This process's thread ids: those started at import time (numpy's BLAS pool) too."""
+    try:
+        return sorted(int(t) for t in os.listdir("/proc/self/task"))
+    except OSError:
+        return [0]
+
+
 def apply(cfg: RealtimeConfig) -> Applied:
-    """Apply `cfg` to the calling thread (and every thread it starts from now on)."""
+    """Apply `cfg` to every thread of the process, and so to every thread it starts from
+    now on (a thread inherits its creator's)."""
     refused = []
+    tids = threads()
     if cfg.cpus:
         try:
-            os.sched_setaffinity(0, cfg.cpus)
+            for tid in tids:
+                os.sched_setaffinity(tid, cfg.cpus)
         except OSError as exc:
             refused.append(f"CPUs {cfg.cpus} refused ({exc.strerror})")
     if cfg.nice:
         try:
-            os.setpriority(os.PRIO_PROCESS, 0, cfg.nice)
+            for tid in tids:
+                os.setpriority(os.PRIO_PROCESS, tid, cfg.nice)  # Linux: per thread
         except OSError as exc:
             refused.append(f"nice {cfg.nice} refused ({exc.strerror}; {_how_to_allow()})")
     realtime = False
@@ -86,7 +99,8 @@ def apply(cfg: RealtimeConfig) -> Applied:
         problem = _realtime_problem(cfg.priority)
         if not problem:
             try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(cfg.priority))
+                for tid in tids:
+                    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(cfg.priority))
                 realtime = True
             except OSError as exc:
                 problem = f"{exc.strerror}; " + _how_to_allow()

@@ -167,6 +167,15 @@ class ProcessRow:
     cpu_percent: float | None = None
     rss_bytes: int | None = None
     loop_hz: float | None = None
+    scheduling: str = ""
+    """How it is scheduled: 'FIFO 55', 'nice -15', 'normal'; '... (refused)' when the OS
+    refused its launch.yaml `realtime:`."""
+    scheduling_refused: str = ""
+
+
+def short_scheduling(hb: Heartbeat) -> str:
+    what = hb.scheduling.split(",")[0].replace("SCHED_", "").replace("normal nice", "nice")
+    return f"{what} (refused)" if hb.scheduling_refused else what
 
 
 @dataclasses.dataclass
@@ -300,6 +309,9 @@ class Watch:
         for p in processes:
             if p.state in ("STALLED", "DIED"):
                 warnings.append(f"process {p.process} on {p.machine}: {p.state}")
+            if p.scheduling_refused:
+                refused = p.scheduling_refused.split(" (")[0]
+                warnings.append(f"process {p.process} on {p.machine}: {refused} (its log says why)")
         status = sm[topics.EPISODE_STATUS]
         fresh = isinstance(status, EpisodeStatus) and sm.fresh(topics.EPISODE_STATUS, cfg.stale_s)
         if fresh and (problem := disk_problem(status, cfg)):
@@ -338,6 +350,7 @@ class Watch:
                 row.hb_age_s, row.cpu_percent = age, hb.cpu_percent
                 row.rss_bytes = hb.rss_bytes
                 row.loop_hz = hb.loop_hz or None  # 0: no fixed-rate loop
+                row.scheduling, row.scheduling_refused = short_scheduling(hb), hb.scheduling_refused
             rows.append(row)
         seen = {process for _machine, process in alive}
         rows += [ProcessRow(name, "-", "not seen") for name in self.declared if name not in seen]
@@ -363,12 +376,14 @@ def render(snap: Snapshot) -> str:
         )
     lines.append(
         f"{'process':<16}{'machine':<14}{'state':<9}{'hb age s':>9}{'cpu %':>7}{'rss MB':>8}{'loop Hz':>9}"
+        f"  sched"
     )
     for p in snap.processes:
         mem = None if p.rss_bytes is None else p.rss_bytes / 1e6
         lines.append(
             f"{p.process:<16}{p.machine:<14}{p.state:<9}{num_text(p.hb_age_s, '.1f', 9)}"
             f"{num_text(p.cpu_percent, '.0f', 7)}{num_text(mem, '.0f', 8)}{num_text(p.loop_hz, '.1f', 9)}"
+            f"  {p.scheduling or '-'}"
         )
     lines += [f"WARNING {w}" for w in snap.warnings]
     return "\n".join(lines)

@@ -303,7 +303,8 @@ class Dashboard:
         procs = Table(box=box.SIMPLE_HEAD, pad_edge=False)
         for name, justify in (("process", "left"), ("machine", "left"), ("state", "left"),
                               ("heartbeat s", "right"), ("cpu %", "right"),
-                              ("memory MB", "right"), ("loop Hz", "right")):  # fmt: skip
+                              ("memory MB", "right"), ("loop Hz", "right"),
+                              ("scheduling", "left")):  # fmt: skip
             procs.add_column(name, justify=justify)
         for p in snap.processes:
             style = {"STALLED": "bold red", "DIED": "bold red", "not seen": "yellow"}.get(
@@ -313,7 +314,7 @@ class Dashboard:
             procs.add_row(
                 p.process, p.machine, p.state, num_text(p.hb_age_s, ".1f", 0),
                 num_text(p.cpu_percent, ".0f", 0), num_text(mem, ".0f", 0), num_text(p.loop_hz, ".1f", 0),
-                style=style,
+                p.scheduling or "-", style=style,
             )  # fmt: skip
         parts: list[Any] = [header, recording, table, procs]
         if snap.warnings:

@@ -174,7 +174,9 @@ def test_leader_follower_bench_measures_the_rig_and_lerobots_loop(tmp_path):
         figures = result["figures"][half]
         assert figures["latency"]["n"] > 100, half
         assert figures["unmatched_goal_writes"] <= 2, half
-        assert 50 < figures["rate_hz"] <= 101, half
+        # LeRobot's loop writes once a period; the rig once per leader reading (100/s),
+        # and again at a tick while a goal is held back by the speed limit.
+        assert 50 < figures["rate_hz"] <= (101 if half == "baseline_lerobot_loop" else 110), half
     assert result["figures"]["teledemo"]["episodes_recorded"] == 1
     assert result["figures"]["teledemo"]["cameras"] == 2
     assert "teledemo rig (2 cameras recording): leader read -> follower goal write" in run.stderr

@@ -1,6 +1,7 @@
 """The dataset the export writes through lerobot_adapter, under the installed LeRobot:
 frames are encoded as they are added (no PNG per frame), and none is dropped when they
-come faster than the encoder takes them (an export is not live capture)."""
+come faster than the encoder takes them (an export is not live capture) where the version
+lets us say so; where it does not, a dropped frame is found."""
 
 from __future__ import annotations
 
@@ -38,8 +39,27 @@ def test_frames_stream_to_the_encoder_and_none_is_dropped(tmp_path):
         assert not list(root.rglob("*.png")), f"frame {i} went through a PNG file"
     ds.save_episode()
     ds.finalize()
-    assert lerobot_adapter.short_videos("test/adapter", root, 30, 0) == []
+    decoded = {}
     for cam in CAMERAS:
         (path,) = (root / "videos" / f"observation.images.{cam}").rglob("*.mp4")
         with av.open(str(path)) as container:
-            assert sum(1 for _ in container.decode(video=0)) == FRAMES
+            decoded[cam] = sum(1 for _ in container.decode(video=0))
+    short = lerobot_adapter.short_videos("test/adapter", root, 30, 0)
+    # short_videos tells exactly the videos that came out short, whatever the version.
+    assert short == [
+        f"episode 0: observation.images.{cam} has {n} of {FRAMES} frames"
+        for cam, n in decoded.items()
+        if n < FRAMES
+    ]
+    if can_wait_for_the_encoder():  # 0.5 and later: an export loses no frame
+        assert decoded == dict.fromkeys(CAMERAS, FRAMES)
+
+
+def can_wait_for_the_encoder() -> bool:
+    """LeRobot 0.4.4 drops a frame its encoder has not taken within 0.1 s, and a loaded
+    machine's encoder can be that slow (the export then fails, naming the video); later
+    versions take encoder_drop_on_full=False."""
+    import inspect
+
+    create = lerobot_adapter.dataset_class().create
+    return "encoder_drop_on_full" in inspect.signature(create).parameters

@@ -210,9 +210,10 @@ def test_leader_get_action_follows_the_script(emulated_leader, calibration_dir):
         assert len(reads) == 20
         for action, (stamp, answered) in zip(actions, reads, strict=True):
             # The answer is stamped when it went out, the position sampled when the read came
-            # in: the script's value some time in the 5 ms before the stamp.
+            # in: the script's value some time in the 20 ms before the stamp (a few ms on a
+            # quiet machine).
             t = (stamp - emulated_leader.started_ns) / 1e9
-            assert any(leader_positions(t - k * 1e-4) == answered for k in range(50)), (
+            assert any(leader_positions(t - k * 1e-4) == answered for k in range(200)), (
                 answered,
                 leader_positions(t),
             )

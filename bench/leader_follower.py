@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 
 from teledemo.bench.common import BenchError, percentiles
+from teledemo.common.subcommands import add_rig_arguments
 from teledemo.tools.servo_emulator import SO101_CALIBRATION, ArmProcess, write_lerobot_calibration
 
 LEADER_SCRIPT = "sweep"  # some joint always moving: every read differs from the last
@@ -49,16 +50,7 @@ ENGAGE_TIMEOUT_S = 60.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "config", nargs="?", default=str(RIG), help="the leader-follower rig (default: %(default)s)"
-    )
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a key of the rig file (repeatable)",
-    )
+    add_rig_arguments(p, positional=True, default=str(RIG))
     p.add_argument("--rate", type=float, default=100.0, help="control rate, Hz (default 100)")
     p.add_argument(
         "--duration", type=float, default=10.0, help="seconds each loop runs (default 10)"

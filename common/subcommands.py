@@ -69,13 +69,15 @@ def add_commands(
     return sub
 
 
-def add_rig_arguments(parser: argparse.ArgumentParser, positional: bool = False) -> None:
+def add_rig_arguments(
+    parser: argparse.ArgumentParser, positional: bool = False, default: str = "launch.yaml"
+) -> None:
     """The launch file and `--set`, the same for every command that joins or reads a rig.
     `positional`: the file is the first argument (`teledemo launch FILE`), else `--config`."""
     names = ["config"] if positional else ["--config"]
     extra = {"nargs": "?"} if positional else {}
     parser.add_argument(
-        *names, default="launch.yaml", help="the rig's launch file (default: %(default)s)", **extra
+        *names, default=default, help="the rig's launch file (default: %(default)s)", **extra
     )
     parser.add_argument(
         "--set",

@@ -203,20 +203,27 @@ def test_leader_get_action_follows_the_script(emulated_leader, calibration_dir):
         assert teleop.is_calibrated
         assert emulated_leader.register(1, "Torque_Enable") == 0  # a leader is moved by hand
         actions = []
+        asked = time.monotonic_ns()
         for _ in range(20):
             actions.append(teleop.get_action())
             time.sleep(0.05)
         reads = emulated_leader.position_reads[-20:]
         assert len(reads) == 20
-        for action, (stamp, answered) in zip(actions, reads, strict=True):
-            # The answer is stamped when it went out, the position sampled when the read came
-            # in: the script's value some time in the 20 ms before the stamp (a few ms on a
-            # quiet machine).
-            t = (stamp - emulated_leader.started_ns) / 1e9
-            assert any(leader_positions(t - k * 1e-4) == answered for k in range(200)), (
-                answered,
-                leader_positions(t),
-            )
+        previous_stamps = [asked] + [stamp for stamp, _ in reads[:-1]]
+        for action, previous, (stamp, answered) in zip(
+            actions, previous_stamps, reads, strict=True
+        ):
+            # The answer is stamped when it went out, the position sampled when the read came in.
+            # LeRobot sends a read only once it has the previous answer, so the sample was taken
+            # after the previous answer (or the first request) and before this one's stamp. Each
+            # joint's value must be one its script passes through in that window; a 0.1 ms grid
+            # misses none, as no joint moves a whole tick in 0.1 ms.
+            start, end = ((s - emulated_leader.started_ns) / 1e9 for s in (previous, stamp))
+            steps = int((end - start) / 1e-4) + 1
+            window = [leader_positions(max(start, end - k * 1e-4)) for k in range(steps + 1)]
+            for servo_id, ticks in answered.items():
+                passed = [positions[servo_id] for positions in window]
+                assert min(passed) <= ticks <= max(passed), (servo_id, ticks, passed[0], passed[-1])
             assert_close(action, as_lerobot(answered), 0.01)
         # The hand moves: one second of the script spans many degrees.
         pan = [a["shoulder_pan.pos"] for a in actions]

@@ -80,6 +80,35 @@ class BusLogHandler(logging.Handler):
             self._sending.active = False
 
 
+class GcPauses:
+    """Times the garbage collector's pauses (gc.callbacks), for the heartbeat: a full
+    collection stops every thread of the process, the control loop included."""
+
+    def __init__(self) -> None:
+        self._began = 0.0
+        self._count = 0
+        self._longest = 0.0
+        gc.callbacks.append(self._on_gc)
+
+    def _on_gc(self, phase: str, _info: dict) -> None:
+        now = time.perf_counter()
+        if phase == "start":
+            self._began = now
+        else:
+            self._count += 1
+            self._longest = max(self._longest, now - self._began)
+
+    def take(self) -> tuple[int, float]:
+        """Collections since the last call and the longest pause among them, in seconds."""
+        taken = self._count, self._longest
+        self._count, self._longest = 0, 0.0
+        return taken
+
+    def close(self) -> None:
+        if self._on_gc in gc.callbacks:
+            gc.callbacks.remove(self._on_gc)
+
+
 class Node:
     """A running process. `running` turns False on SIGTERM or SIGINT; loops check it."""
 
@@ -102,6 +131,7 @@ class Node:
         self._closed = False
         self._next_heartbeat = 0.0
         self._cpu_mark = (time.monotonic(), time.process_time())
+        self.gc_pauses = GcPauses()
 
     def _stop(self, signum: int, _frame: object) -> None:
         self.log.info("got %s, stopping", signal.Signals(signum).name)
@@ -119,17 +149,24 @@ class Node:
         self._cpu_mark = (now, cpu)
         with open("/proc/self/statm") as f:
             rss = int(f.read().split()[1]) * _PAGE
+        late_p50, late_p99, late_max = rk.lateness_ms() if rk else (0.0, 0.0, 0.0)
+        collections, pause_max_s = self.gc_pauses.take()
         self.pm.send(
             topics.heartbeat_topic(self.name),
             Heartbeat(
                 process=self.name,
                 pid=os.getpid(),
                 loop_hz=rk.rate_hz if rk else 0.0,
-                overruns=rk.overruns if rk else 0,
+                missed_deadlines=rk.missed_deadlines if rk else 0,
                 jitter_ms=rk.jitter_ms if rk else 0.0,
                 cpu_percent=cpu_percent,
                 rss_bytes=rss,
                 invalid_messages=invalid_messages,
+                lateness_p50_ms=late_p50,
+                lateness_p99_ms=late_p99,
+                lateness_max_ms=late_max,
+                gc_collections=collections,
+                gc_pause_max_ms=1000.0 * pause_max_s,
                 realtime=self.scheduling.realtime,
                 scheduling=self.scheduling.summary,
                 scheduling_refused=self.scheduling.refused,
@@ -147,6 +184,7 @@ class Node:
     def close(self) -> None:
         if not self._closed:
             self._closed = True
+            self.gc_pauses.close()
             logging.getLogger().removeHandler(self._log_handler)
             self._alive.undeclare()
             self.bus.close()

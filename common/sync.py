@@ -1,7 +1,8 @@
 """The sync report: how complete and how well aligned an episode's streams are.
 
-Computed from each message's capture stamp (stamp_ns) and seq only, so the logger, `teledemo
-recover` and `inspect` give the same figures for the same file.
+Computed from each message's capture stamp (stamp_ns) and seq, and the control loop's
+lateness each robot state carries, so the logger, `teledemo recover` and `inspect` give the
+same figures for the same file.
 """
 
 from __future__ import annotations
@@ -128,16 +129,36 @@ def skew_report(frame_stamps_ns: list[int], state_stamps_ns: list[int]) -> dict[
     }
 
 
+def loop_report(lateness_ms: list[float], missed_deadlines: list[int]) -> dict[str, float | int]:
+    """The control loop's timing over an episode, from what each robot state carries: how
+    late the ticks began (p50, p99, max) and how many missed their deadline. The driver's
+    missed-deadline count is cumulative; a driver that restarts counts from 0 again, so
+    only increases add up."""
+    if not lateness_ms:
+        return {}
+    late = np.asarray(lateness_ms, dtype=float)
+    steps = np.diff(np.asarray(missed_deadlines, dtype=np.int64))
+    return {
+        "lateness_p50_ms": round(float(np.percentile(late, 50)), 3),
+        "lateness_p99_ms": round(float(np.percentile(late, 99)), 3),
+        "lateness_max_ms": round(float(np.max(late)), 3),
+        "missed_deadlines": int(np.sum(steps[steps > 0])),
+    }
+
+
 def sync_report(
     streams: dict[str, tuple[list[int], list[int], list[int]]],
     cameras: list[str],
     state_topic: str,
     thresholds: SyncThresholds,
     expected_hz: dict[str, float] | None = None,
+    loop: tuple[list[float], list[int]] | None = None,
 ) -> tuple[dict[str, dict], list[str]]:
     """The per-stream report (cameras and the state stream) and the reasons to flag it.
 
-    streams maps a topic to its (stamps_ns, seqs, recv_ns)."""
+    streams maps a topic to its (stamps_ns, seqs, recv_ns); `loop`, the lateness (ms) and
+    missed-deadline count each robot state carried, adds the control loop's timing to the
+    state stream's entry."""
     expected_hz = expected_hz or {}
     report: dict[str, dict] = {}
     flags: list[str] = []
@@ -154,6 +175,8 @@ def sync_report(
         )
         if topic in cameras and state:
             entry.update(skew_report(stamps, state[0]))
+        if topic == state_topic and loop and loop[0]:
+            entry["loop"] = loop_report(*loop)
         report[topic] = entry
         flags += _judge(topic, entry, thresholds)
     return report, flags

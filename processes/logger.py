@@ -132,6 +132,8 @@ class Episode:
         self.streams: dict[str, tuple[list[int], list[int], list[int]]] = {}
         """Capture stamps, seqs and receive times of the cameras and the robot state, for
         the sync report."""
+        self.loop: tuple[list[float], list[int]] = ([], [])
+        """The control loop's lateness and missed-deadline count from each robot state."""
         self.failed: WriteError | None = None
         self.writer = Writer(self.file, chunk_size=chunk_size, compression=CompressionType.LZ4)
         self._channels: dict[str, int] = {}
@@ -213,6 +215,9 @@ class Episode:
             stamps.append(msg.stamp_ns)
             seqs.append(msg.seq)
             recvs.append(recv_ns)
+        if isinstance(msg, RobotState):
+            self.loop[0].append(msg.loop_lateness_ms)
+            self.loop[1].append(msg.loop_missed_deadlines)
 
     def flush(self) -> None:
         """Close the open chunk and put it on the disk: a crash loses nothing before this."""
@@ -226,7 +231,9 @@ class Episode:
     def metadata(self, drops: dict[str, int], thresholds: SyncThresholds, rates: dict) -> dict:
         end_ns = self.end_ns or time.time_ns()
         cameras = sorted(t for t in self.streams if t != topics.ROBOT_STATE)
-        sync, flags = sync_report(self.streams, cameras, topics.ROBOT_STATE, thresholds, rates)
+        sync, flags = sync_report(
+            self.streams, cameras, topics.ROBOT_STATE, thresholds, rates, self.loop
+        )
         return {
             **self.start_metadata(),
             "success": {True: "true", False: "false", None: "unknown"}[self.success],

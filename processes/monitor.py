@@ -167,6 +167,9 @@ class ProcessRow:
     cpu_percent: float | None = None
     rss_bytes: int | None = None
     loop_hz: float | None = None
+    lateness_ms: tuple[float, float] | None = None
+    """p99 and max of how late its loop's recent ticks began; None: no fixed-rate loop."""
+    missed_deadlines: int | None = None
     scheduling: str = ""
     """How it is scheduled: 'FIFO 55', 'nice -15', 'normal'; '... (refused)' when the OS
     refused its launch.yaml `realtime:`."""
@@ -350,6 +353,9 @@ class Watch:
                 row.hb_age_s, row.cpu_percent = age, hb.cpu_percent
                 row.rss_bytes = hb.rss_bytes
                 row.loop_hz = hb.loop_hz or None  # 0: no fixed-rate loop
+                if row.loop_hz:
+                    row.lateness_ms = (hb.lateness_p99_ms, hb.lateness_max_ms)
+                    row.missed_deadlines = hb.missed_deadlines
                 row.scheduling, row.scheduling_refused = short_scheduling(hb), hb.scheduling_refused
             rows.append(row)
         seen = {process for _machine, process in alive}
@@ -359,6 +365,11 @@ class Watch:
 
 def num_text(value: float | None, fmt: str, width: int) -> str:
     return f"{'-':>{width}}" if value is None or math.isinf(value) else f"{value:>{width}{fmt}}"
+
+
+def lateness_text(row: ProcessRow) -> str:
+    """'p99/max' lateness in ms, '-' for a process without a fixed-rate loop."""
+    return "-" if row.lateness_ms is None else "{:.1f}/{:.1f}".format(*row.lateness_ms)
 
 
 def render(snap: Snapshot) -> str:
@@ -376,14 +387,14 @@ def render(snap: Snapshot) -> str:
         )
     lines.append(
         f"{'process':<16}{'machine':<14}{'state':<9}{'hb age s':>9}{'cpu %':>7}{'rss MB':>8}{'loop Hz':>9}"
-        f"  sched"
+        f"{'late ms':>12}{'missed':>8}  sched"
     )
     for p in snap.processes:
         mem = None if p.rss_bytes is None else p.rss_bytes / 1e6
         lines.append(
             f"{p.process:<16}{p.machine:<14}{p.state:<9}{num_text(p.hb_age_s, '.1f', 9)}"
             f"{num_text(p.cpu_percent, '.0f', 7)}{num_text(mem, '.0f', 8)}{num_text(p.loop_hz, '.1f', 9)}"
-            f"  {p.scheduling or '-'}"
+            f"{lateness_text(p):>12}{num_text(p.missed_deadlines, 'd', 8)}  {p.scheduling or '-'}"
         )
     lines += [f"WARNING {w}" for w in snap.warnings]
     return "\n".join(lines)

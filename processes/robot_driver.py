@@ -244,6 +244,8 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
         if robot is not None:
             robot.rejected_commands = gate.rejected
             robot.command_input_stamp_ns, robot.command_recv_ns = gate.applied
+            robot.loop_lateness_ms = 1000.0 * rk.lateness_s
+            robot.loop_missed_deadlines = rk.missed_deadlines
             node.pm.send(topics.ROBOT_STATE, robot)
         for topic, msg in driver.extra(stamp):
             node.pm.send(topic, msg)
@@ -269,7 +271,7 @@ def run(node: Node, driver: RobotDriver, safety: LoopSafety) -> None:
                     real_time_factor=rtf,
                     loop_hz=rk.rate_hz,
                     loop_jitter_p99_ms=rk.jitter_p99_ms,
-                    loop_overruns=rk.overruns,
+                    loop_missed_deadlines=rk.missed_deadlines,
                     scene_seed=seed,
                     task_success=success,
                     objects=objects,

@@ -24,7 +24,7 @@ from teledemo.schemas.messages import (
     SimState,
 )
 
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 """The version of the whole message set, recorded in episode metadata."""
 
 __all__ = [

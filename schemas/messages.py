@@ -117,7 +117,7 @@ class RobotState(Message):
     """
 
     SCHEMA = "robot_state"
-    VERSION = 4  # 4: joint_units
+    VERSION = 5  # 4: joint_units; 5: loop_lateness_ms, loop_missed_deadlines
 
     robot_type: str
     joint_names: list[str]
@@ -144,6 +144,11 @@ class RobotState(Message):
     """input_stamp_ns of the last command applied, and when the driver received it: the
     device-event-to-robot latency can be measured from the recording itself."""
     command_recv_ns: int = 0
+    loop_lateness_ms: float = 0.0
+    """How late the driver's tick that read this state began, against its absolute
+    schedule: the control loop's jitter, recorded with every sample."""
+    loop_missed_deadlines: int = 0
+    """The driver's count of ticks begun over 10% of a period late, since it started."""
 
     def check(self) -> str | None:
         bad = _numeric_1d(joint_pos=self.joint_pos, joint_vel=self.joint_vel,
@@ -178,7 +183,7 @@ class RobotStatus(Message):
     """
 
     SCHEMA = "robot_status"
-    VERSION = 2  # 2: connected
+    VERSION = 3  # 2: connected; 3: loop_missed_deadlines
 
     robot_type: str
     estop: bool = False
@@ -190,7 +195,8 @@ class RobotStatus(Message):
     real_time_factor: float = 1.0
     loop_hz: float = 0.0
     loop_jitter_p99_ms: float = 0.0
-    loop_overruns: int = 0
+    loop_missed_deadlines: int = 0
+    """Control ticks begun over 10% of a period past their deadline, since the start."""
     scene_seed: int = -1
     task_success: bool | None = None
     objects: dict[str, list[float]] = field(default_factory=dict)
@@ -389,16 +395,25 @@ class Heartbeat(Message):
     """Once a second from every process: is it alive, and is its loop keeping time."""
 
     SCHEMA = "heartbeat"
-    VERSION = 2
+    VERSION = 3  # 3: missed_deadlines, lateness, gc
 
     process: str
     pid: int
     loop_hz: float
-    overruns: int
+    missed_deadlines: int
+    """Ticks of its fixed-rate loop begun over 10% of a period late, since it started."""
     jitter_ms: float
     cpu_percent: float
     rss_bytes: int
     invalid_messages: int = 0
+    lateness_p50_ms: float = 0.0
+    """How late its loop's recent ticks began against their absolute deadlines: p50, p99
+    and max over the last few hundred ticks (0 for a process without a fixed-rate loop)."""
+    lateness_p99_ms: float = 0.0
+    lateness_max_ms: float = 0.0
+    gc_collections: int = 0
+    """Garbage collections in the last heartbeat interval, and the longest one's pause."""
+    gc_pause_max_ms: float = 0.0
     realtime: bool = False
     """SCHED_FIFO is in force (launch.yaml's `realtime.priority`)."""
     scheduling: str = ""

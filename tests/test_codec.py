@@ -73,7 +73,13 @@ SAMPLES = [
     ),  # fmt: skip
     EpisodeStatus(state="saved", episode_index=3, path="/x.mcap", finalize_ms=2.5),
     Heartbeat(
-        process="p", pid=1, loop_hz=30.0, overruns=0, jitter_ms=0.1, cpu_percent=1.0, rss_bytes=9
+        process="p",
+        pid=1,
+        loop_hz=30.0,
+        missed_deadlines=0,
+        jitter_ms=0.1,
+        cpu_percent=1.0,
+        rss_bytes=9,
     ),
     MapperParams(pos_scale=0.1, rot_scale=None),
     RobotStatus(

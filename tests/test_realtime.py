@@ -2,18 +2,22 @@
 
 from __future__ import annotations
 
+import json
 import os
+import signal
 import subprocess
 import time
 from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
 
 from teledemo.common.bus import Bus, SubMaster
 from teledemo.common.config import ConfigError, load_launch
-from teledemo.schemas import Heartbeat, topics
+from teledemo.schemas import Heartbeat, RobotState, topics
 
 from .conftest import process_cmd, zenoh_override
+from .test_logger import ask, start_logger, stop_logger, wait_status
 
 ROOT = os.geteuid() == 0
 
@@ -96,3 +100,61 @@ def test_a_bad_realtime_section_names_the_key(tmp_path, value, message):
     with pytest.raises(ConfigError) as err:
         load_launch(rig, [])
     assert message in str(err.value) and str(rig) in str(err.value)
+
+
+def wait_for(sm: SubMaster, topic: str, what: str, ok, timeout: float = 30.0):
+    """The first message on `topic` (from now) for which ok(msg) holds."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        sm.update(timeout=0.05)
+        for got, _recv, msg in sm.drain():
+            if got == topic and ok(msg):
+                return msg
+    raise AssertionError(f"no {what} on {topic} within {timeout} s")
+
+
+def test_missed_deadlines_reach_the_heartbeat_and_the_sync_report(tmp_path, zenoh_loopback, prefix):
+    """The sim driver is stopped (SIGSTOP) for 0.4 s mid-episode: the ticks after it begin
+    late. Its heartbeat counts the missed deadlines, each robot state carries its tick's
+    lateness, and the episode's sync report gives the control loop's lateness and misses."""
+    logger, bus, pm, status = start_logger(tmp_path, zenoh_loopback, prefix)
+    args = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
+    robot = subprocess.Popen(process_cmd("sim_robot", *args), stderr=subprocess.DEVNULL)
+    beat, state = topics.heartbeat_topic("sim_robot"), topics.ROBOT_STATE
+    sm = SubMaster(bus, [beat, state], queued=[beat, state])
+    try:
+        wait_for(sm, state, "robot state", lambda m: isinstance(m, RobotState), timeout=60)
+        started = time.time_ns()
+        assert ask(pm, "start", task="stall").result == "ok"
+        wait_status(status, "recording")
+        wait_for(sm, state, "a recorded state", lambda m: m.stamp_ns > started + 3e8)
+        before = wait_for(sm, beat, "a heartbeat", lambda m: isinstance(m, Heartbeat))
+        robot.send_signal(signal.SIGSTOP)
+        time.sleep(0.4)  # the stall itself
+        robot.send_signal(signal.SIGCONT)
+        late = wait_for(sm, state, "a late tick", lambda m: m.loop_lateness_ms >= 300)
+        assert late.loop_missed_deadlines > 0
+        after = wait_for(sm, beat, "a heartbeat with the misses",
+                         lambda m: m.missed_deadlines > before.missed_deadlines)  # fmt: skip
+        assert after.lateness_max_ms >= 300
+        wait_for(sm, state, "states after the stall", lambda m: m.stamp_ns > late.stamp_ns + 3e8)
+        assert ask(pm, "stop").result == "ok"
+        wait_status(status, "idle", timeout=30)
+    finally:
+        robot.terminate()
+        robot.wait(timeout=30)
+        stop_logger(logger, bus, tmp_path)
+    [episode] = sorted(tmp_path.glob("episode_*.mcap"))
+    with open(episode, "rb") as f:
+        reader = make_reader(f)
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}["episode"]
+        states = [json.loads(m.data) for _s, _c, m in reader.iter_messages(topics=["/robot/state"])]
+    loop = json.loads(meta["sync"])["robot/state"]["loop"]
+    assert loop["lateness_max_ms"] == pytest.approx(max(s["loop_lateness_ms"] for s in states))
+    assert loop["lateness_max_ms"] >= 300
+    assert loop["missed_deadlines"] >= 1
+    assert (
+        loop["missed_deadlines"]
+        == states[-1]["loop_missed_deadlines"] - states[0]["loop_missed_deadlines"]
+    )
+    assert loop["lateness_p50_ms"] < 0.5 * 1000 / 30  # the other ticks were on time

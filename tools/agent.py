@@ -269,7 +269,7 @@ class Agent:
             except psutil.Error:
                 continue  # it just ended: the next step drops its token
             beat = Heartbeat(
-                process=name, pid=proc.pid, loop_hz=0.0, overruns=0, jitter_ms=0.0,
+                process=name, pid=proc.pid, loop_hz=0.0, missed_deadlines=0, jitter_ms=0.0,
                 cpu_percent=cpu, rss_bytes=rss,
             )  # fmt: skip
             with self._pub_lock:

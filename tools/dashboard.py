@@ -55,6 +55,7 @@ from teledemo.processes.monitor import (
     Snapshot,
     disk_line,
     disk_problem,
+    lateness_text,
     num_text,
     recording_line,
 )
@@ -304,6 +305,7 @@ class Dashboard:
         for name, justify in (("process", "left"), ("machine", "left"), ("state", "left"),
                               ("heartbeat s", "right"), ("cpu %", "right"),
                               ("memory MB", "right"), ("loop Hz", "right"),
+                              ("late p99/max ms", "right"), ("missed", "right"),
                               ("scheduling", "left")):  # fmt: skip
             procs.add_column(name, justify=justify)
         for p in snap.processes:
@@ -314,7 +316,7 @@ class Dashboard:
             procs.add_row(
                 p.process, p.machine, p.state, num_text(p.hb_age_s, ".1f", 0),
                 num_text(p.cpu_percent, ".0f", 0), num_text(mem, ".0f", 0), num_text(p.loop_hz, ".1f", 0),
-                p.scheduling or "-", style=style,
+                lateness_text(p), num_text(p.missed_deadlines, "d", 0), p.scheduling or "-", style=style,
             )  # fmt: skip
         parts: list[Any] = [header, recording, table, procs]
         if snap.warnings:

@@ -91,6 +91,12 @@ def sync_lines(sync: dict) -> list[str]:
                 f"      {'':<20}latency p50/p99/max {r['latency_p50_ms']:.1f} / "
                 f"{r['latency_p99_ms']:.1f} / {r['latency_max_ms']:.1f} ms"
             )
+        if loop := r.get("loop"):
+            lines.append(
+                f"      {'':<20}control loop lateness p50/p99/max {loop['lateness_p50_ms']:.2f} / "
+                f"{loop['lateness_p99_ms']:.2f} / {loop['lateness_max_ms']:.2f} ms, "
+                f"{loop['missed_deadlines']} missed deadlines"
+            )
         for kind, spans in (("gap", r.get("gaps", [])), ("stall", r.get("stalls", []))):
             for start, length in spans:
                 lines.append(f"      {'':<20}{kind} of {length:.2f} s at {start:.2f} s")

@@ -72,6 +72,7 @@ def recover(part: Path, thresholds: SyncThresholds | None = None) -> dict:
     tmp = part.with_name(final.name + ".recovering")
     counts: dict[str, int] = {}
     streams: dict[str, tuple[list[int], list[int], list[int]]] = {}
+    loop: tuple[list[float], list[int]] = ([], [])
     image_topics = recorded.camera_topics(schemas, channels)
     state_mcap = recorded.mcap_topic(topics.ROBOT_STATE)
     with open(tmp, "wb") as out:
@@ -105,9 +106,17 @@ def recover(part: Path, thresholds: SyncThresholds | None = None) -> dict:
                 stamps.append(m.publish_time)
                 seqs.append(m.sequence)
                 recvs.append(m.log_time)
+            if topic == state_mcap:
+                try:
+                    state = json.loads(m.data)
+                except ValueError:
+                    continue  # copied as it is; only its loop timing is left out
+                if "loop_lateness_ms" in state:  # older files do not carry it
+                    loop[0].append(state["loop_lateness_ms"])
+                    loop[1].append(state["loop_missed_deadlines"])
         cameras = sorted(t.lstrip("/") for t in image_topics)
         sync, flags = sync_report(
-            streams, cameras, topics.ROBOT_STATE, thresholds or SyncThresholds()
+            streams, cameras, topics.ROBOT_STATE, thresholds or SyncThresholds(), loop=loop
         )
         first = min(m.log_time for m in messages)
         last = max(m.log_time for m in messages)

@@ -7,6 +7,8 @@
     teledemo bench export          export time per codec; LeRobot's recorder baseline
     teledemo bench distributed     latencies across two network namespaces vs one host
     teledemo bench leader-follower emulated SO-101 leader read to follower goal write, rate
+    teledemo bench realtime        the control path under two CPU hogs, real time off vs on
+    teledemo bench priorities      commands behind frame bursts on one link: Zenoh priorities
 
 Each bench prints a report on stdout and its progress on stderr. With --json it prints
 on stdout one JSON object and nothing else: the bench, date, machine (CPU model, cores),
@@ -59,6 +61,15 @@ BENCHES = {
         "teledemo.bench.leader_follower",
         "emulated SO-101 arms: leader read to follower goal write p50/p99, control rate; "
         "LeRobot's own loop as baseline",
+    ),
+    "realtime": Command(
+        "teledemo.bench.realtime",
+        "gamepad event to command and to the robot, robot loop lateness, camera frames, "
+        "with two CPU hogs: real-time scheduling off vs on, at 30 and 200 Hz",
+    ),
+    "priorities": Command(
+        "teledemo.bench.priorities",
+        "command latency behind camera frame bursts on one Zenoh link: same priority vs REAL_TIME",
     ),
     "distributed": Command(
         "teledemo.bench.distributed",

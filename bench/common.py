@@ -8,8 +8,10 @@ import datetime
 import importlib.metadata
 import os
 import platform
+import struct
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -131,6 +133,24 @@ def percentiles(values_ns: list[int]) -> dict[str, float]:
     }
 
 
+def input_latencies(messages, writes: dict[float, int]) -> tuple[dict[int, int], list[int]]:
+    """Match input states to the gamepad reports that made them, by their `lx` axis
+    (writes: each report's lx value -> when it was written): each state's stamp_ns -> its
+    write time, and the nanoseconds from write to state. messages: (topic, recv_ns, msg)."""
+    from teledemo.schemas import InputState
+
+    write_of_input: dict[int, int] = {}
+    to_input = []
+    seen: set[float] = set()
+    for _topic, _recv_ns, msg in messages:
+        lx = msg.axes.get("lx") if isinstance(msg, InputState) else None
+        if lx in writes and lx not in seen:  # keepalives repeat a state: skip them
+            seen.add(lx)
+            write_of_input[msg.stamp_ns] = writes[lx]
+            to_input.append(msg.stamp_ns - writes[lx])
+    return write_of_input, to_input
+
+
 def command_latencies(messages, origin: dict[int, int]) -> tuple[list[int], list[int], list[int]]:
     """Nanoseconds from the origin of each input state (origin: its stamp_ns -> t0) to the
     first RobotCommand made from it: (the command's stamp, its receive time in
@@ -154,3 +174,33 @@ def command_latencies(messages, origin: dict[int, int]) -> tuple[list[int], list
                 seen_robot.add(msg.command_input_stamp_ns)
                 to_robot.append(msg.command_recv_ns - origin[msg.command_input_stamp_ns])
     return to_command, to_receiver, to_robot
+
+
+class GamepadFifo:
+    """A gamepad on a FIFO, as the input process reads one: the bench writes real
+    `struct input_event` reports into it and notes when each was written."""
+
+    def __init__(self, path: Path, procs: list[subprocess.Popen], timeout_s: float = 60.0):
+        """Wait for the input process to open `path` (made here); `procs` must not die."""
+        os.mkfifo(path)
+        deadline = time.monotonic() + timeout_s
+        self.fd = None
+        while self.fd is None:
+            try:
+                self.fd = os.open(path, os.O_WRONLY | os.O_NONBLOCK)
+            except OSError:
+                if time.monotonic() > deadline or any(p.poll() is not None for p in procs):
+                    raise BenchError("the input process did not open the gamepad", code=1) from None
+                time.sleep(0.05)
+        os.set_blocking(self.fd, True)
+
+    def report(self, *events: tuple[int, int, int]) -> int:
+        """Write (type, code, value) events and a SYN_REPORT; time.time_ns() of the write."""
+        now = time.time_ns()
+        sec, usec = divmod(now // 1000, 1_000_000)
+        data = b"".join(struct.pack("llHHi", sec, usec, t, c, v) for t, c, v in events)
+        os.write(self.fd, data + struct.pack("llHHi", sec, usec, 0, 0, 0))
+        return now
+
+    def close(self) -> None:
+        os.close(self.fd)

@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import struct
 import subprocess
 import sys
 import tempfile
@@ -40,7 +39,15 @@ import cv2
 import numpy as np
 
 from teledemo.bench import logger as bench_logger
-from teledemo.bench.common import MOTION_S, BenchError, Progress, command_latencies, percentiles
+from teledemo.bench.common import (
+    MOTION_S,
+    BenchError,
+    GamepadFifo,
+    Progress,
+    command_latencies,
+    input_latencies,
+    percentiles,
+)
 from teledemo.common.bus import SubMaster
 from teledemo.common.config import LaunchConfig, load_launch
 from teledemo.common.episode_file import EpisodeFile
@@ -276,14 +283,12 @@ def run_input_latency(args: argparse.Namespace) -> tuple[int, dict]:
     bus; the bench writes evdev reports and times them through to the robot."""
     from teledemo.common.rate import Ratekeeper
     from teledemo.processes.input_devices.gamepad import LAYOUTS, apply_deadzone, normalize
-    from teledemo.schemas import InputState
 
     if not 0 < args.events <= 20000:
         raise BenchError("--events: 1 to 20000 (each report has a stick value of its own)")
     launch = load_launch(args.config, args.set)
     work = Path(tempfile.mkdtemp(prefix="teledemo-latency-"))
     fifo = work / "event0"
-    os.mkfifo(fifo)
     sets = [a for s in args.set for a in ("--set", s)]
     common = [sys.executable, "-m"]
     tail = ["--config", args.config, *sets]
@@ -301,24 +306,8 @@ def run_input_latency(args: argparse.Namespace) -> tuple[int, dict]:
     deadzone = float(launch.section("input").get("gamepad", {}).get("deadzone", 0.1))
     _code, lo, hi, flip = LAYOUTS["xbox"]["lx"]
     try:
-        fd = None
-        deadline = time.monotonic() + 60
-        while fd is None:
-            try:
-                fd = os.open(fifo, os.O_WRONLY | os.O_NONBLOCK)
-            except OSError:
-                if time.monotonic() > deadline or any(p.poll() is not None for p in procs):
-                    raise BenchError("the input process did not open the gamepad", code=1) from None
-                time.sleep(0.05)
-        os.set_blocking(fd, True)
-
-        def report(*events: tuple[int, int, int]) -> int:
-            now = time.time_ns()
-            sec, usec = divmod(now // 1000, 1_000_000)
-            data = b"".join(struct.pack("llHHi", sec, usec, t, c, v) for t, c, v in events)
-            os.write(fd, data + struct.pack("llHHi", sec, usec, 0, 0, 0))
-            return now
-
+        gamepad = GamepadFifo(fifo, procs)
+        report = gamepad.report
         report((1, 0x136, 1))  # hold LB, the dead-man button
         time.sleep(2.0)  # everyone subscribed, the sim running
         sm.update()
@@ -345,15 +334,7 @@ def run_input_latency(args: argparse.Namespace) -> tuple[int, dict]:
             p.wait(timeout=20)
         sm.close()
         bus.close()
-    write_of_input: dict[int, int] = {}
-    to_input = []
-    first_state: set[float] = set()
-    for _topic, _recv_ns, msg in messages:
-        lx = msg.axes.get("lx") if isinstance(msg, InputState) else None
-        if lx in writes and lx not in first_state:  # keepalives repeat a state: skip them
-            first_state.add(lx)
-            write_of_input[msg.stamp_ns] = writes[lx]
-            to_input.append(msg.stamp_ns - writes[lx])
+    write_of_input, to_input = input_latencies(messages, writes)
     to_command, to_bystander, to_robot = command_latencies(messages, write_of_input)
     result = {
         "events": args.events,

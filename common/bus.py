@@ -23,8 +23,10 @@ import zenoh
 
 from teledemo.common.codec import CodecError, Message, decode, encode
 from teledemo.common.network import meeting_candidates
+from teledemo.schemas.topics import is_control
 
 MSGPACK = zenoh.Encoding("application/msgpack")
+PRIORITY_OF_CONTROL = zenoh.Priority.REAL_TIME
 TX_QUEUE_DEFAULTS = {
     "transport/link/tx/queue/size/data": 16,  # Zenoh allows at most 16
     "transport/link/tx/queue/congestion_control/drop/wait_before_drop": 10_000,  # µs
@@ -125,13 +127,16 @@ class PubMaster:
 
         Small real-time messages go express (sent at once, each in a batch of its own);
         bulk streams (camera frames) are batched, so a burst of them fits the transmit
-        queue instead of being dropped."""
+        queue instead of being dropped. The control path's topics (topics.is_control) go at
+        Zenoh's REAL_TIME priority, everything else at DATA: Zenoh keeps a transmit queue
+        per priority on each link and empties the higher one first."""
         pub = self._pubs.get(topic)
         if pub is None:
             pub = self.bus.session.declare_publisher(
                 self.bus.key(topic),
                 encoding=MSGPACK,
                 congestion_control=zenoh.CongestionControl.DROP,
+                priority=PRIORITY_OF_CONTROL if is_control(topic) else zenoh.Priority.DATA,
                 express=not bulk,
             )
             self._pubs[topic] = pub

@@ -13,8 +13,16 @@ EPISODE_REPLY = "episode/reply"
 ROBOT_RESET = "robot/reset"
 """The robot driver's queryable: new scene, answered with an EpisodeReply and its seed."""
 EPISODE_STATUS = "episode/status"
+CONTROL_TOPICS = (ROBOT_COMMAND, ROBOT_ESTOP, ROBOT_STATE, "input/")
+"""The control path's topics (a trailing slash: every topic under it). The bus sends them
+at a higher Zenoh priority than everything else, so no burst of camera frames on a shared
+link (a router's, a bridge's) queues ahead of a command."""
 MAPPER_PARAMS = "mapper/params"
 MAPPER_ACTIVE_PARAMS = "mapper/active_params"
+
+
+def is_control(topic: str) -> bool:
+    return any(topic.startswith(t) if t.endswith("/") else topic == t for t in CONTROL_TOPICS)
 
 
 def input_topic(device: str) -> str:

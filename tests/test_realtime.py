@@ -9,12 +9,23 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+import zenoh
 from mcap.reader import make_reader
 
-from teledemo.common.bus import Bus, SubMaster
+from teledemo.common.bus import Bus, PubMaster, SubMaster
 from teledemo.common.config import ConfigError, load_launch
-from teledemo.schemas import Heartbeat, RobotState, topics
+from teledemo.schemas import (
+    CameraFrame,
+    EStop,
+    Heartbeat,
+    InputState,
+    RobotCommand,
+    RobotState,
+    RobotStatus,
+    topics,
+)
 
 from .conftest import process_cmd, zenoh_override
 from .test_logger import ask, start_logger, stop_logger, wait_status
@@ -158,3 +169,41 @@ def test_missed_deadlines_reach_the_heartbeat_and_the_sync_report(tmp_path, zeno
         == states[-1]["loop_missed_deadlines"] - states[0]["loop_missed_deadlines"]
     )
     assert loop["lateness_p50_ms"] < 0.5 * 1000 / 30  # the other ticks were on time
+
+
+def test_the_control_path_goes_at_real_time_priority_and_frames_at_data(zenoh_loopback, prefix):
+    """What another session receives: commands, the e-stop, robot state and input at
+    Zenoh's REAL_TIME priority; camera frames and everything else at DATA."""
+    sender, receiver = (
+        Bus("sender", prefix, zenoh_loopback),
+        Bus("receiver", prefix, zenoh_loopback),
+    )
+    got: dict[str, zenoh.Priority] = {}
+    sub = receiver.session.declare_subscriber(
+        receiver.key("**"), lambda s: got.setdefault(receiver.topic(str(s.key_expr)), s.priority)
+    )
+    try:
+        pm = PubMaster(sender)
+        pm.declare(topics.camera_topic("front"), bulk=True)
+        sent = {
+            topics.ROBOT_COMMAND: RobotCommand(mode="ee_velocity"),
+            topics.ROBOT_ESTOP: EStop(engaged=True),
+            topics.input_topic("gamepad"): InputState(device="gamepad"),
+            topics.camera_topic("front"): CameraFrame(camera="front", width=1, height=1,
+                                                      jpeg=b"x", intrinsics=np.ones(4)),
+            topics.ROBOT_STATUS: RobotStatus(robot_type="arm"),
+        }  # fmt: skip
+        deadline = time.monotonic() + 20
+        while set(got) != set(sent):
+            assert time.monotonic() < deadline, f"received only {sorted(got)}"
+            for topic, msg in sent.items():
+                pm.send(topic, msg)
+            time.sleep(0.05)
+    finally:
+        sub.undeclare()
+        sender.close()
+        receiver.close()
+    real_time = {topics.ROBOT_COMMAND, topics.ROBOT_ESTOP, topics.input_topic("gamepad")}
+    for topic, priority in got.items():
+        want = zenoh.Priority.REAL_TIME if topic in real_time else zenoh.Priority.DATA
+        assert priority == want, (topic, priority)

@@ -6,10 +6,12 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
 import zenoh
 from mcap.reader import make_reader
@@ -207,3 +209,58 @@ def test_the_control_path_goes_at_real_time_priority_and_frames_at_data(zenoh_lo
     for topic, priority in got.items():
         want = zenoh.Priority.REAL_TIME if topic in real_time else zenoh.Priority.DATA
         assert priority == want, (topic, priority)
+
+
+SPINNER = """
+from teledemo.common.realtime import RealtimeConfig, apply
+assert apply(RealtimeConfig(priority=70, cpus=[0])).realtime
+print("spinning", flush=True)
+while True:
+    pass
+"""
+
+
+@pytest.mark.skipif(not ROOT, reason="SCHED_FIFO needs root or CAP_SYS_NICE here")
+def test_a_spinning_realtime_process_does_not_stop_the_logger(tmp_path, zenoh_loopback, prefix):
+    """A process stuck in a loop at SCHED_FIFO 70 on CPU 0, above the whole rig: the
+    kernel's RT throttling leaves 5% of that CPU to normal tasks, the sim driver (SCHED_FIFO
+    60) and the logger move to the other, and a whole episode is recorded and saved while
+    it spins, with no gap in the robot state."""
+    logger, bus, pm, status = start_logger(tmp_path, zenoh_loopback, prefix)
+    args = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
+    robot = subprocess.Popen(process_cmd("sim_robot", *args), stderr=subprocess.DEVNULL)
+    sm = SubMaster(bus, [topics.ROBOT_STATE], queued=[topics.ROBOT_STATE])
+    spinner = None
+    try:
+        wait_for(sm, topics.ROBOT_STATE, "robot state", lambda m: True, timeout=60)
+        spinner = subprocess.Popen(
+            [sys.executable, "-c", SPINNER], stdout=subprocess.PIPE, text=True
+        )
+        assert spinner.stdout.readline().strip() == "spinning"
+        assert os.sched_getscheduler(spinner.pid) == os.SCHED_FIFO
+        started = time.time_ns()
+        assert ask(pm, "start", task="spin").result == "ok"
+        wait_status(status, "recording")
+        wait_for(sm, topics.ROBOT_STATE, "2 s of states", lambda m: m.stamp_ns > started + 2e9)
+        assert ask(pm, "stop").result == "ok"
+        wait_status(status, "saved", timeout=30)
+        assert spinner.poll() is None  # it spun all through the episode
+        spin = psutil.Process(spinner.pid)
+        before, t0 = spin.cpu_times(), time.monotonic()
+        time.sleep(2.0)  # what it takes of its CPU, throttled, over two RT periods
+        after, t1 = spin.cpu_times(), time.monotonic()
+    finally:
+        if spinner is not None:
+            spinner.kill()
+            spinner.wait()
+        robot.terminate()
+        robot.wait(timeout=30)
+        stop_logger(logger, bus, tmp_path)
+    share = (after.user + after.system - before.user - before.system) / (t1 - t0)
+    assert 0.5 < share < 0.97, share  # it took its CPU, less the throttle's 5%
+    [episode] = sorted(tmp_path.glob("episode_*.mcap"))
+    with open(episode, "rb") as f:
+        meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}["episode"]
+    state = json.loads(meta["sync"])["robot/state"]
+    assert state["frames"] >= 50  # 30 Hz for about 2 s
+    assert state["max_interval_s"] < 0.25, state

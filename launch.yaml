@@ -35,21 +35,25 @@ processes:
     restart: on-failure
   - name: bridge                # Foxglove live view: ws://127.0.0.1:8765 (bridge.port)
     restart: on-failure
+  # realtime: the control path (sim_robot, mapper, input) preempts cameras, logger and the
+  # rest; with 3 or more CPUs it has the last one to itself (cpus: control / others).
   - name: sim_robot
     restart: on-failure
-    realtime: {priority: 60}  # real-time: the control path preempts cameras, logger and the rest
+    realtime: {priority: 60, cpus: control}
   - name: camera_front          # one process per camera: each renders on its own core
     module: cameras
     restart: on-failure
+    realtime: {cpus: others}
   - name: camera_wrist
     module: cameras
     restart: on-failure
+    realtime: {cpus: others}
   - name: mapper
     restart: on-failure
-    realtime: {priority: 55}
+    realtime: {priority: 55, cpus: control}
   - name: input
     restart: on-failure
-    realtime: {priority: 50}
+    realtime: {priority: 50, cpus: control}
     shutdown_on_exit: true      # Esc on the keyboard ends the session
 
 logger:

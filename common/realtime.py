@@ -16,6 +16,7 @@ import os
 import resource
 import sys
 from pathlib import Path
+from typing import Literal
 
 RT_RUNTIME = Path("/proc/sys/kernel/sched_rt_runtime_us")
 HOW_TO_ALLOW = (
@@ -31,8 +32,11 @@ class RealtimeConfig:
 
     priority: int = 0
     """SCHED_FIFO priority, 1 (lowest) to 99; 0 runs the process with normal scheduling."""
-    cpus: list[int] = dataclasses.field(default_factory=list)
-    """CPUs the process may run on (its threads too); empty: any."""
+    cpus: list[int] | Literal["control", "others"] = dataclasses.field(default_factory=list)
+    """CPUs the process may run on (its threads too); empty: any. `control`: the last CPU
+    the process may use, on a machine with three or more, so the control path has a core
+    the renderers leave alone; `others`: all but that one. With two CPUs or fewer, where
+    a core of its own would starve the cameras, both mean any."""
     nice: int = 0
     """Nice value for a process with normal scheduling, -20 to 19: lower takes more of
     the CPU (below 0 needs the same rights as a priority). For a process whose libraries
@@ -46,7 +50,7 @@ class RealtimeConfig:
             raise ValueError(f"nice must be -20 to 19, not {self.nice}")
         if self.priority and self.nice:
             raise ValueError("nice applies to normal scheduling only: set priority 0 or nice 0")
-        if any(c < 0 for c in self.cpus):
+        if isinstance(self.cpus, list) and any(c < 0 for c in self.cpus):
             raise ValueError(f"cpus must be CPU numbers, not {self.cpus}")
 
     def describe(self) -> str:
@@ -56,6 +60,15 @@ class RealtimeConfig:
         if self.cpus:
             what += f", CPUs {self.cpus}"
         return what
+
+
+def resolve_cpus(cpus: list[int] | str, allowed: list[int]) -> list[int]:
+    """The CPU numbers a `cpus:` value means, given the CPUs the process may use now."""
+    if isinstance(cpus, list):
+        return cpus
+    if len(allowed) < 3:
+        return []
+    return [allowed[-1]] if cpus == "control" else allowed[:-1]
 
 
 @dataclasses.dataclass
@@ -82,12 +95,13 @@ def apply(cfg: RealtimeConfig) -> Applied:
     now on (a thread inherits its creator's)."""
     refused = []
     tids = threads()
-    if cfg.cpus:
+    cpus = resolve_cpus(cfg.cpus, sorted(os.sched_getaffinity(0)))
+    if cpus:
         try:
             for tid in tids:
-                os.sched_setaffinity(tid, cfg.cpus)
+                os.sched_setaffinity(tid, cpus)
         except OSError as exc:
-            refused.append(f"CPUs {cfg.cpus} refused ({exc.strerror})")
+            refused.append(f"CPUs {cpus} refused ({exc.strerror})")
     if cfg.nice:
         try:
             for tid in tids:

@@ -16,6 +16,7 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
+from teledemo.common import realtime
 from teledemo.common.bus import Bus, PubMaster, SubMaster
 from teledemo.common.config import ConfigError, load_launch
 from teledemo.schemas import (
@@ -264,3 +265,18 @@ def test_a_spinning_realtime_process_does_not_stop_the_logger(tmp_path, zenoh_lo
     state = json.loads(meta["sync"])["robot/state"]
     assert state["frames"] >= 50  # 30 Hz for about 2 s
     assert state["max_interval_s"] < 0.25, state
+
+
+@pytest.mark.parametrize(
+    ("cpus", "allowed", "want"),
+    [
+        ("control", [0, 1, 2, 3], [3]),
+        ("others", [0, 1, 2, 3], [0, 1, 2]),
+        ("control", [2, 5, 7], [7]),  # what the process may use (taskset), not 0..n-1
+        ("control", [0, 1], []),  # two CPUs: a core of its own would starve the cameras
+        ("others", [0, 1], []),
+        ([1], [0, 1], [1]),
+    ],
+)
+def test_the_control_core_is_the_last_one_with_three_cpus_or_more(cpus, allowed, want):
+    assert realtime.resolve_cpus(cpus, allowed) == want

@@ -10,7 +10,9 @@ gamepad reports at a fixed rate through one recorded episode and measures:
   that reports it, stamped at the tick that applied it);
 - the robot loop's lateness (each tick against its absolute deadline) and its missed
   deadlines, from the episode's own sync report;
-- each camera's recorded frame rate, frames recorded and frames lost (seq gaps).
+- each camera's recorded frame rate, frames recorded and frames lost (seq gaps);
+- the garbage collector in the control processes: collections and the longest pause,
+  from their heartbeats.
 
 It runs each robot rate twice, with launch.yaml's `realtime:` sections off (every process
 normal) and on (as the file says), and reports the off/on ratio of every figure. The bench
@@ -45,12 +47,13 @@ from teledemo.common.episode_file import EpisodeFile
 from teledemo.common.node import open_bus
 from teledemo.common.rate import Ratekeeper
 from teledemo.common.subcommands import add_rig_arguments
-from teledemo.schemas import EpisodeStatus, RobotState, topics
+from teledemo.schemas import EpisodeStatus, Heartbeat, RobotState, topics
 
 WRITER_PRIORITY = 70
 """The bench's report writer: above every process of the rig, as hardware would be."""
 LB = (1, 0x136, 1)  # EV_KEY BTN_TL down: the mapper's dead-man button on an xbox layout
 
+CONTROL_PROCESSES = ("input", "mapper", "sim_robot")
 GOALS = {
     "event_to_mapper_command_p99_ms": 1.0,
     "robot_loop_lateness_p99_ms": 0.5,
@@ -132,7 +135,8 @@ def run_phase(args, launch: LaunchConfig, rate_hz: float, realtime: bool, data: 
     log = open(log_path, "w")  # noqa: SIM115 (the rig's, until it ends)
     rig = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     bus = open_bus("bench", launch)
-    queued = ["input/gamepad", topics.ROBOT_COMMAND, topics.ROBOT_STATE, topics.EPISODE_STATUS]
+    queued = ["input/gamepad", topics.ROBOT_COMMAND, topics.ROBOT_STATE, topics.EPISODE_STATUS,
+              "heartbeat/*"]  # fmt: skip
     sm = SubMaster(bus, [], queued=queued, queue_size=1 << 17)
     messages: list = []
     deadzone = float(launch.section("input").get("gamepad", {}).get("deadzone", 0.1))
@@ -208,6 +212,12 @@ def phase_figures(messages: list, writes: dict, data: Path, events: int, writer_
             if msg.command_input_stamp_ns not in seen:
                 seen.add(msg.command_input_stamp_ns)
                 applied.append(msg.stamp_ns - write_of_input[msg.command_input_stamp_ns])
+    gc: dict[str, dict] = {}
+    for _topic, _recv, msg in messages:
+        if isinstance(msg, Heartbeat) and msg.process in CONTROL_PROCESSES:
+            entry = gc.setdefault(msg.process, {"collections": 0, "pause_max_ms": 0.0})
+            entry["collections"] += msg.gc_collections
+            entry["pause_max_ms"] = max(entry["pause_max_ms"], msg.gc_pause_max_ms)
     [episode] = sorted(data.glob("episode_*.mcap"))
     with EpisodeFile(episode) as ep:
         meta = ep.require_episode()
@@ -235,6 +245,7 @@ def phase_figures(messages: list, writes: dict, data: Path, events: int, writer_
         "robot_loop": loop,
         "cameras": cameras,
         "frames_lost": sum(c["lost"] for c in cameras.values()),
+        "gc_in_control_processes": gc,
     }
 
 
@@ -307,6 +318,11 @@ def run(args: argparse.Namespace) -> tuple[int, dict]:
             print(f"  {key:<46}{fmt(row['off']):>10}{fmt(row['on']):>10}{fmt(row['off_on']):>8}")
         print("  goals (real time on): " + ", ".join(
             f"{k} {'met' if v else 'NOT met'}" for k, v in met.items()))  # fmt: skip
+        for name, phase in phases.items():
+            gc = phase["gc_in_control_processes"]
+            print(f"  garbage collector, real time {name}: " + ", ".join(
+                f"{p} {g['collections']} collections, longest {g['pause_max_ms']:.2f} ms"
+                for p, g in sorted(gc.items())))  # fmt: skip
         if not phases["on"]["event_to_mapper_command"].get("n"):
             code = 1
     return code, result

@@ -167,6 +167,14 @@ def test_dashboard_shows_rates_processes_and_recording(rig_factory):
     assert re.search(r"^\s*robot/state\s+[\d.]+\s+30\s", text, re.MULTILINE), text
     assert re.search(r"disk: [\d.]+ [KMGT]iB free of [\d.]+ [KMGT]iB", text), text
     assert "[s] start" in text and "[q] quit" in text
+    # The robot loop's rate, lateness p99/max, missed deadlines and its scheduling.
+    rig.wait_screen(
+        "sim_robot's loop timing",
+        lambda t: re.search(
+            r"^\s*sim_robot\s.*\s[23]\d\.\d\s+[\d.]+/[\d.]+\s+\d+\s+FIFO 60", t, re.M
+        ),
+        30,
+    )
 
 
 def test_dashboard_keys_start_label_stop_and_discard(rig_factory, zenoh_loopback, prefix):

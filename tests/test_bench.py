@@ -180,3 +180,46 @@ def test_leader_follower_bench_measures_the_rig_and_lerobots_loop(tmp_path):
     assert result["figures"]["teledemo"]["episodes_recorded"] == 1
     assert result["figures"]["teledemo"]["cameras"] == 2
     assert "teledemo rig (2 cameras recording): leader read -> follower goal write" in run.stderr
+
+
+def test_realtime_bench_runs_the_rig_with_real_time_off_then_on(tmp_path, zenoh_loopback, prefix):
+    """Shortened: each phase records an episode with both cameras while the gamepad
+    reports go through to the robot; the report compares the two phases."""
+    run = subprocess.run(
+        [sys.executable, "-m", "teledemo.tools.cli", "bench", "realtime", str(LAUNCH), "--json",
+         "--rates", "30", "--seconds", "3", "--hogs", "1", "--data", str(tmp_path),
+         "--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    figures = json.loads(run.stdout)["figures"]["rates"]["30"]
+    for phase in ("off", "on"):
+        got = figures[phase]
+        assert got["reports_written"] == 300
+        assert 200 < got["event_to_mapper_command"]["n"] <= 300, phase
+        assert got["event_to_command_applied"]["n"] > 10, phase
+        assert set(got["cameras"]) == {"camera/front", "camera/wrist"}, phase
+        assert all(c["frames"] > 30 for c in got["cameras"].values()), phase
+        assert got["robot_loop"]["lateness_max_ms"] >= got["robot_loop"]["lateness_p50_ms"] >= 0
+        assert set(got["gc_in_control_processes"]) == {"input", "mapper", "sim_robot"}, phase
+    row = figures["compare"]["event_to_mapper_command_p99_ms"]
+    assert row["off_on"] == pytest.approx(row["off"] / row["on"])
+    assert "event_to_mapper_command_p99_ms" in run.stderr and "goals (real time on)" in run.stderr
+    logs = {p: (tmp_path / f"30hz_{p}" / "launch.log").read_text() for p in ("off", "on")}
+    assert "scheduling: SCHED_FIFO 60" in logs["on"] and "SCHED_FIFO" not in logs["off"]
+
+
+def test_priorities_bench_times_commands_behind_frame_bursts(zenoh_loopback, prefix):
+    run = subprocess.run(
+        [sys.executable, "-m", "teledemo.tools.cli", "bench", "priorities", str(LAUNCH), "--json",
+         "--seconds", "1", "--command-hz", "100",
+         "--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    figures = json.loads(run.stdout)["figures"]
+    for phase in ("commands_alone", "with_frames_same_priority", "with_frames_real_time"):
+        assert figures[phase]["n"] == figures[phase]["sent"] == 100, phase
+    assert figures["commands_alone"]["frame_updates"] == 0
+    assert figures["with_frames_real_time"]["frame_updates"] > 0
+    assert figures["p99_ratio_same_to_real_time"] > 0

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import threading
 import types
 import typing
 from typing import Any, TypeVar
@@ -62,14 +63,27 @@ def registered_schemas() -> dict[str, type[Message]]:
     return dict(_REGISTRY)
 
 
+_packers = threading.local()
+
+
+def _packer(name: str, **options: Any) -> msgpack.Packer:
+    """This thread's msgpack Packer `name`: making one per call (msgpack.packb) costs more
+    than packing a small message, and a Packer must not be shared between threads."""
+    packer = getattr(_packers, name, None)
+    if packer is None:
+        packer = msgpack.Packer(use_bin_type=True, **options)
+        setattr(_packers, name, packer)
+    return packer
+
+
 def _pack_default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         if obj.dtype.hasobject:
             raise CodecError("object arrays cannot be encoded")
         arr = np.ascontiguousarray(obj)
-        return msgpack.ExtType(
-            NDARRAY_EXT, msgpack.packb([arr.dtype.str, list(arr.shape), arr.tobytes()])
-        )
+        # A Packer of its own: this runs while the message's Packer is packing.
+        data = _packer("array").pack([arr.dtype.str, list(arr.shape), arr.tobytes()])
+        return msgpack.ExtType(NDARRAY_EXT, data)
     if isinstance(obj, np.generic):
         return obj.item()
     raise CodecError(f"cannot encode {type(obj).__name__}")
@@ -91,11 +105,7 @@ def _ext_hook(code: int, data: bytes) -> Any:
 
 
 def encode(msg: Message) -> bytes:
-    body = {
-        f.name: getattr(msg, f.name)
-        for f in dataclasses.fields(msg)
-        if f.name not in ENVELOPE_FIELDS
-    }
+    body = {name: getattr(msg, name) for name in _body_fields(type(msg))}
     envelope = {
         "schema": msg.SCHEMA,
         "version": msg.VERSION,
@@ -104,7 +114,12 @@ def encode(msg: Message) -> bytes:
         "src": msg.src,
         "body": body,
     }
-    return msgpack.packb(envelope, default=_pack_default, use_bin_type=True)
+    packer = _packer("message", default=_pack_default)
+    try:
+        return packer.pack(envelope)
+    except Exception:
+        packer.reset()  # a failed pack leaves its partial bytes in the buffer
+        raise
 
 
 def _type_ok(value: Any, hint: Any) -> bool:
@@ -124,6 +139,11 @@ def _type_ok(value: Any, hint: Any) -> bool:
     if origin is dict or hint is dict:
         return isinstance(value, dict)
     return True
+
+
+@functools.cache
+def _body_fields(cls: type[Message]) -> tuple[str, ...]:
+    return tuple(f.name for f in dataclasses.fields(cls) if f.name not in ENVELOPE_FIELDS)
 
 
 @functools.cache

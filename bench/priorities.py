@@ -49,21 +49,27 @@ def command(seq: int) -> RobotCommand:
 
 
 def listen(config: str, sets: list[str], seconds: float) -> None:
-    """The listener's process: each command's stamp-to-arrival time, as JSON on stdout."""
+    """The listener's process: each command's stamp-to-arrival time, as JSON on stdout.
+    Frames are only counted, in Zenoh's callback: decoding them here would hold the GIL
+    that the commands' callbacks wait for, and time this process instead of the link."""
     launch = load_launch(config, sets)
     bus = open_bus("bench-listener", launch)
-    sm = SubMaster(bus, [FRAME_TOPIC], queued=[topics.ROBOT_COMMAND, DATA_COMMAND],
-                   queue_size=1 << 16)  # fmt: skip
+    sm = SubMaster(bus, [], queued=[topics.ROBOT_COMMAND, DATA_COMMAND], queue_size=1 << 16)
+    frames = [0]
+
+    def count(_sample) -> None:
+        frames[0] += 1
+
+    frame_sub = bus.session.declare_subscriber(bus.key(FRAME_TOPIC), count)
     print("ready", flush=True)
     latencies: dict[str, list[int]] = {topics.ROBOT_COMMAND: [], DATA_COMMAND: []}
-    frames = 0
     end = time.monotonic() + seconds
     while time.monotonic() < end:
         sm.update(timeout=0.1)
-        frames += int(FRAME_TOPIC in sm.updated)
         for topic, recv_ns, msg in sm.drain():
             latencies[topic].append(recv_ns - msg.stamp_ns)
-    print(json.dumps({"latency_ns": latencies, "frame_updates": frames}), flush=True)
+    print(json.dumps({"latency_ns": latencies, "frames": frames[0]}), flush=True)
+    frame_sub.undeclare()
     sm.close()
     bus.close()
 
@@ -119,7 +125,7 @@ def run_phase(args, launch, frames: bool, topic: str, label: str) -> dict:
     got = json.loads(out.strip().splitlines()[-1])
     result = percentiles(got["latency_ns"][topic])
     result["sent"] = count
-    result["frame_updates"] = got["frame_updates"]
+    result["frames_received"] = got["frames"]
     return result
 
 

@@ -220,6 +220,6 @@ def test_priorities_bench_times_commands_behind_frame_bursts(zenoh_loopback, pre
     figures = json.loads(run.stdout)["figures"]
     for phase in ("commands_alone", "with_frames_same_priority", "with_frames_real_time"):
         assert figures[phase]["n"] == figures[phase]["sent"] == 100, phase
-    assert figures["commands_alone"]["frame_updates"] == 0
-    assert figures["with_frames_real_time"]["frame_updates"] > 0
+    assert figures["commands_alone"]["frames_received"] == 0
+    assert figures["with_frames_real_time"]["frames_received"] > 0
     assert figures["p99_ratio_same_to_real_time"] > 0

@@ -5,6 +5,9 @@ from teledemo.schemas.messages import (
     AgentReply,
     CameraFrame,
     CameraHealth,
+    ClockOffset,
+    ClockReply,
+    ClockRequest,
     EpisodeControl,
     EpisodeReply,
     EpisodeStatus,
@@ -24,7 +27,7 @@ from teledemo.schemas.messages import (
     SimState,
 )
 
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 """The version of the whole message set, recorded in episode metadata."""
 
 __all__ = [
@@ -32,6 +35,9 @@ __all__ = [
     "AgentReply",
     "CameraFrame",
     "CameraHealth",
+    "ClockOffset",
+    "ClockReply",
+    "ClockRequest",
     "EpisodeControl",
     "EpisodeReply",
     "EStop",

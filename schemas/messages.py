@@ -521,3 +521,62 @@ class EpisodeReply(Message):
         if self.result not in self.RESULTS:
             return f"result {self.result!r} is not one of {', '.join(self.RESULTS)}"
         return None
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class ClockRequest(Message):
+    """An agent asks the launcher's machine for its time (a query on clock/query): one
+    NTP-style exchange, answered by one ClockReply."""
+
+    SCHEMA = "clock_request"
+    VERSION = 1
+
+    machine: str
+    """The asking machine."""
+    sent_ns: int
+    """When the asker sent it, by the asker's clock (NTP's t1)."""
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class ClockReply(Message):
+    """The launcher's machine's answer to a ClockRequest, stamped by its clock."""
+
+    SCHEMA = "clock_reply"
+    VERSION = 1
+
+    machine: str
+    """The answering machine: the rig's reference clock."""
+    request_sent_ns: int
+    """The request's sent_ns, echoed (t1)."""
+    received_ns: int
+    """When the request arrived (t2)."""
+    replied_ns: int
+    """When this reply left (t3)."""
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class ClockOffset(Message):
+    """How far a machine's clock is from the launcher's machine's (on clock/offset/<machine>),
+    from the fastest exchange of a burst. A stamp taken on `machine` minus offset_ns is on
+    the reference clock."""
+
+    SCHEMA = "clock_offset"
+    VERSION = 1
+
+    machine: str
+    reference: str
+    """The machine whose clock it is measured against (the launcher's)."""
+    offset_ns: int
+    """This machine's clock minus the reference's (NTP's offset with the opposite sign:
+    positive when this clock is ahead)."""
+    uncertainty_ns: int
+    """Half the round trip of the exchange used: the true offset is within this."""
+    rtt_ns: int
+    """That exchange's round trip, less the time the reference took to answer."""
+    sample_time_ns: int
+    """When that exchange was answered, on the reference clock."""
+    samples: int = 0
+    """Exchanges of the burst that were answered."""

@@ -15,6 +15,9 @@ ROBOT_RESET = "robot/reset"
 EPISODE_STATUS = "episode/status"
 MAPPER_PARAMS = "mapper/params"
 MAPPER_ACTIVE_PARAMS = "mapper/active_params"
+CLOCK_QUERY = "clock/query"
+"""The launcher's queryable: a ClockRequest in, a ClockReply stamped by its clock back."""
+CLOCK_OFFSET_ALL = "clock/offset/*"
 
 
 def input_topic(device: str) -> str:
@@ -27,6 +30,11 @@ def camera_topic(camera: str) -> str:
 
 def camera_health_topic(camera: str) -> str:
     return f"camera/{camera}/health"
+
+
+def clock_offset_topic(machine: str) -> str:
+    """Where an agent publishes its machine's ClockOffset to the launcher's clock."""
+    return f"clock/offset/{machine}"
 
 
 def heartbeat_topic(process: str) -> str:

@@ -14,6 +14,9 @@ from teledemo.schemas import (
     AgentReply,
     CameraFrame,
     CameraHealth,
+    ClockOffset,
+    ClockReply,
+    ClockRequest,
     EpisodeControl,
     EpisodeReply,
     EpisodeStatus,
@@ -102,6 +105,17 @@ SAMPLES = [
         joint_names=["shoulder_pan.pos", "gripper.pos"],
     ),
     InputState(device="leader", joints={"shoulder_pan.pos": 12.5, "gripper.pos": 40.0}),
+    ClockRequest(machine="b", sent_ns=1_700_000_000_000_000_000),
+    ClockReply(machine="a", request_sent_ns=1, received_ns=2, replied_ns=3),
+    ClockOffset(
+        machine="b",
+        reference="a",
+        offset_ns=40_000_000,
+        uncertainty_ns=150_000,
+        rtt_ns=300_000,
+        sample_time_ns=1_700_000_000_000_000_000,
+        samples=8,
+    ),  # fmt: skip
 ]
 
 

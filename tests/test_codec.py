@@ -115,7 +115,7 @@ SAMPLES = [
         rtt_ns=300_000,
         sample_time_ns=1_700_000_000_000_000_000,
         samples=8,
-    ),  # fmt: skip
+    ),
 ]
 
 

@@ -7,7 +7,9 @@ launch.yaml and that machine's `network:` and `zenoh:` keys (a rig across machin
 The agent announces itself with a liveliness token (alive/<machine>/agent), restarts its
 processes by their policy on its own (a network cut does not stop them), streams their
 output and states back, and stops them when asked, or when their launcher has been gone
-for --orphan-grace seconds.
+for --orphan-grace seconds. Every --clock-interval seconds it measures this machine's clock
+offset to the launcher's machine and publishes it on clock/offset/<machine>, for the
+logger to record and the monitor to show (tools/clock_sync.py).
 
 Security: it starts only teledemo's own processes (teledemo.processes.*) and the exact
 commands in its --allow file. Any other request is refused and logged. Keep strangers
@@ -45,6 +47,7 @@ from teledemo.common.node import BusLogHandler, machine_name, open_bus
 from teledemo.common.subcommands import add_rig_arguments
 from teledemo.schemas import (
     AgentReply,
+    ClockOffset,
     Heartbeat,
     ProcessLaunch,
     ProcessOutput,
@@ -52,6 +55,7 @@ from teledemo.schemas import (
     ProcessStop,
     topics,
 )
+from teledemo.tools.clock_sync import INTERVAL_S, ClockProbe
 from teledemo.tools.supervise import Child, Supervisor
 
 log = logging.getLogger("agent")
@@ -89,6 +93,7 @@ class Agent:
         allow: list[list[str]],
         orphan_grace_s: float,
         network: dict | None = None,
+        clock_interval_s: float = INTERVAL_S,
     ):
         self.bus = bus
         self.machine = machine
@@ -101,7 +106,8 @@ class Agent:
         self._pub_lock = threading.Lock()
         self.status_topic = topics.agent_topic(machine, "status")
         self.output_topic = topics.agent_topic(machine, "output")
-        self.pm = PubMaster(bus, [self.status_topic, self.output_topic])
+        self.clock_topic = topics.clock_offset_topic(machine)
+        self.pm = PubMaster(bus, [self.status_topic, self.output_topic, self.clock_topic])
         self.sup = Supervisor(machine, bus, self._on_output, self._on_state)
         self.launch_q = bus.session.declare_queryable(
             bus.key(topics.agent_topic(machine, "launch"))
@@ -116,6 +122,14 @@ class Agent:
         self.token = bus.session.liveliness().declare_token(
             bus.key(topics.alive_topic(machine, topics.AGENT))
         )
+        self.clock: ClockProbe | None = None
+        if clock_interval_s > 0:
+            self.clock = ClockProbe(bus, machine, self._publish_clock, clock_interval_s)
+            self.clock.start()
+
+    def _publish_clock(self, offset: ClockOffset) -> None:
+        with self._pub_lock:
+            self.pm.send(self.clock_topic, offset)
 
     def _on_output(self, child: Child, line: str) -> None:
         print(f"{child.spec.name} | {line}", flush=True)
@@ -300,6 +314,8 @@ class Agent:
                 self.sup.stop(child, 10.0)
 
     def close(self) -> None:
+        if self.clock is not None:
+            self.clock.close()
         for child in reversed(list(self.sup.children.values())):
             self.sup.stop(child, 10.0)
         self._say_states_again()  # the final ones, before leaving
@@ -352,6 +368,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=30.0,
         help="seconds a launcher may be unreachable before its processes here are stopped",
     )
+    parser.add_argument(
+        "--clock-interval",
+        type=float,
+        default=INTERVAL_S,
+        help="seconds between measurements of this machine's clock offset to the launcher's "
+        "(0: none)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -374,7 +397,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     logging.getLogger().addHandler(BusLogHandler(bus, bus.process))  # refusals reach the rig
     network = {k: launch.raw[k] for k in NETWORK_KEYS if k in launch.raw}
-    agent = Agent(bus, args.machine, allow, args.orphan_grace, network)
+    agent = Agent(bus, args.machine, allow, args.orphan_grace, network, args.clock_interval)
     print(
         f"agent: machine {args.machine} ready on rig {launch.rig.prefix} "
         f"({len(allow)} allowed command(s))",

@@ -9,7 +9,9 @@ on-failure / never) with exponential backoff, by the supervisor of its own machi
 cut network does not stop it. On Ctrl-C, SIGTERM or `--duration`, processes are stopped
 one by one in reverse order, wherever they run, so inputs stop first and the logger last,
 closing any open episode cleanly. `--episodes N` is the logger's to carry out: it saves N
-episodes and exits, and its exit (shutdown_on_exit) ends the run the same way.
+episodes and exits, and its exit (shutdown_on_exit) ends the run the same way. The
+launcher's machine is the rig's reference clock: it answers the agents' clock queries
+(tools/clock_sync.py).
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ from teledemo.schemas import (
     ProcessStop,
     topics,
 )
+from teledemo.tools.clock_sync import ClockServer
 from teledemo.tools.rig_check import check_rig
 from teledemo.tools.supervise import Child, Supervisor, wants_restart
 
@@ -126,6 +129,7 @@ class Launcher:
         labels = [self.label(spec) for spec in launch.processes] + ["launch"]
         self.width = max(len(f"{machine}/{label}") for label in labels)
         self._agent_tokens = Liveliness(bus, topics.alive_topic("*", topics.AGENT))
+        self.clock = ClockServer(bus, machine)
         self._token = bus.session.liveliness().declare_token(
             bus.key(topics.launcher_topic(self.id))
         )
@@ -327,6 +331,7 @@ class Launcher:
         return local + [self.label(r.spec) for r in self.remote.values() if r.state == "failed"]
 
     def close(self) -> None:
+        self.clock.close()
         self.sm.close()
         self._agent_tokens.close()
         self._token.undeclare()

@@ -10,6 +10,8 @@ import dataclasses
 
 import numpy as np
 
+from teledemo.common.clock import ClockTrack
+
 
 @dataclasses.dataclass
 class SyncThresholds:
@@ -31,6 +33,11 @@ class SyncThresholds:
     recent average): past this the stream stalled on its way (a cut network), even if
     nothing was lost. Two sim cameras rendering on two loaded cores reach p99s of
     200-300 ms without any fault, so a lower bound would flag healthy streams."""
+    max_clock_offset_ms: float = 2.0
+    """How far a machine's clock may be from the launcher's machine's, and how far it may
+    drift during an episode, as its agent measured it: past this, frames and states
+    stamped on two machines are misaligned by as much (teledemo measures clocks; chrony
+    or PTP sets them)."""
 
 
 MAX_GAPS_LISTED = 20
@@ -134,11 +141,23 @@ def sync_report(
     state_topic: str,
     thresholds: SyncThresholds,
     expected_hz: dict[str, float] | None = None,
+    machines: dict[str, str] | None = None,
+    clocks: dict[str, ClockTrack] | None = None,
 ) -> tuple[dict[str, dict], list[str]]:
     """The per-stream report (cameras and the state stream) and the reasons to flag it.
 
-    streams maps a topic to its (stamps_ns, seqs, recv_ns)."""
+    streams maps a topic to its (stamps_ns, seqs, recv_ns); machines a topic to the
+    machine that stamped it (none: the launcher's); clocks a machine to its recorded
+    offsets, with which each camera's skew is also given on the launcher's clock
+    (`corrected_skew_*`)."""
     expected_hz = expected_hz or {}
+    machines, clocks = machines or {}, clocks or {}
+
+    def on_reference(topic: str) -> list[int]:
+        track = clocks.get(machines.get(topic, ""))
+        stamps = streams[topic][0]
+        return track.to_reference(stamps).tolist() if track else stamps
+
     report: dict[str, dict] = {}
     flags: list[str] = []
     state = streams.get(state_topic)
@@ -152,8 +171,13 @@ def sync_report(
         entry: dict = stream_report(
             stamps, seqs, recv, expected_hz.get(topic), thresholds.max_interval_s, t0_ns
         )
+        if machines.get(topic):
+            entry["machine"] = machines[topic]
         if topic in cameras and state:
             entry.update(skew_report(stamps, state[0]))
+            if clocks:
+                corrected = skew_report(on_reference(topic), on_reference(state_topic))
+                entry.update({f"corrected_{k}": v for k, v in corrected.items()})
         report[topic] = entry
         flags += _judge(topic, entry, thresholds)
     return report, flags

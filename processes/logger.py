@@ -3,7 +3,11 @@
 Between an episode's start and stop it writes each message with log time = receive time,
 publish time = the source's stamp_ns and sequence = seq, in Foxglove-decodable channels
 (schemas/recorded.py). Episode metadata and the sync report (common/sync.py) go into MCAP
-metadata records.
+metadata records. Each channel's metadata names the machine its publisher runs on
+(launch.yaml's `machine:`, empty for the launcher's), and the agents' clock offsets
+(clock/offset/<machine>) are recorded like any topic, the latest of each machine again at
+an episode's start, so the sync report and the export can put every stamp on the
+launcher's clock.
 
 Crash safety: the file is `episode_NNNNNN.mcap.part` while open. Every `flush_interval_s`
 the open chunk is closed, written and fsynced, so a SIGKILL or a power cut loses at most
@@ -31,6 +35,7 @@ from mcap.writer import CompressionType, Writer
 from teledemo.common import episode_file
 from teledemo.common import node as node_lib
 from teledemo.common.bus import SubMaster, TopicStats
+from teledemo.common.clock import ClockTrack, clock_report
 from teledemo.common.codec import Message
 from teledemo.common.config import expected_rates
 from teledemo.common.episode_client import Answerer
@@ -38,6 +43,7 @@ from teledemo.common.sync import SyncThresholds, sync_report
 from teledemo.schemas import (
     SCHEMA_VERSION,
     CameraFrame,
+    ClockOffset,
     EpisodeControl,
     EpisodeReply,
     EpisodeStatus,
@@ -99,7 +105,14 @@ class WriteError(Exception):
 class Episode:
     """One open MCAP episode file."""
 
-    def __init__(self, data_dir: Path, task: str, rig: dict, chunk_size: int):
+    def __init__(
+        self,
+        data_dir: Path,
+        task: str,
+        rig: dict,
+        chunk_size: int,
+        machines: dict[str, str] | None = None,
+    ):
         index = episode_file.next_index(data_dir)
         while True:  # O_EXCL: two loggers on one folder never share an index
             part = data_dir / episode_file.episode_name(index, part=True)
@@ -132,6 +145,12 @@ class Episode:
         self.streams: dict[str, tuple[list[int], list[int], list[int]]] = {}
         """Capture stamps, seqs and receive times of the cameras and the robot state, for
         the sync report."""
+        self.machines = machines or {}
+        """Process -> the machine it runs on (launch.yaml's `machine:`; empty: the
+        launcher's)."""
+        self.stream_machines: dict[str, str] = {}
+        self.clocks: dict[str, ClockTrack] = {}
+        """Each machine's clock offsets recorded in this episode."""
         self.failed: WriteError | None = None
         self.writer = Writer(self.file, chunk_size=chunk_size, compression=CompressionType.LZ4)
         self._channels: dict[str, int] = {}
@@ -176,8 +195,9 @@ class Episode:
             topic=record.topic,
             message_encoding=record.message_encoding,
             schema_id=self._schemas[schema.name],
-            metadata={"src": src, "teledemo_schema": msg.SCHEMA, "version": str(msg.VERSION)},
-        )
+            metadata={"src": src, "machine": self.machines.get(src, ""),
+                      "teledemo_schema": msg.SCHEMA, "version": str(msg.VERSION)},
+        )  # fmt: skip
         self._channels[record.topic] = channel
         return channel
 
@@ -213,6 +233,10 @@ class Episode:
             stamps.append(msg.stamp_ns)
             seqs.append(msg.seq)
             recvs.append(recv_ns)
+            self.stream_machines[topic] = self.machines.get(msg.src, "")
+        elif isinstance(msg, ClockOffset):
+            track = self.clocks.setdefault(msg.machine, ClockTrack(msg.reference))
+            track.add(msg.sample_time_ns, msg.offset_ns, msg.uncertainty_ns)
 
     def flush(self) -> None:
         """Close the open chunk and put it on the disk: a crash loses nothing before this."""
@@ -226,7 +250,10 @@ class Episode:
     def metadata(self, drops: dict[str, int], thresholds: SyncThresholds, rates: dict) -> dict:
         end_ns = self.end_ns or time.time_ns()
         cameras = sorted(t for t in self.streams if t != topics.ROBOT_STATE)
-        sync, flags = sync_report(self.streams, cameras, topics.ROBOT_STATE, thresholds, rates)
+        sync, flags = sync_report(self.streams, cameras, topics.ROBOT_STATE, thresholds, rates,
+                                  self.stream_machines, self.clocks)  # fmt: skip
+        clock, clock_flags = clock_report(self.clocks, thresholds.max_clock_offset_ms)
+        flags += clock_flags
         return {
             **self.start_metadata(),
             "success": {True: "true", False: "false", None: "unknown"}[self.success],
@@ -241,6 +268,7 @@ class Episode:
             "write_errors": json.dumps(self.write_errors, sort_keys=True),
             "cameras": json.dumps(self.cameras, sort_keys=True),
             "sync": json.dumps(sync, sort_keys=True),
+            "clock": json.dumps(clock, sort_keys=True),  # per machine, against the launcher's
             "flagged": "true" if flags else "false",
             "flag_reasons": json.dumps(flags),
             "ended_by": self.ended_by,
@@ -315,6 +343,9 @@ class Recorder:
         self.episode: Episode | None = None
         self.closing: list[Episode] = []
         self.scene: RobotStatus | None = None  # the driver's latest: seed, task success
+        self.machines = {spec.name: spec.machine for spec in node.launch.processes}
+        self.clock_offsets: dict[str, tuple[str, ClockOffset]] = {}
+        """Each machine's latest clock offset and its topic: an episode starts with them."""
         self.kept = self.saved_in_run()  # this run's saved episodes (discarded ones do not count)
         self.reply_seq = 0
         self.failure: tuple[Episode, str, str, str] | None = None
@@ -429,7 +460,7 @@ class Recorder:
             return self.reply(ctl, "refused", "episode_limit", why), None
         task = ctl.task or self.node.launch.rig.task
         try:
-            ep = Episode(self.data_dir, task, self.rig_meta, self.cfg.chunk_size)
+            ep = Episode(self.data_dir, task, self.rig_meta, self.cfg.chunk_size, self.machines)
         except OSError as exc:
             why = f"cannot create an episode in {self.data_dir}: {exc}"
             return self.reply(ctl, "error", write_reason(exc), why), None
@@ -444,6 +475,8 @@ class Recorder:
             ep.begin()
         except WriteError as exc:
             return self.fail(exc, ctl), None
+        for topic, offset in self.clock_offsets.values():  # in force now, measured before
+            self.write_to(ep, topic, ep.start_ns, offset)
         self.node.log.info("recording episode %d: %s", ep.index, task)
         self.status("recording")
         return self.reply(ctl, "ok", message=f"task {task!r}"), ep
@@ -563,6 +596,8 @@ class Recorder:
             self.scene = msg
             if self.episode and self.episode.scene_seed < 0:
                 self.episode.scene_seed = msg.scene_seed
+        elif isinstance(msg, ClockOffset):
+            self.clock_offsets[msg.machine] = (topic, msg)
         self.record(topic, recv_ns, msg)
 
     def write_to(self, ep: Episode, topic: str, recv_ns: int, msg: Message) -> None:

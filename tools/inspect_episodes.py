@@ -1,8 +1,8 @@
 """teledemo inspect: review an episode, or summarize a data folder ("every 50 episodes,
 spot-check a few").
 
-- `inspect EPISODE.mcap` prints its topics, counts, rates, camera gaps, metadata and sync
-  report. With `--report [PNG]` it also draws its PNG report (beside it by default): the
+- `inspect EPISODE.mcap` prints its topics, counts, rates, camera gaps, metadata, sync
+  report and each machine's clock offset to the launcher's. With `--report [PNG]` it also draws its PNG report (beside it by default): the
   state, command and input trajectories with the episode's events marked, a contact
   sheet of every camera at evenly spaced times, and the sync figures.
 - `inspect DATA_DIR` prints the dataset: episodes per task, success ratio, total
@@ -46,7 +46,7 @@ def summarize(path: Path) -> dict:
             entry["max_gap_s"] = round(max(gaps), 6) if gaps else 0.0
         topics[topic] = entry
     episode = metadata.get("episode", {})
-    for key in ("message_counts", "dropped", "cameras", "sync", "flag_reasons"):
+    for key in ("message_counts", "dropped", "cameras", "sync", "clock", "flag_reasons"):
         if key in episode:
             try:
                 episode[key] = json.loads(episode[key])
@@ -86,6 +86,12 @@ def sync_lines(sync: dict) -> list[str]:
             f"      {topic:<20}{r['frames']:>7}{r['rate_hz']:>9.2f}{r['dropped']:>8}"
             f"{r['max_interval_s']:>10.3f}{skew:>23}"
         )
+        if "corrected_skew_mean_ms" in r:
+            lines.append(
+                f"      {'':<20}on the launcher's clock ({r.get('machine') or 'its machine'}): "
+                f"skew {r['corrected_skew_mean_ms']:.2f} / {r['corrected_skew_p99_ms']:.2f} / "
+                f"{r['corrected_skew_max_ms']:.2f} ms"
+            )
         if "latency_p50_ms" in r:
             lines.append(
                 f"      {'':<20}latency p50/p99/max {r['latency_p50_ms']:.1f} / "
@@ -95,6 +101,16 @@ def sync_lines(sync: dict) -> list[str]:
             for start, length in spans:
                 lines.append(f"      {'':<20}{kind} of {length:.2f} s at {start:.2f} s")
     return lines
+
+
+def clock_lines(clock: dict) -> list[str]:
+    """Each machine's clock against the launcher's, as its agent measured it."""
+    return [
+        f"clock: {machine} {c['offset_ms']:+.3f} ms from {c['reference'] or 'the launcher'}'s "
+        f"(±{c['uncertainty_ms']:.3f} ms; range {c['offset_min_ms']:+.3f} .. "
+        f"{c['offset_max_ms']:+.3f}, drift {c['drift_ms']:+.3f} ms; {c['samples']} samples)"
+        for machine, c in sorted(clock.items())
+    ]
 
 
 def format_text(info: dict) -> str:
@@ -112,10 +128,13 @@ def format_text(info: dict) -> str:
     sync = meta.get("sync")
     if isinstance(sync, dict) and sync:
         lines += [f"  {line}" for line in sync_lines(sync)]
+    clock = meta.get("clock")
+    if isinstance(clock, dict):
+        lines += [f"  {line}" for line in clock_lines(clock)]
     for reason in meta.get("flag_reasons") or []:
         lines.append(f"  FLAGGED: {reason}")
     for key, value in meta.items():
-        if key not in ("index", "task", "success", "sync", "flag_reasons"):
+        if key not in ("index", "task", "success", "sync", "clock", "flag_reasons"):
             text = json.dumps(value) if isinstance(value, (dict, list)) else value
             lines.append(f"  {key}: {text}")
     return "\n".join(lines)

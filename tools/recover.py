@@ -23,8 +23,11 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from teledemo.common import episode_file
+from teledemo.common.clock import clock_report, tracks_from_recorded
 from teledemo.common.sync import SyncThresholds, sync_report
 from teledemo.schemas import recorded, topics
+
+CLOCK_PREFIX = recorded.mcap_topic(topics.clock_offset_topic(""))
 
 
 class RecoverError(Exception):
@@ -72,6 +75,7 @@ def recover(part: Path, thresholds: SyncThresholds | None = None) -> dict:
     tmp = part.with_name(final.name + ".recovering")
     counts: dict[str, int] = {}
     streams: dict[str, tuple[list[int], list[int], list[int]]] = {}
+    clock_bodies: list[dict] = []
     image_topics = recorded.camera_topics(schemas, channels)
     state_mcap = recorded.mcap_topic(topics.ROBOT_STATE)
     with open(tmp, "wb") as out:
@@ -105,10 +109,17 @@ def recover(part: Path, thresholds: SyncThresholds | None = None) -> dict:
                 stamps.append(m.publish_time)
                 seqs.append(m.sequence)
                 recvs.append(m.log_time)
+            elif topic.startswith(CLOCK_PREFIX):
+                clock_bodies.append(json.loads(m.data))
         cameras = sorted(t.lstrip("/") for t in image_topics)
+        thresholds = thresholds or SyncThresholds()
+        machines = {c.topic.lstrip("/"): c.metadata.get("machine", "") for c in channels.values()}
+        clocks = tracks_from_recorded(clock_bodies)
         sync, flags = sync_report(
-            streams, cameras, topics.ROBOT_STATE, thresholds or SyncThresholds()
+            streams, cameras, topics.ROBOT_STATE, thresholds, None, machines, clocks
         )
+        clock, clock_flags = clock_report(clocks, thresholds.max_clock_offset_ms)
+        flags += clock_flags
         first = min(m.log_time for m in messages)
         last = max(m.log_time for m in messages)
         start = metadata.get("episode_start", {})
@@ -121,6 +132,7 @@ def recover(part: Path, thresholds: SyncThresholds | None = None) -> dict:
             "duration_s": f"{(last - int(start.get('start_time_ns', first))) / 1e9:.3f}",
             "message_counts": json.dumps(counts, sort_keys=True),
             "sync": json.dumps(sync, sort_keys=True),
+            "clock": json.dumps(clock, sort_keys=True),
             "flagged": "true",
             "flag_reasons": json.dumps([f"recovered after {reason}", *flags]),
             "ended_by": reason,

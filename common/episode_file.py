@@ -23,6 +23,7 @@ from teledemo.schemas import recorded, topics
 
 NAME_RE = re.compile(r"^episode_(\d{6})\.mcap(?:(?:\.([a-z-]+))?\.(part))?$")
 EPISODE_GLOB = "episode_*.mcap"
+CLOCK_TOPICS = recorded.mcap_topic(topics.clock_offset_topic(""))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,6 +162,8 @@ class EpisodeFile:
         self.channels = summary.channels
         self.topics = sorted({c.topic for c in self.channels.values()})
         self.camera_topics = sorted(recorded.camera_topics(self.schemas, self.channels))
+        self.clock_topics = [t for t in self.topics if t.startswith(CLOCK_TOPICS)]
+        """The machines' clock offsets to the launcher's (files of message set 7 on)."""
 
     def close(self) -> None:
         if self._file is not None:
@@ -188,6 +191,11 @@ class EpisodeFile:
     @property
     def recovered(self) -> bool:
         return self.episode.get("recovered") == "true"
+
+    def machines(self) -> dict[str, str]:
+        """MCAP topic -> the machine its publisher ran on, where the file says (empty:
+        the launcher's)."""
+        return {c.topic: c.metadata.get("machine", "") for c in self.channels.values()}
 
     def cameras(self) -> dict[str, str]:
         """Camera name -> its MCAP topic."""

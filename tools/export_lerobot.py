@@ -31,6 +31,12 @@ an action means the same whichever rig recorded it. `--action delta` is velocity
 The task comes from each episode's metadata; the success label, the source MCAP file and
 the resampling figures of every episode are in meta/teledemo_episodes.jsonl.
 
+Stamps taken on another machine are put on the launcher's clock with the offsets its
+agent measured and the logger recorded (clock/offset/<machine>; each channel's metadata
+names its machine), when the episode has any (`--clock-correct`, the default then;
+`--no-clock-correct` keeps the stamps as recorded). What was corrected, by how much, is
+printed and kept in the sidecar.
+
 A recovered episode exports like any other: each camera's size is read from its frames. An
 episode that cannot be exported (unreadable, no metadata, truncated, no state, commands
 or frames) is skipped, and the summary names it and why; with --strict it fails the
@@ -58,6 +64,7 @@ from pathlib import Path
 import numpy as np
 
 from teledemo.common import episode_file
+from teledemo.common.clock import ClockTrack, tracks_from_recorded
 from teledemo.common.episode_file import EpisodeFile, EpisodeFileError, Frame, camera_name
 from teledemo.common.sync import nearest
 from teledemo.schemas import topics
@@ -132,7 +139,9 @@ class Camera:
     topic: str
     width: int
     height: int
-    stamps: np.ndarray  # capture stamps, sorted
+    stamps: np.ndarray  # capture stamps as recorded, sorted
+    times: np.ndarray
+    """The same on the launcher's clock (the stamps, uncorrected)."""
 
 
 @dataclasses.dataclass
@@ -147,25 +156,64 @@ class Streams:
     command: dict[str, np.ndarray]
     mode: str
     cameras: list[Camera]
+    corrections: dict[str, dict] = dataclasses.field(default_factory=dict)
+    """Machine -> the offset its stamps were corrected by (median, ms), its uncertainty
+    and the topics."""
+    recorded_offsets: dict[str, float] = dataclasses.field(default_factory=dict)
+    """Machine -> its median recorded offset (ms), corrected or not."""
 
 
-def read_streams(path: Path) -> Streams:
-    """One pass over the file for state, commands and frame stamps; each camera's size
-    comes from its frames."""
+class Clocks:
+    """Puts each topic's stamps on the launcher's clock, by its machine's recorded offsets;
+    `enabled` False leaves them as they are. Notes what it corrected."""
+
+    def __init__(self, machines: dict[str, str], tracks: dict[str, ClockTrack], enabled: bool):
+        self.machines = machines
+        self.tracks = tracks
+        self.enabled = enabled
+        self.corrections: dict[str, dict] = {}
+
+    def times(self, topic: str, stamps: np.ndarray) -> np.ndarray:
+        machine = self.machines.get(topic, "")
+        track = self.tracks.get(machine)
+        if not self.enabled or track is None or not len(stamps):
+            return stamps
+        offsets = track.offsets_at(stamps)
+        note = self.corrections.setdefault(machine, {
+            "offset_ms": round(float(np.median(offsets)) / 1e6, 3),
+            "uncertainty_ms": round(float(np.median(track.uncertainties_ns)) / 1e6, 3),
+            "reference": track.reference, "topics": [],
+        })  # fmt: skip
+        note["topics"].append(topic)
+        return stamps - offsets
+
+    def recorded(self) -> dict[str, float]:
+        return {m: round(float(np.median(t.offsets_ns)) / 1e6, 3) for m, t in self.tracks.items()}
+
+
+def read_streams(path: Path, clock_correct: bool | None = None) -> Streams:
+    """One pass over the file for state, commands, frame stamps and clock offsets; each
+    camera's size comes from its frames. clock_correct None: correct if offsets were
+    recorded."""
     states: list[tuple[int, dict]] = []
     commands: list[tuple[int, dict]] = []
     cams: dict[str, list[int]] = {}
+    offsets: list[dict] = []
     try:
         with EpisodeFile(path) as ep:
             sizes = ep.camera_sizes()
-            wanted = [STATE_TOPIC, COMMAND_TOPIC, *ep.camera_topics]
+            clock_topics = ep.clock_topics
+            wanted = [STATE_TOPIC, COMMAND_TOPIC, *ep.camera_topics, *clock_topics]
             for _schema, channel, message in ep.messages(wanted):
                 if channel.topic == STATE_TOPIC:
                     states.append((message.publish_time, json.loads(message.data)))
                 elif channel.topic == COMMAND_TOPIC:
                     commands.append((message.publish_time, json.loads(message.data)))
+                elif channel.topic in clock_topics:
+                    offsets.append(json.loads(message.data))
                 else:
                     cams.setdefault(channel.topic, []).append(message.publish_time)
+            machines = ep.machines()
     except (EpisodeFileError, ValueError) as exc:
         raise BadEpisode(str(exc)) from exc
     if not states:
@@ -174,13 +222,19 @@ def read_streams(path: Path) -> Streams:
         raise BadEpisode(f"{path}: no {COMMAND_TOPIC} messages")
     if not cams:
         raise BadEpisode(f"{path}: no camera frames")
+    try:
+        tracks = tracks_from_recorded(offsets)
+    except KeyError as exc:
+        raise BadEpisode(f"{path}: a clock offset without {exc}") from exc
+    clocks = Clocks(machines, tracks, clock_correct is not False)
     states.sort(key=lambda r: r[0])
     commands.sort(key=lambda r: r[0])
     cameras = []
     for topic in sorted(cams):
         name = camera_name(topic)
         width, height = sizes[name]
-        cameras.append(Camera(name, topic, width, height, np.sort(np.array(cams[topic]))))
+        stamps = np.sort(np.array(cams[topic], dtype=np.int64))
+        cameras.append(Camera(name, topic, width, height, stamps, clocks.times(topic, stamps)))
 
     def column(rows: list[tuple[int, dict]], key: str, default: list | float) -> np.ndarray:
         values = [r[1].get(key, default) for r in rows]
@@ -215,7 +269,8 @@ def read_streams(path: Path) -> Streams:
         rows = [r[1].get(key) or [] for r in commands]
         if n and all(len(v) == n for v in rows):
             command[key] = np.array(rows, dtype=float)
-    state_t = np.array([r[0] for r in states], dtype=np.int64)
+    state_t = clocks.times(STATE_TOPIC, np.array([r[0] for r in states], dtype=np.int64))
+    command_t = clocks.times(COMMAND_TOPIC, np.array([r[0] for r in commands], dtype=np.int64))
     mode = max(set(modes), key=modes.count)
     if mode in OLD_DELTA_MODES:
         mode = as_velocities(command, mode, state_t)
@@ -224,10 +279,12 @@ def read_streams(path: Path) -> Streams:
         joint_units=list(states[0][1].get("joint_units") or []),
         state_t=state_t,
         state=state,
-        command_t=np.array([r[0] for r in commands], dtype=np.int64),
+        command_t=command_t,
         command=command,
         mode=mode,
         cameras=cameras,
+        corrections=clocks.corrections,
+        recorded_offsets=clocks.recorded(),
     )
 
 
@@ -367,6 +424,8 @@ class Plan:
     action: np.ndarray
     ee_pose: np.ndarray | None
     frame_stamps: dict[str, np.ndarray]  # per camera, the chosen frame's stamp per kept tick
+    first_tick_ns: int
+    """The tick of dataset timestamp 0, on the launcher's clock."""
     gap_ticks: int
     total_ticks: int
     max_frame_offset_ms: float
@@ -377,8 +436,8 @@ def plan_episode(
 ) -> Plan:
     firsts = [int(streams.state_t[0]), int(streams.command_t[0])]
     lasts = [int(streams.state_t[-1]), int(streams.command_t[-1])]
-    firsts += [int(c.stamps[0]) for c in streams.cameras]
-    lasts += [int(c.stamps[-1]) for c in streams.cameras]
+    firsts += [int(c.times[0]) for c in streams.cameras]
+    lasts += [int(c.times[-1]) for c in streams.cameras]
     ticks = resample.grid(firsts, lasts, fps)
     if not len(ticks):
         raise BadEpisode("the streams never all have data at the same time")
@@ -387,13 +446,13 @@ def plan_episode(
     chosen: dict[str, np.ndarray] = {}
     offsets = []
     for cam in streams.cameras:
-        idx, dist = nearest(cam.stamps, ticks)
+        idx, dist = nearest(cam.times, ticks)
         far = dist > tol_ns
         gap |= far
         if on_gap == "hold":  # the last frame really captured at or before the tick
-            idx = np.where(far, resample.latest(cam.stamps, ticks), idx)
-        chosen[cam.name] = cam.stamps[idx]
-        offsets.append(np.abs(cam.stamps[idx] - ticks))
+            idx = np.where(far, resample.latest(cam.times, ticks), idx)
+        chosen[cam.name] = cam.stamps[idx]  # as recorded: how frames() finds it
+        offsets.append(np.abs(cam.times[idx] - ticks))
     keep = ~gap if on_gap == "drop" else np.ones(len(ticks), dtype=bool)
     t = ticks
     st, s = streams.state_t, streams.state
@@ -436,10 +495,25 @@ def plan_episode(
         action=action[keep].astype(np.float32),
         ee_pose=ee[keep].astype(np.float32) if ee is not None else None,
         frame_stamps={k: v[keep] for k, v in chosen.items()},
+        first_tick_ns=int(t[keep][0]) if keep.any() else int(t[0]),
         gap_ticks=int(gap.sum()),
         total_ticks=len(ticks),
         max_frame_offset_ms=float(kept_offsets.max() / 1e6) if len(kept_offsets) else 0.0,
     )
+
+
+def clock_notes(streams: Streams) -> list[str]:
+    """What the clock correction did to one episode, or that it was not asked for."""
+    notes = [
+        f"clock correction: {', '.join(c['topics'])} from machine {machine} moved by "
+        f"{-c['offset_ms']:+.3f} ms onto {c['reference'] or 'the launcher'}'s clock "
+        f"(±{c['uncertainty_ms']:.3f} ms)"
+        for machine, c in sorted(streams.corrections.items())
+    ]
+    if not streams.corrections and streams.recorded_offsets:
+        offsets = ", ".join(f"{m} {o:+.3f} ms" for m, o in sorted(streams.recorded_offsets.items()))
+        notes.append(f"clock offsets recorded ({offsets}), stamps kept as recorded")
+    return notes
 
 
 def decode_jpeg(frame: Frame, camera: Camera) -> np.ndarray:
@@ -565,6 +639,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "out (default), repeat the last frame, or stop",
     )  # fmt: skip
     p.add_argument("--tolerance", type=float, help="seconds (default: half a frame period)")
+    p.add_argument(
+        "--clock-correct", action=argparse.BooleanOptionalAction, default=None,
+        help="put stamps taken on other machines on the launcher's clock with the offsets "
+        "their agents measured (default: on when the episode recorded any)",
+    )  # fmt: skip
     p.add_argument("--workers", type=int, default=os.cpu_count() or 2, help="JPEG decode threads")
     p.add_argument(
         "--strict", action="store_true",
@@ -669,7 +748,7 @@ def declared_features(robot_type: str) -> dict | None:
 
 def prepare(src: Source, args: argparse.Namespace, fps: int, tolerance: float) -> Prepared:
     """Everything but the pixels; a BadEpisode if the episode cannot be exported."""
-    streams = read_streams(src.path)
+    streams = read_streams(src.path, args.clock_correct)
     robot_type = src.meta.get("robot_type", "")
     declared = declared_features(robot_type) if robot_type else None
     layout = layout_for(streams, args.action, robot_type, declared)
@@ -785,12 +864,16 @@ def export(args: argparse.Namespace) -> int:
                     "gap_ticks": plan.gap_ticks,
                     "on_gap": args.on_gap,
                     "max_frame_offset_ms": round(plan.max_frame_offset_ms, 3),
+                    "first_tick_ns": plan.first_tick_ns,
+                    "clock_correction": ready.streams.corrections,
                     "flag_reasons": src.flag_reasons,
                     "action": layout.action_kind,
                     "joint_units": list(layout.joint_units),
                     "recovered": src.meta.get("recovered") == "true",
                 }
                 records.append(record)
+                for line in clock_notes(ready.streams):
+                    tqdm.write(f"{src.path.name}: {line}", file=sys.stderr)
                 tqdm.write(
                     f"{src.path.name} -> episode {record['episode_index']}: {record['frames']} frames, "
                     f"{plan.gap_ticks} of {plan.total_ticks} ticks with a camera gap ({args.on_gap})",

@@ -27,8 +27,6 @@ from teledemo.common.clock import clock_report, tracks_from_recorded
 from teledemo.common.sync import SyncThresholds, sync_report
 from teledemo.schemas import recorded, topics
 
-CLOCK_PREFIX = recorded.mcap_topic(topics.clock_offset_topic(""))
-
 
 class RecoverError(Exception):
     pass
@@ -109,7 +107,7 @@ def recover(part: Path, thresholds: SyncThresholds | None = None) -> dict:
                 stamps.append(m.publish_time)
                 seqs.append(m.sequence)
                 recvs.append(m.log_time)
-            elif topic.startswith(CLOCK_PREFIX):
+            elif topic.startswith(episode_file.CLOCK_TOPICS):
                 clock_bodies.append(json.loads(m.data))
         cameras = sorted(t.lstrip("/") for t in image_topics)
         thresholds = thresholds or SyncThresholds()

@@ -10,7 +10,9 @@ Rates are measured over the last view interval against each publisher's configur
 (`expected_rates`); latency is receive time minus the message's `stamp_ns` (its capture
 time at the source; across machines this includes their clock offset); drops are gaps in
 each publisher's seq. A stream is judged with launch.yaml's `sync:` thresholds, the same
-the logger's sync report flags an episode with.
+the logger's sync report flags an episode with. Each machine's clock offset to the
+launcher's, as its agent measures it (clock/offset/<machine>), is shown with its
+uncertainty, and warned of past `sync.max_clock_offset_ms`.
 
 A process whose liveliness token goes is reported as stopped when its supervisor said so
 (a ProcessStatus: it was being stopped, or it exited with 0), and as died otherwise.
@@ -28,7 +30,7 @@ from teledemo.common import node as node_lib
 from teledemo.common.bus import Bus, Liveliness, SubMaster
 from teledemo.common.codec import Message
 from teledemo.common.config import LaunchConfig, expected_rates
-from teledemo.schemas import EpisodeStatus, Heartbeat, ProcessStatus, topics
+from teledemo.schemas import ClockOffset, EpisodeStatus, Heartbeat, ProcessStatus, topics
 
 GIB = 1 << 30
 LATENCY_ALPHA = 0.2
@@ -179,6 +181,34 @@ def short_scheduling(hb: Heartbeat) -> str:
 
 
 @dataclasses.dataclass
+class ClockRow:
+    """A machine's clock against the launcher's, as its agent last measured it."""
+
+    machine: str
+    reference: str
+    offset_ms: float
+    uncertainty_ms: float
+    age_s: float
+    """Since the measurement arrived: agents measure every few seconds."""
+    problem: str = ""
+
+
+def clock_rows(sm: SubMaster, max_offset_ms: float, stale_s: float) -> list[ClockRow]:
+    rows = []
+    for topic, msg in sorted(sm.latest.items()):
+        if not isinstance(msg, ClockOffset) or topic != topics.clock_offset_topic(msg.machine):
+            continue
+        row = ClockRow(msg.machine, msg.reference, msg.offset_ns / 1e6,
+                       msg.uncertainty_ns / 1e6, sm.age_s(topic))  # fmt: skip
+        if abs(row.offset_ms) > max_offset_ms:
+            row.problem = "OFF"
+        elif row.age_s > stale_s:
+            row.problem = "STALE"
+        rows.append(row)
+    return rows
+
+
+@dataclasses.dataclass
 class Snapshot:
     """Everything one view shows, measured once for both the dashboard and the log text."""
 
@@ -188,6 +218,7 @@ class Snapshot:
     topics: list[TopicRow]
     processes: list[ProcessRow]
     warnings: list[str]
+    clocks: list[ClockRow] = dataclasses.field(default_factory=list)
 
 
 def fmt_bytes(n: float) -> str:
@@ -312,6 +343,13 @@ class Watch:
             if p.scheduling_refused:
                 refused = p.scheduling_refused.split(" (")[0]
                 warnings.append(f"process {p.process} on {p.machine}: {refused} (its log says why)")
+        clocks = clock_rows(sm, self.sync.max_clock_offset_ms, 3 * cfg.stale_s)
+        for c in clocks:
+            if c.problem == "OFF":
+                warnings.append(
+                    f"clock of {c.machine}: {c.offset_ms:+.1f} ms from {c.reference}'s "
+                    f"(> {self.sync.max_clock_offset_ms:g} ms: set it with chrony or PTP)"
+                )
         status = sm[topics.EPISODE_STATUS]
         fresh = isinstance(status, EpisodeStatus) and sm.fresh(topics.EPISODE_STATUS, cfg.stale_s)
         if fresh and (problem := disk_problem(status, cfg)):
@@ -324,6 +362,7 @@ class Watch:
             topics=rows,
             processes=processes,
             warnings=warnings,
+            clocks=clocks,
         )
 
     def processes(
@@ -385,8 +424,16 @@ def render(snap: Snapshot) -> str:
             f"{num_text(p.cpu_percent, '.0f', 7)}{num_text(mem, '.0f', 8)}{num_text(p.loop_hz, '.1f', 9)}"
             f"  {p.scheduling or '-'}"
         )
+    lines += [clock_text(c) for c in snap.clocks]
     lines += [f"WARNING {w}" for w in snap.warnings]
     return "\n".join(lines)
+
+
+def clock_text(c: ClockRow) -> str:
+    return (
+        f"clock {c.machine}: {c.offset_ms:+.3f} ms ±{c.uncertainty_ms:.3f} from {c.reference}'s "
+        f"({c.age_s:.1f} s ago){'  ' + c.problem if c.problem else ''}"
+    )
 
 
 class View(Protocol):

@@ -325,3 +325,37 @@ def test_warnings_for_a_slow_camera_a_stale_stream_and_a_nearly_full_disk():
     assert re.search(r"\x1b\[1;31m\s*camera/wrist\s", ansi), ansi
     plain = console.export_text()
     assert "RECORDING episode 4" in plain and "disk: 512.0 MiB free of 100.0 GiB (0.5%)" in plain
+
+
+def test_each_machines_clock_offset_shows_and_warns_past_the_threshold():
+    from types import SimpleNamespace
+
+    from rich.console import Console
+
+    from teledemo.common.config import load_launch
+    from teledemo.processes.monitor import MonitorConfig, Watch, render
+    from teledemo.schemas import ClockOffset
+    from teledemo.tools.dashboard import Dashboard
+
+    launch = load_launch(LAUNCH)  # sync.max_clock_offset_ms: 2 by default
+    watch = Watch(launch, MonitorConfig())
+    sm = FakeSubMaster()
+    for machine, offset_ns in (("cam-pc", 40_020_000), ("robot-pc", -310_000)):
+        offset = ClockOffset(machine=machine, reference="ctl", offset_ns=offset_ns,
+                             uncertainty_ns=150_000, rtt_ns=300_000, sample_time_ns=1)  # fmt: skip
+        sm.feed(topics.clock_offset_topic(machine), offset, 1, ago_s=0.5)
+    snap = watch.snapshot(sm, {})
+    text = render(snap)
+    assert "clock cam-pc: +40.020 ms ±0.150 from ctl's (0.5 s ago)  OFF" in text, text
+    assert "clock robot-pc: -0.310 ms ±0.150 from ctl's (0.5 s ago)\n" in text, text
+    assert "WARNING clock of cam-pc: +40.0 ms from ctl's (> 2 ms" in text, text
+    assert "clock of robot-pc" not in "\n".join(snap.warnings)
+
+    node = SimpleNamespace(launch=launch, name="monitor-cli", bus=None, running=True)
+    dash = Dashboard(node, MonitorConfig(), keys=False)
+    dash.snapshot = snap
+    console = Console(record=True, width=160, force_terminal=True, color_system="standard")
+    console.print(dash.render())
+    ansi = console.export_text(styles=True, clear=False)
+    assert re.search(r"\x1b\[1;31mclock cam-pc: \+40\.020 ms ±0\.150", ansi), ansi
+    assert "clock robot-pc: -0.310 ms ±0.150 from ctl's" in console.export_text()

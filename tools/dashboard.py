@@ -7,6 +7,8 @@ It joins the rig of launch.yaml (its prefix and `zenoh:` section; `--set` overri
   - each topic's rate against the rate launch.yaml expects, its latency (receive time
     minus the message's capture stamp, smoothed), and messages dropped (gaps in seq);
   - each process: alive, STALLED (no heartbeat) or DIED, its machine, CPU and memory;
+  - each machine's clock offset to the launcher's and its uncertainty, as its agent
+    measures it;
   - the recording: state, episode index, its duration and task, and the logger's disk;
   - in bold red what needs you: a camera below its rate, a stale stream, a stalled or
     dead process, a nearly full disk (thresholds: the `monitor:` section of launch.yaml).
@@ -53,6 +55,7 @@ from teledemo.processes import monitor
 from teledemo.processes.monitor import (
     MonitorConfig,
     Snapshot,
+    clock_text,
     disk_line,
     disk_problem,
     num_text,
@@ -317,6 +320,8 @@ class Dashboard:
                 p.scheduling or "-", style=style,
             )  # fmt: skip
         parts: list[Any] = [header, recording, table, procs]
+        for c in snap.clocks:
+            parts.append(Text(clock_text(c), style="bold red" if c.problem else ""))
         if snap.warnings:
             text = Text("\n".join(snap.warnings), style="bold red")
             parts.append(Panel(text, title="WARNINGS", border_style="bold red", expand=True))

@@ -5,6 +5,7 @@ namespaces whose episode reports it, flags it and is exported with it corrected.
 from __future__ import annotations
 
 import glob
+import json
 import os
 import random
 import re
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from teledemo.common.bus import Bus, SubMaster
 from teledemo.common.clock import ClockTrack, Exchange, clock_report, estimate
@@ -155,3 +157,191 @@ def test_an_agent_measures_its_clock_40_ms_ahead_over_zenoh(zenoh_loopback, pref
         assert abs(offset.stamp_ns - offset.sample_time_ns - SHIFT_S * 1e9) < 2 * 10**9
     logged = re.search(r"clock: ([+-][\d.]+) ms from A's", out)
     assert logged and abs(float(logged.group(1)) - SHIFT_S * 1e3) < 1.0, out
+
+
+CODE_BITS = 10
+"""The video's frames carry their index as 10 black-or-white bars: one frame is known
+again after JPEG, video encoding and decoding."""
+VIDEO_FPS = 30
+HALF_PERIOD_NS = 10**9 / VIDEO_FPS / 2
+
+
+def write_coded_video(path: Path, frames: int) -> None:
+    import cv2
+
+    width, height = 320, 240
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), VIDEO_FPS,
+                             (width, height))  # fmt: skip
+    assert writer.isOpened()
+    bar = width // CODE_BITS
+    for i in range(frames):
+        img = np.zeros((height, width, 3), np.uint8)
+        for bit in range(CODE_BITS):
+            if i >> bit & 1:
+                img[:, bit * bar : (bit + 1) * bar] = 255
+        writer.write(img)
+    writer.release()
+
+
+def frame_code(image: np.ndarray) -> int:
+    """The index a coded frame shows (HxWx3, any channel order)."""
+    bar = image.shape[1] // CODE_BITS
+    middle = image[image.shape[0] // 4 : 3 * image.shape[0] // 4]
+    return sum(
+        1 << bit
+        for bit in range(CODE_BITS)
+        if middle[:, bit * bar + bar // 4 : (bit + 1) * bar - bar // 4].mean() > 127
+    )
+
+
+def two_machine_rig(tmp_path: Path, prefix: str, video: Path) -> Path:
+    """The sim robot, logger, mapper, scripted operator and monitor on A; on B one real
+    camera: OpenCV playing a video file, stamped by B's clock as it grabs each frame."""
+    data = yaml.safe_load(LAUNCH.read_text())
+    data["rig"]["prefix"] = prefix
+    data["network"] = "lan"
+    data["allow_unauthenticated"] = True  # the namespaces' veth pair is all the network there is
+    data["processes"] = [
+        {"name": "logger"},
+        {"name": "monitor"},
+        {"name": "sim_robot"},
+        {"name": "camera_front", "module": "cameras", "machine": "B"},
+        {"name": "mapper"},
+        {"name": "input", "shutdown_on_exit": True},
+    ]
+    for name in ("bridge", "camera_wrist"):
+        data.pop(name, None)
+    data["camera_front"] = {"cameras": [
+        {"name": "front", "source": str(video), "width": 320, "height": 240,
+         "rate_hz": VIDEO_FPS, "loop": True},
+    ]}  # fmt: skip
+    data["monitor"] = {"log_interval_s": 2}
+    data["input"]["device"] = "scripted"
+    data["input"]["scripted"].update(episodes=1, place=False, hold_s=2.0,
+                                     wait_for=["robot/state", "episode/status", "camera/front"])  # fmt: skip
+    path = tmp_path / "clock_rig.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def export(data: Path, out: Path, *extra: str) -> subprocess.CompletedProcess:
+    run = subprocess.run(
+        [sys.executable, "-m", "teledemo.tools.cli", "export", "lerobot", str(data),
+         "--out", str(out), "--repo-id", "test/clock", "--on-gap", "hold", "--codec", "h264",
+         *extra],
+        capture_output=True, text=True, timeout=600, env=dict(os.environ, HF_HUB_OFFLINE="1"),
+    )  # fmt: skip
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-3000:]
+    return run
+
+
+def frame_times_vs_ticks(out: Path, recorded: dict[int, list[int]]) -> np.ndarray:
+    """For a sample of the dataset's rows: when its camera frame was really captured (its
+    recorded stamp less the true shift of B's clock) minus the row's tick, in ns."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset("test/clock", root=out)
+    (record,) = [json.loads(line) for line in (out / "meta/teledemo_episodes.jsonl").open()]
+    errors = []
+    for k in np.linspace(0, len(ds) - 1, 40).astype(int):
+        tick = record["first_tick_ns"] + int(k * 10**9 / VIDEO_FPS)
+        image = (ds[int(k)]["observation.images.front"].numpy().transpose(1, 2, 0) * 255).round()
+        stamps = recorded[frame_code(image)]  # that index's frames, one per loop of the video
+        stamp = min(stamps, key=lambda s: abs(s - tick))
+        errors.append(stamp - SHIFT_S * 1e9 - tick)
+    return np.array(errors)
+
+
+def test_a_camera_on_a_machine_40_ms_ahead_is_measured_flagged_and_corrected(
+    machines, tmp_path, prefix
+):
+    """Launcher and A's processes in namespace A; B's agent, its clock 40 ms ahead
+    (libfaketime), runs a real OpenCV camera in namespace B."""
+    import cv2
+    from mcap.reader import make_reader
+
+    from teledemo.schemas.recorded import image_jpeg
+
+    from .test_two_machines import Output, cli
+
+    video = tmp_path / "coded.avi"
+    write_coded_video(video, 900)  # 30 s: more than the episode, which loops it anyway
+    rig = two_machine_rig(tmp_path, prefix, video)
+    data = tmp_path / "data"
+    agent = subprocess.Popen(
+        machines.cmd(1, cli("agent", "--machine", "B", "--config", str(rig),
+                            "--clock-interval", "1")),
+        env=faketime_env() | {"MUJOCO_GL": "egl"},
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    agent_out = Output(agent)
+    launcher = subprocess.Popen(
+        machines.cmd(0, cli("launch", str(rig), "--data", str(data), "--machine", "A",
+                            "--episodes", "1", "--agent-timeout", "30")),
+        env=dict(os.environ, MUJOCO_GL="egl", PYTHONUNBUFFERED="1"),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    out = Output(launcher)
+    try:
+        assert launcher.wait(timeout=120) == 0, out.text[-4000:]
+        # The monitor on A showed B's offset live.
+        _, shown = out.wait(r"A/monitor +\| clock B: ([+-][\d.]+) ms ±([\d.]+) from A's", 5)
+        assert abs(float(shown.group(1)) - SHIFT_S * 1e3) < 1.0, shown.group(0)
+    finally:
+        for proc in (launcher, agent):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+        print(f"--- launcher ---\n{out.text[-3000:]}\n--- agent B ---\n{agent_out.text[-3000:]}")
+    assert agent.returncode == 0
+
+    (path,) = data.glob("episode_*.mcap")
+    offsets, frames = [], {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}["episode"]
+        for _s, channel, message in reader.iter_messages(
+            topics=["/clock/offset/B", "/camera/front"]
+        ):
+            if channel.topic == "/camera/front":
+                assert channel.metadata["machine"] == "B"
+                jpeg = np.frombuffer(image_jpeg(message.data), np.uint8)
+                code = frame_code(cv2.imdecode(jpeg, cv2.IMREAD_COLOR))
+                frames.setdefault(code, []).append(message.publish_time)
+            else:
+                offsets.append(json.loads(message.data))
+    # Measured: within 1 ms of the 40 ms libfaketime set, in every recorded measurement.
+    assert len(offsets) >= 3, offsets
+    for o in offsets:
+        assert (o["machine"], o["reference"]) == ("B", "A")
+        assert abs(o["offset_ns"] - SHIFT_S * 1e9) < MS and 0 < o["uncertainty_ns"] < MS, o
+    clock = json.loads(meta["clock"])["B"]
+    assert abs(clock["offset_ms"] - SHIFT_S * 1e3) < 1.0 and abs(clock["drift_ms"]) < 1.0, clock
+    print(f"measured: {clock}")
+    # Flagged, machine B named; the camera's skew also given on A's clock.
+    assert meta["flagged"] == "true"
+    reasons = json.loads(meta["flag_reasons"])
+    assert any(r.startswith("clock of B: +40.0 ms from A's") for r in reasons), reasons
+    sync = json.loads(meta["sync"])["camera/front"]
+    assert sync["machine"] == "B" and "corrected_skew_p99_ms" in sync, sync
+    print(f"sync camera/front: {sync}")
+
+    corrected = export(data, tmp_path / "corrected")
+    assert re.search(r"clock correction: /camera/front from machine B moved by -(39|40)\.\d+ ms",
+                     corrected.stderr), corrected.stderr  # fmt: skip
+    kept = export(data, tmp_path / "kept", "--no-clock-correct")
+    assert "clock offsets recorded (B +" in kept.stderr and "stamps kept as recorded" in kept.stderr
+    # With the correction the exported frames were captured within half a frame period
+    # of their rows' robot states (and 0 ms from them on average); without, about 40 ms
+    # before them. (A frame grabbed late on a loaded machine may miss by a little more.)
+    errors = frame_times_vs_ticks(tmp_path / "corrected", frames)
+    stale = frame_times_vs_ticks(tmp_path / "kept", frames)
+    assert np.sum(np.abs(errors) > HALF_PERIOD_NS + MS) <= 2, errors / 1e6
+    assert abs(errors.mean()) < 6 * MS, errors / 1e6
+    assert np.sum(np.abs(stale) <= HALF_PERIOD_NS) <= 2, stale / 1e6
+    assert abs(stale.mean() + SHIFT_S * 1e9) < 6 * MS, stale / 1e6
+    print(f"frame minus tick, ms: corrected {np.round(errors / 1e6, 1)}; "
+          f"uncorrected {np.round(stale / 1e6, 1)}")  # fmt: skip

@@ -14,6 +14,7 @@ rig:
 # for review with these same figures (common/sync.py: SyncThresholds).
 sync:
   max_latency_ms: 1000          # stamp to receipt; past this a stream stalled on its way
+  max_clock_offset_ms: 2        # a machine's clock off the launcher's (or drifting) by more
 
 # Who can reach the rig (README: Several machines).
 #   local: this machine only. Every process listens on 127.0.0.1; they meet on the

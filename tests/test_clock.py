@@ -335,13 +335,12 @@ def test_a_camera_on_a_machine_40_ms_ahead_is_measured_flagged_and_corrected(
     kept = export(data, tmp_path / "kept", "--no-clock-correct")
     assert "clock offsets recorded (B +" in kept.stderr and "stamps kept as recorded" in kept.stderr
     # With the correction the exported frames were captured within half a frame period
-    # of their rows' robot states (and 0 ms from them on average); without, about 40 ms
-    # before them. (A frame grabbed late on a loaded machine may miss by a little more.)
+    # of their rows' robot states; without, about 40 ms before them. Camera and grid run
+    # at the same rate, so the miss is about the same on every row: where in [-16.7,
+    # 16.7] ms it lies depends on which stream's first sample starts the grid.
     errors = frame_times_vs_ticks(tmp_path / "corrected", frames)
     stale = frame_times_vs_ticks(tmp_path / "kept", frames)
-    assert np.sum(np.abs(errors) > HALF_PERIOD_NS + MS) <= 2, errors / 1e6
-    assert abs(errors.mean()) < 6 * MS, errors / 1e6
-    assert np.sum(np.abs(stale) <= HALF_PERIOD_NS) <= 2, stale / 1e6
-    assert abs(stale.mean() + SHIFT_S * 1e9) < 6 * MS, stale / 1e6
+    assert np.abs(errors).max() <= HALF_PERIOD_NS + MS, errors / 1e6
+    assert np.all(np.abs(stale) > HALF_PERIOD_NS), stale / 1e6
     print(f"frame minus tick, ms: corrected {np.round(errors / 1e6, 1)}; "
           f"uncorrected {np.round(stale / 1e6, 1)}")  # fmt: skip

@@ -19,6 +19,9 @@ at a higher Zenoh priority than everything else, so no burst of camera frames on
 link (a router's, a bridge's) queues ahead of a command."""
 MAPPER_PARAMS = "mapper/params"
 MAPPER_ACTIVE_PARAMS = "mapper/active_params"
+CLOCK_QUERY = "clock/query"
+"""The launcher's queryable: a ClockRequest in, a ClockReply stamped by its clock back."""
+CLOCK_OFFSET_ALL = "clock/offset/*"
 
 
 def is_control(topic: str) -> bool:
@@ -35,6 +38,11 @@ def camera_topic(camera: str) -> str:
 
 def camera_health_topic(camera: str) -> str:
     return f"camera/{camera}/health"
+
+
+def clock_offset_topic(machine: str) -> str:
+    """Where an agent publishes its machine's ClockOffset to the launcher's clock."""
+    return f"clock/offset/{machine}"
 
 
 def heartbeat_topic(process: str) -> str:

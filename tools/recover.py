@@ -23,6 +23,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from teledemo.common import episode_file
+from teledemo.common.clock import clock_report, tracks_from_recorded
 from teledemo.common.sync import SyncThresholds, sync_report
 from teledemo.schemas import recorded, topics
 
@@ -73,6 +74,7 @@ def recover(part: Path, thresholds: SyncThresholds | None = None) -> dict:
     counts: dict[str, int] = {}
     streams: dict[str, tuple[list[int], list[int], list[int]]] = {}
     loop: tuple[list[float], list[int]] = ([], [])
+    clock_bodies: list[dict] = []
     image_topics = recorded.camera_topics(schemas, channels)
     state_mcap = recorded.mcap_topic(topics.ROBOT_STATE)
     with open(tmp, "wb") as out:
@@ -114,10 +116,17 @@ def recover(part: Path, thresholds: SyncThresholds | None = None) -> dict:
                 if "loop_lateness_ms" in state:  # older files do not carry it
                     loop[0].append(state["loop_lateness_ms"])
                     loop[1].append(state["loop_missed_deadlines"])
+            elif topic.startswith(episode_file.CLOCK_TOPICS):
+                clock_bodies.append(json.loads(m.data))
         cameras = sorted(t.lstrip("/") for t in image_topics)
+        thresholds = thresholds or SyncThresholds()
+        machines = {c.topic.lstrip("/"): c.metadata.get("machine", "") for c in channels.values()}
+        clocks = tracks_from_recorded(clock_bodies)
         sync, flags = sync_report(
-            streams, cameras, topics.ROBOT_STATE, thresholds or SyncThresholds(), loop=loop
+            streams, cameras, topics.ROBOT_STATE, thresholds, None, machines, clocks, loop
         )
+        clock, clock_flags = clock_report(clocks, thresholds.max_clock_offset_ms)
+        flags += clock_flags
         first = min(m.log_time for m in messages)
         last = max(m.log_time for m in messages)
         start = metadata.get("episode_start", {})
@@ -130,6 +139,7 @@ def recover(part: Path, thresholds: SyncThresholds | None = None) -> dict:
             "duration_s": f"{(last - int(start.get('start_time_ns', first))) / 1e9:.3f}",
             "message_counts": json.dumps(counts, sort_keys=True),
             "sync": json.dumps(sync, sort_keys=True),
+            "clock": json.dumps(clock, sort_keys=True),
             "flagged": "true",
             "flag_reasons": json.dumps([f"recovered after {reason}", *flags]),
             "ended_by": reason,

@@ -113,6 +113,15 @@ def assert_each_row_is_a_recorded_command(rows: np.ndarray, recorded: np.ndarray
 
 
 @pytest.mark.lerobot
+def test_clock_correction_asked_of_an_old_recording_says_there_is_nothing_to_correct(
+    data, tmp_path
+):
+    out = cli("export", "lerobot", str(data), "--out", str(tmp_path / "ds"), "--repo-id",
+              "test/old", "--clock-correct")  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert "no clock offsets recorded, stamps kept as recorded" in out.stdout + out.stderr
+
+
 def test_an_old_recording_exports_its_deltas_as_moves_per_dataset_frame(data, tmp_path):
     out = cli("export", "lerobot", str(data), "--out", str(tmp_path / "ds"), "--repo-id",
               "test/old", "--action", "delta")  # fmt: skip

@@ -502,8 +502,9 @@ def plan_episode(
     )
 
 
-def clock_notes(streams: Streams) -> list[str]:
-    """What the clock correction did to one episode, or that it was not asked for."""
+def clock_notes(streams: Streams, asked: bool | None = None) -> list[str]:
+    """What the clock correction did to one episode, that it was not asked for, or (asked
+    for with --clock-correct) that the episode recorded no offsets to correct by."""
     notes = [
         f"clock correction: {', '.join(c['topics'])} from machine {machine} moved by "
         f"{-c['offset_ms']:+.3f} ms onto {c['reference'] or 'the launcher'}'s clock "
@@ -513,6 +514,8 @@ def clock_notes(streams: Streams) -> list[str]:
     if not streams.corrections and streams.recorded_offsets:
         offsets = ", ".join(f"{m} {o:+.3f} ms" for m, o in sorted(streams.recorded_offsets.items()))
         notes.append(f"clock offsets recorded ({offsets}), stamps kept as recorded")
+    if asked and not streams.recorded_offsets:
+        notes.append("clock correction: no clock offsets recorded, stamps kept as recorded")
     return notes
 
 
@@ -872,7 +875,7 @@ def export(args: argparse.Namespace) -> int:
                     "recovered": src.meta.get("recovered") == "true",
                 }
                 records.append(record)
-                for line in clock_notes(ready.streams):
+                for line in clock_notes(ready.streams, args.clock_correct):
                     tqdm.write(f"{src.path.name}: {line}", file=sys.stderr)
                 tqdm.write(
                     f"{src.path.name} -> episode {record['episode_index']}: {record['frames']} frames, "

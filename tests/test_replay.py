@@ -315,10 +315,15 @@ def test_the_joint_error_is_taken_at_the_same_episode_time():
 
 
 def follower_rig(path: Path, port: Path, calibration, *processes: str) -> Path:
-    """An emulated SO-101 follower driven through LeRobot's SOFollower, in degrees."""
+    """An emulated SO-101 follower driven through LeRobot's SOFollower, in degrees, its
+    driver niced as rigs/so101_replay.yaml has it (its bus reads must not wait behind
+    other work)."""
     data = {
         "rig": {"name": "so101_replay", "robot_type": "so101_follower", "task": "wave"},
-        "processes": [{"name": p} for p in processes],
+        "processes": [
+            {"name": p, **({"realtime": {"nice": -15}} if p == "lerobot_robot" else {})}
+            for p in processes
+        ],
         "lerobot_robot": {
             "type": "so101_follower", "port": str(port), "id": calibration.follower_id,
             "calibration_dir": str(calibration.follower_dir), "use_degrees": True,

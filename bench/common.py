@@ -151,14 +151,17 @@ def input_latencies(messages, writes: dict[float, int]) -> tuple[dict[int, int],
     return write_of_input, to_input
 
 
-def command_latencies(messages, origin: dict[int, int]) -> tuple[list[int], list[int], list[int]]:
+def command_latencies(
+    messages, origin: dict[int, int]
+) -> tuple[list[int], list[int], list[int], list[int]]:
     """Nanoseconds from the origin of each input state (origin: its stamp_ns -> t0) to the
     first RobotCommand made from it: (the command's stamp, its receive time in
-    `messages`); and to the first RobotState that reports it applied (when the robot
-    received it). messages: (topic, recv_ns, msg), as SubMaster.drain() gives them."""
+    `messages`); and to the first RobotState that reports it applied: (when the robot
+    received it, that state's stamp: the tick that applied it). messages: (topic,
+    recv_ns, msg), as SubMaster.drain() gives them."""
     from teledemo.schemas import RobotCommand, RobotState
 
-    to_command, to_receiver, to_robot = [], [], []
+    to_command, to_receiver, to_robot, to_applied = [], [], [], []
     seen_robot: set[int] = set()
     seen_command: set[int] = set()
     for _topic, recv_ns, msg in messages:
@@ -172,8 +175,10 @@ def command_latencies(messages, origin: dict[int, int]) -> tuple[list[int], list
         elif isinstance(msg, RobotState) and msg.command_input_stamp_ns in origin:
             if msg.command_input_stamp_ns not in seen_robot:  # each command once
                 seen_robot.add(msg.command_input_stamp_ns)
-                to_robot.append(msg.command_recv_ns - origin[msg.command_input_stamp_ns])
-    return to_command, to_receiver, to_robot
+                t0 = origin[msg.command_input_stamp_ns]
+                to_robot.append(msg.command_recv_ns - t0)
+                to_applied.append(msg.stamp_ns - t0)
+    return to_command, to_receiver, to_robot, to_applied
 
 
 class GamepadFifo:

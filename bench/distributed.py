@@ -218,7 +218,7 @@ def episode_latencies(path: Path, listened: dict[int, int]) -> dict[str, list[in
                                  _message(RobotCommand, message.data)))  # fmt: skip
             else:
                 inputs[message.publish_time] = message.publish_time
-    to_command, _to_logger, to_robot = command_latencies(commands, inputs)
+    to_command, _to_logger, to_robot, _applied = command_latencies(commands, inputs)
     out["input_to_mapper_command"] = to_command
     out["input_to_robot_receive"] = to_robot
     return out

@@ -16,8 +16,9 @@ gamepad reports at a fixed rate through one recorded episode and measures:
 
 It runs each robot rate twice, with launch.yaml's `realtime:` sections off (every process
 normal) and on (as the file says), and reports the off/on ratio of every figure. The bench
-writes the reports as SCHED_FIFO 70 where it may, in both phases, like a kernel's input
-path: a report is stamped when it was written, not when a hog let the bench run.
+writes the reports at the servo emulator's HARDWARE_PRIORITY (SCHED_FIFO 70) where it may,
+in both phases, like a kernel's input path: a report is stamped when it was written, not
+when a hog let the bench run.
 """
 
 from __future__ import annotations
@@ -48,9 +49,8 @@ from teledemo.common.node import open_bus
 from teledemo.common.rate import Ratekeeper
 from teledemo.common.subcommands import add_rig_arguments
 from teledemo.schemas import EpisodeStatus, Heartbeat, RobotState, topics
+from teledemo.tools.servo_emulator import run_as_hardware
 
-WRITER_PRIORITY = 70
-"""The bench's report writer: above every process of the rig, as hardware would be."""
 LB = (1, 0x136, 1)  # EV_KEY BTN_TL down: the mapper's dead-man button on an xbox layout
 
 CONTROL_PROCESSES = ("input", "mapper", "sim_robot")
@@ -90,15 +90,6 @@ def start_hogs(count: int, seconds: float) -> list[subprocess.Popen]:
     """Busy loops, each ending on its own after `seconds` should the bench die first."""
     loop = f"import time\nend = time.monotonic() + {seconds}\nwhile time.monotonic() < end: pass"
     return [subprocess.Popen([sys.executable, "-c", loop]) for _ in range(count)]
-
-
-def as_hardware() -> bool:
-    """This thread (the report writer) at WRITER_PRIORITY, where the OS allows it."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(WRITER_PRIORITY))
-        return True
-    except OSError:
-        return False
 
 
 def wait_status(sm: SubMaster, state: str, timeout_s: float, messages: list) -> EpisodeStatus:
@@ -152,7 +143,7 @@ def run_phase(args, launch: LaunchConfig, rate_hz: float, realtime: bool, data: 
                 raise BenchError(f"the rig did not come up, see {log_path}", code=1)
             sm.update(timeout=0.1)
             messages += sm.drain()
-        writer_rt = as_hardware()  # after open_bus: Zenoh's threads stay normal
+        writer_rt = run_as_hardware()  # after open_bus: Zenoh's threads stay normal
         gamepad.report(LB)
         time.sleep(3.0)  # the cameras' first frames, everyone subscribed
         messages.clear()
@@ -171,7 +162,7 @@ def run_phase(args, launch: LaunchConfig, rate_hz: float, realtime: bool, data: 
             rk.keep_time()
             if i % 100 == 0:
                 bar.update(i)  # messages wait in the queue: decoding them here at
-                # WRITER_PRIORITY would take CPU from the rig being measured
+                # HARDWARE_PRIORITY would take CPU from the rig being measured
         bar.update(events)
         bar.close()
         time.sleep(0.5)  # the last commands on their way
@@ -204,14 +195,7 @@ def run_phase(args, launch: LaunchConfig, rate_hz: float, realtime: bool, data: 
 
 def phase_figures(messages: list, writes: dict, data: Path, events: int, writer_rt: bool) -> dict:
     write_of_input, to_input = input_latencies(messages, writes)
-    to_command, _to_bystander, to_received = command_latencies(messages, write_of_input)
-    applied = []
-    seen: set[int] = set()
-    for _topic, _recv, msg in messages:
-        if isinstance(msg, RobotState) and msg.command_input_stamp_ns in write_of_input:
-            if msg.command_input_stamp_ns not in seen:
-                seen.add(msg.command_input_stamp_ns)
-                applied.append(msg.stamp_ns - write_of_input[msg.command_input_stamp_ns])
+    to_command, _to_bystander, to_received, applied = command_latencies(messages, write_of_input)
     gc: dict[str, dict] = {}
     for _topic, _recv, msg in messages:
         if isinstance(msg, Heartbeat) and msg.process in CONTROL_PROCESSES:

@@ -335,7 +335,7 @@ def run_input_latency(args: argparse.Namespace) -> tuple[int, dict]:
         sm.close()
         bus.close()
     write_of_input, to_input = input_latencies(messages, writes)
-    to_command, to_bystander, to_robot = command_latencies(messages, write_of_input)
+    to_command, to_bystander, to_robot, _applied = command_latencies(messages, write_of_input)
     result = {
         "events": args.events,
         "rate_hz": args.rate,

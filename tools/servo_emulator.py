@@ -834,12 +834,14 @@ is 60): the servos it stands for have processors of their own, so a real-time pr
 waiting on them (LeRobot's bus code polls for the reply) must not starve them."""
 
 
-def run_as_hardware() -> None:
-    """Take HARDWARE_PRIORITY where the OS allows; else stay a normal process."""
+def run_as_hardware() -> bool:
+    """Take HARDWARE_PRIORITY (for the calling thread and those it starts) where the OS
+    allows; else stay a normal process, as the rig's may be too. True if it was taken."""
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(HARDWARE_PRIORITY))
+        return True
     except OSError:
-        pass  # not allowed here: a normal process, as the rig's may be too
+        return False
 
 
 def _serve_arm(conn: Connection) -> None:

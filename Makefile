@@ -10,7 +10,7 @@ PYTHON312 ?= $(or $(shell python3.12 -c '$(FIND_PYTHON312)' 2>/dev/null),$(shell
 	PYENV_VERSION=$$(pyenv versions --bare 2>/dev/null | grep '^3\.12' | tail -1) \
 	python3 -c '$(FIND_PYTHON312)' 2>/dev/null),python3.12)
 VENV312 ?= .venv312
-APT_PACKAGES := xvfb xdotool libegl1 libgl1-mesa-dri iproute2 ffmpeg tmux openssl faketime
+APT_PACKAGES := xvfb xdotool libegl1 libgl1-mesa-dri iproute2 ffmpeg tmux openssl faketime chromium
 export MUJOCO_GL ?= egl
 
 .PHONY: demo test system-deps venv bench lint

@@ -36,6 +36,8 @@ processes:
     restart: on-failure
   - name: bridge                # Foxglove live view: ws://127.0.0.1:8765 (bridge.port)
     restart: on-failure
+  - name: web                   # console https://127.0.0.1:8443 and phone page (README: Web console)
+    restart: on-failure
   # realtime: the control path (sim_robot, mapper, input) preempts cameras, logger and the
   # rest; with 3 or more CPUs it has the last one to itself (cpus: control / others).
   - name: sim_robot
@@ -63,6 +65,10 @@ logger:
 monitor:
   log_interval_s: 10
 
+web:
+  host: 127.0.0.1               # 0.0.0.0: the LAN too, for a phone (README: Web console)
+  port: 8443                    # prints the address with its token and a QR code at start
+
 sim_robot:
   model: arm_table
   rate_hz: 30
@@ -86,10 +92,10 @@ mapper:
   rot_scale: 1.0                # rad/s at full deflection
   smoothing: ema                # none | ema | moving-average
   smoothing_strength: 0.3
-  deadman: {gamepad: true, spacemouse: true}   # hold LB / the left button to move
+  deadman: {gamepad: true, spacemouse: true, phone: true}   # hold LB / the left button / the page's button
 
 input:
-  device: keyboard              # keyboard | terminal | gamepad | spacemouse | scripted
+  device: keyboard              # keyboard | terminal | gamepad | spacemouse | phone | scripted
   rate_hz: 30                   # least publish rate; device events go out at once
   gamepad: {path: auto, layout: xbox, deadzone: 0.1}
   scripted:

@@ -2,7 +2,8 @@
 
 `input.device` picks the backend (processes/input_devices/): keyboard (X11), terminal
 (termios, works over SSH), gamepad and spacemouse (Linux evdev), a LeRobot leader arm
-(any LeRobot teleoperator type), or scripted. A state is
+(any LeRobot teleoperator type), the phone (a page of the web process, heard on
+phone/sample), or scripted. A state is
 published as soon as the device reports something, and at least `rate_hz` times a second
 so that consumers can tell a live device from a dead one.
 """
@@ -20,6 +21,7 @@ from teledemo.processes.input_devices import InputDevice
 from teledemo.processes.input_devices.gamepad import GamepadConfig, GamepadDevice
 from teledemo.processes.input_devices.keyboard import KeyboardConfig, KeyboardDevice
 from teledemo.processes.input_devices.leader import LeaderConfig, LeaderDevice
+from teledemo.processes.input_devices.phone import PhoneConfig, PhoneDevice
 from teledemo.processes.input_devices.scripted import ScriptedConfig, ScriptedOperator
 from teledemo.processes.input_devices.spacemouse import SpacemouseConfig, SpacemouseDevice
 from teledemo.processes.input_devices.terminal import TerminalConfig, TerminalDevice
@@ -38,9 +40,9 @@ DEVICES = {
 class InputConfig:
     """Operator input device: which backend, and each backend's settings."""
 
-    device: Literal["keyboard", "terminal", "gamepad", "spacemouse", "leader", "scripted"] = (
-        "keyboard"
-    )
+    device: Literal[
+        "keyboard", "terminal", "gamepad", "spacemouse", "leader", "phone", "scripted"
+    ] = "keyboard"
     rate_hz: float = 30.0
     """Least publish rate; device events are published as they come."""
     keyboard: KeyboardConfig = dataclasses.field(default_factory=KeyboardConfig)
@@ -49,6 +51,7 @@ class InputConfig:
     spacemouse: SpacemouseConfig = dataclasses.field(default_factory=SpacemouseConfig)
     scripted: ScriptedConfig = dataclasses.field(default_factory=ScriptedConfig)
     leader: LeaderConfig = dataclasses.field(default_factory=LeaderConfig)
+    phone: PhoneConfig = dataclasses.field(default_factory=PhoneConfig)
 
 
 CONFIG_CLASS = InputConfig
@@ -80,7 +83,10 @@ def main(argv: list[str] | None = None) -> None:
             ScriptedOperator(node, cfg.scripted, cfg.rate_hz).run()
             return
         try:
-            dev = DEVICES[cfg.device](getattr(cfg, cfg.device))
+            if cfg.device == "phone":  # its samples come over the bus, from the web process
+                dev = PhoneDevice(cfg.phone, node.bus)
+            else:
+                dev = DEVICES[cfg.device](getattr(cfg, cfg.device))
         except ConfigError as exc:  # the leader's LeRobot keys, or its calibration file
             node.log.error("%s: %s", node.launch.path, exc)
             raise SystemExit(2) from None

@@ -351,7 +351,8 @@ class Recorder:
         self.machines = {spec.name: spec.machine for spec in node.launch.processes}
         self.clock_offsets: dict[str, tuple[str, ClockOffset]] = {}
         """Each machine's latest clock offset and its topic: an episode starts with them."""
-        self.kept = self.saved_in_run()  # this run's saved episodes (discarded ones do not count)
+        # This run's saved episodes (discarded ones do not count), and how many were labelled.
+        self.kept, self.labelled, self.succeeded = self.saved_in_run()
         self.reply_seq = 0
         self.failure: tuple[Episode, str, str, str] | None = None
         """The last write error since the last start (episode, reason code, message, the
@@ -367,19 +368,23 @@ class Recorder:
                 self.data_dir,
             )
 
-    def saved_in_run(self) -> int:
+    def saved_in_run(self) -> tuple[int, int, int]:
         """Episodes in the folder saved under this launch run, by this logger before a
-        restart; 0 with no run."""
+        restart: (saved, labelled success or failure, labelled success); zeros with no run."""
+        saved = labelled = succeeded = 0
         if not self.cfg.run:
-            return 0
-        count = 0
+            return saved, labelled, succeeded
         for path in episode_file.finished(self.data_dir):
             try:
                 with episode_file.EpisodeFile(path) as ep:
-                    count += ep.episode.get("launch_run") == self.cfg.run
+                    if ep.episode.get("launch_run") != self.cfg.run:
+                        continue
+                    saved += 1
+                    labelled += ep.episode.get("success") in ("true", "false")
+                    succeeded += ep.episode.get("success") == "true"
             except episode_file.EpisodeFileError:
                 continue  # not one of ours, whatever it is
-        return count
+        return saved, labelled, succeeded
 
     @property
     def done(self) -> bool:
@@ -397,6 +402,8 @@ class Recorder:
             "duration_s": ep.duration_s if ep else 0.0,
             **self.disk(),
             "saved_this_run": self.kept,
+            "labelled_this_run": self.labelled,
+            "succeeded_this_run": self.succeeded,
         } | kw
         self.node.pm.send(
             topics.EPISODE_STATUS, EpisodeStatus(state=state, message=message, **fields)
@@ -553,6 +560,8 @@ class Recorder:
                 "; ".join(json.loads(meta["flag_reasons"])),
             )
         self.kept += 1
+        self.labelled += ep.success is not None
+        self.succeeded += ep.success is True
         self.node.log.info(
             "saved episode %d: %s (%.1f s, finalized in %.1f ms)",
             ep.index,

@@ -157,7 +157,7 @@ class MapperConfig:
     smoothing_window: int = 4
     """moving-average: samples averaged."""
     deadman: dict[str, bool] = dataclasses.field(
-        default_factory=lambda: {"gamepad": True, "spacemouse": True}
+        default_factory=lambda: {"gamepad": True, "spacemouse": True, "phone": True}
     )
     """Per device: motion only while its enable button is held. Unlisted devices: off."""
     enable_button: dict[str, str] = dataclasses.field(

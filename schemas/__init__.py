@@ -16,6 +16,7 @@ from teledemo.schemas.messages import (
     InputState,
     LogEntry,
     MapperParams,
+    PhoneSample,
     ProcessLaunch,
     ProcessOutput,
     ProcessStatus,
@@ -25,9 +26,10 @@ from teledemo.schemas.messages import (
     RobotStatus,
     SceneFrames,
     SimState,
+    WebStatus,
 )
 
-SCHEMA_VERSION = 8
+SCHEMA_VERSION = 9
 """The version of the whole message set, recorded in episode metadata."""
 
 __all__ = [
@@ -46,6 +48,7 @@ __all__ = [
     "InputState",
     "LogEntry",
     "MapperParams",
+    "PhoneSample",
     "ProcessLaunch",
     "ProcessOutput",
     "ProcessStatus",
@@ -55,5 +58,6 @@ __all__ = [
     "RobotStatus",
     "SceneFrames",
     "SimState",
+    "WebStatus",
     "topics",
 ]

@@ -353,7 +353,7 @@ class EpisodeStatus(Message):
     """
 
     SCHEMA = "episode_status"
-    VERSION = 3  # 2: disk_free_bytes, disk_total_bytes; 3: saved_this_run
+    VERSION = 4  # 2: disk_free_bytes, disk_total_bytes; 3: saved_this_run; 4: labelled, succeeded
 
     state: str
     episode_index: int = -1
@@ -367,8 +367,12 @@ class EpisodeStatus(Message):
     The monitor warns before a full disk stops an episode."""
     disk_total_bytes: int = -1
     saved_this_run: int = 0
-    """Episodes this logger saved since it started: in every status, so a launcher on
-    another machine counts them even if it missed a "saved" answer."""
+    """Episodes saved under this launch run: in every status, so a launcher on another
+    machine counts them even if it missed a "saved" answer."""
+    labelled_this_run: int = 0
+    """Of those, the ones labelled success or failure (by the operator or the scene)."""
+    succeeded_this_run: int = 0
+    """Of those, the ones labelled success: the run's success ratio is this over labelled."""
 
 
 @register
@@ -595,3 +599,75 @@ class ClockOffset(Message):
     """When that exchange was answered, on the reference clock."""
     samples: int = 0
     """Exchanges of the burst that were answered."""
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class PhoneSample(Message):
+    """One message of a phone teleop page (on phone/sample), as the web process checked it:
+    the page's own clock and sequence number, and stamp_ns, the page's event time moved onto
+    the web machine's clock by the offset measured by ping (the receive time until one is
+    measured). The `phone` input device turns these into InputState.
+
+    stick: [x right, y up] in [-1, 1]; lift: up/down in [-1, 1]; orientation: the page's
+    DeviceOrientation [alpha, beta, gamma] in degrees, empty without one; xr_pose: a WebXR
+    viewer pose [x, y, z, qw, qx, qy, qz] in its `local` space (metres), empty without
+    one; gripper: 0 open .. 1 closed."""
+
+    SCHEMA = "phone_sample"
+    VERSION = 1
+
+    client: str
+    """Which page (one id per open page), so two phones never mix their anchors."""
+    page_seq: int
+    page_stamp_ns: int
+    """The page's clock (performance.timeOrigin + now()) when it sent this."""
+    clock_offset_ns: int = 0
+    """The page's clock minus the web machine's, from the fastest recent ping."""
+    clock_rtt_ns: int = 0
+    """That ping's round trip (0: no ping answered yet, stamp_ns is the receive time)."""
+    held: bool = False
+    """The hold-to-move button: the dead-man switch and the clutch."""
+    stick: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    lift: float = 0.0
+    orientation: list[float] = field(default_factory=list)
+    xr_pose: list[float] = field(default_factory=list)
+    gripper: float = 0.0
+
+    def check(self) -> str | None:
+        values = [*self.stick, self.lift, *self.orientation, *self.xr_pose, self.gripper]
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+            return "stick, lift, orientation, xr_pose and gripper must be numbers"
+        if len(self.stick) != 2:
+            return f"stick must be [x, y], got {len(self.stick)} values"
+        if len(self.orientation) not in (0, 3):
+            return "orientation must be [alpha, beta, gamma] or empty"
+        if len(self.xr_pose) not in (0, 7):
+            return "xr_pose must be [x, y, z, qw, qx, qy, qz] or empty"
+        return None
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class WebStatus(Message):
+    """The web process's address and state (on web/status, once a second). It carries no
+    token: whoever may connect reads it from `token_file` on the web machine."""
+
+    SCHEMA = "web_status"
+    VERSION = 1
+
+    url: str
+    """The console's address, without the token."""
+    phone_url: str
+    token_file: str
+    listening: str
+    """host:port the server is bound to (127.0.0.1 unless the LAN was asked for)."""
+    cert_file: str
+    cert_expires_ns: int
+    """When the certificate in use lapses (a made one is renewed before)."""
+    clients: int = 0
+    """Open pages."""
+    refused: int = 0
+    """Requests and sockets refused: no token, a wrong one, or a foreign origin."""
+    rate_limited: int = 0
+    """Control messages dropped for coming faster than control_rate_hz."""

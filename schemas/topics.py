@@ -13,7 +13,7 @@ EPISODE_REPLY = "episode/reply"
 ROBOT_RESET = "robot/reset"
 """The robot driver's queryable: new scene, answered with an EpisodeReply and its seed."""
 EPISODE_STATUS = "episode/status"
-CONTROL_TOPICS = (ROBOT_COMMAND, ROBOT_ESTOP, ROBOT_STATE, "input/")
+CONTROL_TOPICS = (ROBOT_COMMAND, ROBOT_ESTOP, ROBOT_STATE, "input/", "phone/")
 """The control path's topics (a trailing slash: every topic under it). The bus sends them
 at a higher Zenoh priority than everything else, so no burst of camera frames on a shared
 link (a router's, a bridge's) queues ahead of a command."""
@@ -22,6 +22,9 @@ MAPPER_ACTIVE_PARAMS = "mapper/active_params"
 CLOCK_QUERY = "clock/query"
 """The launcher's queryable: a ClockRequest in, a ClockReply stamped by its clock back."""
 CLOCK_OFFSET_ALL = "clock/offset/*"
+PHONE_SAMPLE = "phone/sample"
+"""What phone teleop pages send, checked by the web process; the `phone` input reads it."""
+WEB_STATUS = "web/status"
 
 
 def is_control(topic: str) -> bool:

@@ -11,8 +11,9 @@ gripper slider. `PhoneTeleop` turns them into InputState without the bus:
 - Jumps: an orientation that turns by more than max_jump_deg between two samples (a
   sensor glitch, a dropped phone) re-anchors there instead of moving the arm; each axis
   grows by at most max_axis_rate per second. Releasing stops at once.
-- Axes in the robot's base frame, the phone held flat with its top pointing forward:
-  x forward (stick up), y left, z up (lift); roll, pitch and yaw as the phone turns.
+- Axes in the robot's base frame, facing the way the phone pointed at the press (its
+  top, held flat; its back, held upright): x forward (stick up), y left, z up (lift);
+  yaw about the vertical, roll about forward, pitch about left, as the phone turns.
 """
 
 from __future__ import annotations
@@ -100,12 +101,21 @@ def rotation_vector(r: np.ndarray) -> np.ndarray:
     return axis / norm * angle
 
 
-# The phone's axes to the robot's base frame's, the phone flat with its top forward:
-# phone y is robot x, phone -x is robot y, phone z is robot z.
-PHONE_TO_ROBOT = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-# WebXR's axes (of its local space and of the viewer: x right, y up, z towards the user)
-# to the robot's base frame's.
-XR_TO_ROBOT = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+# WebXR's local space (x right, y up, z towards the user) as a z-up frame (x right, y
+# away from the user, z up), the frame DeviceOrientation's angles are in (x east, y north).
+XR_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+def heading_frame(rot: np.ndarray) -> np.ndarray:
+    """Rows: forward, left and up, for a phone whose axes (columns of `rot`, in a z-up
+    world frame) are these: forward is where its top points, level (held flat), or where
+    its back faces (held upright, or in WebXR, looking through its camera)."""
+    top, back = rot[:, 1], -rot[:, 2]
+    forward = top if math.hypot(top[0], top[1]) >= math.hypot(back[0], back[1]) else back
+    forward = np.array([forward[0], forward[1], 0.0])
+    forward /= max(float(np.linalg.norm(forward)), 1e-9)
+    up = np.array([0.0, 0.0, 1.0])
+    return np.array([forward, np.cross(up, forward), up])
 
 
 class PhoneTeleop:
@@ -121,6 +131,8 @@ class PhoneTeleop:
         self._driver = ""
         self._anchor_rot: np.ndarray | None = None
         self._anchor_pos: np.ndarray | None = None
+        self._heading = np.eye(3)
+        """The robot's axes as the phone was held at the press (rows: forward, left, up)."""
         self._last_rot: np.ndarray | None = None
         self._axes = dict.fromkeys(AXES, 0.0)
         self._axes_t = 0.0
@@ -147,15 +159,16 @@ class PhoneTeleop:
 
     def _anchor(self, rot: np.ndarray | None, pos: np.ndarray | None) -> None:
         self._anchor_rot, self._anchor_pos = rot, pos
+        self._heading = heading_frame(rot) if rot is not None else np.eye(3)
         self._axes = dict.fromkeys(AXES, 0.0)
 
     @staticmethod
     def _pose(sample: PhoneSample) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """(the phone's rotation to its world frame, its position in the robot's frame in
-        metres: WebXR only)."""
+        """(the phone's axes in a z-up world frame, its position there in metres: WebXR
+        only)."""
         if len(sample.xr_pose) == 7:
             p, q = sample.xr_pose[:3], sample.xr_pose[3:]
-            return quaternion_matrix(*q), XR_TO_ROBOT @ np.array(p, dtype=float)
+            return XR_TO_Z_UP @ quaternion_matrix(*q), XR_TO_Z_UP @ np.array(p, dtype=float)
         if len(sample.orientation) == 3 and all(math.isfinite(v) for v in sample.orientation):
             return orientation_matrix(*sample.orientation), None
         return None, None
@@ -199,17 +212,17 @@ class PhoneTeleop:
         rot, pos = self._pose(sample)
         out = dict.fromkeys(AXES, 0.0)
         if pos is not None and self._anchor_pos is not None:
-            for axis, value in zip(AXES[:3], pos - self._anchor_pos, strict=True):
+            moved = self._heading @ (pos - self._anchor_pos)
+            for axis, value in zip(AXES[:3], moved, strict=True):
                 out[axis] = _clip(value / cfg.xr_full_m)
         else:
             sx, sy = (float(v) if math.isfinite(v) else 0.0 for v in sample.stick)
             lift = float(sample.lift) if math.isfinite(sample.lift) else 0.0
             out["x"], out["y"], out["z"] = _clip(sy), _clip(-sx), _clip(lift)
         if rot is not None and self._anchor_rot is not None:
-            # The turn since the press, about the phone's own axes as it was held then,
-            # which the robot's axes are (the phone flat, its top forward).
-            to_robot = XR_TO_ROBOT if len(sample.xr_pose) == 7 else PHONE_TO_ROBOT
-            turn = np.degrees(to_robot @ rotation_vector(self._anchor_rot.T @ rot))
+            # The turn since the press, about the robot's axes as the phone was held then:
+            # yaw about the vertical, roll about where it pointed, pitch about its left.
+            turn = np.degrees(self._heading @ rotation_vector(rot @ self._anchor_rot.T))
             for axis, deg in zip(AXES[3:], turn, strict=True):
                 if abs(deg) < cfg.tilt_deadzone_deg:
                     continue

@@ -1,0 +1,438 @@
+"""The web console and the phone page in a real headless Chromium (Debian's, driven by
+Playwright), over HTTPS with the self-signed certificate the web process made, against
+the whole default rig (`teledemo launch`, the `phone` input device)."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import ssl
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from teledemo.common.bus import Bus, SubMaster
+from teledemo.common.episode_client import EpisodeClient
+from teledemo.schemas import EpisodeStatus, PhoneSample, RobotState, RobotStatus, topics
+
+from .conftest import LAUNCH, free_port, zenoh_loopback, zenoh_override
+
+CHROMIUM = "/usr/lib/chromium/chromium"
+PHONE = {"viewport": {"width": 390, "height": 844}, "has_touch": True, "is_mobile": True}
+SCREENSHOTS = os.environ.get("TELEDEMO_SCREENSHOTS", "")
+"""A folder to keep the pages' screenshots in (the README's come from here)."""
+
+
+class Rig:
+    """The default rig with the phone as its input, its web process on a free port."""
+
+    def __init__(self, tmp: Path, zenoh_section: dict):
+        self.data, self.tls = tmp / "data", tmp / "tls"
+        self.port = free_port()
+        self.prefix = f"teledemo/test/web_{self.port}"
+        self.log = open(tmp / "launch.log", "w")  # noqa: SIM115 (the child keeps it)
+        self.proc = subprocess.Popen(
+            [
+                sys.executable, "-m", "teledemo.tools.cli", "launch", str(LAUNCH),
+                "--data", str(self.data),
+                "--set", "input.device=phone",
+                "--set", f"rig.prefix={self.prefix}",
+                "--set", zenoh_override(zenoh_section),
+                "--set", "bridge.port=0",
+                "--set", f"web.port={self.port}",
+                "--set", f"web.tls_dir={self.tls}",
+                "--set", "web.qr=false",
+            ],
+            stdout=self.log, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+        self.bus = Bus("web-test", self.prefix, zenoh_section)
+        self.sm = SubMaster(
+            self.bus,
+            [topics.ROBOT_STATE, topics.ROBOT_STATUS, topics.EPISODE_STATUS],
+            queued=[topics.ROBOT_STATE, topics.PHONE_SAMPLE, topics.EPISODE_STATUS,
+                    topics.ROBOT_ESTOP, topics.ROBOT_STATUS],
+        )  # fmt: skip
+        self.states: list[RobotState] = []
+        self.samples: list[PhoneSample] = []
+        self.statuses: list[EpisodeStatus] = []
+        self.estop_messages = 0
+        self.wait(lambda: self.robot_state() is not None, 90, "the robot's state")
+        self.wait(lambda: self.get("/")[0] == 401, 60, "the web process answering")
+        self.token = (self.tls / "token").read_text().strip()
+        self.wait(lambda: isinstance(self.sm[topics.EPISODE_STATUS], EpisodeStatus), 30, "logger")
+
+    def url(self, path: str = "/", token: str | None = None) -> str:
+        token = self.token if token is None else token
+        return f"https://127.0.0.1:{self.port}{path}" + (f"?token={token}" if token else "")
+
+    def get(self, path: str, headers: dict | None = None) -> tuple[int, str]:
+        ctx = ssl.create_default_context(cafile=self.tls / "cert.pem")  # the made cert
+        req = urllib.request.Request(f"https://127.0.0.1:{self.port}{path}", headers=headers or {})
+        try:
+            with urllib.request.urlopen(req, context=ctx, timeout=5) as r:
+                return r.status, r.read().decode()
+        except urllib.error.HTTPError as exc:
+            return exc.code, exc.read().decode()
+        except (urllib.error.URLError, ConnectionError):
+            return 0, ""
+
+    def pump(self) -> None:
+        self.sm.update(timeout=0.01)
+        for topic, _recv, msg in self.sm.drain():
+            if isinstance(msg, RobotState) and topic == topics.ROBOT_STATE:
+                self.states.append(msg)
+            elif isinstance(msg, PhoneSample):
+                self.samples.append(msg)
+            elif isinstance(msg, EpisodeStatus):
+                self.statuses.append(msg)
+            elif topic == topics.ROBOT_ESTOP:
+                self.estop_messages += 1
+
+    def wait(self, ok, timeout: float, what: str, page=None) -> None:
+        deadline = time.monotonic() + timeout
+        while not ok():
+            assert self.proc.poll() is None, f"the rig stopped: {self.tail()}"
+            assert time.monotonic() < deadline, f"waited {timeout} s for {what}: {self.tail()}"
+            self.pump()
+            if page is not None:
+                page.wait_for_timeout(20)  # lets the browser's events run
+
+    def robot_state(self) -> RobotState | None:
+        msg = self.sm[topics.ROBOT_STATE]
+        return msg if isinstance(msg, RobotState) else None
+
+    def estop(self) -> bool | None:
+        msg = self.sm[topics.ROBOT_STATUS]
+        return msg.estop if isinstance(msg, RobotStatus) else None
+
+    def tail(self) -> str:
+        self.log.flush()
+        return self.log.name + ":\n" + Path(self.log.name).read_text()[-3000:]
+
+    def close(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=60)
+        finally:
+            self.bus.close()
+            self.log.close()
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory):
+    gen = zenoh_loopback.__wrapped__()
+    section = next(gen)
+    rig = Rig(tmp_path_factory.mktemp("web"), section)
+    yield rig
+    rig.close()
+    next(gen, None)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    if not Path(CHROMIUM).exists():
+        pytest.fail(f"{CHROMIUM} is missing: apt-get install chromium (make system-deps does)")
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM)
+        yield b
+        b.close()
+
+
+def new_page(browser, rig: Rig, path: str, **context):
+    # bypass_csp: the pages forbid eval, which Playwright's wait_for_function uses.
+    ctx = browser.new_context(ignore_https_errors=True, bypass_csp=True, **context)
+    page = ctx.new_page()
+    page.goto(rig.url(path))
+    page.wait_for_function("window.teledemo && teledemo.connected", timeout=15000)
+    return page
+
+
+def screenshot(page, name: str) -> None:
+    if SCREENSHOTS:
+        Path(SCREENSHOTS).mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(Path(SCREENSHOTS) / name))
+
+
+def phone_page(browser, rig: Rig):
+    """The phone page, its motion sensors allowed from a tap (Chromium asks, as iOS does)."""
+    page = new_page(browser, rig, "/phone", **PHONE)
+    page.click("#sensors")
+    page.wait_for_function("document.getElementById('sensors').textContent === 'motion sensors on'")
+    return page
+
+
+def orient(page, alpha: float, beta: float = 0.0, gamma: float = 0.0) -> None:
+    page.evaluate(
+        "([a, b, g]) => window.dispatchEvent(new DeviceOrientationEvent('deviceorientation',"
+        " {alpha: a, beta: b, gamma: g}))",
+        [alpha, beta, gamma],
+    )
+
+
+def hold(page) -> None:
+    box = page.locator("#hold").bounding_box()
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    page.mouse.down()
+
+
+def moving(states: list[RobotState], eps: float = 2e-3) -> bool:
+    """The arm moved between the last two states (radians on some joint)."""
+    if len(states) < 2:
+        return False
+    return float(np.max(np.abs(states[-1].joint_pos - states[-2].joint_pos))) > eps
+
+
+def still_since(states: list[RobotState], stamp_ns: int, eps: float = 2e-3) -> int | None:
+    """The stamp of the first state after `stamp_ns` from which the arm never moved more
+    than eps between two states, or None if it still moves."""
+    later = [s for s in states if s.stamp_ns >= stamp_ns]
+    for i in range(1, len(later)):
+        steps = [
+            np.max(np.abs(b.joint_pos - a.joint_pos)) for a, b in itertools.pairwise(later[i - 1 :])
+        ]
+        if all(step <= eps for step in steps):
+            return later[i - 1].stamp_ns
+    return None
+
+
+def turn_while_held(rig: Rig, page, seconds: float, step_deg: float = 2.0) -> None:
+    """Turn the phone about the vertical, a step every 20 ms, while the button is held."""
+    end = time.monotonic() + seconds
+    alpha = 0.0
+    while time.monotonic() < end:
+        alpha += step_deg
+        orient(page, min(alpha, 45.0))
+        page.wait_for_timeout(20)
+        rig.pump()
+
+
+# -- security ---------------------------------------------------------------------------
+
+
+def test_a_missing_or_wrong_token_is_refused_and_nothing_reaches_the_bus(rig, browser):
+    rig.pump()
+    samples, estops = len(rig.samples), rig.estop_messages
+    assert rig.get("/")[0] == 401
+    assert rig.get("/?token=wrong")[0] == 401
+    assert rig.get("/static/console.js")[0] == 401
+    assert rig.get("/ws?page=phone", {"Authorization": "Bearer nope"})[0] == 401
+    status, body = rig.get("/", {"Authorization": f"Bearer {rig.token}"})
+    assert status == 200 and "teledemo console" in body
+    # A real page with a wrong token: refused, and its socket never opens.
+    ctx = browser.new_context(ignore_https_errors=True, bypass_csp=True, **PHONE)
+    page = ctx.new_page()
+    response = page.goto(rig.url("/phone", token="not-the-token"))
+    assert response.status == 401 and "needs the rig's token" in page.content()
+    opened = page.evaluate(
+        """() => new Promise((done) => {
+            const ws = new WebSocket(`wss://${location.host}/ws?page=phone`);
+            ws.onopen = () => { ws.send(JSON.stringify({type: 'estop', engaged: true}));
+                                done('open'); };
+            ws.onerror = () => done('refused');
+        })"""
+    )
+    assert opened == "refused"
+    ctx.close()
+    # The refusals were counted, and nothing was published meanwhile.
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline:
+        rig.pump()
+    assert (len(rig.samples), rig.estop_messages) == (samples, estops)
+    assert rig.estop() is False
+
+
+def test_a_socket_from_another_origin_is_refused(rig):
+    status, body = rig.get(
+        f"/ws?page=phone&token={rig.token}",
+        {"Origin": "https://evil.example", "Connection": "Upgrade", "Upgrade": "websocket",
+         "Sec-WebSocket-Version": "13", "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ=="},
+    )  # fmt: skip
+    assert status == 403 and "origin https://evil.example refused" in body
+
+
+# -- the phone --------------------------------------------------------------------------
+
+
+def test_the_phone_moves_the_arm_while_held_and_release_stops_it_within_200_ms(rig, browser):
+    page = phone_page(browser, rig)
+    orient(page, 0.0)
+    rig.wait(lambda: rig.samples and rig.samples[-1].orientation == [0.0, 0.0, 0.0], 5,
+             "the page's orientation on phone/sample", page)  # fmt: skip
+    start = len(rig.states)
+    turn_while_held(rig, page, 0.5)  # not held: the turns move nothing
+    assert not any(moving(rig.states[start : i + 1]) for i in range(start + 1, len(rig.states)))
+    hold(page)
+    turn_while_held(rig, page, 1.5)
+    assert moving(rig.states), "the arm did not turn with the phone"
+    assert rig.samples[-1].held and rig.samples[-1].clock_rtt_ns > 0  # its clock is measured
+    released = time.time_ns()
+    page.mouse.up()
+    rig.wait(lambda: still_since(rig.states, released) is not None
+             and rig.states[-1].stamp_ns > released + 0.5e9, 5, "the arm to stop", page)  # fmt: skip
+    stopped = still_since(rig.states, released)
+    assert (stopped - released) / 1e6 < 200, f"stopped {(stopped - released) / 1e6:.0f} ms after"
+    screenshot(page, "web_phone.png")
+    page.context.close()
+
+
+def test_when_the_phone_stops_sending_the_arm_holds(rig, browser):
+    page = phone_page(browser, rig)
+    orient(page, 0.0)
+    hold(page)
+    turn_while_held(rig, page, 1.0)
+    assert moving(rig.states)
+    page.evaluate("teledemo.pause = true")  # as a lost network would: nothing more comes
+    rig.pump()
+    silent = rig.samples[-1].stamp_ns
+    rig.wait(lambda: still_since(rig.states, silent) is not None
+             and rig.states[-1].stamp_ns > silent + 0.7e9, 5, "the arm to hold", page)  # fmt: skip
+    held_after = (still_since(rig.states, silent) - silent) / 1e6
+    # The input holds after 200 ms of silence; the command then in force expires at once.
+    assert held_after < 400, f"held {held_after:.0f} ms after the last message"
+    page.mouse.up()
+    page.context.close()
+
+
+# -- the console ------------------------------------------------------------------------
+
+
+def canvas_pixels(page, camera: str) -> np.ndarray:
+    """The camera view as the page shows it, 80x60 grey levels read back from its canvas."""
+    values = page.evaluate(
+        """(id) => { const c = document.getElementById(id);
+            const small = document.createElement('canvas'); small.width = 80; small.height = 60;
+            const g = small.getContext('2d'); g.drawImage(c, 0, 0, 80, 60);
+            const d = g.getImageData(0, 0, 80, 60).data; const out = [];
+            for (let i = 0; i < d.length; i += 4) out.push((d[i] + d[i + 1] + d[i + 2]) / 3);
+            return out; }""",
+        f"camera-{camera}",
+    )
+    return np.array(values)
+
+
+def test_the_console_shows_live_frames_that_follow_the_arm(rig, browser):
+    console = new_page(browser, rig, "/", viewport={"width": 1280, "height": 900})
+    console.wait_for_function("teledemo.frames.filter(f => f[0] === 'wrist').length > 10")
+    still_a = canvas_pixels(console, "wrist")
+    console.wait_for_timeout(300)
+    still_b = canvas_pixels(console, "wrist")
+    assert np.abs(still_a - still_b).mean() < 1.0  # the arm is still, the picture too
+    phone = phone_page(browser, rig)
+    orient(phone, 0.0)
+    hold(phone)
+    shown = console.evaluate("teledemo.frames.length")
+    turn_while_held(rig, phone, 2.0, step_deg=-2.0)
+    assert moving(rig.states)
+    phone.mouse.up()
+    console.wait_for_function(f"teledemo.frames.length > {shown} + 20")
+    moved = canvas_pixels(console, "wrist")  # the wrist camera turns with the gripper
+    assert np.abs(moved - still_b).mean() > 2.0, "the console's picture did not follow the arm"
+    frames = console.evaluate("teledemo.frames")
+    assert {f[0] for f in frames} == {"front", "wrist"}
+    screenshot(console, "web_console.png")
+    phone.context.close()
+    console.context.close()
+
+
+def episode_metadata(path: Path) -> dict:
+    with open(path, "rb") as f:
+        return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}["episode"]
+
+
+def test_the_console_records_an_episode_with_the_typed_task_and_label(rig, browser):
+    page = new_page(browser, rig, "/", viewport={"width": 1280, "height": 900})
+    page.fill("#task", "stack the blue cube on the red one")
+    page.click("#start")
+    page.wait_for_function("document.getElementById('state').textContent.startsWith('RECORDING')")
+    page.wait_for_timeout(1500)
+    page.click("#success")
+    page.wait_for_function("teledemo.replies.some(r => r.action === 'label' && r.ok)")
+    page.keyboard.press("ArrowRight")  # the keyboard device's key for stop
+    rig.wait(lambda: any(s.state == "saved" for s in rig.statuses), 30, "the episode saved", page)
+    saved = next(s for s in rig.statuses if s.state == "saved")
+    meta = episode_metadata(Path(saved.path))
+    assert meta["task"] == "stack the blue cube on the red one"
+    assert (meta["success"], meta["success_source"]) == ("true", "operator")
+    page.wait_for_function("document.getElementById('saved').textContent !== '0'")
+    assert page.text_content("#ratio").startswith("1/1")
+    page.context.close()
+
+
+def test_the_consoles_estop_freezes_the_arm(rig, browser):
+    console = new_page(browser, rig, "/", viewport={"width": 1280, "height": 900})
+    phone = phone_page(browser, rig)
+    orient(phone, 0.0)
+    hold(phone)
+    turn_while_held(rig, phone, 1.0)
+    assert moving(rig.states)
+    console.click("#estop")
+    rig.wait(lambda: rig.estop() is True, 5, "the driver's e-stop", phone)
+    console.wait_for_function("document.getElementById('estop').classList.contains('engaged')")
+    engaged = rig.states[-1].stamp_ns
+    turn_while_held(rig, phone, 1.5, step_deg=-2.0)  # the operator keeps turning
+    frozen = still_since(rig.states, engaged + 300_000_000)
+    assert frozen is not None and rig.states[-1].stamp_ns > frozen + 1e9, "the arm kept moving"
+    console.click("#estop")  # released: the next tests drive again
+    rig.wait(lambda: rig.estop() is False, 5, "the e-stop cleared", phone)
+    phone.mouse.up()
+    phone.context.close()
+    console.context.close()
+
+
+def test_a_slow_page_does_not_lower_the_recorded_frame_rate(rig, browser):
+    """A console whose CPU is throttled 20 times, and a socket that never reads: they get
+    few frames, and the episode recorded meanwhile has every frame at the cameras' rate."""
+    slow = new_page(browser, rig, "/", viewport={"width": 1280, "height": 900})
+    cdp = slow.context.new_cdp_session(slow)
+    cdp.send("Emulation.setCPUThrottlingRate", {"rate": 20})
+    stuck = subprocess.Popen(
+        [sys.executable, "-c", STUCK_CLIENT, str(rig.port), rig.token, str(rig.tls / "cert.pem")],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert stuck.stdout.readline().strip() == "open"
+        rig.statuses.clear()
+        client = EpisodeClient(rig.bus)
+        assert client.request("start", task="slow pages", timeout_s=5).ok
+        started = time.monotonic()
+        rig.wait(lambda: time.monotonic() - started > 5, 10, "5 s of recording", slow)
+        assert client.request("stop", timeout_s=5).ok
+        rig.wait(lambda: any(s.state == "saved" for s in rig.statuses), 30, "saved", slow)
+        shown = slow.evaluate("teledemo.frames.length")
+    finally:
+        stuck.kill()
+        stuck.wait()
+    saved = next(s for s in rig.statuses if s.state == "saved")
+    meta = episode_metadata(Path(saved.path))
+    sync = json.loads(meta["sync"])
+    for camera in ("camera/front", "camera/wrist"):
+        entry = sync[camera]
+        assert entry["dropped"] == 0, entry
+        assert entry["rate_hz"] >= 0.9 * 30, entry
+    assert shown < 0.5 * 2 * 30 * 5, "the throttled page was sent every frame"
+    slow.context.close()
+
+
+STUCK_CLIENT = """
+import socket, ssl, sys, time
+port, token, cafile = int(sys.argv[1]), sys.argv[2], sys.argv[3]
+ctx = ssl.create_default_context(cafile=cafile)
+s = ctx.wrap_socket(socket.create_connection(("127.0.0.1", port)), server_hostname="127.0.0.1")
+s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+s.sendall((f"GET /ws?page=console&token={token} HTTP/1.1\\r\\nHost: 127.0.0.1:{port}\\r\\n"
+           "Upgrade: websocket\\r\\nConnection: Upgrade\\r\\nSec-WebSocket-Version: 13\\r\\n"
+           "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\\r\\n\\r\\n").encode())
+assert b" 101 " in s.recv(1024)
+print("open", flush=True)
+time.sleep(600)  # never reads again, never acknowledges a frame
+"""

@@ -88,7 +88,7 @@ class WebConfig:
     key: str = ""
     tls_dir: str = ""
     """Where the made certificate, its key and the token are kept (empty: `web-tls/`
-    beside the launch file)."""
+    beside the launch file; `teledemo launch` fills it in)."""
     cert_days: int = 90
     """How long a made certificate is valid."""
     renew_days: int = 14

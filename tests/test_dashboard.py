@@ -21,21 +21,24 @@ from mcap.reader import make_reader
 from teledemo.common.bus import Bus, SubMaster, TopicStats
 from teledemo.schemas import EpisodeStatus, topics
 
-from .conftest import LAUNCH, REPO, zenoh_override
+from .conftest import LAUNCH, REPO, free_port, zenoh_override
 
 CAMERA_ROW = re.compile(r"^\s*camera/front\s+([\d.]+)\s+30\s", re.MULTILINE)
 
 
 def small_rig(tmp_path: Path, scripted: bool) -> Path:
-    """launch.yaml cut down for 2 cores: the sim, one 320x240 camera, the logger, and
-    (scripted) the mapper and the scripted operator. No monitor: the one under test is
+    """launch.yaml cut down for 2 cores: the sim, one 320x240 camera, the logger, the web
+    process, and (scripted) the mapper and the scripted operator. No monitor: the one under test is
     the dashboard."""
     data = yaml.safe_load(LAUNCH.read_text())
-    keep = {"logger", "sim_robot", "camera_front"} | ({"mapper", "input"} if scripted else set())
+    keep = {"logger", "sim_robot", "camera_front", "web"} | (
+        {"mapper", "input"} if scripted else set()
+    )
     data["processes"] = [p for p in data["processes"] if p["name"] in keep]
     for name in ("monitor", "camera_wrist", "mapper", "input"):
         if name not in keep:
             data.pop(name, None)
+    data["web"].update(port=free_port(), qr=False)  # its token: web-tls/ beside this file
     cam = data["camera_front"]["cameras"][0]
     cam.update(width=320, height=240)
     if scripted:
@@ -137,6 +140,9 @@ def rig_factory(tmp_path, zenoh_loopback, prefix):
         rig.close()
 
 
+WEB_URL = re.compile(r"web console: https://127\.0\.0\.1:\d+/\?token=(\S+)")
+
+
 def camera_rate(text: str) -> float | None:
     m = CAMERA_ROW.search(text)
     return float(m.group(1)) if m else None
@@ -167,6 +173,10 @@ def test_dashboard_shows_rates_processes_and_recording(rig_factory):
     assert re.search(r"^\s*robot/state\s+[\d.]+\s+30\s", text, re.MULTILINE), text
     assert re.search(r"disk: [\d.]+ [KMGT]iB free of [\d.]+ [KMGT]iB", text), text
     assert "[s] start" in text and "[q] quit" in text
+    # The web console's address, with the token the web process keeps on this machine.
+    url = rig.wait_screen("the web console's address", lambda t: WEB_URL.search(t), 30)
+    token = (rig.tmp / "web-tls" / "token").read_text().strip()
+    assert WEB_URL.search(url).group(1) == token
     # The robot loop's rate, lateness p99/max, missed deadlines and its scheduling.
     rig.wait_screen(
         "sim_robot's loop timing",

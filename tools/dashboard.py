@@ -62,7 +62,7 @@ from teledemo.processes.monitor import (
     num_text,
     recording_line,
 )
-from teledemo.schemas import EpisodeReply, EpisodeStatus, LogEntry, topics
+from teledemo.schemas import EpisodeReply, EpisodeStatus, LogEntry, WebStatus, topics
 
 NAME = "monitor-cli"
 """Its process name on the bus (heartbeat, liveliness), apart from the rig's monitor."""
@@ -124,6 +124,7 @@ class Dashboard:
         self.discard_until = 0.0
         self.events: collections.deque = collections.deque(maxlen=6)
         self.snapshot: Snapshot | None = None
+        self.web: WebStatus | None = None
         self._saved_tty: list | None = None
         self._live: Any = None
         self._muted: list[logging.Handler] = []
@@ -168,6 +169,10 @@ class Dashboard:
     def on_message(self, topic: str, msg: Message) -> bool:
         """Take what the logger saved or lost and the rig's warnings; True if the view
         changed. (Replies to the keys come in poll().)"""
+        if isinstance(msg, WebStatus) and topic == topics.WEB_STATUS:
+            changed = self.web is None or self.web.url != msg.url
+            self.web = msg
+            return changed
         if isinstance(msg, EpisodeStatus) and topic == topics.EPISODE_STATUS:
             if msg.state == "saved":
                 text = f"saved: episode {msg.episode_index} -> {msg.path} "
@@ -287,7 +292,13 @@ class Dashboard:
         lines.append(
             Text(disk, style="bold red" if status and disk_problem(status, self.cfg) else "")
         )
+        if status is not None and status.labelled_this_run:
+            share = 100 * status.succeeded_this_run / status.labelled_this_run
+            lines.append(Text(f"success {status.succeeded_this_run}/{status.labelled_this_run} "
+                              f"labelled ({share:.0f}%), {status.saved_this_run} saved"))  # fmt: skip
         lines.append(Text(f"next task: {self.task_text()}"))
+        if self.web is not None:
+            lines.append(Text(web_line(self.web), style="cyan"))
         recording = Panel(Group(*lines), title="recording", box=box.ROUNDED, expand=True)
 
         table = Table(box=box.SIMPLE_HEAD, pad_edge=False)
@@ -347,6 +358,17 @@ class Dashboard:
             out.append(f"[{key}]", style="bold cyan")
             out.append(f" {what}  ")
         return out
+
+
+def web_line(status: WebStatus) -> str:
+    """The console's address with its token when this machine can read the token file
+    (the token never travels on the bus), else where to find it."""
+    try:
+        with open(status.token_file) as f:
+            token = f.read().strip()
+    except OSError:
+        return f"web console: {status.url} (token: {status.token_file} on the web machine)"
+    return f"web console: {status.url}?token={token}  phone: {status.phone_url}?token={token}"
 
 
 def reply_line(reply: EpisodeReply | NoAnswer) -> tuple[str, str]:

@@ -416,6 +416,12 @@ def run(args: argparse.Namespace) -> int:
         data_dir = data_dir.resolve()
         data_dir.mkdir(parents=True, exist_ok=True)
         launch.raw["data_dir"] = str(data_dir)
+    for spec in launch.processes:  # a web process keeps its certificate beside this file
+        if spec.module == "web" and spec.machine in ("", args.machine):
+            section = launch.raw.setdefault(spec.name, {}) or {}
+            launch.raw[spec.name] = section
+            if isinstance(section, dict) and not section.get("tls_dir"):
+                section["tls_dir"] = str(Path(launch.path).resolve().parent / "web-tls")
     run_dir = Path(tempfile.mkdtemp(prefix="teledemo-launch-"))
     resolved = run_dir / "launch.resolved.yaml"
     resolved.write_text(yaml.safe_dump(launch.raw, sort_keys=False))

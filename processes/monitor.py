@@ -9,10 +9,11 @@ operator's keys; the Foxglove live view is the bridge process (processes/bridge.
 Rates are measured over the last view interval against each publisher's configured rate
 (`expected_rates`); latency is receive time minus the message's `stamp_ns` (its capture
 time at the source; across machines this includes their clock offset); drops are gaps in
-each publisher's seq. A stream is judged with launch.yaml's `sync:` thresholds, the same
-the logger's sync report flags an episode with. Each machine's clock offset to the
-launcher's, as its agent measures it (clock/offset/<machine>), is shown with its
-uncertainty, and warned of past `sync.max_clock_offset_ms`.
+each publisher's seq; skew is each camera frame's distance to the nearest robot state. A
+stream is judged with launch.yaml's `sync:` thresholds, the same the logger's sync report
+flags an episode with, so the operator learns of a bad episode while recording it. Each
+machine's clock offset to the launcher's, as its agent measures it (clock/offset/<machine>),
+is shown with its uncertainty, and warned of past `sync.max_clock_offset_ms`.
 
 A process whose liveliness token goes is reported as stopped when its supervisor said so
 (a ProcessStatus: it was being stopped, or it exited with 0), and as died otherwise.
@@ -20,21 +21,34 @@ A process whose liveliness token goes is reported as stopped when its supervisor
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import math
 import time
 from typing import Protocol
 
+import numpy as np
+
 from teledemo.common import node as node_lib
 from teledemo.common.bus import Bus, Liveliness, SubMaster
 from teledemo.common.codec import Message
 from teledemo.common.config import LaunchConfig, expected_rates
-from teledemo.schemas import ClockOffset, EpisodeStatus, Heartbeat, ProcessStatus, topics
+from teledemo.schemas import (
+    CameraFrame,
+    ClockOffset,
+    EpisodeStatus,
+    Heartbeat,
+    ProcessStatus,
+    RobotState,
+    topics,
+)
 
 GIB = 1 << 30
 LATENCY_ALPHA = 0.2
 """Weight of each new message in a topic's smoothed latency (about the last 5 messages)."""
+SKEW_SAMPLES = 300
+"""Robot state stamps kept to match camera frames against (10 s at 30 Hz)."""
 DEATH_GRACE_S = 1.0
 """How long a vanished token waits for its supervisor's word that the stop was orderly
 (its status and the token travel on different sessions) before it is called a death."""
@@ -279,14 +293,22 @@ class Watch:
         self.sync = launch.sync
         self.declared = [spec.name for spec in launch.processes]
         self.latency_ms: dict[str, float] = {}
+        self._state_stamps: collections.deque[int] = collections.deque(maxlen=SKEW_SAMPLES)
+        self._frame_stamps: dict[str, list[int]] = {}
+        """Per camera, the stamps of the frames received since the last view."""
         self._counts: dict[str, int] = {}
         self._drops: dict[str, int] = {}
         self._t = self._started = time.monotonic()
 
     def observe(self, topic: str, recv_ns: int, msg: Message) -> None:
-        """One message as received: its stamp-to-receive latency goes into the average."""
+        """One message as received: its stamp-to-receive latency goes into the average;
+        robot states and camera frames are kept for the skew between them."""
         if not msg.stamp_ns:
             return
+        if isinstance(msg, RobotState) and topic == topics.ROBOT_STATE:
+            self._state_stamps.append(msg.stamp_ns)
+        elif isinstance(msg, CameraFrame) and topic == topics.camera_topic(msg.camera):
+            self._frame_stamps.setdefault(topic, []).append(msg.stamp_ns)
         latency = (recv_ns - msg.stamp_ns) / 1e6
         prev = self.latency_ms.get(topic)
         self.latency_ms[topic] = (
@@ -335,10 +357,16 @@ class Watch:
                 elif row.latency_ms is not None and row.latency_ms > self.sync.max_latency_ms:
                     row.problem = "LATE"
                     warnings.append(f"{topic}: latency {row.latency_ms:.0f} ms")
+            if expected and settled and row.new_drops > 0:
+                row.problem = row.problem or "DROPS"
+                warnings.append(f"{topic}: {row.new_drops} dropped in the last {dt:.0f} s")
             rows.append(row)
             self._counts[topic] = received
             self._drops[topic] = dropped
         self._t = now
+        if settled:
+            warnings += self.skew_warnings()
+        self._frame_stamps = {}
         processes = self.processes(sm, alive, gone or {})
         for p in processes:
             if p.state in ("STALLED", "DIED"):
@@ -367,6 +395,28 @@ class Watch:
             warnings=warnings,
             clocks=clocks,
         )
+
+    def skew_warnings(self) -> list[str]:
+        """Cameras whose frames of this interval lie far from every robot state: the p99 of
+        each frame's distance to the nearest state, against sync.max_skew_p99_ms (as the
+        episode's sync report judges it). Frames newer than the newest state wait a view."""
+        if len(self._state_stamps) < 2:
+            return []
+        states = np.array(sorted(self._state_stamps))
+        out = []
+        for topic, stamps in sorted(self._frame_stamps.items()):
+            frames = np.array([s for s in stamps if states[0] <= s <= states[-1]])
+            if len(frames) < 5:
+                continue
+            i = np.clip(np.searchsorted(states, frames), 1, len(states) - 1)
+            nearest = np.minimum(np.abs(frames - states[i - 1]), np.abs(states[i] - frames))
+            p99 = float(np.percentile(nearest, 99)) / 1e6
+            if p99 > self.sync.max_skew_p99_ms:
+                out.append(
+                    f"{topic}: frames {p99:.0f} ms from the nearest robot state (p99; "
+                    f"over {self.sync.max_skew_p99_ms:g} ms: a camera clock or stamp is off)"
+                )
+        return out
 
     def processes(
         self,

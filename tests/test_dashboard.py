@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 from mcap.reader import make_reader
@@ -293,6 +294,44 @@ class FakeSubMaster:
 
     def fresh(self, topic: str, max_age_s: float) -> bool:
         return self.age_s(topic) <= max_age_s
+
+
+def test_warnings_for_dropped_frames_and_a_camera_skewed_from_the_robot_state():
+    from teledemo.common.config import load_launch
+    from teledemo.processes.monitor import MonitorConfig, Watch
+    from teledemo.schemas import CameraFrame, RobotState
+
+    watch = Watch(load_launch(LAUNCH), MonitorConfig())
+    watch._started -= 10
+    watch._t = time.monotonic() - 1.0
+    sm = FakeSubMaster()
+    for topic in (topics.camera_topic("front"), topics.camera_topic("wrist"), topics.ROBOT_STATE):
+        sm.feed(topic, None, 30)
+    sm.stats[topics.camera_topic("wrist")].dropped = 3
+    t0 = time.time_ns() - 1_000_000_000
+    period = 1_000_000_000 // 30
+    for i in range(30):
+        state = RobotState(robot_type="sim", joint_names=[], joint_pos=np.zeros(0),
+                           joint_vel=np.zeros(0), ee_pos=np.zeros(3), ee_quat=np.zeros(4),
+                           gripper=0.0, stamp_ns=t0 + i * period)  # fmt: skip
+        watch.observe(topics.ROBOT_STATE, 0, state)
+        for camera, shift_ms in (("front", 0), ("wrist", 15)):  # wrist: half a period off
+            frame = CameraFrame(camera=camera, width=1, height=1, jpeg=b"", intrinsics=np.zeros(4),
+                                stamp_ns=t0 + i * period + shift_ms * 1_000_000)  # fmt: skip
+            watch.observe(topics.camera_topic(camera), 0, frame)
+    snap = watch.snapshot(sm, {})
+    text = "\n".join(snap.warnings)
+    assert "camera/wrist: 3 dropped in the last 1 s" in text, text
+    assert "nearest robot state" not in text  # 15 ms off: within sync.max_skew_p99_ms (20)
+    assert "camera/front" not in text
+    # Half a period (17 ms) off, against a 10 ms threshold: told.
+    for i in range(30):
+        frame = CameraFrame(camera="front", width=1, height=1, jpeg=b"", intrinsics=np.zeros(4),
+                            stamp_ns=t0 + i * period + period // 2)  # fmt: skip
+        watch.observe(topics.camera_topic("front"), 0, frame)
+    watch.sync.max_skew_p99_ms = 10.0
+    text = "\n".join(watch.snapshot(sm, {}).warnings)
+    assert re.search(r"camera/front: frames 1[5-7] ms from the nearest robot state", text), text
 
 
 def test_warnings_for_a_slow_camera_a_stale_stream_and_a_nearly_full_disk():

@@ -10,16 +10,25 @@ PYTHON312 ?= $(or $(shell python3.12 -c '$(FIND_PYTHON312)' 2>/dev/null),$(shell
 	PYENV_VERSION=$$(pyenv versions --bare 2>/dev/null | grep '^3\.12' | tail -1) \
 	python3 -c '$(FIND_PYTHON312)' 2>/dev/null),python3.12)
 VENV312 ?= .venv312
-APT_PACKAGES := xvfb xdotool libegl1 libgl1-mesa-dri iproute2 ffmpeg tmux openssl faketime chromium
+APT_PACKAGES := xvfb xdotool libegl1 libgl1-mesa-dri iproute2 ffmpeg tmux openssl faketime
+# The web console's tests drive Debian's Chromium (about 400 MB): only `make test` needs it.
+TEST_APT_PACKAGES := $(APT_PACKAGES) chromium
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test system-deps venv bench lint
+.PHONY: demo test system-deps test-system-deps venv bench lint
+
+define apt_install
+	@if ! dpkg -s $(1) >/dev/null 2>&1; then \
+		if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
+		$$SUDO apt-get update && $$SUDO apt-get install -y --no-install-recommends $(1); \
+	fi
+endef
 
 system-deps:
-	@if ! dpkg -s $(APT_PACKAGES) >/dev/null 2>&1; then \
-		if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
-		$$SUDO apt-get update && $$SUDO apt-get install -y --no-install-recommends $(APT_PACKAGES); \
-	fi
+	$(call apt_install,$(APT_PACKAGES))
+
+test-system-deps:
+	$(call apt_install,$(TEST_APT_PACKAGES))
 
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
@@ -45,7 +54,7 @@ venv: $(VENV)/.installed
 demo: system-deps venv
 	$(VENV)/bin/teledemo launch launch.yaml --set input.device=scripted --episodes 3 --data data
 
-test: system-deps venv $(VENV)/.lerobot $(VENV312)/.installed
+test: test-system-deps venv $(VENV)/.lerobot $(VENV312)/.installed
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest -q

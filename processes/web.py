@@ -69,6 +69,7 @@ PINGS_AT_CONNECT = 5
 CLOCK_SAMPLES = 16
 """Pings kept per page; the offset is the fastest one's."""
 STATUS_EVERY_S = 1.0
+MAX_PENDING = 8
 RENEW_CHECK_S = 3600.0
 log = logging.getLogger("web")
 
@@ -476,6 +477,9 @@ class Client:
     """Cameras whose last frame the page has not drawn yet: nothing more goes."""
     last_phone_seq: int = 0
     phone_gaps: int = 0
+    pending: int = 0
+    """Messages handed to its socket and not yet written out: a page that stopped reading
+    gets no more than MAX_PENDING (aiohttp's heartbeat closes it within 20 s)."""
 
 
 class WebServer:
@@ -810,8 +814,18 @@ class WebServer:
                 return
             self.estop = message["estop"]
         for client in list(self.clients):
-            if not client.ws.closed:
-                self.loop.create_task(client.ws.send_json(message))
+            if not client.ws.closed and client.pending < MAX_PENDING:
+                client.pending += 1
+                self.loop.create_task(self._send_json(client, message))
+
+    @staticmethod
+    async def _send_json(client: Client, message: dict) -> None:
+        try:
+            await client.ws.send_json(message)
+        except ConnectionError:
+            pass  # it went: its handler cleans up
+        finally:
+            client.pending -= 1
 
 
 SECURITY_HEADERS = {
@@ -863,10 +877,12 @@ class PagesView:
             self.server.post(snapshot_json(snapshot))
 
 
-def print_pairing(console: str, phone: str, token: str, qr: bool) -> None:
+def print_pairing(console: str, phone: str, token: str, qr: bool, host: str) -> None:
     """The addresses with the token, and the phone page's as a QR code, on stdout."""
     print(f"web console: {with_token(console, token)}", flush=True)
     print(f"phone teleop: {with_token(phone, token)}", flush=True)
+    if host in ("127.0.0.1", "localhost", "::1"):
+        print("(this machine only: --set web.host=0.0.0.0 lets a phone on the LAN in)", flush=True)
     if qr:
         import segno
 
@@ -902,7 +918,7 @@ def main(argv: list[str] | None = None) -> None:
             node.log.error("%s", exc)
             raise SystemExit(2) from None
         console, phone = page_urls(cfg.host, server.port)
-        print_pairing(console, phone, token, cfg.qr)
+        print_pairing(console, phone, token, cfg.qr, cfg.host)
         node.log.info("listening on %s:%d (console %s)", cfg.host, server.port, console)
         status = WebStatus(
             url=console, phone_url=phone,

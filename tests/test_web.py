@@ -148,6 +148,16 @@ def browser():
         b.close()
 
 
+@pytest.fixture
+def home(rig):
+    """A new scene, the arm at its start pose: no test inherits a pose at a joint limit."""
+    reply = EpisodeClient(rig.bus).reset(timeout_s=10)
+    assert reply.ok, reply.message
+    rig.wait(lambda: rig.estop() is False, 5, "no e-stop")
+    yield
+    rig.pump()
+
+
 def new_page(browser, rig: Rig, path: str, **context):
     # bypass_csp: the pages forbid eval, which Playwright's wait_for_function uses.
     ctx = browser.new_context(ignore_https_errors=True, bypass_csp=True, **context)
@@ -185,11 +195,11 @@ def hold(page) -> None:
     page.mouse.down()
 
 
-def moving(states: list[RobotState], eps: float = 2e-3) -> bool:
-    """The arm moved between the last two states (radians on some joint)."""
-    if len(states) < 2:
-        return False
-    return float(np.max(np.abs(states[-1].joint_pos - states[-2].joint_pos))) > eps
+def moved_since(states: list[RobotState], stamp_ns: int) -> float:
+    """How far the arm moved from its first state at or after stamp_ns (radians, the
+    joint that moved most)."""
+    later = [s.joint_pos for s in states if s.stamp_ns >= stamp_ns]
+    return float(np.max(np.abs(np.array(later) - later[0]))) if len(later) > 1 else 0.0
 
 
 def still_since(states: list[RobotState], stamp_ns: int, eps: float = 2e-3) -> int | None:
@@ -263,17 +273,18 @@ def test_a_socket_from_another_origin_is_refused(rig):
 # -- the phone --------------------------------------------------------------------------
 
 
-def test_the_phone_moves_the_arm_while_held_and_release_stops_it_within_200_ms(rig, browser):
+def test_the_phone_moves_the_arm_while_held_and_release_stops_it_within_200_ms(rig, browser, home):
     page = phone_page(browser, rig)
     orient(page, 0.0)
     rig.wait(lambda: rig.samples and rig.samples[-1].orientation == [0.0, 0.0, 0.0], 5,
              "the page's orientation on phone/sample", page)  # fmt: skip
-    start = len(rig.states)
+    start = time.time_ns()
     turn_while_held(rig, page, 0.5)  # not held: the turns move nothing
-    assert not any(moving(rig.states[start : i + 1]) for i in range(start + 1, len(rig.states)))
+    assert moved_since(rig.states, start) < 1e-3
     hold(page)
+    start = time.time_ns()
     turn_while_held(rig, page, 1.5)
-    assert moving(rig.states), "the arm did not turn with the phone"
+    assert moved_since(rig.states, start) > 0.05, "the arm did not turn with the phone"
     assert rig.samples[-1].held and rig.samples[-1].clock_rtt_ns > 0  # its clock is measured
     released = time.time_ns()
     page.mouse.up()
@@ -285,12 +296,13 @@ def test_the_phone_moves_the_arm_while_held_and_release_stops_it_within_200_ms(r
     page.context.close()
 
 
-def test_when_the_phone_stops_sending_the_arm_holds(rig, browser):
+def test_when_the_phone_stops_sending_the_arm_holds(rig, browser, home):
     page = phone_page(browser, rig)
     orient(page, 0.0)
     hold(page)
+    start = time.time_ns()
     turn_while_held(rig, page, 1.0)
-    assert moving(rig.states)
+    assert moved_since(rig.states, start) > 0.05
     page.evaluate("teledemo.pause = true")  # as a lost network would: nothing more comes
     rig.pump()
     silent = rig.samples[-1].stamp_ns
@@ -320,7 +332,7 @@ def canvas_pixels(page, camera: str) -> np.ndarray:
     return np.array(values)
 
 
-def test_the_console_shows_live_frames_that_follow_the_arm(rig, browser):
+def test_the_console_shows_live_frames_that_follow_the_arm(rig, browser, home):
     console = new_page(browser, rig, "/", viewport={"width": 1280, "height": 900})
     console.wait_for_function("teledemo.frames.filter(f => f[0] === 'wrist').length > 10")
     still_a = canvas_pixels(console, "wrist")
@@ -331,8 +343,9 @@ def test_the_console_shows_live_frames_that_follow_the_arm(rig, browser):
     orient(phone, 0.0)
     hold(phone)
     shown = console.evaluate("teledemo.frames.length")
-    turn_while_held(rig, phone, 2.0, step_deg=-2.0)
-    assert moving(rig.states)
+    start = time.time_ns()
+    turn_while_held(rig, phone, 2.0)
+    assert moved_since(rig.states, start) > 0.05
     phone.mouse.up()
     console.wait_for_function(f"teledemo.frames.length > {shown} + 20")
     moved = canvas_pixels(console, "wrist")  # the wrist camera turns with the gripper
@@ -368,18 +381,19 @@ def test_the_console_records_an_episode_with_the_typed_task_and_label(rig, brows
     page.context.close()
 
 
-def test_the_consoles_estop_freezes_the_arm(rig, browser):
+def test_the_consoles_estop_freezes_the_arm(rig, browser, home):
     console = new_page(browser, rig, "/", viewport={"width": 1280, "height": 900})
     phone = phone_page(browser, rig)
     orient(phone, 0.0)
     hold(phone)
+    start = time.time_ns()
     turn_while_held(rig, phone, 1.0)
-    assert moving(rig.states)
+    assert moved_since(rig.states, start) > 0.05
     console.click("#estop")
     rig.wait(lambda: rig.estop() is True, 5, "the driver's e-stop", phone)
     console.wait_for_function("document.getElementById('estop').classList.contains('engaged')")
     engaged = rig.states[-1].stamp_ns
-    turn_while_held(rig, phone, 1.5, step_deg=-2.0)  # the operator keeps turning
+    turn_while_held(rig, phone, 1.5, step_deg=-2.0)  # the operator keeps turning, back
     frozen = still_since(rig.states, engaged + 300_000_000)
     assert frozen is not None and rig.states[-1].stamp_ns > frozen + 1e9, "the arm kept moving"
     console.click("#estop")  # released: the next tests drive again

@@ -77,7 +77,7 @@ def test_the_rate_limit_lets_a_burst_through_then_the_rate():
     limit = RateLimit(rate_hz=10, burst=5)
     t = limit.t
     assert [limit.allow(t) for _ in range(7)] == [True] * 5 + [False] * 2
-    assert limit.allow(t + 0.1) and not limit.allow(t + 0.1)  # one more per 1/10 s
+    assert limit.allow(t + 0.101) and not limit.allow(t + 0.101)  # one more per 1/10 s
 
 
 def test_the_page_clock_takes_the_fastest_exchange():

@@ -403,38 +403,58 @@ def test_the_consoles_estop_freezes_the_arm(rig, browser, home):
     console.context.close()
 
 
-def test_a_slow_page_does_not_lower_the_recorded_frame_rate(rig, browser):
-    """A console whose CPU is throttled 20 times, and a socket that never reads: they get
-    few frames, and the episode recorded meanwhile has every frame at the cameras' rate."""
-    slow = new_page(browser, rig, "/", viewport={"width": 1280, "height": 900})
-    cdp = slow.context.new_cdp_session(slow)
-    cdp.send("Emulation.setCPUThrottlingRate", {"rate": 20})
-    stuck = subprocess.Popen(
-        [sys.executable, "-c", STUCK_CLIENT, str(rig.port), rig.token, str(rig.tls / "cert.pem")],
-        stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    try:
-        assert stuck.stdout.readline().strip() == "open"
-        rig.statuses.clear()
-        client = EpisodeClient(rig.bus)
-        assert client.request("start", task="slow pages", timeout_s=5).ok
-        started = time.monotonic()
-        rig.wait(lambda: time.monotonic() - started > 5, 10, "5 s of recording", slow)
-        assert client.request("stop", timeout_s=5).ok
-        rig.wait(lambda: any(s.state == "saved" for s in rig.statuses), 30, "saved", slow)
-        shown = slow.evaluate("teledemo.frames.length")
-    finally:
-        stuck.kill()
-        stuck.wait()
+def record(rig: Rig, seconds: float, page, task: str) -> dict:
+    """One episode of `seconds`, started and stopped by request; its sync report."""
+    rig.statuses.clear()
+    client = EpisodeClient(rig.bus)
+    assert client.request("start", task=task, timeout_s=5).ok
+    started = time.monotonic()
+    rig.wait(lambda: time.monotonic() - started > seconds, seconds + 5, "recording", page)
+    assert client.request("stop", timeout_s=5).ok
+    rig.wait(lambda: any(s.state == "saved" for s in rig.statuses), 30, "saved", page)
     saved = next(s for s in rig.statuses if s.state == "saved")
-    meta = episode_metadata(Path(saved.path))
-    sync = json.loads(meta["sync"])
-    for camera in ("camera/front", "camera/wrist"):
-        entry = sync[camera]
-        assert entry["dropped"] == 0, entry
-        assert entry["rate_hz"] >= 0.9 * 30, entry
-    assert shown < 0.5 * 2 * 30 * 5, "the throttled page was sent every frame"
-    slow.context.close()
+    return json.loads(episode_metadata(Path(saved.path))["sync"])
+
+
+def test_a_slow_page_does_not_lower_the_recorded_frame_rate(rig, browser):
+    """A console whose CPU is throttled 20 times and a socket that never reads get few
+    frames, and the episodes recorded meanwhile keep every frame at the rate the rig
+    records without them (episodes with and without, in turn, on the same machine)."""
+    idle = new_page(browser, rig, "/phone", **PHONE)  # drives the waits, shows no camera
+    rates: dict[str, list[float]] = {"without": [], "with": []}
+    shown = []
+    for _round in range(2):
+        sync = record(rig, 3.0, idle, "no slow pages")
+        rates["without"] += [sync[c]["rate_hz"] for c in ("camera/front", "camera/wrist")]
+        slow = new_page(browser, rig, "/", viewport={"width": 1280, "height": 900})
+        slow.context.new_cdp_session(slow).send("Emulation.setCPUThrottlingRate", {"rate": 20})
+        stuck = subprocess.Popen(
+            [sys.executable, "-c", STUCK_CLIENT, str(rig.port), rig.token, str(rig.tls / "cert.pem")],
+            stdout=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        try:
+            assert stuck.stdout.readline().strip() == "open"
+            before = slow.evaluate("teledemo.frames.length")
+            sync = record(rig, 3.0, idle, "slow pages")
+            shown.append(slow.evaluate("teledemo.frames.length") - before)
+            # Paced, it is sent only the newest frame once it drew the last: what it shows
+            # is recent. Sent every frame, it would draw an ever older backlog.
+            _camera, _seq, stamp, when = slow.evaluate("teledemo.frames.at(-1)")
+            assert (when - stamp) / 1e6 < 1000, (
+                f"the slow page is {(when - stamp) / 1e6:.0f} ms behind"
+            )
+        finally:
+            stuck.kill()
+            stuck.wait()
+            slow.context.close()
+        for camera in ("camera/front", "camera/wrist"):
+            assert sync[camera]["dropped"] == 0, sync[camera]
+            rates["with"].append(sync[camera]["rate_hz"])
+    without, with_slow = (float(np.mean(rates[k])) for k in ("without", "with"))
+    assert with_slow >= 0.8 * without, rates
+    # Two cameras at up to 30 Hz for 3 s each time: the throttled page drew far fewer.
+    assert max(shown) < 0.5 * 2 * 30 * 3, shown
+    idle.context.close()
 
 
 STUCK_CLIENT = """

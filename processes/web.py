@@ -476,7 +476,6 @@ class Client:
     unacked: set[str] = dataclasses.field(default_factory=set)
     """Cameras whose last frame the page has not drawn yet: nothing more goes."""
     last_phone_seq: int = 0
-    phone_gaps: int = 0
     pending: int = 0
     """Messages handed to its socket and not yet written out: a page that stopped reading
     gets no more than MAX_PENDING (aiohttp's heartbeat closes it within 20 s)."""
@@ -502,6 +501,7 @@ class WebServer:
         self.refused = 0
         self.rate_limited = 0
         self.invalid = 0
+        self.phone_lost = 0
         self.episodes: EpisodeClient | None = None
         self._asked: dict[str, Client] = {}
         self.loop = asyncio.new_event_loop()
@@ -709,7 +709,7 @@ class WebServer:
             if kind == "phone":
                 sample = phone_sample(msg, client.id, client.clock, recv_ns)
                 if client.last_phone_seq and sample.page_seq > client.last_phone_seq + 1:
-                    client.phone_gaps += sample.page_seq - client.last_phone_seq - 1
+                    self.phone_lost += sample.page_seq - client.last_phone_seq - 1
                 client.last_phone_seq = sample.page_seq
                 self.node.pm.send(topics.PHONE_SAMPLE, sample)
             elif kind == "estop":
@@ -867,6 +867,7 @@ class PagesView:
             s = self.status
             s.clients = len(self.server.clients)
             s.refused, s.rate_limited = self.server.refused, self.server.rate_limited
+            s.invalid, s.phone_lost = self.server.invalid, self.server.phone_lost
             s.cert_expires_ns = int(self.server.certificate.expires.timestamp() * 1e9)
             s.stamp_ns = 0
             self.node.pm.send(topics.WEB_STATUS, s)

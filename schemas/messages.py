@@ -671,3 +671,7 @@ class WebStatus(Message):
     """Requests and sockets refused: no token, a wrong one, or a foreign origin."""
     rate_limited: int = 0
     """Control messages dropped for coming faster than control_rate_hz."""
+    invalid: int = 0
+    """Messages from pages that were not valid (malformed JSON, a bad field): dropped."""
+    phone_lost: int = 0
+    """Phone messages missing from the pages' sequence numbers (lost on the way)."""

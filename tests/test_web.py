@@ -21,7 +21,14 @@ from mcap.reader import make_reader
 
 from teledemo.common.bus import Bus, SubMaster
 from teledemo.common.episode_client import EpisodeClient
-from teledemo.schemas import EpisodeStatus, PhoneSample, RobotState, RobotStatus, topics
+from teledemo.schemas import (
+    EpisodeStatus,
+    PhoneSample,
+    RobotState,
+    RobotStatus,
+    WebStatus,
+    topics,
+)
 
 from .conftest import LAUNCH, free_port, zenoh_loopback, zenoh_override
 
@@ -41,6 +48,8 @@ class Rig:
         self.log = open(tmp / "launch.log", "w")  # noqa: SIM115 (the child keeps it)
         self.proc = subprocess.Popen(
             [
+                # Under deathsig: a test run killed mid-way leaves no rig running.
+                sys.executable, "-m", "teledemo.common.deathsig",
                 sys.executable, "-m", "teledemo.tools.cli", "launch", str(LAUNCH),
                 "--data", str(self.data),
                 "--set", "input.device=phone",
@@ -52,11 +61,12 @@ class Rig:
                 "--set", "web.qr=false",
             ],
             stdout=self.log, stderr=subprocess.STDOUT,
+            env={**os.environ, "TELEDEMO_SUPERVISOR_PID": str(os.getpid())},
         )  # fmt: skip
         self.bus = Bus("web-test", self.prefix, zenoh_section)
         self.sm = SubMaster(
             self.bus,
-            [topics.ROBOT_STATE, topics.ROBOT_STATUS, topics.EPISODE_STATUS],
+            [topics.ROBOT_STATE, topics.ROBOT_STATUS, topics.EPISODE_STATUS, topics.WEB_STATUS],
             queued=[topics.ROBOT_STATE, topics.PHONE_SAMPLE, topics.EPISODE_STATUS,
                     topics.ROBOT_ESTOP, topics.ROBOT_STATUS],
         )  # fmt: skip
@@ -195,6 +205,33 @@ def hold(page) -> None:
     page.mouse.down()
 
 
+def centre(page, selector: str, dx: float = 0.0, dy: float = 0.0) -> dict:
+    """A touch point at an element's centre, moved by (dx, dy) of its half size."""
+    box = page.locator(selector).bounding_box()
+    return {
+        "x": box["x"] + box["width"] * (1 + dx) / 2,
+        "y": box["y"] + box["height"] * (1 + dy) / 2,
+    }
+
+
+def drive_with_two_thumbs(rig: Rig, page, seconds: float, stick_up: float) -> None:
+    """One thumb holds the button, the other pushes the stick up (forward), as on a
+    phone: real touch events (CDP), two at once."""
+    cdp = page.context.new_cdp_session(page)
+    held = {**centre(page, "#hold"), "id": 1}
+    stick = {**centre(page, "#stick"), "id": 2}
+    pushed = {**centre(page, "#stick", dy=-stick_up), "id": 2}
+    cdp.send("Input.dispatchTouchEvent", {"type": "touchStart", "touchPoints": [held]})
+    cdp.send("Input.dispatchTouchEvent", {"type": "touchStart", "touchPoints": [held, stick]})
+    cdp.send("Input.dispatchTouchEvent", {"type": "touchMove", "touchPoints": [held, pushed]})
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        page.wait_for_timeout(20)
+        rig.pump()
+    cdp.send("Input.dispatchTouchEvent", {"type": "touchEnd", "touchPoints": []})
+    cdp.detach()
+
+
 def moved_since(states: list[RobotState], stamp_ns: int) -> float:
     """How far the arm moved from its first state at or after stamp_ns (radians, the
     joint that moved most)."""
@@ -259,6 +296,30 @@ def test_a_missing_or_wrong_token_is_refused_and_nothing_reaches_the_bus(rig, br
         rig.pump()
     assert (len(rig.samples), rig.estop_messages) == (samples, estops)
     assert rig.estop() is False
+
+
+def test_malformed_and_nan_messages_are_dropped_and_counted(rig, browser):
+    page = phone_page(browser, rig)
+    page.evaluate("teledemo.pause = true")
+    rig.sm.update(timeout=0.1)
+    rig.wait(lambda: isinstance(rig.sm[topics.WEB_STATUS], WebStatus), 5, "web/status", page)
+    invalid = rig.sm[topics.WEB_STATUS].invalid
+    rig.pump()
+    samples = len(rig.samples)
+    page.evaluate(
+        """() => { const ws = teledemo.socket;
+            ws.send('not json');
+            ws.send(JSON.stringify({type: 'phone', seq: 7, t: 'soon'}));
+            ws.send(JSON.stringify({type: 'phone', seq: 8, t: pageNow(), stick: [NaN, 0]}));
+            ws.send(JSON.stringify({type: 'phone', seq: 9, t: pageNow(), held: true,
+                                    orientation: [1, 2]}));
+            ws.send(JSON.stringify({type: 'launch', what: 'rockets'})); }"""
+    )
+    rig.wait(lambda: rig.sm[topics.WEB_STATUS].invalid >= invalid + 5, 5, "5 counted", page)
+    page.wait_for_timeout(300)
+    rig.pump()
+    assert len(rig.samples) == samples  # none of them reached the bus
+    page.context.close()
 
 
 def test_a_socket_from_another_origin_is_refused(rig):
@@ -334,21 +395,18 @@ def canvas_pixels(page, camera: str) -> np.ndarray:
 
 def test_the_console_shows_live_frames_that_follow_the_arm(rig, browser, home):
     console = new_page(browser, rig, "/", viewport={"width": 1280, "height": 900})
-    console.wait_for_function("teledemo.frames.filter(f => f[0] === 'wrist').length > 10")
-    still_a = canvas_pixels(console, "wrist")
+    console.wait_for_function("teledemo.frames.filter(f => f[0] === 'front').length > 10")
+    still_a = canvas_pixels(console, "front")
     console.wait_for_timeout(300)
-    still_b = canvas_pixels(console, "wrist")
+    still_b = canvas_pixels(console, "front")
     assert np.abs(still_a - still_b).mean() < 1.0  # the arm is still, the picture too
     phone = phone_page(browser, rig)
-    orient(phone, 0.0)
-    hold(phone)
     shown = console.evaluate("teledemo.frames.length")
     start = time.time_ns()
-    turn_while_held(rig, phone, 2.0)
+    drive_with_two_thumbs(rig, phone, 1.0, stick_up=0.6)
     assert moved_since(rig.states, start) > 0.05
-    phone.mouse.up()
     console.wait_for_function(f"teledemo.frames.length > {shown} + 20")
-    moved = canvas_pixels(console, "wrist")  # the wrist camera turns with the gripper
+    moved = canvas_pixels(console, "front")  # the front camera sees the arm reach forward
     assert np.abs(moved - still_b).mean() > 2.0, "the console's picture did not follow the arm"
     frames = console.evaluate("teledemo.frames")
     assert {f[0] for f in frames} == {"front", "wrist"}

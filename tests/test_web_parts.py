@@ -180,6 +180,18 @@ def test_the_stick_and_lift_translate_and_full_tilt_saturates():
     assert settled(teleop, 0.05)["roll"] == 1.0 and teleop.jumps == 0
 
 
+def test_a_phone_without_motion_sensors_drives_with_the_stick():
+    teleop = PhoneTeleop(PhoneConfig(max_axis_rate=10.0))
+    for i in range(10):  # 50 Hz for 0.2 s, the stick pushed halfway up, no orientation
+        teleop.update(sample(seq=i + 1, orientation=(), stick=[0.0, 0.5]), now=i * 0.02)
+        axes = teleop.state(i * 0.02).axes
+    assert axes["x"] == 0.5 and axes["yaw"] == 0.0
+    # The sensor's first reading mid-press anchors the turn there: no jump.
+    teleop.update(sample(seq=11, orientation=(40.0, 0.0, 0.0), stick=[0.0, 0.5]), now=0.22)
+    axes = settled(teleop, 0.22)
+    assert axes["yaw"] == 0.0 and axes["x"] == 0.5
+
+
 def test_silence_for_the_hold_timeout_holds_and_a_later_sample_re_anchors():
     teleop = PhoneTeleop(PhoneConfig(hold_timeout_s=0.2))
     teleop.update(sample(orientation=(0.0, 0.0, 0.0)), now=0.0)

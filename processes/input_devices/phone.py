@@ -142,14 +142,17 @@ class PhoneTeleop:
         driving = self._driver and self.holding(now)
         if driving and sample.client != self._driver:
             return  # another page, while this one drives: ignored
-        pressed = sample.held and not (driving and self._sample and self._sample.held)
+        pressed = sample.held and not driving
         self._sample, self._sample_t = sample, now
         self._driver = sample.client
         rot, pos = self._pose(sample)
         if not sample.held:
             self._anchor_rot = self._anchor_pos = None
-        elif pressed or self._anchor_rot is None:
+        elif pressed:
             self._anchor(rot, pos)
+        elif rot is not None and self._anchor_rot is None:  # the sensor came in mid-press
+            self._anchor_rot, self._heading = rot, heading_frame(rot)
+            self._anchor_pos = pos
         elif rot is not None and self._last_rot is not None:
             turned = math.degrees(float(np.linalg.norm(rotation_vector(self._last_rot.T @ rot))))
             if turned > self.cfg.max_jump_deg:

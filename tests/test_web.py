@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import os
 import ssl
 import subprocess
@@ -147,15 +148,20 @@ def rig(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def browser():
+def playwright():
     from playwright.sync_api import sync_playwright
 
     if not Path(CHROMIUM).exists():
         pytest.fail(f"{CHROMIUM} is missing: apt-get install chromium (make system-deps does)")
     with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM)
-        yield b
-        b.close()
+        yield p
+
+
+@pytest.fixture(scope="module")
+def browser(playwright):
+    b = playwright.chromium.launch(executable_path=CHROMIUM)
+    yield b
+    b.close()
 
 
 @pytest.fixture
@@ -474,17 +480,29 @@ def record(rig: Rig, seconds: float, page, task: str) -> dict:
     return json.loads(episode_metadata(Path(saved.path))["sync"])
 
 
-def test_a_slow_page_does_not_lower_the_recorded_frame_rate(rig, browser):
+@pytest.fixture
+def far_browser(playwright, tmp_path):
+    """A Chromium at the lowest CPU priority: a page on another device, whose CPU (on
+    this 2-core machine) must not be what slows the rig's cameras."""
+    wrapper = tmp_path / "chromium-niced"
+    wrapper.write_text(f'#!/bin/sh\nexec nice -n 19 {CHROMIUM} "$@"\n')
+    wrapper.chmod(0o755)
+    b = playwright.chromium.launch(executable_path=str(wrapper))
+    yield b
+    b.close()
+
+
+def test_a_slow_page_does_not_lower_the_recorded_frame_rate(rig, browser, far_browser):
     """A console whose CPU is throttled 20 times and a socket that never reads get few
     frames, and the episodes recorded meanwhile keep every frame at the rate the rig
     records without them (episodes with and without, in turn, on the same machine)."""
     idle = new_page(browser, rig, "/phone", **PHONE)  # drives the waits, shows no camera
     rates: dict[str, list[float]] = {"without": [], "with": []}
-    shown = []
+    shown, skipped = [], []
     for _round in range(2):
         sync = record(rig, 3.0, idle, "no slow pages")
         rates["without"] += [sync[c]["rate_hz"] for c in ("camera/front", "camera/wrist")]
-        slow = new_page(browser, rig, "/", viewport={"width": 1280, "height": 900})
+        slow = new_page(far_browser, rig, "/", viewport={"width": 1280, "height": 900})
         slow.context.new_cdp_session(slow).send("Emulation.setCPUThrottlingRate", {"rate": 20})
         stuck = subprocess.Popen(
             [sys.executable, "-c", STUCK_CLIENT, str(rig.port), rig.token, str(rig.tls / "cert.pem")],
@@ -495,12 +513,10 @@ def test_a_slow_page_does_not_lower_the_recorded_frame_rate(rig, browser):
             before = slow.evaluate("teledemo.frames.length")
             sync = record(rig, 3.0, idle, "slow pages")
             shown.append(slow.evaluate("teledemo.frames.length") - before)
-            # Paced, it is sent only the newest frame once it drew the last: what it shows
-            # is recent. Sent every frame, it would draw an ever older backlog.
-            _camera, _seq, stamp, when = slow.evaluate("teledemo.frames.at(-1)")
-            assert (when - stamp) / 1e6 < 1000, (
-                f"the slow page is {(when - stamp) / 1e6:.0f} ms behind"
-            )
+            # Paced, it is sent only the newest frame once it drew the last: it skips the
+            # frames that came meanwhile. Sent every frame, it would draw each in turn.
+            seqs = [f[1] for f in slow.evaluate("teledemo.frames") if f[0] == "front"]
+            skipped.append(float(np.mean(np.diff(seqs[-10:]))) if len(seqs) > 2 else math.inf)
         finally:
             stuck.kill()
             stuck.wait()
@@ -512,6 +528,7 @@ def test_a_slow_page_does_not_lower_the_recorded_frame_rate(rig, browser):
     assert with_slow >= 0.8 * without, rates
     # Two cameras at up to 30 Hz for 3 s each time: the throttled page drew far fewer.
     assert max(shown) < 0.5 * 2 * 30 * 3, shown
+    assert min(skipped) > 3, f"the slow page drew frames 1 in {skipped} apart: not the newest"
     idle.context.close()
 
 

@@ -8,6 +8,7 @@ import itertools
 import json
 import math
 import os
+import shutil
 import ssl
 import subprocess
 import sys
@@ -380,6 +381,62 @@ def test_when_the_phone_stops_sending_the_arm_holds(rig, browser, home):
     assert held_after < 400, f"held {held_after:.0f} ms after the last message"
     page.mouse.up()
     page.context.close()
+
+
+IWER = "iwer@2.5.0"
+"""The WebXR emulator (npm, Meta's Immersive Web Emulation Runtime): headless Chromium has
+no immersive sessions of its own. Installed for the tests only, never served by the rig."""
+
+
+@pytest.fixture(scope="module")
+def iwer_script() -> str:
+    cache = Path(__file__).resolve().parent.parent / ".test-cache" / "npm"
+    build = cache / "node_modules" / "iwer" / "build" / "iwer.min.js"
+    if not build.exists():
+        if not shutil.which("npm"):
+            pytest.fail("npm is needed to install the WebXR emulator (apt-get install npm)")
+        run = subprocess.run(
+            ["npm", "install", "--prefix", str(cache), IWER, "--no-audit", "--no-fund"],
+            capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        assert run.returncode == 0, run.stderr[-2000:]
+    return build.read_text()
+
+
+def test_a_webxr_phone_drives_the_hand_by_its_6dof_pose(rig, browser, home, iwer_script):
+    ctx = browser.new_context(ignore_https_errors=True, bypass_csp=True, **PHONE)
+    # The emulator draws the session in a full-page layer; on a phone, dom-overlay keeps the
+    # page's buttons on top of the camera view: here the layer lets taps through.
+    ctx.add_init_script(
+        iwer_script
+        + """
+        const layer = document.createElement("div");
+        layer.style.pointerEvents = "none";
+        window.xrDevice = new IWER.XRDevice(IWER.metaQuest3, {canvasContainer: layer});
+        window.xrDevice.installRuntime({forceInstall: true});  // over headless's inline-only
+        """
+    )
+    page = ctx.new_page()
+    page.goto(rig.url("/phone"))
+    page.wait_for_function("window.teledemo && teledemo.connected")
+    page.locator("#xr").click()  # shown only where immersive-ar is supported
+    rig.wait(lambda: rig.samples and len(rig.samples[-1].xr_pose) == 7, 10,
+             "a WebXR pose on phone/sample", page)  # fmt: skip
+    start_x = rig.robot_state().ee_pos[0]
+    hold(page)
+    start = time.time_ns()
+    end = time.monotonic() + 1.5
+    z = 0.0
+    while time.monotonic() < end:  # the phone moves away from the user: forward
+        z = max(z - 0.002, -0.06)
+        page.evaluate(f"xrDevice.position.z = {z}")
+        page.wait_for_timeout(20)
+        rig.pump()
+    page.mouse.up()
+    assert moved_since(rig.states, start) > 0.02
+    reach = rig.states[-1].ee_pos[0] - start_x
+    assert reach > 0.05, f"the hand moved {reach * 100:.1f} cm forward"
+    ctx.close()
 
 
 # -- the console ------------------------------------------------------------------------

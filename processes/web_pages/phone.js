@@ -97,22 +97,33 @@ async function offerXr() {
   const button = $("xr");
   button.hidden = false;
   button.addEventListener("click", async () => {
-    const session = await navigator.xr.requestSession("immersive-ar", {
-      optionalFeatures: ["dom-overlay"], domOverlay: { root: document.body },
-    });
-    const space = await session.requestReferenceSpace("local");
-    const onFrame = (_t, frame) => {
-      const pose = frame.getViewerPose(space);
-      if (pose) {
-        const p = pose.transform.position, q = pose.transform.orientation;
-        state.xr = [p.x, p.y, p.z, q.w, q.x, q.y, q.z];
-      }
-      session.requestAnimationFrame(onFrame);
-    };
-    session.requestAnimationFrame(onFrame);
-    session.addEventListener("end", () => { state.xr = null; button.textContent = "6-DoF (AR)"; });
-    button.textContent = "6-DoF on";
+    try {
+      await startXr(button);
+    } catch (err) {
+      note(`6-DoF: ${err}`, true);
+    }
   });
+}
+
+async function startXr(button) {
+  const session = await navigator.xr.requestSession("immersive-ar", {
+    optionalFeatures: ["dom-overlay"], domOverlay: { root: document.body },
+  });
+  // Frames come only to a session with a layer to draw in: a transparent WebGL one.
+  const gl = document.createElement("canvas").getContext("webgl", { xrCompatible: true });
+  session.updateRenderState({ baseLayer: new XRWebGLLayer(session, gl) });
+  const space = await session.requestReferenceSpace("local");
+  const onFrame = (_t, frame) => {
+    const pose = frame.getViewerPose(space);
+    if (pose) {
+      const p = pose.transform.position, q = pose.transform.orientation;
+      state.xr = [p.x, p.y, p.z, q.w, q.x, q.y, q.z];
+    }
+    session.requestAnimationFrame(onFrame);
+  };
+  session.requestAnimationFrame(onFrame);
+  session.addEventListener("end", () => { state.xr = null; button.textContent = "6-DoF (AR)"; });
+  button.textContent = "6-DoF on";
 }
 offerXr();
 

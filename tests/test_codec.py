@@ -25,6 +25,7 @@ from teledemo.schemas import (
     InputState,
     LogEntry,
     MapperParams,
+    PhoneSample,
     ProcessLaunch,
     ProcessOutput,
     ProcessStatus,
@@ -34,6 +35,7 @@ from teledemo.schemas import (
     RobotStatus,
     SceneFrames,
     SimState,
+    WebStatus,
 )
 
 SAMPLES = [
@@ -122,6 +124,31 @@ SAMPLES = [
         sample_time_ns=1_700_000_000_000_000_000,
         samples=8,
     ),
+    PhoneSample(
+        client="3d37daa7",
+        page_seq=12,
+        page_stamp_ns=1_700_000_000_000_000_000,
+        clock_offset_ns=-1_281_188,
+        clock_rtt_ns=900_000,
+        held=True,
+        stick=[0.0, 0.5],
+        lift=-0.25,
+        orientation=[10.0, 20.0, -5.0],
+        gripper=0.75,
+    ),  # fmt: skip
+    WebStatus(
+        url="https://127.0.0.1:8443/",
+        phone_url="https://127.0.0.1:8443/phone",
+        token_file="/rig/web-tls/token",
+        listening="127.0.0.1:8443",
+        cert_file="/rig/web-tls/cert.pem",
+        cert_expires_ns=1_800_000_000_000_000_000,
+        clients=2,
+        refused=3,
+        rate_limited=1,
+        invalid=4,
+        phone_lost=5,
+    ),  # fmt: skip
 ]
 
 

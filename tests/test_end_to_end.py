@@ -18,6 +18,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
+from teledemo.common.config import load_launch
 from teledemo.schemas import SCHEMA_VERSION
 
 from .conftest import LAUNCH, free_port, zenoh_loopback, zenoh_override  # noqa: F401
@@ -334,7 +335,7 @@ def test_a_killed_supervisor_leaves_no_orphans_and_loses_no_episode(tmp_path, ze
     children = subprocess.run(
         ["pgrep", "-P", str(proc.pid)], capture_output=True, text=True
     ).stdout.split()
-    assert len(children) == 8
+    assert len(children) == len(load_launch(LAUNCH).processes)  # one each, no more
     proc.kill()  # SIGKILL: the supervisor gets no chance to stop anything itself
     proc.wait()
     deadline = time.monotonic() + 30

@@ -9,6 +9,7 @@
     teledemo bench leader-follower emulated SO-101 leader read to follower goal write, rate
     teledemo bench realtime        the control path under two CPU hogs, real time off vs on
     teledemo bench priorities      commands behind frame bursts on one link: Zenoh priorities
+    teledemo bench web             phone page to command, frame to console, web CPU per client
 
 Each bench prints a report on stdout and its progress on stderr. With --json it prints
 on stdout one JSON object and nothing else: the bench, date, machine (CPU model, cores),
@@ -70,6 +71,11 @@ BENCHES = {
     "priorities": Command(
         "teledemo.bench.priorities",
         "command latency behind camera frame bursts on one Zenoh link: same priority vs REAL_TIME",
+    ),
+    "web": Command(
+        "teledemo.bench.web",
+        "phone page event to robot command, camera frame to console screen, web process CPU "
+        "per console, in Chromium",
     ),
     "distributed": Command(
         "teledemo.bench.distributed",

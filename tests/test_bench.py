@@ -223,3 +223,34 @@ def test_priorities_bench_times_commands_behind_frame_bursts(zenoh_loopback, pre
     assert figures["commands_alone"]["frames_received"] == 0
     assert figures["with_frames_real_time"]["frames_received"] > 0
     assert figures["p99_ratio_same_to_real_time"] > 0
+
+
+def test_web_bench_drives_the_phone_and_console_pages_in_chromium(tmp_path, zenoh_loopback, prefix):
+    """Shortened: the held phone page's messages become robot commands, one console draws
+    both cameras, and the web process's CPU is measured with 0, 1 and 3 consoles."""
+    run = subprocess.run(
+        [sys.executable, "-m", "teledemo.tools.cli", "bench", "web", str(LAUNCH), "--json",
+         "--seconds", "2", "--data", str(tmp_path),
+         "--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    result = json.loads(run.stdout)
+    assert result["bench"] == "web" and result["arguments"]["seconds"] == 2
+    figures = result["figures"]
+    phone = figures["phone"]
+    assert phone["held_samples"] > 20  # the page sends 50 a second
+    for key in ("event_to_phone_sample_received", "event_to_input_state_received",
+                "event_to_command_stamp", "event_to_command_received"):  # fmt: skip
+        assert phone[key]["n"] > 20 and phone[key]["p50_ms"] > 0, key
+    frames = figures["frames"]
+    assert set(frames["frame_to_shown"]) == {"front", "wrist"}
+    assert set(frames["frame_to_bus_received"]) == {"front", "wrist"}
+    assert frames["frame_to_shown_all"]["n"] > 0 and frames["frame_to_shown_all"]["p99_ms"] > 0
+    cpu = figures["cpu"]
+    assert set(cpu) == {"0", "1", "3"}
+    assert all(cpu[n]["cpu_percent"] > 0 and len(cpu[n]["shown_fps"]) == int(n) for n in cpu)
+    assert "cpu_percent_per_client" in cpu["1"] and "cpu_percent_per_client" in cpu["3"]
+    assert set(figures["goals"]) == {"event_to_command_p99_ms", "frame_to_screen_p99_ms",
+                                     "cpu_percent_per_client"}  # fmt: skip
+    assert "goal event_to_command_p99_ms <= 10" in run.stderr  # the report went to stderr

@@ -97,12 +97,13 @@ class Rig:
             "bridge.port=0", *args.set,
         ]  # fmt: skip
         self.launch: LaunchConfig = load_launch(args.config, sets)
-        self.cameras = [
-            cam["name"]
+        self.camera_hz = {
+            cam["name"]: float(cam.get("rate_hz", 30.0))
             for spec in self.launch.processes
             if spec.module == "cameras"
             for cam in self.launch.section(spec.name).get("cameras", [])
-        ]
+        }
+        self.cameras = list(self.camera_hz)
         self.bus = open_bus("bench", self.launch)  # first: a bad zenoh section starts nothing
         queued = [topics.PHONE_SAMPLE, topics.input_topic("phone"), topics.ROBOT_COMMAND]
         self.sm = SubMaster(self.bus, [topics.ROBOT_STATE, topics.WEB_STATUS, "heartbeat/*"],
@@ -314,9 +315,14 @@ def cpu_phases(rig: Rig, browser: Browser, seconds: float) -> dict:
         got = out[str(n)]
         extra = got["cpu_percent"] - base
         got["cpu_percent_per_client"] = extra / n
-        # A console that cannot keep up asks for fewer frames: the cost of one says more.
+        # A console that cannot keep up asks for fewer frames: the cost of one says more,
+        # and so does a console's share at every frame the cameras make.
         fps = sum(sum(shown.values()) for shown in got["shown_fps"])
-        got["cpu_ms_per_frame_shown"] = 10.0 * extra / fps if fps else None
+        per_frame = 10.0 * extra / fps if fps else None
+        got["cpu_ms_per_frame_shown"] = per_frame
+        got["cpu_percent_per_client_at_camera_rate"] = (
+            per_frame * sum(rig.camera_hz.values()) / 10.0 if per_frame is not None else None
+        )
     return out
 
 
@@ -371,17 +377,23 @@ def print_report(result: dict) -> None:
         f"{frames['socket_extensions'] or 'none'}")  # fmt: skip
     print("web process CPU (% of one core) by consoles open, and what each console drew:")
     print(f"  {'consoles':<10}{'CPU %':>8}{'per console':>13}{'ms a frame':>12}"
-          f"{'machine busy %':>16}  fps drawn per console")  # fmt: skip
+          f"{'at camera rate':>16}{'machine busy %':>16}  fps drawn per console")  # fmt: skip
     for n in CLIENTS:
         got = cpu[str(n)]
         drawn = "; ".join("/".join(f"{v:.1f}" for v in fps.values()) for fps in got["shown_fps"])
         print(f"  {n:<10}{got['cpu_percent']:>8.1f}{fmt(got.get('cpu_percent_per_client')):>13}"
               f"{fmt(got.get('cpu_ms_per_frame_shown')):>12}"
+              f"{fmt(got.get('cpu_percent_per_client_at_camera_rate')):>16}"
               f"{got['machine_busy_percent']:>16.0f}  {drawn or '-'}")  # fmt: skip
-    print(f"  (fps as {'/'.join(frames['shown_fps'])}; per console: over the 0-console CPU)")
+    print(f"  (fps as {'/'.join(frames['shown_fps'])}; per console: over the 0-console CPU; "
+          "at camera rate: per console, were it drawn every frame)")  # fmt: skip
+    at_rate = [cpu[str(n)]["cpu_percent_per_client_at_camera_rate"] for n in CLIENTS[1:]]
     for key, goal in result["goals"].items():
+        note = ""
+        if key == "cpu_percent_per_client" and None not in at_rate:
+            note = f" (at the cameras' rate {max(at_rate):.2f})"
         print(f"goal {key} <= {goal['limit']:g}: {fmt(goal['measured'])}, "
-              f"{'met' if goal['met'] else 'NOT met'}")  # fmt: skip
+              f"{'met' if goal['met'] else 'NOT met'}{note}")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> tuple[int, dict]:

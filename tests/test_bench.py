@@ -250,7 +250,8 @@ def test_web_bench_drives_the_phone_and_console_pages_in_chromium(tmp_path, zeno
     cpu = figures["cpu"]
     assert set(cpu) == {"0", "1", "3"}
     assert all(cpu[n]["cpu_percent"] > 0 and len(cpu[n]["shown_fps"]) == int(n) for n in cpu)
-    assert "cpu_percent_per_client" in cpu["1"] and "cpu_percent_per_client" in cpu["3"]
+    for n in ("1", "3"):
+        assert {"cpu_percent_per_client", "cpu_percent_per_client_at_camera_rate"} <= set(cpu[n])
     assert set(figures["goals"]) == {"event_to_command_p99_ms", "frame_to_screen_p99_ms",
                                      "cpu_percent_per_client"}  # fmt: skip
     assert "goal event_to_command_p99_ms <= 10" in run.stderr  # the report went to stderr

@@ -123,6 +123,19 @@ def apply(cfg: RealtimeConfig) -> Applied:
     return Applied(realtime=realtime, summary=current(), refused="; ".join(refused))
 
 
+def raise_this_thread(priority: int) -> str:
+    """SCHED_FIFO at `priority` for the calling thread alone (Linux schedules threads, not
+    processes), for the one thread of a normal process that serves a control path; why it
+    was refused, or ''."""
+    problem = _realtime_problem(priority)
+    if not problem:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except OSError as exc:
+            problem = f"{exc.strerror}; " + _how_to_allow()
+    return f"SCHED_FIFO priority {priority} refused ({problem})" if problem else ""
+
+
 def _realtime_problem(priority: int) -> str:
     """Why SCHED_FIFO at `priority` cannot or must not be had here, or ''."""
     try:

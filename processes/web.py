@@ -41,12 +41,14 @@ import secrets
 import socket
 import ssl
 import struct
+import sys
 import threading
 import time
 import uuid
 from pathlib import Path
 
 from teledemo.common import node as node_lib
+from teledemo.common import realtime
 from teledemo.common.config import ConfigError, build
 from teledemo.common.episode_client import EpisodeClient, NoAnswer, describe
 from teledemo.common.node import Node
@@ -105,6 +107,10 @@ class WebConfig:
     control_burst: int = 20
     max_clients: int = 8
     """Open pages at once; one more is refused with 503."""
+    server_priority: int = 45
+    """SCHED_FIFO priority of the server's thread alone, which carries phone samples and
+    e-stops to the bus (below the control path's 50-60; the monitor's loop in this process
+    stays a normal thread). 0: normal. Refused by the OS, it runs normal and says so."""
     qr: bool = True
     """Print a QR code of the phone page's URL (with the token) at start."""
     monitor: monitor.MonitorConfig = dataclasses.field(default_factory=monitor.MonitorConfig)
@@ -398,6 +404,7 @@ def phone_sample(msg: dict, client: str, clock: PageClock, recv_ns: int) -> Phon
     except (KeyError, TypeError) as exc:
         raise ValueError(f"a phone message needs seq and t: {exc}") from None
     sample.stamp_ns = min(clock.to_local(page_ns), recv_ns) if clock.rtt_ns else recv_ns
+    sample.received_ns = recv_ns
     return sample
 
 
@@ -543,6 +550,12 @@ class WebServer:
     def _serve(self) -> None:
         from aiohttp import web
 
+        if self.cfg.server_priority:
+            refused = realtime.raise_this_thread(self.cfg.server_priority)
+            if refused:
+                log.warning("server thread: %s; it runs normal", refused)
+            else:
+                log.info("server thread: SCHED_FIFO %d", self.cfg.server_priority)
         asyncio.set_event_loop(self.loop)
         self._shutdown = asyncio.Event()
         self.episodes = EpisodeClient(self.node.bus)
@@ -648,7 +661,10 @@ class WebServer:
         if len(self.clients) >= self.cfg.max_clients:
             return web.Response(status=503, text=f"503: {self.cfg.max_clients} pages are open\n")
         page = request.query.get("page", "console")
-        ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=1 << 16)
+        # No permessage-deflate: frames are JPEGs already (deflate kept 95% of them, at
+        # about 0.9 ms of CPU each), and aiohttp compresses every message of a socket
+        # that negotiated it.
+        ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=1 << 16, compress=False)
         await ws.prepare(request)
         client = Client(ws, page, RateLimit(self.cfg.control_rate_hz, self.cfg.control_burst))
         self.clients.add(client)
@@ -893,6 +909,9 @@ def print_pairing(console: str, phone: str, token: str, qr: bool, host: str) -> 
 
 def main(argv: list[str] | None = None) -> None:
     node, cfg = node_lib.start("web", WebConfig, argv)
+    # The server thread waits for the GIL behind the monitor's loop at most this long
+    # (Python's default lets a thread keep it 5 ms).
+    sys.setswitchinterval(0.0005)
     with node:
         where = f"{node.launch.path}: {node.name}"
         tls_dir = tls_dir_of(cfg, node.launch.path)

@@ -626,6 +626,9 @@ class PhoneSample(Message):
     """The page's clock minus the web machine's, from the fastest recent ping."""
     clock_rtt_ns: int = 0
     """That ping's round trip (0: no ping answered yet, stamp_ns is the receive time)."""
+    received_ns: int = 0
+    """When the web process read it off the page's socket: stamp_ns to here is the page
+    and the network, here to the publish stamp the web process."""
     held: bool = False
     """The hold-to-move button: the dead-man switch and the clutch."""
     stick: list[float] = field(default_factory=lambda: [0.0, 0.0])

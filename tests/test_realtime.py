@@ -280,3 +280,27 @@ def test_a_spinning_realtime_process_does_not_stop_the_logger(tmp_path, zenoh_lo
 )
 def test_the_control_core_is_the_last_one_with_three_cpus_or_more(cpus, allowed, want):
     assert realtime.resolve_cpus(cpus, allowed) == want
+
+
+def test_one_thread_raised_leaves_the_rest_of_the_process_normal():
+    """The web process's server thread: SCHED_FIFO for it alone (as root), or the
+    refusal saying how to allow it."""
+    import threading
+
+    got: dict = {}
+
+    def serve() -> None:
+        got["refused"] = realtime.raise_this_thread(45)
+        got["policy"] = os.sched_getscheduler(0)
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # this test's own thread
+
+    thread = threading.Thread(target=serve)
+    thread.start()
+    thread.join()
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the main thread: untouched
+    if ROOT:
+        assert (got["refused"], got["policy"]) == ("", os.SCHED_FIFO)
+    else:
+        assert (
+            got["policy"] == os.SCHED_OTHER and "SCHED_FIFO priority 45 refused" in got["refused"]
+        )

@@ -225,6 +225,10 @@ def phone_phase(rig: Rig, browser: Browser, seconds: float) -> dict:
         "held_samples": len(samples),
         "page_clock_offset_ms": last.clock_offset_ns / 1e6 if last else None,
         "page_clock_rtt_ms": last.clock_rtt_ns / 1e6 if last else None,
+        "event_to_web_process": percentiles([m.received_ns - m.stamp_ns for _, m in samples]),
+        "web_process_to_phone_sample_received": percentiles(
+            [r - m.received_ns for r, m in samples]
+        ),
         "event_to_phone_sample_received": percentiles([r - m.stamp_ns for r, m in samples]),
         "event_to_input_state_received": percentiles([r - m.stamp_ns for r, m in states]),
         "event_to_command_stamp": percentiles([m.stamp_ns - m.input_stamp_ns for _, m in commands]),
@@ -353,6 +357,8 @@ def fmt_kb(sizes: dict[str, float | None]) -> str:
 def print_report(result: dict) -> None:
     phone, frames, cpu = result["phone"], result["frames"], result["cpu"]
     rows = [
+        ("phone event -> read by the web process", phone["event_to_web_process"]),
+        ("read by the web process -> phone/sample", phone["web_process_to_phone_sample_received"]),
         ("phone event -> phone/sample received", phone["event_to_phone_sample_received"]),
         ("phone event -> input state received", phone["event_to_input_state_received"]),
         ("phone event -> robot command (its stamp)", phone["event_to_command_stamp"]),

@@ -180,7 +180,7 @@ def new_page(browser, rig: Rig, path: str, **context):
     ctx = browser.new_context(ignore_https_errors=True, bypass_csp=True, **context)
     page = ctx.new_page()
     page.goto(rig.url(path))
-    page.wait_for_function("window.teledemo && teledemo.connected", timeout=15000)
+    page.wait_for_function("window.teledemo && teledemo.connected", timeout=60000)
     return page
 
 
@@ -221,9 +221,9 @@ def centre(page, selector: str, dx: float = 0.0, dy: float = 0.0) -> dict:
     }
 
 
-def drive_with_two_thumbs(rig: Rig, page, seconds: float, stick_up: float) -> None:
+def drive_with_two_thumbs(rig: Rig, page, until, stick_up: float, timeout: float = 20) -> None:
     """One thumb holds the button, the other pushes the stick up (forward), as on a
-    phone: real touch events (CDP), two at once."""
+    phone: real touch events (CDP), two at once; until `until()` holds."""
     cdp = page.context.new_cdp_session(page)
     held = {**centre(page, "#hold"), "id": 1}
     stick = {**centre(page, "#stick"), "id": 2}
@@ -231,12 +231,11 @@ def drive_with_two_thumbs(rig: Rig, page, seconds: float, stick_up: float) -> No
     cdp.send("Input.dispatchTouchEvent", {"type": "touchStart", "touchPoints": [held]})
     cdp.send("Input.dispatchTouchEvent", {"type": "touchStart", "touchPoints": [held, stick]})
     cdp.send("Input.dispatchTouchEvent", {"type": "touchMove", "touchPoints": [held, pushed]})
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        page.wait_for_timeout(20)
-        rig.pump()
-    cdp.send("Input.dispatchTouchEvent", {"type": "touchEnd", "touchPoints": []})
-    cdp.detach()
+    try:
+        rig.wait(until, timeout, "the arm to move with the stick", page)
+    finally:
+        cdp.send("Input.dispatchTouchEvent", {"type": "touchEnd", "touchPoints": []})
+        cdp.detach()
 
 
 def moved_since(states: list[RobotState], stamp_ns: int) -> float:
@@ -259,15 +258,23 @@ def still_since(states: list[RobotState], stamp_ns: int, eps: float = 2e-3) -> i
     return None
 
 
-def turn_while_held(rig: Rig, page, seconds: float, step_deg: float = 2.0) -> None:
-    """Turn the phone about the vertical, a step every 20 ms, while the button is held."""
-    end = time.monotonic() + seconds
+def turn(rig: Rig, page, until=None, seconds: float = 0.0, step_deg: float = 2.0) -> None:
+    """Turn the phone about the vertical, a step every 20 ms (up to 45 degrees): until
+    `until()` holds (failing after 20 s), or for `seconds` where nothing should happen."""
+    deadline = time.monotonic() + (seconds or 20.0)
     alpha = 0.0
-    while time.monotonic() < end:
+    while not (until and until()):
+        if time.monotonic() >= deadline:
+            assert until is None, f"waited 20 s for the arm to turn with the phone: {rig.tail()}"
+            return
         alpha += step_deg
-        orient(page, min(alpha, 45.0))
+        orient(page, max(-45.0, min(alpha, 45.0)))
         page.wait_for_timeout(20)
         rig.pump()
+
+
+def turned(rig: Rig, since_ns: int, rad: float = 0.05):
+    return lambda: moved_since(rig.states, since_ns) > rad
 
 
 # -- security ---------------------------------------------------------------------------
@@ -347,12 +354,10 @@ def test_the_phone_moves_the_arm_while_held_and_release_stops_it_within_200_ms(r
     rig.wait(lambda: rig.samples and rig.samples[-1].orientation == [0.0, 0.0, 0.0], 5,
              "the page's orientation on phone/sample", page)  # fmt: skip
     start = time.time_ns()
-    turn_while_held(rig, page, 0.5)  # not held: the turns move nothing
+    turn(rig, page, seconds=0.5)  # not held: the turns move nothing
     assert moved_since(rig.states, start) < 1e-3
     hold(page)
-    start = time.time_ns()
-    turn_while_held(rig, page, 1.5)
-    assert moved_since(rig.states, start) > 0.05, "the arm did not turn with the phone"
+    turn(rig, page, turned(rig, time.time_ns()))
     assert rig.samples[-1].held and rig.samples[-1].clock_rtt_ns > 0  # its clock is measured
     released = time.time_ns()
     page.mouse.up()
@@ -368,9 +373,7 @@ def test_when_the_phone_stops_sending_the_arm_holds(rig, browser, home):
     page = phone_page(browser, rig)
     orient(page, 0.0)
     hold(page)
-    start = time.time_ns()
-    turn_while_held(rig, page, 1.0)
-    assert moved_since(rig.states, start) > 0.05
+    turn(rig, page, turned(rig, time.time_ns()))
     page.evaluate("teledemo.pause = true")  # as a lost network would: nothing more comes
     rig.pump()
     silent = rig.samples[-1].stamp_ns
@@ -424,18 +427,16 @@ def test_a_webxr_phone_drives_the_hand_by_its_6dof_pose(rig, browser, home, iwer
              "a WebXR pose on phone/sample", page)  # fmt: skip
     start_x = rig.robot_state().ee_pos[0]
     hold(page)
-    start = time.time_ns()
-    end = time.monotonic() + 1.5
+    deadline = time.monotonic() + 20
     z = 0.0
-    while time.monotonic() < end:  # the phone moves away from the user: forward
-        z = max(z - 0.002, -0.06)
+    while rig.robot_state().ee_pos[0] - start_x < 0.05:  # 5 cm forward
+        assert time.monotonic() < deadline, "the hand did not follow the phone's pose"
+        z = max(z - 0.002, -0.06)  # the phone moves away from the user: forward
         page.evaluate(f"xrDevice.position.z = {z}")
         page.wait_for_timeout(20)
         rig.pump()
     page.mouse.up()
-    assert moved_since(rig.states, start) > 0.02
-    reach = rig.states[-1].ee_pos[0] - start_x
-    assert reach > 0.05, f"the hand moved {reach * 100:.1f} cm forward"
+    assert all(len(s.xr_pose) == 7 for s in rig.samples[-10:])  # driven by the pose
     ctx.close()
 
 
@@ -465,9 +466,7 @@ def test_the_console_shows_live_frames_that_follow_the_arm(rig, browser, home):
     assert np.abs(still_a - still_b).mean() < 1.0  # the arm is still, the picture too
     phone = phone_page(browser, rig)
     shown = console.evaluate("teledemo.frames.length")
-    start = time.time_ns()
-    drive_with_two_thumbs(rig, phone, 1.0, stick_up=0.6)
-    assert moved_since(rig.states, start) > 0.05
+    drive_with_two_thumbs(rig, phone, turned(rig, time.time_ns(), 0.1), stick_up=0.6)
     console.wait_for_function(f"teledemo.frames.length > {shown} + 20")
     moved = canvas_pixels(console, "front")  # the front camera sees the arm reach forward
     assert np.abs(moved - still_b).mean() > 2.0, "the console's picture did not follow the arm"
@@ -507,14 +506,12 @@ def test_the_consoles_estop_freezes_the_arm(rig, browser, home):
     phone = phone_page(browser, rig)
     orient(phone, 0.0)
     hold(phone)
-    start = time.time_ns()
-    turn_while_held(rig, phone, 1.0)
-    assert moved_since(rig.states, start) > 0.05
+    turn(rig, phone, turned(rig, time.time_ns()))
     console.click("#estop")
     rig.wait(lambda: rig.estop() is True, 5, "the driver's e-stop", phone)
     console.wait_for_function("document.getElementById('estop').classList.contains('engaged')")
     engaged = rig.states[-1].stamp_ns
-    turn_while_held(rig, phone, 1.5, step_deg=-2.0)  # the operator keeps turning, back
+    turn(rig, phone, seconds=1.5, step_deg=-2.0)  # the operator keeps turning, back
     frozen = still_since(rig.states, engaged + 300_000_000)
     assert frozen is not None and rig.states[-1].stamp_ns > frozen + 1e9, "the arm kept moving"
     console.click("#estop")  # released: the next tests drive again

@@ -554,6 +554,7 @@ def test_a_slow_page_does_not_lower_the_recorded_frame_rate(rig, browser, far_br
     rates: dict[str, list[float]] = {"without": [], "with": []}
     shown, skipped = [], []
     for _round in range(2):
+        idle.wait_for_timeout(1000)  # the last phase's pages and clients closed and gone
         sync = record(rig, 3.0, idle, "no slow pages")
         rates["without"] += [sync[c]["rate_hz"] for c in ("camera/front", "camera/wrist")]
         slow = new_page(far_browser, rig, "/", viewport={"width": 1280, "height": 900})
@@ -564,6 +565,9 @@ def test_a_slow_page_does_not_lower_the_recorded_frame_rate(rig, browser, far_br
         )  # fmt: skip
         try:
             assert stuck.stdout.readline().strip() == "open"
+            # Opening a page costs the machine a burst of CPU: record once it drew frames.
+            slow.wait_for_function("teledemo.frames.length >= 2", timeout=60000)
+            idle.wait_for_timeout(1000)
             before = slow.evaluate("teledemo.frames.length")
             sync = record(rig, 3.0, idle, "slow pages")
             shown.append(slow.evaluate("teledemo.frames.length") - before)
@@ -578,7 +582,7 @@ def test_a_slow_page_does_not_lower_the_recorded_frame_rate(rig, browser, far_br
         for camera in ("camera/front", "camera/wrist"):
             assert sync[camera]["dropped"] == 0, sync[camera]
             rates["with"].append(sync[camera]["rate_hz"])
-    without, with_slow = (float(np.mean(rates[k])) for k in ("without", "with"))
+    without, with_slow = (float(np.median(rates[k])) for k in ("without", "with"))
     assert with_slow >= 0.8 * without, rates
     # Two cameras at up to 30 Hz for 3 s each time: the throttled page drew far fewer.
     assert max(shown) < 0.5 * 2 * 30 * 3, shown

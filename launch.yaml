@@ -36,7 +36,9 @@ processes:
     restart: on-failure
   - name: bridge                # Foxglove live view: ws://127.0.0.1:8765 (bridge.port)
     restart: on-failure
-  - name: web                   # console https://127.0.0.1:8443 and phone page (README: Web console)
+  # web: the console https://127.0.0.1:8443 and the phone page; it prints both with the
+  # token and a QR code. --set web.host=0.0.0.0 opens it to the LAN (README: Web console).
+  - name: web
     restart: on-failure
   # realtime: the control path (sim_robot, mapper, input) preempts cameras, logger and the
   # rest; with 3 or more CPUs it has the last one to itself (cpus: control / others).
@@ -64,10 +66,6 @@ logger:
 
 monitor:
   log_interval_s: 10
-
-web:
-  host: 127.0.0.1               # 0.0.0.0: the LAN too, for a phone (README: Web console)
-  port: 8443                    # prints the address with its token and a QR code at start
 
 sim_robot:
   model: arm_table

@@ -39,7 +39,7 @@ def small_rig(tmp_path: Path, scripted: bool) -> Path:
     for name in ("monitor", "camera_wrist", "mapper", "input"):
         if name not in keep:
             data.pop(name, None)
-    data["web"].update(port=free_port(), qr=False)  # its token: web-tls/ beside this file
+    data["web"] = {"port": free_port(), "qr": False}  # its token: web-tls/ beside this file
     cam = data["camera_front"]["cameras"][0]
     cam.update(width=320, height=240)
     if scripted:

@@ -315,8 +315,8 @@ def test_sigint_mid_episode_leaves_a_complete_mcap(tmp_path, zenoh_loopback):
     # The input stopped first and the logger last: the episode's end covers both.
     stopped = re.findall(r"^launch\s+\| (\w+) stopped \((-?\d+)\)$", out, re.MULTILINE)
     assert [name for name, _ in stopped] == [
-        "input", "mapper", "camera_wrist", "camera_front", "sim_robot", "bridge", "monitor",
-        "logger",
+        "input", "mapper", "camera_wrist", "camera_front", "sim_robot", "web", "bridge",
+        "monitor", "logger",
     ]  # fmt: skip
     assert all(rc == "0" for _, rc in stopped)
 

@@ -77,13 +77,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def realtime_off(launch: LaunchConfig) -> list[str]:
-    """--set overrides that clear every process's `realtime:` section."""
-    return [
+    """--set overrides that clear every process's `realtime:` section, and the web
+    process's real-time server thread (web.server_priority)."""
+    sections = [
         a
         for i, spec in enumerate(launch.processes)
         if spec.realtime.priority or spec.realtime.nice or spec.realtime.cpus
         for a in ("--set", f"processes.{i}.realtime={{}}")
     ]
+    web = [
+        a for spec in launch.processes if spec.module == "web"
+        for a in ("--set", f"{spec.name}.server_priority=0")
+    ]  # fmt: skip
+    return sections + web
 
 
 def start_hogs(count: int, seconds: float) -> list[subprocess.Popen]:

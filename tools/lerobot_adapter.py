@@ -23,6 +23,10 @@ INSTALL_HINT = "install it with: pip install -e '.[lerobot]' (from the teledemo 
 
 ENCODER_THREADS = 1
 """Threads per camera encoder: one each, the cameras' encoders side by side use the cores."""
+ENCODER_QUEUE_FRAMES = 240
+"""Frames each camera's streaming encoder may hold (8 s at 30 fps, about 220 MB at
+640x480) in LeRobot 0.4.x, which drops frames past its queue instead of waiting: a busy
+machine then gets a slower export instead of a refused one."""
 
 
 class LeRobotMissing(ImportError):
@@ -61,6 +65,8 @@ def _encoder_kwargs(func: Any, codec: str) -> dict:
         kwargs["streaming_encoding"] = True
     if "encoder_drop_on_full" in params:
         kwargs["encoder_drop_on_full"] = False
+    elif "encoder_queue_maxsize" in params:  # 0.4.x drops frames once its queue is full
+        kwargs["encoder_queue_maxsize"] = ENCODER_QUEUE_FRAMES
     if "encoder_threads" in params:
         kwargs["encoder_threads"] = ENCODER_THREADS
     return kwargs

@@ -324,7 +324,8 @@ def test_a_camera_on_a_machine_40_ms_ahead_is_measured_flagged_and_corrected(
     # Flagged, machine B named; the camera's skew also given on A's clock.
     assert meta["flagged"] == "true"
     reasons = json.loads(meta["flag_reasons"])
-    assert any(r.startswith("clock of B: +40.0 ms from A's") for r in reasons), reasons
+    # +40 ms measured within 1 ms: +39.x or +40.x in the text.
+    assert any(re.match(r"clock of B: \+(39|40)\.\d ms from A's", r) for r in reasons), reasons
     sync = json.loads(meta["sync"])["camera/front"]
     assert sync["machine"] == "B" and "corrected_skew_p99_ms" in sync, sync
     print(f"sync camera/front: {sync}")

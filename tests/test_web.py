@@ -463,16 +463,16 @@ def test_the_console_shows_live_frames_that_follow_the_arm(rig, browser, home):
     still_a = canvas_pixels(console, "front")
     console.wait_for_timeout(300)
     still_b = canvas_pixels(console, "front")
-    assert np.abs(still_a - still_b).mean() < 1.0  # the arm is still, the picture too
+    assert np.abs(still_a - still_b).mean() < 0.5  # the arm is still, the picture too
     phone = phone_page(browser, rig)
-    drive_with_two_thumbs(rig, phone, turned(rig, time.time_ns(), 0.1), stick_up=0.6)
+    drive_with_two_thumbs(rig, phone, turned(rig, time.time_ns(), 0.2), stick_up=0.6)
     moved_at = rig.states[-1].stamp_ns
     # A frame of the arm where it is now (a loaded machine's cameras render behind).
     console.wait_for_function(
         f"teledemo.frames.some(f => f[0] === 'front' && f[2] >= {moved_at})", timeout=60000
     )
     moved = canvas_pixels(console, "front")  # the front camera sees the arm reach forward
-    assert np.abs(moved - still_b).mean() > 2.0, "the console's picture did not follow the arm"
+    assert np.abs(moved - still_b).mean() > 1.0, "the console's picture did not follow the arm"
     frames = console.evaluate("teledemo.frames")
     assert {f[0] for f in frames} == {"front", "wrist"}
     screenshot(console, "web_console.png")

@@ -27,6 +27,20 @@ RETRY_S = 0.05
 that has only just opened may not know the serving process yet)."""
 GIVE_UP_POLL_S = 0.25
 """With `give_up`, how long one query may wait before the request asks `give_up` again."""
+EVENT_ACTIONS: dict[str, list[tuple[str, bool | None]]] = {
+    "toggle": [("toggle", None)],
+    "stop_if_recording": [("stop_if_recording", None)],
+    "start": [("start", None)],
+    "stop": [("stop", None)],
+    "stop_success": [("stop", True)],
+    "stop_failure": [("stop", False)],
+    "discard": [("discard", None)],
+    "label_success": [("label", True)],
+    "label_failure": [("label", False)],
+    "rerecord": [("discard", None), ("start", None)],
+}
+"""What an operator's episode button asks the logger: (action, success) requests, in
+order. The mapper's device buttons and the web pages' buttons name these."""
 
 
 class NoAnswer(Exception):

@@ -38,7 +38,12 @@ import numpy as np
 
 from teledemo.common import node as node_lib
 from teledemo.common.bus import SubMaster
-from teledemo.common.episode_client import EpisodeClient, NoAnswer, new_request_id
+from teledemo.common.episode_client import (
+    EVENT_ACTIONS,
+    EpisodeClient,
+    NoAnswer,
+    new_request_id,
+)
 from teledemo.processes.input_devices.leader import DEVICE as LEADER_DEVICE
 from teledemo.schemas import (
     EpisodeControl,
@@ -83,18 +88,6 @@ DEFAULT_EVENTS: dict[str, dict[str, str]] = {
         "label_failure": "label_failure",
         "quit": "stop_if_recording",
     },
-}
-EVENT_ACTIONS = {
-    "toggle": [("toggle", None)],
-    "stop_if_recording": [("stop_if_recording", None)],
-    "start": [("start", None)],
-    "stop": [("stop", None)],
-    "stop_success": [("stop", True)],
-    "stop_failure": [("stop", False)],
-    "discard": [("discard", None)],
-    "label_success": [("label", True)],
-    "label_failure": [("label", False)],
-    "rerecord": [("discard", None), ("start", None)],
 }
 
 

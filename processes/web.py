@@ -49,8 +49,9 @@ from pathlib import Path
 
 from teledemo.common import node as node_lib
 from teledemo.common import realtime
+from teledemo.common.clock import Exchange, estimate
 from teledemo.common.config import ConfigError, build
-from teledemo.common.episode_client import EpisodeClient, NoAnswer, describe
+from teledemo.common.episode_client import EVENT_ACTIONS, EpisodeClient, NoAnswer, describe
 from teledemo.common.node import Node
 from teledemo.processes import monitor
 from teledemo.processes.input_devices.keyboard import KeyboardConfig
@@ -65,6 +66,8 @@ from teledemo.schemas import (
 )
 
 PAGES = Path(__file__).resolve().parent / "web_pages"
+TLS_DIR = "web-tls"
+"""Beside the launch file, unless web.tls_dir says: the made certificate, key and token."""
 TOKEN_COOKIE = "teledemo_token"
 PING_EVERY_S = 2.0
 PINGS_AT_CONNECT = 5
@@ -290,7 +293,8 @@ def load_token(configured: str, path: Path) -> str:
 
 
 def tls_dir_of(cfg: WebConfig, launch_path: str) -> Path:
-    return Path(cfg.tls_dir).expanduser() if cfg.tls_dir else Path(launch_path).parent / "web-tls"
+    """web.tls_dir, or web-tls/ beside the launch file `launch_path`."""
+    return Path(cfg.tls_dir).expanduser() if cfg.tls_dir else Path(launch_path).parent / TLS_DIR
 
 
 def page_urls(host: str, port: int) -> tuple[str, str]:
@@ -328,13 +332,13 @@ class RateLimit:
 
 
 class PageClock:
-    """A page's clock against this machine's, NTP-style: the server sends its time, the
-    page answers with its own, and of the recent exchanges the fastest one tells the
-    offset (the page's clock minus ours) within half its round trip."""
+    """A page's clock against this machine's, NTP-style (common/clock.py): the server
+    sends a ping, the page answers with its own time, and of the recent exchanges the
+    fastest one tells the offset (the page's clock minus ours) within half its round trip."""
 
     def __init__(self, keep: int = CLOCK_SAMPLES):
         self._sent: dict[int, int] = {}
-        self._samples: collections.deque[tuple[int, int]] = collections.deque(maxlen=keep)
+        self._exchanges: collections.deque[Exchange] = collections.deque(maxlen=keep)
         self._next_id = 0
         self.offset_ns = 0
         self.rtt_ns = 0
@@ -351,20 +355,15 @@ class PageClock:
         sent = self._sent.pop(ping_id, None)
         if sent is None:
             return
-        now_ns = time.time_ns() if now_ns is None else now_ns
-        rtt = now_ns - sent
-        self._samples.append((rtt, page_ns - (sent + rtt // 2)))
-        self.rtt_ns, self.offset_ns = min(self._samples)
+        returned = time.time_ns() if now_ns is None else now_ns
+        # We ask and the page answers at once: its one stamp is both t2 and t3.
+        self._exchanges.append(Exchange(sent, page_ns, page_ns, returned))
+        best = estimate(self._exchanges)
+        if best is not None:  # an Exchange's offset is ours minus the page's
+            self.offset_ns, self.rtt_ns = -best.offset_ns, best.rtt_ns
 
     def to_local(self, page_ns: int) -> int:
         return page_ns - self.offset_ns
-
-
-def percentile(values: list[float], q: float) -> float:
-    if not values:
-        return math.nan
-    ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, int(q / 100 * len(ordered)))]
 
 
 def _number(value: object, lo: float, hi: float, what: str) -> float:
@@ -501,6 +500,8 @@ class WebServer:
         self.ssl = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
         self.ssl.load_cert_chain(certificate.cert, certificate.key)
         self.clients: set[Client] = set()
+        self.consoles = 0
+        """Open console pages: frames are made into page messages only while there is one."""
         self.frames: dict[str, tuple[int, bytes]] = {}
         self.last_snapshot: dict | None = None
         self.last_episode: dict | None = None
@@ -531,7 +532,10 @@ class WebServer:
             self._thread.join(timeout=5)
 
     def post_frame(self, msg: CameraFrame) -> None:
-        self.loop.call_soon_threadsafe(self._on_frame, msg.camera, frame_payload(msg))
+        """A new frame, made into what pages get only while a console is open (the count
+        is the server thread's; read here, it is at worst one frame late)."""
+        if self.consoles:
+            self.loop.call_soon_threadsafe(self._on_frame, msg.camera, frame_payload(msg))
 
     def post(self, message: dict) -> None:
         self.loop.call_soon_threadsafe(self._broadcast, message)
@@ -668,6 +672,7 @@ class WebServer:
         await ws.prepare(request)
         client = Client(ws, page, RateLimit(self.cfg.control_rate_hz, self.cfg.control_burst))
         self.clients.add(client)
+        self.consoles += page == "console"
         log.info("%s page %s opened from %s", page, client.id, request.remote)
         sender = self.loop.create_task(self._send_frames(client)) if page == "console" else None
         try:
@@ -685,6 +690,9 @@ class WebServer:
                     break
         finally:
             self.clients.discard(client)
+            self.consoles -= page == "console"
+            if not self.consoles:
+                self.frames.clear()  # no longer kept fresh: the next console waits for new ones
             if sender:
                 sender.cancel()
             log.info("%s page %s closed", page, client.id)
@@ -741,21 +749,14 @@ class WebServer:
             await client.ws.send_json({"type": "error", "text": str(exc)})
 
     def _episode(self, client: Client, msg: dict) -> None:
-        action = msg.get("action")
-        task = str(msg.get("task", ""))[:500]
-        success = msg.get("success") if isinstance(msg.get("success"), bool) else None
-        steps = {
-            "toggle": [("toggle", task, None)],
-            "start": [("start", task, None)],
-            "stop": [("stop", "", success)],
-            "discard": [("discard", "", None)],
-            "label": [("label", "", success)],
-            "rerecord": [("discard", "", None), ("start", task, None)],
-        }.get(action)
+        """An episode button (episode_client.EVENT_ACTIONS); a start carries the task."""
+        steps = EVENT_ACTIONS.get(msg.get("action"))
         if steps is None:
-            raise ValueError(f"unknown episode action {action!r}")
-        for what, text, ok in steps:
-            request = self.episodes.send(what, task=text, success=ok)
+            raise ValueError(f"unknown episode action {msg.get('action')!r}")
+        task = str(msg.get("task", ""))[:500]
+        for action, success in steps:
+            text = task if action in ("start", "toggle") else ""
+            request = self.episodes.send(action, task=text, success=success)
             self._asked[request.request_id] = client
 
     async def _replies(self) -> None:

@@ -125,6 +125,7 @@ class Dashboard:
         self.events: collections.deque = collections.deque(maxlen=6)
         self.snapshot: Snapshot | None = None
         self.web: WebStatus | None = None
+        self.web_text = ""
         self._saved_tty: list | None = None
         self._live: Any = None
         self._muted: list[logging.Handler] = []
@@ -170,9 +171,13 @@ class Dashboard:
         """Take what the logger saved or lost and the rig's warnings; True if the view
         changed. (Replies to the keys come in poll().)"""
         if isinstance(msg, WebStatus) and topic == topics.WEB_STATUS:
-            changed = self.web is None or self.web.url != msg.url
-            self.web = msg
-            return changed
+            if self.web is not None and (self.web.url, self.web.token_file) == (
+                msg.url,
+                msg.token_file,
+            ):
+                return False
+            self.web, self.web_text = msg, web_line(msg)  # reads the token file once
+            return True
         if isinstance(msg, EpisodeStatus) and topic == topics.EPISODE_STATUS:
             if msg.state == "saved":
                 text = f"saved: episode {msg.episode_index} -> {msg.path} "
@@ -297,8 +302,8 @@ class Dashboard:
             lines.append(Text(f"success {status.succeeded_this_run}/{status.labelled_this_run} "
                               f"labelled ({share:.0f}%), {status.saved_this_run} saved"))  # fmt: skip
         lines.append(Text(f"next task: {self.task_text()}"))
-        if self.web is not None:
-            lines.append(Text(web_line(self.web), style="cyan"))
+        if self.web_text:
+            lines.append(Text(self.web_text, style="cyan"))
         recording = Panel(Group(*lines), title="recording", box=box.ROUNDED, expand=True)
 
         table = Table(box=box.SIMPLE_HEAD, pad_edge=False)

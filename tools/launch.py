@@ -43,6 +43,7 @@ from teledemo.common.config import (
 )
 from teledemo.common.node import machine_name, open_bus
 from teledemo.common.subcommands import add_rig_arguments
+from teledemo.processes import web
 from teledemo.schemas import (
     AgentReply,
     EpisodeStatus,
@@ -418,10 +419,10 @@ def run(args: argparse.Namespace) -> int:
         launch.raw["data_dir"] = str(data_dir)
     for spec in launch.processes:  # a web process keeps its certificate beside this file
         if spec.module == "web" and spec.machine in ("", args.machine):
-            section = launch.raw.setdefault(spec.name, {}) or {}
+            section = launch.raw.get(spec.name) or {}
             launch.raw[spec.name] = section
             if isinstance(section, dict) and not section.get("tls_dir"):
-                section["tls_dir"] = str(Path(launch.path).resolve().parent / "web-tls")
+                section["tls_dir"] = str(Path(launch.path).resolve().parent / web.TLS_DIR)
     run_dir = Path(tempfile.mkdtemp(prefix="teledemo-launch-"))
     resolved = run_dir / "launch.resolved.yaml"
     resolved.write_text(yaml.safe_dump(launch.raw, sort_keys=False))

@@ -132,8 +132,8 @@ $("start").onclick = () => episodeRequest("start");
 $("stop").onclick = () => episodeRequest("stop");
 $("discard").onclick = () => episodeRequest("discard");
 $("rerecord").onclick = () => episodeRequest("rerecord");
-$("success").onclick = () => episodeRequest("label", { success: true });
-$("failure").onclick = () => episodeRequest("label", { success: false });
+$("success").onclick = () => episodeRequest("label_success");
+$("failure").onclick = () => episodeRequest("label_failure");
 estopControls($("estop"));
 
 // The keyboard device's keys (launch.yaml input.keyboard.buttons), the same actions.
@@ -144,8 +144,8 @@ const KEY_ACTIONS = {
   episode_end: () => episodeRequest("stop"),
   episode_rerecord: () => episodeRequest("rerecord"),
   episode_discard: () => episodeRequest("discard"),
-  label_success: () => episodeRequest("label", { success: true }),
-  label_failure: () => episodeRequest("label", { success: false }),
+  label_success: () => episodeRequest("label_success"),
+  label_failure: () => episodeRequest("label_failure"),
 };
 document.addEventListener("keydown", (ev) => {
   if (ev.target === $("task") || ev.repeat || !teledemo.keys) return;

@@ -135,8 +135,8 @@ const episodeRequest = (action, extra = {}) => send({ type: "episode", action, .
 $("start").onclick = () => episodeRequest("start");
 $("stop").onclick = () => episodeRequest("stop");
 $("discard").onclick = () => episodeRequest("discard");
-$("success").onclick = () => episodeRequest("label", { success: true });
-$("failure").onclick = () => episodeRequest("label", { success: false });
+$("success").onclick = () => episodeRequest("label_success");
+$("failure").onclick = () => episodeRequest("label_failure");
 estopControls($("estop"));
 
 connect("phone", null);

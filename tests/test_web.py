@@ -556,7 +556,7 @@ def test_a_slow_page_does_not_lower_the_recorded_frame_rate(rig, browser, far_br
     idle = new_page(browser, rig, "/phone", **PHONE)  # drives the waits, shows no camera
     rates: dict[str, list[float]] = {"without": [], "with": []}
     shown, skipped = [], []
-    for _round in range(2):
+    for _round in range(3):  # the sim cameras alone swing between 20 and 30 Hz here
         idle.wait_for_timeout(1000)  # the last phase's pages and clients closed and gone
         sync = record(rig, 3.0, idle, "no slow pages")
         rates["without"] += [sync[c]["rate_hz"] for c in ("camera/front", "camera/wrist")]

@@ -86,7 +86,10 @@ class Rig:
         return f"https://127.0.0.1:{self.port}{path}" + (f"?token={token}" if token else "")
 
     def get(self, path: str, headers: dict | None = None) -> tuple[int, str]:
-        ctx = ssl.create_default_context(cafile=self.tls / "cert.pem")  # the made cert
+        cert = self.tls / "cert.pem"  # the made certificate
+        if not cert.exists():
+            return 0, ""  # not made yet: not answering either
+        ctx = ssl.create_default_context(cafile=cert)
         req = urllib.request.Request(f"https://127.0.0.1:{self.port}{path}", headers=headers or {})
         try:
             with urllib.request.urlopen(req, context=ctx, timeout=5) as r:

@@ -17,6 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
+from teledemo.common.bus import SubMaster
+from teledemo.schemas import topics
+
 MOTION_S = 2.6  # the scripted reach-grasp-lift before its hold, measured on the default rig
 
 # The packages whose versions a result records: the bus, the sim, the codecs, the files.
@@ -179,6 +182,35 @@ def command_latencies(
                 to_robot.append(msg.command_recv_ns - t0)
                 to_applied.append(msg.stamp_ns - t0)
     return to_command, to_receiver, to_robot, to_applied
+
+
+def camera_rates(launch) -> dict[str, float]:
+    """Each camera of launch.yaml's camera processes and its frame rate."""
+    return {
+        cam["name"]: float(cam.get("rate_hz", 30.0))
+        for spec in launch.processes
+        if spec.module == "cameras"
+        for cam in launch.section(spec.name).get("cameras", [])
+    }
+
+
+def wait_for_frames(
+    bus, cameras: list[str], procs: list[subprocess.Popen], timeout_s: float
+) -> None:
+    """Until every camera has sent a frame on `bus`: a rig's cameras start rendering some
+    seconds after its robot (MuJoCo's renderer, first frames); `procs` must not die."""
+    sm = SubMaster(bus, [topics.camera_topic(c) for c in cameras])
+    deadline = time.monotonic() + timeout_s
+    try:
+        while len(sm.latest) < len(cameras):
+            if time.monotonic() > deadline or any(p.poll() is not None for p in procs):
+                waiting = sorted(set(cameras) - {t.split("/")[-1] for t in sm.latest})
+                raise BenchError(
+                    f"no frame from the cameras {waiting} within {timeout_s:g} s", code=1
+                )
+            sm.update(timeout=0.1)
+    finally:
+        sm.close()
 
 
 class GamepadFifo:

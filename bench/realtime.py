@@ -37,9 +37,11 @@ from teledemo.bench.common import (
     BenchError,
     GamepadFifo,
     Progress,
+    camera_rates,
     command_latencies,
     input_latencies,
     percentiles,
+    wait_for_frames,
 )
 from teledemo.common.bus import SubMaster
 from teledemo.common.config import LaunchConfig, load_launch
@@ -151,7 +153,8 @@ def run_phase(args, launch: LaunchConfig, rate_hz: float, realtime: bool, data: 
             messages += sm.drain()
         writer_rt = run_as_hardware()  # after open_bus: Zenoh's threads stay normal
         gamepad.report(LB)
-        time.sleep(3.0)  # the cameras' first frames, everyone subscribed
+        wait_for_frames(bus, list(camera_rates(launch)), [rig], timeout_s=60)
+        time.sleep(0.5)  # the logger has the cameras' first frames too
         messages.clear()
         sm.update()
         sm.drain()

@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING
 
 import psutil
 
-from teledemo.bench.common import BenchError, Progress, percentiles
+from teledemo.bench.common import BenchError, Progress, camera_rates, percentiles
 from teledemo.common.bus import SubMaster
 from teledemo.common.config import LaunchConfig, load_launch
 from teledemo.common.node import open_bus
@@ -98,12 +98,7 @@ class Rig:
             "bridge.port=0", *args.set,
         ]  # fmt: skip
         self.launch: LaunchConfig = load_launch(args.config, sets)
-        self.camera_hz = {
-            cam["name"]: float(cam.get("rate_hz", 30.0))
-            for spec in self.launch.processes
-            if spec.module == "cameras"
-            for cam in self.launch.section(spec.name).get("cameras", [])
-        }
+        self.camera_hz = camera_rates(self.launch)
         self.cameras = list(self.camera_hz)
         self.bus = open_bus("bench", self.launch)  # first: a bad zenoh section starts nothing
         queued = [topics.PHONE_SAMPLE, topics.input_topic("phone"), topics.ROBOT_COMMAND,

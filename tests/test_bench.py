@@ -199,7 +199,8 @@ def test_realtime_bench_runs_the_rig_with_real_time_off_then_on(tmp_path, zenoh_
         assert 200 < got["event_to_mapper_command"]["n"] <= 300, phase
         assert got["event_to_command_applied"]["n"] > 10, phase
         assert set(got["cameras"]) == {"camera/front", "camera/wrist"}, phase
-        assert all(c["frames"] > 30 for c in got["cameras"].values()), phase
+        log = (tmp_path / f"30hz_{phase}" / "launch.log").read_text()
+        assert all(c["frames"] > 30 for c in got["cameras"].values()), (phase, got, log[-3000:])
         assert got["robot_loop"]["lateness_max_ms"] >= got["robot_loop"]["lateness_p50_ms"] >= 0
         assert set(got["gc_in_control_processes"]) == {"input", "mapper", "sim_robot"}, phase
     row = figures["compare"]["event_to_mapper_command_p99_ms"]

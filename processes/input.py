@@ -11,6 +11,7 @@ so that consumers can tell a live device from a dead one.
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 from typing import Literal
 
@@ -58,22 +59,41 @@ CONFIG_CLASS = InputConfig
 
 
 def run_device(node: Node, dev: InputDevice, name: str, rate_hz: float) -> None:
+    """Publish the device's state on each report, and at least rate_hz times a second so
+    that consumers can tell a live device from a dead one. A device with report_to() is
+    published from its own reader thread: a report then waits for no wake-up of this
+    loop, which sends the keepalives and the device coming or going."""
     topic = topics.input_topic(name)
     period = 1.0 / rate_hz
+    lock = threading.Lock()  # the reader's thread and this loop share the publisher
     next_keepalive = time.monotonic()
-    node.ready()
-    while node.running:
-        fired = dev.wait(max(0.0, next_keepalive - time.monotonic()))
-        now = time.monotonic()
-        # Each new reading goes out at once; with none for a period, the last one again,
-        # so the rate never falls below rate_hz (and a device at that rate sends no copies).
-        if fired or now >= next_keepalive:
+
+    def publish() -> None:
+        nonlocal next_keepalive
+        with lock:
             node.pm.send(topic, dev.read())
-            next_keepalive = now + period
-        if dev.quit:
-            node.log.info("quit key pressed")
-            break
-        node.heartbeat()
+            next_keepalive = time.monotonic() + period
+
+    node.pm.declare(topic)
+    report_to = getattr(dev, "report_to", None)
+    node.ready()
+    if report_to is not None:
+        report_to(publish)
+    try:
+        while node.running:
+            fired = dev.wait(max(0.0, next_keepalive - time.monotonic()))
+            # Each new reading goes out at once; with none for a period, the last one
+            # again, so the rate never falls below rate_hz (a device reporting at that
+            # rate sends no copies).
+            if fired or time.monotonic() >= next_keepalive:
+                publish()
+            if dev.quit:
+                node.log.info("quit key pressed")
+                break
+            node.heartbeat()
+    finally:
+        if report_to is not None:
+            report_to(None)  # before the bus closes
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -4,6 +4,9 @@ Every backend has a small config dataclass and a class with `read() -> InputStat
 (a snapshot, never blocking), `wait(timeout)` (returns early when the device reports
 something, so the input process publishes on the event, not on the next tick), `quit`
 (the operator asked to quit) and `close()`. Axes are in [-1, 1]; buttons are held or not.
+A device read on a thread of its own may also have `report_to(callback)`: it then calls
+callback() on that thread for each report, and the input process publishes from there
+instead of waking its loop (one thread hop less between the device and the bus).
 """
 
 from __future__ import annotations

@@ -100,7 +100,8 @@ class EvdevReader:
     """Reads one event device on a thread; calls `on_event(ev_type, code, value)`.
 
     `connected` says whether a device is open. On unplug `on_disconnect()` runs and the
-    reader goes back to looking for the device every `retry_s`.
+    reader goes back to looking for the device every `retry_s`. Each report (SYN) sets
+    `changed`, or, with `on_report` set, calls it here on the reader's thread instead.
     """
 
     def __init__(
@@ -120,6 +121,7 @@ class EvdevReader:
         self.retry_s = retry_s
         self.connected = False
         self.changed = EventFlag()
+        self.on_report: Callable[[], None] | None = None
         self.last_event_ns = 0
         self._running = True
         self._last_problem = ""
@@ -167,7 +169,7 @@ class EvdevReader:
                         self.last_event_ns = time.time_ns()
                         self.on_event(event.ev_type, event.code, event.state)
                         if event.ev_type == "Sync":
-                            self.changed.set()
+                            self._report()
             except PermissionError:
                 self._problem(
                     f"{self.section}: permission denied on {path}; "
@@ -186,6 +188,16 @@ class EvdevReader:
                     self.on_disconnect()
                     self.changed.set()
             time.sleep(self.retry_s)
+
+    def _report(self) -> None:
+        on_report = self.on_report
+        if on_report is None:
+            self.changed.set()
+            return
+        try:
+            on_report()
+        except Exception:  # the consumer's failure, not the device's: keep reading
+            log.exception("%s: handling a report failed", self.section)
 
     def close(self) -> None:
         self._running = False
@@ -229,6 +241,12 @@ class EvdevDevice(abc.ABC):
 
     def wait(self, timeout: float) -> bool:
         return self.reader.changed.wait(timeout)
+
+    def report_to(self, callback: Callable[[], None] | None) -> None:
+        """Call `callback` on the reader's thread for each report instead of waking
+        wait() (which then returns early only when the device comes or goes); None
+        stops it."""
+        self.reader.on_report = callback
 
     def close(self) -> None:
         self.reader.close()

@@ -23,6 +23,7 @@ import zenoh
 
 from teledemo.common.codec import CodecError, Message, decode, encode
 from teledemo.common.network import meeting_candidates
+from teledemo.common.wakeup import Wakeup
 from teledemo.schemas.topics import is_control
 
 MSGPACK = zenoh.Encoding("application/msgpack")
@@ -190,7 +191,7 @@ class SubMaster:
         self.stats: dict[str, TopicStats] = collections.defaultdict(TopicStats)
         self.updated: set[str] = set()
         self._last_seq: dict[tuple[str, str], int] = {}
-        self._wake = threading.Event()
+        self._wake = Wakeup()
         self._lock = threading.Lock()
         self._subs = []
         self._raw: list[tuple[collections.deque, bool, collections.Counter[str]]] = []
@@ -220,7 +221,7 @@ class SubMaster:
         """Decode what arrived; wait up to `timeout` seconds if nothing has. Returns count."""
         if timeout > 0 and not any(raw for raw, _, _ in self._raw):
             self._wake.wait(timeout)
-        self._wake.clear()
+        self._wake.clear()  # what set it is taken below
         self.updated.clear()
         n = 0
         arrived: list[tuple[str, int, Message]] = []

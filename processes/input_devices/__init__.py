@@ -14,6 +14,7 @@ from __future__ import annotations
 import threading
 from typing import Protocol
 
+from teledemo.common.wakeup import Wakeup
 from teledemo.schemas import InputState
 
 
@@ -60,16 +61,5 @@ class HeldKeys:
         return out
 
 
-class EventFlag:
+class EventFlag(Wakeup):
     """Set by a device's reader thread when its state changed; the input loop waits on it."""
-
-    def __init__(self) -> None:
-        self._event = threading.Event()
-
-    def set(self) -> None:
-        self._event.set()
-
-    def wait(self, timeout: float) -> bool:
-        fired = self._event.wait(timeout)
-        self._event.clear()
-        return fired

@@ -564,6 +564,7 @@ def main(argv: list[str] | None = None) -> None:
         while node.running:
             sm.update(timeout=max(0.0, next_command - time.monotonic()))
             fresh_input = False
+            requests: list[EpisodeControl] = []
             for topic, _recv, msg in sm.drain():
                 if isinstance(msg, MapperParams) and topic == topics.MAPPER_PARAMS:
                     try:
@@ -574,14 +575,25 @@ def main(argv: list[str] | None = None) -> None:
                     node.log.info("params changed by %s: %s", msg.src, changed)
                     node.pm.send(topics.MAPPER_ACTIVE_PARAMS, mapper.active_params())
                 elif isinstance(msg, InputState):
-                    for event in mapper.events(msg):  # every state, so no press is missed
-                        episodes.send(event.action, success=event.success,
-                                      request_id=event.request_id)  # fmt: skip
+                    requests += mapper.events(msg)  # every state, so no press is missed
                     if cfg.mode == "joint-target":
                         mapper.leader_state(msg)
                     fresh_input = True
                 elif isinstance(msg, RobotState) and topic == topics.ROBOT_STATE:
                     mapper.robot_state(msg)
+            # The command first: the episode requests, their replies and the log can wait
+            # for it, a new input's motion should not wait for them.
+            now = time.monotonic()
+            if fresh_input or now >= next_command:
+                state = freshest_input(sm, cfg.input_timeout_s)
+                command = mapper.command(state, now)
+                if command is not None:
+                    node.pm.send(topics.ROBOT_COMMAND, command)
+                next_command = max(next_command + period, now) if not fresh_input else now + period
+                for note in mapper.take_notes():
+                    node.log.info("%s", note)
+            for event in requests:
+                episodes.send(event.action, success=event.success, request_id=event.request_id)
             for request, reply in episodes.replies():
                 if isinstance(reply, NoAnswer):
                     node.log.warning("%s button: %s", request.action, reply)
@@ -589,15 +601,6 @@ def main(argv: list[str] | None = None) -> None:
                     node.log.warning(
                         "%s button %s: %s", request.action, reply.result, reply.message
                     )
-            now = time.monotonic()
-            if fresh_input or now >= next_command:
-                state = freshest_input(sm, cfg.input_timeout_s)
-                command = mapper.command(state, now)
-                for note in mapper.take_notes():
-                    node.log.info("%s", note)
-                if command is not None:
-                    node.pm.send(topics.ROBOT_COMMAND, command)
-                next_command = max(next_command + period, now) if not fresh_input else now + period
             node.heartbeat(invalid_messages=sm.invalid_total)
 
 

@@ -86,6 +86,8 @@ class GamepadDevice(EvdevDevice):
         self.axes_map = LAYOUTS[cfg.layout]
         self.code_to_axis = {code: name for name, (code, *_r) in self.axes_map.items()}
         self.code_to_button = BUTTONS[cfg.layout] | COMMON_BUTTONS
+        self.button_names = sorted(self.code_to_button.values())
+        self.centres = {name: self._centre(name) for name in self.axes_map}
         super().__init__(
             "gamepad",
             cfg.path,
@@ -109,8 +111,7 @@ class GamepadDevice(EvdevDevice):
         connected, raw, held = self._snapshot()
         axes = {}
         for name, (_code, lo, hi, flip) in self.axes_map.items():
-            value = normalize(raw.get(name, self._centre(name)), lo, hi, flip, name in TRIGGERS)
+            value = normalize(raw.get(name, self.centres[name]), lo, hi, flip, name in TRIGGERS)
             axes[name] = apply_deadzone(value, self.cfg.deadzone) if connected else 0.0
-        names = set(BUTTONS[self.cfg.layout].values()) | set(COMMON_BUTTONS.values())
-        buttons = {b: connected and b in held for b in sorted(names)}
+        buttons = {b: connected and b in held for b in self.button_names}
         return InputState(device="gamepad", connected=connected, axes=axes, buttons=buttons)

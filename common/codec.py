@@ -14,6 +14,7 @@ import functools
 import threading
 import types
 import typing
+from collections.abc import Callable
 from typing import Any, TypeVar
 
 import msgpack
@@ -122,23 +123,28 @@ def encode(msg: Message) -> bytes:
         raise
 
 
-def _type_ok(value: Any, hint: Any) -> bool:
+@functools.cache
+def _checker(hint: Any) -> Callable[[Any], bool]:
+    """Whether a decoded value fits a field's type hint, as a test worked out once per
+    hint: decode() runs one per field of every message, and reading the hint anew each
+    time (typing.get_origin and a chain of comparisons) cost as much as unpacking."""
     origin = typing.get_origin(hint)
     if origin in (typing.Union, types.UnionType):
-        return any(_type_ok(value, h) for h in typing.get_args(hint))
+        options = tuple(_checker(h) for h in typing.get_args(hint))
+        return lambda value: any(ok(value) for ok in options)
     if hint is type(None):
-        return value is None
+        return lambda value: value is None
     if hint is float:
-        return isinstance(value, (float, int)) and not isinstance(value, bool)
+        return lambda value: isinstance(value, (float, int)) and not isinstance(value, bool)
     if hint is int:
-        return isinstance(value, int) and not isinstance(value, bool)
+        return lambda value: isinstance(value, int) and not isinstance(value, bool)
     if hint in (str, bool, bytes, np.ndarray):
-        return isinstance(value, hint)
+        return lambda value: isinstance(value, hint)
     if origin in (list, tuple):
-        return isinstance(value, (list, tuple))
+        return lambda value: isinstance(value, (list, tuple))
     if origin is dict or hint is dict:
-        return isinstance(value, dict)
-    return True
+        return lambda value: isinstance(value, dict)
+    return lambda _value: True
 
 
 @functools.cache
@@ -147,10 +153,12 @@ def _body_fields(cls: type[Message]) -> tuple[str, ...]:
 
 
 @functools.cache
-def _layout(cls: type[Message]) -> tuple[dict[str, Any], frozenset[str]]:
-    """Type hints and body field names of a schema, computed once (hints are slow)."""
-    fields = frozenset(f.name for f in dataclasses.fields(cls) if f.name not in ENVELOPE_FIELDS)
-    return typing.get_type_hints(cls), fields
+def _layout(cls: type[Message]) -> tuple[dict[str, Any], dict[str, Callable[[Any], bool]]]:
+    """Type hints of a schema's body fields and the test of each (see _checker), computed
+    once (hints are slow)."""
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls) if f.name not in ENVELOPE_FIELDS]
+    return {n: hints[n] for n in names}, {n: _checker(hints[n]) for n in names}
 
 
 def decode(payload: bytes, expect: type[Message] | None = None) -> Message:
@@ -174,15 +182,15 @@ def decode(payload: bytes, expect: type[Message] | None = None) -> Message:
     body = env["body"]
     if not isinstance(body, dict):
         raise CodecError(f"{name}: body is not a map")
-    hints, fields = _layout(cls)
-    if set(body) != fields:
-        missing, extra = fields - set(body), set(body) - fields
+    hints, checks = _layout(cls)
+    if body.keys() != checks.keys():
+        missing, extra = checks.keys() - body.keys(), body.keys() - checks.keys()
         raise CodecError(f"{name}: missing fields {sorted(missing)}, unknown {sorted(extra)}")
     for key, value in body.items():
-        if not _type_ok(value, hints[key]):
+        if not checks[key](value):
             raise CodecError(f"{name}.{key}: {type(value).__name__} is not {hints[key]}")
     for key, hint in (("seq", int), ("stamp_ns", int), ("src", str)):
-        if not _type_ok(env[key], hint):
+        if not _checker(hint)(env[key]):
             raise CodecError(f"{name}: envelope {key} is not {hint.__name__}")
     for key in ("seq", "stamp_ns"):
         if not 0 <= env[key] < 2**63:

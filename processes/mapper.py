@@ -240,6 +240,7 @@ class Mapper:
         self.smoother = Smoother(cfg.smoothing, cfg.smoothing_strength, cfg.smoothing_window)
         self._prev_buttons: dict[str, dict[str, bool]] = {}
         self._last_t: float | None = None
+        self._parsed: dict[str, list[tuple[str, float, str]]] = {}
         self.follower = LeaderFollower(cfg)
 
     def set_params(self, params: MapperParams) -> dict[str, float]:
@@ -284,11 +285,19 @@ class Mapper:
             out[self.cfg.gripper_joint] = DEFAULT_GRIPPER_BINDING[device]
         return out
 
+    def _sources(self, device: str) -> list[tuple[str, float, str]]:
+        """(command axis, sign, device axis) of each binding, parsed once per device:
+        the mapping runs for every input state, on the path to its command."""
+        sources = self._parsed.get(device)
+        if sources is None:
+            sources = [(target, -1.0 if source.startswith("-") else 1.0, source.lstrip("-"))
+                       for target, source in self.bindings(device).items()]  # fmt: skip
+            self._parsed[device] = sources
+        return sources
+
     def _axes(self, state: InputState, dt: float) -> dict[str, float]:
         out = {}
-        for target, source in self.bindings(state.device).items():
-            sign = -1.0 if source.startswith("-") else 1.0
-            name = source.lstrip("-")
+        for target, sign, name in self._sources(state.device):
             if name == "triggers":  # one axis from two: RT up, LT down
                 raw = state.axes.get("rt", 0.0) - state.axes.get("lt", 0.0)
             else:
@@ -345,9 +354,9 @@ class Mapper:
             cmd.gripper = self.gripper
             cmd.input_stamp_ns = state.stamp_ns
         if self.cfg.mode == "cartesian-delta":
-            vec = np.array([axes.get(a, 0.0) for a in CARTESIAN_AXES])
-            cmd.ee_velocity = np.concatenate(
-                [vec[:3] * self.cfg.pos_scale, vec[3:] * self.cfg.rot_scale]
+            pos, rot = self.cfg.pos_scale, self.cfg.rot_scale
+            cmd.ee_velocity = np.array(
+                [axes.get(a, 0.0) * (pos if i < 3 else rot) for i, a in enumerate(CARTESIAN_AXES)]
             )
         elif self.cfg.mode == "diff-drive":
             cmd.base_velocity = np.array(

@@ -48,7 +48,12 @@ def test_live_scale_change_and_input_stamps(zenoh_loopback, prefix):
         raise AssertionError("no command carried the input's stamp")
 
     try:
-        time.sleep(1.0)
+        # The mapper commands at its least rate from the start: its first command says it
+        # is subscribed (a fixed wait was too short when other work held the CPU).
+        deadline = time.monotonic() + 30
+        while not any(isinstance(m, RobotCommand) for _t, _r, m in sm.drain()):
+            assert time.monotonic() < deadline, "the mapper sent no command"
+            sm.update(timeout=0.05)
         cmd = command_for(InputState(device="keyboard", axes={"x": 1.0}))
         assert cmd.ee_velocity[0] == pytest.approx(0.3)
         tune = subprocess.run(

@@ -221,7 +221,7 @@ class SubMaster:
         """Decode what arrived; wait up to `timeout` seconds if nothing has. Returns count."""
         if timeout > 0 and not any(raw for raw, _, _ in self._raw):
             self._wake.wait(timeout)
-        self._wake.clear()  # what set it is taken below
+        self._wake.clear()  # whatever set it is in the buffers, read below
         self.updated.clear()
         n = 0
         arrived: list[tuple[str, int, Message]] = []

@@ -40,8 +40,14 @@ SCREENSHOTS = os.environ.get("TELEDEMO_SCREENSHOTS", "")
 """A folder to keep the pages' screenshots in (the README's come from here)."""
 
 
+CAMERA_HZ = 15
+"""The rig's camera rate: half the default, so that the cameras have CPU to spare on this
+2-core machine under load, and a rate that falls is the web process's doing."""
+
+
 class Rig:
-    """The default rig with the phone as its input, its web process on a free port."""
+    """The default rig with the phone as its input, its web process on a free port, its
+    cameras at CAMERA_HZ."""
 
     def __init__(self, tmp: Path, zenoh_section: dict):
         self.data, self.tls = tmp / "data", tmp / "tls"
@@ -61,6 +67,8 @@ class Rig:
                 "--set", f"web.port={self.port}",
                 "--set", f"web.tls_dir={self.tls}",
                 "--set", "web.qr=false",
+                "--set", f"camera_front.cameras.0.rate_hz={CAMERA_HZ}",
+                "--set", f"camera_wrist.cameras.0.rate_hz={CAMERA_HZ}",
             ],
             stdout=self.log, stderr=subprocess.STDOUT,
             env={**os.environ, "TELEDEMO_SUPERVISOR_PID": str(os.getpid())},
@@ -559,7 +567,7 @@ def test_a_slow_page_does_not_lower_the_recorded_frame_rate(rig, browser, far_br
     idle = new_page(browser, rig, "/phone", **PHONE)  # drives the waits, shows no camera
     rates: dict[str, list[float]] = {"without": [], "with": []}
     shown, skipped = [], []
-    for _round in range(3):  # the sim cameras alone swing between 20 and 30 Hz here
+    for _round in range(2):
         idle.wait_for_timeout(1000)  # the last phase's pages and clients closed and gone
         sync = record(rig, 3.0, idle, "no slow pages")
         rates["without"] += [sync[c]["rate_hz"] for c in ("camera/front", "camera/wrist")]
@@ -589,9 +597,9 @@ def test_a_slow_page_does_not_lower_the_recorded_frame_rate(rig, browser, far_br
             assert sync[camera]["dropped"] == 0, sync[camera]
             rates["with"].append(sync[camera]["rate_hz"])
     without, with_slow = (float(np.median(rates[k])) for k in ("without", "with"))
-    assert with_slow >= 0.8 * without, rates
-    # Two cameras at up to 30 Hz for 3 s each time: the throttled page drew far fewer.
-    assert max(shown) < 0.5 * 2 * 30 * 3, shown
+    assert with_slow >= 0.95 * without, rates
+    # Two cameras for 3 s each time: the throttled page drew far fewer.
+    assert max(shown) < 0.5 * 2 * CAMERA_HZ * 3, shown
     assert min(skipped) > 3, f"the slow page drew frames 1 in {skipped} apart: not the newest"
     idle.context.close()
 

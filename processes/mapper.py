@@ -196,6 +196,12 @@ def _per_device(table: dict, device: str, default=None):
     return table.get(device, table.get("*", default))
 
 
+def episode_buttons(cfg: MapperConfig, device: str) -> dict[str, str]:
+    """A device's {button: episode action} (episode_client.EVENT_ACTIONS): the config's
+    events for it, or the defaults."""
+    return cfg.events.get(device) or _per_device(DEFAULT_EVENTS, device)
+
+
 class Smoother:
     """Per-axis EMA or moving average; reset() forgets the past (dead-man released)."""
 
@@ -396,7 +402,7 @@ class Mapper:
         self._prev_buttons[state.device] = dict(state.buttons)
         if "gripper_toggle" in pressed:
             self.gripper = 0.0 if self.gripper > 0.5 else 1.0
-        table = self.cfg.events.get(state.device) or _per_device(DEFAULT_EVENTS, state.device)
+        table = episode_buttons(self.cfg, state.device)
         out = []
         for button in pressed:
             steps = EVENT_ACTIONS.get(table.get(button, ""), [])

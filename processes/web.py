@@ -55,6 +55,7 @@ from teledemo.common.episode_client import EVENT_ACTIONS, EpisodeClient, NoAnswe
 from teledemo.common.node import Node
 from teledemo.processes import monitor
 from teledemo.processes.input_devices.keyboard import KeyboardConfig
+from teledemo.processes.mapper import MapperConfig, episode_buttons
 from teledemo.schemas import (
     CameraFrame,
     EpisodeStatus,
@@ -276,6 +277,21 @@ def user_certificate(cert: str, key: str, where: str) -> Certificate:
     except (ssl.SSLError, ValueError) as exc:
         raise ConfigError(f"{where}.cert/key: {cert_path} and {key_path}: {exc}") from None
     return Certificate(cert_path, key_path, expires, False)
+
+
+def console_keys(launch) -> dict[str, dict[str, str]]:
+    """The console's shortcuts: {button: {"key", "action"}} for each of the keyboard
+    device's episode buttons, with its key (input.keyboard.buttons) and what the mapper
+    does on it (mapper.events), so a key does on the console what it does on the keyboard.
+    The keyboard's quit button is left out: it ends the session, not the page's to do."""
+    keys = build(KeyboardConfig, launch.section("input").get("keyboard", {}),
+                 f"{launch.path}: input.keyboard").buttons  # fmt: skip
+    mapper = build(MapperConfig, launch.section("mapper"), f"{launch.path}: mapper")
+    return {
+        button: {"key": keys[button], "action": action}
+        for button, action in episode_buttons(mapper, "keyboard").items()
+        if button in keys and button != "quit" and action in EVENT_ACTIONS
+    }
 
 
 def load_token(configured: str, path: Path) -> str:
@@ -926,8 +942,7 @@ def main(argv: list[str] | None = None) -> None:
                 )
             token_file = tls_dir / "token"
             token = load_token(cfg.token, token_file)
-            keys = build(KeyboardConfig, node.launch.section("input").get("keyboard", {}),
-                         f"{node.launch.path}: input.keyboard").buttons  # fmt: skip
+            keys = console_keys(node.launch)
         except (ConfigError, OSError) as exc:
             node.log.error("%s", exc)
             raise SystemExit(2) from None

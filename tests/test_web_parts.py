@@ -7,15 +7,17 @@ import datetime
 import math
 import os
 import stat
+from pathlib import Path
 
 import pytest
 from cryptography import x509
 
-from teledemo.common.config import ConfigError
+from teledemo.common.config import ConfigError, load_launch
 from teledemo.processes.input_devices.phone import PhoneConfig, PhoneTeleop
 from teledemo.processes.web import (
     PageClock,
     RateLimit,
+    console_keys,
     ensure_certificate,
     load_token,
     phone_sample,
@@ -24,6 +26,20 @@ from teledemo.processes.web import (
 from teledemo.schemas import PhoneSample
 
 NAMES = ["localhost", "127.0.0.1"]
+LAUNCH = Path(__file__).parent.parent / "launch.yaml"
+
+
+def test_console_keys_are_the_keyboards_and_do_what_the_mapper_does():
+    keys = console_keys(load_launch(LAUNCH))
+    assert keys["episode_toggle"] == {"key": "enter", "action": "toggle"}
+    assert keys["episode_end"] == {"key": "right", "action": "stop"}
+    assert keys["episode_rerecord"]["action"] == "rerecord"
+    assert "quit" not in keys and "enable" not in keys  # the session's and the motion's
+    rebound = console_keys(load_launch(LAUNCH, [
+        "input.keyboard.buttons.label_success=s",
+        'mapper.events={"keyboard": {"label_success": "stop_success", "quit": "stop"}}',
+    ]))  # fmt: skip
+    assert rebound == {"label_success": {"key": "s", "action": "stop_success"}}
 
 
 def serial(path) -> int:

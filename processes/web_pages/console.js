@@ -94,7 +94,7 @@ teledemo.handlers.hello = (msg) => {
   teledemo.keys = msg.keys;
   if (!$("task").value) $("task").value = msg.task || "";
   for (const kbd of document.querySelectorAll("kbd[data-key]")) {
-    kbd.textContent = msg.keys[kbd.dataset.key] || "";
+    kbd.textContent = msg.keys[kbd.dataset.key]?.key || "";
   }
 };
 
@@ -136,24 +136,16 @@ $("success").onclick = () => episodeRequest("label_success");
 $("failure").onclick = () => episodeRequest("label_failure");
 estopControls($("estop"));
 
-// The keyboard device's keys (launch.yaml input.keyboard.buttons), the same actions.
+// The keyboard device's keys (launch.yaml input.keyboard.buttons), each doing what the
+// mapper does on it (mapper.events): the server sends both in its hello.
 const KEY_NAMES = { enter: "Enter", right: "ArrowRight", left: "ArrowLeft", up: "ArrowUp",
   down: "ArrowDown", backspace: "Backspace", esc: "Escape", space: " ", tab: "Tab" };
-const KEY_ACTIONS = {
-  episode_toggle: () => episodeRequest("toggle"),
-  episode_end: () => episodeRequest("stop"),
-  episode_rerecord: () => episodeRequest("rerecord"),
-  episode_discard: () => episodeRequest("discard"),
-  label_success: () => episodeRequest("label_success"),
-  label_failure: () => episodeRequest("label_failure"),
-};
 document.addEventListener("keydown", (ev) => {
   if (ev.target === $("task") || ev.repeat || !teledemo.keys) return;
-  for (const [button, action] of Object.entries(KEY_ACTIONS)) {
-    const key = teledemo.keys[button];
-    if (key && (KEY_NAMES[key] || key) === ev.key) {
+  for (const { key, action } of Object.values(teledemo.keys)) {
+    if ((KEY_NAMES[key] || key) === ev.key) {
       ev.preventDefault();
-      action();
+      episodeRequest(action);
     }
   }
 });

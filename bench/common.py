@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from teledemo.common.bus import SubMaster
+from teledemo.common.bus import Bus, SubMaster
+from teledemo.common.config import LaunchConfig
 from teledemo.schemas import topics
 
 MOTION_S = 2.6  # the scripted reach-grasp-lift before its hold, measured on the default rig
@@ -184,7 +185,7 @@ def command_latencies(
     return to_command, to_receiver, to_robot, to_applied
 
 
-def camera_rates(launch) -> dict[str, float]:
+def camera_rates(launch: LaunchConfig) -> dict[str, float]:
     """Each camera of launch.yaml's camera processes and its frame rate."""
     return {
         cam["name"]: float(cam.get("rate_hz", 30.0))
@@ -195,7 +196,7 @@ def camera_rates(launch) -> dict[str, float]:
 
 
 def wait_for_frames(
-    bus, cameras: list[str], procs: list[subprocess.Popen], timeout_s: float
+    bus: Bus, cameras: list[str], procs: list[subprocess.Popen], timeout_s: float
 ) -> None:
     """Until every camera has sent a frame on `bus`: a rig's cameras start rendering some
     seconds after its robot (MuJoCo's renderer, first frames); `procs` must not die."""

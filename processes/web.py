@@ -50,7 +50,7 @@ from pathlib import Path
 from teledemo.common import node as node_lib
 from teledemo.common import realtime
 from teledemo.common.clock import Exchange, estimate
-from teledemo.common.config import ConfigError, build
+from teledemo.common.config import ConfigError, LaunchConfig, build
 from teledemo.common.episode_client import EVENT_ACTIONS, EpisodeClient, NoAnswer, describe
 from teledemo.common.node import Node
 from teledemo.processes import monitor
@@ -279,7 +279,7 @@ def user_certificate(cert: str, key: str, where: str) -> Certificate:
     return Certificate(cert_path, key_path, expires, False)
 
 
-def console_keys(launch) -> dict[str, dict[str, str]]:
+def console_keys(launch: LaunchConfig) -> dict[str, dict[str, str]]:
     """The console's shortcuts: {button: {"key", "action"}} for each of the keyboard
     device's episode buttons, with its key (input.keyboard.buttons) and what the mapper
     does on it (mapper.events), so a key does on the console what it does on the keyboard.

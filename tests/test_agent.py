@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -66,13 +67,16 @@ def alive(pid: int) -> bool:
 class Agent:
     """A `teledemo agent --machine m1` process; its output goes to a file we poll."""
 
-    def __init__(self, tmp: Path, prefix: str, section: dict, allow: list[list[str]], *extra):
+    def __init__(
+        self, tmp: Path, prefix: str, section: dict, allow: list[list[str]], *extra,
+        config: Path = LAUNCH,
+    ):  # fmt: skip
         self.log = tmp / "agent.log"
         allow_file = tmp / "allow.yaml"
         allow_file.write_text(yaml.safe_dump({"commands": allow}))
         with open(self.log, "a") as out:
             self.proc = subprocess.Popen(
-                [*CLI, "agent", "--machine", "m1", "--config", str(LAUNCH),
+                [*CLI, "agent", "--machine", "m1", "--config", str(config),
                  "--set", f"rig.prefix={prefix}", "--set", zenoh_override(section),
                  "--allow", str(allow_file), *extra],
                 stdout=out, stderr=subprocess.STDOUT,
@@ -341,6 +345,47 @@ def test_agent_processes_use_the_agents_own_zenoh_section(
         first = wait_for("mapper settled", settled)[0]
         assert first.state == "running", states
         assert ask(bus, "stop", encode(ProcessStop(process="mapper", timeout_s=10))).ok
+    finally:
+        status.close()
+        bus.close()
+
+
+def test_a_web_process_on_an_agent_keeps_its_token_beside_the_agents_launch_file(
+    tmp_path, zenoh_loopback, prefix, agent_factory
+):
+    """The launcher's web-tls/ is a folder on the launcher's machine. A web process the
+    agent runs keeps its certificate and token beside the agent's own launch file, so a
+    phone paired once stays paired from one run to the next."""
+    home = tmp_path / "m1"
+    home.mkdir()
+    shutil.copy(LAUNCH, home / "launch.yaml")
+    agent_factory(tmp_path, prefix, zenoh_loopback, [], config=home / "launch.yaml")
+    resolved = yaml.safe_dump({
+        "rig": {"prefix": prefix}, "processes": [{"name": "web"}],
+        "web": {"port": free_port(), "qr": False},
+    })  # fmt: skip
+    token, cert = home / "web-tls" / "token", home / "web-tls" / "cert.pem"
+    bus = bus_seeing_the_agent(prefix, zenoh_loopback)
+    status = SubMaster(bus, [], queued=[topics.WEB_STATUS])
+    try:
+        made = []
+        for _run in range(2):
+            status.update()
+            status.drain()
+            request = ProcessLaunch(process="web", module="web", config_yaml=resolved,
+                                    restart="never")  # fmt: skip
+            assert ask(bus, "launch", encode(request)).ok
+
+            def listening():
+                status.update(timeout=0.05)
+                return [m for _t, _r, m in status.drain() if m.listening]
+
+            [web, *_] = wait_for("the web process listening", listening)
+            assert (web.token_file, web.cert_file) == (str(token), str(cert))
+            made.append((token.read_text(), cert.read_bytes()))
+            assert ask(bus, "stop", encode(ProcessStop(process="web", timeout_s=10))).ok
+        assert made[0] == made[1]  # the same token, the certificate not made again
+        assert token.stat().st_mode & 0o777 == 0o600
     finally:
         status.close()
         bus.close()

@@ -45,6 +45,7 @@ from teledemo.common.config import (
 )
 from teledemo.common.node import BusLogHandler, machine_name, open_bus
 from teledemo.common.subcommands import add_rig_arguments
+from teledemo.processes import web
 from teledemo.schemas import (
     AgentReply,
     ClockOffset,
@@ -94,6 +95,7 @@ class Agent:
         orphan_grace_s: float,
         network: dict | None = None,
         clock_interval_s: float = INTERVAL_S,
+        web_tls_dir: Path | None = None,
     ):
         self.bus = bus
         self.machine = machine
@@ -103,6 +105,10 @@ class Agent:
         self.network = network
         self.orphan_grace_s = orphan_grace_s
         self.run_dir = Path(tempfile.mkdtemp(prefix=f"teledemo-agent-{machine}-"))
+        self.web_tls_dir = web_tls_dir
+        """Where a web process run here keeps its certificate and token when the launcher
+        did not say (the launcher's folder is a path on its own machine): beside the
+        agent's launch file, so that they outlive this agent's run dir."""
         self._pub_lock = threading.Lock()
         self.status_topic = topics.agent_topic(machine, "status")
         self.output_topic = topics.agent_topic(machine, "output")
@@ -204,6 +210,12 @@ class Agent:
                 data = data if isinstance(data, dict) else {}
                 if self.network is not None:
                     data.update(self.network)
+                if req.module == "web" and self.web_tls_dir is not None:
+                    section = data.get(req.process)
+                    section = section if isinstance(section, dict) else {}
+                    if not section.get("tls_dir"):
+                        section["tls_dir"] = str(self.web_tls_dir)
+                    data[req.process] = section
                 launch_from_dict(data, "the launch request")
                 config_yaml = yaml.safe_dump(data, sort_keys=False)
             else:
@@ -397,7 +409,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     logging.getLogger().addHandler(BusLogHandler(bus, bus.process))  # refusals reach the rig
     network = {k: launch.raw[k] for k in NETWORK_KEYS if k in launch.raw}
-    agent = Agent(bus, args.machine, allow, args.orphan_grace, network, args.clock_interval)
+    web_tls_dir = Path(launch.path).resolve().parent / web.TLS_DIR
+    agent = Agent(bus, args.machine, allow, args.orphan_grace, network, args.clock_interval,
+                  web_tls_dir)  # fmt: skip
     print(
         f"agent: machine {args.machine} ready on rig {launch.rig.prefix} "
         f"({len(allow)} allowed command(s))",

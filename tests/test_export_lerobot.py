@@ -44,8 +44,9 @@ def cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
 def kill_wrist_camera_in_second_episode(
     prefix: str, data: Path, stop: threading.Event, killed: list[int]
 ) -> None:
-    """SIGKILL the wrist camera once episode 1 has been recording 2 s: the supervisor
-    restarts it, and until then that camera captures nothing (a real gap). A SIGSTOP
+    """SIGKILL the wrist camera once episode 1 has been recording 0.7 s (a scripted
+    episode lasts 2 s or more, and the camera's restart over 0.4 s must fit in it): the
+    supervisor restarts it, and until then that camera captures nothing (a real gap). A SIGSTOP
     would not do: a sim camera renders the states it missed once it runs again.
     The pids killed go into `killed`, for the main thread to check (an assert here, in a
     thread, would only be a warning)."""
@@ -53,7 +54,7 @@ def kill_wrist_camera_in_second_episode(
         time.sleep(0.05)
     if stop.is_set():
         return
-    time.sleep(2.0)
+    time.sleep(0.7)
     # The supervisor's command line names the prefix; its children only their --name.
     sup = subprocess.run(["pgrep", "-f", f"cli launch .*{prefix}"], capture_output=True, text=True)
     pids = []

@@ -164,7 +164,10 @@ def test_missed_deadlines_reach_the_heartbeat_and_the_sync_report(tmp_path, zeno
         meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}["episode"]
         states = [json.loads(m.data) for _s, _c, m in reader.iter_messages(topics=["/robot/state"])]
     loop = json.loads(meta["sync"])["robot/state"]["loop"]
-    assert loop["lateness_max_ms"] == pytest.approx(max(s["loop_lateness_ms"] for s in states))
+    # The report gives it to the µs (common/sync.py rounds to 3 places).
+    assert loop["lateness_max_ms"] == pytest.approx(
+        max(s["loop_lateness_ms"] for s in states), abs=5e-4
+    )
     assert loop["lateness_max_ms"] >= 300
     assert loop["missed_deadlines"] >= 1
     assert (

@@ -42,14 +42,14 @@ def cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
 
 
 def kill_wrist_camera_in_second_episode(
-    prefix: str, data: Path, stop: threading.Event, killed: list[int]
+    prefix: str, data: Path, stop: threading.Event, killed: list
 ) -> None:
     """SIGKILL the wrist camera once episode 1 has been recording 0.7 s (a scripted
     episode lasts 2 s or more, and the camera's restart over 0.4 s must fit in it): the
     supervisor restarts it, and until then that camera captures nothing (a real gap). A SIGSTOP
     would not do: a sim camera renders the states it missed once it runs again.
-    The pids killed go into `killed`, for the main thread to check (an assert here, in a
-    thread, would only be a warning)."""
+    The pids killed go into `killed`, and a note if episode 1 had ended by then, for the
+    main thread to check (an assert here, in a thread, would only be a warning)."""
     while not stop.is_set() and not (data / "episode_000001.mcap.part").exists():
         time.sleep(0.05)
     if stop.is_set():
@@ -65,6 +65,8 @@ def kill_wrist_camera_in_second_episode(
     for pid in pids:
         os.kill(pid, signal.SIGKILL)
         killed.append(pid)
+    if not (data / "episode_000001.mcap.part").exists():
+        killed.append("late: episode 1 was no longer recording")
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +89,9 @@ def recorded(tmp_path_factory):
         freezer.join()
         next(gen, None)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
-    assert killed, "no wrist camera process was killed in episode 1"
+    assert killed and not any(isinstance(k, str) for k in killed), (
+        f"the wrist camera was not killed while episode 1 recorded: {killed}\n" + run.stdout[-3000:]
+    )
     files = sorted(data.glob("episode_*.mcap"))
     assert len(files) == 3
     out = cli("episode", "label", str(files[0]), "--failure")

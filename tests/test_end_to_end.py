@@ -24,6 +24,13 @@ from teledemo.schemas import SCHEMA_VERSION
 from .conftest import LAUNCH, free_port, zenoh_loopback, zenoh_override  # noqa: F401
 
 CAMERAS = ("front", "wrist")
+CAMERA_HZ = 15
+"""The recorded rig's camera rate, half the default: the tests check that every frame the
+cameras make is recorded at their rate, and at 15 Hz the two renderers have CPU to spare on
+2 cores. Whether this machine renders the default 30 Hz is `teledemo bench rig`'s to say."""
+SLOW_CAMERAS = [
+    a for cam in CAMERAS for a in ("--set", f"camera_{cam}.cameras.0.rate_hz={CAMERA_HZ}")
+]
 EXPECTED_TOPICS = {
     "/camera/front",
     "/camera/wrist",
@@ -76,14 +83,15 @@ def read_episode(path: Path) -> dict:
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
-    """Run the default rig headless for 2 episodes once; all tests below read its output."""
+    """Run the default rig headless for 2 episodes once (cameras at CAMERA_HZ); all tests
+    below read its output."""
     data = tmp_path_factory.mktemp("data")
     gen = zenoh_loopback.__wrapped__()
     section = next(gen)
     prefix = f"teledemo/test/e2e_{free_port()}"
     try:
         run = subprocess.run(
-            launch_cmd(data, section, prefix, "--episodes", "2"),
+            launch_cmd(data, section, prefix, "--episodes", "2", *SLOW_CAMERAS),
             capture_output=True,
             text=True,
             timeout=240,
@@ -116,7 +124,7 @@ def test_camera_frame_counts_match_rate_times_duration(recorded):
     for ep in recorded["episodes"]:
         meta = ep["metadata"]["episode"]
         start, end = int(meta["start_time_ns"]), int(meta["end_time_ns"])
-        expected = 30.0 * (end - start) / 1e9
+        expected = CAMERA_HZ * (end - start) / 1e9
         for cam in CAMERAS:
             # Frames captured while the episode was recording (a camera running behind at
             # start also delivers a few frames captured just before it).
@@ -227,7 +235,7 @@ def test_sync_report_is_clean_for_the_sim(recorded):
             assert report["frames"] == len(ep["topics"][f"/camera/{cam}"])
             assert report["skew_p99_ms"] <= 1.0  # a sim frame has its state's exact stamp
             assert report["outside_state_span"] <= 3  # the first frames, from before start
-            assert 27 < report["rate_hz"] < 33
+            assert 0.9 * CAMERA_HZ < report["rate_hz"] < 1.1 * CAMERA_HZ
         assert sync["robot/state"]["frames"] == len(ep["topics"]["/robot/state"])
         assert meta["flagged"] in ("true", "false")
         assert (meta["flagged"] == "true") == bool(json.loads(meta["flag_reasons"]))

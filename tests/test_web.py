@@ -597,7 +597,9 @@ def test_a_slow_page_does_not_lower_the_recorded_frame_rate(rig, browser, far_br
             assert sync[camera]["dropped"] == 0, sync[camera]
             rates["with"].append(sync[camera]["rate_hz"])
     without, with_slow = (float(np.median(rates[k])) for k in ("without", "with"))
-    assert with_slow >= 0.95 * without, rates
+    # Held back by a client, the cameras would stall; the CPU a page costs this 2-core
+    # machine moved one round's rate by up to a sixth (12.5 against 15 Hz, in CI).
+    assert with_slow >= 0.8 * without, rates
     # Two cameras for 3 s each time: the throttled page drew far fewer.
     assert max(shown) < 0.5 * 2 * CAMERA_HZ * 3, shown
     assert min(skipped) > 3, f"the slow page drew frames 1 in {skipped} apart: not the newest"

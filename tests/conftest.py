@@ -57,6 +57,13 @@ def zenoh_override(section: dict) -> str:
     return "zenoh=" + json.dumps(section)
 
 
+def camera_rate_overrides(hz: float) -> list[str]:
+    """`--set` arguments that run launch.yaml's two sim cameras at `hz`."""
+    return [
+        a for cam in ("front", "wrist") for a in ("--set", f"camera_{cam}.cameras.0.rate_hz={hz}")
+    ]
+
+
 @pytest.fixture
 def prefix(request) -> str:
     """A rig prefix of this test's own, so no two tests hear each other."""

@@ -21,16 +21,19 @@ from mcap_protobuf.decoder import DecoderFactory
 from teledemo.common.config import load_launch
 from teledemo.schemas import SCHEMA_VERSION
 
-from .conftest import LAUNCH, free_port, zenoh_loopback, zenoh_override  # noqa: F401
+from .conftest import (  # noqa: F401
+    LAUNCH,
+    camera_rate_overrides,
+    free_port,
+    zenoh_loopback,
+    zenoh_override,
+)
 
 CAMERAS = ("front", "wrist")
 CAMERA_HZ = 15
 """The recorded rig's camera rate, half the default: the tests check that every frame the
 cameras make is recorded at their rate, and at 15 Hz the two renderers have CPU to spare on
 2 cores. Whether this machine renders the default 30 Hz is `teledemo bench rig`'s to say."""
-SLOW_CAMERAS = [
-    a for cam in CAMERAS for a in ("--set", f"camera_{cam}.cameras.0.rate_hz={CAMERA_HZ}")
-]
 EXPECTED_TOPICS = {
     "/camera/front",
     "/camera/wrist",
@@ -91,7 +94,7 @@ def recorded(tmp_path_factory):
     prefix = f"teledemo/test/e2e_{free_port()}"
     try:
         run = subprocess.run(
-            launch_cmd(data, section, prefix, "--episodes", "2", *SLOW_CAMERAS),
+            launch_cmd(data, section, prefix, "--episodes", "2", *camera_rate_overrides(CAMERA_HZ)),
             capture_output=True,
             text=True,
             timeout=240,

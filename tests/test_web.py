@@ -32,7 +32,7 @@ from teledemo.schemas import (
     topics,
 )
 
-from .conftest import LAUNCH, free_port, zenoh_loopback, zenoh_override
+from .conftest import LAUNCH, camera_rate_overrides, free_port, zenoh_loopback, zenoh_override
 
 CHROMIUM = "/usr/lib/chromium/chromium"
 PHONE = {"viewport": {"width": 390, "height": 844}, "has_touch": True, "is_mobile": True}
@@ -67,8 +67,7 @@ class Rig:
                 "--set", f"web.port={self.port}",
                 "--set", f"web.tls_dir={self.tls}",
                 "--set", "web.qr=false",
-                "--set", f"camera_front.cameras.0.rate_hz={CAMERA_HZ}",
-                "--set", f"camera_wrist.cameras.0.rate_hz={CAMERA_HZ}",
+                *camera_rate_overrides(CAMERA_HZ),
             ],
             stdout=self.log, stderr=subprocess.STDOUT,
             env={**os.environ, "TELEDEMO_SUPERVISOR_PID": str(os.getpid())},

@@ -57,8 +57,8 @@ demo: system-deps venv
 test: test-system-deps venv $(VENV)/.lerobot $(VENV312)/.installed
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	$(PY) -m pytest -q
-	$(VENV312)/bin/python -m pytest -q -m lerobot
+	$(PY) -m pytest -q --durations=15
+	$(VENV312)/bin/python -m pytest -q -m lerobot --durations=10
 
 bench: system-deps venv
 	$(VENV)/bin/teledemo bench rig

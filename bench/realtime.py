@@ -12,7 +12,11 @@ gamepad reports at a fixed rate through one recorded episode and measures:
   deadlines, from the episode's own sync report;
 - each camera's recorded frame rate, frames recorded and frames lost (seq gaps);
 - the garbage collector in the control processes: collections and the longest pause,
-  from their heartbeats.
+  from their heartbeats;
+- the baseline: on each CPU, a bare loop that does nothing but keep the robot loop's
+  rate, scheduled as the robot driver is (SCHED_FIFO with real time on), beside the rig
+  through the same episode (bench/bare_loop.py). Its lateness is what the machine itself
+  allows a loop scheduled like the robot's.
 
 It runs each robot rate twice, with launch.yaml's `realtime:` sections off (every process
 normal) and on (as the file says), and reports the off/on ratio of every figure. The bench
@@ -49,6 +53,7 @@ from teledemo.common.episode_client import EpisodeClient, NoAnswer
 from teledemo.common.episode_file import EpisodeFile
 from teledemo.common.node import open_bus
 from teledemo.common.rate import Ratekeeper
+from teledemo.common.realtime import RealtimeConfig
 from teledemo.common.subcommands import add_rig_arguments
 from teledemo.schemas import EpisodeStatus, Heartbeat, RobotState, topics
 from teledemo.tools.servo_emulator import run_as_hardware
@@ -56,6 +61,7 @@ from teledemo.tools.servo_emulator import run_as_hardware
 LB = (1, 0x136, 1)  # EV_KEY BTN_TL down: the mapper's dead-man button on an xbox layout
 
 CONTROL_PROCESSES = ("input", "mapper", "sim_robot")
+DRIVER_MODULES = ("sim_robot", "lerobot_robot")
 GOALS = {
     "event_to_mapper_command_p99_ms": 1.0,
     "robot_loop_lateness_p99_ms": 0.5,
@@ -100,6 +106,35 @@ def start_hogs(count: int, seconds: float) -> list[subprocess.Popen]:
     return [subprocess.Popen([sys.executable, "-c", loop]) for _ in range(count)]
 
 
+def driver_realtime(launch: LaunchConfig) -> RealtimeConfig:
+    """The robot driver's `realtime:` section (sim_robot's, else the first driver's)."""
+    for spec in launch.processes:
+        if spec.module in DRIVER_MODULES:
+            return spec.realtime
+    return RealtimeConfig()
+
+
+def start_bare_loops(rate_hz: float, priority: int, seconds: float, data: Path) -> dict:
+    """The baseline: one bare loop pinned to each CPU the bench may use (a host that
+    pauses one vCPU shows on that CPU's loop only); CPU number -> (process, its output)."""
+    loops = {}
+    for cpu in sorted(os.sched_getaffinity(0)):
+        out = data / f"bare_loop_cpu{cpu}.json"
+        cmd = [sys.executable, "-m", "teledemo.bench.bare_loop",
+               f"{rate_hz:g}", str(priority), str(cpu), f"{seconds:g}", str(out)]  # fmt: skip
+        loops[cpu] = (subprocess.Popen(cmd), out)
+    return loops
+
+
+def bare_loop_figures(loops: dict) -> dict:
+    """Each CPU's bare loop lateness, and all of them together."""
+    per_cpu = {str(cpu): json.loads(out.read_text()) for cpu, (_proc, out) in loops.items()}
+    return {
+        **percentiles([ns for lateness in per_cpu.values() for ns in lateness]),
+        "per_cpu": {cpu: percentiles(lateness) for cpu, lateness in per_cpu.items()},
+    }
+
+
 def wait_status(sm: SubMaster, state: str, timeout_s: float, messages: list) -> EpisodeStatus:
     """The logger's next status in `state`; every message drained meanwhile is kept."""
     deadline = time.monotonic() + timeout_s
@@ -142,6 +177,7 @@ def run_phase(args, launch: LaunchConfig, rate_hz: float, realtime: bool, data: 
     _code, lo, hi, flip = LAYOUTS["xbox"]["lx"]
     writes: dict[float, int] = {}
     writer_rt = False
+    bare: dict = {}
     label = f"bench realtime {rate_hz:g} Hz, real time {'on' if realtime else 'off'}"
     try:
         gamepad = GamepadFifo(fifo, [rig], timeout_s=90)
@@ -162,6 +198,11 @@ def run_phase(args, launch: LaunchConfig, rate_hz: float, realtime: bool, data: 
         reply = client.request("start", task=f"bench realtime {rate_hz:g} Hz", timeout_s=10)
         if reply.result != "ok":
             raise BenchError(f"the logger refused to start: {reply.message}", code=1)
+        priority = driver_realtime(launch).priority if realtime else 0
+        if writer_rt:  # a child keeps its parent's SCHED_FIFO 70 until it sets its own
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        bare = start_bare_loops(rate_hz, priority, args.seconds, data)
+        writer_rt = run_as_hardware()
         rk = Ratekeeper(args.event_hz)
         bar = Progress(label, events, "reports")
         for i in range(events):
@@ -174,6 +215,9 @@ def run_phase(args, launch: LaunchConfig, rate_hz: float, realtime: bool, data: 
                 # HARDWARE_PRIORITY would take CPU from the rig being measured
         bar.update(events)
         bar.close()
+        for cpu, (proc, _out) in bare.items():
+            if proc.wait(timeout=30) != 0:
+                raise BenchError(f"the baseline loop on CPU {cpu} failed (exit {proc.returncode})")
         time.sleep(0.5)  # the last commands on their way
         reply = client.request("stop", timeout_s=10)
         if reply.result != "ok":
@@ -187,6 +231,10 @@ def run_phase(args, launch: LaunchConfig, rate_hz: float, realtime: bool, data: 
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         for hog in hogs:
             hog.kill()
+        for proc, _out in bare.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
         if rig.poll() is None:
             rig.send_signal(signal.SIGINT)
         try:
@@ -199,7 +247,9 @@ def run_phase(args, launch: LaunchConfig, rate_hz: float, realtime: bool, data: 
         bus.close()
         for hog in hogs:
             hog.wait()
-    return phase_figures(messages, writes, data, events, writer_rt)
+    figures = phase_figures(messages, writes, data, events, writer_rt)
+    figures["bare_loop"] = bare_loop_figures(bare)
+    return figures
 
 
 def phase_figures(messages: list, writes: dict, data: Path, events: int, writer_rt: bool) -> dict:
@@ -258,6 +308,9 @@ def compare(off: dict, on: dict) -> dict:
     for q in ("lateness_p50_ms", "lateness_p99_ms", "lateness_max_ms", "missed_deadlines"):
         a, b = off["robot_loop"].get(q), on["robot_loop"].get(q)
         rows[f"robot_loop_{q}"] = {"off": a, "on": b, "off_on": ratio(a, b)}
+    for q in ("p50_ms", "p99_ms", "max_ms"):
+        a, b = off["bare_loop"].get(q), on["bare_loop"].get(q)
+        rows[f"baseline_bare_loop_lateness_{q}"] = {"off": a, "on": b, "off_on": ratio(a, b)}
     for topic in sorted(set(off["cameras"]) & set(on["cameras"])):
         for q in ("rate_hz", "frames", "lost"):
             a, b = off["cameras"][topic][q], on["cameras"][topic][q]
@@ -311,6 +364,11 @@ def run(args: argparse.Namespace) -> tuple[int, dict]:
             print(f"  {key:<46}{fmt(row['off']):>10}{fmt(row['on']):>10}{fmt(row['off_on']):>8}")
         print("  goals (real time on): " + ", ".join(
             f"{k} {'met' if v else 'NOT met'}" for k, v in met.items()))  # fmt: skip
+        for name, phase in phases.items():
+            per_cpu = phase["bare_loop"]["per_cpu"]
+            print(f"  baseline bare loops, real time {name}, lateness p99/max: " + ", ".join(
+                f"CPU {cpu} {fmt(p.get('p99_ms'))}/{fmt(p.get('max_ms'))} ms"
+                for cpu, p in per_cpu.items()))  # fmt: skip
         for name, phase in phases.items():
             gc = phase["gc_in_control_processes"]
             print(f"  garbage collector, real time {name}: " + ", ".join(

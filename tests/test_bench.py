@@ -203,9 +203,16 @@ def test_realtime_bench_runs_the_rig_with_real_time_off_then_on(tmp_path, zenoh_
         assert all(c["frames"] > 30 for c in got["cameras"].values()), (phase, got, log[-3000:])
         assert got["robot_loop"]["lateness_max_ms"] >= got["robot_loop"]["lateness_p50_ms"] >= 0
         assert set(got["gc_in_control_processes"]) == {"input", "mapper", "sim_robot"}, phase
+        bare = got["bare_loop"]  # the baseline: on each CPU, 3 s of ticks at the robot's 30 Hz
+        assert set(bare["per_cpu"]) == {str(c) for c in os.sched_getaffinity(0)}, phase
+        for cpu in bare["per_cpu"].values():
+            assert 60 <= cpu["n"] <= 91 and cpu["max_ms"] >= cpu["p50_ms"] >= 0, (phase, bare)
+        assert bare["n"] == sum(cpu["n"] for cpu in bare["per_cpu"].values())
     row = figures["compare"]["event_to_mapper_command_p99_ms"]
     assert row["off_on"] == pytest.approx(row["off"] / row["on"])
     assert "event_to_mapper_command_p99_ms" in run.stderr and "goals (real time on)" in run.stderr
+    assert "baseline_bare_loop_lateness_max_ms" in run.stderr
+    assert "baseline bare loops, real time on, lateness p99/max: CPU " in run.stderr
     logs = {p: (tmp_path / f"30hz_{p}" / "launch.log").read_text() for p in ("off", "on")}
     assert "scheduling: SCHED_FIFO 60" in logs["on"] and "SCHED_FIFO" not in logs["off"]
 

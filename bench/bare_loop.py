@@ -1,0 +1,49 @@
+"""The baseline of `teledemo bench realtime`: a loop that does nothing but keep a rate.
+
+    python -m teledemo.bench.bare_loop RATE_HZ PRIORITY CPU SECONDS OUT
+
+It keeps RATE_HZ for SECONDS on CPU alone, at SCHED_FIFO PRIORITY (0: normal scheduling),
+with the robot loop's own Ratekeeper, and writes every tick's lateness in ns to OUT as
+JSON. Its lateness is what the machine allows a loop scheduled like the robot's: a
+virtual machine whose vCPU the host pauses makes every loop on it late, and no scheduling
+inside the guest helps.
+
+It imports nothing but the Ratekeeper: numpy's BLAS threads spin for a while after
+import, and made SCHED_FIFO they would hold off the robot loop that the baseline sits
+beside.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from teledemo.common.rate import Ratekeeper
+
+
+def run(rate_hz: float, priority: int, cpu: int, seconds: float) -> list[int]:
+    os.sched_setaffinity(0, [cpu])
+    if priority:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    else:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    rk = Ratekeeper(rate_hz)
+    lateness = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        rk.keep_time()
+        lateness.append(int(rk.lateness_s * 1e9))
+    return lateness
+
+
+def main() -> None:
+    rate_hz, priority, cpu, seconds, out = sys.argv[1:]
+    lateness = run(float(rate_hz), int(priority), int(cpu), float(seconds))
+    Path(out).write_text(json.dumps(lateness))
+
+
+if __name__ == "__main__":
+    main()

@@ -42,6 +42,7 @@ from teledemo.common.bus import SubMaster
 from teledemo.common.config import LaunchConfig, load_launch
 from teledemo.common.node import open_bus
 from teledemo.common.subcommands import add_rig_arguments
+from teledemo.processes.web import FIRST_PINGS_EVERY_S, PINGS_AT_CONNECT
 from teledemo.schemas import (
     CameraFrame,
     Heartbeat,
@@ -167,6 +168,9 @@ def open_page(browser: Browser, rig: Rig, path: str, context: dict) -> Page:
     page.goto(rig.url(path))
     page.wait_for_function("window.teledemo && teledemo.connected && teledemo.clockRttNs > 0",
                            timeout=30_000)  # fmt: skip
+    # The page's first second of clock pings, as for a page in use: until then the offset
+    # that puts its stamps on the rig's clock may still be off by a late answer.
+    page.wait_for_timeout(1000 * PINGS_AT_CONNECT * FIRST_PINGS_EVERY_S)
     return page
 
 

@@ -71,7 +71,11 @@ TLS_DIR = "web-tls"
 """Beside the launch file, unless web.tls_dir says: the made certificate, key and token."""
 TOKEN_COOKIE = "teledemo_token"
 PING_EVERY_S = 2.0
-PINGS_AT_CONNECT = 5
+PINGS_AT_CONNECT = 10
+FIRST_PINGS_EVERY_S = 0.1
+"""A new page's first pings are spaced over its first second: a page still loading answers
+late, and a burst sent at once would all wait behind its scripts, leaving no fast exchange
+to take the offset from (one answered 90 ms late puts the offset off by about 45 ms)."""
 CLOCK_SAMPLES = 16
 """Pings kept per page; the offset is the fastest one's."""
 STATUS_EVERY_S = 1.0
@@ -603,7 +607,7 @@ class WebServer:
             self._started.set()
             return
         self._started.set()
-        tasks = [self.loop.create_task(t) for t in (self._replies(), self._pings(), self._renew())]
+        tasks = [self.loop.create_task(t) for t in (self._replies(), self._renew())]
         self.loop.run_until_complete(self._shutdown.wait())
         for t in tasks:
             t.cancel()
@@ -691,20 +695,22 @@ class WebServer:
         self.consoles += page == "console"
         log.info("%s page %s opened from %s", page, client.id, request.remote)
         sender = self.loop.create_task(self._send_frames(client)) if page == "console" else None
+        pinger = None
         try:
             await ws.send_json({"type": "hello", "client": client.id, "keys": self.keys,
                                 "task": self.node.launch.rig.task})  # fmt: skip
             for msg in (self.last_snapshot, self.last_episode, self._robot()):
                 if msg:
                     await ws.send_json(msg)
-            for _ in range(PINGS_AT_CONNECT):
-                await ws.send_json(client.clock.ping())
+            pinger = self.loop.create_task(self._pings(client))
             async for message in ws:
                 if message.type == WSMsgType.TEXT:
                     await self._on_text(client, message.data)
                 elif message.type == WSMsgType.ERROR:
                     break
         finally:
+            if pinger:
+                pinger.cancel()
             self.clients.discard(client)
             self.consoles -= page == "console"
             if not self.consoles:
@@ -793,12 +799,14 @@ class WebServer:
                     await client.ws.send_json(out)
             await asyncio.sleep(0.02)
 
-    async def _pings(self) -> None:
-        while True:
-            await asyncio.sleep(PING_EVERY_S)
-            for client in list(self.clients):
-                if not client.ws.closed:
-                    await client.ws.send_json(client.clock.ping())
+    async def _pings(self, client: Client) -> None:
+        """The page's clock pings: PINGS_AT_CONNECT over its first second, then every
+        PING_EVERY_S."""
+        sent = 0
+        while not client.ws.closed:
+            await client.ws.send_json(client.clock.ping())
+            sent += 1
+            await asyncio.sleep(FIRST_PINGS_EVERY_S if sent < PINGS_AT_CONNECT else PING_EVERY_S)
 
     async def _renew(self) -> None:
         while self.certificate.made:

@@ -358,6 +358,29 @@ def test_a_socket_from_another_origin_is_refused(rig):
 # -- the phone --------------------------------------------------------------------------
 
 
+def test_a_new_page_is_pinged_over_its_first_second_not_in_one_burst(rig, browser):
+    """A page still loading answers late: pings sent at once would all wait behind its
+    scripts and leave the clock offset off by half that wait."""
+    ctx = browser.new_context(ignore_https_errors=True, bypass_csp=True, **PHONE)
+    page = ctx.new_page()
+    pings: list[float] = []
+
+    def on_socket(ws) -> None:
+        ws.on("framereceived", lambda payload: (
+            pings.append(time.monotonic()) if '"type": "ping"' in str(payload) else None))  # fmt: skip
+
+    page.on("websocket", on_socket)
+    page.goto(rig.url("/phone"))
+    deadline = time.monotonic() + 30
+    while len(pings) < 10 and time.monotonic() < deadline:
+        page.wait_for_timeout(100)
+    assert len(pings) >= 10, pings
+    gaps = [pings[i + 1] - pings[i] for i in range(9)]
+    assert min(gaps) > 0.05, gaps  # spaced 0.1 s by the server: a burst comes in one go
+    assert max(gaps) < 1.0, gaps  # and not yet at the regular 2 s
+    ctx.close()
+
+
 def test_the_phone_moves_the_arm_while_held_and_release_stops_it_within_200_ms(rig, browser, home):
     page = phone_page(browser, rig)
     orient(page, 0.0)

@@ -222,19 +222,26 @@ print("spinning", flush=True)
 while True:
     pass
 """
+RIVAL = """
+import os
+os.sched_setaffinity(0, [0])
+print("spinning", flush=True)
+while True:
+    pass
+"""
 
 
 @pytest.mark.skipif(not ROOT, reason="SCHED_FIFO needs root or CAP_SYS_NICE here")
 def test_a_spinning_realtime_process_does_not_stop_the_logger(tmp_path, zenoh_loopback, prefix):
     """A process stuck in a loop at SCHED_FIFO 70 on CPU 0, above the whole rig: the
-    kernel's RT throttling leaves 5% of that CPU to normal tasks, the sim driver (SCHED_FIFO
+    kernel leaves 5% of that CPU to normal tasks that want it, the sim driver (SCHED_FIFO
     60) and the logger move to the other, and a whole episode is recorded and saved while
     it spins, with no gap in the robot state."""
     logger, bus, pm, status = start_logger(tmp_path, zenoh_loopback, prefix)
     args = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
     robot = subprocess.Popen(process_cmd("sim_robot", *args), stderr=subprocess.DEVNULL)
     sm = SubMaster(bus, [topics.ROBOT_STATE], queued=[topics.ROBOT_STATE])
-    spinner = None
+    spinner = rival = None
     try:
         wait_for(sm, topics.ROBOT_STATE, "robot state", lambda m: True, timeout=60)
         spinner = subprocess.Popen(
@@ -249,19 +256,30 @@ def test_a_spinning_realtime_process_does_not_stop_the_logger(tmp_path, zenoh_lo
         assert ask(pm, "stop").result == "ok"
         wait_status(status, "saved", timeout=30)
         assert spinner.poll() is None  # it spun all through the episode
-        spin = psutil.Process(spinner.pid)
-        before, t0 = spin.cpu_times(), time.monotonic()
-        time.sleep(2.0)  # what it takes of its CPU, throttled, over two RT periods
-        after, t1 = spin.cpu_times(), time.monotonic()
+        # A normal task that wants the spinner's CPU: the kernel leaves it 5% of it (RT
+        # throttling, or on newer kernels the fair server, which gives that share only
+        # while a normal task is waiting there; with none, the spinner has all of it).
+        rival = subprocess.Popen([sys.executable, "-c", RIVAL], stdout=subprocess.PIPE, text=True)
+        assert rival.stdout.readline().strip() == "spinning"
+        spin, other = psutil.Process(spinner.pid), psutil.Process(rival.pid)
+        before, rival_before, t0 = spin.cpu_times(), other.cpu_times(), time.monotonic()
+        time.sleep(2.0)  # the shares of CPU 0 over two RT periods
+        after, rival_after, t1 = spin.cpu_times(), other.cpu_times(), time.monotonic()
     finally:
-        if spinner is not None:
-            spinner.kill()
-            spinner.wait()
+        for proc in (spinner, rival):
+            if proc is not None:
+                proc.kill()
+                proc.wait()
         robot.terminate()
         robot.wait(timeout=30)
         stop_logger(logger, bus, tmp_path)
-    share = (after.user + after.system - before.user - before.system) / (t1 - t0)
-    assert 0.5 < share < 0.97, share  # it took its CPU, less the throttle's 5%
+
+    def share(a, b) -> float:
+        return (b.user + b.system - a.user - a.system) / (t1 - t0)
+
+    spun, waited = share(before, after), share(rival_before, rival_after)
+    assert 0.5 < spun < 0.98, spun  # it took its CPU, less what the kernel kept back
+    assert waited > 0.01, waited  # and a normal task on that CPU still ran
     [episode] = sorted(tmp_path.glob("episode_*.mcap"))
     with open(episode, "rb") as f:
         meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}["episode"]

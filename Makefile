@@ -15,7 +15,7 @@ APT_PACKAGES := xvfb xdotool libegl1 libgl1-mesa-dri iproute2 ffmpeg tmux openss
 TEST_APT_PACKAGES := $(APT_PACKAGES) chromium
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test system-deps test-system-deps venv bench lint
+.PHONY: demo test test-deps system-deps test-system-deps venv bench lint
 
 define apt_install
 	@if ! dpkg -s $(1) >/dev/null 2>&1; then \
@@ -54,7 +54,12 @@ venv: $(VENV)/.installed
 demo: system-deps venv
 	$(VENV)/bin/teledemo launch launch.yaml --set input.device=scripted --episodes 3 --data data
 
-test: test-system-deps venv $(VENV)/.lerobot $(VENV312)/.installed
+# The Debian packages and the two virtualenvs install side by side (each mostly waits on
+# downloads and disk): about half the time of one after the other.
+test-deps: test-system-deps venv $(VENV)/.lerobot $(VENV312)/.installed
+
+test:
+	$(MAKE) -j2 test-deps
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest -q --durations=15

@@ -4,9 +4,10 @@ Applied to every thread the process has (numpy's BLAS pool starts at import) bef
 opens its Zenoh session, so the threads Zenoh's runtime starts then inherit it (Linux
 threads take their creator's policy, priority, nice and affinity). Where the OS
 refuses (no root or CAP_SYS_NICE, RLIMIT_RTPRIO 0, a container), the process runs as a
-normal one and says once what would allow it. A kernel without RT throttling
-(sched_rt_runtime_us = -1) is refused too: there a real-time process that spins could lock
-out the rest of the machine, which the throttle's 5% for normal tasks prevents.
+normal one and says once what would allow it. A kernel that leaves normal tasks nothing
+of a CPU a real-time process spins on is refused too: RT throttling off
+(sched_rt_runtime_us -1), or set to the whole period before Linux 6.12 (from 6.12 the
+fair server keeps 5% back for normal tasks whatever the throttle says).
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from pathlib import Path
 from typing import Literal
 
 RT_RUNTIME = Path("/proc/sys/kernel/sched_rt_runtime_us")
+RT_PERIOD = Path("/proc/sys/kernel/sched_rt_period_us")
+FAIR_SERVER_SINCE = (6, 12)
 HOW_TO_ALLOW = (
     "to allow it: run as root, or `sudo setcap cap_sys_nice+ep {python}`, or add "
     "'{user} - rtprio 99' to /etc/security/limits.conf and log in again (`ulimit -r` then "
@@ -139,18 +142,44 @@ def raise_this_thread(priority: int) -> str:
 def _realtime_problem(priority: int) -> str:
     """Why SCHED_FIFO at `priority` cannot or must not be had here, or ''."""
     try:
-        if int(RT_RUNTIME.read_text()) < 0:
-            return (
-                f"{RT_RUNTIME} is -1: the kernel's RT throttling is off, and a spinning "
-                "real-time process could lock out the machine; write 950000 to it"
-            )
+        runtime, period = int(RT_RUNTIME.read_text()), int(RT_PERIOD.read_text())
     except (OSError, ValueError):
         pass  # not Linux's /proc: let the call say
+    else:
+        guard = guard_problem(runtime, period, os.uname().release)
+        if guard:
+            return guard
     if os.geteuid() != 0:
         soft, _hard = resource.getrlimit(resource.RLIMIT_RTPRIO)
         if soft != resource.RLIM_INFINITY and soft < priority:
             return f"RLIMIT_RTPRIO is {soft} (`ulimit -r`); " + _how_to_allow()
     return ""
+
+
+def guard_problem(runtime_us: int, period_us: int, release: str) -> str:
+    """Why this kernel would let a spinning real-time process hold a CPU from every normal
+    task, or '': the throttle's runtime and period (µs) and the kernel's release."""
+    if runtime_us < 0:
+        return (
+            f"{RT_RUNTIME} is -1: the kernel's RT throttling is off, and a spinning "
+            "real-time process could lock out the machine; write 950000 to it"
+        )
+    if runtime_us >= period_us and kernel_version(release) < FAIR_SERVER_SINCE:
+        return (
+            f"{RT_RUNTIME} is its whole period ({period_us}) on Linux {release}, older than "
+            "the fair server: a spinning real-time process could lock out the machine; "
+            "write 950000 to it"
+        )
+    return ""
+
+
+def kernel_version(release: str) -> tuple[int, int]:
+    """(major, minor) of a release string such as '6.1.0-18-amd64'; (0, 0) if unreadable."""
+    try:
+        major, minor = release.split("-")[0].split(".")[:2]
+        return int(major), int(minor)
+    except ValueError:
+        return (0, 0)
 
 
 def _how_to_allow() -> str:

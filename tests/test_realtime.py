@@ -325,3 +325,21 @@ def test_one_thread_raised_leaves_the_rest_of_the_process_normal():
         assert (
             got["policy"] == os.SCHED_OTHER and "SCHED_FIFO priority 45 refused" in got["refused"]
         )
+
+
+@pytest.mark.parametrize(
+    ("runtime", "period", "release", "refused"),
+    [
+        (950_000, 1_000_000, "6.1.0-18-amd64", ""),  # the throttle's default
+        (-1, 1_000_000, "7.3.0", "RT throttling is off"),
+        (1_000_000, 1_000_000, "6.1.0-18-amd64", "older than the fair server"),
+        (1_000_000, 1_000_000, "6.12.0", ""),  # the fair server keeps 5% back
+        (1_000_000, 1_000_000, "7.3.0-fc-v793", ""),
+        (1_000_000, 1_000_000, "weird", "older than the fair server"),
+    ],
+)
+def test_a_kernel_that_would_let_a_spinning_process_hold_a_cpu_is_refused(
+    runtime, period, release, refused
+):
+    problem = realtime.guard_problem(runtime, period, release)
+    assert (refused in problem) if refused else problem == ""

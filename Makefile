@@ -14,6 +14,9 @@ APT_PACKAGES := xvfb xdotool libegl1 libgl1-mesa-dri iproute2 ffmpeg tmux openss
 # The web console's tests drive Debian's Chromium (about 400 MB): only `make test` needs it.
 TEST_APT_PACKAGES := $(APT_PACKAGES) chromium
 export MUJOCO_GL ?= egl
+# An editable install writes teledemo.egg-info into this checkout: installs into the two
+# venvs (make -j2 test-deps) take turns at it rather than write it at once.
+EDITABLE := flock .pip-install.lock
 
 .PHONY: demo test test-deps system-deps test-system-deps venv bench lint
 
@@ -33,12 +36,12 @@ test-system-deps:
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --upgrade pip
-	$(PY) -m pip install -e '.[test,bench]'
+	$(EDITABLE) $(PY) -m pip install -e '.[test,bench]'
 	touch $@
 
 # LeRobot (and torch) only for the tests and the export: the demo does not need them.
 $(VENV)/.lerobot: $(VENV)/.installed
-	$(PY) -m pip install -e '.[test,bench,lerobot]'
+	$(EDITABLE) $(PY) -m pip install -e '.[test,bench,lerobot]'
 	touch $@
 
 $(VENV312)/.installed: pyproject.toml
@@ -46,7 +49,7 @@ $(VENV312)/.installed: pyproject.toml
 		{ echo "make test needs Python 3.12 for the newest LeRobot: set PYTHON312=/path/to/python3.12" >&2; exit 1; }
 	$(PYTHON312) -m venv $(VENV312)
 	$(VENV312)/bin/python -m pip install --upgrade pip
-	$(VENV312)/bin/python -m pip install -e '.[test,bench,lerobot]'
+	$(EDITABLE) $(VENV312)/bin/python -m pip install -e '.[test,bench,lerobot]'
 	touch $@
 
 venv: $(VENV)/.installed

@@ -8,9 +8,10 @@ JSON. Its lateness is what the machine allows a loop scheduled like the robot's:
 virtual machine whose vCPU the host pauses makes every loop on it late, and no scheduling
 inside the guest helps.
 
-It imports nothing but the Ratekeeper: numpy's BLAS threads spin for a while after
-import, and made SCHED_FIFO they would hold off the robot loop that the baseline sits
-beside.
+It sets the scheduling of its own thread only: threads started at import (numpy's BLAS
+pool, which spins for a while) stay normal and cannot hold off the robot loop that the
+baseline sits beside. Where SCHED_FIFO is refused (not root, no CAP_SYS_NICE) it runs
+normal, as the rig's processes do, and says so on stderr.
 """
 
 from __future__ import annotations
@@ -26,10 +27,14 @@ from teledemo.common.rate import Ratekeeper
 
 def run(rate_hz: float, priority: int, cpu: int, seconds: float) -> list[int]:
     os.sched_setaffinity(0, [cpu])
-    if priority:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    else:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    try:
+        if priority:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        else:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError as exc:
+        print(f"bare loop on CPU {cpu}: SCHED_FIFO {priority} refused ({exc.strerror})",
+              file=sys.stderr)  # fmt: skip
     rk = Ratekeeper(rate_hz)
     lateness = []
     end = time.monotonic() + seconds

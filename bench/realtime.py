@@ -107,7 +107,8 @@ def start_hogs(count: int, seconds: float) -> list[subprocess.Popen]:
 
 
 def driver_realtime(launch: LaunchConfig) -> RealtimeConfig:
-    """The robot driver's `realtime:` section (sim_robot's, else the first driver's)."""
+    """The `realtime:` section of the rig's first robot driver (sim_robot or
+    lerobot_robot); its priority is what the baseline loops get."""
     for spec in launch.processes:
         if spec.module in DRIVER_MODULES:
             return spec.realtime

@@ -6,8 +6,9 @@ threads take their creator's policy, priority, nice and affinity). Where the OS
 refuses (no root or CAP_SYS_NICE, RLIMIT_RTPRIO 0, a container), the process runs as a
 normal one and says once what would allow it. A kernel that leaves normal tasks nothing
 of a CPU a real-time process spins on is refused too: RT throttling off
-(sched_rt_runtime_us -1), or set to the whole period before Linux 6.12 (from 6.12 the
-fair server keeps 5% back for normal tasks whatever the throttle says).
+(sched_rt_runtime_us -1), or set to its whole period on a kernel older than 6.12 (from
+6.12 the fair server keeps 5% back for normal tasks that wait on such a CPU; the throttle
+off is still refused there, as the one setting that says nobody meant to keep any back).
 """
 
 from __future__ import annotations

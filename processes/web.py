@@ -804,7 +804,10 @@ class WebServer:
         PING_EVERY_S."""
         sent = 0
         while not client.ws.closed:
-            await client.ws.send_json(client.clock.ping())
+            try:
+                await client.ws.send_json(client.clock.ping())
+            except ConnectionError:  # closing: the socket's own handler ends the page
+                return
             sent += 1
             await asyncio.sleep(FIRST_PINGS_EVERY_S if sent < PINGS_AT_CONNECT else PING_EVERY_S)
 

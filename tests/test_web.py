@@ -375,9 +375,10 @@ def test_a_new_page_is_pinged_over_its_first_second_not_in_one_burst(rig, browse
     while len(pings) < 10 and time.monotonic() < deadline:
         page.wait_for_timeout(100)
     assert len(pings) >= 10, pings
-    gaps = [pings[i + 1] - pings[i] for i in range(9)]
-    assert min(gaps) > 0.05, gaps  # spaced 0.1 s by the server: a burst comes in one go
-    assert max(gaps) < 1.0, gaps  # and not yet at the regular 2 s
+    # Spaced 0.1 s by the server: a burst comes in one go, and the regular 2 s pings
+    # would take 18 s. (Playwright may hand over frames that came close together at once,
+    # so single gaps say little.)
+    assert 0.5 < pings[9] - pings[0] < 5.0, pings
     ctx.close()
 
 

@@ -11,10 +11,12 @@
     teledemo bench priorities      commands behind frame bursts on one link: Zenoh priorities
     teledemo bench web             phone page to command, frame to console, web CPU per client
 
-Each bench prints a report on stdout and its progress on stderr. With --json it prints
-on stdout one JSON object and nothing else: the bench, date, machine (CPU model, cores),
-versions (Python, teledemo and its key packages), the arguments and the raw figures; the
-report then goes to stderr with the progress. The benches are not part of the product:
+Each bench prints a report on stdout and its progress on stderr, and ends the report with
+the machine's speed through the run (bench/speed.py: a virtual machine's CPU can run at
+half speed for minutes). With --json it prints on stdout one JSON object and nothing else:
+the bench, date, machine (CPU model, cores, that speed), versions (Python, teledemo and
+its key packages), the arguments and the raw figures; the report then goes to stderr with
+the progress. The benches are not part of the product:
 only `teledemo bench` imports this package, and each bench's module only when it runs.
 """
 
@@ -29,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from teledemo.bench.common import BenchError, envelope, report_on_stderr
+from teledemo.bench.speed import SpeedProbe
 from teledemo.common.config import ConfigError
 from teledemo.common.subcommands import Command, add_commands
 
@@ -99,13 +102,15 @@ def run(args: argparse.Namespace) -> int:
     """Run the picked bench; with --json, print its result, wrapped, as the only stdout."""
     with report_on_stderr(args.json):
         try:
-            code, figures = args.run_bench(args)
+            with SpeedProbe() as speed:
+                code, figures = args.run_bench(args)
         except (BenchError, ConfigError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return getattr(exc, "code", 2)
+        print(speed.result.line())
     if args.json:
         arguments = {k: v for k, v in vars(args).items() if not callable(v)}
-        result = envelope(args.bench, arguments, figures)
+        result = envelope(args.bench, arguments, figures, speed.result.figures())
         print(json.dumps(json_ready(result), indent=2, allow_nan=False))
     return code
 

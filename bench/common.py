@@ -76,12 +76,13 @@ def versions() -> dict:
     return out
 
 
-def envelope(bench: str, arguments: dict, figures: dict) -> dict:
-    """A bench's result as `--json` prints it: when, where, with what, then the figures."""
+def envelope(bench: str, arguments: dict, figures: dict, speed: dict) -> dict:
+    """A bench's result as `--json` prints it: when, where (and at what speed), with what,
+    then the figures."""
     return {
         "bench": bench,
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "machine": machine(),
+        "machine": {**machine(), "speed": speed},
         "versions": versions(),
         "arguments": arguments,
         "figures": figures,

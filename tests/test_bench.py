@@ -8,6 +8,8 @@ import platform
 import shutil
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import cv2
@@ -52,6 +54,9 @@ def test_bench_json_prints_one_object_with_date_machine_versions_and_figures(
     assert result["bench"] == "input-latency"
     assert datetime.datetime.fromisoformat(result["date"]).tzinfo is not None
     assert result["machine"]["cores"] == os.cpu_count() and result["machine"]["cpu"]
+    speed = result["machine"]["speed"]  # sampled at the start, then every 5 s
+    assert speed["samples"] >= 1 and 0 < speed["loop_cpu_ms_min"] <= speed["loop_cpu_ms_p50"]
+    assert speed["steal_s"] >= 0
     versions = result["versions"]
     assert versions["python"] == platform.python_version()
     assert versions["mujoco"] and versions["eclipse-zenoh"] and versions["teledemo"]
@@ -62,6 +67,35 @@ def test_bench_json_prints_one_object_with_date_machine_versions_and_figures(
     assert figures["event_to_mapper_command"]["p50_ms"] > 0
     # the report and the progress bar went to stderr
     assert "latency from the FIFO write" in proc.stderr and "60/60 reports" in proc.stderr
+    assert "machine speed: a fixed Python loop took" in proc.stderr
+
+
+def test_the_speed_loop_counts_its_cpu_time_not_its_waits():
+    """The speed figure is the loop's CPU time: a loop that waits its turn (here for the
+    GIL, behind a busy thread) takes about twice the wall time and no more CPU."""
+    from teledemo.bench import speed
+
+    running, stop = threading.Event(), threading.Event()
+
+    def busy() -> None:
+        running.set()
+        while not stop.is_set():
+            pass
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(0.0005)  # the two threads take turns at the GIL every 0.5 ms
+    rival = threading.Thread(target=busy)
+    rival.start()
+    try:
+        assert running.wait(10)
+        start = time.perf_counter()
+        cpu_ms = speed.loop_cpu_ms()
+        wall_ms = (time.perf_counter() - start) * 1e3
+    finally:
+        stop.set()
+        rival.join()
+        sys.setswitchinterval(interval)
+    assert 0 < cpu_ms < 0.75 * wall_ms
 
 
 def test_figures_with_numpy_scalars_print_as_json():

@@ -1,0 +1,116 @@
+"""The machine's speed through a bench: a fixed pure-Python loop, timed in CPU time every
+few seconds by a process of its own at nice 19.
+
+A virtual machine's CPU can run at about half its speed for many minutes with nothing
+else running in the guest and no steal time to show for it (another guest on the host's
+core, by all signs), and every figure of a bench moves with it. So each bench reports the
+speed it ran at. CPU time, not wall time: a busy machine delays the loop, it does not make
+it take more CPU.
+
+    python -m teledemo.bench.speed    prints one figure, in ms, every few seconds
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+LOOP_ITERATIONS = 300_000
+"""The loop's length: about 8 ms of CPU on a 2.6 GHz AMD EPYC core at full speed."""
+SAMPLE_EVERY_S = 5.0
+"""Seconds between samples: each costs three loops, under 1% of a core."""
+
+
+def loop_cpu_ms() -> float:
+    """CPU time of one run of the fixed loop, in ms."""
+    start = time.thread_time()
+    total = 0
+    for i in range(LOOP_ITERATIONS):
+        total += i
+    return (time.thread_time() - start) * 1e3
+
+
+def sample_ms() -> float:
+    """The best of three runs: one cut short by an interrupt or a migration is not the
+    machine's speed."""
+    return min(loop_cpu_ms() for _ in range(3))
+
+
+def steal_s() -> float:
+    """Seconds the hypervisor ran something else while this machine's CPUs had work, summed
+    over the CPUs since boot (the `steal` column of /proc/stat); 0 where it is not kept."""
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
+@dataclasses.dataclass
+class Speed:
+    loop_ms: list[float]
+    """The samples, in order: CPU ms of the fixed loop (lower is faster)."""
+    steal_s: float
+    """Steal time over the bench, all CPUs."""
+
+    def figures(self) -> dict:
+        samples = self.loop_ms
+        return {
+            "loop_cpu_ms_p50": round(statistics.median(samples), 2) if samples else None,
+            "loop_cpu_ms_min": round(min(samples), 2) if samples else None,
+            "loop_cpu_ms_max": round(max(samples), 2) if samples else None,
+            "samples": len(samples),
+            "steal_s": round(self.steal_s, 2),
+        }
+
+    def line(self) -> str:
+        f = self.figures()
+        if not self.loop_ms:
+            return f"machine speed: not sampled; steal time {f['steal_s']:.2f} s"
+        return (
+            f"machine speed: a fixed Python loop took {f['loop_cpu_ms_p50']:.1f} ms of CPU "
+            f"(median of {f['samples']} samples through the bench, {f['loop_cpu_ms_min']:.1f} "
+            f"to {f['loop_cpu_ms_max']:.1f}; lower is faster); steal time {f['steal_s']:.2f} s"
+        )
+
+
+class SpeedProbe:
+    """The sampler process for the length of a `with` block; `.result` once it is over."""
+
+    def __init__(self) -> None:
+        self.result: Speed | None = None
+
+    def __enter__(self) -> SpeedProbe:
+        self._steal = steal_s()
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "teledemo.bench.speed"],
+            stdout=subprocess.PIPE,
+            text=True,
+            start_new_session=True,  # the bench's Ctrl-C is the bench's to handle
+        )
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._proc.terminate()
+        out, _ = self._proc.communicate(timeout=10)
+        samples = [float(v) for v in out.split()]
+        self.result = Speed(loop_ms=samples, steal_s=steal_s() - self._steal)
+
+
+def main() -> None:
+    os.nice(19)
+    try:
+        while True:
+            print(f"{sample_ms():.3f}", flush=True)
+            time.sleep(SAMPLE_EVERY_S)
+    except (KeyboardInterrupt, BrokenPipeError):
+        pass
+
+
+if __name__ == "__main__":
+    main()

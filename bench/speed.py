@@ -7,7 +7,8 @@ core, by all signs), and every figure of a bench moves with it. So each bench re
 speed it ran at. CPU time, not wall time: a busy machine delays the loop, it does not make
 it take more CPU.
 
-    python -m teledemo.bench.speed    prints one figure, in ms, every few seconds
+    python -c "from teledemo.bench.speed import main; main()"
+        prints one figure, in ms, every few seconds
 """
 
 from __future__ import annotations
@@ -88,7 +89,8 @@ class SpeedProbe:
     def __enter__(self) -> SpeedProbe:
         self._steal = steal_s()
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "teledemo.bench.speed"],
+            # -c, not -m: this package's __init__ imports this module already
+            [sys.executable, "-c", "from teledemo.bench.speed import main; main()"],
             stdout=subprocess.PIPE,
             text=True,
             start_new_session=True,  # the bench's Ctrl-C is the bench's to handle

@@ -56,6 +56,7 @@ def test_bench_json_prints_one_object_with_date_machine_versions_and_figures(
     assert result["machine"]["cores"] == os.cpu_count() and result["machine"]["cpu"]
     speed = result["machine"]["speed"]  # sampled at the start, then every 5 s
     assert speed["samples"] >= 1 and 0 < speed["loop_cpu_ms_min"] <= speed["loop_cpu_ms_p50"]
+    assert 0 < speed["copy_gbps_min"] <= speed["copy_gbps_p50"] <= speed["copy_gbps_max"]
     assert speed["steal_s"] >= 0
     versions = result["versions"]
     assert versions["python"] == platform.python_version()
@@ -67,7 +68,7 @@ def test_bench_json_prints_one_object_with_date_machine_versions_and_figures(
     assert figures["event_to_mapper_command"]["p50_ms"] > 0
     # the report and the progress bar went to stderr
     assert "latency from the FIFO write" in proc.stderr and "60/60 reports" in proc.stderr
-    assert "machine speed: a fixed Python loop took" in proc.stderr
+    assert "machine speed, median of" in proc.stderr and "a 64 MB copy ran at" in proc.stderr
 
 
 def test_the_speed_loop_counts_its_cpu_time_not_its_waits():

@@ -215,20 +215,16 @@ def test_the_control_path_goes_at_real_time_priority_and_frames_at_data(zenoh_lo
         assert priority == want, (topic, priority)
 
 
-SPINNER = """
-from teledemo.common.realtime import RealtimeConfig, apply
-assert apply(RealtimeConfig(priority=70, cpus=[0])).realtime
-print("spinning", flush=True)
-while True:
-    pass
-"""
-RIVAL = """
-import os
-os.sched_setaffinity(0, [0])
-print("spinning", flush=True)
-while True:
-    pass
-"""
+def spinning(setup: str) -> str:
+    """Code for a process that runs `setup`, says so, then spins for ever."""
+    return f'{setup}\nprint("spinning", flush=True)\nwhile True:\n    pass\n'
+
+
+SPINNER = spinning(
+    "from teledemo.common.realtime import RealtimeConfig, apply\n"
+    "assert apply(RealtimeConfig(priority=70, cpus=[0])).realtime"
+)
+RIVAL = spinning("import os\nos.sched_setaffinity(0, [0])")
 
 
 @pytest.mark.skipif(not ROOT, reason="SCHED_FIFO needs root or CAP_SYS_NICE here")

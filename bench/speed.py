@@ -1,9 +1,9 @@
 """The machine's speed through a bench: a fixed pure-Python loop and a 64 MB memory copy,
 timed in CPU time every few seconds by a process of its own at nice 19.
 
-A virtual machine's CPU can run at about half its speed for many minutes with nothing
-else running in the guest and no steal time to show for it (another guest on the host's
-core, by all signs), and every figure of a bench moves with it. So each bench reports the
+A virtual machine's CPU can run at about half its speed for minutes with nothing else
+running in the guest and no steal time to show for it (another guest on the host's core,
+by all signs), and every figure of a bench moves with it. So each bench reports the
 speed it ran at. CPU time, not wall time: a busy machine delays the loop, it does not make
 it take more CPU. Two figures, as they move apart: rendering, JPEG and video encoding
 lean on memory more than the loop does.
@@ -27,8 +27,8 @@ import numpy as np
 LOOP_ITERATIONS = 300_000
 """The loop's length: about 8 ms of CPU on a 2.6 GHz AMD EPYC core at full speed."""
 COPY_BYTES = 64 * 1024 * 1024
-"""The memory copy's size: twice the largest L3 cache of a 2-core VM's CPU, so it is the
-memory that is timed."""
+"""The memory copy's size: twice the 32 MB L3 cache of the AMD EPYC VMs the README's
+figures come from, so it is the memory that is timed."""
 SAMPLE_EVERY_S = 5.0
 """Seconds between samples: each costs three loops and three copies, about 1% of a core."""
 

@@ -6,6 +6,7 @@ import json
 import os
 import platform
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -54,10 +55,9 @@ def test_bench_json_prints_one_object_with_date_machine_versions_and_figures(
     assert result["bench"] == "input-latency"
     assert datetime.datetime.fromisoformat(result["date"]).tzinfo is not None
     assert result["machine"]["cores"] == os.cpu_count() and result["machine"]["cpu"]
-    speed = result["machine"]["speed"]  # sampled at the start, then every 5 s
-    assert speed["samples"] >= 1 and 0 < speed["loop_cpu_ms_min"] <= speed["loop_cpu_ms_p50"]
-    assert 0 < speed["copy_gbps_min"] <= speed["copy_gbps_p50"] <= speed["copy_gbps_max"]
-    assert speed["steal_s"] >= 0
+    speed = result["machine"]["speed"]  # sampled before the bench starts, then every 5 s
+    assert speed["samples"] >= 1 and speed["sampler_failed"] is None
+    assert 1 < speed["loop_cpu_ms_p50"] < 500 and speed["copy_gbps_p50"] > 0.5
     versions = result["versions"]
     assert versions["python"] == platform.python_version()
     assert versions["mujoco"] and versions["eclipse-zenoh"] and versions["teledemo"]
@@ -69,6 +69,17 @@ def test_bench_json_prints_one_object_with_date_machine_versions_and_figures(
     # the report and the progress bar went to stderr
     assert "latency from the FIFO write" in proc.stderr and "60/60 reports" in proc.stderr
     assert "machine speed, median of" in proc.stderr and "a 64 MB copy ran at" in proc.stderr
+
+
+def test_a_sampler_that_dies_mid_bench_is_reported_with_what_it_had():
+    from teledemo.bench import speed
+
+    with speed.SpeedProbe() as probe:
+        probe._proc.kill()
+        probe._proc.wait(timeout=10)
+    assert probe.result.loop_ms  # the first sample, taken before the block
+    assert probe.result.sampler_failed == f"ended with code {-signal.SIGKILL} before the bench did"
+    assert "the sampler ended with code" in probe.result.line()
 
 
 def test_the_speed_loop_counts_its_cpu_time_not_its_waits():

@@ -2,16 +2,17 @@
 
     python -m teledemo.bench.bare_loop RATE_HZ PRIORITY CPU SECONDS OUT
 
-It keeps RATE_HZ for SECONDS on CPU alone, at SCHED_FIFO PRIORITY (0: normal scheduling),
-with the robot loop's own Ratekeeper, and writes every tick's lateness in ns to OUT as
-JSON. Its lateness is what the machine allows a loop scheduled like the robot's: a
-virtual machine whose vCPU the host pauses makes every loop on it late, and no scheduling
-inside the guest helps.
+It keeps RATE_HZ for SECONDS on CPU alone, at SCHED_FIFO PRIORITY (0: as it was started;
+the bench starts it normal), with the robot loop's own Ratekeeper, and writes every
+tick's lateness in ns to OUT as JSON. Its lateness is what the machine allows a loop
+scheduled like the robot's: a virtual machine whose vCPU the host pauses makes every
+loop on it late, and no scheduling inside the guest helps.
 
 It sets the scheduling of its own thread only: threads started at import (numpy's BLAS
 pool, which spins for a while) stay normal and cannot hold off the robot loop that the
-baseline sits beside. Where SCHED_FIFO is refused (not root, no CAP_SYS_NICE) it runs
-normal, as the rig's processes do, and says so on stderr.
+baseline sits beside. Where SCHED_FIFO is refused (not root, no CAP_SYS_NICE, a kernel
+that would let it hold a CPU) it runs normal, as the rig's processes do, and says why on
+stderr in the words of common/realtime.py.
 """
 
 from __future__ import annotations
@@ -23,18 +24,14 @@ import time
 from pathlib import Path
 
 from teledemo.common.rate import Ratekeeper
+from teledemo.common.realtime import raise_this_thread
 
 
 def run(rate_hz: float, priority: int, cpu: int, seconds: float) -> list[int]:
     os.sched_setaffinity(0, [cpu])
-    try:
-        if priority:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        else:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except OSError as exc:
-        print(f"bare loop on CPU {cpu}: SCHED_FIFO {priority} refused ({exc.strerror})",
-              file=sys.stderr)  # fmt: skip
+    refused = raise_this_thread(priority) if priority else ""
+    if refused:
+        print(f"bare loop on CPU {cpu}: {refused}", file=sys.stderr)
     rk = Ratekeeper(rate_hz)
     lateness = []
     end = time.monotonic() + seconds

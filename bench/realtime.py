@@ -188,7 +188,9 @@ def run_phase(args, launch: LaunchConfig, rate_hz: float, realtime: bool, data: 
                 raise BenchError(f"the rig did not come up, see {log_path}", code=1)
             sm.update(timeout=0.1)
             messages += sm.drain()
-        writer_rt = run_as_hardware()  # after open_bus: Zenoh's threads stay normal
+        # After open_bus, so Zenoh's threads stay normal; the baseline loops started below
+        # begin normal too and set their own scheduling.
+        writer_rt = run_as_hardware(reset_on_fork=True)
         gamepad.report(LB)
         wait_for_frames(bus, list(camera_rates(launch)), [rig], timeout_s=60)
         time.sleep(0.5)  # the logger has the cameras' first frames too
@@ -200,10 +202,7 @@ def run_phase(args, launch: LaunchConfig, rate_hz: float, realtime: bool, data: 
         if reply.result != "ok":
             raise BenchError(f"the logger refused to start: {reply.message}", code=1)
         priority = driver_realtime(launch).priority if realtime else 0
-        if writer_rt:  # a child keeps its parent's SCHED_FIFO 70 until it sets its own
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         bare = start_bare_loops(rate_hz, priority, args.seconds, data)
-        writer_rt = run_as_hardware()
         rk = Ratekeeper(args.event_hz)
         bar = Progress(label, events, "reports")
         for i in range(events):

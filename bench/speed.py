@@ -153,8 +153,8 @@ class SpeedProbe:
             failed = f"ended with code {ended} before the bench did"
         elif self._proc.returncode != -signal.SIGTERM:
             failed = f"ended with code {self._proc.returncode} when stopped"
-        lines = (self._first + out).splitlines()
-        samples = [line.split() for line in lines if len(line.split()) == 2]
+        fields = [line.split() for line in (self._first + out).splitlines()]
+        samples = [pair for pair in fields if len(pair) == 2]
         self.result = Speed(
             loop_ms=[float(loop) for loop, _ in samples],
             copy_gbps=[float(copy) for _, copy in samples],

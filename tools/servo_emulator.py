@@ -834,11 +834,13 @@ is 60): the servos it stands for have processors of their own, so a real-time pr
 waiting on them (LeRobot's bus code polls for the reply) must not starve them."""
 
 
-def run_as_hardware() -> bool:
+def run_as_hardware(reset_on_fork: bool = False) -> bool:
     """Take HARDWARE_PRIORITY (for the calling thread and those it starts) where the OS
-    allows; else stay a normal process, as the rig's may be too. True if it was taken."""
+    allows; else stay a normal process, as the rig's may be too. True if it was taken.
+    With `reset_on_fork` the threads and processes it starts from then on run normal."""
+    policy = os.SCHED_FIFO | (os.SCHED_RESET_ON_FORK if reset_on_fork else 0)
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(HARDWARE_PRIORITY))
+        os.sched_setscheduler(0, policy, os.sched_param(HARDWARE_PRIORITY))
         return True
     except OSError:
         return False

@@ -21,9 +21,9 @@ from collections.abc import Iterable
 
 import zenoh
 
-from teledemo.common.codec import CodecError, Message, decode, encode
 from teledemo.common.network import meeting_candidates
 from teledemo.common.wakeup import Wakeup
+from teledemo.schemas.codec import CodecError, Message, decode, encode
 from teledemo.schemas.topics import is_control
 
 MSGPACK = zenoh.Encoding("application/msgpack")

@@ -19,8 +19,8 @@ from collections.abc import Callable
 import zenoh
 
 from teledemo.common.bus import Bus
-from teledemo.common.codec import CodecError, decode, encode
 from teledemo.schemas import EpisodeControl, EpisodeReply, topics
+from teledemo.schemas.codec import CodecError, decode, encode
 
 RETRY_S = 0.05
 """How soon a blocking request asks again after a query ended with no reply (a session

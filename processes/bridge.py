@@ -13,8 +13,8 @@ import dataclasses
 
 from teledemo.common import node as node_lib
 from teledemo.common.bus import SubMaster
-from teledemo.common.codec import Message
 from teledemo.schemas import recorded
+from teledemo.schemas.codec import Message
 
 
 @dataclasses.dataclass

@@ -39,11 +39,11 @@ from typing import Any, ClassVar
 import numpy as np
 
 from teledemo.common import node as node_lib
-from teledemo.common.codec import Message
 from teledemo.common.config import ConfigError
 from teledemo.processes import lerobot_devices, robot_driver
 from teledemo.processes.lerobot_devices import lerobot_joint_names
 from teledemo.schemas import RobotCommand, RobotState, topics
+from teledemo.schemas.codec import Message
 
 __all__ = ["CONFIG_CLASS", "LeRobotArm", "LeRobotRobotConfig", "lerobot_joint_names", "main"]
 

@@ -36,7 +36,6 @@ from teledemo.common import episode_file
 from teledemo.common import node as node_lib
 from teledemo.common.bus import SubMaster, TopicStats
 from teledemo.common.clock import ClockTrack, clock_report
-from teledemo.common.codec import Message
 from teledemo.common.config import expected_rates
 from teledemo.common.episode_client import Answerer
 from teledemo.common.sync import SyncThresholds, sync_report
@@ -52,6 +51,7 @@ from teledemo.schemas import (
     recorded,
     topics,
 )
+from teledemo.schemas.codec import Message
 
 DISK_FULL = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 

@@ -32,7 +32,6 @@ import numpy as np
 
 from teledemo.common import node as node_lib
 from teledemo.common.bus import Bus, Liveliness, SubMaster
-from teledemo.common.codec import Message
 from teledemo.common.config import LaunchConfig, expected_rates
 from teledemo.schemas import (
     CameraFrame,
@@ -43,6 +42,7 @@ from teledemo.schemas import (
     RobotState,
     topics,
 )
+from teledemo.schemas.codec import Message
 
 GIB = 1 << 30
 LATENCY_ALPHA = 0.2

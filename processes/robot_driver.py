@@ -40,7 +40,6 @@ from typing import Protocol
 import numpy as np
 
 from teledemo.common.bus import SubMaster
-from teledemo.common.codec import Message
 from teledemo.common.episode_client import Answerer
 from teledemo.common.node import Node
 from teledemo.common.rate import Ratekeeper
@@ -53,6 +52,7 @@ from teledemo.schemas import (
     RobotStatus,
     topics,
 )
+from teledemo.schemas.codec import Message
 
 
 class RobotDriver(Protocol):

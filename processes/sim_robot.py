@@ -22,10 +22,10 @@ import mujoco
 import numpy as np
 
 from teledemo.common import node as node_lib
-from teledemo.common.codec import Message
 from teledemo.processes import robot_driver
 from teledemo.processes.sim_model import load_model
 from teledemo.schemas import RobotCommand, RobotState, SceneFrames, SimState, topics
+from teledemo.schemas.codec import Message
 
 STEP_FRACTIONS = (1.0, 0.5, 0.25)
 """The parts of an end-effector step tried in turn when the whole is too fast for the

@@ -12,7 +12,7 @@ from dataclasses import field
 
 import numpy as np
 
-from teledemo.common.codec import Message, register
+from teledemo.schemas.codec import Message, register
 
 
 def _empty() -> np.ndarray:

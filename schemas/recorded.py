@@ -39,7 +39,7 @@ from foxglove.messages import (
     Vector3,
 )
 
-from teledemo.common.codec import Message
+from teledemo.schemas.codec import Message
 from teledemo.schemas.messages import CameraFrame, LogEntry, RobotState, SceneFrames
 
 JSON_ENCODING = "json"

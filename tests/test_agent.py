@@ -20,8 +20,8 @@ import yaml
 from mcap.reader import make_reader
 
 from teledemo.common.bus import Bus, SubMaster
-from teledemo.common.codec import decode, encode
 from teledemo.schemas import AgentReply, ProcessLaunch, ProcessStatus, ProcessStop, topics
+from teledemo.schemas.codec import decode, encode
 
 from .conftest import LAUNCH, free_port, zenoh_override
 

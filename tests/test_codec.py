@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from teledemo.common.bus import Bus, PubMaster, SubMaster
-from teledemo.common.codec import CodecError, decode, encode, registered_schemas
 from teledemo.schemas import (
     AgentReply,
     CameraFrame,
@@ -37,6 +36,7 @@ from teledemo.schemas import (
     SimState,
     WebStatus,
 )
+from teledemo.schemas.codec import CodecError, decode, encode, registered_schemas
 
 SAMPLES = [
     InputState(device="keyboard", axes={"x": 1.0, "y": -0.5}, buttons={"enable": True}),

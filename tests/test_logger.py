@@ -12,7 +12,6 @@ import zenoh
 from mcap.reader import make_reader
 
 from teledemo.common.bus import Bus, PubMaster, SubMaster
-from teledemo.common.codec import decode, encode
 from teledemo.common.episode_client import EpisodeClient, new_request_id
 from teledemo.schemas import (
     CameraFrame,
@@ -22,6 +21,7 @@ from teledemo.schemas import (
     RobotState,
     topics,
 )
+from teledemo.schemas.codec import decode, encode
 
 from .conftest import process_cmd, zenoh_override
 

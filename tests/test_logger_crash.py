@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from teledemo.common.codec import encode
 from teledemo.schemas import topics
+from teledemo.schemas.codec import encode
 
 from .test_logger import ask, frame, start_logger, state, stop_logger, wait_status
 

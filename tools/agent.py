@@ -33,7 +33,6 @@ import yaml
 import zenoh
 
 from teledemo.common.bus import Liveliness, PubMaster
-from teledemo.common.codec import CodecError, decode, encode
 from teledemo.common.config import (
     NETWORK_KEYS,
     ConfigError,
@@ -56,6 +55,7 @@ from teledemo.schemas import (
     ProcessStop,
     topics,
 )
+from teledemo.schemas.codec import CodecError, decode, encode
 from teledemo.tools.clock_sync import INTERVAL_S, ClockProbe
 from teledemo.tools.supervise import Child, Supervisor
 

@@ -14,8 +14,8 @@ import zenoh
 
 from teledemo.common.bus import Bus
 from teledemo.common.clock import Estimate, Exchange, estimate
-from teledemo.common.codec import CodecError, decode, encode
 from teledemo.schemas import ClockOffset, ClockReply, ClockRequest, topics
+from teledemo.schemas.codec import CodecError, decode, encode
 
 log = logging.getLogger("clock")
 BURST = 8

@@ -47,7 +47,6 @@ from rich.table import Table
 from rich.text import Text
 
 from teledemo.common import node as node_lib
-from teledemo.common.codec import Message
 from teledemo.common.config import LaunchConfig
 from teledemo.common.episode_client import EpisodeClient, NoAnswer, describe
 from teledemo.common.subcommands import add_rig_arguments
@@ -63,6 +62,7 @@ from teledemo.processes.monitor import (
     recording_line,
 )
 from teledemo.schemas import EpisodeReply, EpisodeStatus, LogEntry, WebStatus, topics
+from teledemo.schemas.codec import Message
 
 NAME = "monitor-cli"
 """Its process name on the bus (heartbeat, liveliness), apart from the rig's monitor."""

@@ -31,7 +31,6 @@ from pathlib import Path
 import yaml
 
 from teledemo.common.bus import Bus, Liveliness, PubMaster, SubMaster
-from teledemo.common.codec import CodecError, Message, decode, encode
 from teledemo.common.config import (
     NETWORK_KEYS,
     ConfigError,
@@ -53,6 +52,7 @@ from teledemo.schemas import (
     ProcessStop,
     topics,
 )
+from teledemo.schemas.codec import CodecError, Message, decode, encode
 from teledemo.tools.clock_sync import ClockServer
 from teledemo.tools.rig_check import check_rig
 from teledemo.tools.supervise import Child, Supervisor, wants_restart

@@ -16,11 +16,11 @@ import sys
 import time
 
 from teledemo.common.bus import PubMaster, SubMaster
-from teledemo.common.codec import ENVELOPE_FIELDS
 from teledemo.common.config import load_launch
 from teledemo.common.node import open_bus
 from teledemo.common.subcommands import add_rig_arguments
 from teledemo.schemas import MapperParams, topics
+from teledemo.schemas.codec import ENVELOPE_FIELDS
 
 TUNABLE = [f.name for f in dataclasses.fields(MapperParams) if f.name not in ENVELOPE_FIELDS]
 

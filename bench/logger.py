@@ -55,7 +55,7 @@ def render_frames(per_camera: int = 30) -> dict[str, list[bytes]]:
     import cv2
     import mujoco
 
-    from teledemo.processes.sim_model import load_model
+    from teledemo.processes.drivers.sim_model import load_model
 
     model = load_model("arm_table")
     data = mujoco.MjData(model)

@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 
 from teledemo.common import node as node_lib  # noqa: E402
 from teledemo.common.bus import SubMaster  # noqa: E402
-from teledemo.processes.sim_model import load_model  # noqa: E402
+from teledemo.processes.drivers.sim_model import load_model  # noqa: E402
 from teledemo.schemas import CameraFrame, CameraHealth, SimState, topics  # noqa: E402
 
 

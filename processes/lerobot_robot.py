@@ -40,8 +40,8 @@ import numpy as np
 
 from teledemo.common import node as node_lib
 from teledemo.common.config import ConfigError
-from teledemo.processes import lerobot_devices, robot_driver
-from teledemo.processes.lerobot_devices import lerobot_joint_names
+from teledemo.processes.drivers import lerobot_devices, robot_driver
+from teledemo.processes.drivers.lerobot_devices import lerobot_joint_names
 from teledemo.schemas import RobotCommand, RobotState, topics
 from teledemo.schemas.codec import Message
 

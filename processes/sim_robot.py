@@ -1,4 +1,4 @@
-"""sim_robot: a MuJoCo arm at a table, run by the common robot loop (robot_driver.py).
+"""sim_robot: a MuJoCo arm at a table, run by the common robot loop (drivers/robot_driver.py).
 
 Each control tick (default 30 Hz; any rate, since commands are velocities) the loop hands
 it the latest valid command; the arm moves its end-effector target at the commanded
@@ -22,8 +22,8 @@ import mujoco
 import numpy as np
 
 from teledemo.common import node as node_lib
-from teledemo.processes import robot_driver
-from teledemo.processes.sim_model import load_model
+from teledemo.processes.drivers import robot_driver
+from teledemo.processes.drivers.sim_model import load_model
 from teledemo.schemas import RobotCommand, RobotState, SceneFrames, SimState, topics
 from teledemo.schemas.codec import Message
 

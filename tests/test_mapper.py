@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from teledemo.common.config import ConfigError, build
+from teledemo.processes.drivers.robot_driver import LoopSafety
 from teledemo.processes.mapper import Mapper, MapperConfig
-from teledemo.processes.robot_driver import LoopSafety
 from teledemo.schemas import InputState, MapperParams, RobotState
 
 

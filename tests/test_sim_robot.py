@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from teledemo.common.config import ConfigError, build
-from teledemo.processes import robot_driver
+from teledemo.processes.drivers import robot_driver
 from teledemo.processes.sim_robot import ArmSim, SimRobotConfig
 from teledemo.schemas import RobotCommand
 
@@ -217,7 +217,7 @@ def test_reset_randomizes_the_cube_from_its_seed_and_success_is_detected():
 
 
 def test_an_external_mjcf_loads_from_a_path_with_names_from_config(tmp_path):
-    from teledemo.processes.sim_model import model_path
+    from teledemo.processes.drivers.sim_model import model_path
 
     xml = model_path("arm_table").read_text()
     renames = {"waist": "j1", "shoulder": "j2", "elbow": "j3", "forearm_roll": "j4",

@@ -22,7 +22,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from teledemo.processes import lerobot_devices
+from teledemo.processes.drivers import lerobot_devices
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -112,7 +112,7 @@ def robot_features(robot_type: str) -> dict | None:
     None if LeRobot has no robot of that name. The robot is built without a port being
     opened, with a calibration folder of its own so nothing is written elsewhere."""
     from teledemo.common.config import ConfigError
-    from teledemo.processes import lerobot_devices
+    from teledemo.processes.drivers import lerobot_devices
 
     where = f"robot_type {robot_type}"
     try:

@@ -107,7 +107,7 @@ def lerobot_joints(
 ) -> Joints:
     """A LeRobot robot's or teleoperator's joints from its config alone (no port opened);
     a bad type or key is a ConfigError naming `where`: `section`.KEY."""
-    from teledemo.processes.lerobot_devices import lerobot_joint_names
+    from teledemo.processes.drivers.lerobot_devices import lerobot_joint_names
 
     names, units = lerobot_joint_names(kind, type_name, where=f"{where}: {section}", **options)
     return Joints(section, type_name, list(names), list(units))

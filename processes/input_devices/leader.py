@@ -23,7 +23,7 @@ import os
 import time
 from typing import Any, ClassVar
 
-from teledemo.processes import lerobot_devices
+from teledemo.processes.drivers import lerobot_devices
 from teledemo.schemas import InputState
 
 log = logging.getLogger(__name__)

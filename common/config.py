@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-import os
+import importlib.util
 import re
 import types
 import typing
@@ -327,26 +327,26 @@ def launch_from_dict(data: dict, name: str) -> LaunchConfig:
 _MODULE_NAME = re.compile(r"[a-z_][a-z0-9_]*")
 
 
-def process_module(name: str, where: str) -> types.ModuleType:
-    """The teledemo process module called `name`, or a ConfigError naming `where`.
+def process_config_class(name: str, where: str) -> type:
+    """The config dataclass of the teledemo process called `name`, or a ConfigError naming
+    `where`.
 
-    Only modules of teledemo.processes with a main() and a CONFIG_CLASS qualify: this is
-    also what keeps an agent from running anything else."""
+    It comes from processes/configs/<name>.py, which imports no process: building a rig's
+    configs loads neither MuJoCo nor OpenCV. Only names with both a config module and a
+    process module qualify: this is also what keeps an agent from running anything else."""
     if not _MODULE_NAME.fullmatch(name):
         raise ConfigError(f"{where}: {name!r} is not a teledemo process name")
-    env = dict(os.environ)  # a process module may set variables for itself on import
+    config_module = f"teledemo.processes.configs.{name}"
     try:
-        module = importlib.import_module(f"teledemo.processes.{name}")
+        module = importlib.import_module(config_module)
     except ModuleNotFoundError as exc:
-        if exc.name != f"teledemo.processes.{name}":
+        if exc.name != config_module:
             raise
         raise ConfigError(f"{where}: no process named {name!r}") from None
-    finally:
-        os.environ.clear()
-        os.environ.update(env)  # ... which must not leak into every later child
-    if getattr(module, "CONFIG_CLASS", None) is None or not hasattr(module, "main"):
+    config_class = getattr(module, "CONFIG_CLASS", None)
+    if config_class is None or importlib.util.find_spec(f"teledemo.processes.{name}") is None:
         raise ConfigError(f"{where}: {name!r} is not a teledemo process")
-    return module
+    return config_class
 
 
 def process_configs(launch: LaunchConfig) -> dict[str, Any]:
@@ -356,9 +356,9 @@ def process_configs(launch: LaunchConfig) -> dict[str, Any]:
     for i, spec in enumerate(launch.processes):
         if spec.command:
             continue  # not ours: its own program checks its arguments
-        module = process_module(spec.module, f"{launch.path}: processes[{i}].module")
+        config_class = process_config_class(spec.module, f"{launch.path}: processes[{i}].module")
         where = f"{launch.path}: {spec.name}"
-        configs[spec.name] = build(module.CONFIG_CLASS, launch.section(spec.name), where)
+        configs[spec.name] = build(config_class, launch.section(spec.name), where)
     return configs
 
 

@@ -9,23 +9,11 @@ frame's costs most) is skipped.
 
 from __future__ import annotations
 
-import dataclasses
-
 from teledemo.common import node as node_lib
 from teledemo.common.bus import SubMaster
+from teledemo.processes.configs.bridge import BridgeConfig
 from teledemo.schemas import recorded
 from teledemo.schemas.codec import Message
-
-
-@dataclasses.dataclass
-class BridgeConfig:
-    """Foxglove live view: a WebSocket server bridging every topic of the rig."""
-
-    host: str = "127.0.0.1"
-    """Where it listens: 127.0.0.1 is this machine only; 0.0.0.0 opens it to the LAN."""
-    port: int = 8765
-    """Its TCP port (0: any free port, logged at start)."""
-
 
 CONFIG_CLASS = BridgeConfig
 

@@ -10,22 +10,21 @@ so that consumers can tell a live device from a dead one.
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 import time
-from typing import Literal
 
 from teledemo.common import node as node_lib
 from teledemo.common.config import ConfigError
 from teledemo.common.node import Node
+from teledemo.processes.configs.input import InputConfig
 from teledemo.processes.input_devices import InputDevice
-from teledemo.processes.input_devices.gamepad import GamepadConfig, GamepadDevice
-from teledemo.processes.input_devices.keyboard import KeyboardConfig, KeyboardDevice
-from teledemo.processes.input_devices.leader import LeaderConfig, LeaderDevice
-from teledemo.processes.input_devices.phone import PhoneConfig, PhoneDevice
-from teledemo.processes.input_devices.scripted import ScriptedConfig, ScriptedOperator
-from teledemo.processes.input_devices.spacemouse import SpacemouseConfig, SpacemouseDevice
-from teledemo.processes.input_devices.terminal import TerminalConfig, TerminalDevice
+from teledemo.processes.input_devices.gamepad import GamepadDevice
+from teledemo.processes.input_devices.keyboard import KeyboardDevice
+from teledemo.processes.input_devices.leader import LeaderDevice
+from teledemo.processes.input_devices.phone import PhoneDevice
+from teledemo.processes.input_devices.scripted import ScriptedOperator
+from teledemo.processes.input_devices.spacemouse import SpacemouseDevice
+from teledemo.processes.input_devices.terminal import TerminalDevice
 from teledemo.schemas import topics
 
 DEVICES = {
@@ -35,24 +34,6 @@ DEVICES = {
     "spacemouse": SpacemouseDevice,
     "leader": LeaderDevice,
 }
-
-
-@dataclasses.dataclass
-class InputConfig:
-    """Operator input device: which backend, and each backend's settings."""
-
-    device: Literal[
-        "keyboard", "terminal", "gamepad", "spacemouse", "leader", "phone", "scripted"
-    ] = "keyboard"
-    rate_hz: float = 30.0
-    """Least publish rate; device events are published as they come."""
-    keyboard: KeyboardConfig = dataclasses.field(default_factory=KeyboardConfig)
-    terminal: TerminalConfig = dataclasses.field(default_factory=TerminalConfig)
-    gamepad: GamepadConfig = dataclasses.field(default_factory=GamepadConfig)
-    spacemouse: SpacemouseConfig = dataclasses.field(default_factory=SpacemouseConfig)
-    scripted: ScriptedConfig = dataclasses.field(default_factory=ScriptedConfig)
-    leader: LeaderConfig = dataclasses.field(default_factory=LeaderConfig)
-    phone: PhoneConfig = dataclasses.field(default_factory=PhoneConfig)
 
 
 CONFIG_CLASS = InputConfig

@@ -20,7 +20,6 @@ episode can start at once.
 
 from __future__ import annotations
 
-import dataclasses
 import errno
 import fcntl
 import json
@@ -39,6 +38,7 @@ from teledemo.common.clock import ClockTrack, clock_report
 from teledemo.common.config import expected_rates
 from teledemo.common.episode_client import Answerer
 from teledemo.common.sync import SyncThresholds, sync_report
+from teledemo.processes.configs.logger import LoggerConfig
 from teledemo.schemas import (
     SCHEMA_VERSION,
     CameraFrame,
@@ -54,33 +54,6 @@ from teledemo.schemas import (
 from teledemo.schemas.codec import Message
 
 DISK_FULL = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
-
-
-@dataclasses.dataclass
-class LoggerConfig:
-    """Episode recorder: where, how big the chunks are, how many episodes at most."""
-
-    data_dir: str = ""
-    """Empty uses the rig's data_dir."""
-    max_episodes: int = 0
-    """Refuse to start an episode once this many are saved in this run; 0 is no limit."""
-    exit_at_limit: bool = False
-    """Exit (code 0) once max_episodes are saved. `teledemo launch --episodes N` sets it
-    and gives the logger's process entry shutdown_on_exit, so that ends the run."""
-    run: str = ""
-    """The launch run this logger records for (set by `teledemo launch --episodes`):
-    written into each episode's metadata as `launch_run`; a logger restarted within the
-    run counts the episodes already saved under it toward max_episodes."""
-    chunk_size: int = 1 << 20
-    """Largest MCAP chunk. The open chunk lives in memory, so it is also closed every
-    flush_interval_s."""
-    flush_interval_s: float = 0.5
-    """How often the open chunk is closed, written and fsynced: what a SIGKILL or a power
-    cut can lose of the open episode at most."""
-    status_interval_s: float = 1.0
-    late_window_s: float = 0.3
-    """After a stop, how long messages captured before it are still taken into the
-    episode (frames on their way from a camera running behind)."""
 
 
 CONFIG_CLASS = LoggerConfig

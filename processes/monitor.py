@@ -33,6 +33,7 @@ import numpy as np
 from teledemo.common import node as node_lib
 from teledemo.common.bus import Bus, Liveliness, SubMaster
 from teledemo.common.config import LaunchConfig, expected_rates
+from teledemo.processes.configs.monitor import GIB, MonitorConfig
 from teledemo.schemas import (
     CameraFrame,
     ClockOffset,
@@ -44,7 +45,6 @@ from teledemo.schemas import (
 )
 from teledemo.schemas.codec import Message
 
-GIB = 1 << 30
 LATENCY_ALPHA = 0.2
 """Weight of each new message in a topic's smoothed latency (about the last 5 messages)."""
 SKEW_SAMPLES = 300
@@ -52,23 +52,6 @@ SKEW_SAMPLES = 300
 DEATH_GRACE_S = 1.0
 """How long a vanished token waits for its supervisor's word that the stop was orderly
 (its status and the token travel on different sessions) before it is called a death."""
-
-
-@dataclasses.dataclass
-class MonitorConfig:
-    """Live view of topic rates, drops, processes and the episode state."""
-
-    interval_s: float = 1.0
-    """Redraw interval of the dashboard (and the window its rates are measured over)."""
-    log_interval_s: float = 10.0
-    """Print interval of the plain-text view (the monitor process, and `teledemo monitor`
-    when stdout is not a terminal); its rates are measured over this window."""
-    stale_s: float = 2.0
-    """A stream (or heartbeat) older than this is stale (a process: STALLED)."""
-    disk_warn_bytes: int = GIB
-    """Flag the logger's disk below this many free bytes ..."""
-    disk_warn_ratio: float = 0.05
-    """... or below this share of its size free (0 turns that test off)."""
 
 
 CONFIG_CLASS = MonitorConfig

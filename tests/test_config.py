@@ -1,4 +1,7 @@
 import dataclasses
+import importlib
+import importlib.machinery
+import os
 import subprocess
 import sys
 import time
@@ -111,11 +114,16 @@ class OtherArmConfig:
 
 @pytest.fixture
 def other_arm_module(monkeypatch):
-    """A process module `other_arm` that the launcher finds as it finds any other."""
+    """A process `other_arm`, its module and its config module, that the launcher finds as
+    it finds any other."""
+    config = types.ModuleType("teledemo.processes.configs.other_arm")
+    config.CONFIG_CLASS = OtherArmConfig
     module = types.ModuleType("teledemo.processes.other_arm")
+    module.__spec__ = importlib.machinery.ModuleSpec(module.__name__, None)
     module.CONFIG_CLASS = OtherArmConfig
     module.main = lambda argv=None: None
-    monkeypatch.setitem(sys.modules, "teledemo.processes.other_arm", module)
+    monkeypatch.setitem(sys.modules, config.__name__, config)
+    monkeypatch.setitem(sys.modules, module.__name__, module)
     return module
 
 
@@ -253,3 +261,42 @@ def test_launch_command_names_both_keys_and_starts_nothing(tmp_path):
     assert out.returncode == 2, out
     assert "camera_front.model 'room_base' differs from sim_robot.model 'arm_table'" in out.stderr
     assert "starting" not in out.stdout
+
+
+def test_building_the_rigs_rates_loads_neither_mujoco_nor_cv2(tmp_path):
+    """The logger and the monitor build every process's config for its expected rates:
+    that must not load the renderer (nor set its variables), as a fresh interpreter with
+    MUJOCO_GL unset shows."""
+    code = (
+        "import os, sys\n"
+        "from teledemo.common import config\n"
+        "rates = config.expected_rates(config.load_launch('launch.yaml'))\n"
+        "assert rates, rates\n"
+        "print(sorted(m for m in ('mujoco', 'cv2') if m in sys.modules))\n"
+        "print(os.environ.get('MUJOCO_GL'), os.environ.get('LP_NUM_THREADS'))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "LP_NUM_THREADS")}
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines() == ["[]", "None None"], out.stdout
+
+
+def test_every_process_has_a_config_module_and_every_config_module_a_process():
+    """config.process_config_class finds a process by name through importlib, which the
+    import-linter contract cannot see: the two folders must pair up exactly."""
+    from teledemo.common.config import ConfigError, process_config_class
+
+    root = Path(__file__).resolve().parents[1] / "processes"
+    processes = {p.stem for p in root.glob("*.py")} - {"__init__"}
+    configs = {p.stem for p in (root / "configs").glob("*.py")} - {"__init__"}
+    assert processes == configs
+    for name in sorted(processes):
+        module = importlib.import_module(f"teledemo.processes.{name}")
+        assert process_config_class(name, "test") is module.CONFIG_CLASS, name
+        assert callable(module.main), name
+    for name in ("drivers", "configs", "input_devices", "no_such_process"):
+        with pytest.raises(ConfigError, match="process"):
+            process_config_class(name, "test")

@@ -40,7 +40,7 @@ from teledemo.common.config import (
     check_name,
     launch_from_dict,
     load_launch,
-    process_module,
+    process_config_class,
 )
 from teledemo.common.node import BusLogHandler, machine_name, open_bus
 from teledemo.common.subcommands import add_rig_arguments
@@ -180,7 +180,7 @@ class Agent:
                 return f"command {req.command!r} is not in this agent's allow-list"
         else:
             try:
-                process_module(req.module, f"process {req.process}")
+                process_config_class(req.module, f"process {req.process}")
             except ConfigError as exc:
                 return str(exc)
         current = self.sup.children.get(req.process)

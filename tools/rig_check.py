@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from teledemo.common.config import ConfigError, LaunchConfig, process_module
+from teledemo.common.config import ConfigError, LaunchConfig, process_config_class
 
 ROBOT_FOR_MODE = {
     "cartesian-delta": "arm",
@@ -32,7 +32,7 @@ mobile base velocities only."""
 def _of(configs: dict[str, Any], module: str) -> list[tuple[str, Any]]:
     """The configs of the class that process module `module` runs with (imported the
     way the launcher does, so what a module sets up for itself on import stays there)."""
-    cls = process_module(module, "the rig check").CONFIG_CLASS
+    cls = process_config_class(module, "the rig check")
     return [(name, cfg) for name, cfg in configs.items() if isinstance(cfg, cls)]
 
 

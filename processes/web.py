@@ -7,7 +7,7 @@ health and the monitor's live data-quality warnings. The phone page (`/phone`) i
 `phone` input device's front end: a hold-to-move button, a stick, a lift bar, a gripper
 slider and the device's orientation (or a WebXR pose), sent as PhoneSamples.
 
-- The figures are the monitor's: this process runs the monitor's loop (processes/monitor.py)
+- The figures are the monitor's: this process runs the watch (common/watch.py)
   with the pages as its view. Episode buttons are requests to the logger through the
   episode-control client, and each page sees the reply to its own request.
 - HTTPS: the user's certificate and key, or a self-signed one made on first start in
@@ -48,12 +48,11 @@ import uuid
 from pathlib import Path
 
 from teledemo.common import node as node_lib
-from teledemo.common import realtime
+from teledemo.common import realtime, watch
 from teledemo.common.clock import Exchange, estimate
 from teledemo.common.config import ConfigError, LaunchConfig, build
 from teledemo.common.episode_client import EVENT_ACTIONS, EpisodeClient, NoAnswer, describe
 from teledemo.common.node import Node
-from teledemo.processes import monitor
 from teledemo.processes.configs.web import WebConfig
 from teledemo.processes.input_devices.keyboard import KeyboardConfig
 from teledemo.processes.mapper import MapperConfig, episode_buttons
@@ -397,7 +396,7 @@ def frame_payload(msg: CameraFrame) -> tuple[int, bytes]:
     return msg.seq, struct.pack("<I", len(head)) + head + bytes(msg.jpeg)
 
 
-def snapshot_json(snap: monitor.Snapshot) -> dict:
+def snapshot_json(snap: watch.Snapshot) -> dict:
     """The monitor's figures for the console."""
     status = snap.status
     episode = None
@@ -410,8 +409,8 @@ def snapshot_json(snap: monitor.Snapshot) -> dict:
             "saved": status.saved_this_run,
             "labelled": status.labelled_this_run,
             "succeeded": status.succeeded_this_run,
-            "line": monitor.recording_line(status, snap.status_recv_ns),
-            "disk": monitor.disk_line(status),
+            "line": watch.recording_line(status, snap.status_recv_ns),
+            "disk": watch.disk_line(status),
         }
     return {
         "type": "snapshot",
@@ -440,7 +439,7 @@ def snapshot_json(snap: monitor.Snapshot) -> dict:
             }
             for p in snap.processes
         ],  # fmt: skip
-        "clocks": [monitor.clock_text(c) for c in snap.clocks],
+        "clocks": [watch.clock_text(c) for c in snap.clocks],
     }
 
 
@@ -877,7 +876,7 @@ class PagesView:
             self.node.pm.send(topics.WEB_STATUS, s)
         return False
 
-    def show(self, snapshot: monitor.Snapshot | None = None) -> None:
+    def show(self, snapshot: watch.Snapshot | None = None) -> None:
         if snapshot is not None:
             self.server.post(snapshot_json(snapshot))
 
@@ -934,7 +933,7 @@ def main(argv: list[str] | None = None) -> None:
             cert_expires_ns=int(certificate.expires.timestamp() * 1e9),
         )  # fmt: skip
         try:
-            monitor.run(node, cfg.monitor, view=PagesView(server, node, status))
+            watch.run(node, cfg.monitor, view=PagesView(server, node, status))
         finally:
             server.stop()
 

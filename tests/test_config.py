@@ -134,7 +134,8 @@ def _rig(tmp_path, text: str):
 def test_a_new_driver_module_gets_its_expected_rate_and_sync_check(tmp_path, other_arm_module):
     from teledemo.common.config import expected_rates
     from teledemo.common.sync import sync_report
-    from teledemo.processes.monitor import MonitorConfig, Watch
+    from teledemo.common.watch import Watch
+    from teledemo.processes.configs.monitor import MonitorConfig
 
     from .test_dashboard import FakeSubMaster
 
@@ -179,7 +180,8 @@ def test_the_monitor_and_the_sync_report_judge_latency_alike(tmp_path):
     """One `sync:` section: a stream 500 ms late is fine for both by default, late for
     both once sync.max_latency_ms is 300."""
     from teledemo.common.sync import sync_report
-    from teledemo.processes.monitor import MonitorConfig, Watch
+    from teledemo.common.watch import Watch
+    from teledemo.processes.configs.monitor import MonitorConfig
     from teledemo.schemas import EpisodeStatus
 
     from .test_dashboard import FakeSubMaster

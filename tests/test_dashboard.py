@@ -298,7 +298,8 @@ class FakeSubMaster:
 
 def test_warnings_for_dropped_frames_and_a_camera_skewed_from_the_robot_state():
     from teledemo.common.config import load_launch
-    from teledemo.processes.monitor import MonitorConfig, Watch
+    from teledemo.common.watch import Watch
+    from teledemo.processes.configs.monitor import MonitorConfig
     from teledemo.schemas import CameraFrame, RobotState
 
     watch = Watch(load_launch(LAUNCH), MonitorConfig())
@@ -340,7 +341,8 @@ def test_warnings_for_a_slow_camera_a_stale_stream_and_a_nearly_full_disk():
     from rich.console import Console
 
     from teledemo.common.config import load_launch
-    from teledemo.processes.monitor import MonitorConfig, Watch, render
+    from teledemo.common.watch import Watch, render
+    from teledemo.processes.configs.monitor import MonitorConfig
     from teledemo.tools.dashboard import Dashboard
 
     launch = load_launch(LAUNCH)
@@ -390,7 +392,8 @@ def test_each_machines_clock_offset_shows_and_warns_past_the_threshold():
     from rich.console import Console
 
     from teledemo.common.config import load_launch
-    from teledemo.processes.monitor import MonitorConfig, Watch, render
+    from teledemo.common.watch import Watch, render
+    from teledemo.processes.configs.monitor import MonitorConfig
     from teledemo.schemas import ClockOffset
     from teledemo.tools.dashboard import Dashboard
 

@@ -20,7 +20,7 @@ Keys (the same requests as `teledemo episode`; each reply shows on the screen):
   r  reset the scene (sim)    q  quit (Ctrl-C too)
 
 It runs next to the rig, as one more watcher: it measures with the monitor's own code
-(processes/monitor.py) and draws that as a dashboard (rich, full screen, redrawn in
+(common/watch.py) and draws that as a dashboard (rich, full screen, redrawn in
 place), with what needs the operator in bold red. The Foxglove live view is the rig's
 bridge process. Without a terminal it prints the monitor's plain-text table instead.
 """
@@ -47,12 +47,11 @@ from rich.table import Table
 from rich.text import Text
 
 from teledemo.common import node as node_lib
+from teledemo.common import watch
 from teledemo.common.config import LaunchConfig
 from teledemo.common.episode_client import EpisodeClient, NoAnswer, describe
 from teledemo.common.subcommands import add_rig_arguments
-from teledemo.processes import monitor
-from teledemo.processes.monitor import (
-    MonitorConfig,
+from teledemo.common.watch import (
     Snapshot,
     clock_text,
     disk_line,
@@ -61,6 +60,7 @@ from teledemo.processes.monitor import (
     num_text,
     recording_line,
 )
+from teledemo.processes.configs.monitor import MonitorConfig
 from teledemo.schemas import EpisodeReply, EpisodeStatus, LogEntry, WebStatus, topics
 from teledemo.schemas.codec import Message
 
@@ -414,7 +414,7 @@ def run(args: argparse.Namespace) -> int:
     with node:
         if _isatty(sys.stdout):
             with Dashboard(node, cfg, args.answer_timeout, task=args.task) as dash:
-                monitor.run(node, cfg, dash)
+                watch.run(node, cfg, dash)
         else:
-            monitor.run(node, cfg)
+            watch.run(node, cfg)
     return 0

@@ -372,3 +372,17 @@ def expected_rates(launch: LaunchConfig) -> dict[str, float]:
         if published is not None:
             rates.update(published())
     return rates
+
+
+def fill_machine_folders(section: Any, module: str, launch_dir: Path) -> Any:
+    """A process's section with the folders it keeps on its own machine filled in where
+    they are empty: its config class's MACHINE_FOLDERS, as folders in `launch_dir` (the
+    launch file's folder of the launcher or agent that runs it, on that machine)."""
+    folders = getattr(process_config_class(module, "machine folders"), "MACHINE_FOLDERS", {})
+    if not folders:
+        return section
+    section = section if isinstance(section, dict) else {}
+    for key, folder in folders.items():
+        if not section.get(key):
+            section[key] = str(launch_dir / folder)
+    return section

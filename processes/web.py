@@ -67,8 +67,6 @@ from teledemo.schemas import (
 )
 
 PAGES = Path(__file__).resolve().parent / "web_pages"
-TLS_DIR = "web-tls"
-"""Beside the launch file, unless web.tls_dir says: the made certificate, key and token."""
 TOKEN_COOKIE = "teledemo_token"
 PING_EVERY_S = 2.0
 PINGS_AT_CONNECT = 10
@@ -273,7 +271,9 @@ def load_token(configured: str, path: Path) -> str:
 
 def tls_dir_of(cfg: WebConfig, launch_path: str) -> Path:
     """web.tls_dir, or web-tls/ beside the launch file `launch_path`."""
-    return Path(cfg.tls_dir).expanduser() if cfg.tls_dir else Path(launch_path).parent / TLS_DIR
+    if cfg.tls_dir:
+        return Path(cfg.tls_dir).expanduser()
+    return Path(launch_path).parent / WebConfig.MACHINE_FOLDERS["tls_dir"]
 
 
 def page_urls(host: str, port: int) -> tuple[str, str]:

@@ -38,13 +38,13 @@ from teledemo.common.config import (
     ConfigError,
     ProcessSpec,
     check_name,
+    fill_machine_folders,
     launch_from_dict,
     load_launch,
     process_config_class,
 )
 from teledemo.common.node import BusLogHandler, machine_name, open_bus
 from teledemo.common.subcommands import add_rig_arguments
-from teledemo.processes import web
 from teledemo.schemas import (
     AgentReply,
     ClockOffset,
@@ -95,7 +95,7 @@ class Agent:
         orphan_grace_s: float,
         network: dict | None = None,
         clock_interval_s: float = INTERVAL_S,
-        web_tls_dir: Path | None = None,
+        launch_dir: Path | None = None,
     ):
         self.bus = bus
         self.machine = machine
@@ -105,10 +105,11 @@ class Agent:
         self.network = network
         self.orphan_grace_s = orphan_grace_s
         self.run_dir = Path(tempfile.mkdtemp(prefix=f"teledemo-agent-{machine}-"))
-        self.web_tls_dir = web_tls_dir
-        """Where a web process run here keeps its certificate and token when the launcher
-        did not say (the launcher's folder is a path on its own machine): beside the
-        agent's launch file, so that they outlive this agent's run dir."""
+        self.launch_dir = launch_dir
+        """Where a process run here keeps what it keeps on its machine (a web process's
+        certificate and token) when the launcher did not say (the launcher's folder is a
+        path on its own machine): beside the agent's launch file, so that it outlives this
+        agent's run dir."""
         self._pub_lock = threading.Lock()
         self.status_topic = topics.agent_topic(machine, "status")
         self.output_topic = topics.agent_topic(machine, "output")
@@ -210,12 +211,11 @@ class Agent:
                 data = data if isinstance(data, dict) else {}
                 if self.network is not None:
                     data.update(self.network)
-                if req.module == "web" and self.web_tls_dir is not None:
+                if self.launch_dir is not None:
                     section = data.get(req.process)
-                    section = section if isinstance(section, dict) else {}
-                    if not section.get("tls_dir"):
-                        section["tls_dir"] = str(self.web_tls_dir)
-                    data[req.process] = section
+                    section = fill_machine_folders(section, req.module, self.launch_dir)
+                    if section is not None:
+                        data[req.process] = section
                 launch_from_dict(data, "the launch request")
                 config_yaml = yaml.safe_dump(data, sort_keys=False)
             else:
@@ -409,9 +409,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     logging.getLogger().addHandler(BusLogHandler(bus, bus.process))  # refusals reach the rig
     network = {k: launch.raw[k] for k in NETWORK_KEYS if k in launch.raw}
-    web_tls_dir = Path(launch.path).resolve().parent / web.TLS_DIR
+    launch_dir = Path(launch.path).resolve().parent
     agent = Agent(bus, args.machine, allow, args.orphan_grace, network, args.clock_interval,
-                  web_tls_dir)  # fmt: skip
+                  launch_dir)  # fmt: skip
     print(
         f"agent: machine {args.machine} ready on rig {launch.rig.prefix} "
         f"({len(allow)} allowed command(s))",

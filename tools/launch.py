@@ -37,12 +37,12 @@ from teledemo.common.config import (
     LaunchConfig,
     ProcessSpec,
     check_name,
+    fill_machine_folders,
     load_launch,
     process_configs,
 )
 from teledemo.common.node import machine_name, open_bus
 from teledemo.common.subcommands import add_rig_arguments
-from teledemo.processes import web
 from teledemo.schemas import (
     AgentReply,
     EpisodeStatus,
@@ -417,12 +417,12 @@ def run(args: argparse.Namespace) -> int:
         data_dir = data_dir.resolve()
         data_dir.mkdir(parents=True, exist_ok=True)
         launch.raw["data_dir"] = str(data_dir)
-    for spec in launch.processes:  # a web process keeps its certificate beside this file
-        if spec.module == "web" and spec.machine in ("", args.machine):
-            section = launch.raw.get(spec.name) or {}
-            launch.raw[spec.name] = section
-            if isinstance(section, dict) and not section.get("tls_dir"):
-                section["tls_dir"] = str(Path(launch.path).resolve().parent / web.TLS_DIR)
+    for spec in launch.processes:  # what a process keeps on this machine: beside this file
+        if not spec.command and spec.machine in ("", args.machine):
+            launch_dir = Path(launch.path).resolve().parent
+            section = fill_machine_folders(launch.raw.get(spec.name), spec.module, launch_dir)
+            if section is not None:
+                launch.raw[spec.name] = section
     run_dir = Path(tempfile.mkdtemp(prefix="teledemo-launch-"))
     resolved = run_dir / "launch.resolved.yaml"
     resolved.write_text(yaml.safe_dump(launch.raw, sort_keys=False))

@@ -4,6 +4,7 @@ its config dataclass, importable without the process."""
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 from teledemo.processes.configs.monitor import MonitorConfig
 
@@ -11,6 +12,11 @@ from teledemo.processes.configs.monitor import MonitorConfig
 @dataclasses.dataclass
 class WebConfig:
     """Operator console and phone teleop over HTTPS (aiohttp)."""
+
+    MACHINE_FOLDERS: ClassVar[dict[str, str]] = {"tls_dir": "web-tls"}
+    """Keys that, left empty, name a folder beside the launch file of the machine it runs on
+    (the launcher's or the agent's), so that its certificate and token outlive a run and a
+    phone stays paired (common/config.py: fill_machine_folders)."""
 
     host: str = "127.0.0.1"
     """Where it listens. 127.0.0.1: this machine only. 0.0.0.0: every machine that can

@@ -5,7 +5,7 @@ process, the joint-target mapper, the lerobot_robot driver, the logger) on the e
 with two OpenCV cameras (640x480 at 30 Hz from a video file) and records an episode while it
 measures.
 
-Two emulated SO-101 arms (`teledemo.tools.servo_emulator`, each served from a process of its
+Two emulated SO-101 arms (`teledemo.common.servo_emulator`, each served from a process of its
 own): a leader whose joints a scripted hand sweeps, a follower. The latency is measured by
 the emulators themselves: when the leader's bus answered a Present_Position read with the
 values v, and when the follower's bus received the goal write carrying v (the same ticks,
@@ -32,8 +32,8 @@ import time
 from pathlib import Path
 
 from teledemo.bench.common import BenchError, percentiles
+from teledemo.common.servo_emulator import SO101_CALIBRATION, ArmProcess, write_lerobot_calibration
 from teledemo.common.subcommands import add_rig_arguments
-from teledemo.tools.servo_emulator import SO101_CALIBRATION, ArmProcess, write_lerobot_calibration
 
 LEADER_SCRIPT = "sweep"  # some joint always moving: every read differs from the last
 FOLLOWER_ID, LEADER_ID = "bench_follower", "bench_leader"

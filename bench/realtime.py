@@ -54,9 +54,9 @@ from teledemo.common.episode_file import EpisodeFile
 from teledemo.common.node import open_bus
 from teledemo.common.rate import Ratekeeper
 from teledemo.common.realtime import RealtimeConfig
+from teledemo.common.servo_emulator import run_as_hardware
 from teledemo.common.subcommands import add_rig_arguments
 from teledemo.schemas import EpisodeStatus, Heartbeat, RobotState, topics
-from teledemo.tools.servo_emulator import run_as_hardware
 
 LB = (1, 0x136, 1)  # EV_KEY BTN_TL down: the mapper's dead-man button on an xbox layout
 

@@ -1,5 +1,5 @@
 """Fixtures for tests on emulated SO-101 arms: Feetech STS3215 buses on ptys
-(`teledemo.tools.servo_emulator`), each served from a process of its own, and the LeRobot
+(`teledemo.common.servo_emulator`), each served from a process of its own, and the LeRobot
 calibration files that match their registers.
 
 tests/conftest.py imports the fixtures, so every test can name them as arguments.
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 
-from teledemo.tools.servo_emulator import (
+from teledemo.common.servo_emulator import (
     SCRIPTS,
     SO101_CALIBRATION,
     SO101_MOTORS,

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from teledemo.tools.servo_emulator import (
+from teledemo.common.servo_emulator import (
     SO101_CALIBRATION,
     SO101_MOTORS,
     ServoCalibration,

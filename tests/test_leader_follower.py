@@ -20,8 +20,8 @@ import pytest
 
 from teledemo.common.bus import Bus, SubMaster
 from teledemo.common.episode_client import EpisodeClient
+from teledemo.common.servo_emulator import SCRIPTS, ArmProcess
 from teledemo.schemas import InputState, LogEntry, RobotCommand, RobotState, topics
-from teledemo.tools.servo_emulator import SCRIPTS, ArmProcess
 
 from .conftest import REPO, zenoh_override
 from .servo_rig import CALIBRATION, FOLLOWER_ID, LEADER_ID, LEADER_SCRIPT, ticks_to_lerobot

@@ -17,14 +17,14 @@ from mcap.reader import make_reader
 from teledemo.common.bus import Bus, PubMaster, SubMaster
 from teledemo.common.config import ConfigError, build
 from teledemo.common.episode_client import EpisodeClient
-from teledemo.processes.lerobot_robot import LeRobotRobotConfig, build_arm, lerobot_joint_names
-from teledemo.schemas import EpisodeStatus, EStop, RobotCommand, RobotState, RobotStatus, topics
-from teledemo.tools.servo_emulator import (
+from teledemo.common.servo_emulator import (
     SO101_CALIBRATION,
     SO101_MOTORS,
     ServoCalibration,
     write_lerobot_calibration,
 )
+from teledemo.processes.lerobot_robot import LeRobotRobotConfig, build_arm, lerobot_joint_names
+from teledemo.schemas import EpisodeStatus, EStop, RobotCommand, RobotState, RobotStatus, topics
 
 from .servo_rig import FOLLOWER_ID, ticks_to_lerobot
 

@@ -347,7 +347,7 @@ def test_an_emulated_so101_follower_follows_a_recorded_episode(
     """An episode recorded by the real logger from the real LeRobot driver (the test sends
     the joint targets a mapper would) is replayed on a fresh emulated follower: every joint
     within 2 degrees at p99 (the gripper within 2 of its 0..100)."""
-    from teledemo.tools.servo_emulator import ArmProcess
+    from teledemo.common.servo_emulator import ArmProcess
 
     from .servo_rig import CALIBRATION
 

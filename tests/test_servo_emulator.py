@@ -11,7 +11,7 @@ from importlib.metadata import version
 
 import pytest
 
-from teledemo.tools.servo_emulator import (
+from teledemo.common.servo_emulator import (
     ACTION,
     PING,
     READ,

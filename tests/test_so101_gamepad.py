@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from teledemo.common.bus import Bus, SubMaster
+from teledemo.common.servo_emulator import ArmProcess
 from teledemo.schemas import InputState, RobotState, topics
-from teledemo.tools.servo_emulator import ArmProcess
 
 from .conftest import REPO, zenoh_override
 from .evdev_fifo import EventFifo

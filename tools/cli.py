@@ -55,7 +55,7 @@ COMMANDS = {
         "engage (or --clear) the robot's emergency stop; waits for the driver",
     ),
     "emulate-arm": Command(
-        "teledemo.tools.servo_emulator",
+        "teledemo.tools.emulate_arm",
         "emulate an SO-101 arm's Feetech servo bus on a pty (leader, follower or both)",
     ),
     "calibrate": Command(

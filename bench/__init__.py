@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from teledemo.bench.common import BenchError, envelope, report_on_stderr
+from teledemo.bench.harness import BenchError, envelope, report_on_stderr
 from teledemo.bench.speed import SpeedProbe
 from teledemo.common.config import ConfigError
 from teledemo.common.subcommands import Command, add_commands

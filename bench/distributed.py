@@ -1,7 +1,7 @@
 """teledemo bench distributed: the rig's latencies across two machines, against one host.
 
 Two "machines" are two Linux network namespaces on one machine, joined by a veth pair
-(tools/netns.py; needs root and iproute2), with Zenoh's default config (peer mode,
+(common/netns.py; needs root and iproute2), with Zenoh's default config (peer mode,
 multicast scouting: `network: lan`, `allow_unauthenticated: true`, as no one else is on
 the bench's own veth) and no other route. A small real rig (logger, sim_robot,
 camera_front at 640x480 JPEG 30 Hz, mapper, the scripted operator; no monitor, no
@@ -52,7 +52,7 @@ from pathlib import Path
 
 import yaml
 
-from teledemo.bench.common import (
+from teledemo.bench.harness import (
     MOTION_S,
     BenchError,
     Progress,
@@ -61,8 +61,8 @@ from teledemo.bench.common import (
 )
 from teledemo.common.config import load_launch
 from teledemo.common.episode_file import EpisodeFile
+from teledemo.common.netns import NetnsError, NetnsPair
 from teledemo.common.subcommands import add_rig_arguments
-from teledemo.tools.netns import NetnsError, NetnsPair
 
 SETUPS = ("one_host", "two_machines")
 MIN_RATIO_MS = 0.5  # below this one-host p50, print no ratio

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from teledemo.bench import logger as bench_logger
-from teledemo.bench.common import BenchError
+from teledemo.bench.harness import BenchError
 from teledemo.common.episode_file import EpisodeFile
 from teledemo.common.subcommands import add_rig_arguments
 
@@ -57,7 +57,7 @@ def lerobot_record_baseline(path: Path, root: Path) -> float:
     """Seconds LeRobot's own recorder takes for the frames of one episode file."""
     import cv2
 
-    from teledemo.tools import lerobot_adapter
+    from teledemo.common import lerobot_adapter
 
     frames = camera_jpegs(path)
     n = min(len(v) for v in frames.values())

@@ -31,7 +31,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from teledemo.bench.common import BenchError, percentiles
+from teledemo.bench.harness import BenchError, percentiles
 from teledemo.common.servo_emulator import SO101_CALIBRATION, ArmProcess, write_lerobot_calibration
 from teledemo.common.subcommands import add_rig_arguments
 

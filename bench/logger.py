@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from teledemo.bench.common import Progress
+from teledemo.bench.harness import Progress
 from teledemo.common.config import load_launch
 from teledemo.common.node import open_bus
 from teledemo.common.subcommands import add_rig_arguments

@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from teledemo.bench.common import BenchError, Progress, percentiles
+from teledemo.bench.harness import BenchError, Progress, percentiles
 from teledemo.common.bus import PubMaster, SubMaster
 from teledemo.common.config import load_launch
 from teledemo.common.node import open_bus

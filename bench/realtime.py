@@ -37,7 +37,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from teledemo.bench.common import (
+from teledemo.bench.harness import (
     BenchError,
     GamepadFifo,
     Progress,

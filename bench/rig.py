@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 
 from teledemo.bench import logger as bench_logger
-from teledemo.bench.common import (
+from teledemo.bench.harness import (
     MOTION_S,
     BenchError,
     GamepadFifo,

@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING
 
 import psutil
 
-from teledemo.bench.common import BenchError, Progress, camera_rates, percentiles
+from teledemo.bench.harness import BenchError, Progress, camera_rates, percentiles
 from teledemo.common.bus import SubMaster
 from teledemo.common.config import LaunchConfig, load_launch
 from teledemo.common.node import open_bus

@@ -16,7 +16,7 @@ import pytest
 import zenoh
 
 from teledemo.common.bus import zenoh_config
-from teledemo.tools.netns import NetnsError, NetnsPair
+from teledemo.common.netns import NetnsError, NetnsPair
 
 REPO = Path(__file__).resolve().parent.parent
 LAUNCH = REPO / "launch.yaml"
@@ -97,7 +97,7 @@ def xvfb():
 
 @pytest.fixture
 def machines():
-    """Two network namespaces joined by a veth pair (tools/netns.py). As root, where they
+    """Two network namespaces joined by a veth pair (common/netns.py). As root, where they
     can be made, failing to make them is a failure, not a skip."""
     try:
         pair = NetnsPair(f"td{os.getpid() % 100000}")

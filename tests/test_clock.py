@@ -22,7 +22,7 @@ import yaml
 from teledemo.common.bus import Bus, SubMaster
 from teledemo.common.clock import ClockTrack, Exchange, clock_report, estimate
 from teledemo.schemas import ClockOffset, topics
-from teledemo.tools.clock_sync import ClockServer
+from teledemo.tools.lib.clock_sync import ClockServer
 
 from .conftest import LAUNCH, zenoh_override
 

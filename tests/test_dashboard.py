@@ -343,7 +343,7 @@ def test_warnings_for_a_slow_camera_a_stale_stream_and_a_nearly_full_disk():
     from teledemo.common.config import load_launch
     from teledemo.common.watch import Watch, render
     from teledemo.processes.configs.monitor import MonitorConfig
-    from teledemo.tools.dashboard import Dashboard
+    from teledemo.tools.monitor import Dashboard
 
     launch = load_launch(LAUNCH)
     cfg = MonitorConfig()
@@ -395,7 +395,7 @@ def test_each_machines_clock_offset_shows_and_warns_past_the_threshold():
     from teledemo.common.watch import Watch, render
     from teledemo.processes.configs.monitor import MonitorConfig
     from teledemo.schemas import ClockOffset
-    from teledemo.tools.dashboard import Dashboard
+    from teledemo.tools.monitor import Dashboard
 
     launch = load_launch(LAUNCH)  # sync.max_clock_offset_ms: 2 by default
     watch = Watch(launch, MonitorConfig())

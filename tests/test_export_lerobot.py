@@ -145,7 +145,7 @@ def expected(
     src: dict, on_gap: str = "drop", tolerance_s: float | None = None, action: str = "joint-target"
 ) -> dict:
     """What the export must write, by brute force over every raw message, to the rule
-    tools/export_lerobot.py states (and tools/resample.py implements):
+    tools/export.py states (and tools/lib/resample.py implements):
     - ticks k/FPS s after the latest first message of state, command and each camera, as
       long as they are not after the earliest last one (stamp: start + floor(k 1e9/FPS) ns);
     - per camera, the frame whose stamp is nearest the tick among all its frames (a tie

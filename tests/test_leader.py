@@ -11,7 +11,7 @@ from teledemo.common.config import ConfigError, build, load_launch
 from teledemo.processes.input import InputConfig
 from teledemo.processes.mapper import MapperConfig
 from teledemo.tools.launch import validate_sections
-from teledemo.tools.rig_check import Joints, lerobot_fit_problems
+from teledemo.tools.lib.rig_check import Joints, lerobot_fit_problems
 
 from .conftest import zenoh_override
 

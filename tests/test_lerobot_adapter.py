@@ -9,7 +9,7 @@ import av
 import numpy as np
 import pytest
 
-from teledemo.tools import lerobot_adapter
+from teledemo.common import lerobot_adapter
 
 pytestmark = pytest.mark.lerobot
 CAMERAS = ("front", "wrist", "top")

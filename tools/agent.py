@@ -9,7 +9,7 @@ processes by their policy on its own (a network cut does not stop them), streams
 output and states back, and stops them when asked, or when their launcher has been gone
 for --orphan-grace seconds. Every --clock-interval seconds it measures this machine's clock
 offset to the launcher's machine and publishes it on clock/offset/<machine>, for the
-logger to record and the monitor to show (tools/clock_sync.py).
+logger to record and the monitor to show (tools/lib/clock_sync.py).
 
 Security: it starts only teledemo's own processes (teledemo.processes.*) and the exact
 commands in its --allow file. Any other request is refused and logged. Keep strangers
@@ -56,8 +56,8 @@ from teledemo.schemas import (
     topics,
 )
 from teledemo.schemas.codec import CodecError, decode, encode
-from teledemo.tools.clock_sync import INTERVAL_S, ClockProbe
-from teledemo.tools.supervise import Child, Supervisor
+from teledemo.tools.lib.clock_sync import INTERVAL_S, ClockProbe
+from teledemo.tools.lib.supervise import Child, Supervisor
 
 log = logging.getLogger("agent")
 STATE_REMINDER_S = 2.0

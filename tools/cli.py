@@ -26,13 +26,13 @@ COMMANDS = {
         "teledemo.tools.router", "a Zenoh router, for networks without multicast (client mode)"
     ),
     "cameras": Command(
-        "teledemo.tools.cameras_list", "list the cameras (video devices) this machine has"
+        "teledemo.tools.cameras", "list the cameras (video devices) this machine has"
     ),
     "episode": Command(
         "teledemo.tools.episode", "start, stop, discard or label an episode; relabel a saved one"
     ),
     "monitor": Command(
-        "teledemo.tools.dashboard",
+        "teledemo.tools.monitor",
         "live dashboard of the rig on this terminal; keys start, stop, label, discard episodes",
     ),
     "tune": Command(
@@ -43,7 +43,7 @@ COMMANDS = {
         "turn unfinished episodes (killed logger, power cut, full disk) into valid ones",
     ),
     "export": Command(
-        "teledemo.tools.export_lerobot",
+        "teledemo.tools.export",
         "export recorded episodes as a LeRobot dataset, resampled onto the fps grid",
     ),
     "replay": Command(
@@ -63,7 +63,7 @@ COMMANDS = {
         "calibrate a LeRobot robot or leader arm with LeRobot's own flow, in this terminal",
     ),
     "inspect": Command(
-        "teledemo.tools.inspect_episodes",
+        "teledemo.tools.inspect",
         "show an episode's topics, counts, rates, camera gaps and metadata",
     ),
 }

@@ -11,7 +11,7 @@ one by one in reverse order, wherever they run, so inputs stop first and the log
 closing any open episode cleanly. `--episodes N` is the logger's to carry out: it saves N
 episodes and exits, and its exit (shutdown_on_exit) ends the run the same way. The
 launcher's machine is the rig's reference clock: it answers the agents' clock queries
-(tools/clock_sync.py).
+(tools/lib/clock_sync.py).
 """
 
 from __future__ import annotations
@@ -53,9 +53,9 @@ from teledemo.schemas import (
     topics,
 )
 from teledemo.schemas.codec import CodecError, Message, decode, encode
-from teledemo.tools.clock_sync import ClockServer
-from teledemo.tools.rig_check import check_rig
-from teledemo.tools.supervise import Child, Supervisor, wants_restart
+from teledemo.tools.lib.clock_sync import ClockServer
+from teledemo.tools.lib.rig_check import check_rig
+from teledemo.tools.lib.supervise import Child, Supervisor, wants_restart
 
 AGENT_REPLY_TIMEOUT_S = 10.0
 STATUS_GRACE_S = 2.0

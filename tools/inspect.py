@@ -19,6 +19,7 @@ from pathlib import Path
 
 from teledemo.common import episode_file
 from teledemo.common.episode_file import EpisodeFile, EpisodeFileError
+from teledemo.tools.lib.episode_report import sync_lines
 
 
 def summarize(path: Path) -> dict:
@@ -68,45 +69,6 @@ def episode_files(path: Path) -> list[Path]:
     if path.is_file():
         return [path]
     raise EpisodeFileError(f"{path}: no such file or folder")
-
-
-def sync_lines(sync: dict) -> list[str]:
-    """The sync report as a table: one row per stream, then its latency, gaps, stalls."""
-    lines = [
-        f"sync: {'stream':<20}{'frames':>7}{'rate Hz':>9}{'dropped':>8}{'max gap s':>10}"
-        f"{'skew mean/p99/max ms':>23}"
-    ]
-    for topic, r in sorted(sync.items()):
-        skew = (
-            f"{r['skew_mean_ms']:.2f} / {r['skew_p99_ms']:.2f} / {r['skew_max_ms']:.2f}"
-            if "skew_mean_ms" in r
-            else ""
-        )
-        lines.append(
-            f"      {topic:<20}{r['frames']:>7}{r['rate_hz']:>9.2f}{r['dropped']:>8}"
-            f"{r['max_interval_s']:>10.3f}{skew:>23}"
-        )
-        if "corrected_skew_mean_ms" in r:
-            lines.append(
-                f"      {'':<20}on the launcher's clock ({r.get('machine') or 'its machine'}): "
-                f"skew {r['corrected_skew_mean_ms']:.2f} / {r['corrected_skew_p99_ms']:.2f} / "
-                f"{r['corrected_skew_max_ms']:.2f} ms"
-            )
-        if "latency_p50_ms" in r:
-            lines.append(
-                f"      {'':<20}latency p50/p99/max {r['latency_p50_ms']:.1f} / "
-                f"{r['latency_p99_ms']:.1f} / {r['latency_max_ms']:.1f} ms"
-            )
-        if loop := r.get("loop"):
-            lines.append(
-                f"      {'':<20}control loop lateness p50/p99/max {loop['lateness_p50_ms']:.2f} / "
-                f"{loop['lateness_p99_ms']:.2f} / {loop['lateness_max_ms']:.2f} ms, "
-                f"{loop['missed_deadlines']} missed deadlines"
-            )
-        for kind, spans in (("gap", r.get("gaps", [])), ("stall", r.get("stalls", []))):
-            for start, length in spans:
-                lines.append(f"      {'':<20}{kind} of {length:.2f} s at {start:.2f} s")
-    return lines
 
 
 def clock_lines(clock: dict) -> list[str]:
@@ -253,7 +215,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"  unreadable: {exc}")
     try:
         if args.report is not None or args.contact_sheet:
-            from teledemo.tools import episode_report
+            from teledemo.tools.lib import episode_report
         if args.report is not None:
             out = Path(args.report) if args.report else path.with_suffix(".report.png")
             print(f"report: {episode_report.write_report(path, out)}", file=sys.stderr)

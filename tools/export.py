@@ -1,6 +1,6 @@
 """teledemo export lerobot: turn recorded MCAP episodes into a LeRobot dataset.
 
-Each episode is resampled onto the dataset's fps grid (tools/resample.py): at each tick the
+Each episode is resampled onto the dataset's fps grid (tools/lib/resample.py): at each tick the
 frame each camera really captured nearest to it, the robot state interpolated at it, and
 the command in force at it. The dataset is built in a staging folder next to --out and
 swapped in atomically when it is complete, so an interrupted export (Ctrl-C, SIGKILL)
@@ -58,24 +58,60 @@ import re
 import shutil
 import signal
 import sys
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
-from teledemo.common import episode_file
+from teledemo.common import episode_file, lerobot_adapter
 from teledemo.common.clock import ClockTrack, tracks_from_recorded
+from teledemo.common.config import ConfigError
 from teledemo.common.episode_file import EpisodeFile, EpisodeFileError, Frame, camera_name
 from teledemo.common.sync import nearest
 from teledemo.schemas import topics
 from teledemo.schemas.recorded import mcap_topic
-from teledemo.tools import lerobot_adapter, resample
+from teledemo.tools.lib import resample
 
 SIDECAR = Path("meta") / "teledemo_episodes.jsonl"
 STATE_TOPIC = mcap_topic(topics.ROBOT_STATE)
 COMMAND_TOPIC = mcap_topic(topics.ROBOT_COMMAND)
 ARM_ACTION_KINDS = ("joint-target", "delta", "ee-velocity")
 CARTESIAN_MODES = ("ee_velocity", "ee_delta")  # ee_delta: per-tick, message set 3 and before
+
+
+def robot_features(robot_type: str) -> dict | None:
+    """What LeRobot declares as `observation.state` and `action` for `robot_type`, the
+    features lerobot-record writes (`hw_to_dataset_features` of the robot's
+    observation_features and action_features, cameras left out: ours are teledemo's), or
+    None if LeRobot has no robot of that name. The robot is built without a port being
+    opened, with a calibration folder of its own so nothing is written elsewhere."""
+    from teledemo.processes.drivers import lerobot_devices
+
+    where = f"robot_type {robot_type}"
+    try:
+        cls = lerobot_devices.config_class("robot", robot_type, where)
+    except ConfigError:
+        return None  # not a LeRobot robot: teledemo's own features
+    fields = {f.name for f in dataclasses.fields(cls)}
+    with tempfile.TemporaryDirectory(prefix="teledemo-export-") as calibration_dir:
+        options = {"id": "teledemo_export", "calibration_dir": calibration_dir}
+        if "port" in fields:
+            options["port"] = ""  # building the robot opens nothing
+        try:
+            config = lerobot_devices.lerobot_config("robot", robot_type, options, where)
+            robot = lerobot_devices.make_device("robot", robot_type, config, where)
+        except ConfigError as exc:
+            raise ValueError(
+                f"LeRobot's {robot_type} cannot be built to read its features: {exc}"
+            ) from exc
+        cameras = set(getattr(robot.config, "cameras", {}) or {})
+        observation = {k: v for k, v in robot.observation_features.items() if k not in cameras}
+        to_features = lerobot_adapter.hw_to_dataset_features()
+        return {
+            **to_features(observation, "observation"),
+            **to_features(robot.action_features, "action"),
+        }
 
 
 class ExportError(Exception):
@@ -363,7 +399,7 @@ def layout_for(
     streams: Streams, action_kind: str, robot_type: str = "", declared: dict | None = None
 ) -> Layout:
     """The dataset's layout for one episode. `declared`: LeRobot's own features for
-    `robot_type` (lerobot_adapter.robot_features), where LeRobot knows that robot."""
+    `robot_type` (robot_features), where LeRobot knows that robot."""
     if declared is not None:
         return lerobot_layout(streams, action_kind, robot_type, declared)
     mobile = "base_pose" in streams.state
@@ -744,7 +780,7 @@ def declared_features(robot_type: str) -> dict | None:
     """LeRobot's observation.state and action for `robot_type`, or None if LeRobot has
     no robot of that name."""
     try:
-        return lerobot_adapter.robot_features(robot_type)
+        return robot_features(robot_type)
     except ValueError as exc:
         raise ExportError(str(exc)) from exc
 

@@ -12,9 +12,7 @@ encoders that each spread over every core spend their time contending for them.
 
 from __future__ import annotations
 
-import dataclasses
 import inspect
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -97,47 +95,13 @@ def open_for_append(repo_id: str, root: Path, codec: str) -> Any:
     return cls(repo_id, root=root, **_encoder_kwargs(cls.__init__, codec))
 
 
-def _hw_to_dataset_features() -> Any:
+def hw_to_dataset_features() -> Any:
+    """LeRobot's hw_to_dataset_features, wherever this version keeps it."""
     try:
         from lerobot.utils.feature_utils import hw_to_dataset_features  # 0.5 and later
     except ImportError:
         from lerobot.datasets.utils import hw_to_dataset_features  # 0.4
     return hw_to_dataset_features
-
-
-def robot_features(robot_type: str) -> dict | None:
-    """What LeRobot declares as `observation.state` and `action` for `robot_type`, the
-    features lerobot-record writes (`hw_to_dataset_features` of the robot's
-    observation_features and action_features, cameras left out: ours are teledemo's), or
-    None if LeRobot has no robot of that name. The robot is built without a port being
-    opened, with a calibration folder of its own so nothing is written elsewhere."""
-    from teledemo.common.config import ConfigError
-    from teledemo.processes.drivers import lerobot_devices
-
-    where = f"robot_type {robot_type}"
-    try:
-        cls = lerobot_devices.config_class("robot", robot_type, where)
-    except ConfigError:
-        return None  # not a LeRobot robot: teledemo's own features
-    fields = {f.name for f in dataclasses.fields(cls)}
-    with tempfile.TemporaryDirectory(prefix="teledemo-export-") as calibration_dir:
-        options = {"id": "teledemo_export", "calibration_dir": calibration_dir}
-        if "port" in fields:
-            options["port"] = ""  # building the robot opens nothing
-        try:
-            config = lerobot_devices.lerobot_config("robot", robot_type, options, where)
-            robot = lerobot_devices.make_device("robot", robot_type, config, where)
-        except ConfigError as exc:
-            raise ValueError(
-                f"LeRobot's {robot_type} cannot be built to read its features: {exc}"
-            ) from exc
-        cameras = set(getattr(robot.config, "cameras", {}) or {})
-        observation = {k: v for k, v in robot.observation_features.items() if k not in cameras}
-        to_features = _hw_to_dataset_features()
-        return {
-            **to_features(observation, "observation"),
-            **to_features(robot.action_features, "action"),
-        }
 
 
 def short_videos(repo_id: str, root: Path, fps: int, first_episode: int) -> list[str]:

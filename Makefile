@@ -18,7 +18,7 @@ export MUJOCO_GL ?= egl
 # venvs (make -j2 test-deps) take turns at it rather than write it at once.
 EDITABLE := flock .pip-install.lock
 
-.PHONY: demo test test-deps system-deps test-system-deps venv bench lint
+.PHONY: demo test test-fast test-deps system-deps test-system-deps venv bench lint-imports
 
 define apt_install
 	@if ! dpkg -s $(1) >/dev/null 2>&1; then \
@@ -65,8 +65,17 @@ test:
 	$(MAKE) -j2 test-deps
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/lint-imports --no-cache
 	$(PY) -m pytest -q --durations=15
 	$(VENV312)/bin/python -m pytest -q -m lerobot --durations=10
+
+# The edit-test loop: the tests that start no process (no rig, browser or subprocess).
+test-fast: venv
+	$(PY) -m pytest -q -m "not slow" --durations=5
+
+# A wrong import fails with the two modules' names (pyproject.toml: tool.importlinter).
+lint-imports: venv
+	$(VENV)/bin/lint-imports --no-cache
 
 bench: system-deps venv
 	$(VENV)/bin/teledemo bench rig

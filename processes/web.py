@@ -53,9 +53,9 @@ from teledemo.common.clock import Exchange, estimate
 from teledemo.common.config import ConfigError, LaunchConfig, build
 from teledemo.common.episode_client import EVENT_ACTIONS, EpisodeClient, NoAnswer, describe
 from teledemo.common.node import Node
+from teledemo.processes.configs.mapper import MapperConfig, episode_buttons
 from teledemo.processes.configs.web import WebConfig
 from teledemo.processes.input_devices.keyboard import KeyboardConfig
-from teledemo.processes.mapper import MapperConfig, episode_buttons
 from teledemo.schemas import (
     CameraFrame,
     EpisodeStatus,

@@ -42,7 +42,7 @@ from teledemo.common.bus import SubMaster
 from teledemo.common.config import LaunchConfig, load_launch
 from teledemo.common.node import open_bus
 from teledemo.common.subcommands import add_rig_arguments
-from teledemo.processes.web import FIRST_PINGS_EVERY_S, PINGS_AT_CONNECT
+from teledemo.processes.web_server.phone import FIRST_PINGS_EVERY_S, PINGS_AT_CONNECT
 from teledemo.schemas import (
     CameraFrame,
     Heartbeat,

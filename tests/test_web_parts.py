@@ -14,15 +14,9 @@ from cryptography import x509
 
 from teledemo.common.config import ConfigError, load_launch
 from teledemo.processes.input_devices.phone import PhoneConfig, PhoneTeleop
-from teledemo.processes.web import (
-    PageClock,
-    RateLimit,
-    console_keys,
-    ensure_certificate,
-    load_token,
-    phone_sample,
-    user_certificate,
-)
+from teledemo.processes.web_server.phone import PageClock, RateLimit, phone_sample
+from teledemo.processes.web_server.server import console_keys
+from teledemo.processes.web_server.tls import ensure_certificate, load_token, user_certificate
 from teledemo.schemas import PhoneSample
 
 NAMES = ["localhost", "127.0.0.1"]

@@ -43,13 +43,13 @@ BENCHES = {
         run="run_rig",
     ),
     "cameras": Command(
-        "teledemo.bench.rig",
+        "teledemo.bench.cameras",
         "sim camera render rate and CPU with the robot loop; jitter p99",
         add_arguments="add_cameras_arguments",
         run="run_cameras",
     ),
     "input-latency": Command(
-        "teledemo.bench.rig",
+        "teledemo.bench.input_latency",
         "gamepad event (FIFO write) to mapper command and to sim_robot: p50, p99",
         add_arguments="add_input_latency_arguments",
         run="run_input_latency",

@@ -1,6 +1,4 @@
-"""teledemo bench rig, cameras and input-latency: the rig's own processes, measured.
-
-rig: run the default rig headless and measure what matters for data.
+"""teledemo bench rig: run the default rig headless and measure what matters for data.
 It launches `teledemo launch` with the scripted operator for N episodes of about
 `--episode-s` seconds each, listens on the bus, then reports:
 - the recorded frame ratio per camera: frames captured between the episode's start and
@@ -12,16 +10,7 @@ It launches `teledemo launch` with the scripted operator for N episodes of about
   and the logger's own finalize time;
 - a baseline in the same run: the same episode's frames written the way a typical
   tutorial recorder does it (`bench logger`'s HDF5 recorder: one group per frame, gzip-9
-  images, all at stop).
-
-cameras: sim_robot and one camera process per MJCF camera (640x480, 30 Hz): render rate,
-CPU per camera process, the robot loop's jitter and real-time factor; baseline, one camera
-with MuJoCo's default rendering (shadows, reflections, 4x MSAA): CPU per frame.
-
-input-latency: real input (a gamepad read from a FIFO), mapper and sim_robot processes;
-the bench writes evdev reports and times each from the write to the input state, the
-mapper's command, and sim_robot receiving it: p50, p99, max.
-"""
+  images, all at stop)."""
 
 from __future__ import annotations
 
@@ -42,11 +31,6 @@ from teledemo.bench import logger as bench_logger
 from teledemo.bench.harness import (
     MOTION_S,
     BenchError,
-    GamepadFifo,
-    Progress,
-    command_latencies,
-    input_latencies,
-    percentiles,
 )
 from teledemo.common.bus import SubMaster
 from teledemo.common.config import LaunchConfig, load_launch
@@ -65,18 +49,6 @@ def add_bench_rig_arguments(rig: argparse.ArgumentParser) -> None:
     )
     rig.add_argument("--data", help="where episodes go (default: a temporary folder)")
     rig.add_argument("--no-baseline", action="store_true", help="skip the HDF5 baseline")
-
-
-def add_cameras_arguments(cams: argparse.ArgumentParser) -> None:
-    add_rig_arguments(cams, positional=True)
-    cams.add_argument("--cameras", default="front,wrist,top", help="MJCF cameras, one process each")
-    cams.add_argument("--seconds", type=float, default=20.0)
-
-
-def add_input_latency_arguments(lat: argparse.ArgumentParser) -> None:
-    add_rig_arguments(lat, positional=True)
-    lat.add_argument("--events", type=int, default=2000, help="gamepad reports (default 2000)")
-    lat.add_argument("--rate", type=float, default=100.0, help="reports a second (default 100)")
 
 
 class Bystander:
@@ -276,182 +248,3 @@ def stop_delays(
     saved = [(saved_ns[i] - request) / 1e6 for i, (request, _) in sorted(stops.items())
              if i in saved_ns]  # fmt: skip
     return ready, saved, len(stops) - len(saved)
-
-
-def run_input_latency(args: argparse.Namespace) -> tuple[int, dict]:
-    """Real processes (input with a gamepad on a FIFO, mapper, sim_robot) on the rig's
-    bus; the bench writes evdev reports and times them through to the robot."""
-    from teledemo.common.rate import Ratekeeper
-    from teledemo.processes.input_devices.gamepad import LAYOUTS, apply_deadzone, normalize
-
-    if not 0 < args.events <= 20000:
-        raise BenchError("--events: 1 to 20000 (each report has a stick value of its own)")
-    launch = load_launch(args.config, args.set)
-    work = Path(tempfile.mkdtemp(prefix="teledemo-latency-"))
-    fifo = work / "event0"
-    sets = [a for s in args.set for a in ("--set", s)]
-    common = [sys.executable, "-m"]
-    tail = ["--config", args.config, *sets]
-    procs = [
-        subprocess.Popen([*common, "teledemo.processes.sim_robot", *tail], stderr=subprocess.DEVNULL),
-        subprocess.Popen([*common, "teledemo.processes.mapper", *tail,
-                          "--set", "mapper.smoothing=none"], stderr=subprocess.DEVNULL),
-        subprocess.Popen([*common, "teledemo.processes.input", *tail,
-                          "--set", "input.device=gamepad", "--set", f"input.gamepad.path={fifo}",
-                          "--set", "input.gamepad.layout=xbox"], stderr=subprocess.DEVNULL),
-    ]  # fmt: skip
-    bus = open_bus("bench", launch)
-    queued = ["input/gamepad", topics.ROBOT_COMMAND, topics.ROBOT_STATE]
-    sm = SubMaster(bus, [], queued=queued, queue_size=65536)
-    deadzone = float(launch.section("input").get("gamepad", {}).get("deadzone", 0.1))
-    _code, lo, hi, flip = LAYOUTS["xbox"]["lx"]
-    try:
-        gamepad = GamepadFifo(fifo, procs)
-        report = gamepad.report
-        report((1, 0x136, 1))  # hold LB, the dead-man button
-        time.sleep(2.0)  # everyone subscribed, the sim running
-        sm.update()
-        sm.drain()
-        writes: dict[float, int] = {}
-        rk = Ratekeeper(args.rate)
-        bar = Progress("bench input-latency", args.events, "reports")
-        for i in range(args.events):
-            raw = 10000 + i  # a stick value of its own, past the deadzone: known downstream
-            lx = apply_deadzone(normalize(raw, lo, hi, flip, False), deadzone)
-            writes[lx] = report((3, 0, raw))
-            rk.keep_time()
-            if i % 200 == 0:
-                bar.update(i)
-        time.sleep(1.0)
-        bar.update(args.events)
-        bar.close()
-        sm.update()
-        messages = sm.drain()
-    finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            p.wait(timeout=20)
-        sm.close()
-        bus.close()
-    write_of_input, to_input = input_latencies(messages, writes)
-    to_command, to_bystander, to_robot, _applied = command_latencies(messages, write_of_input)
-    result = {
-        "events": args.events,
-        "rate_hz": args.rate,
-        "event_to_input_state": percentiles(to_input),
-        "event_to_mapper_command": percentiles(to_command),
-        "event_to_command_at_a_bystander": percentiles(to_bystander),
-        "event_to_command_received_by_sim_robot": percentiles(to_robot),
-    }
-    print(f"{args.events} gamepad reports at {args.rate:g} Hz; latency from the FIFO write:")
-    for key in ("event_to_input_state", "event_to_mapper_command",
-                "event_to_command_at_a_bystander", "event_to_command_received_by_sim_robot"):  # fmt: skip
-        r = result[key]
-        if r["n"]:
-            print(f"  {key.replace('_', ' ')}: p50 {r['p50_ms']:.2f} ms, "
-                  f"p99 {r['p99_ms']:.2f} ms, max {r['max_ms']:.2f} ms (n={r['n']})")  # fmt: skip
-        else:
-            print(f"  {key.replace('_', ' ')}: no samples")
-    return (0 if to_command else 1), result
-
-
-def _camera_phase(args, launch, names: list[str], extra: list[str], seconds: float) -> dict:
-    """sim_robot plus one camera process per name; what a bystander sees over `seconds`."""
-    from teledemo.schemas import CameraHealth, Heartbeat, RobotStatus
-
-    sets = [a for s in args.set for a in ("--set", s)]
-    tail = ["--config", args.config, *sets]
-    procs = [subprocess.Popen([sys.executable, "-m", "teledemo.processes.sim_robot", *tail],
-                              stderr=subprocess.DEVNULL)]  # fmt: skip
-    for name in names:
-        spec = json.dumps([{"name": name, "width": 640, "height": 480, "rate_hz": 30}])
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "teledemo.processes.cameras", "--name", "camera_front",
-             *tail, "--set", f"camera_front.cameras={spec}", *extra],
-            stderr=subprocess.DEVNULL,
-        ))  # fmt: skip
-    bus = open_bus("bench", launch)
-    sm = SubMaster(bus, [], queued=["camera/*/health", topics.ROBOT_STATUS, "heartbeat/*"])
-    health: dict[str, list[float]] = {n: [] for n in names}
-    cpu: list[float] = []
-    robot_cpu: list[float] = []
-    jitter: list[float] = []
-    rtf: list[float] = []
-    bar = Progress("bench cameras", seconds, "s")
-    try:
-        time.sleep(5.0)  # start-up, and llvmpipe compiling its shaders
-        sm.update()
-        sm.drain()
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            bar.update(round(seconds - (end - time.monotonic())))
-            sm.update(timeout=0.2)
-            for _t, _r, msg in sm.drain():
-                if isinstance(msg, CameraHealth) and msg.camera in health:
-                    health[msg.camera].append(msg.rate_hz)
-                elif isinstance(msg, RobotStatus):
-                    jitter.append(msg.loop_jitter_p99_ms)
-                    rtf.append(msg.real_time_factor)
-                elif isinstance(msg, Heartbeat):
-                    (robot_cpu if msg.process == "sim_robot" else cpu).append(msg.cpu_percent)
-    finally:
-        bar.close()
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            p.wait(timeout=20)
-        bus.close()
-    return {
-        "render_hz": {n: float(np.mean(v)) if v else 0.0 for n, v in health.items()},
-        "camera_cpu_percent_each": float(np.mean(cpu)) if cpu else 0.0,
-        "sim_robot_cpu_percent": float(np.mean(robot_cpu)) if robot_cpu else 0.0,
-        "robot_loop_jitter_p99_ms": float(max(jitter)) if jitter else 0.0,
-        "robot_loop_jitter_p99_ms_median_of_windows": float(np.median(jitter)) if jitter else 0.0,
-        "robot_real_time_factor": float(np.mean(rtf)) if rtf else 0.0,
-    }
-
-
-def run_cameras(args: argparse.Namespace) -> tuple[int, dict]:
-    launch = load_launch(args.config, args.set)
-    names = [n for n in args.cameras.split(",") if n]
-    from teledemo.common.rate import Ratekeeper
-
-    print("bench: floor, a bare 30 Hz loop that does nothing, 10 s", file=sys.stderr)
-    bare = Ratekeeper(30.0, window=300)
-    for _ in range(300):
-        bare.keep_time()
-    floor_p99 = bare.jitter_p99_ms
-    print(f"bench: {len(names)} sim cameras at 640x480, 30 Hz, with the robot loop, "
-          f"{args.seconds:g} s ...", file=sys.stderr)  # fmt: skip
-    ours = _camera_phase(args, launch, names, [], args.seconds)
-    print("bench: baseline, one camera with MuJoCo's default shadows, reflections, 4x MSAA",
-          file=sys.stderr)  # fmt: skip
-    base = _camera_phase(
-        args, launch, names[:1],
-        ["--set", "camera_front.shadows=true", "--set", "camera_front.reflections=true",
-         "--set", "camera_front.multisample=4"],
-        min(args.seconds, 10.0),
-    )  # fmt: skip
-    result = {
-        "bare_loop_jitter_p99_ms": floor_p99,
-        "ours": ours,
-        "baseline_default_rendering_one_camera": base,
-    }
-    for name, hz in ours["render_hz"].items():
-        print(f"  {name}: {hz:.1f} Hz")
-    print(f"  CPU: {ours['camera_cpu_percent_each']:.0f}% of a core per camera process, "
-          f"sim_robot {ours['sim_robot_cpu_percent']:.0f}%")  # fmt: skip
-    print(f"  robot loop: p99 jitter {ours['robot_loop_jitter_p99_ms']:.2f} ms (worst "
-          f"window; median window {ours['robot_loop_jitter_p99_ms_median_of_windows']:.2f} ms), "
-          f"real-time factor {ours['robot_real_time_factor']:.3f}); a bare loop here: p99 "
-          f"{floor_p99:.2f} ms")  # fmt: skip
-    b = base["render_hz"][names[0]]
-    ratio = (ours["camera_cpu_percent_each"] / max(ours["render_hz"][names[0]], 1e-9)) / (
-        base["camera_cpu_percent_each"] / max(b, 1e-9)
-    )
-    result["cpu_per_frame_ratio_to_baseline"] = ratio
-    print(f"  baseline ({names[0]} alone, default rendering): {b:.1f} Hz at "
-          f"{base['camera_cpu_percent_each']:.0f}% CPU; our CPU per frame is {ratio:.2f}x "
-          "the baseline's")  # fmt: skip
-    return 0, result

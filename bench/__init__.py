@@ -11,12 +11,14 @@
     teledemo bench priorities      commands behind frame bursts on one link: Zenoh priorities
     teledemo bench web             phone page to command, frame to console, web CPU per client
 
-Each bench prints a report on stdout and its progress on stderr, and ends the report with
-the machine's speed through the run (bench/speed.py: a virtual machine's CPU can run at
-half speed for minutes). With --json it prints on stdout one JSON object and nothing else:
-the bench, date, machine (CPU model, cores, that speed), versions (Python, teledemo and
-its key packages), the arguments and the raw figures; the report then goes to stderr with
-the progress. The benches are not part of the product:
+Each bench prints a report on stdout and its progress on stderr. The report ends with its
+headline figures, each ours against a baseline run in the same command (interleaved), as a
+ratio with its goal (bench/harness.py: Headline), then the machine's speed through the run
+(bench/speed.py: a virtual machine's CPU can run at half speed for minutes). With --json it
+prints on stdout one JSON object and nothing else: the bench, date, machine (CPU model,
+cores, that speed), versions (Python, teledemo and its key packages), the arguments, the
+raw figures and the headlines (`ours`, `baseline`, `ratio`, `goal`, `met`); the report then
+goes to stderr with the progress. The benches are not part of the product:
 only `teledemo bench` imports this package, and each bench's module only when it runs.
 """
 
@@ -107,10 +109,14 @@ def run(args: argparse.Namespace) -> int:
         except (BenchError, ConfigError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return getattr(exc, "code", 2)
+        headlines = figures.pop("headlines", [])
+        for headline in headlines:
+            print(headline.line())
         print(speed.result.line())
     if args.json:
         arguments = {k: v for k, v in vars(args).items() if not callable(v)}
         result = envelope(args.bench, arguments, figures, speed.result.figures())
+        result["headlines"] = [h.as_dict() for h in headlines]
         print(json.dumps(json_ready(result), indent=2, allow_nan=False))
     return code
 

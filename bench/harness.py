@@ -1,18 +1,22 @@
-"""What the benches share: the JSON envelope of a result, a progress bar on stderr, and
-the latency helpers more than one bench uses."""
+"""What the benches share: headline figures as ratios to a baseline run in the same
+command, interleaved runs, the JSON envelope of a result, a progress bar on stderr, and the
+latency helpers more than one bench uses."""
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime
 import importlib.metadata
+import math
+import operator
 import os
 import platform
 import struct
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +39,95 @@ class BenchError(Exception):
     def __init__(self, message: str, code: int = 2):
         super().__init__(message)
         self.code = code
+
+
+GOAL_OPERATORS: dict[str, Callable[[float, float], bool]] = {"<=": operator.le, ">=": operator.ge}
+
+
+@dataclasses.dataclass
+class Headline:
+    """One headline figure of a bench: ours against a baseline measured in the same command
+    (interleaved with ours, so that a machine whose speed moves 2x moves both), and the
+    goal, which is on the ratio ours / baseline. A figure with no baseline (a fraction, such
+    as frames recorded / expected) has its goal on the figure itself."""
+
+    figure: str
+    """What is measured, e.g. "stop to next start, max"."""
+    ours: float | None
+    baseline: float | None
+    """The baseline's same figure; None for a figure that has no baseline."""
+    baseline_name: str
+    """What the baseline is, e.g. "LeRobot 0.7.1's recorder (streaming): save_episode";
+    empty for a figure that has none."""
+    goal: str
+    """"<= 0.02", ">= 0.999": an operator and a bound, on the ratio (or the fraction)."""
+    unit: str = ""
+    """The unit of ours and the baseline (ms, s, ...); the ratio has none."""
+
+    def __post_init__(self) -> None:
+        op, _, bound = self.goal.partition(" ")
+        if op not in GOAL_OPERATORS or not bound:
+            raise ValueError(f"goal {self.goal!r}: expected '<= N' or '>= N'")
+
+    @property
+    def ratio(self) -> float | None:
+        """ours / baseline; ours alone when the figure has no baseline; None when either
+        is missing or the baseline is 0."""
+        if self.ours is None or not math.isfinite(self.ours):
+            return None
+        if not self.baseline_name:
+            return self.ours
+        if self.baseline is None or not math.isfinite(self.baseline) or self.baseline == 0:
+            return None
+        return self.ours / self.baseline
+
+    @property
+    def met(self) -> bool:
+        op, _, bound = self.goal.partition(" ")
+        ratio = self.ratio
+        return ratio is not None and GOAL_OPERATORS[op](ratio, float(bound))
+
+    def as_dict(self) -> dict:
+        return {
+            "figure": self.figure,
+            "ours": self.ours,
+            "baseline": self.baseline,
+            "baseline_name": self.baseline_name,
+            "unit": self.unit,
+            "ratio": self.ratio,
+            "goal": self.goal,
+            "met": self.met,
+        }
+
+    def line(self) -> str:
+        """The headline as the report's line."""
+        ratio = "n/a" if self.ratio is None else f"{self.ratio:.3g}"
+        verdict = "met" if self.met else "NOT met"
+        if not self.baseline_name:
+            return f"headline: {self.figure}: {_fmt(self.ours, self.unit)} (goal {self.goal}): {verdict}"
+        return (
+            f"headline: {self.figure}: ours {_fmt(self.ours, self.unit)}, baseline "
+            f"({self.baseline_name}) {_fmt(self.baseline, self.unit)}: ratio {ratio} "
+            f"(goal {self.goal}): {verdict}"
+        )
+
+
+def _fmt(value: float | None, unit: str) -> str:
+    return "n/a" if value is None else f"{value:.4g}{' ' + unit if unit else ''}"
+
+
+def interleaved(
+    ours: Callable[[], float], baseline: Callable[[], float], pairs: int
+) -> tuple[list[float], list[float]]:
+    """Run ours and the baseline by turns (A, B, A, B, ...) `pairs` times; each run's figure.
+    Interleaving puts both under the same machine: on a VM whose CPU speed moves minute to
+    minute, a ratio of medians over interleaved pairs holds where either figure alone
+    moves 2x."""
+    a, b = [], []
+    for _ in range(pairs):
+        a.append(ours())
+        b.append(baseline())
+    return a, b
 
 
 def cpu_model() -> str:

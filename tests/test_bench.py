@@ -309,3 +309,44 @@ def test_web_bench_drives_the_phone_and_console_pages_in_chromium(tmp_path, zeno
     assert set(figures["goals"]) == {"event_to_command_p99_ms", "frame_to_screen_p99_ms",
                                      "cpu_percent_per_client"}  # fmt: skip
     assert "goal event_to_command_p99_ms <= 10" in run.stderr  # the report went to stderr
+
+
+@pytest.mark.parametrize(
+    ("ours", "baseline", "name", "goal", "ratio", "met"),
+    [
+        (2.0, 100.0, "LeRobot", "<= 0.02", 0.02, True),
+        (3.0, 100.0, "LeRobot", "<= 0.02", 0.03, False),
+        (0.9995, None, "", ">= 0.999", 0.9995, True),
+        (0.99, None, "", ">= 0.999", 0.99, False),
+        (1.0, 0.0, "bare loop", "<= 2", None, False),
+        (None, 1.0, "bare loop", "<= 2", None, False),
+        (float("nan"), 1.0, "bare loop", "<= 2", None, False),
+    ],
+)
+def test_a_headline_is_judged_on_its_ratio_to_the_baseline(ours, baseline, name, goal, ratio, met):
+    from teledemo.bench.harness import Headline
+
+    headline = Headline("wait", ours, baseline, name, goal, unit="ms")
+    assert headline.ratio == pytest.approx(ratio) if ratio is not None else headline.ratio is None
+    assert headline.met is met
+    as_json = headline.as_dict()
+    assert {"ours", "baseline", "ratio", "goal", "met"} <= as_json.keys()
+    assert ("NOT met" in headline.line()) is not met
+
+
+def test_a_headline_goal_must_be_an_operator_and_a_bound():
+    from teledemo.bench.harness import Headline
+
+    with pytest.raises(ValueError, match="goal"):
+        Headline("wait", 1.0, 2.0, "baseline", "0.5")
+
+
+def test_interleaved_runs_take_turns():
+    from teledemo.bench.harness import interleaved
+
+    order = []
+    ours, theirs = interleaved(
+        lambda: order.append("A") or 1.0, lambda: order.append("B") or 2.0, 3
+    )
+    assert order == ["A", "B", "A", "B", "A", "B"]
+    assert ours == [1.0] * 3 and theirs == [2.0] * 3

@@ -12,7 +12,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +24,7 @@ from teledemo.schemas import ClockOffset, topics
 from teledemo.tools.lib.clock_sync import ClockServer
 
 from .conftest import LAUNCH, zenoh_override
+from .harness import wait_until
 
 MS = 1_000_000
 SHIFT_S = 0.04
@@ -45,13 +45,6 @@ def faketime_env(shift_s: float = SHIFT_S) -> dict[str, str]:
         os.environ, LD_PRELOAD=libs[0], FAKETIME=f"{shift_s:+g}",
         FAKETIME_DONT_FAKE_MONOTONIC="1", PYTHONPATH=path, PYTHONUNBUFFERED="1",
     )  # fmt: skip
-
-
-def wait_until(what: str, check, timeout: float):
-    deadline = time.monotonic() + timeout
-    while not (result := check()):
-        assert time.monotonic() < deadline, f"{what}: not within {timeout:g} s"
-    return result
 
 
 def exchange(offset_ns: int, out_ns: int, back_ns: int, serve_ns: int, t_ns: int) -> Exchange:
@@ -262,21 +255,22 @@ def test_a_camera_on_a_machine_40_ms_ahead_is_measured_flagged_and_corrected(
 
     from teledemo.schemas.recorded import image_jpeg
 
-    from .test_two_machines import Output, cli
+    from .harness import cli_argv
+    from .test_two_machines import Output
 
     video = tmp_path / "coded.avi"
     write_coded_video(video, 900)  # 30 s: more than the episode, which loops it anyway
     rig = two_machine_rig(tmp_path, prefix, video)
     data = tmp_path / "data"
     agent = subprocess.Popen(
-        machines.cmd(1, cli("agent", "--machine", "B", "--config", str(rig),
+        machines.cmd(1, cli_argv("agent", "--machine", "B", "--config", str(rig),
                             "--clock-interval", "1")),
         env=faketime_env() | {"MUJOCO_GL": "egl"},
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     agent_out = Output(agent)
     launcher = subprocess.Popen(
-        machines.cmd(0, cli("launch", str(rig), "--data", str(data), "--machine", "A",
+        machines.cmd(0, cli_argv("launch", str(rig), "--data", str(data), "--machine", "A",
                             "--episodes", "1", "--agent-timeout", "30")),
         env=dict(os.environ, MUJOCO_GL="egl", PYTHONUNBUFFERED="1"),
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,

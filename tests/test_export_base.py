@@ -26,6 +26,7 @@ from teledemo.common.episode_client import EpisodeClient
 from teledemo.schemas import InputState, topics
 
 from .conftest import LAUNCH, zenoh_override
+from .harness import cli, wait_until
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the datasets are local: never ask the hub
 FPS = 10
@@ -59,11 +60,16 @@ def base_rig(path: Path, prefix: str, zenoh_section: dict) -> Path:
 
 
 def wait_for_streams(sm: SubMaster, launch: subprocess.Popen, timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not all(sm.fresh(t, 1.0) for t in (topics.ROBOT_STATE, "camera/front")):
-        assert launch.poll() is None, f"the rig exited with {launch.returncode}"
-        assert time.monotonic() < deadline, "no robot/state and camera/front from the rig"
-        sm.update(timeout=0.1)
+    def fresh() -> bool:
+        return all(sm.fresh(t, 1.0) for t in (topics.ROBOT_STATE, "camera/front"))
+
+    wait_until(
+        "robot/state and camera/front from the rig",
+        fresh,
+        timeout_s,
+        [launch],
+        between=lambda: sm.update(timeout=0.1),
+    )
 
 
 def drive_one_episode(prefix: str, zenoh_section: dict, launch: subprocess.Popen) -> None:
@@ -86,13 +92,6 @@ def drive_one_episode(prefix: str, zenoh_section: dict, launch: subprocess.Popen
         assert stopped.ok, stopped
     finally:
         bus.close()
-
-
-def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", *args],
-        capture_output=True, text=True, timeout=timeout,
-    )  # fmt: skip
 
 
 @pytest.fixture

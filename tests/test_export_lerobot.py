@@ -27,18 +27,12 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from .conftest import free_port, zenoh_loopback  # noqa: F401
+from .harness import cli
 from .test_end_to_end import launch_cmd
 
 pytestmark = pytest.mark.lerobot
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the datasets are local: never ask the hub
 FPS = 30
-
-
-def cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", *args],
-        capture_output=True, text=True, timeout=timeout,
-    )  # fmt: skip
 
 
 def kill_wrist_camera_in_second_episode(

@@ -22,16 +22,10 @@ import pytest
 import yaml
 
 from .conftest import LAUNCH, free_port, zenoh_loopback, zenoh_override  # noqa: F401
+from .harness import cli
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the datasets are local: never ask the hub
 WIDTH, HEIGHT = 160, 120
-
-
-def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", *args],
-        capture_output=True, text=True, timeout=timeout,
-    )  # fmt: skip
 
 
 def small_rig(path: Path, prefix: str, zenoh_section: dict) -> Path:

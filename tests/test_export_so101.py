@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -26,6 +24,7 @@ from mcap.reader import make_reader
 from teledemo.schemas import CameraFrame, RobotCommand, RobotState, topics
 
 from .conftest import free_port, zenoh_loopback  # noqa: F401
+from .harness import cli
 from .test_logger import ask, start_logger, stop_logger, wait_status
 
 pytestmark = pytest.mark.lerobot
@@ -115,13 +114,6 @@ def recorded(tmp_path_factory) -> Path:
     files = sorted(data.glob("episode_*.mcap"))
     assert len(files) == 1, log
     return files[0]
-
-
-def cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", *args],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
 
 
 def source_states(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:

@@ -10,18 +10,17 @@ from teledemo.common.bus import Bus, SubMaster
 from teledemo.schemas import InputState
 
 from .conftest import process_cmd, zenoh_override
+from .harness import wait_for_message
 
 
 def wait_for(sm: SubMaster, topic: str, check, timeout: float = 10.0) -> InputState:
-    deadline = time.monotonic() + timeout
-    last = None
-    while time.monotonic() < deadline:
-        sm.update(timeout=0.05)
-        for _t, _r, msg in sm.drain():  # every message: a tap may be followed at once
-            last = msg
-            if isinstance(msg, InputState) and check(msg):
-                return msg
-    raise AssertionError(f"{topic}: condition not met, last message {last}")
+    """The first keyboard state from now that passes check(): every message, since a tap
+    may be followed at once by its release."""
+
+    def ok(msg) -> bool:
+        return isinstance(msg, InputState) and check(msg)
+
+    return wait_for_message(sm, f"an input state on {topic}", ok, timeout, topic)
 
 
 def test_keyboard_publishes_held_keys_as_axes(xvfb, zenoh_loopback, prefix):

@@ -14,6 +14,7 @@ from teledemo.tools.launch import validate_sections
 from teledemo.tools.lib.rig_check import Joints, lerobot_fit_problems
 
 from .conftest import zenoh_override
+from .harness import wait_until
 
 SO101 = ["shoulder_pan.pos", "shoulder_lift.pos", "elbow_flex.pos", "wrist_flex.pos",
          "wrist_roll.pos", "gripper.pos"]  # fmt: skip
@@ -95,12 +96,14 @@ def readings(dev, seconds):
     return out
 
 
-def wait_until(dev, condition, timeout, what):
-    deadline = time.monotonic() + timeout
-    while not condition(dev.read()):
-        assert time.monotonic() < deadline, f"timed out after {timeout} s waiting for {what}"
-        dev.wait(0.05)
-    return dev.read()
+def wait_for_state(dev, condition, timeout, what):
+    """The device's first state that meets `condition`, waiting on the device between reads."""
+    return wait_until(
+        what,
+        lambda: s if condition(s := dev.read()) else None,
+        timeout,
+        between=lambda: dev.wait(0.05),
+    )
 
 
 @pytest.mark.lerobot
@@ -120,10 +123,10 @@ def test_the_leader_reads_lerobots_joints_at_its_rate_and_reconnects(
         assert max(pans) - min(pans) > 10  # the scripted hand moves the leader
         emulated_leader.unplug()
         lost_at = time.monotonic()
-        lost = wait_until(dev, lambda s: not s.connected, 2.0, "connected=False")
+        lost = wait_for_state(dev, lambda s: not s.connected, 2.0, "connected=False")
         assert lost.joints == {} and time.monotonic() - lost_at < 0.5
         emulated_leader.replug()
-        wait_until(dev, lambda s: s.connected and s.joints, 10.0, "the leader to reconnect")
+        wait_for_state(dev, lambda s: s.connected and s.joints, 10.0, "the leader to reconnect")
         assert len(readings(dev, 0.5)) > 20  # and it reads again at its rate
     finally:
         dev.close()

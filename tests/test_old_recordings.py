@@ -10,24 +10,17 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from .harness import cli
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the datasets are local: never ask the hub
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "episode_schema3.mcap"
 JOINTS = ["waist", "shoulder", "elbow", "forearm_roll", "wrist_pitch", "wrist_roll"]
-
-
-def cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", *args],
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
 
 
 @pytest.fixture

@@ -9,7 +9,6 @@ import os
 import pty
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -24,6 +23,7 @@ from teledemo.schemas import EStop, RobotCommand, RobotState, topics
 from teledemo.tools import replay
 
 from .conftest import LAUNCH, REPO, free_port, zenoh_loopback, zenoh_override  # noqa: F401
+from .harness import cli_argv
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "episode_schema3.mcap"
 JOINTS = ["waist", "shoulder", "elbow", "forearm_roll", "wrist_pitch", "wrist_roll"]
@@ -40,10 +40,6 @@ def rig_file(path: Path, keep: list[str]) -> Path:
     return path
 
 
-def cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "teledemo.tools.cli", *args]
-
-
 class SimRig:
     """`teledemo launch rigs/sim_replay.yaml` (the sim arm alone) on this test's prefix,
     and a bus to watch it."""
@@ -53,7 +49,7 @@ class SimRig:
         self.sets = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_section)]
         self.log = (tmp / "rig.log").open("w")
         self.proc = subprocess.Popen(
-            cli("launch", str(self.launch), *self.sets, "--set", "bridge.port=0",
+            cli_argv("launch", str(self.launch), *self.sets, "--set", "bridge.port=0",
                 *[arg for s in sets for arg in ("--set", s)]),
             stdout=self.log, stderr=self.log,
         )  # fmt: skip
@@ -67,7 +63,7 @@ class SimRig:
             self.sm.update(timeout=0.1)
 
     def replay(self, episode: Path, *args: str) -> list[str]:
-        return cli("replay", str(episode), "--launch", str(self.launch), *self.sets, *args)
+        return cli_argv("replay", str(episode), "--launch", str(self.launch), *self.sets, *args)
 
     def commands_from(self, src: str) -> list[RobotCommand]:
         self.sm.update()
@@ -101,7 +97,7 @@ def episode(tmp_path_factory) -> Path:
     prefix = f"teledemo/test/replay_rec_{free_port()}"
     try:
         run = subprocess.run(
-            cli("launch", str(launch), "--data", str(tmp / "data"), "--episodes", "1",
+            cli_argv("launch", str(launch), "--data", str(tmp / "data"), "--episodes", "1",
                 "--set", "input.device=scripted", "--set", f"rig.prefix={prefix}",
                 "--set", zenoh_override(section),
                 "--set", "input.scripted.wait_for=[robot/state, episode/status]"),
@@ -223,7 +219,7 @@ def test_a_rig_whose_mapper_commands_the_robot_is_refused(episode, rig):
 
 def test_no_rig_answering_is_a_clear_error(episode, tmp_path, zenoh_loopback, prefix):
     out = subprocess.run(
-        cli("replay", str(episode), "--launch", str(REPO / "rigs" / "sim_replay.yaml"), "--set", f"rig.prefix={prefix}",
+        cli_argv("replay", str(episode), "--launch", str(REPO / "rigs" / "sim_replay.yaml"), "--set", f"rig.prefix={prefix}",
             "--set", zenoh_override(zenoh_loopback), "--timeout", "1"),
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
@@ -256,7 +252,7 @@ def test_an_episode_with_no_joint_targets_is_refused(tmp_path):
         for name, values in ep.metadata.items():
             writer.add_metadata(name, values)
         writer.finish()
-    out = subprocess.run(cli("replay", str(bare), "--launch", str(LAUNCH)),
+    out = subprocess.run(cli_argv("replay", str(bare), "--launch", str(LAUNCH)),
                          capture_output=True, text=True, timeout=60)  # fmt: skip
     assert out.returncode == 2
     assert f"{bare}: no joint targets in /robot/state" in out.stderr
@@ -359,7 +355,7 @@ def test_an_emulated_so101_follower_follows_a_recorded_episode(
     record = follower_rig(tmp_path / "record.yaml", arm.path, calibration_dir,
                           "logger", "lerobot_robot")  # fmt: skip
     log = (tmp_path / "record.log").open("w")
-    rig = subprocess.Popen(cli("launch", str(record), "--data", str(tmp_path / "data"), *sets),
+    rig = subprocess.Popen(cli_argv("launch", str(record), "--data", str(tmp_path / "data"), *sets),
                            stdout=log, stderr=log)  # fmt: skip
     try:
         deadline = time.monotonic() + 60
@@ -396,7 +392,7 @@ def test_an_emulated_so101_follower_follows_a_recorded_episode(
     fresh = ArmProcess(tmp_path / "fresh_follower", calibration=CALIBRATION).start()
     launch = follower_rig(tmp_path / "replay.yaml", fresh.path, calibration_dir, "lerobot_robot")
     log = (tmp_path / "replay_rig.log").open("w")
-    rig = subprocess.Popen(cli("launch", str(launch), *sets), stdout=log, stderr=log)
+    rig = subprocess.Popen(cli_argv("launch", str(launch), *sets), stdout=log, stderr=log)
     states = SubMaster(bus, [], queued=[topics.ROBOT_STATE, topics.ROBOT_COMMAND])
     try:
         # The arm left 20 away from where the episode starts: the replay eases in first.
@@ -412,7 +408,7 @@ def test_an_emulated_so101_follower_follows_a_recorded_episode(
         time.sleep(0.5)  # our commands have expired: the driver holds there
         states.update()
         states.drain()
-        proc = subprocess.Popen(cli("replay", str(episode), "--launch", str(launch), *sets,
+        proc = subprocess.Popen(cli_argv("replay", str(episode), "--launch", str(launch), *sets,
                                     "--json", "--timeout", "30"),
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
         sent: list[RobotCommand] = []

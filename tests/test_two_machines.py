@@ -13,7 +13,6 @@ import queue
 import re
 import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -23,6 +22,7 @@ import yaml
 from mcap.reader import make_reader
 
 from .conftest import LAUNCH
+from .harness import cli_argv
 
 HOLD_S = 20.0  # the scripted operator holds the cube this long: the episode spans the test
 CAMERA = "/camera/front"
@@ -92,10 +92,6 @@ def two_machine_launch(tmp_path: Path, prefix: str, zenoh_section: dict) -> Path
     return path
 
 
-def cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "teledemo.tools.cli", *args]
-
-
 def spawn(argv: list[str]) -> subprocess.Popen:
     env = dict(os.environ, MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
     return subprocess.Popen(
@@ -130,7 +126,9 @@ def test_two_machines_restart_agent_loss_and_a_cut_link(machines, tmp_path, pref
     section: dict = {"transport": {"auth": {"usrpwd": {**usrpwd, "dictionary_file": str(users)}}}}
     if mode == "client":
         endpoint = f"tcp/{machines.addresses[0]}:7447"
-        router = spawn(machines.cmd(0, cli("router", "--listen", endpoint, "--users", str(users))))
+        router = spawn(
+            machines.cmd(0, cli_argv("router", "--listen", endpoint, "--users", str(users)))
+        )
         assert "router: listening on" in router.stdout.readline()
         section = {
             "mode": "client",
@@ -142,14 +140,14 @@ def test_two_machines_restart_agent_loss_and_a_cut_link(machines, tmp_path, pref
     data = tmp_path / "data"
     conf = ["--config", str(launch_file)]
     agents = [
-        spawn(machines.cmd(0, cli("agent", "--machine", "A", *conf))),
-        spawn(machines.cmd(1, cli("agent", "--machine", "B", *conf))),
+        spawn(machines.cmd(0, cli_argv("agent", "--machine", "A", *conf))),
+        spawn(machines.cmd(1, cli_argv("agent", "--machine", "B", *conf))),
     ]
     agent_out = [Output(a) for a in agents]
     launcher = spawn(
         machines.cmd(
             0,
-            cli("launch", str(launch_file), "--data", str(data), "--machine", "ctl",
+            cli_argv("launch", str(launch_file), "--data", str(data), "--machine", "ctl",
                 "--agent-timeout", "30"),
         )
     )  # fmt: skip

@@ -275,9 +275,10 @@ class ArmSim(MujocoScene):
         """Move the end-effector target at `velocity` (within the speed limits) for dt,
         to a pose the IK reaches within the joint speed limit. Near the edge of reach,
         where the joints must turn ever faster for the same hand speed, the step shrinks
-        (a velocity hit); a part of the move that the box or the arm's reach forbids is
-        dropped (a workspace hit), so at the edge the hand stops and stays there, and
-        slides along the edge with what remains."""
+        (a velocity hit), down to what the joints can turn in dt; a part of the move that
+        the box or the arm's reach forbids is dropped (a workspace hit), so at the edge the
+        hand stops and stays there, slides along the edge with what remains, and comes
+        back inside as soon as it is asked to."""
         step = velocity[:3] * dt
         step = self._within_speed(step, np.linalg.norm(step), self.cfg.max_ee_speed_m_s * dt)
         rot = velocity[3:] * dt
@@ -293,15 +294,18 @@ class ArmSim(MujocoScene):
                     self.hits["velocity"] += 1
                 break
             failures.append(failure)
-        else:  # not as a whole: keep each part that is reachable within the speed limit
+        else:  # not as a whole: keep each part that is reachable, as fast as the joints go
             if all(f == "velocity" for f in failures):
                 self.hits["velocity"] += 1  # reachable, only too fast for the joints
+                last = STEP_FRACTIONS[-1]
+                self._try_target(self.target_pos + last * move, last * rot, dt, partial=True)
             else:
                 blocked = True
-            for k in np.flatnonzero(move):
-                self._try_target(self.target_pos + np.eye(3)[k] * move[k], np.zeros(3), dt)
-            if np.any(rot):
-                self._try_target(self.target_pos, rot, dt)
+                for k in np.flatnonzero(move):
+                    part = self.target_pos + np.eye(3)[k] * move[k]
+                    self._try_target(part, np.zeros(3), dt, partial=True)
+                if np.any(rot):
+                    self._try_target(self.target_pos, rot, dt, partial=True)
         if blocked:
             self.hits["workspace"] += 1
 
@@ -313,15 +317,31 @@ class ArmSim(MujocoScene):
         self.hits["velocity"] += 1
         return step * (limit / size)
 
-    def _try_target(self, pos: np.ndarray, rot: np.ndarray, dt: float) -> str | None:
+    def _try_target(
+        self, pos: np.ndarray, rot: np.ndarray, dt: float, partial: bool = False
+    ) -> str | None:
         """Solve the IK for the target moved to pos and turned by rot; take it if the IK
         reaches it with no joint faster than its speed limit. Returns why not: "reach"
-        (the IK misses it) or "velocity" (reached, but too fast for a joint)."""
+        (the IK misses it) or "velocity" (reached, but too fast for a joint).
+
+        With partial, a pose reached but too fast for a joint is still headed for: the
+        joints turn towards it at their speed limit (joint-space direction kept). Near
+        the edge of reach a move back inside needs the elbow to turn fast for the first
+        millimetres; refusing it whole left the arm stuck at the edge for good."""
         mat = _rotated(self.target_mat, rot)
         q, err_pos, err_rot = self._solve_ik(pos, mat)
         if err_pos > self.cfg.ik_tolerance_m or err_rot > self.cfg.ik_tolerance_rad:
             return "reach"
-        if np.abs(q - self.q_target).max() > self.cfg.max_joint_speed_rad_s * dt:
+        step = q - self.q_target
+        limit = self.cfg.max_joint_speed_rad_s * dt
+        if np.abs(step).max() > limit:
+            if partial:
+                previous = self.q_target
+                self.q_target = previous + step * (limit / np.abs(step).max())
+                self._sync_target_to_joints()
+                if not self._in_workspace(self.target_pos):  # the way there left the box
+                    self.q_target = previous
+                    self._sync_target_to_joints()
             return "velocity"
         self.q_target, self.target_pos, self.target_mat = q, pos, mat
         return None

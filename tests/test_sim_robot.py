@@ -3,8 +3,9 @@ import pytest
 
 from teledemo.common.config import ConfigError, build
 from teledemo.processes import robot_driver
+from teledemo.processes.mapper import Mapper, MapperConfig
 from teledemo.processes.sim_robot import ArmSim, SimRobotConfig
-from teledemo.schemas import RobotCommand
+from teledemo.schemas import InputState, RobotCommand
 
 
 def arm(cfg: SimRobotConfig | None = None) -> ArmSim:
@@ -293,3 +294,51 @@ def test_a_move_too_fast_for_the_joints_is_a_velocity_hit_not_a_workspace_hit():
 
 def test_the_robot_type_is_the_one_given():
     assert arm().state(0).robot_type == "test_arm"
+
+
+def hold_key(sim: ArmSim, mapper: Mapper, axes: dict[str, float], seconds: float, t: list[float]):
+    """Hold keyboard keys for `seconds`, the mapper's command applied at each 30 Hz tick as
+    in the rig (the mapper smooths, so a released key tails off over a few ticks). Returns
+    the hand target's x after each tick."""
+    xs = []
+    for _ in range(round(seconds * sim.rate_hz)):
+        t[0] += 1 / sim.rate_hz
+        cmd = mapper.command(InputState(device="keyboard", axes=axes), now=t[0])
+        assert sim.validate(cmd) is None
+        sim.apply(cmd)
+        sim.step()
+        xs.append(sim.target_pos[0])
+    return np.array(xs)
+
+
+def test_the_arm_comes_back_from_the_edge_of_its_reach_at_the_commanded_speed():
+    """Held forward to the edge of its reach and let go, the arm stayed there for good:
+    every step back needed the elbow to turn faster than its speed limit, so each was
+    refused whole, and 0.52 s of S moved it 0.002 m, against 0.133 m from home. A move
+    back inside is taken as far as the joints allow: the elbow turns at its limit for the
+    first ticks, then the hand comes back at the commanded speed."""
+    speed = 0.25  # launch.yaml's mapper.pos_scale: m/s with a key held
+    home = arm()
+    t = [0.0]
+    mapper = Mapper(MapperConfig(mode="cartesian-delta", pos_scale=speed))
+    start = home.state(0).ee_pos.copy()
+    hold_key(home, mapper, {"x": -1.0}, 0.52, t)
+    hold_key(home, mapper, {}, 0.5, t)
+    from_home = start[0] - home.state(0).ee_pos[0]
+    assert from_home == pytest.approx(0.133, abs=0.005)  # 0.52 s of S, smoothed start
+
+    sim = arm()
+    t = [0.0]
+    mapper = Mapper(MapperConfig(mode="cartesian-delta", pos_scale=speed))
+    hold_key(sim, mapper, {"x": 1.0}, 1.2, t)  # W: to the edge of reach, and stop there
+    hold_key(sim, mapper, {}, 0.5, t)
+    edge = sim.state(0).ee_pos.copy()
+    assert edge[0] - start[0] > 0.12 and sim.hits["workspace"] > 0  # it did reach the edge
+    velocity_hits = sim.hits["velocity"]
+    xs = hold_key(sim, mapper, {"x": -1.0}, 0.52, t)  # S: back inside
+    hold_key(sim, mapper, {}, 0.5, t)
+    back = sim.state(0).ee_pos
+    assert edge[0] - back[0] > 0.6 * from_home  # 0.093 m: the elbow's limit costs the rest
+    assert -np.diff(xs[-6:]) == pytest.approx(speed / sim.rate_hz, rel=0.02)  # full speed
+    assert sim.hits["velocity"] > velocity_hits  # the slow start is the joints' limit, counted
+    assert np.abs(back[1:] - edge[1:]).max() < 0.005  # straight back, no sag or drift

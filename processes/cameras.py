@@ -212,11 +212,14 @@ class RealCamera:
             fps = cap.get(cv2.CAP_PROP_FPS) if self.is_file else 0.0
             period = 1.0 / (fps if fps and fps > 0 else self.spec.rate_hz)
             self._set("streaming")
+            frames_before = self.frames
             ended = self._stream(cap, period)
             cap.release()
             if ended and self.is_file and not self.spec.loop:
                 self._set("ended", f"end of file after {self.frames} frames")
                 return
+            if ended and self.is_file and self.frames > frames_before:
+                continue  # a looping file that could not rewind: reopen it at once
             if self.node.running:
                 self._set("reconnecting", "source stopped delivering frames")
                 self.reconnects += 1
@@ -234,7 +237,10 @@ class RealCamera:
                     time.sleep(delay)
                 next_t = max(next_t + period, time.monotonic() - period)
             if not cap.grab():
-                return True
+                # A looping file rewinds at once and keeps its pace: reopening it as a
+                # failed source cost 0.5 s of backoff, a gap at every pass.
+                if not (self.is_file and self.spec.loop and self._rewind(cap)):
+                    return True
             stamp = time.time_ns()  # capture time: right after the grab
             if v4l2:
                 # V4L2 gives the driver's buffer time (CLOCK_MONOTONIC, ms): closer to the
@@ -271,6 +277,11 @@ class RealCamera:
                             jpeg=jpeg.tobytes(), intrinsics=intr, frame_index=self.frames),
             )  # fmt: skip
         return False
+
+    def _rewind(self, cap: cv2.VideoCapture) -> bool:
+        """Back to the first frame of a file, grabbed; False if it cannot be (an empty
+        file, or a container that cannot seek): then it is reopened."""
+        return bool(cap.set(cv2.CAP_PROP_POS_FRAMES, 0)) and cap.grab()
 
     def rate_hz(self) -> float:
         now = time.monotonic()

@@ -21,8 +21,8 @@ FRAMES = 60
 FPS = 30.0
 
 
-def write_video(path, frames=FRAMES, fps=FPS, size=(320, 240)):
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, size)
+def write_video(path, frames=FRAMES, fps=FPS, size=(320, 240), fourcc="MJPG"):
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, size)
     assert writer.isOpened()
     for i in range(frames):
         img = np.full((size[1], size[0], 3), (i * 4) % 256, np.uint8)
@@ -91,6 +91,45 @@ def test_a_video_file_plays_at_its_fps(tmp_path, zenoh_loopback, prefix, listene
     assert msgs[0].intrinsics[2:].tolist() == [160.0, 120.0]
     streaming = [h for h in health if h.state == "streaming"]
     assert streaming and max(h.rate_hz for h in streaming) == pytest.approx(FPS, rel=0.2)
+
+
+@pytest.mark.slow
+def test_a_looping_file_restarts_with_no_gap(tmp_path, zenoh_loopback, prefix, listener):
+    """At the end of each pass a looping file used to reconnect (0.5 s of backoff, then a
+    reopen): a 0.54 s gap in the frames that flagged every episode. It must rewind at
+    once and keep the file's pace across the loop."""
+    loop_frames = 20  # 0.67 s a pass at 30 fps
+    video = tmp_path / "clip.mp4"
+    write_video(video, frames=loop_frames, fourcc="mp4v")
+    proc = start_camera(video, zenoh_loopback, prefix, loop=True)
+    try:
+        # Passes start at frames 21, 41, 61: three boundaries after the first pass.
+        frames, health = collect(
+            listener, lambda f, h: f and f[-1][1].frame_index >= 4 * loop_frames, timeout=40
+        )
+        health += collect(listener, lambda f, h: len(h) >= 1, timeout=5)[1]  # after the loops
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=20)
+    msgs = [m for _r, m in frames]
+    assert msgs and msgs[-1].frame_index >= 4 * loop_frames, f"camera said: {err[-2000:]}"
+    indices = [m.frame_index for m in msgs]
+    assert indices == list(range(indices[0], indices[-1] + 1))  # none lost
+    # The first pass is the process starting up (its first frames jitter on a busy
+    # machine); from its last frame on, every gap, the loop boundaries among them.
+    looped = [m for m in msgs if m.frame_index >= loop_frames]
+    boundaries = [m.frame_index for m in looped if (m.frame_index - 1) % loop_frames == 0]
+    assert len(boundaries) >= 3
+    gaps = np.diff([m.stamp_ns for m in looped]) / 1e9
+    period = 1 / FPS
+    worst = int(gaps.argmax())
+    assert gaps.max() <= 1.5 * period, (
+        f"largest gap {gaps.max():.3f} s, before frame {looped[worst + 1].frame_index}"
+    )
+    span = (looped[-1].stamp_ns - looped[0].stamp_ns) / 1e9
+    assert (len(looped) - 1) / span == pytest.approx(FPS, rel=0.05)  # the file's pace
+    assert health and all(h.state == "streaming" and h.reconnects == 0 for h in health)
+    assert "reconnecting" not in err
 
 
 def test_reconnects_when_the_source_appears(tmp_path, zenoh_loopback, prefix, listener):

@@ -403,6 +403,28 @@ def test_the_phone_moves_the_arm_while_held_and_release_stops_it_within_200_ms(r
     page.context.close()
 
 
+EPISODE_BUTTONS = ("#start", "#stop", "#success", "#failure", "#discard")
+
+
+@pytest.mark.slow
+def test_the_phones_episode_buttons_fit_on_its_first_screen(rig, browser):
+    """At 390x844 (an iPhone 12 to 15) Success, Failure and Discard were below the fold:
+    the operator, a thumb on HOLD TO MOVE, had to scroll for them. Every control fits on
+    the first screen, the stick and the hold button still a thumb's size."""
+    page = phone_page(browser, rig)
+    screenshot(page, "phone_first_screen.png")
+    height = PHONE["viewport"]["height"]
+    for selector in EPISODE_BUTTONS:
+        box = page.locator(selector).bounding_box()
+        assert box is not None and box["height"] >= 44, (selector, box)  # a tap target
+        assert box["y"] >= 0 and box["y"] + box["height"] <= height, (selector, box)
+    assert page.evaluate("document.scrollingElement.scrollHeight") <= height  # no scroll
+    hold_box = page.locator("#hold").bounding_box()
+    stick = page.locator("#stick").bounding_box()
+    assert hold_box["height"] >= 80 and stick["width"] >= 150, (hold_box, stick)
+    page.context.close()
+
+
 def test_when_the_phone_stops_sending_the_arm_holds(rig, browser, home):
     page = phone_page(browser, rig)
     orient(page, 0.0)

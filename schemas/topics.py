@@ -84,3 +84,12 @@ AGENT_OUTPUT_ALL = "agent/*/output"
 def launcher_topic(launcher_id: str) -> str:
     """Liveliness token of a running launcher; its agents' processes outlive it briefly."""
     return f"launcher/{launcher_id}"
+
+
+def describe_launcher(launcher_id: str) -> str:
+    """A launcher id (`<machine>-<pid>-<hex>`, tools/launch.py: new_launch_id) as a person
+    finds that launcher: "launcher on machine 'vm' (pid 1234)"."""
+    parts = launcher_id.rsplit("-", 2)
+    if len(parts) == 3 and parts[1].isdigit():
+        return f"launcher on machine {parts[0]!r} (pid {parts[1]})"
+    return f"launcher {launcher_id!r}"

@@ -650,3 +650,64 @@ def test_an_orphaned_process_is_stopped_after_the_grace(
     assert time.monotonic() - killed_at > 1.5, "stopped before the grace was out"
     assert re.search(r"launcher \S+ gone for 2 s: stopping its 1 process", agent.output())
     assert agent.proc.poll() is None, agent.output()[-2000:]  # the agent lives on
+
+
+# 5. One launcher per rig prefix -----------------------------------------------------
+
+
+@pytest.mark.slow
+def test_a_second_launch_on_a_live_prefix_is_refused_and_starts_nothing(
+    tmp_path, zenoh_loopback, prefix, launches
+):
+    """Two launches with one prefix shared one bus: the second's processes joined the
+    first's rig (two loggers answered each episode request, an episode held the other
+    rig's messages). The second is refused, naming the running launcher, and starts
+    nothing; `--set rig.prefix=...`, the way out it names, runs it beside the first."""
+    first_config = write_launch(tmp_path, prefix, zenoh_loopback, [
+        {"name": "napper", "command": sleeper(tmp_path / "first.ran")}])  # fmt: skip
+    first = launches(tmp_path, first_config, tag="first")
+    wait_for("the first rig running", lambda: "napper running" in first.stdout(),
+             procs=(first.proc,))  # fmt: skip
+    second_config = write_launch(tmp_path, prefix, zenoh_loopback, [
+        {"name": "napper", "command": sleeper(tmp_path / "second.ran")}])  # fmt: skip
+    second = launches(tmp_path, second_config, tag="second")
+    assert second.wait(timeout=30) == 2, second.stdout() + second.stderr()
+    err = second.stderr()
+    assert f"rig {prefix!r} is already running" in err, err
+    assert f"launcher on machine {HERE!r} (pid {first.proc.pid})" in err, err  # whose
+    assert "--set rig.prefix=" in err, err
+    assert "starting pid" not in second.stdout(), second.stdout()
+    assert not (tmp_path / "second.ran").exists()  # nothing of it ran, not even briefly
+    assert first.proc.poll() is None and "napper stopped" not in first.stdout()
+    # The way out: a prefix of its own.
+    third = launches(tmp_path, second_config, "--set", f"rig.prefix={prefix}_2", tag="third")
+    wait_for("the rig on its own prefix", lambda: "napper running" in third.stdout(),
+             procs=(third.proc,))  # fmt: skip
+    for launch in (third, first):
+        launch.proc.send_signal(signal.SIGINT)
+        assert launch.wait(timeout=30) == 0, launch.stdout() + launch.stderr()
+
+
+@pytest.mark.slow
+def test_an_agent_refuses_a_launcher_other_than_the_live_one_it_runs_for(
+    tmp_path, zenoh_loopback, prefix, agent_factory, launches
+):
+    """An agent whose processes belong to a live launcher of the rig takes no process
+    from another launcher (the same name or another): that one would join the first's
+    rig. The refusal names the launcher it runs for."""
+    agent, _config, first, _pid = napper_on_m1(
+        tmp_path, prefix, zenoh_loopback, agent_factory, launches
+    )
+    bus = bus_seeing_the_agent(prefix, zenoh_loopback)
+    try:
+        for process in ("napper", "another"):
+            request = ProcessLaunch(process=process, command=sleeper(tmp_path / "ran"),
+                                    launcher="elsewhere-4242-abcdef")  # fmt: skip
+            reply = ask(bus, "launch", encode(request))
+            assert not reply.ok, reply
+            assert f"launcher on machine {HERE!r} (pid {first.proc.pid})" in reply.message, reply
+            assert "--set rig.prefix=" in reply.message, reply
+    finally:
+        bus.close()
+    assert "m1/napper running" in first.stdout() and "m1/napper stopped" not in first.stdout()
+    assert agent.proc.poll() is None

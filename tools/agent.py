@@ -183,6 +183,15 @@ class Agent:
                 process_module(req.module, f"process {req.process}")
             except ConfigError as exc:
                 return str(exc)
+        owner = self.live_owner(req.launcher)
+        if owner:  # another launcher of this prefix, alive: its rig and this one would mix
+            names = sorted(c.spec.name for c in self._active() if c.launcher == owner)
+            return (
+                f"this agent runs {', '.join(names)} for the {topics.describe_launcher(owner)}, "
+                f"which is alive on rig {self.bus.prefix!r}: a process for another launcher "
+                "would join that rig. Stop that launcher first, or give this rig a prefix of "
+                f"its own: --set rig.prefix={self.bus.prefix}-2 (with an agent of its own there)"
+            )
         current = self.sup.children.get(req.process)
         if current and current.state in ("starting", "running", "restarting"):
             if current.launcher and self._gone(current.launcher) and req.launcher:
@@ -193,6 +202,24 @@ class Agent:
                 self.sup.stop(current, 10.0)
                 return ""
             return f"{req.process} is already running here (pid {current.pid})"
+        return ""
+
+    def _active(self) -> list[Child]:
+        return [
+            c
+            for c in self.sup.children.values()
+            if c.state in ("starting", "running", "restarting")
+        ]
+
+    def live_owner(self, launcher: str) -> str:
+        """The launcher other than `launcher` that this agent's running processes belong to
+        while its token is held (by the launcher tokens, not by what it says), or "". One
+        that is gone (killed) owns nothing: a new launcher takes its processes over."""
+        self._track_launchers()
+        held = {t.split("/", 1)[1] for t, up in self._launchers.alive().items() if up}
+        for child in self._active():
+            if child.launcher and child.launcher != launcher and child.launcher in held:
+                return child.launcher
         return ""
 
     def _gone(self, launcher: str) -> bool:

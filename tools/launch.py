@@ -58,6 +58,9 @@ from teledemo.tools.rig_check import check_rig
 from teledemo.tools.supervise import Child, Supervisor, wants_restart
 
 AGENT_REPLY_TIMEOUT_S = 10.0
+RIVAL_WAIT_S = 1.5
+"""How long a starting launcher listens for another live launcher on its prefix: right
+after the session opens, its peers may not be connected yet."""
 STATUS_GRACE_S = 2.0
 """After the logger exits at its episode limit, how long its last statuses may take to
 arrive before the run ends with the count it has."""
@@ -343,6 +346,35 @@ def new_launch_id(machine: str) -> str:
     return f"{machine}-{os.getpid()}-{secrets.token_hex(3)}"
 
 
+def live_launchers(bus: Bus, wait_s: float = RIVAL_WAIT_S) -> list[str]:
+    """The ids of the launchers whose liveliness token is held on this bus's prefix, by
+    what the tokens say (not by log text). Listened for up to wait_s, not asked once:
+    right after the session opens, its peers may not be connected yet. A launcher that
+    was killed takes its token with its session, so it is not counted."""
+    tokens = Liveliness(bus, topics.launcher_topic("*"))
+    try:
+        deadline = time.monotonic() + wait_s
+        while True:
+            held = sorted(t.split("/", 1)[1] for t, up in tokens.alive().items() if up)
+            if held or time.monotonic() >= deadline:
+                return held
+            time.sleep(0.05)
+    finally:
+        tokens.close()
+
+
+def rival_message(launch: LaunchConfig, rivals: list[str]) -> str:
+    """Why this launch is refused: which launcher runs the rig, and the way out."""
+    prefix = launch.rig.prefix
+    return (
+        f"error: {launch.path}: rig {prefix!r} is already running: "
+        f"{', '.join(topics.describe_launcher(r) for r in rivals)} holds it. Started here, "
+        "this rig's processes would join that one's bus (two loggers would answer each "
+        "episode request, and each episode would hold the other rig's messages). Stop it "
+        f"first, or give this rig a prefix of its own: --set rig.prefix={prefix}-2"
+    )
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_rig_arguments(parser, positional=True)
     parser.add_argument("--data", help="folder for episodes (overrides data_dir)")
@@ -409,6 +441,14 @@ def run(args: argparse.Namespace) -> int:
         names = ", ".join(spec.name for spec in launch.processes)
         print(f"{launch.path}: ok ({len(launch.processes)} processes: {names})")
         return 0
+    # One launcher per prefix, asked before anything is made or started: a second one's
+    # processes would join the first's rig.
+    bus = open_bus("launch", launch)
+    rivals = live_launchers(bus)
+    if rivals:
+        print(rival_message(launch, rivals), file=sys.stderr)
+        bus.close()
+        return 2
     data_dir = Path(launch.data_dir).expanduser()
     logger_here = any(
         p.module == "logger" and p.machine in ("", args.machine) for p in launch.processes
@@ -426,12 +466,6 @@ def run(args: argparse.Namespace) -> int:
     run_dir = Path(tempfile.mkdtemp(prefix="teledemo-launch-"))
     resolved = run_dir / "launch.resolved.yaml"
     resolved.write_text(yaml.safe_dump(launch.raw, sort_keys=False))
-
-    try:
-        bus = open_bus("launch", launch)
-    except ConfigError:
-        shutil.rmtree(run_dir, ignore_errors=True)
-        raise
     launcher = Launcher(
         launch, resolved, bus, args.machine, launch_id=launch_id, episodes_logger=logger
     )

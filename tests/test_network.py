@@ -14,14 +14,20 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 import yaml
+import zenoh
+from mcap.reader import make_reader
 
+from teledemo.common.bus import Bus, PubMaster, SubMaster
 from teledemo.common.config import ConfigError, load_launch
 from teledemo.common.network import MEETING_PORTS
+from teledemo.schemas import topics
 
 from .conftest import LAUNCH, REPO
+from .test_logger import ask, frame, frames_in, start_logger, stop_logger, wait_status
 
 CLI = [sys.executable, "-m", "teledemo.tools.cli"]
 LISTENER = [sys.executable, "-m", "tests.bus_listener"]
@@ -302,3 +308,125 @@ def test_what_counts_as_credentials_on_a_lan_rig(zenoh, refused):
         return
     with pytest.raises(ConfigError, match=re.escape(refused)):
         load_launch(LAUNCH, sets)
+
+
+def test_client_mode_through_our_own_router(tmp_path):
+    """Multicast off, explicit endpoints: `teledemo router` joins a logger and a tester
+    that are both Zenoh clients, and an episode is recorded through it."""
+    import sys
+
+    from .conftest import free_port
+
+    port = free_port()
+    router = subprocess.Popen(
+        [sys.executable, "-m", "teledemo.tools.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert "router: listening on" in router.stdout.readline()
+        client = {
+            "mode": "client",
+            "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+            "scouting": {"multicast": {"enabled": False}},
+        }
+        proc, bus, pm, sm = start_logger(tmp_path, client, "teledemo/test/client_mode")
+        ask(pm, "start")
+        _, rec = wait_status(sm, "recording")
+        now = time.time_ns()
+        for i in range(5):
+            pm.send(topics.camera_topic("front"), frame(now + i, i))
+        ask(pm, "stop")
+        _, saved = wait_status(sm, "saved", index=rec.episode_index)
+        assert frames_in(Path(saved.path)) == [1, 2, 3, 4, 5]
+        stop_logger(proc, bus, tmp_path)
+    finally:
+        router.terminate()
+        assert router.wait(timeout=20) == 0
+
+
+def test_without_the_credentials_a_peer_cannot_publish(tmp_path):
+    """Zenoh usrpwd auth through `teledemo router --users`: the rig's processes carry the
+    credentials in their `zenoh:` section; a session without them, or with a wrong
+    password, is refused. A peer with a wrong password still gets a session (peers keep
+    trying to connect): it publishes valid robot commands, and none reaches the rig or the
+    recording, while the same commands from an authenticated session do."""
+    import json
+    import sys
+
+    from teledemo.common.bus import zenoh_config
+    from teledemo.schemas import RobotCommand
+
+    from .conftest import free_port
+
+    port = free_port()
+    users = tmp_path / "users.txt"
+    users.write_text("rig:s3cret\n")
+    router = subprocess.Popen(
+        [sys.executable, "-m", "teledemo.tools.cli", "router", "--listen",
+         f"tcp/127.0.0.1:{port}", "--users", str(users)],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+
+    def client(user: str | None, password: str = "") -> dict:
+        section = {
+            "mode": "client",
+            "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+            "scouting": {"multicast": {"enabled": False}},
+        }
+        if user:
+            section["transport"] = {"auth": {"usrpwd": {"user": user, "password": password}}}
+        return section
+
+    prefix = "teledemo/test/auth"
+    try:
+        assert "router: listening on" in router.stdout.readline()
+        data = tmp_path / "data"
+        data.mkdir()
+        proc, bus, pm, sm = start_logger(data, client("rig", "s3cret"), prefix)
+        try:
+            commands = SubMaster(bus, [], queued=[topics.ROBOT_COMMAND])
+            for section in (client(None), client("rig", "wrong"), client("intruder", "s3cret")):
+                with pytest.raises(zenoh.ZError):
+                    zenoh.open(zenoh_config(section))
+            good = zenoh.open(zenoh_config(client("rig", "s3cret")))  # the control: it works
+            time.sleep(0.5)
+            good.put(f"{prefix}/{topics.ROBOT_COMMAND}", b"not even msgpack")
+            deadline = time.monotonic() + 5
+            while not commands.stats[topics.ROBOT_COMMAND].invalid and time.monotonic() < deadline:
+                commands.update(timeout=0.1)
+            assert commands.stats[topics.ROBOT_COMMAND].invalid == 1  # it arrived (and was refused)
+            good.close()
+
+            intruder = Bus("intruder", prefix, {**client("rig", "wrong"), "mode": "peer"})
+            operator = Bus("operator", prefix, client("rig", "s3cret"))
+            rec = ask(pm, "start")  # the authenticated rig works through the router
+            assert rec.result == "ok", rec
+            commands.drain()
+            heard: list[RobotCommand] = []
+            deadline = time.monotonic() + 15
+            # Both publish the same valid command, interleaved, until the operator's have
+            # arrived: the intruder's, sent alongside, would have arrived with them.
+            intruder_pm, operator_pm = PubMaster(intruder), PubMaster(operator)
+            while sum(c.src == "operator" for c in heard) < 20:
+                assert time.monotonic() < deadline, (
+                    f"the operator's commands did not arrive: {heard}"
+                )
+                for sender in (intruder_pm, operator_pm):
+                    sender.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_velocity", gripper=0.5))
+                commands.update(timeout=0.05)
+                heard += [m for _t, _r, m in commands.drain() if isinstance(m, RobotCommand)]
+            assert {c.src for c in heard} == {"operator"}
+            ask(pm, "stop")
+            _, saved = wait_status(sm, "saved", index=rec.episode_index)
+            with open(saved.path, "rb") as f:
+                recorded = [
+                    json.loads(m.data)["src"]
+                    for _s, c, m in make_reader(f).iter_messages()
+                    if c.topic == "/robot/command"
+                ]
+            assert recorded.count("operator") >= 20 and set(recorded) == {"operator"}
+        finally:
+            stop_logger(proc, bus, data)  # closes the tester bus and its subscribers
+    finally:
+        router.terminate()
+        router.wait(timeout=20)

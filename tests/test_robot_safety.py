@@ -127,21 +127,34 @@ def test_a_wall_clock_step_back_does_not_extend_a_command(zenoh_loopback, prefix
         rig.close()
 
 
-def test_a_command_holds_once_its_valid_for_s_has_passed(zenoh_loopback, prefix):
-    """A command at 0.3 m/s valid for 0.2 s, sent until robot/state shows it applied, then
-    silence: the arm moves for about 0.2 s (6 cm), not for the 0.6 s command timeout
-    (18 cm), and then holds."""
-    rig = Rig(zenoh_loopback, prefix, "sim_robot.command_timeout_s=0.6")
+@pytest.mark.parametrize(
+    ("command_timeout_s", "valid_for_s", "least_m", "most_m"),
+    [
+        # Valid for 0.2 s with a 0.6 s command timeout: the arm moves for about 0.2 s (6 cm),
+        # not for the timeout (18 cm); a resend still in flight may add a period.
+        (0.6, 0.2, 0.03, 0.11),
+        # Valid for 5 s with a 0.2 s timeout: it holds after the timeout (6 cm), not after 5 s.
+        (0.2, 5.0, 0.02, 0.09),
+    ],
+)
+def test_a_command_holds_at_its_valid_for_s_or_the_command_timeout_if_sooner(
+    zenoh_loopback, prefix, command_timeout_s, valid_for_s, least_m, most_m
+):
+    """A command at 0.3 m/s, sent until robot/state shows it applied, then silence: the arm
+    moves until the sooner of its valid_for_s and the driver's command timeout, then holds."""
+    rig = Rig(zenoh_loopback, prefix, f"sim_robot.command_timeout_s={command_timeout_s}")
     try:
         rig.wait(1.0)
         start = rig.ee
         trips = rig.status.limit_hits.get("watchdog", 0)
         before = rig.sm[topics.ROBOT_STATE].command_recv_ns
         deadline = time.monotonic() + 3.0
+        up = RobotCommand(
+            mode="ee_velocity", valid_for_s=valid_for_s, ee_velocity=np.array([0, 0, 0.3, 0, 0, 0])
+        )
         while rig.sm[topics.ROBOT_STATE].command_recv_ns == before:
             assert time.monotonic() < deadline, "the command was never applied"
-            rig.pm.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_velocity", valid_for_s=0.2,
-                        ee_velocity=np.array([0, 0, 0.3, 0, 0, 0])))  # fmt: skip
+            rig.pm.send(topics.ROBOT_COMMAND, up)
             rig.sm.update()
             rig.rk.keep_time()
         while rig.status.limit_hits.get("watchdog", 0) == trips:
@@ -149,7 +162,7 @@ def test_a_command_holds_once_its_valid_for_s_has_passed(zenoh_loopback, prefix)
             rig.sm.update(timeout=0.02)
         rig.wait(0.5)
         moved = rig.ee[2] - start[2]
-        assert 0.03 < moved < 0.11, moved  # a resend still in flight may add a period
+        assert least_m < moved < most_m, moved
     finally:
         rig.close()
 
@@ -425,32 +438,6 @@ def test_status_real_time_factor_and_jitter_match_the_published_states(zenoh_loo
     assert before and max(before) < 20  # steady
     assert after and min(after) > 200  # the 0.3 s stalls, in every full window since
     assert 29 < statuses[2].loop_hz < 31
-
-
-def test_valid_for_s_beyond_the_command_timeout_is_capped_by_it(zenoh_loopback, prefix):
-    """A command valid for 5 s, then silence: the arm holds after the 0.2 s command
-    timeout (6 cm at 0.3 m/s), not after 5 s."""
-    rig = Rig(zenoh_loopback, prefix, "sim_robot.command_timeout_s=0.2")
-    try:
-        rig.wait(1.0)
-        start = rig.ee
-        trips = rig.status.limit_hits.get("watchdog", 0)
-        before = rig.sm[topics.ROBOT_STATE].command_recv_ns
-        deadline = time.monotonic() + 3.0
-        while rig.sm[topics.ROBOT_STATE].command_recv_ns == before:
-            assert time.monotonic() < deadline, "the command was never applied"
-            rig.pm.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_velocity", valid_for_s=5.0,
-                        ee_velocity=np.array([0, 0, 0.3, 0, 0, 0])))  # fmt: skip
-            rig.sm.update()
-            rig.rk.keep_time()
-        while rig.status.limit_hits.get("watchdog", 0) == trips:
-            assert time.monotonic() < deadline, "it never held"
-            rig.sm.update(timeout=0.02)
-        rig.wait(0.5)
-        moved = rig.ee[2] - start[2]
-        assert 0.02 < moved < 0.09, moved
-    finally:
-        rig.close()
 
 
 def test_robot_type_in_sim_robot_says_where_it_moved():

@@ -279,6 +279,7 @@ def test_priorities_bench_times_commands_behind_frame_bursts(zenoh_loopback, pre
     assert figures["p99_ratio_same_to_real_time"] > 0
 
 
+@pytest.mark.slow
 def test_web_bench_drives_the_phone_and_console_pages_in_chromium(tmp_path, zenoh_loopback, prefix):
     """Shortened: the held phone page's messages become robot commands, one console draws
     both cameras, and the web process's CPU is measured with 0, 1 and 3 consoles."""
@@ -309,6 +310,14 @@ def test_web_bench_drives_the_phone_and_console_pages_in_chromium(tmp_path, zeno
     assert set(figures["goals"]) == {"event_to_command_p99_ms", "frame_to_screen_p99_ms",
                                      "cpu_percent_per_client"}  # fmt: skip
     assert "goal event_to_command_p99_ms <= 10" in run.stderr  # the report went to stderr
+    assert figures["phone_baseline"]["event_to_put"]["n"] > 20
+    assert figures["frames_baseline"]["frame_to_shown_all"]["n"] > 0
+    headlines = {h["figure"]: h for h in result["headlines"]}
+    expected = {"phone event -> robot command p99", "camera frame -> drawn on screen p99"}
+    assert set(headlines) == expected
+    for headline in headlines.values():
+        assert headline["baseline"] > 0 and headline["ratio"] > 0, headline
+        assert headline["goal"] in ("<= 2", "<= 1.5") and isinstance(headline["met"], bool)
 
 
 @pytest.mark.parametrize(

@@ -2,7 +2,6 @@
 
     teledemo bench rig             the default rig: frame ratio, CPU, wait between episodes
     teledemo bench cameras         sim camera render rate and CPU, robot loop jitter
-    teledemo bench input-latency   gamepad event to mapper command and to sim_robot
     teledemo bench logger          logger CPU, frames lost, bytes/s; HDF5 recorder baseline
     teledemo bench export          export time per codec; LeRobot's recorder baseline
     teledemo bench distributed     latencies across two network namespaces vs one host
@@ -49,12 +48,6 @@ BENCHES = {
         "sim camera render rate and CPU with the robot loop; jitter p99",
         add_arguments="add_cameras_arguments",
         run="run_cameras",
-    ),
-    "input-latency": Command(
-        "teledemo.bench.input_latency",
-        "gamepad event (FIFO write) to mapper command and to sim_robot: p50, p99",
-        add_arguments="add_input_latency_arguments",
-        run="run_input_latency",
     ),
     "logger": Command(
         "teledemo.bench.logger", "logger CPU, frames lost, bytes/s, stop-to-start; HDF5 baseline"

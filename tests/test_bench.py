@@ -1,10 +1,8 @@
 """The benches: each stop timed to its own reply and saved status; what they read from a
 recorded episode; and the JSON a bench prints."""
 
-import datetime
 import json
 import os
-import platform
 import shutil
 import signal
 import subprocess
@@ -38,37 +36,6 @@ def test_each_stop_is_timed_to_its_own_reply_and_its_own_saved_status():
 def test_a_saved_status_never_seen_is_counted_not_matched_to_another_episode():
     stops = {3: (0, 1 * MS), 4: (23_000 * MS, 23_002 * MS)}
     assert stop_delays(stops, {4: 23_400 * MS}) == ([1.0, 2.0], [400.0], 1)
-
-
-def test_bench_json_prints_one_object_with_date_machine_versions_and_figures(
-    zenoh_loopback, prefix
-):
-    """The cheapest bench, shortened: stdout is the JSON object and nothing else."""
-    proc = subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", "bench", "input-latency", str(LAUNCH),
-         "--events", "60", "--json",
-         "--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    result = json.loads(proc.stdout)  # fails on any other text on stdout
-    assert result["bench"] == "input-latency"
-    assert datetime.datetime.fromisoformat(result["date"]).tzinfo is not None
-    assert result["machine"]["cores"] == os.cpu_count() and result["machine"]["cpu"]
-    speed = result["machine"]["speed"]  # sampled before the bench starts, then every 5 s
-    assert speed["samples"] >= 1 and speed["sampler_failed"] is None
-    assert 1 < speed["loop_cpu_ms_p50"] < 500 and speed["copy_gbps_p50"] > 0.5
-    versions = result["versions"]
-    assert versions["python"] == platform.python_version()
-    assert versions["mujoco"] and versions["eclipse-zenoh"] and versions["teledemo"]
-    assert result["arguments"]["events"] == 60
-    figures = result["figures"]
-    assert figures["events"] == 60
-    assert 0 < figures["event_to_mapper_command"]["n"] <= 60
-    assert figures["event_to_mapper_command"]["p50_ms"] > 0
-    # the report and the progress bar went to stderr
-    assert "latency from the FIFO write" in proc.stderr and "60/60 reports" in proc.stderr
-    assert "machine speed, median of" in proc.stderr and "a 64 MB copy ran at" in proc.stderr
 
 
 def test_a_sampler_that_dies_mid_bench_is_reported_with_what_it_had():

@@ -65,7 +65,7 @@ def test_episode_help_shows_its_arguments_and_description_and_imports_no_other_c
 
 def test_bench_help_lists_the_benches_and_imports_none_of_them():
     help_text, modules = loaded("bench", "--help")
-    for name in ("rig", "cameras", "input-latency", "logger", "export", "distributed"):
+    for name in ("rig", "cameras", "realtime", "logger", "export", "distributed"):
         assert name in help_text
     benches = {f"teledemo.bench.{m}" for m in ("rig", "logger", "export", "distributed")}
     assert "teledemo.bench" in modules and benches & modules == set()

@@ -34,6 +34,11 @@ command it applied):
 The namespaces share the machine's clock, so the stamps compare with no clock offset; the
 two namespaces also share its cores, so this measures the network stack and
 Zenoh across a link, not a wire. Run as root.
+
+Headlines, two machines over one host (the baseline, the setups run by turns): the p99 of
+input -> robot receives it (the control path, its second hop across the link) and of
+robot state -> logger (one hop, across), goal <= 2 each: a rig split over a link must
+keep its latency tail within twice that of one host.
 """
 
 from __future__ import annotations
@@ -55,6 +60,7 @@ import yaml
 from teledemo.bench.harness import (
     MOTION_S,
     BenchError,
+    Headline,
     Progress,
     command_latencies,
     percentiles,
@@ -77,6 +83,9 @@ METRICS = {
     "input_to_mapper_command": "input stamp -> mapper command stamp",
     "input_to_robot_receive": "input stamp -> command received by sim_robot",
 }
+
+
+HEADLINES = ("input_to_robot_receive", "robot_state_to_logger")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -255,6 +264,21 @@ def listen(config: str, out: Path) -> int:
     return 0
 
 
+def headlines(figures: dict[str, dict[str, dict]]) -> list[Headline]:
+    """The p99 of the control path and of one crossing hop, two machines over one host."""
+    return [
+        Headline(
+            f"{METRICS[key]}, p99",
+            figures["two_machines"][key].get("p99_ms"),
+            figures["one_host"][key].get("p99_ms"),
+            "the same rig on one host",
+            "<= 2",
+            "ms",
+        )
+        for key in HEADLINES
+    ]
+
+
 def run(args: argparse.Namespace) -> tuple[int, dict]:
     if args.episodes < 1 or args.rounds < 1:
         raise BenchError("--episodes and --rounds: at least 1")
@@ -313,6 +337,7 @@ def run(args: argparse.Namespace) -> tuple[int, dict]:
         "episodes": episodes,
         "load_average_1min_before_after": loads,
         "failed": failed,
+        "headlines": headlines(figures),
     }
     print(f"\n{args.episodes * args.rounds} episode(s) of about {args.episode_s:g} s per setup "
           f"({wall:.0f} s in all); data in {work}")  # fmt: skip

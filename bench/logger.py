@@ -2,7 +2,7 @@
 
 A feeder process publishes three 640x480 JPEG cameras at 30 Hz (real MuJoCo renders of the
 arm scene) and robot state, command and input at 100 Hz; a real logger process records
-N back-to-back episodes. Measured:
+N episodes, each stopped and the next started at once. Measured:
 - the logger's CPU time per second of recording, and per camera tick (three frames);
 - frames lost: published while recording but not in the files (goal: 0);
 - bytes written per second;
@@ -11,12 +11,20 @@ Baseline, in the same run on the same frames: a typical tutorial recorder, one H
 per episode, one group `frame_NNNN` per tick with a `timestamp` attribute, an `images`
 group with one gzip-9 uint8 HxWx3 dataset per camera, an `actions` group of small
 datasets, a `feedback` group of attributes, and file attributes for the episode index,
-task, success and frame count. Headline: its write cost per tick over ours.
+task, success and frame count. It writes at stop, so its write is the operator's wait.
+After each of our episodes is saved, the baseline writes that episode's first
+--baseline-ticks camera ticks (A, B, A, B), while the logger waits, recording nothing.
+
+Headlines: our longest wait from a stop to the next episode recording over the baseline's
+median wait at stop, goal <= 0.01 (the logger saves in the background: the operator waits
+for a reply, not a write); and our CPU per camera tick over the baseline's write CPU per
+tick, goal <= 0.1 (the logger writes the JPEGs as captured, no re-encoding).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import multiprocessing
 import os
@@ -28,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from teledemo.bench.harness import Progress
+from teledemo.bench.harness import BenchError, Headline, Progress, interleaved
 from teledemo.common.config import load_launch
 from teledemo.common.node import open_bus
 from teledemo.common.subcommands import add_rig_arguments
@@ -36,6 +44,7 @@ from teledemo.common.subcommands import add_rig_arguments
 CAMERAS = ("front", "wrist", "top")
 FEED_HZ = 100.0
 CAMERA_HZ = 30.0
+BASELINE = "the tutorial HDF5 recorder (gzip-9), writing at stop"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -123,12 +132,13 @@ def feeder(config: str, sets: list[str], conn) -> None:
 
 def tutorial_recorder(
     out: Path, index: int, images: dict[str, list[np.ndarray]], stamps: list[int]
-) -> float:
-    """Seconds the typical tutorial HDF5 recorder takes to write one episode."""
+) -> tuple[float, float]:
+    """Seconds the typical tutorial HDF5 recorder takes to write one episode: (wall time,
+    what its operator waits; its thread's CPU time, what it costs)."""
     import h5py
 
     n = min(len(v) for v in images.values())
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.thread_time()
     with h5py.File(out, "w") as f:
         for i in range(n):
             group = f.create_group(f"frame_{i:04d}")
@@ -145,7 +155,7 @@ def tutorial_recorder(
             feedback.attrs["joint_pos"] = np.zeros(6)
             feedback.attrs["gripper"] = 0.5
         f.attrs.update({"episode_index": index, "task": "bench", "success": True, "frame_count": n})
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.thread_time() - cpu0
 
 
 def _cpu_s(pid: int) -> float:
@@ -155,147 +165,229 @@ def _cpu_s(pid: int) -> float:
 
 
 @dataclasses.dataclass
-class Recording:
-    """What `record` did: the episode files, the frame stamps sent for each, timings."""
+class Episode:
+    """One of our episodes: what was sent, how long the operator waited after its stop,
+    what it cost the logger, its saved file."""
 
-    files: list[Path]
-    sent: list[dict[str, list[int]]]
-    start_after_stop_ms: list[float]
+    path: Path
+    sent: dict[str, list[int]]
+    start_after_stop_ms: float
     recorded_s: float
     logger_cpu_s: float
 
 
-def record(config: str, sets: list[str], data: Path, episodes: int, episode_s: float) -> Recording:
-    """Record `episodes` back-to-back episodes of the feeder's three cameras with a real
-    logger into `data`."""
-    from teledemo.common.episode_client import EpisodeClient, NoAnswer
+class LoggerRig:
+    """A real logger process, the feeder process and a client asking for episodes."""
 
-    launch = load_launch(config, sets)
-    set_args = [a for s in sets for a in ("--set", s)]
-    log = open(data / "bench-logger.log", "w")  # noqa: SIM115 (the child keeps it)
-    logger = subprocess.Popen(
-        [sys.executable, "-m", "teledemo.processes.logger", "--config", config,
-         "--set", f"data_dir={data}", *set_args],
-        stdout=log, stderr=subprocess.STDOUT,
-    )  # fmt: skip
-    ctx = multiprocessing.get_context("spawn")  # Zenoh sessions do not survive fork
-    parent, child = ctx.Pipe()
-    feed = ctx.Process(target=feeder, args=(config, sets, child), daemon=True)
-    feed.start()
-    bus = open_bus("bench", launch)
-    client = EpisodeClient(bus)
+    def __init__(self, config: str, sets: list[str], data: Path):
+        from teledemo.common.episode_client import EpisodeClient
 
-    def ask(action: str, timeout: float = 30.0) -> int:
+        launch = load_launch(config, sets)
+        set_args = [a for s in sets for a in ("--set", s)]
+        self.data = data
+        self.log = open(data / "bench-logger.log", "w")  # noqa: SIM115 (the child keeps it)
+        command = [sys.executable, "-m", "teledemo.processes.logger", "--config", config]
+        command += ["--set", f"data_dir={data}", *set_args]
+        self.logger = subprocess.Popen(command, stdout=self.log, stderr=subprocess.STDOUT)
+        ctx = multiprocessing.get_context("spawn")  # Zenoh sessions do not survive fork
+        self.feed_conn, child = ctx.Pipe()
+        self.feed = ctx.Process(target=feeder, args=(config, sets, child), daemon=True)
+        self.feed.start()
+        self.bus = open_bus("bench", launch)
+        self.client = EpisodeClient(self.bus)
+        self.saved = 0
+
+    def ask(self, action: str, timeout: float = 30.0) -> int:
         """The episode index of the logger's ok reply to `action`."""
-        if logger.poll() is not None:
-            raise RuntimeError(f"the logger exited ({logger.returncode}); see {log.name}")
+        from teledemo.common.episode_client import NoAnswer
+
+        if self.logger.poll() is not None:
+            raise BenchError(
+                f"the logger exited ({self.logger.returncode}); see {self.log.name}", 1
+            )
         try:
-            reply = client.request(action, task="bench", timeout_s=timeout)
+            reply = self.client.request(action, task="bench", timeout_s=timeout)
         except NoAnswer as exc:
-            raise RuntimeError(f"{exc}; see {log.name}") from exc
+            raise BenchError(f"{exc}; see {self.log.name}", 1) from exc
         if not reply.ok:
-            raise RuntimeError(f"the logger refused {action}: {reply.message}")
+            raise BenchError(f"the logger refused {action}: {reply.message}", 1)
         return reply.episode_index
 
-    bar = Progress("bench logger", episodes, "episodes")
-    try:
-        if parent.recv() != "ready":
-            raise RuntimeError("the feeder did not start")
-        ask("stop_if_recording")  # answered once the logger is up: count its CPU from here
-        cpu0 = _cpu_s(logger.pid)
-        sent: list[dict[str, list[int]]] = []
-        start_after_stop_ms: list[float] = []
-        recorded_s = 0.0
-        ask("start")
-        for i in range(episodes):
-            bar.update(i, f"recording episode {i + 1}")
-            t0 = time.monotonic()
-            parent.send(episode_s)
-            sent.append(parent.recv())
-            recorded_s += time.monotonic() - t0
-            stop_sent = time.perf_counter()
-            ask("stop")
-            if i + 1 < episodes:  # the next one at once, as an operator would
-                ask("start")
-                start_after_stop_ms.append((time.perf_counter() - stop_sent) * 1000)
+    def begin(self) -> None:
+        """Once the feeder and the logger are up, the first episode recording."""
+        if self.feed_conn.recv() != "ready":
+            raise BenchError("the feeder did not start", 1)
+        self.ask("stop_if_recording")  # answered once the logger is up
+        self.ask("start")
+
+    def episode(self, seconds: float) -> Episode:
+        """Feed the recording episode for `seconds`, stop it and start the next at once,
+        as an operator would; wait for the stopped one's file. Its CPU is the logger's from
+        the first frame to the saved file."""
+        cpu0 = _cpu_s(self.logger.pid)
+        t0 = time.monotonic()
+        self.feed_conn.send(seconds)
+        sent = self.feed_conn.recv()
+        recorded_s = time.monotonic() - t0
+        stop_sent = time.perf_counter()
+        self.ask("stop")
+        self.ask("start")
+        wait_ms = (time.perf_counter() - stop_sent) * 1000
+        self.saved += 1
         deadline = time.monotonic() + 30
-        while len(list(data.glob("episode_*.mcap"))) < episodes:
+        while len(files := sorted(self.data.glob("episode_*.mcap"))) < self.saved:
             if time.monotonic() > deadline:
-                raise RuntimeError(f"the logger did not save {episodes} episodes")
+                raise BenchError(f"the logger did not save episode {self.saved}", 1)
             time.sleep(0.05)
-        cpu_s = _cpu_s(logger.pid) - cpu0
-        bar.update(episodes, "saved")
-    finally:
-        bar.close()
-        parent.send(None)
-        feed.join(timeout=10)
-        logger.terminate()
-        logger.wait(timeout=30)
-        bus.close()
+        cpu_s = _cpu_s(self.logger.pid) - cpu0
+        return Episode(files[self.saved - 1], sent, wait_ms, recorded_s, cpu_s)
 
-    return Recording(
-        sorted(data.glob("episode_*.mcap")), sent, start_after_stop_ms, recorded_s, cpu_s
-    )
+    def close(self) -> None:
+        if self.logger.poll() is None:
+            with contextlib.suppress(BenchError):
+                self.ask("stop_if_recording", timeout=10)
+        with contextlib.suppress(OSError):  # a feeder that died has closed its end
+            self.feed_conn.send(None)
+        self.feed.join(timeout=10)
+        self.logger.terminate()
+        self.logger.wait(timeout=30)
+        self.bus.close()
 
 
-def run(args: argparse.Namespace) -> tuple[int, dict]:
+def camera_images(path: Path, ticks: int) -> tuple[dict[str, list[np.ndarray]], list[int]]:
+    """The first `ticks` frames of each camera of a recorded episode, decoded, and the
+    front camera's stamps: what the baseline writes."""
     import cv2
 
     from teledemo.common.episode_file import EpisodeFile
 
+    images: dict[str, list[np.ndarray]] = {c: [] for c in CAMERAS}
+    stamps: list[int] = []
+    with EpisodeFile(path) as ep:
+        for frame in ep.frames([f"/camera/{c}" for c in CAMERAS]):
+            cam = frame.topic.rsplit("/", 1)[1]
+            if len(images[cam]) < ticks:
+                images[cam].append(
+                    cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_COLOR)
+                )
+                if cam == "front":
+                    stamps.append(frame.stamp_ns)
+    return images, stamps
+
+
+def frames_lost(episode: Episode) -> tuple[int, int]:
+    """(published, lost): camera frames sent while the episode recorded, and those of
+    them not in its file."""
+    from teledemo.common.episode_file import EpisodeFile
+
+    got: dict[str, set[int]] = {}
+    with EpisodeFile(episode.path) as ep:
+        for frame in ep.frames([f"/camera/{c}" for c in CAMERAS]):
+            got.setdefault(frame.topic.lstrip("/"), set()).add(frame.stamp_ns)
+    published = sum(len(v) for v in episode.sent.values())
+    lost = sum(len(set(v) - got.get(t, set())) for t, v in episode.sent.items())
+    return published, lost
+
+
+@dataclasses.dataclass
+class BaselineWrite:
+    """One episode's write by the tutorial recorder."""
+
+    ticks: int
+    wall_s: float
+    cpu_s: float
+    bytes: int
+
+
+def headlines(episodes: list[Episode], writes: list[BaselineWrite], ticks: float) -> list[Headline]:
+    """Our longest wait after a stop over the baseline's median write at stop; our logger
+    CPU per camera tick over the baseline's write CPU per tick."""
+    return [
+        Headline(
+            "stop to the next episode recording: our max, the baseline's median",
+            max(e.start_after_stop_ms for e in episodes),
+            float(np.median([1000 * w.wall_s for w in writes])),
+            f"{BASELINE} the episode's first {writes[0].ticks} camera ticks",
+            "<= 0.01",
+            "ms",
+        ),
+        Headline(
+            "CPU per camera tick (3 frames)",
+            1000 * sum(e.logger_cpu_s for e in episodes) / ticks,
+            float(np.median([1000 * w.cpu_s / w.ticks for w in writes])),
+            BASELINE,
+            "<= 0.1",
+            "ms",
+        ),
+    ]
+
+
+def run(args: argparse.Namespace) -> tuple[int, dict]:
+    if args.episodes < 1 or args.episode_s <= 0 or args.baseline_ticks < 1:
+        raise BenchError("--episodes and --baseline-ticks: at least 1; --episode-s: above 0")
     load_launch(args.config, args.set)  # a bad file fails here, with its name
     data = Path(args.data or tempfile.mkdtemp(prefix="teledemo-bench-logger-"))
     data.mkdir(parents=True, exist_ok=True)
-    rec = record(args.config, args.set, data, args.episodes, args.episode_s)
-    files, sent, start_after_stop_ms = rec.files, rec.sent, rec.start_after_stop_ms
-    recorded_s, cpu_s = rec.recorded_s, rec.logger_cpu_s
-    lost = 0
-    published = 0
-    size = sum(p.stat().st_size for p in files)
-    first_images: dict[str, list[np.ndarray]] = {}
-    first_stamps: list[int] = []
-    for k, path in enumerate(files):
-        got: dict[str, set[int]] = {}
-        with EpisodeFile(path) as ep:
-            for frame in ep.frames([f"/camera/{c}" for c in CAMERAS]):
-                got.setdefault(frame.topic.lstrip("/"), set()).add(frame.stamp_ns)
-                if k == 0 and len(first_images.get(frame.topic, [])) < args.baseline_ticks:
-                    img = cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_COLOR)
-                    first_images.setdefault(frame.topic, []).append(img)
-                    if frame.topic == "/camera/front":
-                        first_stamps.append(frame.stamp_ns)
-        for topic, stamps in sent[k].items():
-            published += len(stamps)
-            lost += len(set(stamps) - got.get(topic, set()))
+    episodes: list[Episode] = []
+    writes: list[BaselineWrite] = []
+
+    def ours() -> float:
+        bar.update(len(episodes), f"recording episode {len(episodes) + 1}")
+        episodes.append(rig.episode(args.episode_s))
+        return episodes[-1].start_after_stop_ms
+
+    def baseline() -> float:
+        bar.update(len(episodes), f"baseline writing episode {len(episodes)}")
+        images, stamps = camera_images(episodes[-1].path, args.baseline_ticks)
+        out = data / f"baseline_episode_{len(writes)}.h5"
+        wall_s, cpu_s = tutorial_recorder(out, len(writes), images, stamps)
+        ticks = min(len(v) for v in images.values())
+        writes.append(BaselineWrite(ticks, wall_s, cpu_s, out.stat().st_size))
+        return 1000 * wall_s
+
+    rig = LoggerRig(args.config, args.set, data)
+    bar = Progress("bench logger", args.episodes, "episodes")
+    try:
+        rig.begin()
+        interleaved(ours, baseline, args.episodes)
+        bar.update(args.episodes, "saved")
+    finally:
+        bar.close()
+        rig.close()
+
+    counts = [frames_lost(e) for e in episodes]
+    published, lost = sum(c[0] for c in counts), sum(c[1] for c in counts)
+    recorded_s = sum(e.recorded_s for e in episodes)
+    cpu_s = sum(e.logger_cpu_s for e in episodes)
+    size = sum(e.path.stat().st_size for e in episodes)
     ticks = published / len(CAMERAS)
     ours_per_tick_ms = 1000 * cpu_s / ticks
-    base_images = {t.rsplit("/", 1)[1]: v for t, v in first_images.items()}
-    n_base = min(len(v) for v in base_images.values())
-    baseline_s = tutorial_recorder(data / "baseline_episode_0.h5", 0, base_images, first_stamps)
-    baseline_per_tick_ms = 1000 * baseline_s / n_base
+    base_ticks = sum(w.ticks for w in writes)
+    baseline_per_tick_ms = 1000 * sum(w.wall_s for w in writes) / base_ticks
+    waits = [e.start_after_stop_ms for e in episodes]
     result = {
-        "episodes": len(files),
+        "episodes": len(episodes),
         "recorded_s": round(recorded_s, 2),
         "camera_frames_published": published,
         "camera_frames_lost": lost,
         "logger_cpu_s_per_recorded_s": round(cpu_s / recorded_s, 4),
         "logger_cpu_ms_per_tick": round(ours_per_tick_ms, 3),
         "bytes_per_s": round(size / recorded_s),
-        "stop_to_next_recording_ms": [round(v, 1) for v in start_after_stop_ms],
+        "stop_to_next_recording_ms": [round(v, 1) for v in waits],
         "baseline_hdf5_ms_per_tick": round(baseline_per_tick_ms, 2),
-        "baseline_hdf5_bytes_per_tick": round(
-            (data / "baseline_episode_0.h5").stat().st_size / n_base
-        ),
-        "baseline_ticks": n_base,
+        "baseline_hdf5_cpu_ms_per_tick": round(1000 * sum(w.cpu_s for w in writes) / base_ticks, 2),
+        "baseline_hdf5_bytes_per_tick": round(sum(w.bytes for w in writes) / base_ticks),
+        "baseline_hdf5_wait_at_stop_ms": [round(1000 * w.wall_s, 1) for w in writes],
+        "baseline_ticks": writes[0].ticks,
         "write_cost_ratio_baseline_over_ours": round(baseline_per_tick_ms / ours_per_tick_ms, 1),
+        "headlines": headlines(episodes, writes, ticks),
     }
-    print(f"{len(files)} episodes, {recorded_s:.1f} s recorded in {data}")
+    print(f"{len(episodes)} episodes, {recorded_s:.1f} s recorded in {data}")
     print(f"logger CPU: {result['logger_cpu_s_per_recorded_s']:.3f} s per s of recording "
           f"({ours_per_tick_ms:.2f} ms per tick of {len(CAMERAS)} cameras + state/command/input)")  # fmt: skip
     print(f"camera frames lost: {lost} of {published}")
     print(f"written: {result['bytes_per_s'] / 1e6:.2f} MB/s")
-    if start_after_stop_ms:
-        print(f"stop -> next episode recording: max {max(start_after_stop_ms):.1f} ms")
+    print(f"stop -> next episode recording: max {max(waits):.1f} ms")
     print(f"baseline (tutorial HDF5 recorder, gzip-9): {baseline_per_tick_ms:.1f} ms per tick, "
           f"{result['baseline_hdf5_bytes_per_tick'] / 1e3:.0f} kB per tick; "
           f"write cost ratio baseline/ours: {result['write_cost_ratio_baseline_over_ours']}x")  # fmt: skip

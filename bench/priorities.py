@@ -7,6 +7,11 @@ arrival. Three phases: commands alone; with frame bursts, the commands on a topi
 sends at DATA priority like the frames (what one transmit queue for everything gives);
 and with frame bursts, the commands on robot/command, which the bus sends at REAL_TIME.
 Frames and commands are the rig's own messages, sent through its PubMaster.
+
+Headline: the command latency p99 behind the bursts at REAL_TIME over the same at DATA
+priority (the baseline), the two phases run by turns (--pairs) and their samples pooled.
+Priorities are there so that a command never waits behind a frame: the goal is that they
+take at least half of the bursts' tail off (ratio <= 0.5).
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ import time
 
 import numpy as np
 
-from teledemo.bench.harness import BenchError, Progress, percentiles
+from teledemo.bench.harness import BenchError, Headline, Progress, interleaved, percentiles
 from teledemo.common.bus import PubMaster, SubMaster
 from teledemo.common.config import load_launch
 from teledemo.common.node import open_bus
@@ -35,7 +40,12 @@ FRAME_TOPIC = topics.camera_topic("bench")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_rig_arguments(parser, positional=True)
-    parser.add_argument("--seconds", type=float, default=10.0, help="per phase (default 10)")
+    parser.add_argument(
+        "--seconds", type=float, default=10.0, help="per phase, over its --pairs runs (default 10)"
+    )
+    parser.add_argument(
+        "--pairs", type=int, default=2, help="runs of the phases with bursts, by turns (default 2)"
+    )
     parser.add_argument("--command-hz", type=float, default=200.0, help="default 200")
     parser.add_argument(
         "--burst", type=int, default=8, help="frames per burst, all at once (default 8)"
@@ -74,12 +84,13 @@ def listen(config: str, sets: list[str], seconds: float) -> None:
     bus.close()
 
 
-def run_phase(args, launch, frames: bool, topic: str, label: str) -> dict:
+def run_phase(args, launch, frames: bool, topic: str, label: str, seconds: float) -> dict:
+    """One run of `seconds`: each command's latency (ns) and the frames the listener got."""
     listener = subprocess.Popen(
         [sys.executable, "-c",
          "import sys, json; from teledemo.bench.priorities import listen; "
          "listen(sys.argv[1], json.loads(sys.argv[2]), float(sys.argv[3]))",
-         args.config, json.dumps(args.set), str(args.seconds + 3.0)],
+         args.config, json.dumps(args.set), str(seconds + 3.0)],
         stdout=subprocess.PIPE, text=True,
     )  # fmt: skip
     if listener.stdout.readline().strip() != "ready":
@@ -107,7 +118,7 @@ def run_phase(args, launch, frames: bool, topic: str, label: str) -> dict:
     if frames:
         thread.start()
     rk = Ratekeeper(args.command_hz)
-    count = int(args.seconds * args.command_hz)
+    count = int(seconds * args.command_hz)
     bar = Progress(f"bench priorities: {label}", count, "commands")
     for i in range(count):
         with lock:
@@ -120,34 +131,64 @@ def run_phase(args, launch, frames: bool, topic: str, label: str) -> dict:
     running = False
     if frames:
         thread.join()
-    out, _ = listener.communicate(timeout=args.seconds + 30)
+    out, _ = listener.communicate(timeout=seconds + 30)
     bus.close()
     got = json.loads(out.strip().splitlines()[-1])
-    result = percentiles(got["latency_ns"][topic])
-    result["sent"] = count
-    result["frames_received"] = got["frames"]
+    return {"latency_ns": got["latency_ns"][topic], "sent": count, "frames": got["frames"]}
+
+
+def pooled(runs: list[dict]) -> dict:
+    """The percentiles of the runs' latencies together, what they sent and got."""
+    result = percentiles([v for r in runs for v in r["latency_ns"]])
+    result["sent"] = sum(r["sent"] for r in runs)
+    result["frames_received"] = sum(r["frames"] for r in runs)
     return result
+
+
+def headlines(same: dict, real_time: dict) -> list[Headline]:
+    """REAL_TIME's p99 behind the bursts over the same priority's (the baseline)."""
+    return [
+        Headline(
+            "command latency behind frame bursts, p99",
+            real_time.get("p99_ms"),
+            same.get("p99_ms"),
+            "the same commands at DATA priority, like the frames",
+            "<= 0.5",
+            "ms",
+        )
+    ]
 
 
 def run(args: argparse.Namespace) -> tuple[int, dict]:
     if not 1 <= args.seconds <= 600 or not 1 <= args.command_hz <= 2000:
         raise BenchError("--seconds must be 1 to 600 and --command-hz 1 to 2000")
+    if not 1 <= args.pairs <= 20:
+        raise BenchError("--pairs must be 1 to 20")
     if not 0 < args.burst <= 100 or not 1 <= args.frame_kb <= 10_000:
         raise BenchError("--burst must be 1 to 100 and --frame-kb 1 to 10000")
     launch = load_launch(args.config, args.set)
+    run_s = args.seconds / args.pairs
+    alone = run_phase(args, launch, False, topics.ROBOT_COMMAND, "alone", args.seconds)
+    real_time_runs, same_runs = interleaved(
+        lambda: run_phase(args, launch, True, topics.ROBOT_COMMAND, "REAL_TIME", run_s),
+        lambda: run_phase(args, launch, True, DATA_COMMAND, "DATA", run_s),
+        args.pairs,
+    )
     phases = {
-        "commands_alone": run_phase(args, launch, False, topics.ROBOT_COMMAND, "alone"),
-        "with_frames_same_priority": run_phase(args, launch, True, DATA_COMMAND, "DATA"),
-        "with_frames_real_time": run_phase(args, launch, True, topics.ROBOT_COMMAND, "REAL_TIME"),
+        "commands_alone": pooled([alone]),
+        "with_frames_same_priority": pooled(same_runs),
+        "with_frames_real_time": pooled(real_time_runs),
     }
     same, ours = phases["with_frames_same_priority"], phases["with_frames_real_time"]
     result = {
         **phases,
+        "headlines": headlines(same, ours),
         "p99_ratio_same_to_real_time": same["p99_ms"] / ours["p99_ms"] if ours.get("n") else None,
         "max_ratio_same_to_real_time": same["max_ms"] / ours["max_ms"] if ours.get("n") else None,
     }
     print(f"commands at {args.command_hz:g} Hz; frame bursts of {args.burst} x "
-          f"{args.frame_kb} kB at {args.burst_hz:g} Hz from the same session:")  # fmt: skip
+          f"{args.frame_kb} kB at {args.burst_hz:g} Hz from the same session; "
+          f"{args.pairs} runs of each phase with bursts, by turns:")  # fmt: skip
     for name, r in phases.items():
         if r.get("n"):
             print(f"  {name.replace('_', ' ')}: p50 {r['p50_ms']:.3f} ms, p99 {r['p99_ms']:.3f} "

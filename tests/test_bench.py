@@ -271,12 +271,18 @@ def test_priorities_bench_times_commands_behind_frame_bursts(zenoh_loopback, pre
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert run.returncode == 0, run.stderr[-3000:]
-    figures = json.loads(run.stdout)["figures"]
+    result = json.loads(run.stdout)
+    figures = result["figures"]
     for phase in ("commands_alone", "with_frames_same_priority", "with_frames_real_time"):
         assert figures[phase]["n"] == figures[phase]["sent"] == 100, phase
     assert figures["commands_alone"]["frames_received"] == 0
     assert figures["with_frames_real_time"]["frames_received"] > 0
     assert figures["p99_ratio_same_to_real_time"] > 0
+    (headline,) = result["headlines"]
+    assert headline["ours"] == figures["with_frames_real_time"]["p99_ms"]
+    assert headline["baseline"] == figures["with_frames_same_priority"]["p99_ms"]
+    assert headline["ratio"] > 0 and headline["goal"] == "<= 0.5"
+    assert isinstance(headline["met"], bool)
 
 
 def test_web_bench_drives_the_phone_and_console_pages_in_chromium(tmp_path, zenoh_loopback, prefix):

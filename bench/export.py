@@ -17,8 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
+from teledemo.bench import lerobot_recorder
 from teledemo.bench import logger as bench_logger
 from teledemo.bench.harness import BenchError
 from teledemo.common.episode_file import EpisodeFile
@@ -40,11 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def camera_jpegs(path: Path) -> dict[str, list[bytes]]:
     """The JPEG of every frame of the feeder's cameras in one episode file, by camera
     name, in log-time order."""
-    frames: dict[str, list[bytes]] = {}
-    with EpisodeFile(path) as ep:
-        for frame in ep.frames([f"/camera/{c}" for c in bench_logger.CAMERAS]):
-            frames.setdefault(frame.camera, []).append(frame.jpeg)
-    return frames
+    return lerobot_recorder.camera_jpegs(path, [f"/camera/{c}" for c in bench_logger.CAMERAS])[1]
 
 
 def episode_duration_s(path: Path) -> float:
@@ -55,43 +50,23 @@ def episode_duration_s(path: Path) -> float:
 
 def lerobot_record_baseline(path: Path, root: Path) -> float:
     """Seconds LeRobot's own recorder takes for the frames of one episode file."""
-    import cv2
-
     from teledemo.common import lerobot_adapter
 
     frames = camera_jpegs(path)
     n = min(len(v) for v in frames.values())
-    features = {
-        "observation.state": {"dtype": "float32", "shape": (7,), "names": None},
-        "action": {"dtype": "float32", "shape": (7,), "names": None},
-        **{
-            f"observation.images.{cam}": {"dtype": "video", "shape": (480, 640, 3),
-                                          "names": ["height", "width", "channels"]}
-            for cam in frames
-        },
-    }  # fmt: skip
     cls = lerobot_adapter.dataset_class()
     ds = cls.create(
-        repo_id="bench/lerobot_record", fps=30, features=features, root=root,
-        robot_type="bench", use_videos=True,
+        repo_id="bench/lerobot_record",
+        fps=30,
+        features=lerobot_recorder.video_features(list(frames)),
+        root=root,
+        robot_type="bench",
+        use_videos=True,
         image_writer_threads=4 * len(frames),  # lerobot-record: 4 per camera
-    )  # fmt: skip
-    images = {
-        cam: [
-            cv2.cvtColor(
-                cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB
-            )
-            for j in v[:n]
-        ]
-        for cam, v in frames.items()
-    }  # fmt: skip (decoded up front: the camera's work, not the recorder's)
-    zeros = np.zeros(7, dtype=np.float32)
+    )
+    images = {cam: lerobot_recorder.decode_rgb(v[:n]) for cam, v in frames.items()}
     t0 = time.perf_counter()
-    for i in range(n):
-        frame = {"observation.state": zeros, "action": zeros, "task": "bench"}
-        for cam, imgs in images.items():
-            frame[f"observation.images.{cam}"] = imgs[i]
-        ds.add_frame(frame)
+    lerobot_recorder.add_frames(ds, images, fps=None)
     ds.save_episode()
     ds.finalize()
     return time.perf_counter() - t0

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from teledemo.bench import lerobot_recorder
 from teledemo.bench import logger as bench_logger
 from teledemo.bench.harness import BenchError, Headline, interleaved
 from teledemo.common import lerobot_adapter
@@ -83,11 +84,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def camera_jpegs(path: Path) -> dict[str, list[bytes]]:
     """The JPEG of every frame of the feeder's cameras in one episode file, by camera
     name, in log-time order."""
-    frames: dict[str, list[bytes]] = {}
-    with EpisodeFile(path) as ep:
-        for frame in ep.frames([f"/camera/{c}" for c in bench_logger.CAMERAS]):
-            frames.setdefault(frame.camera, []).append(frame.jpeg)
-    return frames
+    return lerobot_recorder.camera_jpegs(path, [f"/camera/{c}" for c in bench_logger.CAMERAS])[1]
 
 
 def episode_duration_s(path: Path) -> float:
@@ -165,7 +162,7 @@ class RecorderRun:
     frames: int
 
 
-def lerobot_recorder(files: list[Path], create: Callable[[], Any]) -> RecorderRun:
+def run_lerobot_recorder(files: list[Path], create: Callable[[], Any]) -> RecorderRun:
     """Seconds LeRobot's own recorder takes for the frames of the episode files: the
     dataset made by `create`, every frame added, each episode saved, then finalized. Each
     episode's frames are decoded before its timed span (the camera's work, not the
@@ -285,7 +282,7 @@ def run(args: argparse.Namespace) -> tuple[int, dict]:
 
     def baselines() -> dict[str, RecorderRun]:
         out = {
-            "lerobot_record_defaults": lerobot_recorder(
+            "lerobot_record_defaults": run_lerobot_recorder(
                 rec.files,
                 lambda: dataset_class.create(
                     repo_id="bench/lerobot_record",
@@ -302,7 +299,7 @@ def run(args: argparse.Namespace) -> tuple[int, dict]:
             f"{out['lerobot_record_defaults'].seconds:.1f} s"
         )
         if streaming:
-            out["lerobot_streaming"] = lerobot_recorder(
+            out["lerobot_streaming"] = run_lerobot_recorder(
                 rec.files,
                 lambda: lerobot_adapter.create(
                     "bench/lerobot_streaming",

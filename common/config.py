@@ -337,14 +337,17 @@ def process_config_class(name: str, where: str) -> type:
     if not _MODULE_NAME.fullmatch(name):
         raise ConfigError(f"{where}: {name!r} is not a teledemo process name")
     config_module = f"teledemo.processes.configs.{name}"
+    process = importlib.util.find_spec(f"teledemo.processes.{name}")
     try:
         module = importlib.import_module(config_module)
     except ModuleNotFoundError as exc:
         if exc.name != config_module:
             raise
+        if process is not None:  # drivers, configs, ...: in processes/, but not a process
+            raise ConfigError(f"{where}: {name!r} is not a teledemo process") from None
         raise ConfigError(f"{where}: no process named {name!r}") from None
     config_class = getattr(module, "CONFIG_CLASS", None)
-    if config_class is None or importlib.util.find_spec(f"teledemo.processes.{name}") is None:
+    if config_class is None or process is None:
         raise ConfigError(f"{where}: {name!r} is not a teledemo process")
     return config_class
 

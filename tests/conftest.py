@@ -18,6 +18,8 @@ import zenoh
 from teledemo.common.bus import zenoh_config
 from teledemo.common.netns import NetnsError, NetnsPair
 
+pytest_plugins = ["tests.process_starts"]
+
 REPO = Path(__file__).resolve().parent.parent
 LAUNCH = REPO / "launch.yaml"
 

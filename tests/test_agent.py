@@ -196,6 +196,7 @@ def ask(bus: Bus, what: str, request, machine: str = "m1") -> AgentReply:
 # 1. The allow-list ------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_refused_command_fails_the_launch_and_never_runs(
     tmp_path, zenoh_loopback, prefix, agent_factory, launches
 ):
@@ -222,6 +223,7 @@ def test_a_refused_command_fails_the_launch_and_never_runs(
     assert first and not alive(first)
 
 
+@pytest.mark.slow
 def test_an_allowed_command_runs_reports_and_stops_on_sigint(
     tmp_path, zenoh_loopback, prefix, agent_factory, launches
 ):
@@ -259,6 +261,7 @@ def test_an_allowed_command_runs_reports_and_stops_on_sigint(
         bus.close()
 
 
+@pytest.mark.slow
 def test_the_agent_itself_refuses_what_is_not_allowed(
     tmp_path, zenoh_loopback, prefix, agent_factory, launches
 ):
@@ -275,10 +278,10 @@ def test_the_agent_itself_refuses_what_is_not_allowed(
                 ProcessLaunch(process="x", command=[*allowed, "extra"]), "allow-list"),
             "a stdlib module": (ProcessLaunch(process="x", module="os"), "no process named 'os'"),
             "a path": (ProcessLaunch(process="x", module="../x"), "not a teledemo process name"),
-            "a dotted name": (ProcessLaunch(process="x", module="sim_model.os"),
+            "a dotted name": (ProcessLaunch(process="x", module="drivers.os"),
                               "not a teledemo process name"),
-            "not a process": (ProcessLaunch(process="x", module="sim_model"),
-                              "'sim_model' is not a teledemo process"),
+            "not a process": (ProcessLaunch(process="x", module="drivers"),
+                              "'drivers' is not a teledemo process"),
             "a process name that is a path": (
                 ProcessLaunch(process=f"{escape}/escape", command=allowed), "process name"),
             "a launcher id that is a path": (
@@ -314,6 +317,7 @@ def test_the_agent_itself_refuses_what_is_not_allowed(
     assert launch.wait() == 2 and "no process named 'os'" in launch.stderr(), launch.stderr()
 
 
+@pytest.mark.slow
 def test_agent_processes_use_the_agents_own_zenoh_section(
     tmp_path, zenoh_loopback, prefix, agent_factory
 ):
@@ -350,6 +354,7 @@ def test_agent_processes_use_the_agents_own_zenoh_section(
         bus.close()
 
 
+@pytest.mark.slow
 def test_a_web_process_on_an_agent_keeps_its_token_beside_the_agents_launch_file(
     tmp_path, zenoh_loopback, prefix, agent_factory
 ):
@@ -394,6 +399,7 @@ def test_a_web_process_on_an_agent_keeps_its_token_beside_the_agents_launch_file
 # 2. Authentication ------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_only_a_launcher_with_the_credentials_can_launch(tmp_path, prefix, agent_factory, launches):
     """`teledemo router --users`: the agent joins with the credentials; launchers without
     them (or with a wrong password) start nothing. That a session without them cannot
@@ -458,6 +464,7 @@ def test_only_a_launcher_with_the_credentials_can_launch(tmp_path, prefix, agent
 # 3. The rig in client mode, part of it through the agent -------------------------------
 
 
+@pytest.mark.slow
 def test_client_mode_rig_records_an_episode_through_router_and_agent(
     tmp_path, prefix, agent_factory, launches, monkeypatch
 ):
@@ -528,6 +535,7 @@ def test_client_mode_rig_records_an_episode_through_router_and_agent(
 # 4. The agent goes away ---------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_the_launcher_reports_its_agent_gone_and_its_processes_stopped(
     tmp_path, zenoh_loopback, prefix, agent_factory, launches
 ):
@@ -550,6 +558,7 @@ def test_the_launcher_reports_its_agent_gone_and_its_processes_stopped(
     assert "not stopped" not in launch.stdout()
 
 
+@pytest.mark.slow
 def test_a_returning_agent_gets_its_processes_again_and_a_killed_one_leaves_none(
     tmp_path, zenoh_loopback, prefix, agent_factory, launches
 ):
@@ -599,6 +608,7 @@ def running(pid: int) -> bool:
         return False
 
 
+@pytest.mark.slow
 def test_a_second_agent_with_the_same_machine_name_is_refused(
     tmp_path, zenoh_loopback, prefix, agent_factory
 ):
@@ -613,6 +623,7 @@ def test_a_second_agent_with_the_same_machine_name_is_refused(
     assert "ready on rig" not in twin.stdout
 
 
+@pytest.mark.slow
 def test_a_new_launcher_takes_over_from_a_killed_one(
     tmp_path, zenoh_loopback, prefix, agent_factory, launches
 ):
@@ -635,6 +646,7 @@ def test_a_new_launcher_takes_over_from_a_killed_one(
     assert second.wait(timeout=30) == 0, second.stdout() + second.stderr()
 
 
+@pytest.mark.slow
 def test_an_orphaned_process_is_stopped_after_the_grace(
     tmp_path, zenoh_loopback, prefix, agent_factory, launches
 ):

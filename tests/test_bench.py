@@ -38,6 +38,7 @@ def test_a_saved_status_never_seen_is_counted_not_matched_to_another_episode():
     assert stop_delays(stops, {4: 23_400 * MS}) == ([1.0, 2.0], [400.0], 1)
 
 
+@pytest.mark.slow
 def test_a_sampler_that_dies_mid_bench_is_reported_with_what_it_had():
     from teledemo.bench import speed
 
@@ -171,6 +172,7 @@ def test_leader_follower_latency_pairs_each_goal_with_the_read_it_carries():
     assert match_latencies(reads, writes) == ([1 * MS, 15 * MS], 1)
 
 
+@pytest.mark.slow
 @pytest.mark.lerobot
 def test_leader_follower_bench_measures_the_rig_and_lerobots_loop(tmp_path):
     """Both halves, shortened: the rig engages, records an episode with two cameras, and
@@ -195,6 +197,7 @@ def test_leader_follower_bench_measures_the_rig_and_lerobots_loop(tmp_path):
     assert "teledemo rig (2 cameras recording): leader read -> follower goal write" in run.stderr
 
 
+@pytest.mark.slow
 def test_realtime_bench_runs_the_rig_with_real_time_off_then_on(tmp_path, zenoh_loopback, prefix):
     """Shortened: each phase records an episode with both cameras while the gamepad
     reports go through to the robot; the report compares the two phases."""
@@ -230,6 +233,7 @@ def test_realtime_bench_runs_the_rig_with_real_time_off_then_on(tmp_path, zenoh_
     assert "scheduling: SCHED_FIFO 60" in logs["on"] and "SCHED_FIFO" not in logs["off"]
 
 
+@pytest.mark.slow
 def test_priorities_bench_times_commands_behind_frame_bursts(zenoh_loopback, prefix):
     run = subprocess.run(
         [sys.executable, "-m", "teledemo.tools.cli", "bench", "priorities", str(LAUNCH), "--json",

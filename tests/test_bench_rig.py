@@ -50,6 +50,7 @@ def test_real_time_is_granted_only_when_every_heartbeat_says_so():
     assert realtime_granted(launch, seen) == {"sim_robot": True, "mapper": False, "input": None}
 
 
+@pytest.mark.slow
 def test_a_missing_lerobot_interpreter_says_how_to_install_it(tmp_path):
     with pytest.raises(BenchError, match="make test-deps"):
         lerobot_version(str(tmp_path / "nowhere" / "python"))

@@ -22,7 +22,7 @@ from teledemo.common.servo_emulator import (
 
 from .test_cli import loaded
 
-pytestmark = pytest.mark.lerobot
+pytestmark = [pytest.mark.lerobot, pytest.mark.slow]
 
 
 class Terminal:

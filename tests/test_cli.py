@@ -11,6 +11,8 @@ import pytest
 
 from teledemo.tools.cli import COMMANDS
 
+pytestmark = pytest.mark.slow  # every test here starts processes
+
 HEAVY = ("mujoco", "cv2")
 
 # Runs `teledemo ARGS...` in a fresh interpreter, then prints the modules it had loaded.

@@ -113,6 +113,7 @@ def test_the_report_flags_an_offset_and_a_drift_past_the_threshold():
     ]
 
 
+@pytest.mark.slow
 def test_an_agent_measures_its_clock_40_ms_ahead_over_zenoh(zenoh_loopback, prefix):
     """A real agent process under libfaketime, the launcher's clock server in this one."""
     bus = Bus("launch", prefix, zenoh_loopback)
@@ -245,6 +246,7 @@ def frame_times_vs_ticks(out: Path, recorded: dict[int, list[int]]) -> np.ndarra
     return np.array(errors)
 
 
+@pytest.mark.slow
 def test_a_camera_on_a_machine_40_ms_ahead_is_measured_flagged_and_corrected(
     machines, tmp_path, prefix
 ):

@@ -319,6 +319,7 @@ def test_drain_keeps_arrival_order_across_topics(zenoh_loopback, prefix):
     bus.close()
 
 
+@pytest.mark.slow
 def test_publisher_does_not_block_on_a_hung_subscriber(zenoh_loopback, prefix):
     """A SIGSTOPped subscriber must not stall a real-time publisher (DROP, not BLOCK)."""
     import signal

@@ -68,6 +68,7 @@ def test_unknown_top_level_key_and_bad_yaml(tmp_path):
         validate_sections(load_launch(path))
 
 
+@pytest.mark.slow
 def test_launch_command_reports_config_errors(tmp_path):
     path = write(tmp_path, "processes: [{name: logger, restart: sometimes}]\n")
     out = subprocess.run(
@@ -80,6 +81,7 @@ def test_launch_command_reports_config_errors(tmp_path):
     assert "processes[0].restart: 'sometimes' is not one of always, on-failure, never" in out.stderr
 
 
+@pytest.mark.slow
 def test_process_reports_config_errors():
     out = subprocess.run(
         [
@@ -254,6 +256,7 @@ def test_the_readme_base_rig_and_a_real_camera_pass_the_checks():
                                            "camera_wrist.cameras.0.source=0"]))  # fmt: skip
 
 
+@pytest.mark.slow
 def test_launch_command_names_both_keys_and_starts_nothing(tmp_path):
     out = subprocess.run(
         [sys.executable, "-m", "teledemo.tools.cli", "launch", str(LAUNCH),
@@ -265,6 +268,7 @@ def test_launch_command_names_both_keys_and_starts_nothing(tmp_path):
     assert "starting" not in out.stdout
 
 
+@pytest.mark.slow
 def test_building_the_rigs_rates_loads_neither_mujoco_nor_cv2(tmp_path):
     """The logger and the monitor build every process's config for its expected rates:
     that must not load the renderer (nor set its variables), as a fresh interpreter with

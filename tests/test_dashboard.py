@@ -149,6 +149,7 @@ def camera_rate(text: str) -> float | None:
     return float(m.group(1)) if m else None
 
 
+@pytest.mark.slow
 def test_dashboard_shows_rates_processes_and_recording(rig_factory):
     rig = rig_factory(scripted=True)
 
@@ -188,6 +189,7 @@ def test_dashboard_shows_rates_processes_and_recording(rig_factory):
     )
 
 
+@pytest.mark.slow
 def test_dashboard_keys_start_label_stop_and_discard(rig_factory, zenoh_loopback, prefix):
     rig = rig_factory(scripted=False)
     bus = Bus("dashboard-test", prefix, zenoh_loopback)

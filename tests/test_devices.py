@@ -59,6 +59,7 @@ def fifo(tmp_path):
     f.unplug()
 
 
+@pytest.mark.slow
 def test_gamepad_axes_deadzone_buttons_unplug_replug(fifo, zenoh_loopback, prefix):
     dev = InputProcess("gamepad", zenoh_loopback, prefix,
                        f"input.gamepad.path={fifo.path}", "input.gamepad.retry_s=0.2")  # fmt: skip
@@ -99,6 +100,7 @@ def test_gamepad_axes_deadzone_buttons_unplug_replug(fifo, zenoh_loopback, prefi
     assert "unplugged" in err
 
 
+@pytest.mark.slow
 def test_dualsense_layout(fifo, zenoh_loopback, prefix):
     dev = InputProcess("gamepad", zenoh_loopback, prefix, f"input.gamepad.path={fifo.path}",
                        "input.gamepad.layout=dualsense")  # fmt: skip
@@ -113,6 +115,7 @@ def test_dualsense_layout(fifo, zenoh_loopback, prefix):
         dev.stop()
 
 
+@pytest.mark.slow
 def test_gamepad_troubleshooting_when_no_device(zenoh_loopback, prefix, tmp_path):
     missing = tmp_path / "event9"
     dev = InputProcess("gamepad", zenoh_loopback, prefix, f"input.gamepad.path={missing}")
@@ -133,6 +136,7 @@ def test_gamepad_troubleshooting_when_no_device(zenoh_loopback, prefix, tmp_path
     assert "gamepad: no device found; tried" in err and "log in again" in err
 
 
+@pytest.mark.slow
 def test_spacemouse_axes_signs_scale_buttons(fifo, zenoh_loopback, prefix):
     dev = InputProcess("spacemouse", zenoh_loopback, prefix,
                        f"input.spacemouse.path={fifo.path}",
@@ -160,6 +164,7 @@ def test_terminal_keys_parse():
     assert parse_keys(b"\x1b[3~\x1b[H\x1bOP\x1b[15~\x1b[1;5C\x1bw") == []
 
 
+@pytest.mark.slow
 def test_terminal_backend_through_a_pty(zenoh_loopback, prefix):
     master, slave = pty.openpty()
     dev = InputProcess("terminal", zenoh_loopback, prefix,
@@ -194,6 +199,7 @@ def test_terminal_backend_through_a_pty(zenoh_loopback, prefix):
         os.close(slave)
 
 
+@pytest.mark.slow
 def test_spacemouse_absolute_axes(fifo, zenoh_loopback, prefix):
     """Newer spacemice report ABS_X..ABS_RZ: the same axes, signs and scale as REL, but an
     absolute value stands until the device reports another; silence is not a release."""

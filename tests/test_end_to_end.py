@@ -29,6 +29,8 @@ from .conftest import (  # noqa: F401
     zenoh_override,
 )
 
+pytestmark = pytest.mark.slow  # every test here starts processes
+
 CAMERAS = ("front", "wrist")
 CAMERA_HZ = 15
 """The recorded rig's camera rate, half the default: the tests check that every frame the

@@ -72,6 +72,7 @@ def record_one(pm, sm, frames: int = 5) -> str:
     return saved.path
 
 
+@pytest.mark.slow
 def test_the_reader_on_a_logger_episode_and_inspect_json_writes_nothing(
     tmp_path, zenoh_loopback, prefix
 ):
@@ -118,6 +119,7 @@ def test_unreadable_files_are_errors_that_name_them(tmp_path):
         EpisodeFile(bad)
 
 
+@pytest.mark.slow
 def test_a_logger_told_to_exit_at_its_limit_exits_by_itself(tmp_path, zenoh_loopback, prefix):
     proc, bus, pm, sm = start_logger(
         tmp_path, zenoh_loopback, prefix,

@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from mcap.reader import make_reader
 
 from teledemo.common.episode_client import EpisodeClient, NoAnswer, new_request_id
@@ -28,6 +29,7 @@ def recorded(path: Path, topic: str) -> list[dict]:
         ]
 
 
+@pytest.mark.slow
 def test_every_request_gets_one_reply_with_its_id_and_refusals_their_reason(
     tmp_path, zenoh_loopback, prefix
 ):
@@ -69,6 +71,7 @@ def test_every_request_gets_one_reply_with_its_id_and_refusals_their_reason(
     assert all(r["episode_index"] == saved.episode_index for r in replies)
 
 
+@pytest.mark.slow
 def test_a_repeated_request_id_is_acted_on_once(tmp_path, zenoh_loopback, prefix):
     proc, bus, _pm, sm = start_logger(tmp_path, zenoh_loopback, prefix)
     client = EpisodeClient(bus)
@@ -102,6 +105,7 @@ def test_a_repeated_request_id_is_acted_on_once(tmp_path, zenoh_loopback, prefix
     ]  # fmt: skip
 
 
+@pytest.mark.slow
 def test_episode_start_with_no_logger_says_what_it_waited_for(zenoh_loopback, prefix):
     t0 = time.monotonic()
     out = subprocess.run(

@@ -28,6 +28,8 @@ from teledemo.schemas import InputState, topics
 from .conftest import LAUNCH, zenoh_override
 from .harness import cli, wait_until
 
+pytestmark = pytest.mark.slow  # every test here starts processes
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the datasets are local: never ask the hub
 FPS = 10
 ROBOT_TYPE = "teledemo_sim_base"

@@ -30,7 +30,7 @@ from .conftest import free_port, zenoh_loopback  # noqa: F401
 from .harness import cli
 from .test_end_to_end import launch_cmd
 
-pytestmark = pytest.mark.lerobot
+pytestmark = [pytest.mark.lerobot, pytest.mark.slow]
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the datasets are local: never ask the hub
 FPS = 30
 

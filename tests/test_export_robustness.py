@@ -24,6 +24,8 @@ import yaml
 from .conftest import LAUNCH, free_port, zenoh_loopback, zenoh_override  # noqa: F401
 from .harness import cli
 
+pytestmark = pytest.mark.slow  # every test here starts processes
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the datasets are local: never ask the hub
 WIDTH, HEIGHT = 160, 120
 

@@ -27,7 +27,7 @@ from .conftest import free_port, zenoh_loopback  # noqa: F401
 from .harness import cli
 from .test_logger import ask, start_logger, stop_logger, wait_status
 
-pytestmark = pytest.mark.lerobot
+pytestmark = [pytest.mark.lerobot, pytest.mark.slow]
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the datasets are local: never ask the hub
 
 ROBOT_TYPE = "so101_follower"

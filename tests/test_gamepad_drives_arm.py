@@ -7,12 +7,15 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+import pytest
 
 from teledemo.common.bus import Bus, SubMaster
 from teledemo.schemas import InputState, RobotState, topics
 
 from .conftest import process_cmd, zenoh_override
 from .evdev_fifo import EventFifo
+
+pytestmark = pytest.mark.slow  # every test here starts processes
 
 
 def latest(sm: SubMaster, settle: float = 0.4) -> RobotState:

@@ -6,11 +6,15 @@ import os
 import subprocess
 import time
 
+import pytest
+
 from teledemo.common.bus import Bus, SubMaster
 from teledemo.schemas import InputState
 
 from .conftest import process_cmd, zenoh_override
 from .harness import wait_for_message
+
+pytestmark = pytest.mark.slow  # every test here starts processes
 
 
 def wait_for(sm: SubMaster, topic: str, check, timeout: float = 10.0) -> InputState:

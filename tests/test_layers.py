@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.slow  # every test here starts processes
+
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("schemas", "common", "processes", "tools", "bench")
 LINT_IMPORTS = Path(sys.executable).parent / "lint-imports"

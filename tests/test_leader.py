@@ -106,6 +106,7 @@ def wait_for_state(dev, condition, timeout, what):
     )
 
 
+@pytest.mark.slow
 @pytest.mark.lerobot
 def test_the_leader_reads_lerobots_joints_at_its_rate_and_reconnects(
     emulated_leader, calibration_dir
@@ -132,6 +133,7 @@ def test_the_leader_reads_lerobots_joints_at_its_rate_and_reconnects(
         dev.close()
 
 
+@pytest.mark.slow
 @pytest.mark.lerobot
 def test_a_missing_leader_calibration_names_the_file_and_the_command(
     emulated_leader, calibration_dir
@@ -153,6 +155,7 @@ def test_a_missing_leader_calibration_names_the_file_and_the_command(
 RIGS = Path(__file__).resolve().parent.parent / "rigs"
 
 
+@pytest.mark.slow
 @pytest.mark.lerobot
 @pytest.mark.parametrize(
     ("rig", "processes"),
@@ -201,6 +204,7 @@ def test_the_launch_check_refuses_a_rig_that_does_not_fit_naming_the_keys(rig, o
     assert str(RIGS / rig) in str(err.value)
 
 
+@pytest.mark.slow
 @pytest.mark.lerobot
 def test_the_input_process_exits_2_naming_a_missing_calibration_file(
     tmp_path, zenoh_loopback, prefix, calibration_dir

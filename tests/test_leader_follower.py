@@ -26,6 +26,8 @@ from teledemo.schemas import InputState, LogEntry, RobotCommand, RobotState, top
 from .conftest import REPO, zenoh_override
 from .servo_rig import CALIBRATION, FOLLOWER_ID, LEADER_ID, LEADER_SCRIPT, ticks_to_lerobot
 
+pytestmark = pytest.mark.slow  # every test here starts processes
+
 RIG = REPO / "rigs" / "so101_leader.yaml"
 ENGAGE_SPEED = 30.0  # deg/s (gripper: 0..100 units/s)
 ENGAGE_DISTANCE = 5.0  # deg: rigs/so101_leader.yaml's mapper.engage_distance

@@ -155,6 +155,7 @@ def test_joint_names_and_units_without_a_port():
 # -- against the emulated bus, in this process ----------------------------------------------
 
 
+@pytest.mark.slow
 def test_motors_calibrated_otherwise_get_the_files_calibration(tmp_path, emulated_follower):
     """The file and the motors disagree: the driver writes the file's to the motors with
     no prompt (stdin is closed, so a prompt would fail), and reads in the file's terms."""
@@ -288,6 +289,7 @@ def driver(tmp_path, zenoh_loopback, prefix, emulated_follower, follower_calibra
         rig.close()
 
 
+@pytest.mark.slow
 def test_the_driver_follows_joint_commands_within_its_limits(driver, emulated_follower):
     rig = driver(max_joint_speed=90.0, command_timeout_s=0.2)
     start = rig.state
@@ -352,6 +354,7 @@ def test_the_driver_follows_joint_commands_within_its_limits(driver, emulated_fo
     assert "this robot's are ['shoulder_pan.pos'" in log
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("frees", [False, True], ids=["torque-on", "torque-off"])
 def test_the_estop_stops_the_arm_where_it_is_and_can_free_the_motors(
     driver, emulated_follower, frees
@@ -384,6 +387,7 @@ def test_the_estop_stops_the_arm_where_it_is_and_can_free_the_motors(
     assert ("e-stop: torque off" in log and "torque on, holding" in log) == frees
 
 
+@pytest.mark.slow
 def test_a_servo_that_stops_answering_counts_as_lost_until_it_answers_again(
     driver, emulated_follower
 ):
@@ -402,6 +406,7 @@ def test_a_servo_that_stops_answering_counts_as_lost_until_it_answers_again(
     assert "5 failed ticks in a row" in log and "is back: holding where the arm is" in log
 
 
+@pytest.mark.slow
 def test_a_vanished_port_is_reported_held_and_reconnected_and_the_episode_shows_the_gap(
     tmp_path, zenoh_loopback, prefix, emulated_follower, follower_calibration
 ):
@@ -454,6 +459,7 @@ def test_a_vanished_port_is_reported_held_and_reconnected_and_the_episode_shows_
     print(f"port loss reported after {reported:.3f} s; back {back - replugged:.3f} s after replug")
 
 
+@pytest.mark.slow
 def test_the_process_exits_2_naming_the_missing_calibration(tmp_path, zenoh_loopback, prefix):
     rig = {
         "rig": {"prefix": prefix, "robot_type": "so101_follower"},

@@ -25,6 +25,8 @@ from teledemo.schemas.codec import decode, encode
 
 from .conftest import process_cmd, zenoh_override
 
+pytestmark = pytest.mark.slow  # every test here starts processes
+
 
 def start_logger(data: Path, zenoh_section: dict, prefix: str, *sets: str, **popen):
     """A real logger process on the test's bus, up and answering; and a tester's bus.

@@ -21,6 +21,8 @@ from teledemo.schemas.codec import encode
 
 from .test_logger import ask, frame, start_logger, state, stop_logger, wait_status
 
+pytestmark = pytest.mark.slow  # every test here starts processes
+
 
 def read(path: Path) -> tuple[dict, list]:
     with open(path, "rb") as f:

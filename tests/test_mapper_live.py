@@ -14,6 +14,8 @@ from teledemo.schemas import EpisodeControl, EpisodeReply, InputState, RobotComm
 
 from .conftest import LAUNCH, process_cmd, zenoh_override
 
+pytestmark = pytest.mark.slow  # every test here starts processes
+
 
 def test_live_scale_change_and_input_stamps(zenoh_loopback, prefix):
     sets = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]

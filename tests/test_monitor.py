@@ -8,12 +8,15 @@ import subprocess
 import time
 
 import numpy as np
+import pytest
 
 from teledemo.common.bus import Bus, PubMaster
 from teledemo.common.rate import Ratekeeper
 from teledemo.schemas import EpisodeStatus, RobotState, topics
 
 from .conftest import LAUNCH, process_cmd, zenoh_override
+
+pytestmark = pytest.mark.slow  # every test here starts processes
 
 
 def test_monitor_shows_rates_drops_and_recording(zenoh_loopback, prefix):

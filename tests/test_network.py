@@ -121,6 +121,7 @@ def connects_from(machines, side: int, address: str, port: int) -> bool:
     return subprocess.run(machines.cmd(side, [sys.executable, "-c", probe])).returncode == 0
 
 
+@pytest.mark.slow
 def test_a_default_rig_is_reachable_from_its_own_machine_only(machines):
     """The rig of launch.yaml as shipped, with no flags at all (a fresh namespace holds no
     other rig), in namespace a: a listener started first, the sim robot, the mapper, then
@@ -192,6 +193,7 @@ def lan_sets(users: str | None, user: str = "rig", password: str = "s3cret") -> 
     return ["--set", "network=lan", "--set", "zenoh=" + json.dumps({"transport": {"auth": auth}})]
 
 
+@pytest.mark.slow
 def test_a_lan_rig_with_credentials_works_across_namespaces_for_who_has_them(machines, tmp_path):
     users = tmp_path / "users.txt"
     users.write_text("rig:s3cret\n")
@@ -224,6 +226,7 @@ def test_a_lan_rig_with_credentials_works_across_namespaces_for_who_has_them(mac
             proc.stop()
 
 
+@pytest.mark.slow
 def test_a_lan_rig_needs_credentials_or_says_it_is_open(tmp_path, zenoh_loopback, prefix):
     """Refused with the keys named; allowed with allow_unauthenticated: true, and then
     every process (the launcher and the mapper here) warns once."""
@@ -310,6 +313,7 @@ def test_what_counts_as_credentials_on_a_lan_rig(zenoh, refused):
         load_launch(LAUNCH, sets)
 
 
+@pytest.mark.slow
 def test_client_mode_through_our_own_router(tmp_path):
     """Multicast off, explicit endpoints: `teledemo router` joins a logger and a tester
     that are both Zenoh clients, and an episode is recorded through it."""
@@ -344,6 +348,7 @@ def test_client_mode_through_our_own_router(tmp_path):
         assert router.wait(timeout=20) == 0
 
 
+@pytest.mark.slow
 def test_without_the_credentials_a_peer_cannot_publish(tmp_path):
     """Zenoh usrpwd auth through `teledemo router --users`: the rig's processes carry the
     credentials in their `zenoh:` section; a session without them, or with a wrong

@@ -58,6 +58,7 @@ def test_the_fixture_is_what_it_says():
     assert raw("/robot/state") and json.loads(meta["episode"]["cameras"])["front"]["width"] == 160
 
 
+@pytest.mark.slow
 def test_an_old_recording_inspects_with_its_report(data):
     out = cli("inspect", str(data / "episode_000000.mcap"), "--json")
     assert out.returncode == 0, out.stderr
@@ -70,6 +71,7 @@ def test_an_old_recording_inspects_with_its_report(data):
     assert png.exists() and png.stat().st_size > 10_000
 
 
+@pytest.mark.slow
 @pytest.mark.lerobot
 def test_an_old_recording_exports_its_joint_targets_by_default(data, tmp_path):
     out = cli(
@@ -105,6 +107,7 @@ def assert_each_row_is_a_recorded_command(rows: np.ndarray, recorded: np.ndarray
         assert error.max(axis=1).min() <= 0, row
 
 
+@pytest.mark.slow
 @pytest.mark.lerobot
 def test_clock_correction_asked_of_an_old_recording_says_there_is_nothing_to_correct(
     data, tmp_path
@@ -115,6 +118,7 @@ def test_clock_correction_asked_of_an_old_recording_says_there_is_nothing_to_cor
     assert "no clock offsets recorded, stamps kept as recorded" in out.stdout + out.stderr
 
 
+@pytest.mark.slow
 def test_an_old_recording_exports_its_deltas_as_moves_per_dataset_frame(data, tmp_path):
     out = cli("export", "lerobot", str(data), "--out", str(tmp_path / "ds"), "--repo-id",
               "test/old", "--action", "delta")  # fmt: skip
@@ -132,6 +136,7 @@ def test_an_old_recording_exports_its_deltas_as_moves_per_dataset_frame(data, tm
     assert json.loads(sidecar[0])["action"] == "delta"
 
 
+@pytest.mark.slow
 @pytest.mark.lerobot
 def test_an_old_recording_exports_its_commands_as_velocities(data, tmp_path):
     out = cli("export", "lerobot", str(data), "--out", str(tmp_path / "ds"), "--repo-id",
@@ -142,6 +147,7 @@ def test_an_old_recording_exports_its_commands_as_velocities(data, tmp_path):
     assert np.abs(rows[:, :3]).max() > 0.06  # m/s: the arm was moving
 
 
+@pytest.mark.slow
 @pytest.mark.lerobot
 def test_an_export_is_not_appended_to_a_dataset_of_another_action_kind(data, tmp_path):
     ds = tmp_path / "ds"

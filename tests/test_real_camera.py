@@ -17,6 +17,8 @@ from teledemo.schemas import CameraFrame, CameraHealth
 
 from .conftest import process_cmd, zenoh_override
 
+pytestmark = pytest.mark.slow  # every test here starts processes
+
 FRAMES = 60
 FPS = 30.0
 

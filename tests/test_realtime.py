@@ -58,6 +58,7 @@ def stop(proc: subprocess.Popen) -> str:
     return err
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not ROOT, reason="SCHED_FIFO needs root or CAP_SYS_NICE here")
 def test_a_realtime_process_and_every_zenoh_thread_run_sched_fifo(zenoh_loopback, prefix):
     """launch.yaml gives the mapper SCHED_FIFO 55: applied before its Zenoh session opens,
@@ -80,6 +81,7 @@ def test_a_realtime_process_and_every_zenoh_thread_run_sched_fifo(zenoh_loopback
     assert "scheduling: SCHED_FIFO 55" in err
 
 
+@pytest.mark.slow
 def test_a_refused_priority_runs_normally_and_says_how_to_allow_it(zenoh_loopback, prefix):
     """As an unprivileged user (setpriv; or already one) the mapper still runs, with normal
     scheduling, says once what was refused and how to allow it, and its heartbeat says so."""
@@ -127,6 +129,7 @@ def wait_for(sm: SubMaster, topic: str, what: str, ok, timeout: float = 30.0):
     raise AssertionError(f"no {what} on {topic} within {timeout} s")
 
 
+@pytest.mark.slow
 def test_missed_deadlines_reach_the_heartbeat_and_the_sync_report(tmp_path, zenoh_loopback, prefix):
     """The sim driver is stopped (SIGSTOP) for 0.4 s mid-episode: the ticks after it begin
     late. Its heartbeat counts the missed deadlines, each robot state carries its tick's
@@ -227,6 +230,7 @@ SPINNER = spinning(
 RIVAL = spinning("import os\nos.sched_setaffinity(0, [0])")
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not ROOT, reason="SCHED_FIFO needs root or CAP_SYS_NICE here")
 def test_a_spinning_realtime_process_does_not_stop_the_logger(tmp_path, zenoh_loopback, prefix):
     """A process stuck in a loop at SCHED_FIFO 70 on CPU 0, above the whole rig: the

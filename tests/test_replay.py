@@ -119,6 +119,7 @@ def rig(tmp_path, zenoh_loopback, prefix):
     sim.close()
 
 
+@pytest.mark.slow
 def test_a_replay_on_a_fresh_rig_reproduces_the_success_and_follows_the_recording(
     episode, rig, tmp_path
 ):
@@ -145,6 +146,7 @@ def test_a_replay_on_a_fresh_rig_reproduces_the_success_and_follows_the_recordin
     assert plot.stat().st_size > 20_000
 
 
+@pytest.mark.slow
 def test_the_e_stop_stops_a_replay(episode, rig):
     proc = subprocess.Popen(rig.replay(episode, "--json"), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)  # fmt: skip
@@ -167,6 +169,7 @@ def test_the_e_stop_stops_a_replay(episode, rig):
     assert not rig.commands_from("replay")
 
 
+@pytest.mark.slow
 def test_ctrl_c_and_q_stop_a_replay(episode, rig):
     proc = subprocess.Popen(rig.replay(episode, "--json"), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)  # fmt: skip
@@ -190,6 +193,7 @@ def test_ctrl_c_and_q_stop_a_replay(episode, rig):
     assert json.loads(out)["stopped_by"] == "key"
 
 
+@pytest.mark.slow
 def test_a_robot_whose_joint_names_differ_is_refused(episode, tmp_path, zenoh_loopback, prefix):
     """The same arm, its joints listed in another order: a recording's targets would go
     to the wrong joints."""
@@ -205,6 +209,7 @@ def test_a_robot_whose_joint_names_differ_is_refused(episode, tmp_path, zenoh_lo
         sim.close()
 
 
+@pytest.mark.slow
 def test_a_rig_whose_mapper_commands_the_robot_is_refused(episode, rig):
     proc = subprocess.Popen(rig.replay(episode), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)  # fmt: skip
@@ -217,6 +222,7 @@ def test_a_rig_whose_mapper_commands_the_robot_is_refused(episode, rig):
     assert not rig.commands_from("replay")
 
 
+@pytest.mark.slow
 def test_no_rig_answering_is_a_clear_error(episode, tmp_path, zenoh_loopback, prefix):
     out = subprocess.run(
         cli_argv("replay", str(episode), "--launch", str(REPO / "rigs" / "sim_replay.yaml"), "--set", f"rig.prefix={prefix}",
@@ -227,6 +233,7 @@ def test_no_rig_answering_is_a_clear_error(episode, tmp_path, zenoh_loopback, pr
     assert f"no robot answered on {prefix}/robot/state within 1 s" in out.stderr
 
 
+@pytest.mark.slow
 def test_an_episode_with_no_joint_targets_is_refused(tmp_path):
     """The same recording with RobotState.joint_target left out, as drivers before
     message set 3 recorded it."""
@@ -336,6 +343,7 @@ def wave(t: float, start: np.ndarray) -> np.ndarray:
     return start + 15.0 * np.sin(2 * np.pi * 0.4 * t + phases) * np.minimum(1.0, t)
 
 
+@pytest.mark.slow
 @pytest.mark.lerobot
 def test_an_emulated_so101_follower_follows_a_recorded_episode(
     tmp_path, zenoh_loopback, prefix, calibration_dir

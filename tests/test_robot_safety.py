@@ -18,6 +18,8 @@ from teledemo.schemas import EStop, RobotCommand, RobotState, RobotStatus, topic
 
 from .conftest import LAUNCH, process_cmd, zenoh_override
 
+pytestmark = pytest.mark.slow  # every test here starts processes
+
 
 class Rig:
     def __init__(self, zenoh_section, prefix, *sets, wrapper: str = "", env=None):

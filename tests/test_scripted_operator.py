@@ -17,6 +17,8 @@ from teledemo.schemas import EpisodeControl, EpisodeReply, EpisodeStatus, topics
 from .conftest import process_cmd, zenoh_override
 from .test_logger import frame, state
 
+pytestmark = pytest.mark.slow  # every test here starts processes
+
 
 def first_reset_after(camera_lag_s: float, tmp_path, zenoh_section, prefix) -> tuple[float, str]:
     """Seconds from the input's start to its first request (the reset), and its log."""

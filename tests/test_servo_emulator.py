@@ -134,6 +134,7 @@ def test_dynamics_bounded_speed_only_with_torque():
 # -- LeRobot's SO-101 against the emulated bus --------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.lerobot
 def test_follower_connects_calibrated_and_observes(emulated_follower, calibration_dir):
     robot = follower(emulated_follower.path, calibration_dir)
@@ -167,6 +168,7 @@ def test_factory_servos_are_not_calibrated(tmp_path, calibration_dir):
             robot.disconnect()
 
 
+@pytest.mark.slow
 @pytest.mark.lerobot
 def test_send_action_moves_the_servos_over_time(emulated_follower, calibration_dir):
     robot = follower(emulated_follower.path, calibration_dir)
@@ -195,6 +197,7 @@ def test_send_action_moves_the_servos_over_time(emulated_follower, calibration_d
         robot.disconnect()
 
 
+@pytest.mark.slow
 @pytest.mark.lerobot
 def test_leader_get_action_follows_the_script(emulated_leader, calibration_dir):
     teleop = leader(emulated_leader.path, calibration_dir)
@@ -235,6 +238,7 @@ def test_leader_get_action_follows_the_script(emulated_leader, calibration_dir):
 # -- faults, and the error LeRobot raises for each ------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.lerobot
 @pytest.mark.parametrize("fault", ["no_reply", "corrupt_checksum"])
 def test_lost_or_corrupt_status(emulated_follower, calibration_dir, fault):
@@ -260,6 +264,7 @@ def test_lost_or_corrupt_status(emulated_follower, calibration_dir, fault):
         robot.disconnect()
 
 
+@pytest.mark.slow
 @pytest.mark.lerobot
 def test_missing_servo_fails_the_handshake(emulated_follower, calibration_dir):
     emulated_follower.set_fault("missing", ids=[4])
@@ -269,6 +274,7 @@ def test_missing_servo_fails_the_handshake(emulated_follower, calibration_dir):
     emulated_follower.clear_faults()
 
 
+@pytest.mark.slow
 @pytest.mark.lerobot
 def test_port_vanishes_and_returns(emulated_follower, calibration_dir):
     robot = follower(emulated_follower.path, calibration_dir)
@@ -291,6 +297,7 @@ def test_port_vanishes_and_returns(emulated_follower, calibration_dir):
         again.disconnect()
 
 
+@pytest.mark.slow
 @pytest.mark.lerobot
 def test_emulate_arm_command(tmp_path):
     """`teledemo emulate-arm` serves a pair and the matching calibration until SIGTERM."""

@@ -21,6 +21,8 @@ from .evdev_fifo import EventFifo
 from .servo_rig import CALIBRATION, FOLLOWER_ID
 from .test_leader_follower import write_video
 
+pytestmark = pytest.mark.slow  # every test here starts processes
+
 RIG = REPO / "rigs" / "so101_gamepad.yaml"
 JOINT_SCALE = 45.0  # deg/s at full deflection, the rig file's
 PAN, GRIPPER = 0, 5

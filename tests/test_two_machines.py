@@ -24,6 +24,8 @@ from mcap.reader import make_reader
 from .conftest import LAUNCH
 from .harness import cli_argv
 
+pytestmark = pytest.mark.slow  # every test here starts processes
+
 HOLD_S = 20.0  # the scripted operator holds the cube this long: the episode spans the test
 CAMERA = "/camera/front"
 

@@ -19,6 +19,8 @@ from teledemo.schemas import InputState, RobotCommand, RobotState, SimState, top
 
 from .conftest import process_cmd, zenoh_override
 
+pytestmark = pytest.mark.slow  # every test here starts processes
+
 POS_SCALE = 0.12  # m/s: 2.2 s of it along +y stays clear of the edge of reach (y 0.33 m)
 DRIVE_S = 2.2
 WINDOW_S = (0.4, 1.6)  # sim time after the hand starts moving: past the servos' lag

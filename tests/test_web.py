@@ -34,6 +34,8 @@ from teledemo.schemas import (
 
 from .conftest import LAUNCH, camera_rate_overrides, free_port, zenoh_loopback, zenoh_override
 
+pytestmark = pytest.mark.slow  # every test here starts processes
+
 CHROMIUM = "/usr/lib/chromium/chromium"
 PHONE = {"viewport": {"width": 390, "height": 844}, "has_touch": True, "is_mobile": True}
 SCREENSHOTS = os.environ.get("TELEDEMO_SCREENSHOTS", "")

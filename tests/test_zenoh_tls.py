@@ -22,6 +22,8 @@ from teledemo.schemas import RobotCommand, topics
 
 from .conftest import free_port
 
+pytestmark = pytest.mark.slow  # every test here starts processes
+
 PREFIX = "teledemo/test/tls"
 
 

@@ -13,8 +13,16 @@ EVENT = struct.Struct("llHHi")  # tv_sec, tv_usec, type, code, value
 EV_SYN, EV_KEY, EV_REL, EV_ABS = 0, 1, 2, 3
 ABS = {"X": 0, "Y": 1, "Z": 2, "RX": 3, "RY": 4, "RZ": 5, "HAT0X": 16, "HAT0Y": 17}
 REL = {"X": 0, "Y": 1, "Z": 2, "RX": 3, "RY": 4, "RZ": 5}
-BTN = {"SOUTH": 0x130, "EAST": 0x131, "NORTH": 0x133, "WEST": 0x134, "TL": 0x136,
-       "TR": 0x137, "0": 0x100, "1": 0x101}  # fmt: skip
+BTN = {
+    "SOUTH": 0x130,
+    "EAST": 0x131,
+    "NORTH": 0x133,
+    "WEST": 0x134,
+    "TL": 0x136,
+    "TR": 0x137,
+    "0": 0x100,
+    "1": 0x101,
+}
 
 
 class EventFifo:

@@ -12,8 +12,15 @@ import sys
 
 import pytest
 
-PROCESS_EVENTS = {"subprocess.Popen", "os.fork", "os.forkpty", "os.posix_spawn", "os.spawn",
-                  "os.system", "pty.spawn"}  # fmt: skip
+PROCESS_EVENTS = {
+    "subprocess.Popen",
+    "os.fork",
+    "os.forkpty",
+    "os.posix_spawn",
+    "os.spawn",
+    "os.system",
+    "pty.spawn",
+}
 _started: list[str] = []
 
 

@@ -68,19 +68,37 @@ class Agent:
     """A `teledemo agent --machine m1` process; its output goes to a file we poll."""
 
     def __init__(
-        self, tmp: Path, prefix: str, section: dict, allow: list[list[str]], *extra,
+        self,
+        tmp: Path,
+        prefix: str,
+        section: dict,
+        allow: list[list[str]],
+        *extra,
         config: Path = LAUNCH,
-    ):  # fmt: skip
+    ):
         self.log = tmp / "agent.log"
         allow_file = tmp / "allow.yaml"
         allow_file.write_text(yaml.safe_dump({"commands": allow}))
         with open(self.log, "a") as out:
             self.proc = subprocess.Popen(
-                [*CLI, "agent", "--machine", "m1", "--config", str(config),
-                 "--set", f"rig.prefix={prefix}", "--set", zenoh_override(section),
-                 "--allow", str(allow_file), *extra],
-                stdout=out, stderr=subprocess.STDOUT,
-            )  # fmt: skip
+                [
+                    *CLI,
+                    "agent",
+                    "--machine",
+                    "m1",
+                    "--config",
+                    str(config),
+                    "--set",
+                    f"rig.prefix={prefix}",
+                    "--set",
+                    zenoh_override(section),
+                    "--allow",
+                    str(allow_file),
+                    *extra,
+                ],
+                stdout=out,
+                stderr=subprocess.STDOUT,
+            )
         wait_for("agent ready", lambda: "ready on rig" in self.output(), procs=(self.proc,))
 
     def output(self) -> str:
@@ -203,10 +221,15 @@ def test_a_refused_command_fails_the_launch_and_never_runs(
     allowed = sleeper(tmp_path / "allowed.ran")
     refused = sleeper(tmp_path / "refused.ran")
     agent = agent_factory(tmp_path, prefix, zenoh_loopback, [allowed])
-    config = write_launch(tmp_path, prefix, zenoh_loopback, [
-        {"name": "first", "machine": "m1", "command": allowed},
-        {"name": "intruder", "machine": "m1", "command": refused},
-    ])  # fmt: skip
+    config = write_launch(
+        tmp_path,
+        prefix,
+        zenoh_loopback,
+        [
+            {"name": "first", "machine": "m1", "command": allowed},
+            {"name": "intruder", "machine": "m1", "command": refused},
+        ],
+    )
     launch = launches(tmp_path, config)
     assert launch.wait() == 1, launch.stdout() + launch.stderr()
     err = launch.stderr()
@@ -233,8 +256,11 @@ def test_an_allowed_command_runs_reports_and_stops_on_sigint(
         tmp_path, prefix, zenoh_loopback, [{"name": "napper", "machine": "m1", "command": allowed}]
     )
     launch = launches(tmp_path, config)
-    wait_for("napper's output", lambda: re.search(r"^m1/napper +\| sleeper up$", launch.stdout(),
-             re.M), procs=(launch.proc,))  # fmt: skip
+    wait_for(
+        "napper's output",
+        lambda: re.search(r"^m1/napper +\| sleeper up$", launch.stdout(), re.M),
+        procs=(launch.proc,),
+    )
     wait_for("napper running", lambda: "m1/napper running" in launch.stdout())
     pid = launch.pid_of("m1/napper")
     assert pid and alive(pid)
@@ -255,8 +281,10 @@ def test_an_allowed_command_runs_reports_and_stops_on_sigint(
         assert launch.wait() == 0, launch.stdout() + launch.stderr()
         assert re.search(r"m1/napper stopped \(-15\)", launch.stdout()), launch.stdout()
         assert not alive(pid)
-        wait_for("napper's token gone",
-                 lambda: not [r for r in bus.session.liveliness().get(key, timeout=1.0) if r.ok])  # fmt: skip
+        wait_for(
+            "napper's token gone",
+            lambda: not [r for r in bus.session.liveliness().get(key, timeout=1.0) if r.ok],
+        )
     finally:
         bus.close()
 
@@ -272,22 +300,33 @@ def test_the_agent_itself_refuses_what_is_not_allowed(
     try:
         escape = "../" * 30 + str(tmp_path).lstrip("/")  # from the agent's run dir to ours
         refusals = {
-            "not allowed": (ProcessLaunch(process="x", command=sleeper(tmp_path / "x.ran")),
-                            "not in this agent's allow-list"),
+            "not allowed": (
+                ProcessLaunch(process="x", command=sleeper(tmp_path / "x.ran")),
+                "not in this agent's allow-list",
+            ),
             "allowed argv, one more argument": (
-                ProcessLaunch(process="x", command=[*allowed, "extra"]), "allow-list"),
+                ProcessLaunch(process="x", command=[*allowed, "extra"]),
+                "allow-list",
+            ),
             "a stdlib module": (ProcessLaunch(process="x", module="os"), "no process named 'os'"),
             "a path": (ProcessLaunch(process="x", module="../x"), "not a teledemo process name"),
-            "a dotted name": (ProcessLaunch(process="x", module="drivers.os"),
-                              "not a teledemo process name"),
-            "not a process": (ProcessLaunch(process="x", module="drivers"),
-                              "'drivers' is not a teledemo process"),
+            "a dotted name": (
+                ProcessLaunch(process="x", module="drivers.os"),
+                "not a teledemo process name",
+            ),
+            "not a process": (
+                ProcessLaunch(process="x", module="drivers"),
+                "'drivers' is not a teledemo process",
+            ),
             "a process name that is a path": (
-                ProcessLaunch(process=f"{escape}/escape", command=allowed), "process name"),
+                ProcessLaunch(process=f"{escape}/escape", command=allowed),
+                "process name",
+            ),
             "a launcher id that is a path": (
                 ProcessLaunch(process="x", command=allowed, launcher=f"{escape}/escape"),
-                "launcher id"),
-        }  # fmt: skip
+                "launcher id",
+            ),
+        }
         for case, (request, why) in refusals.items():
             reply = ask(bus, "launch", encode(request))
             assert not reply.ok and why in reply.message, (case, reply)
@@ -336,8 +375,9 @@ def test_agent_processes_use_the_agents_own_zenoh_section(
     bus = bus_seeing_the_agent(prefix, zenoh_loopback)
     status = SubMaster(bus, [], queued=[topics.agent_topic("m1", "status")])
     try:
-        request = ProcessLaunch(process="mapper", module="mapper", config_yaml=resolved,
-                                restart="never")  # fmt: skip
+        request = ProcessLaunch(
+            process="mapper", module="mapper", config_yaml=resolved, restart="never"
+        )
         assert ask(bus, "launch", encode(request)).ok
         states: list[ProcessStatus] = []
 
@@ -365,10 +405,13 @@ def test_a_web_process_on_an_agent_keeps_its_token_beside_the_agents_launch_file
     home.mkdir()
     shutil.copy(LAUNCH, home / "launch.yaml")
     agent_factory(tmp_path, prefix, zenoh_loopback, [], config=home / "launch.yaml")
-    resolved = yaml.safe_dump({
-        "rig": {"prefix": prefix}, "processes": [{"name": "web"}],
-        "web": {"port": free_port(), "qr": False},
-    })  # fmt: skip
+    resolved = yaml.safe_dump(
+        {
+            "rig": {"prefix": prefix},
+            "processes": [{"name": "web"}],
+            "web": {"port": free_port(), "qr": False},
+        }
+    )
     token, cert = home / "web-tls" / "token", home / "web-tls" / "cert.pem"
     bus = bus_seeing_the_agent(prefix, zenoh_loopback)
     status = SubMaster(bus, [], queued=[topics.WEB_STATUS])
@@ -377,8 +420,9 @@ def test_a_web_process_on_an_agent_keeps_its_token_beside_the_agents_launch_file
         for _run in range(2):
             status.update()
             status.drain()
-            request = ProcessLaunch(process="web", module="web", config_yaml=resolved,
-                                    restart="never")  # fmt: skip
+            request = ProcessLaunch(
+                process="web", module="web", config_yaml=resolved, restart="never"
+            )
             assert ask(bus, "launch", encode(request)).ok
 
             def listening():
@@ -411,8 +455,9 @@ def test_only_a_launcher_with_the_credentials_can_launch(tmp_path, prefix, agent
     users.write_text("rig:s3cret\n")
     router = subprocess.Popen(
         [*CLI, "router", "--listen", f"tcp/127.0.0.1:{port}", "--users", str(users)],
-        stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        stdout=subprocess.PIPE,
+        text=True,
+    )
 
     def section(mode: str = "client", user: str = "", password: str = "") -> dict:
         s = {
@@ -434,25 +479,34 @@ def test_only_a_launcher_with_the_credentials_can_launch(tmp_path, prefix, agent
 
         # A client without credentials, or with a wrong password, cannot open its session.
         for tag, creds in (("none", {}), ("wrong", {"user": "rig", "password": "nope"})):
-            launch = launches(tmp_path, write_launch(
-                tmp_path, prefix, section(**creds), processes), tag=tag)  # fmt: skip
+            launch = launches(
+                tmp_path, write_launch(tmp_path, prefix, section(**creds), processes), tag=tag
+            )
             assert launch.wait() == 2, (tag, launch.stderr())
             err = launch.stderr()
             assert "cannot open the Zenoh session: Unable to connect" in err, (tag, err)
             assert "Traceback" not in err
         # A peer with a wrong password opens a session, but it reaches nobody: no agent.
-        launch = launches(tmp_path, write_launch(
-            tmp_path, prefix, section("peer", "rig", "nope"), processes),
-            "--agent-timeout", "3", tag="peer")  # fmt: skip
+        launch = launches(
+            tmp_path,
+            write_launch(tmp_path, prefix, section("peer", "rig", "nope"), processes),
+            "--agent-timeout",
+            "3",
+            tag="peer",
+        )
         assert launch.wait() == 2
         assert "no agent answered within 3 s on: m1" in launch.stderr(), launch.stderr()
         assert not (tmp_path / "ran").exists()
         assert "guarded" not in agent.output() and "launch request" not in agent.output()
 
         # The control: the same launch with the credentials runs it.
-        launch = launches(tmp_path, write_launch(
-            tmp_path, prefix, section(user="rig", password="s3cret"), processes),
-            "--duration", "3", tag="good")  # fmt: skip
+        launch = launches(
+            tmp_path,
+            write_launch(tmp_path, prefix, section(user="rig", password="s3cret"), processes),
+            "--duration",
+            "3",
+            tag="good",
+        )
         assert launch.wait() == 0, launch.stdout() + launch.stderr()
         assert re.search(r"^m1/guarded +\| sleeper up$", launch.stdout(), re.M), launch.stdout()
         assert (tmp_path / "ran").exists() and "m1/guarded stopped" in launch.stdout()
@@ -498,10 +552,17 @@ def test_client_mode_rig_records_an_episode_through_router_and_agent(
         config.write_text(yaml.safe_dump(rig, sort_keys=False))
         data = tmp_path / "data"
         launch = launches(
-            tmp_path, config, "--episodes", "1", "--data", str(data),
-            "--set", "input.device=scripted",
-            "--set", "input.scripted.wait_for=[robot/state,episode/status,camera/front]",
-        )  # fmt: skip
+            tmp_path,
+            config,
+            "--episodes",
+            "1",
+            "--data",
+            str(data),
+            "--set",
+            "input.device=scripted",
+            "--set",
+            "input.scripted.wait_for=[robot/state,episode/status,camera/front]",
+        )
         rc = launch.wait(timeout=120)
         out = launch.stdout()
         assert rc == 0, out[-4000:] + launch.stderr()[-2000:]
@@ -545,8 +606,12 @@ def test_the_launcher_reports_its_agent_gone_and_its_processes_stopped(
     assert alive(pid)
     assert agent.stop() == 0
     assert "agent: stopped" in agent.output()
-    wait_for("agent gone", lambda: "agent on m1 is gone" in launch.stdout(), timeout=15,
-             procs=(launch.proc,))  # fmt: skip
+    wait_for(
+        "agent gone",
+        lambda: "agent on m1 is gone" in launch.stdout(),
+        timeout=15,
+        procs=(launch.proc,),
+    )
     stopped = re.compile(r"m1/napper stopped \(-15\)")
     wait_for("napper reported stopped", lambda: stopped.search(launch.stdout()), timeout=5)
     assert not alive(pid)
@@ -568,13 +633,21 @@ def test_a_returning_agent_gets_its_processes_again_and_a_killed_one_leaves_none
     # SIGKILL: the agent cannot stop its command, the kernel does (PR_SET_PDEATHSIG).
     agent.kill()
     wait_for("napper gone with its agent", lambda: not running(first), timeout=5)
-    wait_for("agent gone", lambda: "agent on m1 is gone" in launch.stdout(), timeout=30,
-             procs=(launch.proc,))  # fmt: skip
+    wait_for(
+        "agent gone",
+        lambda: "agent on m1 is gone" in launch.stdout(),
+        timeout=30,
+        procs=(launch.proc,),
+    )
     # A new agent on m1 (the machine rebooted): the launcher starts the napper there again.
     (tmp_path / "again").mkdir()
     agent_factory(tmp_path / "again", prefix, zenoh_loopback, [sleeper(tmp_path / "ran")])
-    wait_for("agent back", lambda: "agent on m1 is back" in launch.stdout(), timeout=30,
-             procs=(launch.proc,))  # fmt: skip
+    wait_for(
+        "agent back",
+        lambda: "agent on m1 is back" in launch.stdout(),
+        timeout=30,
+        procs=(launch.proc,),
+    )
     pids = re.compile(r"m1/napper starting pid (\d+)")
     wait_for("napper relaunched", lambda: len(pids.findall(launch.stdout())) == 2, timeout=15)
     second = int(pids.findall(launch.stdout())[1])
@@ -594,8 +667,7 @@ def napper_on_m1(tmp_path, prefix, section, agent_factory, launches, *agent_args
         tmp_path, prefix, section, [{"name": "napper", "machine": "m1", "command": command}]
     )
     launch = launches(tmp_path, config, tag=tag)
-    wait_for("napper running", lambda: "m1/napper running" in launch.stdout(),
-             procs=(launch.proc,))  # fmt: skip
+    wait_for("napper running", lambda: "m1/napper running" in launch.stdout(), procs=(launch.proc,))
     return agent, config, launch, launch.pid_of("m1/napper")
 
 
@@ -614,10 +686,22 @@ def test_a_second_agent_with_the_same_machine_name_is_refused(
 ):
     agent_factory(tmp_path, prefix, zenoh_loopback, [])
     twin = subprocess.run(
-        [*CLI, "agent", "--machine", "m1", "--config", str(LAUNCH),
-         "--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)],
-        capture_output=True, text=True, timeout=30,
-    )  # fmt: skip
+        [
+            *CLI,
+            "agent",
+            "--machine",
+            "m1",
+            "--config",
+            str(LAUNCH),
+            "--set",
+            f"rig.prefix={prefix}",
+            "--set",
+            zenoh_override(zenoh_loopback),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert twin.returncode == 2, twin.stdout + twin.stderr
     assert "an agent for machine 'm1' already runs" in twin.stderr
     assert "ready on rig" not in twin.stdout
@@ -636,8 +720,12 @@ def test_a_new_launcher_takes_over_from_a_killed_one(
     first.proc.wait(timeout=10)
     assert running(old_pid)  # an unreachable launcher does not stop anything at once
     second = launches(tmp_path, config, tag="second")
-    wait_for("napper taken over", lambda: "m1/napper running" in second.stdout(), timeout=30,
-             procs=(second.proc,))  # fmt: skip
+    wait_for(
+        "napper taken over",
+        lambda: "m1/napper running" in second.stdout(),
+        timeout=30,
+        procs=(second.proc,),
+    )
     new_pid = second.pid_of("m1/napper")
     assert new_pid != old_pid and running(new_pid)
     assert not running(old_pid)
@@ -675,13 +763,22 @@ def test_a_second_launch_on_a_live_prefix_is_refused_and_starts_nothing(
     first's rig (two loggers answered each episode request, an episode held the other
     rig's messages). The second is refused, naming the running launcher, and starts
     nothing; `--set rig.prefix=...`, the way out it names, runs it beside the first."""
-    first_config = write_launch(tmp_path, prefix, zenoh_loopback, [
-        {"name": "napper", "command": sleeper(tmp_path / "first.ran")}])  # fmt: skip
+    first_config = write_launch(
+        tmp_path,
+        prefix,
+        zenoh_loopback,
+        [{"name": "napper", "command": sleeper(tmp_path / "first.ran")}],
+    )
     first = launches(tmp_path, first_config, tag="first")
-    wait_for("the first rig running", lambda: "napper running" in first.stdout(),
-             procs=(first.proc,))  # fmt: skip
-    second_config = write_launch(tmp_path, prefix, zenoh_loopback, [
-        {"name": "napper", "command": sleeper(tmp_path / "second.ran")}])  # fmt: skip
+    wait_for(
+        "the first rig running", lambda: "napper running" in first.stdout(), procs=(first.proc,)
+    )
+    second_config = write_launch(
+        tmp_path,
+        prefix,
+        zenoh_loopback,
+        [{"name": "napper", "command": sleeper(tmp_path / "second.ran")}],
+    )
     second = launches(tmp_path, second_config, tag="second")
     assert second.wait(timeout=30) == 2, second.stdout() + second.stderr()
     err = second.stderr()
@@ -693,8 +790,9 @@ def test_a_second_launch_on_a_live_prefix_is_refused_and_starts_nothing(
     assert first.proc.poll() is None and "napper stopped" not in first.stdout()
     # The way out: a prefix of its own.
     third = launches(tmp_path, second_config, "--set", f"rig.prefix={prefix}_2", tag="third")
-    wait_for("the rig on its own prefix", lambda: "napper running" in third.stdout(),
-             procs=(third.proc,))  # fmt: skip
+    wait_for(
+        "the rig on its own prefix", lambda: "napper running" in third.stdout(), procs=(third.proc,)
+    )
     for launch in (third, first):
         launch.proc.send_signal(signal.SIGINT)
         assert launch.wait(timeout=30) == 0, launch.stdout() + launch.stderr()
@@ -713,8 +811,9 @@ def test_an_agent_refuses_a_launcher_other_than_the_live_one_it_runs_for(
     bus = bus_seeing_the_agent(prefix, zenoh_loopback)
     try:
         for process in ("napper", "another"):
-            request = ProcessLaunch(process=process, command=sleeper(tmp_path / "ran"),
-                                    launcher="elsewhere-4242-abcdef")  # fmt: skip
+            request = ProcessLaunch(
+                process=process, command=sleeper(tmp_path / "ran"), launcher="elsewhere-4242-abcdef"
+            )
             reply = ask(bus, "launch", encode(request))
             assert not reply.ok, reply
             assert f"launcher on machine {HERE!r} (pid {first.proc.pid})" in reply.message, reply

@@ -43,25 +43,43 @@ def test_bare_chain_latency_is_from_each_write_to_its_first_republished_stamp():
 
 
 def robot_state(stamp_ns: int, lateness_ms: float) -> RobotState:
-    return RobotState(stamp_ns=stamp_ns, robot_type="t", joint_names=[], joint_pos=[],
-                      joint_vel=[], ee_pos=[0, 0, 0], ee_quat=[1, 0, 0, 0], gripper=0.0,
-                      loop_lateness_ms=lateness_ms)  # fmt: skip
+    return RobotState(
+        stamp_ns=stamp_ns,
+        robot_type="t",
+        joint_names=[],
+        joint_pos=[],
+        joint_vel=[],
+        ee_pos=[0, 0, 0],
+        ee_quat=[1, 0, 0, 0],
+        gripper=0.0,
+        loop_lateness_ms=lateness_ms,
+    )
 
 
 def test_robot_lateness_is_taken_over_the_bare_loops_window_only():
-    messages = [("robot/state", 0, robot_state(t * MS, late)) for t, late in
-                ((5, 9.0), (10, 0.5), (20, 0.25), (30, 7.0))]  # fmt: skip
+    messages = [
+        ("robot/state", 0, robot_state(t * MS, late))
+        for t, late in ((5, 9.0), (10, 0.5), (20, 0.25), (30, 7.0))
+    ]
     messages.append(("robot/command", 0, object()))
     assert realtime.robot_lateness_in_window(messages, 10 * MS, 20 * MS) == [MS // 2, MS // 4]
 
 
 def test_headlines_pool_the_command_samples_and_take_each_rate_loop_on_its_own():
     samples = {
-        30.0: {"command_ns": [2 * MS] * 100, "bare_chain_ns": [1 * MS] * 100,
-               "robot_lateness_ns": [MS // 10] * 1000, "bare_loop_lateness_ns": [MS // 20] * 1000},
-        200.0: {"command_ns": [4 * MS] * 100, "bare_chain_ns": [1 * MS] * 100,
-                "robot_lateness_ns": [MS] * 1000, "bare_loop_lateness_ns": [MS // 10] * 1000},
-    }  # fmt: skip
+        30.0: {
+            "command_ns": [2 * MS] * 100,
+            "bare_chain_ns": [1 * MS] * 100,
+            "robot_lateness_ns": [MS // 10] * 1000,
+            "bare_loop_lateness_ns": [MS // 20] * 1000,
+        },
+        200.0: {
+            "command_ns": [4 * MS] * 100,
+            "bare_chain_ns": [1 * MS] * 100,
+            "robot_lateness_ns": [MS] * 1000,
+            "bare_loop_lateness_ns": [MS // 10] * 1000,
+        },
+    }
     command, loop30, loop200 = realtime.headlines(samples, hogs=2)
     assert "p99 (real time on, 2 CPU hogs)" in command.figure
     assert command.ours == pytest.approx(4.0) and command.baseline == pytest.approx(1.0)
@@ -111,11 +129,31 @@ def test_bench_json_holds_the_headlines_and_the_chain_latencies_without_hogs(
     """Shortened, with no hogs (the figures `bench input-latency` gave): stdout is the JSON
     object and nothing else; it holds every headline with its baseline and ratio."""
     proc = subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", "bench", "realtime", str(LAUNCH),
-         "--rates", "30", "--seconds", "2", "--hogs", "0", "--json", "--data", str(tmp_path),
-         "--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "bench",
+            "realtime",
+            str(LAUNCH),
+            "--rates",
+            "30",
+            "--seconds",
+            "2",
+            "--hogs",
+            "0",
+            "--json",
+            "--data",
+            str(tmp_path),
+            "--set",
+            f"rig.prefix={prefix}",
+            "--set",
+            zenoh_override(zenoh_loopback),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout)  # fails on any other text on stdout
     assert result["bench"] == "realtime"
@@ -129,8 +167,12 @@ def test_bench_json_holds_the_headlines_and_the_chain_latencies_without_hogs(
     for phase in ("off", "on"):
         got = result["figures"]["rates"]["30"][phase]
         assert got["reports_written"] == got["bare_chain_reports_written"] == 200
-        for key in ("event_to_input_state", "event_to_mapper_command",
-                    "event_to_command_at_a_bystander", "event_to_command_received_by_driver"):  # fmt: skip
+        for key in (
+            "event_to_input_state",
+            "event_to_mapper_command",
+            "event_to_command_at_a_bystander",
+            "event_to_command_received_by_driver",
+        ):
             assert got[key]["n"] > 0 and got[key]["p99_ms"] >= got[key]["p50_ms"] > 0, key
         assert 150 < got["bare_chain_event_to_republished"]["n"] <= 200, phase
         assert got["bare_loop_as_driver"]["p99.9_ms"] >= got["bare_loop_as_driver"]["p50_ms"]

@@ -31,9 +31,12 @@ class Terminal:
     def __init__(self, *args: str):
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "teledemo.tools.cli", "calibrate", *args],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        )  # fmt: skip
+        )
         self.out = ""
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -74,8 +77,16 @@ def test_a_leader_is_calibrated_by_lerobots_flow(tmp_path, emulated_leader):
     """The leader's scripted hands swing its joints while LeRobot records their ranges: the
     file holds the ranges seen and the homing offsets LeRobot wrote to the servos."""
     folder = tmp_path / "calibration"
-    term = Terminal("--teleop", "so101_leader", "--port", str(emulated_leader.path),
-                    "--id", "new_leader", "--calibration-dir", str(folder))  # fmt: skip
+    term = Terminal(
+        "--teleop",
+        "so101_leader",
+        "--port",
+        str(emulated_leader.path),
+        "--id",
+        "new_leader",
+        "--calibration-dir",
+        str(folder),
+    )
     term.wait_for("middle of")
     term.press_enter()
     term.wait_for("Press ENTER to stop")
@@ -102,19 +113,31 @@ def test_a_leader_is_calibrated_by_lerobots_flow(tmp_path, emulated_leader):
 
 
 def test_an_existing_file_kept_at_the_prompt_is_written_to_the_robot(tmp_path, emulated_follower):
-    moved = {i: ServoCalibration(c.homing_offset, c.range_min + 30, c.range_max - 30)
-             for i, c in SO101_CALIBRATION.items()}  # fmt: skip
+    moved = {
+        i: ServoCalibration(c.homing_offset, c.range_min + 30, c.range_max - 30)
+        for i, c in SO101_CALIBRATION.items()
+    }
     folder = tmp_path / "calibration"
     path = write_lerobot_calibration(folder / "arm.json", moved)
-    term = Terminal("--robot", "so101_follower", "--port", str(emulated_follower.path),
-                    "--id", "arm", "--calibration-dir", str(folder))  # fmt: skip
+    term = Terminal(
+        "--robot",
+        "so101_follower",
+        "--port",
+        str(emulated_follower.path),
+        "--id",
+        "arm",
+        "--calibration-dir",
+        str(folder),
+    )
     term.wait_for("Press ENTER to use provided calibration file")
     term.press_enter()
     assert term.finish() == 0, term.out + term.stderr()
     assert f"calibration of so101_follower 'arm': {path}" in term.out
     for servo_id, cal in moved.items():
-        limits = [emulated_follower.register(servo_id, name)
-                  for name in ("Min_Position_Limit", "Max_Position_Limit")]  # fmt: skip
+        limits = [
+            emulated_follower.register(servo_id, name)
+            for name in ("Min_Position_Limit", "Max_Position_Limit")
+        ]
         assert limits == [cal.range_min, cal.range_max]
 
 
@@ -139,9 +162,23 @@ def test_the_file_path_defaults_to_lerobots_calibration_folder(tmp_path, emulate
     write_lerobot_calibration(expected, SO101_CALIBRATION)
     env = {**os.environ, "HF_LEROBOT_CALIBRATION": str(root), "PYTHONUNBUFFERED": "1"}
     proc = subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", "calibrate", "--robot", "so101_follower",
-         "--port", str(emulated_follower.path), "--id", "arm"],
-        input="\n", capture_output=True, text=True, timeout=120, env=env,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "calibrate",
+            "--robot",
+            "so101_follower",
+            "--port",
+            str(emulated_follower.path),
+            "--id",
+            "arm",
+        ],
+        input="\n",
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert f"calibration of so101_follower 'arm': {expected}" in proc.stdout

@@ -42,9 +42,13 @@ def faketime_env(shift_s: float = SHIFT_S) -> dict[str, str]:
         pytest.fail("libfaketime is needed: apt-get install faketime (make system-deps)")
     path = os.pathsep.join(p for p in (str(FAKETIME_SITE), os.environ.get("PYTHONPATH")) if p)
     return dict(
-        os.environ, LD_PRELOAD=libs[0], FAKETIME=f"{shift_s:+g}",
-        FAKETIME_DONT_FAKE_MONOTONIC="1", PYTHONPATH=path, PYTHONUNBUFFERED="1",
-    )  # fmt: skip
+        os.environ,
+        LD_PRELOAD=libs[0],
+        FAKETIME=f"{shift_s:+g}",
+        FAKETIME_DONT_FAKE_MONOTONIC="1",
+        PYTHONPATH=path,
+        PYTHONUNBUFFERED="1",
+    )
 
 
 def exchange(offset_ns: int, out_ns: int, back_ns: int, serve_ns: int, t_ns: int) -> Exchange:
@@ -65,8 +69,13 @@ def test_the_true_offset_is_within_half_the_round_trip_whatever_the_legs():
     rng = random.Random(7)
     for _ in range(2000):
         offset = rng.randint(-500 * MS, 500 * MS)
-        e = exchange(offset, rng.randint(0, 5 * MS), rng.randint(0, 5 * MS),
-                     rng.randint(0, MS), 1_700_000_000 * 10**9)  # fmt: skip
+        e = exchange(
+            offset,
+            rng.randint(0, 5 * MS),
+            rng.randint(0, 5 * MS),
+            rng.randint(0, MS),
+            1_700_000_000 * 10**9,
+        )
         est = estimate([e])
         assert abs(est.offset_ns - offset) <= est.uncertainty_ns
 
@@ -103,9 +112,14 @@ def test_the_report_flags_an_offset_and_a_drift_past_the_threshold():
         drifting.add(t0 + i * 10**9, i * 700_000, 150_000)
     report, flags = clock_report({"good": good, "B": ahead, "C": drifting}, 2.0)
     assert report["B"] == {
-        "reference": "A", "samples": 5, "offset_ms": 40.02, "offset_min_ms": 40.0,
-        "offset_max_ms": 40.04, "uncertainty_ms": 0.15, "drift_ms": 0.04,
-    }  # fmt: skip
+        "reference": "A",
+        "samples": 5,
+        "offset_ms": 40.02,
+        "offset_min_ms": 40.0,
+        "offset_max_ms": 40.04,
+        "uncertainty_ms": 0.15,
+        "drift_ms": 0.04,
+    }
     assert report["C"]["drift_ms"] == pytest.approx(2.8) and report["good"]["drift_ms"] == 0.4
     assert flags == [
         "clock of B: +40.0 ms from A's (±0.15 ms) > 2 ms",
@@ -120,11 +134,27 @@ def test_an_agent_measures_its_clock_40_ms_ahead_over_zenoh(zenoh_loopback, pref
     server = ClockServer(bus, "A")
     sm = SubMaster(bus, [], queued=[topics.CLOCK_OFFSET_ALL])
     agent = subprocess.Popen(
-        [sys.executable, "-m", "teledemo.tools.cli", "agent", "--machine", "B",
-         "--config", str(LAUNCH), "--set", f"rig.prefix={prefix}",
-         "--set", zenoh_override(zenoh_loopback), "--clock-interval", "0.5"],
-        env=faketime_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "agent",
+            "--machine",
+            "B",
+            "--config",
+            str(LAUNCH),
+            "--set",
+            f"rig.prefix={prefix}",
+            "--set",
+            zenoh_override(zenoh_loopback),
+            "--clock-interval",
+            "0.5",
+        ],
+        env=faketime_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     offsets: list[ClockOffset] = []
 
     def three() -> bool:
@@ -164,8 +194,7 @@ def write_coded_video(path: Path, frames: int) -> None:
     import cv2
 
     width, height = 320, 240
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), VIDEO_FPS,
-                             (width, height))  # fmt: skip
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), VIDEO_FPS, (width, height))
     assert writer.isOpened()
     bar = width // CODE_BITS
     for i in range(frames):
@@ -205,14 +234,26 @@ def two_machine_rig(tmp_path: Path, prefix: str, video: Path) -> Path:
     ]
     for name in ("bridge", "camera_wrist"):
         data.pop(name, None)
-    data["camera_front"] = {"cameras": [
-        {"name": "front", "source": str(video), "width": 320, "height": 240,
-         "rate_hz": VIDEO_FPS, "loop": True},
-    ]}  # fmt: skip
+    data["camera_front"] = {
+        "cameras": [
+            {
+                "name": "front",
+                "source": str(video),
+                "width": 320,
+                "height": 240,
+                "rate_hz": VIDEO_FPS,
+                "loop": True,
+            },
+        ]
+    }
     data["monitor"] = {"log_interval_s": 2}
     data["input"]["device"] = "scripted"
-    data["input"]["scripted"].update(episodes=1, place=False, hold_s=2.0,
-                                     wait_for=["robot/state", "episode/status", "camera/front"])  # fmt: skip
+    data["input"]["scripted"].update(
+        episodes=1,
+        place=False,
+        hold_s=2.0,
+        wait_for=["robot/state", "episode/status", "camera/front"],
+    )
     path = tmp_path / "clock_rig.yaml"
     path.write_text(yaml.safe_dump(data))
     return path
@@ -220,11 +261,28 @@ def two_machine_rig(tmp_path: Path, prefix: str, video: Path) -> Path:
 
 def export(data: Path, out: Path, *extra: str) -> subprocess.CompletedProcess:
     run = subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", "export", "lerobot", str(data),
-         "--out", str(out), "--repo-id", "test/clock", "--on-gap", "hold", "--codec", "h264",
-         *extra],
-        capture_output=True, text=True, timeout=600, env=dict(os.environ, HF_HUB_OFFLINE="1"),
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "export",
+            "lerobot",
+            str(data),
+            "--out",
+            str(out),
+            "--repo-id",
+            "test/clock",
+            "--on-gap",
+            "hold",
+            "--codec",
+            "h264",
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=dict(os.environ, HF_HUB_OFFLINE="1"),
+    )
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-3000:]
     return run
 
@@ -265,18 +323,36 @@ def test_a_camera_on_a_machine_40_ms_ahead_is_measured_flagged_and_corrected(
     rig = two_machine_rig(tmp_path, prefix, video)
     data = tmp_path / "data"
     agent = subprocess.Popen(
-        machines.cmd(1, cli_argv("agent", "--machine", "B", "--config", str(rig),
-                            "--clock-interval", "1")),
+        machines.cmd(
+            1, cli_argv("agent", "--machine", "B", "--config", str(rig), "--clock-interval", "1")
+        ),
         env=faketime_env() | {"MUJOCO_GL": "egl"},
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     agent_out = Output(agent)
     launcher = subprocess.Popen(
-        machines.cmd(0, cli_argv("launch", str(rig), "--data", str(data), "--machine", "A",
-                            "--episodes", "1", "--agent-timeout", "30")),
+        machines.cmd(
+            0,
+            cli_argv(
+                "launch",
+                str(rig),
+                "--data",
+                str(data),
+                "--machine",
+                "A",
+                "--episodes",
+                "1",
+                "--agent-timeout",
+                "30",
+            ),
+        ),
         env=dict(os.environ, MUJOCO_GL="egl", PYTHONUNBUFFERED="1"),
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     out = Output(launcher)
     try:
         assert launcher.wait(timeout=120) == 0, out.text[-4000:]
@@ -327,8 +403,10 @@ def test_a_camera_on_a_machine_40_ms_ahead_is_measured_flagged_and_corrected(
     print(f"sync camera/front: {sync}")
 
     corrected = export(data, tmp_path / "corrected")
-    assert re.search(r"clock correction: /camera/front from machine B moved by -(39|40)\.\d+ ms",
-                     corrected.stderr), corrected.stderr  # fmt: skip
+    assert re.search(
+        r"clock correction: /camera/front from machine B moved by -(39|40)\.\d+ ms",
+        corrected.stderr,
+    ), corrected.stderr
     kept = export(data, tmp_path / "kept", "--no-clock-correct")
     assert "clock offsets recorded (B +" in kept.stderr and "stamps kept as recorded" in kept.stderr
     # With the correction the exported frames were captured within half a frame period
@@ -339,5 +417,7 @@ def test_a_camera_on_a_machine_40_ms_ahead_is_measured_flagged_and_corrected(
     stale = frame_times_vs_ticks(tmp_path / "kept", frames)
     assert np.abs(errors).max() <= HALF_PERIOD_NS + MS, errors / 1e6
     assert np.all(np.abs(stale) > HALF_PERIOD_NS), stale / 1e6
-    print(f"frame minus tick, ms: corrected {np.round(errors / 1e6, 1)}; "
-          f"uncorrected {np.round(stale / 1e6, 1)}")  # fmt: skip
+    print(
+        f"frame minus tick, ms: corrected {np.round(errors / 1e6, 1)}; "
+        f"uncorrected {np.round(stale / 1e6, 1)}"
+    )

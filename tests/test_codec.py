@@ -75,7 +75,7 @@ SAMPLES = [
         reason="already_recording",
         state="recording",
         episode_index=3,
-    ),  # fmt: skip
+    ),
     EpisodeStatus(state="saved", episode_index=3, path="/x.mcap", finalize_ms=2.5),
     Heartbeat(
         process="p",
@@ -135,7 +135,7 @@ SAMPLES = [
         lift=-0.25,
         orientation=[10.0, 20.0, -5.0],
         gripper=0.75,
-    ),  # fmt: skip
+    ),
     WebStatus(
         url="https://127.0.0.1:8443/",
         phone_url="https://127.0.0.1:8443/phone",
@@ -148,7 +148,7 @@ SAMPLES = [
         rate_limited=1,
         invalid=4,
         phone_lost=5,
-    ),  # fmt: skip
+    ),
 ]
 
 
@@ -328,10 +328,11 @@ def test_publisher_does_not_block_on_a_hung_subscriber(zenoh_loopback, prefix):
     from .conftest import process_cmd, zenoh_override
 
     sub = subprocess.Popen(
-        process_cmd("monitor", "--set", f"rig.prefix={prefix}",
-                    "--set", zenoh_override(zenoh_loopback)),
+        process_cmd(
+            "monitor", "--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)
+        ),
         stdout=subprocess.DEVNULL,
-    )  # fmt: skip
+    )
     bus = Bus("camera", prefix, zenoh_loopback)
     pm = PubMaster(bus)
     big = CameraFrame(

@@ -163,8 +163,11 @@ def test_a_new_driver_module_gets_its_expected_rate_and_sync_check(tmp_path, oth
     stamps = [i * 20_000_000 for i in range(50)]  # 50 Hz
     _report, flags = sync_report(
         {topics.ROBOT_STATE: (stamps, list(range(1, 51)), stamps)},
-        [], topics.ROBOT_STATE, launch.sync, rates,
-    )  # fmt: skip
+        [],
+        topics.ROBOT_STATE,
+        launch.sync,
+        rates,
+    )
     assert any("rate 50.0 Hz < 0.9 x 100.0" in f for f in flags), flags
 
 
@@ -204,8 +207,11 @@ def test_the_monitor_and_the_sync_report_judge_latency_alike(tmp_path):
         stamps = [i * 33_333_333 for i in range(30)]
         _report, flags = sync_report(
             {topics.ROBOT_STATE: (stamps, list(range(1, 31)), [s + 500_000_000 for s in stamps])},
-            [], topics.ROBOT_STATE, launch.sync, {topics.ROBOT_STATE: 30.0},
-        )  # fmt: skip
+            [],
+            topics.ROBOT_STATE,
+            launch.sync,
+            {topics.ROBOT_STATE: 30.0},
+        )
         assert (row.problem == "LATE") is late, (extra, row)
         assert any("arrived late" in f for f in flags) is late, (extra, flags)
 
@@ -230,7 +236,7 @@ def test_the_monitor_and_the_sync_report_judge_latency_alike(tmp_path):
                 "sim_robot.model=room_base",
                 "camera_front.model=room_base",
                 "camera_wrist.model=room_base",
-            ],  # fmt: skip
+            ],
             "mapper.mode 'cartesian-delta' drives a sim arm, but sim_robot.robot is 'base'",
         ),
         (
@@ -248,21 +254,38 @@ def test_launch_refuses_processes_that_disagree(overrides, message):
 
 
 def test_the_readme_base_rig_and_a_real_camera_pass_the_checks():
-    base = ["sim_robot.robot=base", "sim_robot.model=room_base", "mapper.mode=diff-drive",
-            "camera_front.model=room_base", "camera_wrist.model=room_base"]  # fmt: skip
+    base = [
+        "sim_robot.robot=base",
+        "sim_robot.model=room_base",
+        "mapper.mode=diff-drive",
+        "camera_front.model=room_base",
+        "camera_wrist.model=room_base",
+    ]
     validate_sections(load_launch(LAUNCH, base))
     # A real camera renders no scene: its process's model does not matter.
-    validate_sections(load_launch(LAUNCH, ["camera_wrist.model=room_base",
-                                           "camera_wrist.cameras.0.source=0"]))  # fmt: skip
+    validate_sections(
+        load_launch(LAUNCH, ["camera_wrist.model=room_base", "camera_wrist.cameras.0.source=0"])
+    )
 
 
 @pytest.mark.slow
 def test_launch_command_names_both_keys_and_starts_nothing(tmp_path):
     out = subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", "launch", str(LAUNCH),
-         "--set", "camera_front.model=room_base", "--data", str(tmp_path / "data")],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "launch",
+            str(LAUNCH),
+            "--set",
+            "camera_front.model=room_base",
+            "--data",
+            str(tmp_path / "data"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 2, out
     assert "camera_front.model 'room_base' differs from sim_robot.model 'arm_table'" in out.stderr
     assert "starting" not in out.stdout

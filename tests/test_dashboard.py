@@ -45,8 +45,10 @@ def small_rig(tmp_path: Path, scripted: bool) -> Path:
     if scripted:
         data["input"]["device"] = "scripted"
         data["input"]["scripted"]["wait_for"] = [
-            topics.ROBOT_STATE, topics.EPISODE_STATUS, topics.camera_topic("front"),
-        ]  # fmt: skip
+            topics.ROBOT_STATE,
+            topics.EPISODE_STATUS,
+            topics.camera_topic("front"),
+        ]
     path = tmp_path / "launch.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
@@ -68,21 +70,53 @@ class Rig:
         self.env.setdefault("MUJOCO_GL", "egl")
         self._out = open(tmp_path / "launch.out", "w")  # closed in close()
         self.launch = subprocess.Popen(
-            [sys.executable, "-m", "teledemo.tools.cli", "launch", str(self.config),
-             "--data", str(self.data), *self.overrides],
-            stdout=self._out, stderr=subprocess.STDOUT,
-            env=self.env, start_new_session=True,
-        )  # fmt: skip
-        cmd = [sys.executable, "-m", "teledemo.tools.cli", "monitor",
-               "--config", str(self.config), *self.overrides]  # fmt: skip
-        self.tmux("new-session", "-d", "-s", "dash", "-x", "160", "-y", "50", "-c", str(REPO),
-                  f"exec {shlex.join(cmd)} 2>{shlex.quote(str(self.stderr))}")  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "teledemo.tools.cli",
+                "launch",
+                str(self.config),
+                "--data",
+                str(self.data),
+                *self.overrides,
+            ],
+            stdout=self._out,
+            stderr=subprocess.STDOUT,
+            env=self.env,
+            start_new_session=True,
+        )
+        cmd = [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "monitor",
+            "--config",
+            str(self.config),
+            *self.overrides,
+        ]
+        self.tmux(
+            "new-session",
+            "-d",
+            "-s",
+            "dash",
+            "-x",
+            "160",
+            "-y",
+            "50",
+            "-c",
+            str(REPO),
+            f"exec {shlex.join(cmd)} 2>{shlex.quote(str(self.stderr))}",
+        )
 
     def tmux(self, *args: str, check: bool = True) -> subprocess.CompletedProcess:
         return subprocess.run(
             ["tmux", "-u", "-L", self.socket, *args],
-            capture_output=True, text=True, env=self.env, check=check, timeout=10,
-        )  # fmt: skip
+            capture_output=True,
+            text=True,
+            env=self.env,
+            check=check,
+            timeout=10,
+        )
 
     def screen(self) -> str:
         out = self.tmux("capture-pane", "-p", "-t", "dash", check=False)
@@ -314,13 +348,26 @@ def test_warnings_for_dropped_frames_and_a_camera_skewed_from_the_robot_state():
     t0 = time.time_ns() - 1_000_000_000
     period = 1_000_000_000 // 30
     for i in range(30):
-        state = RobotState(robot_type="sim", joint_names=[], joint_pos=np.zeros(0),
-                           joint_vel=np.zeros(0), ee_pos=np.zeros(3), ee_quat=np.zeros(4),
-                           gripper=0.0, stamp_ns=t0 + i * period)  # fmt: skip
+        state = RobotState(
+            robot_type="sim",
+            joint_names=[],
+            joint_pos=np.zeros(0),
+            joint_vel=np.zeros(0),
+            ee_pos=np.zeros(3),
+            ee_quat=np.zeros(4),
+            gripper=0.0,
+            stamp_ns=t0 + i * period,
+        )
         watch.observe(topics.ROBOT_STATE, 0, state)
         for camera, shift_ms in (("front", 0), ("wrist", 15)):  # wrist: half a period off
-            frame = CameraFrame(camera=camera, width=1, height=1, jpeg=b"", intrinsics=np.zeros(4),
-                                stamp_ns=t0 + i * period + shift_ms * 1_000_000)  # fmt: skip
+            frame = CameraFrame(
+                camera=camera,
+                width=1,
+                height=1,
+                jpeg=b"",
+                intrinsics=np.zeros(4),
+                stamp_ns=t0 + i * period + shift_ms * 1_000_000,
+            )
             watch.observe(topics.camera_topic(camera), 0, frame)
     snap = watch.snapshot(sm, {})
     text = "\n".join(snap.warnings)
@@ -329,8 +376,14 @@ def test_warnings_for_dropped_frames_and_a_camera_skewed_from_the_robot_state():
     assert "camera/front" not in text
     # Half a period (17 ms) off, against a 10 ms threshold: told.
     for i in range(30):
-        frame = CameraFrame(camera="front", width=1, height=1, jpeg=b"", intrinsics=np.zeros(4),
-                            stamp_ns=t0 + i * period + period // 2)  # fmt: skip
+        frame = CameraFrame(
+            camera="front",
+            width=1,
+            height=1,
+            jpeg=b"",
+            intrinsics=np.zeros(4),
+            stamp_ns=t0 + i * period + period // 2,
+        )
         watch.observe(topics.camera_topic("front"), 0, frame)
     watch.sync.max_skew_p99_ms = 10.0
     text = "\n".join(watch.snapshot(sm, {}).warnings)
@@ -356,8 +409,14 @@ def test_warnings_for_a_slow_camera_a_stale_stream_and_a_nearly_full_disk():
     sm.feed(topics.camera_topic("front"), None, 20)  # 20 Hz of 30: below 90 %
     sm.feed(topics.camera_topic("wrist"), None, 30, ago_s=5.0)  # nothing for 5 s
     sm.feed(topics.ROBOT_STATE, None, 30)
-    status = EpisodeStatus(state="recording", episode_index=4, task="t", duration_s=2.0,
-                           disk_free_bytes=512 << 20, disk_total_bytes=100 << 30)  # fmt: skip
+    status = EpisodeStatus(
+        state="recording",
+        episode_index=4,
+        task="t",
+        duration_s=2.0,
+        disk_free_bytes=512 << 20,
+        disk_total_bytes=100 << 30,
+    )
     sm.feed(topics.EPISODE_STATUS, status, 1)
     snap = watch.snapshot(sm, {("m1", "logger"): True, ("m1", "agent"): True})
     rows = {r.topic: r for r in snap.topics}
@@ -403,8 +462,14 @@ def test_each_machines_clock_offset_shows_and_warns_past_the_threshold():
     watch = Watch(launch, MonitorConfig())
     sm = FakeSubMaster()
     for machine, offset_ns in (("cam-pc", 40_020_000), ("robot-pc", -310_000)):
-        offset = ClockOffset(machine=machine, reference="ctl", offset_ns=offset_ns,
-                             uncertainty_ns=150_000, rtt_ns=300_000, sample_time_ns=1)  # fmt: skip
+        offset = ClockOffset(
+            machine=machine,
+            reference="ctl",
+            offset_ns=offset_ns,
+            uncertainty_ns=150_000,
+            rtt_ns=300_000,
+            sample_time_ns=1,
+        )
         sm.feed(topics.clock_offset_topic(machine), offset, 1, ago_s=0.5)
     snap = watch.snapshot(sm, {})
     text = render(snap)

@@ -20,8 +20,14 @@ from .evdev_fifo import EventFifo
 
 class InputProcess:
     def __init__(self, device, zenoh_section, prefix, *sets, **popen):
-        args = ["--set", f"input.device={device}", "--set", f"rig.prefix={prefix}",
-                "--set", zenoh_override(zenoh_section)]  # fmt: skip
+        args = [
+            "--set",
+            f"input.device={device}",
+            "--set",
+            f"rig.prefix={prefix}",
+            "--set",
+            zenoh_override(zenoh_section),
+        ]
         for s in sets:
             args += ["--set", s]
         self.proc = subprocess.Popen(
@@ -61,8 +67,13 @@ def fifo(tmp_path):
 
 @pytest.mark.slow
 def test_gamepad_axes_deadzone_buttons_unplug_replug(fifo, zenoh_loopback, prefix):
-    dev = InputProcess("gamepad", zenoh_loopback, prefix,
-                       f"input.gamepad.path={fifo.path}", "input.gamepad.retry_s=0.2")  # fmt: skip
+    dev = InputProcess(
+        "gamepad",
+        zenoh_loopback,
+        prefix,
+        f"input.gamepad.path={fifo.path}",
+        "input.gamepad.retry_s=0.2",
+    )
     try:
         state = dev.wait_for(lambda s: True, timeout=20)
         assert state.connected is False and all(v == 0 for v in state.axes.values())
@@ -102,8 +113,13 @@ def test_gamepad_axes_deadzone_buttons_unplug_replug(fifo, zenoh_loopback, prefi
 
 @pytest.mark.slow
 def test_dualsense_layout(fifo, zenoh_loopback, prefix):
-    dev = InputProcess("gamepad", zenoh_loopback, prefix, f"input.gamepad.path={fifo.path}",
-                       "input.gamepad.layout=dualsense")  # fmt: skip
+    dev = InputProcess(
+        "gamepad",
+        zenoh_loopback,
+        prefix,
+        f"input.gamepad.path={fifo.path}",
+        "input.gamepad.layout=dualsense",
+    )
     try:
         fifo.plug()
         fifo.abs(X=255, Y=128, Z=255)
@@ -138,9 +154,13 @@ def test_gamepad_troubleshooting_when_no_device(zenoh_loopback, prefix, tmp_path
 
 @pytest.mark.slow
 def test_spacemouse_axes_signs_scale_buttons(fifo, zenoh_loopback, prefix):
-    dev = InputProcess("spacemouse", zenoh_loopback, prefix,
-                       f"input.spacemouse.path={fifo.path}",
-                       "input.spacemouse.axes.z.scale=0.5")  # fmt: skip
+    dev = InputProcess(
+        "spacemouse",
+        zenoh_loopback,
+        prefix,
+        f"input.spacemouse.path={fifo.path}",
+        "input.spacemouse.axes.z.scale=0.5",
+    )
     try:
         fifo.plug()
         fifo.rel(Y=-350, Z=-350, RZ=175)  # push forward, pull up, twist right
@@ -158,8 +178,15 @@ def test_spacemouse_axes_signs_scale_buttons(fifo, zenoh_loopback, prefix):
 
 def test_terminal_keys_parse():
     assert parse_keys(b"wA \r\x1b[C\x1b[D\x7f\x1b") == [
-        "w", "a", "space", "enter", "right", "left", "backspace", "esc"
-    ]  # fmt: skip
+        "w",
+        "a",
+        "space",
+        "enter",
+        "right",
+        "left",
+        "backspace",
+        "esc",
+    ]
     # Delete, Home, F1, F5, Ctrl+Right and Alt+w are consumed whole: none of them is Esc.
     assert parse_keys(b"\x1b[3~\x1b[H\x1bOP\x1b[15~\x1b[1;5C\x1bw") == []
 
@@ -167,10 +194,15 @@ def test_terminal_keys_parse():
 @pytest.mark.slow
 def test_terminal_backend_through_a_pty(zenoh_loopback, prefix):
     master, slave = pty.openpty()
-    dev = InputProcess("terminal", zenoh_loopback, prefix,
-                       f"input.terminal.tty={os.ttyname(slave)}",
-                       "input.terminal.initial_hold_s=0.4", "input.terminal.repeat_hold_s=0.1",
-                       stdin=subprocess.DEVNULL)  # fmt: skip
+    dev = InputProcess(
+        "terminal",
+        zenoh_loopback,
+        prefix,
+        f"input.terminal.tty={os.ttyname(slave)}",
+        "input.terminal.initial_hold_s=0.4",
+        "input.terminal.repeat_hold_s=0.1",
+        stdin=subprocess.DEVNULL,
+    )
     try:
         dev.wait_for(lambda s: True, timeout=20)
         time.sleep(0.3)  # the backend has the terminal in cbreak mode

@@ -57,13 +57,21 @@ LAYOUT = Path(__file__).resolve().parent.parent / "tools" / "layouts" / "default
 
 def launch_cmd(data: Path, zenoh_section: dict, prefix: str, *extra: str) -> list[str]:
     return [
-        sys.executable, "-m", "teledemo.tools.cli", "launch", str(LAUNCH),
-        "--data", str(data),
-        "--set", "input.device=scripted",
-        "--set", f"rig.prefix={prefix}",
-        "--set", zenoh_override(zenoh_section),
+        sys.executable,
+        "-m",
+        "teledemo.tools.cli",
+        "launch",
+        str(LAUNCH),
+        "--data",
+        str(data),
+        "--set",
+        "input.device=scripted",
+        "--set",
+        f"rig.prefix={prefix}",
+        "--set",
+        zenoh_override(zenoh_section),
         *extra,
-    ]  # fmt: skip
+    ]
 
 
 def read_episode(path: Path) -> dict:
@@ -294,14 +302,18 @@ def test_sigint_mid_episode_leaves_a_complete_mcap(tmp_path, zenoh_loopback):
     prefix = f"teledemo/test/sigint_{free_port()}"
     proc = subprocess.Popen(
         launch_cmd(
-            tmp_path, zenoh_loopback, prefix,
-            "--set", "input.scripted.phase_timeout_s=30",
-            "--set", "input.scripted.cube_pos=[0.4, 0.3, 0.4]",  # slow, out of reach
+            tmp_path,
+            zenoh_loopback,
+            prefix,
+            "--set",
+            "input.scripted.phase_timeout_s=30",
+            "--set",
+            "input.scripted.cube_pos=[0.4, 0.3, 0.4]",  # slow, out of reach
         ),
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
-    )  # fmt: skip
+    )
     try:
         deadline = time.monotonic() + 120
         while not list(tmp_path.glob("episode_*.mcap.part")):
@@ -328,9 +340,16 @@ def test_sigint_mid_episode_leaves_a_complete_mcap(tmp_path, zenoh_loopback):
     # The input stopped first and the logger last: the episode's end covers both.
     stopped = re.findall(r"^launch\s+\| (\w+) stopped \((-?\d+)\)$", out, re.MULTILINE)
     assert [name for name, _ in stopped] == [
-        "input", "mapper", "camera_wrist", "camera_front", "sim_robot", "web", "bridge",
-        "monitor", "logger",
-    ]  # fmt: skip
+        "input",
+        "mapper",
+        "camera_wrist",
+        "camera_front",
+        "sim_robot",
+        "web",
+        "bridge",
+        "monitor",
+        "logger",
+    ]
     assert all(rc == "0" for _, rc in stopped)
 
 
@@ -407,10 +426,20 @@ def test_inspect_draws_a_contact_sheet(recorded, tmp_path):
 
     out = tmp_path / "sheet.png"
     subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", "inspect", str(recorded["files"][0]),
-         "--contact-sheet", str(out)],
-        capture_output=True, text=True, timeout=60, check=True,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "inspect",
+            str(recorded["files"][0]),
+            "--contact-sheet",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
     sheet = cv2.imread(str(out))
     assert sheet.shape == (2 * 240, 6 * 320, 3)  # a row per camera, six moments each
     top, bottom = sheet[:240].astype(float), sheet[240:].astype(float)
@@ -422,10 +451,20 @@ def test_inspect_writes_a_readable_png_report(recorded, tmp_path):
 
     out = tmp_path / "report.png"
     run = subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", "inspect", str(recorded["files"][0]),
-         "--report", str(out)],
-        capture_output=True, text=True, timeout=120, check=True,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "inspect",
+            str(recorded["files"][0]),
+            "--report",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
     assert "sync:" in run.stdout and "camera/front" in run.stdout
     report = cv2.imread(str(out))
     assert report is not None and report.shape[1] >= 1000 and report.shape[0] >= 900

@@ -23,16 +23,26 @@ def test_names_parse_back_and_others_do_not():
     for name in (EpisodeName(3), EpisodeName(3, part=True), EpisodeName(12, True, "disk-full")):
         assert episode_file.parse(str(name)) == name
     assert str(EpisodeName(7, True, "write-error")) == "episode_000007.mcap.write-error.part"
-    for other in ("episode_1.mcap", "episode_000001.mcap.relabel", "episode_000001.report.png",
-                  "episode_000001.mcap.recovering", "x_000001.mcap"):  # fmt: skip
+    for other in (
+        "episode_1.mcap",
+        "episode_000001.mcap.relabel",
+        "episode_000001.report.png",
+        "episode_000001.mcap.recovering",
+        "x_000001.mcap",
+    ):
         assert episode_file.parse(other) is None, other
     with pytest.raises(ValueError):
         episode_file.episode_name(1, reason="disk-full")  # a reason marks a .part only
 
 
 def test_the_folder_forms_and_the_next_index(tmp_path):
-    for name in ("episode_000000.mcap", "episode_000002.mcap.part",
-                 "episode_000005.mcap.disk-full.part", "episode_000009.report.png", "notes.txt"):  # fmt: skip
+    for name in (
+        "episode_000000.mcap",
+        "episode_000002.mcap.part",
+        "episode_000005.mcap.disk-full.part",
+        "episode_000009.report.png",
+        "notes.txt",
+    ):
         (tmp_path / name).write_bytes(b"")
     assert [p.name for p in episode_file.finished(tmp_path)] == ["episode_000000.mcap"]
     assert [p.name for p in episode_file.unfinished(tmp_path)] == [
@@ -63,9 +73,16 @@ def record_one(pm, sm, frames: int = 5) -> str:
         pm.send(topics.ROBOT_STATE, state(now))
         pm.send(
             topics.camera_topic("front"),
-            CameraFrame(stamp_ns=now, camera="front", width=48, height=32, jpeg=jpeg(48, 32, i),
-                        intrinsics=np.ones(4), frame_index=i),
-        )  # fmt: skip
+            CameraFrame(
+                stamp_ns=now,
+                camera="front",
+                width=48,
+                height=32,
+                jpeg=jpeg(48, 32, i),
+                intrinsics=np.ones(4),
+                frame_index=i,
+            ),
+        )
         time.sleep(0.02)
     ask(pm, "stop", success=True)
     _, saved = wait_status(sm, "saved", index=rec.episode_index)
@@ -94,8 +111,10 @@ def test_the_reader_on_a_logger_episode_and_inspect_json_writes_nothing(
     before = sorted(p.name for p in tmp_path.iterdir())
     run = subprocess.run(
         [sys.executable, "-m", "teledemo.tools.cli", "inspect", path, "--json"],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert run.returncode == 0, run.stderr
     assert json.loads(run.stdout)["topics"]["/camera/front"]["count"] == 5
     assert sorted(p.name for p in tmp_path.iterdir()) == before  # no report, nothing
@@ -103,8 +122,10 @@ def test_the_reader_on_a_logger_episode_and_inspect_json_writes_nothing(
     (tmp_path / "episode_000009.mcap").write_bytes(b"junk")
     run = subprocess.run(
         [sys.executable, "-m", "teledemo.tools.cli", "inspect", str(tmp_path), "--json"],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert run.returncode == 1
     folder = json.loads(run.stdout)
     assert folder["summary"]["episodes"] == 1
@@ -122,10 +143,16 @@ def test_unreadable_files_are_errors_that_name_them(tmp_path):
 @pytest.mark.slow
 def test_a_logger_told_to_exit_at_its_limit_exits_by_itself(tmp_path, zenoh_loopback, prefix):
     proc, bus, pm, sm = start_logger(
-        tmp_path, zenoh_loopback, prefix,
-        "--set", "logger.max_episodes=1", "--set", "logger.exit_at_limit=true",
-        "--set", "logger.run=r1",
-    )  # fmt: skip
+        tmp_path,
+        zenoh_loopback,
+        prefix,
+        "--set",
+        "logger.max_episodes=1",
+        "--set",
+        "logger.exit_at_limit=true",
+        "--set",
+        "logger.run=r1",
+    )
     try:
         path = record_one(pm, sm)
         assert proc.wait(timeout=10) == 0
@@ -136,9 +163,14 @@ def test_a_logger_told_to_exit_at_its_limit_exits_by_itself(tmp_path, zenoh_loop
         assert ep.episode["launch_run"] == "r1"
     # Restarted within the same run, it counts the episode it saved: the limit holds.
     proc, bus, pm, sm = start_logger(
-        tmp_path, zenoh_loopback, prefix,
-        "--set", "logger.max_episodes=2", "--set", "logger.run=r1",
-    )  # fmt: skip
+        tmp_path,
+        zenoh_loopback,
+        prefix,
+        "--set",
+        "logger.max_episodes=2",
+        "--set",
+        "logger.run=r1",
+    )
     try:
         ask(pm, "start")
         _, rec = wait_status(sm, "recording")

@@ -66,8 +66,12 @@ def test_every_request_gets_one_reply_with_its_id_and_refusals_their_reason(
     assert [r["request_id"] for r in recorded(Path(saved.path), "/episode/request")] == in_episode
     replies = recorded(Path(saved.path), "/episode/reply")
     assert [(r["request_id"], r["result"]) for r in replies] == [
-        (ids[1], "ok"), (ids[2], "refused"), (ids[3], "ok"), (ids[4], "refused"), (ids[5], "ok"),
-    ]  # fmt: skip
+        (ids[1], "ok"),
+        (ids[2], "refused"),
+        (ids[3], "ok"),
+        (ids[4], "refused"),
+        (ids[5], "ok"),
+    ]
     assert all(r["episode_index"] == saved.episode_index for r in replies)
 
 
@@ -92,27 +96,43 @@ def test_a_repeated_request_id_is_acted_on_once(tmp_path, zenoh_loopback, prefix
         got = [(req.request_id, reply.state, reply.episode_index) for req, reply in answered]
         index = first.episode_index
         assert got == [
-            ("press-2", "idle", index), ("press-2", "idle", index),
-            ("press-3", "recording", index + 1), ("press-3", "recording", index + 1),
-        ]  # fmt: skip
+            ("press-2", "idle", index),
+            ("press-2", "idle", index),
+            ("press-3", "recording", index + 1),
+            ("press-3", "recording", index + 1),
+        ]
         stop = client.request("stop")
         assert stop.ok and stop.episode_index == index + 1
         wait_status(sm, "saved", index=index + 1)
     finally:
         stop_logger(proc, bus, tmp_path)
     assert sorted(p.name for p in tmp_path.glob("episode_*")) == [
-        f"episode_{index:06d}.mcap", f"episode_{index + 1:06d}.mcap",
-    ]  # fmt: skip
+        f"episode_{index:06d}.mcap",
+        f"episode_{index + 1:06d}.mcap",
+    ]
 
 
 @pytest.mark.slow
 def test_episode_start_with_no_logger_says_what_it_waited_for(zenoh_loopback, prefix):
     t0 = time.monotonic()
     out = subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", "episode", "start", "--config",
-         str(LAUNCH), "--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "episode",
+            "start",
+            "--config",
+            str(LAUNCH),
+            "--set",
+            f"rig.prefix={prefix}",
+            "--set",
+            zenoh_override(zenoh_loopback),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     elapsed = time.monotonic() - t0
     assert out.returncode == 1, out
     assert f"no logger answered on {prefix}/episode/request within 2 s" in out.stderr

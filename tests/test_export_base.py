@@ -102,10 +102,22 @@ def recorded(zenoh_loopback, prefix, tmp_path) -> Path:
     data = tmp_path / "data"
     log = (tmp_path / "launch.log").open("w")
     launch = subprocess.Popen(
-        [sys.executable, "-m", "teledemo.tools.cli", "launch", str(config), "--data", str(data),
-         "--episodes", "1", "--set", zenoh_override(zenoh_loopback)],
-        stdout=log, stderr=subprocess.STDOUT,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "launch",
+            str(config),
+            "--data",
+            str(data),
+            "--episodes",
+            "1",
+            "--set",
+            zenoh_override(zenoh_loopback),
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     try:
         try:
             drive_one_episode(prefix, zenoh_loopback, launch)
@@ -159,11 +171,13 @@ def expected_rows(src: dict) -> list[dict]:
         (x0, y0, yaw0), (x1, y1, yaw1) = s0["base_pose"], s1["base_pose"]
         v0, v1 = np.array(s0["base_velocity"]), np.array(s1["base_velocity"])
         command = max((c for c in src["command"] if c[0] <= t), key=lambda c: c[0])[1]
-        rows.append({
-            "pose": [x0 + (x1 - x0) * w, y0 + (y1 - y0) * w, yaw0 + wrap(yaw1 - yaw0) * w],
-            "velocity": v0 + (v1 - v0) * w,
-            "action": command["base_velocity"],
-        })  # fmt: skip
+        rows.append(
+            {
+                "pose": [x0 + (x1 - x0) * w, y0 + (y1 - y0) * w, yaw0 + wrap(yaw1 - yaw0) * w],
+                "velocity": v0 + (v1 - v0) * w,
+                "action": command["base_velocity"],
+            }
+        )
     return rows
 
 
@@ -172,8 +186,20 @@ def test_base_episode_exports_pose_velocity_and_commands(recorded, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     out = tmp_path / "dataset"
-    run = cli("export", "lerobot", str(recorded.parent), "--out", str(out), "--repo-id",
-              "test/base", "--include-failed", "--fps", str(FPS), "--on-gap", "hold")  # fmt: skip
+    run = cli(
+        "export",
+        "lerobot",
+        str(recorded.parent),
+        "--out",
+        str(out),
+        "--repo-id",
+        "test/base",
+        "--include-failed",
+        "--fps",
+        str(FPS),
+        "--on-gap",
+        "hold",
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     ds = LeRobotDataset("test/base", root=out)
     assert ds.meta.robot_type == ROBOT_TYPE and ds.meta.fps == FPS

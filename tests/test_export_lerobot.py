@@ -53,8 +53,9 @@ def kill_wrist_camera_in_second_episode(
     sup = subprocess.run(["pgrep", "-f", f"cli launch .*{prefix}"], capture_output=True, text=True)
     pids = []
     for parent in sup.stdout.split():
-        out = subprocess.run(["pgrep", "-P", parent, "-f", "name camera_wrist$"],
-                             capture_output=True, text=True)  # fmt: skip
+        out = subprocess.run(
+            ["pgrep", "-P", parent, "-f", "name camera_wrist$"], capture_output=True, text=True
+        )
         pids += [int(p) for p in out.stdout.split()]
     for pid in pids:
         os.kill(pid, signal.SIGKILL)
@@ -76,8 +77,12 @@ def recorded(tmp_path_factory):
     )
     freezer.start()
     try:
-        run = subprocess.run(launch_cmd(data, section, prefix, "--episodes", "3"),
-                             capture_output=True, text=True, timeout=300)  # fmt: skip
+        run = subprocess.run(
+            launch_cmd(data, section, prefix, "--episodes", "3"),
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
     finally:
         stop.set()
         freezer.join()
@@ -114,12 +119,14 @@ def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product of quaternions w, x, y, z."""
     aw, ax, ay, az = a
     bw, bx, by, bz = b
-    return np.array([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ])  # fmt: skip
+    return np.array(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ]
+    )
 
 
 def rotate_part_way(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
@@ -189,14 +196,16 @@ def expected(
             act = [*move, cmd["gripper"]]
         else:
             act = [*s0["joint_target"], cmd["gripper"]]
-        rows.append({
-            "t": t,
-            "state": [*between("joint_pos"), s0["gripper"]],
-            "action": act,
-            "ee_pos": between("ee_pos"),
-            "ee_quat": rotate_part_way(np.array(s0["ee_quat"]), np.array(s1["ee_quat"]), w),
-            "frames": chosen,
-        })  # fmt: skip
+        rows.append(
+            {
+                "t": t,
+                "state": [*between("joint_pos"), s0["gripper"]],
+                "action": act,
+                "ee_pos": between("ee_pos"),
+                "ee_quat": rotate_part_way(np.array(s0["ee_quat"]), np.array(s1["ee_quat"]), w),
+                "frames": chosen,
+            }
+        )
     return {"rows": rows, "gaps": gaps, "grid": grid}
 
 
@@ -288,16 +297,38 @@ def test_the_camera_gap_is_counted_and_handled(recorded, exported, tmp_path):
         meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}["episode"]
     assert json.loads(meta["sync"])["camera/wrist"]["max_interval_s"] > 12 / FPS
     assert f"{frozen['gap_ticks']} of {frozen['grid_ticks']} ticks with a camera gap" in run.stderr
-    fail = cli("export", "lerobot", str(recorded), "--out", str(tmp_path / "f"), "--repo-id", "t/f",
-               "--episodes", "1", "--on-gap", "fail")  # fmt: skip
+    fail = cli(
+        "export",
+        "lerobot",
+        str(recorded),
+        "--out",
+        str(tmp_path / "f"),
+        "--repo-id",
+        "t/f",
+        "--episodes",
+        "1",
+        "--on-gap",
+        "fail",
+    )
     assert (
         fail.returncode == 1
         and "episode_000001.mcap" in fail.stderr
         and "--on-gap fail" in fail.stderr
     )
     assert not (tmp_path / "f").exists() and not list(tmp_path.glob(".f.staging-*"))
-    hold = cli("export", "lerobot", str(recorded), "--out", str(tmp_path / "h"), "--repo-id", "t/h",
-               "--episodes", "1", "--on-gap", "hold")  # fmt: skip
+    hold = cli(
+        "export",
+        "lerobot",
+        str(recorded),
+        "--out",
+        str(tmp_path / "h"),
+        "--repo-id",
+        "t/h",
+        "--episodes",
+        "1",
+        "--on-gap",
+        "hold",
+    )
     assert hold.returncode == 0, hold.stderr
     assert load(tmp_path / "h").meta.total_frames == frozen["grid_ticks"]
 
@@ -318,12 +349,34 @@ def test_delta_timestamps_query(exported):
 
 def test_include_failed_and_incremental_export(recorded, tmp_path):
     out = tmp_path / "inc"
-    first = cli("export", "lerobot", str(recorded), "--out", str(out), "--repo-id", "t/inc",
-                "--include-failed", "--episodes", "0", "--codec", "h264")  # fmt: skip
+    first = cli(
+        "export",
+        "lerobot",
+        str(recorded),
+        "--out",
+        str(out),
+        "--repo-id",
+        "t/inc",
+        "--include-failed",
+        "--episodes",
+        "0",
+        "--codec",
+        "h264",
+    )
     assert first.returncode == 0, first.stderr
     assert load(out).meta.total_episodes == 1
-    more = cli("export", "lerobot", str(recorded), "--out", str(out), "--repo-id", "t/inc",
-               "--include-failed", "--codec", "h264")  # fmt: skip
+    more = cli(
+        "export",
+        "lerobot",
+        str(recorded),
+        "--out",
+        str(out),
+        "--repo-id",
+        "t/inc",
+        "--include-failed",
+        "--codec",
+        "h264",
+    )
     assert more.returncode == 0, more.stderr
     assert "exported 2 episode(s)" in more.stdout  # only the two it did not have
     ds = load(out)
@@ -333,28 +386,69 @@ def test_include_failed_and_incremental_export(recorded, tmp_path):
     ]
     assert [r["success"] for r in sidecar] == [False, True, True]
     assert [r["episode_index"] for r in sidecar] == [0, 1, 2]
-    again = cli("export", "lerobot", str(recorded), "--out", str(out), "--repo-id", "t/inc",
-                "--include-failed")  # fmt: skip
+    again = cli(
+        "export",
+        "lerobot",
+        str(recorded),
+        "--out",
+        str(out),
+        "--repo-id",
+        "t/inc",
+        "--include-failed",
+    )
     assert again.returncode == 0 and "nothing to export" in again.stdout
     bad = tmp_path / "bad"
     shutil.copytree(out, bad)
     (bad / "meta/teledemo_episodes.jsonl").write_text("")
-    mismatch = cli("export", "lerobot", str(recorded), "--out", str(bad), "--repo-id", "t/inc",
-                   "--include-failed", "--fps", "15", "--episodes", "0")  # fmt: skip
+    mismatch = cli(
+        "export",
+        "lerobot",
+        str(recorded),
+        "--out",
+        str(bad),
+        "--repo-id",
+        "t/inc",
+        "--include-failed",
+        "--fps",
+        "15",
+        "--episodes",
+        "0",
+    )
     assert mismatch.returncode == 1 and "15" in mismatch.stderr and "fps" in mismatch.stderr
 
 
 def test_sigkill_mid_export_leaves_the_old_dataset_loadable(recorded, tmp_path):
     out = tmp_path / "kill"
-    first = cli("export", "lerobot", str(recorded), "--out", str(out), "--repo-id", "t/kill",
-                "--episodes", "1")  # fmt: skip
+    first = cli(
+        "export",
+        "lerobot",
+        str(recorded),
+        "--out",
+        str(out),
+        "--repo-id",
+        "t/kill",
+        "--episodes",
+        "1",
+    )
     assert first.returncode == 0, first.stderr
     before = sorted(str(p.relative_to(out)) for p in out.rglob("*"))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "teledemo.tools.cli", "export", "lerobot", str(recorded),
-         "--out", str(out), "--repo-id", "t/kill", "--include-failed"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "export",
+            "lerobot",
+            str(recorded),
+            "--out",
+            str(out),
+            "--repo-id",
+            "t/kill",
+            "--include-failed",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.monotonic() + 60
     while not list(tmp_path.glob(".kill.staging-*/data")) and time.monotonic() < deadline:
         time.sleep(0.1)
@@ -365,8 +459,16 @@ def test_sigkill_mid_export_leaves_the_old_dataset_loadable(recorded, tmp_path):
     assert sorted(str(p.relative_to(out)) for p in out.rglob("*")) == before
     ds = load(out)
     assert ds.meta.total_episodes == 1 and len(ds) == ds.meta.total_frames
-    again = cli("export", "lerobot", str(recorded), "--out", str(out), "--repo-id", "t/kill",
-                "--include-failed")  # fmt: skip
+    again = cli(
+        "export",
+        "lerobot",
+        str(recorded),
+        "--out",
+        str(out),
+        "--repo-id",
+        "t/kill",
+        "--include-failed",
+    )
     assert again.returncode == 0, again.stderr
     assert load(out).meta.total_episodes == 3
     assert not list(tmp_path.glob(".kill.staging-*"))  # the killed run's staging is gone
@@ -389,13 +491,36 @@ def test_action_delta_task_tolerance_and_skip_flagged(recorded, tmp_path):
     whose camera was killed, which its sync report flagged."""
     source = recorded / "episode_000001.mcap"
     out = tmp_path / "delta"
-    run = cli("export", "lerobot", str(recorded), "--out", str(out), "--repo-id", "t/delta",
-              "--episodes", "1", "--action", "delta", "--task", "put it in the bin",
-              "--tolerance", "0.1", "--codec", "h264")  # fmt: skip
+    run = cli(
+        "export",
+        "lerobot",
+        str(recorded),
+        "--out",
+        str(out),
+        "--repo-id",
+        "t/delta",
+        "--episodes",
+        "1",
+        "--action",
+        "delta",
+        "--task",
+        "put it in the bin",
+        "--tolerance",
+        "0.1",
+        "--codec",
+        "h264",
+    )
     assert run.returncode == 0, run.stderr
     ds = load(out)
-    assert ds.meta.features["action"]["names"] == ["dx", "dy", "dz", "droll", "dpitch", "dyaw",
-                                                   "gripper"]  # fmt: skip
+    assert ds.meta.features["action"]["names"] == [
+        "dx",
+        "dy",
+        "dz",
+        "droll",
+        "dpitch",
+        "dyaw",
+        "gripper",
+    ]
     assert set(ds.meta.tasks.index) == {"put it in the bin"}
     want = expected(source_streams(source), tolerance_s=0.1, action="delta")
     default = expected(source_streams(source))
@@ -415,8 +540,18 @@ def test_action_delta_task_tolerance_and_skip_flagged(recorded, tmp_path):
     with open(source, "rb") as f:
         meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}["episode"]
     assert meta["flagged"] == "true"
-    skip = cli("export", "lerobot", str(recorded), "--out", str(tmp_path / "s"), "--repo-id", "t/s",
-               "--episodes", "1", "--skip-flagged")  # fmt: skip
+    skip = cli(
+        "export",
+        "lerobot",
+        str(recorded),
+        "--out",
+        str(tmp_path / "s"),
+        "--repo-id",
+        "t/s",
+        "--episodes",
+        "1",
+        "--skip-flagged",
+    )
     assert skip.returncode == 1 and "skipped episode_000001.mcap: flagged" in skip.stderr
     assert not (tmp_path / "s").exists()
 
@@ -428,8 +563,19 @@ def test_velocity_commands_export_as_velocities_or_moves_per_frame(
     """--action ee-velocity is the command in force at each tick; --action delta the move
     it makes over one dataset frame (velocity / fps), checked against the raw commands."""
     out = tmp_path / kind
-    run = cli("export", "lerobot", str(recorded), "--out", str(out), "--repo-id", "t/v",
-              "--episodes", "2", "--action", kind)  # fmt: skip
+    run = cli(
+        "export",
+        "lerobot",
+        str(recorded),
+        "--out",
+        str(out),
+        "--repo-id",
+        "t/v",
+        "--episodes",
+        "2",
+        "--action",
+        kind,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     ds = load(out)
     src = source_streams(recorded / "episode_000002.mcap")

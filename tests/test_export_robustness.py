@@ -57,8 +57,9 @@ def kill_logger_in_second_episode(config: Path, data: Path, stop: threading.Even
     # The supervisor's command line names the rig file; its children only their --name.
     sup = subprocess.run(["pgrep", "-f", f"cli launch {config}"], capture_output=True, text=True)
     for parent in sup.stdout.split():
-        out = subprocess.run(["pgrep", "-P", parent, "-f", "name logger$"],
-                             capture_output=True, text=True)  # fmt: skip
+        out = subprocess.run(
+            ["pgrep", "-P", parent, "-f", "name logger$"], capture_output=True, text=True
+        )
         killed += [int(p) for p in out.stdout.split()]
     for pid in killed:
         os.kill(pid, signal.SIGKILL)
@@ -82,11 +83,25 @@ def recorded(tmp_path_factory):
     killer.start()
     try:
         run = subprocess.run(
-            [sys.executable, "-m", "teledemo.tools.cli", "launch", str(config),
-             "--data", str(data), "--episodes", "2", "--set", "input.device=scripted",
-             "--set", zenoh_override(section)],
-            capture_output=True, text=True, timeout=240,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "teledemo.tools.cli",
+                "launch",
+                str(config),
+                "--data",
+                str(data),
+                "--episodes",
+                "2",
+                "--set",
+                "input.device=scripted",
+                "--set",
+                zenoh_override(section),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=240,
+        )
     finally:
         stop.set()
         killer.join()
@@ -125,8 +140,18 @@ def test_episodes_n_is_carried_out_by_the_logger(recorded):
 @pytest.mark.lerobot
 def test_a_folder_holding_a_recovered_episode_exports_it_too(recorded, tmp_path):
     out = tmp_path / "ds"
-    run = cli("export", "lerobot", str(recorded["data"]), "--out", str(out),
-              "--repo-id", "t/robust", "--include-failed", "--codec", "h264")  # fmt: skip
+    run = cli(
+        "export",
+        "lerobot",
+        str(recorded["data"]),
+        "--out",
+        str(out),
+        "--repo-id",
+        "t/robust",
+        "--include-failed",
+        "--codec",
+        "h264",
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     ds = load(out, "t/robust")
     assert ds.meta.total_episodes == 3
@@ -155,8 +180,18 @@ def test_an_unreadable_file_is_skipped_and_named_and_strict_fails(recorded, tmp_
     whole = good.read_bytes()
     (data / "episode_000008.mcap").write_bytes(whole[: len(whole) // 2])  # truncated
     out = tmp_path / "ds"
-    run = cli("export", "lerobot", str(data), "--out", str(out), "--repo-id", "t/skip",
-              "--include-failed", "--codec", "h264")  # fmt: skip
+    run = cli(
+        "export",
+        "lerobot",
+        str(data),
+        "--out",
+        str(out),
+        "--repo-id",
+        "t/skip",
+        "--include-failed",
+        "--codec",
+        "h264",
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     assert load(out, "t/skip").meta.total_episodes == 1
     assert [Path(r["source"]).name for r in sidecar(out)] == ["episode_000000.mcap"]
@@ -164,8 +199,17 @@ def test_an_unreadable_file_is_skipped_and_named_and_strict_fails(recorded, tmp_
     assert "episode_000007.mcap: not a readable MCAP file" in summary, run.stdout
     assert "episode_000008.mcap: not a readable MCAP file" in summary, run.stdout
 
-    strict = cli("export", "lerobot", str(data), "--out", str(tmp_path / "strict"),
-                 "--repo-id", "t/strict", "--include-failed", "--strict")  # fmt: skip
+    strict = cli(
+        "export",
+        "lerobot",
+        str(data),
+        "--out",
+        str(tmp_path / "strict"),
+        "--repo-id",
+        "t/strict",
+        "--include-failed",
+        "--strict",
+    )
     assert strict.returncode == 1
     assert "episode_000007.mcap: not a readable MCAP file" in strict.stderr, strict.stderr
     assert "(--strict)" in strict.stderr

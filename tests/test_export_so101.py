@@ -77,19 +77,43 @@ def publish_episode(pm) -> None:
         dt = (now - t0) / 1e9
         pos = 20.0 + SLOPE * dt
         target = np.full(len(NAMES), float(i))
-        pm.send(topics.ROBOT_STATE, RobotState(
-            stamp_ns=now, robot_type=ROBOT_TYPE, joint_names=NAMES, joint_units=UNITS, joint_pos=pos,
-            joint_vel=SLOPE.copy(), ee_pos=np.zeros(3), ee_quat=np.array([1.0, 0, 0, 0]),
-            gripper=0.0, joint_target=target,
-        ))  # fmt: skip
-        pm.send(topics.ROBOT_COMMAND, RobotCommand(
-            stamp_ns=now, mode="joint_target", joint_names=NAMES, joint_target=target + 0.5,
-        ))  # fmt: skip
+        pm.send(
+            topics.ROBOT_STATE,
+            RobotState(
+                stamp_ns=now,
+                robot_type=ROBOT_TYPE,
+                joint_names=NAMES,
+                joint_units=UNITS,
+                joint_pos=pos,
+                joint_vel=SLOPE.copy(),
+                ee_pos=np.zeros(3),
+                ee_quat=np.array([1.0, 0, 0, 0]),
+                gripper=0.0,
+                joint_target=target,
+            ),
+        )
+        pm.send(
+            topics.ROBOT_COMMAND,
+            RobotCommand(
+                stamp_ns=now,
+                mode="joint_target",
+                joint_names=NAMES,
+                joint_target=target + 0.5,
+            ),
+        )
         if now - t0 >= next_frame * 1e9 / FPS:
-            pm.send(topics.camera_topic("front"), CameraFrame(
-                stamp_ns=now, camera="front", width=64, height=48, jpeg=jpeg(next_frame),
-                intrinsics=np.array([50.0, 50.0, 32.0, 24.0]), frame_index=next_frame,
-            ))  # fmt: skip
+            pm.send(
+                topics.camera_topic("front"),
+                CameraFrame(
+                    stamp_ns=now,
+                    camera="front",
+                    width=64,
+                    height=48,
+                    jpeg=jpeg(next_frame),
+                    intrinsics=np.array([50.0, 50.0, 32.0, 24.0]),
+                    frame_index=next_frame,
+                ),
+            )
             next_frame += 1
         i += 1
         time.sleep(max(0.0, t0 / 1e9 + i / STATE_HZ - time.time()))
@@ -137,8 +161,19 @@ def test_so101_export_has_lerobots_own_state_and_action(recorded, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     out = tmp_path / "dataset"
-    run = cli("export", "lerobot", str(recorded.parent), "--out", str(out),
-              "--repo-id", "test/so101", "--fps", str(FPS), "--codec", "h264")  # fmt: skip
+    run = cli(
+        "export",
+        "lerobot",
+        str(recorded.parent),
+        "--out",
+        str(out),
+        "--repo-id",
+        "test/so101",
+        "--fps",
+        str(FPS),
+        "--codec",
+        "h264",
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     assert "action: joint-target" in run.stdout
 
@@ -170,8 +205,17 @@ def test_so101_export_has_lerobots_own_state_and_action(recorded, tmp_path):
 
 
 def test_so101_export_refuses_an_action_lerobot_does_not_declare(recorded, tmp_path):
-    run = cli("export", "lerobot", str(recorded.parent), "--out", str(tmp_path / "d"),
-              "--repo-id", "test/so101", "--action", "delta")  # fmt: skip
+    run = cli(
+        "export",
+        "lerobot",
+        str(recorded.parent),
+        "--out",
+        str(tmp_path / "d"),
+        "--repo-id",
+        "test/so101",
+        "--action",
+        "delta",
+    )
     assert run.returncode == 1
     assert "so101_follower" in run.stderr and "--action joint-target" in run.stderr
     assert not (tmp_path / "d").exists()

@@ -77,9 +77,17 @@ def test_left_stick_moves_the_arm_and_releasing_deadman_stops_it(tmp_path, zenoh
     procs = [
         subprocess.Popen(process_cmd("sim_robot", *common)),
         subprocess.Popen(process_cmd("mapper", *common, "--set", "mapper.smoothing=none")),
-        subprocess.Popen(process_cmd("input", *common, "--set", "input.device=gamepad",
-                                     "--set", f"input.gamepad.path={fifo.path}")),
-    ]  # fmt: skip
+        subprocess.Popen(
+            process_cmd(
+                "input",
+                *common,
+                "--set",
+                "input.device=gamepad",
+                "--set",
+                f"input.gamepad.path={fifo.path}",
+            )
+        ),
+    ]
     bus = Bus("test", prefix, zenoh_loopback)
     sm = SubMaster(bus, [topics.ROBOT_STATE])
     inputs = SubMaster(bus, [], queued=["input/gamepad"])

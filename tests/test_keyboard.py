@@ -34,12 +34,15 @@ def test_keyboard_publishes_held_keys_as_axes(xvfb, zenoh_loopback, prefix):
     proc = subprocess.Popen(
         process_cmd(
             "input",
-            "--set", "input.device=keyboard",
-            "--set", f"rig.prefix={prefix}",
-            "--set", zenoh_override(zenoh_loopback),
+            "--set",
+            "input.device=keyboard",
+            "--set",
+            f"rig.prefix={prefix}",
+            "--set",
+            zenoh_override(zenoh_loopback),
         ),
         env=env,
-    )  # fmt: skip
+    )
     topic = "input/keyboard"
 
     def key(*args: str) -> None:

@@ -16,8 +16,14 @@ from teledemo.tools.lib.rig_check import Joints, lerobot_fit_problems
 from .conftest import zenoh_override
 from .harness import wait_until
 
-SO101 = ["shoulder_pan.pos", "shoulder_lift.pos", "elbow_flex.pos", "wrist_flex.pos",
-         "wrist_roll.pos", "gripper.pos"]  # fmt: skip
+SO101 = [
+    "shoulder_pan.pos",
+    "shoulder_lift.pos",
+    "elbow_flex.pos",
+    "wrist_flex.pos",
+    "wrist_roll.pos",
+    "gripper.pos",
+]
 DEG = ["deg"] * 5 + ["0..100"]
 FOLLOWER = Joints("lerobot_robot", "so101_follower", SO101, DEG)
 LEADER = Joints("input.leader", "so101_leader", SO101, DEG)
@@ -50,8 +56,19 @@ def test_modes_a_lerobot_arm_cannot_take_are_refused_naming_the_keys():
 
 
 def test_a_leader_whose_joints_do_not_fit_the_follower_is_refused_naming_the_keys():
-    koch = Joints("input.leader", "koch_leader", ["shoulder_pan.pos", "shoulder_lift.pos",
-                  "elbow_flex.pos", "wrist_flex.pos", "wrist_roll.pos", "jaw.pos"], DEG)  # fmt: skip
+    koch = Joints(
+        "input.leader",
+        "koch_leader",
+        [
+            "shoulder_pan.pos",
+            "shoulder_lift.pos",
+            "elbow_flex.pos",
+            "wrist_flex.pos",
+            "wrist_roll.pos",
+            "jaw.pos",
+        ],
+        DEG,
+    )
     (gripper,) = problems(mode="joint-target", leader=koch)
     assert (
         "input.leader.type 'koch_leader' has no joint 'gripper.pos' for lerobot_robot's" in gripper
@@ -70,8 +87,14 @@ def test_a_leader_whose_joints_do_not_fit_the_follower_is_refused_naming_the_key
 
 
 def test_the_leaders_lerobot_keys_pass_through_and_its_own_are_checked():
-    cfg = build(InputConfig, {"device": "leader", "leader": {"type": "koch_leader",
-                "port": "/dev/ttyUSB0", "id": "left", "rate_hz": 200}}, "rig.yaml: input")  # fmt: skip
+    cfg = build(
+        InputConfig,
+        {
+            "device": "leader",
+            "leader": {"type": "koch_leader", "port": "/dev/ttyUSB0", "id": "left", "rate_hz": 200},
+        },
+        "rig.yaml: input",
+    )
     assert cfg.leader.type == "koch_leader" and cfg.leader.rate_hz == 200
     assert cfg.leader.lerobot == {"port": "/dev/ttyUSB0", "id": "left"}
     with pytest.raises(ConfigError, match=r"rig.yaml: input.leader: rate_hz must be a positive"):
@@ -164,10 +187,20 @@ RIGS = Path(__file__).resolve().parent.parent / "rigs"
 def test_the_rig_files_pass_the_launch_check(rig, processes):
     validate_sections(load_launch(RIGS / rig, ["lerobot_robot.port=/dev/ttyACM5"]))
     run = subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", "launch", str(RIGS / rig), "--check",
-         "--set", "lerobot_robot.id=mine"],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "launch",
+            str(RIGS / rig),
+            "--check",
+            "--set",
+            "lerobot_robot.id=mine",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert run.returncode == 0, run.stderr
     assert f"{RIGS / rig}: ok ({processes} processes: logger, monitor, lerobot_robot" in run.stdout
 
@@ -176,27 +209,51 @@ def test_the_rig_files_pass_the_launch_check(rig, processes):
 @pytest.mark.parametrize(
     ("rig", "overrides", "message"),
     [
-        ("so101_gamepad.yaml", ["mapper.mode=cartesian-delta"],
-         "mapper.mode 'cartesian-delta' does not fit lerobot_robot.type 'so101_follower'"),
-        ("so101_gamepad.yaml", ["mapper.joint_names=[a.pos, b.pos]"],
-         "mapper.joint_names ['a.pos', 'b.pos'] are not the joints of lerobot_robot.type"),
-        ("so101_leader.yaml", ["input.leader.type=koch_leader"],
-         "input.leader.use_degrees: not a key of LeRobot's koch_leader config"),
-        ("so101_leader.yaml", ["input.leader.use_degrees=false"],
-         "lerobot_robot's 'shoulder_pan.pos' is in 'deg' and input.leader's 'shoulder_pan.pos' "
-         "in '-100..100'"),
-        ("so101_leader.yaml", ["mapper.joint_map={gripper.pos: jaw.pos}"],
-         "input.leader.type 'so101_leader' has no joint 'jaw.pos' for lerobot_robot's "
-         "'gripper.pos' (mapper.joint_map.gripper.pos names it"),
-        ("so101_leader.yaml", ["mapper.joint_signs={elbow.pos: -1}"],
-         "mapper.joint_signs.elbow.pos: lerobot_robot.type 'so101_follower' has no joint"),
-        ("so101_leader.yaml", ["mapper.mode=joint-delta"],
-         "input.device 'leader' sends a leader arm's joints, which only mapper.mode "
-         "joint-target follows"),
-        ("so101_leader.yaml", ["input.device=gamepad"],
-         "mapper.mode 'joint-target' follows a leader arm, and no input process has device: leader"),
+        (
+            "so101_gamepad.yaml",
+            ["mapper.mode=cartesian-delta"],
+            "mapper.mode 'cartesian-delta' does not fit lerobot_robot.type 'so101_follower'",
+        ),
+        (
+            "so101_gamepad.yaml",
+            ["mapper.joint_names=[a.pos, b.pos]"],
+            "mapper.joint_names ['a.pos', 'b.pos'] are not the joints of lerobot_robot.type",
+        ),
+        (
+            "so101_leader.yaml",
+            ["input.leader.type=koch_leader"],
+            "input.leader.use_degrees: not a key of LeRobot's koch_leader config",
+        ),
+        (
+            "so101_leader.yaml",
+            ["input.leader.use_degrees=false"],
+            "lerobot_robot's 'shoulder_pan.pos' is in 'deg' and input.leader's 'shoulder_pan.pos' "
+            "in '-100..100'",
+        ),
+        (
+            "so101_leader.yaml",
+            ["mapper.joint_map={gripper.pos: jaw.pos}"],
+            "input.leader.type 'so101_leader' has no joint 'jaw.pos' for lerobot_robot's "
+            "'gripper.pos' (mapper.joint_map.gripper.pos names it",
+        ),
+        (
+            "so101_leader.yaml",
+            ["mapper.joint_signs={elbow.pos: -1}"],
+            "mapper.joint_signs.elbow.pos: lerobot_robot.type 'so101_follower' has no joint",
+        ),
+        (
+            "so101_leader.yaml",
+            ["mapper.mode=joint-delta"],
+            "input.device 'leader' sends a leader arm's joints, which only mapper.mode "
+            "joint-target follows",
+        ),
+        (
+            "so101_leader.yaml",
+            ["input.device=gamepad"],
+            "mapper.mode 'joint-target' follows a leader arm, and no input process has device: leader",
+        ),
     ],
-)  # fmt: skip
+)
 def test_the_launch_check_refuses_a_rig_that_does_not_fit_naming_the_keys(rig, overrides, message):
     with pytest.raises(ConfigError) as err:
         validate_sections(load_launch(RIGS / rig, overrides))
@@ -210,11 +267,25 @@ def test_the_input_process_exits_2_naming_a_missing_calibration_file(
     tmp_path, zenoh_loopback, prefix, calibration_dir
 ):
     run = subprocess.run(
-        [sys.executable, "-m", "teledemo.processes.input", "--config", str(RIGS / "so101_leader.yaml"),
-         "--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback),
-         "--set", f"input.leader.port={tmp_path / 'leader'}", "--set", "input.leader.id=nobody"],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.processes.input",
+            "--config",
+            str(RIGS / "so101_leader.yaml"),
+            "--set",
+            f"rig.prefix={prefix}",
+            "--set",
+            zenoh_override(zenoh_loopback),
+            "--set",
+            f"input.leader.port={tmp_path / 'leader'}",
+            "--set",
+            "input.leader.id=nobody",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert run.returncode == 2, run.stderr
     expected = calibration_dir.root / "teleoperators" / "so_leader" / "nobody.json"
     assert (

@@ -57,9 +57,15 @@ class Watch:
 
     def __init__(self, bus: Bus):
         self.sm = SubMaster(
-            bus, [], queued=[topics.ROBOT_STATE, topics.ROBOT_COMMAND, topics.input_topic("leader"),
-                             "log/mapper"],
-        )  # fmt: skip
+            bus,
+            [],
+            queued=[
+                topics.ROBOT_STATE,
+                topics.ROBOT_COMMAND,
+                topics.input_topic("leader"),
+                "log/mapper",
+            ],
+        )
         self.states: list[RobotState] = []
         self.commands: list[RobotCommand] = []
         self.leader: list[InputState] = []
@@ -102,10 +108,18 @@ class Watch:
 class Rig:
     """rigs/so101_leader.yaml launched on two emulated arms, and the test's view of its bus."""
 
-    def __init__(self, tmp_path, zenoh_loopback, prefix, script, follower_positions=None,
-                 sets: tuple[str, ...] = ()):  # fmt: skip
-        self.follower = ArmProcess(tmp_path / "follower", calibration=CALIBRATION,
-                                   positions=follower_positions).start()  # fmt: skip
+    def __init__(
+        self,
+        tmp_path,
+        zenoh_loopback,
+        prefix,
+        script,
+        follower_positions=None,
+        sets: tuple[str, ...] = (),
+    ):
+        self.follower = ArmProcess(
+            tmp_path / "follower", calibration=CALIBRATION, positions=follower_positions
+        ).start()
         self.leader = ArmProcess(tmp_path / "leader", script=script, calibration=CALIBRATION)
         self.leader.start()
         video = tmp_path / "front.avi"
@@ -115,16 +129,36 @@ class Rig:
             f"{{name: front, source: '{video}', width: 320, height: 240, rate_hz: 30, loop: true}}"
         )
         self.launch = subprocess.Popen(
-            [sys.executable, "-m", "teledemo.tools.cli", "launch", str(RIG), "--data", str(self.data),
-             "--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback),
-             "--set", f"lerobot_robot.port={self.follower.path}",
-             "--set", f"lerobot_robot.id={FOLLOWER_ID}",
-             "--set", f"input.leader.port={self.leader.path}", "--set", f"input.leader.id={LEADER_ID}",
-             "--set", f"mapper.engage_speed={ENGAGE_SPEED}",
-             "--set", f"camera_front.cameras=[{camera}]",
-             *[arg for s in sets for arg in ("--set", s)]],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "teledemo.tools.cli",
+                "launch",
+                str(RIG),
+                "--data",
+                str(self.data),
+                "--set",
+                f"rig.prefix={prefix}",
+                "--set",
+                zenoh_override(zenoh_loopback),
+                "--set",
+                f"lerobot_robot.port={self.follower.path}",
+                "--set",
+                f"lerobot_robot.id={FOLLOWER_ID}",
+                "--set",
+                f"input.leader.port={self.leader.path}",
+                "--set",
+                f"input.leader.id={LEADER_ID}",
+                "--set",
+                f"mapper.engage_speed={ENGAGE_SPEED}",
+                "--set",
+                f"camera_front.cameras=[{camera}]",
+                *[arg for s in sets for arg in ("--set", s)],
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         self.bus = Bus("test", prefix, zenoh_loopback)
         self.watch = Watch(self.bus)
         self.output = ""
@@ -163,8 +197,11 @@ def test_engage_ramps_with_no_step_over_the_bound_and_a_lost_leader_holds(
         engaged = watch.note("engaged", after=ramp)
         ramp_from, ramp_to = watch.notes[ramp][0], watch.notes[engaged][0]
         assert (ramp_to - ramp_from) / 1e9 > 1.0  # 40-60 degrees at 30 deg/s: not a jump
-        watch.until(lambda: np.abs(watch.states[-1].joint_pos - leader).max() <= 2.0, 20.0,
-                    "the follower within 2 degrees of the leader")  # fmt: skip
+        watch.until(
+            lambda: np.abs(watch.states[-1].joint_pos - leader).max() <= 2.0,
+            20.0,
+            "the follower within 2 degrees of the leader",
+        )
         goals = np.array([s.joint_target for s in watch.states])
         positions = np.array([s.joint_pos for s in watch.states])
         # Each ramp (from a "closing the gap" note to the mapper's next note): over any ten
@@ -257,18 +294,22 @@ def test_the_follower_tracks_a_moving_leader_and_the_episode_exports(
         lags = np.arange(0.0, 0.1, 0.005)
         by_lag = [p99_behind_goal(lag) for lag in lags]
         best = int(np.argmin(by_lag))
-        print(f"settled {settled.mean():.0%} of the time: goal vs leader at its reading p99 "
-              f"{np.round(goal_p99, 2)}; position vs goal "
-              f"p99 {by_lag[best]:.2f} max over joints {lags[best] * 1e3:.0f} ms later")  # fmt: skip
+        print(
+            f"settled {settled.mean():.0%} of the time: goal vs leader at its reading p99 "
+            f"{np.round(goal_p99, 2)}; position vs goal "
+            f"p99 {by_lag[best]:.2f} max over joints {lags[best] * 1e3:.0f} ms later"
+        )
         assert np.all(goal_p99 <= 2.0), goal_p99
         assert by_lag[best] <= 2.0 and lags[best] <= 0.06, (by_lag[best], lags[best])
         # The leader is read as fast as its bus allows, capped at its rate_hz of 100.
         readings = {m.stamp_ns for m in watch.leader if recorded[0].stamp_ns <= m.stamp_ns}
         span_s = (recorded[-1].stamp_ns - recorded[0].stamp_ns) / 1e9
         ages_ms = [(s.stamp_ns - s.command_input_stamp_ns) / 1e6 for s in recorded]
-        print(f"leader {len(readings) / span_s:.1f} readings/s; leader reading to the goal "
-              f"written from it p50 {np.median(ages_ms):.1f} ms p99 "
-              f"{np.percentile(ages_ms, 99):.1f} ms")  # fmt: skip
+        print(
+            f"leader {len(readings) / span_s:.1f} readings/s; leader reading to the goal "
+            f"written from it p50 {np.median(ages_ms):.1f} ms p99 "
+            f"{np.percentile(ages_ms, 99):.1f} ms"
+        )
         assert len(readings) / span_s >= 60
     finally:
         returncode = rig.stop()
@@ -276,10 +317,22 @@ def test_the_follower_tracks_a_moving_leader_and_the_episode_exports(
     (episode,) = sorted(rig.data.glob("episode_*.mcap"))
     dataset = tmp_path / "dataset"
     run = subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", "export", "lerobot", str(rig.data),
-         "--out", str(dataset), "--repo-id", "test/so101_leader"],
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "export",
+            "lerobot",
+            str(rig.data),
+            "--out",
+            str(dataset),
+            "--repo-id",
+            "test/so101_leader",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

@@ -21,18 +21,24 @@ def test_frames_stream_to_the_encoder_and_none_is_dropped(tmp_path):
         "observation.state": {"dtype": "float32", "shape": (1,), "names": ["j"]},
         "action": {"dtype": "float32", "shape": (1,), "names": ["j"]},
         **{
-            f"observation.images.{cam}": {"dtype": "video", "shape": (480, 640, 3),
-                                          "names": ["height", "width", "channels"]}
+            f"observation.images.{cam}": {
+                "dtype": "video",
+                "shape": (480, 640, 3),
+                "names": ["height", "width", "channels"],
+            }
             for cam in CAMERAS
         },
-    }  # fmt: skip
+    }
     root = tmp_path / "ds"
     ds = lerobot_adapter.create("test/adapter", root, 30, features, "test", "libsvtav1")
     rng = np.random.default_rng(0)
     noise = [rng.integers(0, 256, (480, 640, 3), dtype=np.uint8) for _ in range(8)]
     for i in range(FRAMES):  # noise: the encoder's slowest input, fed as fast as it goes
-        frame = {"observation.state": np.zeros(1, np.float32), "task": "t",
-                 "action": np.zeros(1, np.float32)}  # fmt: skip
+        frame = {
+            "observation.state": np.zeros(1, np.float32),
+            "task": "t",
+            "action": np.zeros(1, np.float32),
+        }
         for k, cam in enumerate(CAMERAS):
             frame[f"observation.images.{cam}"] = noise[(i + k) % len(noise)]
         ds.add_frame(frame)

@@ -56,10 +56,15 @@ def follower_calibration(tmp_path) -> Path:
 
 
 def test_other_keys_pass_through_to_lerobots_config():
-    cfg = build(LeRobotRobotConfig, section(use_degrees=False, max_relative_target=5, rate_hz=50),
-                WHERE)  # fmt: skip
-    lerobot_keys = {"port": "/dev/ttyACM0", "id": FOLLOWER_ID, "use_degrees": False,
-                    "max_relative_target": 5}  # fmt: skip
+    cfg = build(
+        LeRobotRobotConfig, section(use_degrees=False, max_relative_target=5, rate_hz=50), WHERE
+    )
+    lerobot_keys = {
+        "port": "/dev/ttyACM0",
+        "id": FOLLOWER_ID,
+        "use_degrees": False,
+        "max_relative_target": 5,
+    }
     assert (cfg.type, cfg.rate_hz, cfg.lerobot) == ("so101_follower", 50.0, lerobot_keys)
     config = cfg.device_config(WHERE)
     assert type(config).__name__ == "SOFollowerRobotConfig"
@@ -133,8 +138,9 @@ def test_joint_commands_must_name_its_joints_and_cartesian_ones_are_refused(
     named = RobotCommand(mode="joint_velocity", joint_velocity=target, joint_names=JOINTS)
     assert arm.validate(named) is None
     other = ["waist", *JOINTS[1:]]
-    problem = arm.validate(RobotCommand(mode="joint_target", joint_target=target,
-                                        joint_names=other))  # fmt: skip
+    problem = arm.validate(
+        RobotCommand(mode="joint_target", joint_target=target, joint_names=other)
+    )
     assert problem == f"joint_target is for joints {other}, this robot's are {JOINTS}"
     assert "shape (5,)" in arm.validate(RobotCommand(mode="joint_target", joint_target=target[:5]))
     assert arm.validate(RobotCommand(mode="ee_velocity")) == (
@@ -159,15 +165,19 @@ def test_joint_names_and_units_without_a_port():
 def test_motors_calibrated_otherwise_get_the_files_calibration(tmp_path, emulated_follower):
     """The file and the motors disagree: the driver writes the file's to the motors with
     no prompt (stdin is closed, so a prompt would fail), and reads in the file's terms."""
-    moved = {i: ServoCalibration(c.homing_offset, c.range_min + 40, c.range_max - 40)
-             for i, c in SO101_CALIBRATION.items()}  # fmt: skip
+    moved = {
+        i: ServoCalibration(c.homing_offset, c.range_min + 40, c.range_max - 40)
+        for i, c in SO101_CALIBRATION.items()
+    }
     write_lerobot_calibration(tmp_path / "cal" / f"{FOLLOWER_ID}.json", moved)
     arm = arm_of(section(str(emulated_follower.path)), tmp_path / "cal")
     arm.connect()
     try:
         for servo_id, cal in moved.items():
-            registers = [emulated_follower.register(servo_id, name)
-                         for name in ("Min_Position_Limit", "Max_Position_Limit")]  # fmt: skip
+            registers = [
+                emulated_follower.register(servo_id, name)
+                for name in ("Min_Position_Limit", "Max_Position_Limit")
+            ]
             assert registers == [cal.range_min, cal.range_max]
         assert arm.robot.is_calibrated
     finally:
@@ -181,8 +191,9 @@ class DriverRig:
     """The lerobot_robot process (and optionally the logger) of a rig file in tmp_path,
     on the test's loopback bus, with the emulated follower as its arm."""
 
-    def __init__(self, tmp_path, zenoh_section, prefix, port, calibration_dir, logger=False,
-                 **driver):  # fmt: skip
+    def __init__(
+        self, tmp_path, zenoh_section, prefix, port, calibration_dir, logger=False, **driver
+    ):
         self.data = tmp_path / "data"
         self.data.mkdir(exist_ok=True)
         processes = [{"name": "logger"}] if logger else []
@@ -195,7 +206,7 @@ class DriverRig:
                 **section(str(port)),
                 "calibration_dir": str(calibration_dir),
                 **driver,
-            },  # fmt: skip
+            },
         }
         self.path = tmp_path / "rig.yaml"
         self.path.write_text(yaml.safe_dump(rig))
@@ -204,12 +215,18 @@ class DriverRig:
             self.procs.append(self._start("logger"))
         self.bus = Bus("driver-test", prefix, zenoh_section)
         self.pm = PubMaster(self.bus)
-        self.sm = SubMaster(self.bus, [topics.ROBOT_STATE, topics.ROBOT_STATUS, topics.EPISODE_STATUS],
-                            queued=[topics.ROBOT_STATE, topics.EPISODE_STATUS])  # fmt: skip
+        self.sm = SubMaster(
+            self.bus,
+            [topics.ROBOT_STATE, topics.ROBOT_STATUS, topics.EPISODE_STATUS],
+            queued=[topics.ROBOT_STATE, topics.EPISODE_STATUS],
+        )
         self.states: list[tuple[float, RobotState]] = []
         self.episodes: list[EpisodeStatus] = []
-        self.wait_for(lambda: self.state is not None and self.status is not None, 90,
-                      "no robot/state and robot/status from the driver")  # fmt: skip
+        self.wait_for(
+            lambda: self.state is not None and self.status is not None,
+            90,
+            "no robot/state and robot/status from the driver",
+        )
 
     def _start(self, name: str) -> subprocess.Popen:
         log = open(self.data / f"{name}.log", "w")  # noqa: SIM115 (the child keeps it)
@@ -280,8 +297,16 @@ def driver(tmp_path, zenoh_loopback, prefix, emulated_follower, follower_calibra
     rigs = []
 
     def start(**keys) -> DriverRig:
-        rigs.append(DriverRig(tmp_path, zenoh_loopback, prefix, emulated_follower.path,
-                              follower_calibration, **keys))  # fmt: skip
+        rigs.append(
+            DriverRig(
+                tmp_path,
+                zenoh_loopback,
+                prefix,
+                emulated_follower.path,
+                follower_calibration,
+                **keys,
+            )
+        )
         return rigs[-1]
 
     yield start
@@ -302,8 +327,13 @@ def test_the_driver_follows_joint_commands_within_its_limits(driver, emulated_fo
 
     # A joint target: reached, at no more than 90 deg/s.
     target = start.joint_pos + [30.0, -20.0, 25.0, 10.0, 40.0, 30.0]
-    rig.send(5.0, lambda: np.abs(rig.state.joint_pos - target).max() < 0.5, mode="joint_target",
-             joint_target=target, joint_names=JOINTS)  # fmt: skip
+    rig.send(
+        5.0,
+        lambda: np.abs(rig.state.joint_pos - target).max() < 0.5,
+        mode="joint_target",
+        joint_target=target,
+        joint_names=JOINTS,
+    )
     assert np.abs(rig.state.joint_pos - target).max() < 0.5
     assert np.abs(arm_degrees(emulated_follower) - target).max() < 0.5  # the arm itself
     goals = np.array([s.joint_target for _t, s in rig.states])
@@ -332,8 +362,7 @@ def test_the_driver_follows_joint_commands_within_its_limits(driver, emulated_fo
     # Past the calibrated range: the goal stops at its end, and the hit is counted.
     high = rig.state.joint_pos.copy()
     high[2] = 170.0  # the elbow's range ends at 99.0 deg (883..3136 ticks)
-    rig.send(4.0, lambda: rig.state.joint_target[2] >= 98.9, mode="joint_target",
-             joint_target=high)  # fmt: skip
+    rig.send(4.0, lambda: rig.state.joint_target[2] >= 98.9, mode="joint_target", joint_target=high)
     rig.send(0.3, mode="joint_target", joint_target=high)
     assert rig.state.joint_target[2] == pytest.approx(ticks_to_lerobot(3, 3136), abs=0.01)
     rig.wait_for(lambda: rig.hits("joint_limit") > 0, 2.0, "no joint_limit hit counted")
@@ -341,13 +370,15 @@ def test_the_driver_follows_joint_commands_within_its_limits(driver, emulated_fo
     # Commands for other joints, Cartesian ones, NaN: rejected and counted, nothing moves.
     still = rig.state.joint_pos.copy()
     invalid = rig.hits("invalid")
-    rig.send(0.5, mode="joint_target", joint_target=still + 20,
-             joint_names=["waist", *JOINTS[1:]])  # fmt: skip
+    rig.send(0.5, mode="joint_target", joint_target=still + 20, joint_names=["waist", *JOINTS[1:]])
     rig.send(0.5, mode="ee_velocity", ee_velocity=np.ones(6) * 0.1)
     rig.send(0.3, mode="joint_velocity", joint_velocity=np.full(6, np.nan))
     rig.pause(0.3)
-    rig.wait_for(lambda: rig.hits("invalid") >= invalid + 20 and rig.hits("nonfinite") >= 5,
-                 2.0, "rejections not counted")  # fmt: skip
+    rig.wait_for(
+        lambda: rig.hits("invalid") >= invalid + 20 and rig.hits("nonfinite") >= 5,
+        2.0,
+        "rejections not counted",
+    )
     assert np.abs(rig.state.joint_pos - still).max() < 0.5
     log = rig.close()
     assert "so101_follower has no kinematics in teledemo" in log
@@ -400,8 +431,11 @@ def test_a_servo_that_stops_answering_counts_as_lost_until_it_answers_again(
     rig.pause(1.0)
     assert len(rig.states) == states  # nothing read, nothing published
     emulated_follower.clear_faults()
-    rig.wait_for(lambda: rig.status.connected and len(rig.states) > states, 10.0,
-                 "the driver did not come back with the servo")  # fmt: skip
+    rig.wait_for(
+        lambda: rig.status.connected and len(rig.states) > states,
+        10.0,
+        "the driver did not come back with the servo",
+    )
     log = rig.close()
     assert "5 failed ticks in a row" in log and "is back: holding where the arm is" in log
 
@@ -410,22 +444,37 @@ def test_a_servo_that_stops_answering_counts_as_lost_until_it_answers_again(
 def test_a_vanished_port_is_reported_held_and_reconnected_and_the_episode_shows_the_gap(
     tmp_path, zenoh_loopback, prefix, emulated_follower, follower_calibration
 ):
-    rig = DriverRig(tmp_path, zenoh_loopback, prefix, emulated_follower.path,
-                    follower_calibration, logger=True, reconnect_interval_s=0.5)  # fmt: skip
+    rig = DriverRig(
+        tmp_path,
+        zenoh_loopback,
+        prefix,
+        emulated_follower.path,
+        follower_calibration,
+        logger=True,
+        reconnect_interval_s=0.5,
+    )
     try:
         rig.wait_for(lambda: rig.sm[topics.EPISODE_STATUS] is not None, 60, "no logger")
         episodes = EpisodeClient(rig.bus)
         assert episodes.request("start", timeout_s=10).result == "ok"
         start = rig.state.joint_pos.copy()
         target = start + [20.0, 0, 0, 0, 0, 0]
-        rig.send(3.0, lambda: abs(rig.state.joint_pos[0] - target[0]) < 0.5,
-                 mode="joint_target", joint_target=target)  # fmt: skip
+        rig.send(
+            3.0,
+            lambda: abs(rig.state.joint_pos[0] - target[0]) < 0.5,
+            mode="joint_target",
+            joint_target=target,
+        )
         rig.pause(0.5)
 
         emulated_follower.unplug()
         unplugged = time.monotonic()
-        rig.send(6.0, lambda: rig.status.connected is False, mode="joint_target",
-                 joint_target=target + 30)  # fmt: skip
+        rig.send(
+            6.0,
+            lambda: rig.status.connected is False,
+            mode="joint_target",
+            joint_target=target + 30,
+        )
         assert rig.status.connected is False and rig.hits("port_lost") == 1
         reported = time.monotonic() - unplugged
         rig.send(1.5, mode="joint_target", joint_target=target + 30)  # gone: not applied
@@ -470,8 +519,7 @@ def test_the_process_exits_2_naming_the_missing_calibration(tmp_path, zenoh_loop
     path = tmp_path / "rig.yaml"
     path.write_text(yaml.safe_dump(rig))
     cmd = [sys.executable, "-m", "teledemo.processes.lerobot_robot", "--config", str(path)]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120,
-                         stdin=subprocess.DEVNULL)  # fmt: skip
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
     assert out.returncode == 2, out.stderr
     assert f"{tmp_path / 'cal' / FOLLOWER_ID}.json does not exist" in out.stderr
     assert f"teledemo calibrate --robot so101_follower --port /dev/ttyACM0 --id {FOLLOWER_ID}" in (

@@ -35,13 +35,17 @@ def start_logger(data: Path, zenoh_section: dict, prefix: str, *sets: str, **pop
     proc = subprocess.Popen(
         process_cmd(
             "logger",
-            "--set", f"rig.prefix={prefix}",
-            "--set", f"data_dir={data}",
-            "--set", zenoh_override(zenoh_section),
+            "--set",
+            f"rig.prefix={prefix}",
+            "--set",
+            f"data_dir={data}",
+            "--set",
+            zenoh_override(zenoh_section),
             *sets,
         ),
-        stderr=log, **popen,
-    )  # fmt: skip
+        stderr=log,
+        **popen,
+    )
     log.close()
     bus = Bus("tester", prefix, zenoh_section)
     sm = SubMaster(bus, [topics.EPISODE_STATUS], queued=[topics.EPISODE_STATUS])
@@ -63,9 +67,12 @@ def every_reply(bus: Bus, request: EpisodeControl, timeout: float = 3.0) -> list
     """Every reply to one query sent to all the queryables on episode/request, none held
     back or merged, collected until the query ends."""
     replies = bus.session.get(
-        bus.key(topics.EPISODE_REQUEST), payload=encode(request), timeout=timeout,
-        target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
-    )  # fmt: skip
+        bus.key(topics.EPISODE_REQUEST),
+        payload=encode(request),
+        timeout=timeout,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+    )
     return [decode(r.ok.payload.to_bytes(), EpisodeReply) for r in replies if r.ok is not None]
 
 
@@ -103,16 +110,27 @@ def wait_status(
 
 def frame(stamp_ns: int, index: int) -> CameraFrame:
     return CameraFrame(
-        stamp_ns=stamp_ns, camera="front", width=2, height=2, jpeg=b"\xff\xd8fake",
-        intrinsics=np.ones(4), frame_index=index,
-    )  # fmt: skip
+        stamp_ns=stamp_ns,
+        camera="front",
+        width=2,
+        height=2,
+        jpeg=b"\xff\xd8fake",
+        intrinsics=np.ones(4),
+        frame_index=index,
+    )
 
 
 def state(stamp_ns: int) -> RobotState:
     return RobotState(
-        stamp_ns=stamp_ns, robot_type="arm", joint_names=["a"], joint_pos=np.zeros(1),
-        joint_vel=np.zeros(1), ee_pos=np.zeros(3), ee_quat=np.array([1.0, 0, 0, 0]), gripper=0.0,
-    )  # fmt: skip
+        stamp_ns=stamp_ns,
+        robot_type="arm",
+        joint_names=["a"],
+        joint_pos=np.zeros(1),
+        joint_vel=np.zeros(1),
+        ee_pos=np.zeros(3),
+        ee_quat=np.array([1.0, 0, 0, 0]),
+        gripper=0.0,
+    )
 
 
 def frames_in(path: Path) -> list[int]:
@@ -165,8 +183,10 @@ def test_the_scene_pre_labels_what_the_operator_did_not(logger):
         # a put, so the status is on the logger's side before the start and the stop.
         def scene() -> None:
             for _ in range(5):
-                pm.send(topics.ROBOT_STATUS, RobotStatus(robot_type="arm", scene_seed=7,
-                                                         task_success=task_success))  # fmt: skip
+                pm.send(
+                    topics.ROBOT_STATUS,
+                    RobotStatus(robot_type="arm", scene_seed=7, task_success=task_success),
+                )
                 sm.update(timeout=0.05)
 
         scene()
@@ -211,11 +231,23 @@ def test_episode_command_controls_the_logger_and_relabels(logger, zenoh_loopback
 
     def episode(*args: str) -> subprocess.CompletedProcess:
         return subprocess.run(
-            [sys.executable, "-m", "teledemo.tools.cli", "episode", *args, "--config",
-             str(LAUNCH), "--set", f"rig.prefix={prefix}", "--set",
-             zenoh_override(zenoh_loopback)],
-            capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "teledemo.tools.cli",
+                "episode",
+                *args,
+                "--config",
+                str(LAUNCH),
+                "--set",
+                f"rig.prefix={prefix}",
+                "--set",
+                zenoh_override(zenoh_loopback),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
 
     out = episode("start", "--task", "stack the blocks")
     assert out.returncode == 0 and "recording: episode 5" in out.stdout, out.stderr
@@ -233,16 +265,20 @@ def test_episode_command_controls_the_logger_and_relabels(logger, zenoh_loopback
         with open(p, "rb") as f:
             reader = make_reader(f)
             meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}["episode"]
-            msgs = [(c.topic, m.log_time, m.publish_time, m.sequence, m.data)
-                    for _s, c, m in reader.iter_messages()]  # fmt: skip
+            msgs = [
+                (c.topic, m.log_time, m.publish_time, m.sequence, m.data)
+                for _s, c, m in reader.iter_messages()
+            ]
         return meta, msgs
 
     meta, before = meta_and_count(path)
     assert meta["success"] == "false" and meta["task"] == "stack the blocks"
     out = subprocess.run(
         [sys.executable, "-m", "teledemo.tools.cli", "episode", "label", str(path), "--success"],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 0, out.stderr
     meta, after = meta_and_count(path)
     assert meta["success"] == "true" and meta["success_source"] == "relabel"

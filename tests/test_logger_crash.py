@@ -53,8 +53,10 @@ def record_episode(pm, sm, seconds: float, big: bytes = b"") -> tuple[int, list[
 def recover_cmd(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "teledemo.tools.cli", "recover", *args],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def kill_time_rng() -> random.Random:

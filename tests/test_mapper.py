@@ -177,10 +177,14 @@ def test_bindings_from_the_config_remap_axes_and_flip_signs():
     a leading '-' flips the sign, and the device's defaults are replaced, not merged."""
     cfg = build(
         MapperConfig,
-        {"smoothing": "none", "pos_scale": 0.3, "rate_hz": 30,
-         "bindings": {"gamepad": {"x": "-ry", "z": "lx"}, "keyboard": {"y": "-x"}}},
+        {
+            "smoothing": "none",
+            "pos_scale": 0.3,
+            "rate_hz": 30,
+            "bindings": {"gamepad": {"x": "-ry", "z": "lx"}, "keyboard": {"y": "-x"}},
+        },
         "launch.yaml: mapper",
-    )  # fmt: skip
+    )
     m = Mapper(cfg)
     x, y, z, *_rot = m.command(pad({"ry": 1.0, "lx": -0.5, "ly": 1.0}, lb=True)).ee_velocity
     assert x == pytest.approx(-0.3)  # -ry: flipped
@@ -190,8 +194,14 @@ def test_bindings_from_the_config_remap_axes_and_flip_signs():
     assert x == 0.0 and y == pytest.approx(-0.3)
 
 
-SO101 = ["shoulder_pan.pos", "shoulder_lift.pos", "elbow_flex.pos", "wrist_flex.pos",
-         "wrist_roll.pos", "gripper.pos"]  # fmt: skip
+SO101 = [
+    "shoulder_pan.pos",
+    "shoulder_lift.pos",
+    "elbow_flex.pos",
+    "wrist_flex.pos",
+    "wrist_roll.pos",
+    "gripper.pos",
+]
 
 
 def test_joint_delta_names_a_lerobot_arms_joints_and_moves_its_gripper_with_the_triggers():
@@ -206,8 +216,13 @@ def test_joint_delta_names_a_lerobot_arms_joints_and_moves_its_gripper_with_the_
     cmd = m.command(keyboard({"yaw": -1.0}))
     assert cmd.joint_velocity == pytest.approx([0, 0, 0, 0, 0, -45.0])
     # bindings may name joints; a name the arm lacks is refused
-    m = Mapper(raw(mode="joint-delta", joint_names=SO101,
-                   bindings={"gamepad": {"gripper.pos": "-triggers", "0": "rx"}}))  # fmt: skip
+    m = Mapper(
+        raw(
+            mode="joint-delta",
+            joint_names=SO101,
+            bindings={"gamepad": {"gripper.pos": "-triggers", "0": "rx"}},
+        )
+    )
     assert m.command(pad({"rt": 1.0, "rx": 0.5}, lb=True)).joint_velocity == pytest.approx(
         [0.5, 0, 0, 0, 0, -1.0]
     )
@@ -222,10 +237,15 @@ def test_joint_delta_names_a_lerobot_arms_joints_and_moves_its_gripper_with_the_
 
 def follower(pos, names=SO101, **kw):
     return RobotState(
-        robot_type="so101_follower", joint_names=list(names), joint_pos=np.array(pos, float),
-        joint_vel=np.zeros(len(names)), ee_pos=np.zeros(3), ee_quat=np.array([1.0, 0, 0, 0]),
-        gripper=0.0, **kw,
-    )  # fmt: skip
+        robot_type="so101_follower",
+        joint_names=list(names),
+        joint_pos=np.array(pos, float),
+        joint_vel=np.zeros(len(names)),
+        ee_pos=np.zeros(3),
+        ee_quat=np.array([1.0, 0, 0, 0]),
+        gripper=0.0,
+        **kw,
+    )
 
 
 class Leader:
@@ -236,8 +256,12 @@ class Leader:
 
     def __call__(self, pos, connected=True):
         self.stamp += 1
-        return InputState(device="leader", connected=connected, stamp_ns=self.stamp,
-                          joints=dict(zip(self.names, map(float, pos), strict=True)))  # fmt: skip
+        return InputState(
+            device="leader",
+            connected=connected,
+            stamp_ns=self.stamp,
+            joints=dict(zip(self.names, map(float, pos), strict=True)),
+        )
 
 
 def target_mapper(**kw):

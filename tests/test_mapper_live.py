@@ -20,10 +20,12 @@ pytestmark = pytest.mark.slow  # every test here starts processes
 def test_live_scale_change_and_input_stamps(zenoh_loopback, prefix):
     sets = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
     mapper = subprocess.Popen(
-        process_cmd("mapper", *sets, "--set", "mapper.smoothing=none",
-                    "--set", "mapper.pos_scale=0.3"),
-        stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        process_cmd(
+            "mapper", *sets, "--set", "mapper.smoothing=none", "--set", "mapper.pos_scale=0.3"
+        ),
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     bus = Bus("keyboard", prefix, zenoh_loopback)
     pm = PubMaster(bus)
     sm = SubMaster(bus, [], queued=[topics.ROBOT_COMMAND])
@@ -59,10 +61,20 @@ def test_live_scale_change_and_input_stamps(zenoh_loopback, prefix):
         cmd = command_for(InputState(device="keyboard", axes={"x": 1.0}))
         assert cmd.ee_velocity[0] == pytest.approx(0.3)
         tune = subprocess.run(
-            [sys.executable, "-m", "teledemo.tools.cli", "tune", "pos_scale=0.1",
-             "--config", str(LAUNCH), *sets],
-            capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "teledemo.tools.cli",
+                "tune",
+                "pos_scale=0.1",
+                "--config",
+                str(LAUNCH),
+                *sets,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert tune.returncode == 0, tune.stderr
         assert "pos_scale=0.1" in tune.stdout
         cmd = command_for(InputState(device="keyboard", axes={"x": 1.0}))

@@ -23,19 +23,27 @@ def test_monitor_shows_rates_drops_and_recording(zenoh_loopback, prefix):
     proc = subprocess.Popen(
         process_cmd(
             "monitor",
-            "--set", f"rig.prefix={prefix}",
-            "--set", "monitor.log_interval_s=1.0",
-            "--set", zenoh_override(zenoh_loopback),
+            "--set",
+            f"rig.prefix={prefix}",
+            "--set",
+            "monitor.log_interval_s=1.0",
+            "--set",
+            zenoh_override(zenoh_loopback),
         ),
         stdout=subprocess.PIPE,
         text=True,
-    )  # fmt: skip
+    )
     bus = Bus("robot", prefix, zenoh_loopback)
     pm = PubMaster(bus)
     state = RobotState(
-        robot_type="arm", joint_names=["j"], joint_pos=np.zeros(1), joint_vel=np.zeros(1),
-        ee_pos=np.zeros(3), ee_quat=np.array([1.0, 0, 0, 0]), gripper=0.0,
-    )  # fmt: skip
+        robot_type="arm",
+        joint_names=["j"],
+        joint_pos=np.zeros(1),
+        joint_vel=np.zeros(1),
+        ee_pos=np.zeros(3),
+        ee_quat=np.array([1.0, 0, 0, 0]),
+        gripper=0.0,
+    )
     try:
         time.sleep(1.0)
         rk = Ratekeeper(30)
@@ -85,21 +93,34 @@ def test_foxglove_live_server_bridges_cameras_and_joint_states(zenoh_loopback, p
     proc = subprocess.Popen(
         process_cmd(
             "bridge",
-            "--set", f"rig.prefix={prefix}",
-            "--set", f"bridge.port={port}",
-            "--set", zenoh_override(zenoh_loopback),
+            "--set",
+            f"rig.prefix={prefix}",
+            "--set",
+            f"bridge.port={port}",
+            "--set",
+            zenoh_override(zenoh_loopback),
         ),
         stdout=subprocess.DEVNULL,
-    )  # fmt: skip
+    )
     bus = Bus("robot", prefix, zenoh_loopback)
     pm = PubMaster(bus)
     state = RobotState(
-        robot_type="arm", joint_names=["shoulder", "elbow"], joint_pos=np.array([0.25, -0.5]),
-        joint_vel=np.zeros(2), ee_pos=np.zeros(3), ee_quat=np.array([1.0, 0, 0, 0]), gripper=0.0,
-    )  # fmt: skip
+        robot_type="arm",
+        joint_names=["shoulder", "elbow"],
+        joint_pos=np.array([0.25, -0.5]),
+        joint_vel=np.zeros(2),
+        ee_pos=np.zeros(3),
+        ee_quat=np.array([1.0, 0, 0, 0]),
+        gripper=0.0,
+    )
     ok, jpeg = __import__("cv2").imencode(".jpg", np.full((48, 64, 3), 200, np.uint8))
-    frame = CameraFrame(camera="front", width=64, height=48, jpeg=jpeg.tobytes(),
-                        intrinsics=np.array([50.0, 50.0, 32.0, 24.0]))  # fmt: skip
+    frame = CameraFrame(
+        camera="front",
+        width=64,
+        height=48,
+        jpeg=jpeg.tobytes(),
+        intrinsics=np.array([50.0, 50.0, 32.0, 24.0]),
+    )
     got: dict[str, object] = {}
     try:
         deadline = time.monotonic() + 30
@@ -137,8 +158,16 @@ def test_foxglove_live_server_bridges_cameras_and_joint_states(zenoh_loopback, p
                             if ch["topic"] in ("/camera/front", "/robot/joint_states"):
                                 sub_id = next_sub = next_sub + 1
                                 subscribed[sub_id] = ch
-                                ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                                    {"id": sub_id, "channelId": ch["id"]}]}))  # fmt: skip
+                                ws.send(
+                                    json.dumps(
+                                        {
+                                            "op": "subscribe",
+                                            "subscriptions": [
+                                                {"id": sub_id, "channelId": ch["id"]}
+                                            ],
+                                        }
+                                    )
+                                )
                     continue
                 opcode, sub_id, _log_time = struct.unpack_from("<BIQ", raw)
                 if opcode != 1 or sub_id not in subscribed:
@@ -165,8 +194,10 @@ def test_monitor_sees_a_process_stall_die_and_come_back(zenoh_loopback, prefix):
     common = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
     monitor = subprocess.Popen(
         process_cmd("monitor", *common, "--set", "monitor.log_interval_s=0.5"),
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     lines: list[str] = []
     threading.Thread(target=lambda: lines.extend(monitor.stdout), daemon=True).start()
     host = socket.gethostname()
@@ -228,8 +259,11 @@ def test_monitor_tells_a_stop_from_a_death_under_the_launcher(tmp_path, zenoh_lo
     config.write_text(yaml.safe_dump(rig))
     launch = subprocess.Popen(
         [sys.executable, "-m", "teledemo.tools.cli", "launch", str(config)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
-    )  # fmt: skip
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(launch.stdout), daemon=True)
     reader.start()
@@ -274,8 +308,10 @@ def test_monitor_tells_a_stopped_agent_from_a_killed_one(zenoh_loopback, prefix)
     common = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
     monitor = subprocess.Popen(
         process_cmd("monitor", *common, "--set", "monitor.log_interval_s=0.5"),
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     lines: list[str] = []
     threading.Thread(target=lambda: lines.extend(monitor.stdout), daemon=True).start()
 
@@ -287,10 +323,20 @@ def test_monitor_tells_a_stopped_agent_from_a_killed_one(zenoh_loopback, prefix)
 
     def agent(machine: str) -> subprocess.Popen:
         return subprocess.Popen(
-            [sys.executable, "-m", "teledemo.tools.cli", "agent", "--machine", machine,
-             "--config", str(LAUNCH), *common],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "teledemo.tools.cli",
+                "agent",
+                "--machine",
+                machine,
+                "--config",
+                str(LAUNCH),
+                *common,
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
 
     stopped, killed = agent("mon_stopped"), agent("mon_killed")
     try:

@@ -144,8 +144,12 @@ def test_a_default_rig_is_reachable_from_its_own_machine_only(machines):
         wait_count(first, 60)  # the rig's own processes found each other
         tune = subprocess.run(
             machines.cmd(a, [*CLI, "tune", "pos_scale=0.2", "--timeout", "30"]),
-            cwd=REPO, env=ENV, capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
+            cwd=REPO,
+            env=ENV,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert tune.returncode == 0, tune.stdout + tune.stderr
         assert "pos_scale" in tune.stdout, tune.stdout
 
@@ -232,8 +236,12 @@ def test_a_lan_rig_needs_credentials_or_says_it_is_open(tmp_path, zenoh_loopback
     every process (the launcher and the mapper here) warns once."""
     with pytest.raises(ConfigError) as refused:
         load_launch(LAUNCH, ["network=lan"])
-    for key in ("network: lan", "zenoh.transport.auth.usrpwd", "enable_mtls",
-                "allow_unauthenticated: true"):  # fmt: skip
+    for key in (
+        "network: lan",
+        "zenoh.transport.auth.usrpwd",
+        "enable_mtls",
+        "allow_unauthenticated: true",
+    ):
         assert key in str(refused.value), refused.value
     rig = {
         "rig": {"prefix": prefix},
@@ -246,8 +254,12 @@ def test_a_lan_rig_needs_credentials_or_says_it_is_open(tmp_path, zenoh_loopback
     path.write_text(yaml.safe_dump(rig))
     run = subprocess.run(
         [*CLI, "launch", str(path), "--duration", "4"],
-        cwd=REPO, env=ENV, capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+        cwd=REPO,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert run.returncode == 0, run.stdout + run.stderr
     warning = "ANYONE on the network can join this rig"
     assert run.stderr.count(warning) == 1, run.stderr
@@ -284,26 +296,43 @@ TLS = {
     ("zenoh", "refused"),
     [
         ({"transport/auth/usrpwd/user": "rig", "transport/auth/usrpwd/password": "x"}, ""),
-        ({"transport": {"auth": {"usrpwd": {"user": "rig"}}}}, "no transport.auth.usrpwd user and password"),
-        ({"transport": {"link": {"tls": TLS}}}, "nor transport.link.tls.enable_mtls"),  # TLS, but not mutual
         (
-            {"mode": "client", "connect": {"endpoints": ["tls/10.0.0.5:7447"]},
-             "transport": {"link": {"tls": {**TLS, "enable_mtls": True}}}},
+            {"transport": {"auth": {"usrpwd": {"user": "rig"}}}},
+            "no transport.auth.usrpwd user and password",
+        ),
+        (
+            {"transport": {"link": {"tls": TLS}}},
+            "nor transport.link.tls.enable_mtls",
+        ),  # TLS, but not mutual
+        (
+            {
+                "mode": "client",
+                "connect": {"endpoints": ["tls/10.0.0.5:7447"]},
+                "transport": {"link": {"tls": {**TLS, "enable_mtls": True}}},
+            },
             "",
         ),
         (
-            {"mode": "client", "connect": {"endpoints": ["tcp/10.0.0.5:7447"]},
-             "transport": {"link": {"tls": {**TLS, "enable_mtls": True}}}},
+            {
+                "mode": "client",
+                "connect": {"endpoints": ["tcp/10.0.0.5:7447"]},
+                "transport": {"link": {"tls": {**TLS, "enable_mtls": True}}},
+            },
             "tcp/10.0.0.5:7447 in zenoh.listen or zenoh.connect is not tls/",
         ),
-        ({"transport": {"link": {"tls": {**TLS, "enable_mtls": True}}}}, "zenoh.listen.endpoints is unset"),
         (
-            {"listen": {"endpoints": ["tls/0.0.0.0:7447"]},
-             "transport": {"link": {"tls": {**TLS, "enable_mtls": True}}}},
+            {"transport": {"link": {"tls": {**TLS, "enable_mtls": True}}}},
+            "zenoh.listen.endpoints is unset",
+        ),
+        (
+            {
+                "listen": {"endpoints": ["tls/0.0.0.0:7447"]},
+                "transport": {"link": {"tls": {**TLS, "enable_mtls": True}}},
+            },
             "zenoh.scouting.multicast is on",
         ),
     ],
-)  # fmt: skip
+)
 def test_what_counts_as_credentials_on_a_lan_rig(zenoh, refused):
     sets = ["network=lan", "zenoh=" + json.dumps(zenoh)]
     if not refused:
@@ -324,8 +353,9 @@ def test_client_mode_through_our_own_router(tmp_path):
     port = free_port()
     router = subprocess.Popen(
         [sys.executable, "-m", "teledemo.tools.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
-        stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert "router: listening on" in router.stdout.readline()
         client = {
@@ -367,10 +397,19 @@ def test_without_the_credentials_a_peer_cannot_publish(tmp_path):
     users = tmp_path / "users.txt"
     users.write_text("rig:s3cret\n")
     router = subprocess.Popen(
-        [sys.executable, "-m", "teledemo.tools.cli", "router", "--listen",
-         f"tcp/127.0.0.1:{port}", "--users", str(users)],
-        stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "router",
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+            "--users",
+            str(users),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
 
     def client(user: str | None, password: str = "") -> dict:
         section = {

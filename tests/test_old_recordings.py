@@ -112,21 +112,44 @@ def assert_each_row_is_a_recorded_command(rows: np.ndarray, recorded: np.ndarray
 def test_clock_correction_asked_of_an_old_recording_says_there_is_nothing_to_correct(
     data, tmp_path
 ):
-    out = cli("export", "lerobot", str(data), "--out", str(tmp_path / "ds"), "--repo-id",
-              "test/old", "--clock-correct")  # fmt: skip
+    out = cli(
+        "export",
+        "lerobot",
+        str(data),
+        "--out",
+        str(tmp_path / "ds"),
+        "--repo-id",
+        "test/old",
+        "--clock-correct",
+    )
     assert out.returncode == 0, out.stderr
     assert "no clock offsets recorded, stamps kept as recorded" in out.stdout + out.stderr
 
 
 @pytest.mark.slow
 def test_an_old_recording_exports_its_deltas_as_moves_per_dataset_frame(data, tmp_path):
-    out = cli("export", "lerobot", str(data), "--out", str(tmp_path / "ds"), "--repo-id",
-              "test/old", "--action", "delta")  # fmt: skip
+    out = cli(
+        "export",
+        "lerobot",
+        str(data),
+        "--out",
+        str(tmp_path / "ds"),
+        "--repo-id",
+        "test/old",
+        "--action",
+        "delta",
+    )
     assert out.returncode == 0, out.stderr
     ds = load(tmp_path / "ds")
     assert ds.meta.features["action"]["names"] == [
-        "dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper",
-    ]  # fmt: skip
+        "dx",
+        "dy",
+        "dz",
+        "droll",
+        "dpitch",
+        "dyaw",
+        "gripper",
+    ]
     per_frame = recorded_velocities()
     per_frame[:, :6] /= FPS  # 3 control ticks' deltas per dataset frame
     rows = actions(ds)
@@ -139,8 +162,17 @@ def test_an_old_recording_exports_its_deltas_as_moves_per_dataset_frame(data, tm
 @pytest.mark.slow
 @pytest.mark.lerobot
 def test_an_old_recording_exports_its_commands_as_velocities(data, tmp_path):
-    out = cli("export", "lerobot", str(data), "--out", str(tmp_path / "ds"), "--repo-id",
-              "test/old", "--action", "ee-velocity")  # fmt: skip
+    out = cli(
+        "export",
+        "lerobot",
+        str(data),
+        "--out",
+        str(tmp_path / "ds"),
+        "--repo-id",
+        "test/old",
+        "--action",
+        "ee-velocity",
+    )
     assert out.returncode == 0, out.stderr
     rows = actions(load(tmp_path / "ds"))
     assert_each_row_is_a_recorded_command(rows, recorded_velocities())
@@ -156,8 +188,11 @@ def test_an_export_is_not_appended_to_a_dataset_of_another_action_kind(data, tmp
     # The same names in other units: as if the dataset came from a joint-velocity rig.
     sidecar = ds / "meta" / "teledemo_episodes.jsonl"
     rows = [json.loads(line) for line in sidecar.read_text().splitlines()]
-    sidecar.write_text("".join(json.dumps(r | {"action": "joint-velocity", "source_key": "x"})
-                               + "\n" for r in rows))  # fmt: skip
+    sidecar.write_text(
+        "".join(
+            json.dumps(r | {"action": "joint-velocity", "source_key": "x"}) + "\n" for r in rows
+        )
+    )
     out = cli(*args)
     assert out.returncode != 0
     assert "action is joint-velocity" in out.stderr and "joint-target" in out.stderr, out.stderr

@@ -36,11 +36,20 @@ def write_video(path, frames=FRAMES, fps=FPS, size=(320, 240), fourcc="MJPG"):
 def start_camera(source, zenoh_section, prefix, **extra):
     spec = {"name": "cam", "source": str(source), "width": 320, "height": 240, **extra}
     return subprocess.Popen(
-        process_cmd("cameras", "--name", "camera_front", "--set", f"rig.prefix={prefix}",
-                    "--set", zenoh_override(zenoh_section),
-                    "--set", f"camera_front.cameras={json.dumps([spec])}"),
-        stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        process_cmd(
+            "cameras",
+            "--name",
+            "camera_front",
+            "--set",
+            f"rig.prefix={prefix}",
+            "--set",
+            zenoh_override(zenoh_section),
+            "--set",
+            f"camera_front.cameras={json.dumps([spec])}",
+        ),
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def collect(sm, until, timeout=30.0):
@@ -162,12 +171,18 @@ def test_cameras_list_says_where_it_looked():
 
     out = subprocess.run(
         [sys.executable, "-m", "teledemo.tools.cli", "cameras", "list", "--json"],
-        capture_output=True, text=True, timeout=60, check=True,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
     listed = [c["source"] for c in json.loads(out.stdout)]
     assert sorted(listed) == sorted(glob.glob("/dev/video*"))
     text = subprocess.run(
         [sys.executable, "-m", "teledemo.tools.cli", "cameras", "list"],
-        capture_output=True, text=True, timeout=60, check=True,
-    ).stdout  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    ).stdout
     assert ("/dev/video" in text) if listed else ("no cameras found" in text)

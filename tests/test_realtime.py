@@ -88,8 +88,14 @@ def test_a_refused_priority_runs_normally_and_says_how_to_allow_it(zenoh_loopbac
     args = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
     cmd = process_cmd("mapper", *args)
     if ROOT:
-        cmd = ["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups",
-               "--inh-caps=-all", *cmd]  # fmt: skip
+        cmd = [
+            "setpriv",
+            "--reuid=nobody",
+            "--regid=nogroup",
+            "--clear-groups",
+            "--inh-caps=-all",
+            *cmd,
+        ]
     beat, proc = heartbeat_of(zenoh_loopback, prefix, "mapper", cmd)
     try:
         assert not beat.realtime and beat.scheduling.startswith("normal"), beat
@@ -151,8 +157,12 @@ def test_missed_deadlines_reach_the_heartbeat_and_the_sync_report(tmp_path, zeno
         robot.send_signal(signal.SIGCONT)
         late = wait_for(sm, state, "a late tick", lambda m: m.loop_lateness_ms >= 300)
         assert late.loop_missed_deadlines > 0
-        after = wait_for(sm, beat, "a heartbeat with the misses",
-                         lambda m: m.missed_deadlines > before.missed_deadlines)  # fmt: skip
+        after = wait_for(
+            sm,
+            beat,
+            "a heartbeat with the misses",
+            lambda m: m.missed_deadlines > before.missed_deadlines,
+        )
         assert after.lateness_max_ms >= 300
         wait_for(sm, state, "states after the stall", lambda m: m.stamp_ns > late.stamp_ns + 3e8)
         assert ask(pm, "stop").result == "ok"
@@ -198,10 +208,11 @@ def test_the_control_path_goes_at_real_time_priority_and_frames_at_data(zenoh_lo
             topics.ROBOT_COMMAND: RobotCommand(mode="ee_velocity"),
             topics.ROBOT_ESTOP: EStop(engaged=True),
             topics.input_topic("gamepad"): InputState(device="gamepad"),
-            topics.camera_topic("front"): CameraFrame(camera="front", width=1, height=1,
-                                                      jpeg=b"x", intrinsics=np.ones(4)),
+            topics.camera_topic("front"): CameraFrame(
+                camera="front", width=1, height=1, jpeg=b"x", intrinsics=np.ones(4)
+            ),
             topics.ROBOT_STATUS: RobotStatus(robot_type="arm"),
-        }  # fmt: skip
+        }
         deadline = time.monotonic() + 20
         while set(got) != set(sent):
             assert time.monotonic() < deadline, f"received only {sorted(got)}"

@@ -49,14 +49,22 @@ class SimRig:
         self.sets = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_section)]
         self.log = (tmp / "rig.log").open("w")
         self.proc = subprocess.Popen(
-            cli_argv("launch", str(self.launch), *self.sets, "--set", "bridge.port=0",
-                *[arg for s in sets for arg in ("--set", s)]),
-            stdout=self.log, stderr=self.log,
-        )  # fmt: skip
+            cli_argv(
+                "launch",
+                str(self.launch),
+                *self.sets,
+                "--set",
+                "bridge.port=0",
+                *[arg for s in sets for arg in ("--set", s)],
+            ),
+            stdout=self.log,
+            stderr=self.log,
+        )
         self.bus = Bus("replay-test", prefix, zenoh_section)
         self.pm = PubMaster(self.bus)
-        self.sm = SubMaster(self.bus, [topics.ROBOT_STATE, topics.ROBOT_STATUS],
-                            queued=[topics.ROBOT_COMMAND])  # fmt: skip
+        self.sm = SubMaster(
+            self.bus, [topics.ROBOT_STATE, topics.ROBOT_STATUS], queued=[topics.ROBOT_COMMAND]
+        )
         deadline = time.monotonic() + 30
         while self.sm[topics.ROBOT_STATUS] is None:
             assert time.monotonic() < deadline, "the sim rig did not come up"
@@ -97,12 +105,26 @@ def episode(tmp_path_factory) -> Path:
     prefix = f"teledemo/test/replay_rec_{free_port()}"
     try:
         run = subprocess.run(
-            cli_argv("launch", str(launch), "--data", str(tmp / "data"), "--episodes", "1",
-                "--set", "input.device=scripted", "--set", f"rig.prefix={prefix}",
-                "--set", zenoh_override(section),
-                "--set", "input.scripted.wait_for=[robot/state, episode/status]"),
-            capture_output=True, text=True, timeout=240,
-        )  # fmt: skip
+            cli_argv(
+                "launch",
+                str(launch),
+                "--data",
+                str(tmp / "data"),
+                "--episodes",
+                "1",
+                "--set",
+                "input.device=scripted",
+                "--set",
+                f"rig.prefix={prefix}",
+                "--set",
+                zenoh_override(section),
+                "--set",
+                "input.scripted.wait_for=[robot/state, episode/status]",
+            ),
+            capture_output=True,
+            text=True,
+            timeout=240,
+        )
     finally:
         next(gen, None)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
@@ -125,8 +147,12 @@ def test_a_replay_on_a_fresh_rig_reproduces_the_success_and_follows_the_recordin
 ):
     rec = replay.load_recording(episode)
     plot = tmp_path / "replay.png"
-    out = subprocess.run(rig.replay(episode, "--json", "--plot", str(plot)),
-                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    out = subprocess.run(
+        rig.replay(episode, "--json", "--plot", str(plot)),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 0, out.stdout + out.stderr
     report = json.loads(out.stdout)
     assert report["stopped_by"] == "end"
@@ -148,8 +174,9 @@ def test_a_replay_on_a_fresh_rig_reproduces_the_success_and_follows_the_recordin
 
 @pytest.mark.slow
 def test_the_e_stop_stops_a_replay(episode, rig):
-    proc = subprocess.Popen(rig.replay(episode, "--json"), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    proc = subprocess.Popen(
+        rig.replay(episode, "--json"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     try:
         rig.wait_for_replay_commands(proc, 30)  # a second into the playback
         rig.pm.send(topics.ROBOT_ESTOP, EStop(engaged=True, reason="test"))
@@ -171,8 +198,9 @@ def test_the_e_stop_stops_a_replay(episode, rig):
 
 @pytest.mark.slow
 def test_ctrl_c_and_q_stop_a_replay(episode, rig):
-    proc = subprocess.Popen(rig.replay(episode, "--json"), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    proc = subprocess.Popen(
+        rig.replay(episode, "--json"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     rig.wait_for_replay_commands(proc, 20)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=30)
@@ -180,8 +208,13 @@ def test_ctrl_c_and_q_stop_a_replay(episode, rig):
     assert json.loads(out)["stopped_by"] == "SIGINT"
     # q on the terminal the replay runs in (a pty: stdin is a tty there).
     main, terminal = pty.openpty()
-    proc = subprocess.Popen(rig.replay(episode, "--json"), stdin=terminal,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    proc = subprocess.Popen(
+        rig.replay(episode, "--json"),
+        stdin=terminal,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     os.close(terminal)
     try:
         rig.wait_for_replay_commands(proc, 20)
@@ -198,8 +231,13 @@ def test_a_robot_whose_joint_names_differ_is_refused(episode, tmp_path, zenoh_lo
     """The same arm, its joints listed in another order: a recording's targets would go
     to the wrong joints."""
     order = ["shoulder", "waist", "elbow", "forearm_roll", "wrist_pitch", "wrist_roll"]
-    sim = SimRig(tmp_path, zenoh_loopback, prefix,
-                 f"sim_robot.arm_joints={order}", f"sim_robot.arm_actuators={order}")  # fmt: skip
+    sim = SimRig(
+        tmp_path,
+        zenoh_loopback,
+        prefix,
+        f"sim_robot.arm_joints={order}",
+        f"sim_robot.arm_actuators={order}",
+    )
     try:
         out = subprocess.run(sim.replay(episode), capture_output=True, text=True, timeout=60)
         assert out.returncode == 2, out.stdout + out.stderr
@@ -211,8 +249,9 @@ def test_a_robot_whose_joint_names_differ_is_refused(episode, tmp_path, zenoh_lo
 
 @pytest.mark.slow
 def test_a_rig_whose_mapper_commands_the_robot_is_refused(episode, rig):
-    proc = subprocess.Popen(rig.replay(episode), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    proc = subprocess.Popen(
+        rig.replay(episode), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     while proc.poll() is None:  # idle commands, as a mapper sends them
         rig.pm.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_velocity"))
         time.sleep(1 / 30)
@@ -225,10 +264,22 @@ def test_a_rig_whose_mapper_commands_the_robot_is_refused(episode, rig):
 @pytest.mark.slow
 def test_no_rig_answering_is_a_clear_error(episode, tmp_path, zenoh_loopback, prefix):
     out = subprocess.run(
-        cli_argv("replay", str(episode), "--launch", str(REPO / "rigs" / "sim_replay.yaml"), "--set", f"rig.prefix={prefix}",
-            "--set", zenoh_override(zenoh_loopback), "--timeout", "1"),
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+        cli_argv(
+            "replay",
+            str(episode),
+            "--launch",
+            str(REPO / "rigs" / "sim_replay.yaml"),
+            "--set",
+            f"rig.prefix={prefix}",
+            "--set",
+            zenoh_override(zenoh_loopback),
+            "--timeout",
+            "1",
+        ),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 1
     assert f"no robot answered on {prefix}/robot/state within 1 s" in out.stderr
 
@@ -243,24 +294,33 @@ def test_an_episode_with_no_joint_targets_is_refused(tmp_path):
     with EpisodeFile(FIXTURE) as ep, open(bare, "wb") as out:
         writer = Writer(out)
         writer.start()
-        schemas = {sid: writer.register_schema(s.name, s.encoding, s.data)
-                   for sid, s in ep.schemas.items()}  # fmt: skip
-        channels = {cid: writer.register_channel(c.topic, c.message_encoding,
-                                                 schemas.get(c.schema_id, 0), dict(c.metadata))
-                    for cid, c in ep.channels.items()}  # fmt: skip
+        schemas = {
+            sid: writer.register_schema(s.name, s.encoding, s.data) for sid, s in ep.schemas.items()
+        }
+        channels = {
+            cid: writer.register_channel(
+                c.topic, c.message_encoding, schemas.get(c.schema_id, 0), dict(c.metadata)
+            )
+            for cid, c in ep.channels.items()
+        }
         for _schema, channel, message in ep.messages():
             data = message.data
             if channel.topic == "/robot/state":
                 body = json.loads(data)
                 body.pop("joint_target")
                 data = json.dumps(body).encode()
-            writer.add_message(channels[channel.id], message.log_time, data,
-                               message.publish_time, message.sequence)  # fmt: skip
+            writer.add_message(
+                channels[channel.id], message.log_time, data, message.publish_time, message.sequence
+            )
         for name, values in ep.metadata.items():
             writer.add_metadata(name, values)
         writer.finish()
-    out = subprocess.run(cli_argv("replay", str(bare), "--launch", str(LAUNCH)),
-                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    out = subprocess.run(
+        cli_argv("replay", str(bare), "--launch", str(LAUNCH)),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 2
     assert f"{bare}: no joint targets in /robot/state" in out.stderr
 
@@ -307,8 +367,9 @@ def test_the_joint_error_is_taken_at_the_same_episode_time():
     report = replay.follow_report(rec, times, late, units)
     speed = np.abs(np.diff(rec.joint_pos, axis=0) / np.diff(rec.times_s)[:, None]).max(axis=0)
     assert 0 < report["overall"]["rad"]["max"] <= speed[:5].max() * lag * 1.01
-    assert report["overall"]["deg"] == {k: v for k, v in report["per_joint"][JOINTS[5]].items()
-                                        if k != "unit"}  # fmt: skip
+    assert report["overall"]["deg"] == {
+        k: v for k, v in report["per_joint"][JOINTS[5]].items() if k != "unit"
+    }
     assert [report["per_joint"][j]["unit"] for j in JOINTS] == units
     exact = replay.follow_report(rec, rec.times_s, rec.joint_pos, units)
     assert exact["overall"]["rad"]["max"] == 0 and exact["states"] == len(rec.times_s)
@@ -328,10 +389,13 @@ def follower_rig(path: Path, port: Path, calibration, *processes: str) -> Path:
             for p in processes
         ],
         "lerobot_robot": {
-            "type": "so101_follower", "port": str(port), "id": calibration.follower_id,
-            "calibration_dir": str(calibration.follower_dir), "use_degrees": True,
+            "type": "so101_follower",
+            "port": str(port),
+            "id": calibration.follower_id,
+            "calibration_dir": str(calibration.follower_dir),
+            "use_degrees": True,
         },
-    }  # fmt: skip
+    }
     path.write_text(yaml.safe_dump(data))
     return path
 
@@ -360,11 +424,15 @@ def test_an_emulated_so101_follower_follows_a_recorded_episode(
     pm = PubMaster(bus)
     sm = SubMaster(bus, [topics.ROBOT_STATE, topics.EPISODE_STATUS], queued=[topics.EPISODE_STATUS])
     arm = ArmProcess(tmp_path / "follower", calibration=CALIBRATION).start()
-    record = follower_rig(tmp_path / "record.yaml", arm.path, calibration_dir,
-                          "logger", "lerobot_robot")  # fmt: skip
+    record = follower_rig(
+        tmp_path / "record.yaml", arm.path, calibration_dir, "logger", "lerobot_robot"
+    )
     log = (tmp_path / "record.log").open("w")
-    rig = subprocess.Popen(cli_argv("launch", str(record), "--data", str(tmp_path / "data"), *sets),
-                           stdout=log, stderr=log)  # fmt: skip
+    rig = subprocess.Popen(
+        cli_argv("launch", str(record), "--data", str(tmp_path / "data"), *sets),
+        stdout=log,
+        stderr=log,
+    )
     try:
         deadline = time.monotonic() + 60
         while (
@@ -379,8 +447,10 @@ def test_an_emulated_so101_follower_follows_a_recorded_episode(
         assert client.request("start", timeout_s=5).ok
         began = time.monotonic()
         while (t := time.monotonic() - began) < 5.0:
-            pm.send(topics.ROBOT_COMMAND, RobotCommand(
-                mode="joint_target", joint_names=names, joint_target=wave(t, start)))  # fmt: skip
+            pm.send(
+                topics.ROBOT_COMMAND,
+                RobotCommand(mode="joint_target", joint_names=names, joint_target=wave(t, start)),
+            )
             sm.update(timeout=0.01)
         assert client.request("stop", success=True, timeout_s=5).ok
         deadline = time.monotonic() + 20
@@ -410,20 +480,28 @@ def test_an_emulated_so101_follower_follows_a_recorded_episode(
             np.abs(state.joint_pos - away).max() > 1.0
         ):
             assert time.monotonic() < deadline, (tmp_path / "replay_rig.log").read_text()
-            pm.send(topics.ROBOT_COMMAND, RobotCommand(
-                mode="joint_target", joint_names=names, joint_target=away))  # fmt: skip
+            pm.send(
+                topics.ROBOT_COMMAND,
+                RobotCommand(mode="joint_target", joint_names=names, joint_target=away),
+            )
             states.update(timeout=0.02)
         time.sleep(0.5)  # our commands have expired: the driver holds there
         states.update()
         states.drain()
-        proc = subprocess.Popen(cli_argv("replay", str(episode), "--launch", str(launch), *sets,
-                                    "--json", "--timeout", "30"),
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+        proc = subprocess.Popen(
+            cli_argv(
+                "replay", str(episode), "--launch", str(launch), *sets, "--json", "--timeout", "30"
+            ),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         sent: list[RobotCommand] = []
         while proc.poll() is None:
             states.update(timeout=0.05)
-            sent += [m for _, _, m in states.drain()
-                     if isinstance(m, RobotCommand) and m.src == "replay"]  # fmt: skip
+            sent += [
+                m for _, _, m in states.drain() if isinstance(m, RobotCommand) and m.src == "replay"
+            ]
         out, err = proc.communicate()
     finally:
         rig.terminate()

@@ -42,8 +42,12 @@ class Rig:
     def drive(self, velocity, seconds: float, **kw) -> None:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
-            self.pm.send(topics.ROBOT_COMMAND, RobotCommand(mode="ee_velocity",
-                         ee_velocity=np.asarray(velocity, dtype=float), **kw))  # fmt: skip
+            self.pm.send(
+                topics.ROBOT_COMMAND,
+                RobotCommand(
+                    mode="ee_velocity", ee_velocity=np.asarray(velocity, dtype=float), **kw
+                ),
+            )
             self.sm.update()
             self.rk.keep_time()
 
@@ -112,8 +116,13 @@ def test_a_wall_clock_step_back_does_not_extend_a_command(zenoh_loopback, prefix
     holds once the command timeout has passed."""
     flag = tmp_path / "step"
     env = {**os.environ, "WALL_STEP_FILE": str(flag)}
-    rig = Rig(zenoh_loopback, prefix, "sim_robot.command_timeout_s=0.2",
-              wrapper=str(Path(__file__).with_name("wall_step.py")), env=env)  # fmt: skip
+    rig = Rig(
+        zenoh_loopback,
+        prefix,
+        "sim_robot.command_timeout_s=0.2",
+        wrapper=str(Path(__file__).with_name("wall_step.py")),
+        env=env,
+    )
     try:
         rig.drive(UP, 0.6)
         flag.touch()  # within the last command's life
@@ -191,10 +200,23 @@ def test_estop_freezes_until_cleared(zenoh_loopback, prefix):
 
 def estop_cli(zenoh_section, prefix: str, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", "estop", *args, "--config", str(LAUNCH),
-         "--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_section)],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "estop",
+            *args,
+            "--config",
+            str(LAUNCH),
+            "--set",
+            f"rig.prefix={prefix}",
+            "--set",
+            zenoh_override(zenoh_section),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
 
 
 def test_teledemo_estop_holds_the_robot_until_cleared_and_waits_for_the_driver(
@@ -283,11 +305,25 @@ def test_reset_replies_with_the_new_seed_and_is_refused_under_estop(zenoh_loopba
 
     def reset() -> subprocess.CompletedProcess:
         return subprocess.run(
-            [sys.executable, "-m", "teledemo.tools.cli", "episode", "reset", "--config",
-             str(LAUNCH), "--set", f"rig.prefix={prefix}", "--set",
-             zenoh_override(zenoh_loopback), "--timeout", "4"],
-            capture_output=True, text=True, timeout=60,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "teledemo.tools.cli",
+                "episode",
+                "reset",
+                "--config",
+                str(LAUNCH),
+                "--set",
+                f"rig.prefix={prefix}",
+                "--set",
+                zenoh_override(zenoh_loopback),
+                "--timeout",
+                "4",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
 
     try:
         seed = rig.status.scene_seed
@@ -443,8 +479,12 @@ def test_status_real_time_factor_and_jitter_match_the_published_states(zenoh_loo
 
 
 def test_robot_type_in_sim_robot_says_where_it_moved():
-    out = subprocess.run(process_cmd("sim_robot", "--set", "sim_robot.robot_type=x"),
-                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    out = subprocess.run(
+        process_cmd("sim_robot", "--set", "sim_robot.robot_type=x"),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode != 0
     assert "sim_robot.robot_type: no longer set here: set rig.robot_type" in out.stderr
 

@@ -35,12 +35,20 @@ def first_reset_after(camera_lag_s: float, tmp_path, zenoh_section, prefix) -> t
     reset_requests = Answerer(bus, topics.ROBOT_RESET, driver)
     with log.open("w") as out:
         proc = subprocess.Popen(
-            process_cmd("input", *common, "--set", "input.device=scripted",
-                        "--set", "input.scripted.wait_for=[robot/state,episode/status,camera/front]",
-                        "--set", "input.scripted.catch_up_timeout_s=5",
-                        "--set", "input.scripted.wait_timeout_s=30"),
+            process_cmd(
+                "input",
+                *common,
+                "--set",
+                "input.device=scripted",
+                "--set",
+                "input.scripted.wait_for=[robot/state,episode/status,camera/front]",
+                "--set",
+                "input.scripted.catch_up_timeout_s=5",
+                "--set",
+                "input.scripted.wait_timeout_s=30",
+            ),
             stderr=out,
-        )  # fmt: skip
+        )
     started = time.monotonic()
     try:
         tick = 0
@@ -94,10 +102,16 @@ def test_a_stopped_operator_does_not_wait_out_a_request_nobody_answers(
     log = tmp_path / "input.log"
     with log.open("w") as out:
         proc = subprocess.Popen(
-            process_cmd("input", *common, "--set", "input.device=scripted",
-                        "--set", "input.scripted.wait_for=[robot/state,episode/status]"),
+            process_cmd(
+                "input",
+                *common,
+                "--set",
+                "input.device=scripted",
+                "--set",
+                "input.scripted.wait_for=[robot/state,episode/status]",
+            ),
             stderr=out,
-        )  # fmt: skip
+        )
     try:
         deadline = time.monotonic() + 25
         tick = 0

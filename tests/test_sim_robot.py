@@ -221,16 +221,33 @@ def test_an_external_mjcf_loads_from_a_path_with_names_from_config(tmp_path):
     from teledemo.processes.drivers.sim_model import model_path
 
     xml = model_path("arm_table").read_text()
-    renames = {"waist": "j1", "shoulder": "j2", "elbow": "j3", "forearm_roll": "j4",
-               "wrist_pitch": "j5", "wrist_roll": "j6", '"ee"': '"tool0"', '"cube"': '"box"'}  # fmt: skip
+    renames = {
+        "waist": "j1",
+        "shoulder": "j2",
+        "elbow": "j3",
+        "forearm_roll": "j4",
+        "wrist_pitch": "j5",
+        "wrist_roll": "j6",
+        '"ee"': '"tool0"',
+        '"cube"': '"box"',
+    }
     for old, new in renames.items():
-        xml = xml.replace(f'"{old}"' if not old.startswith('"') else old,
-                          f'"{new}"' if not new.startswith('"') else new)  # fmt: skip
+        xml = xml.replace(
+            f'"{old}"' if not old.startswith('"') else old,
+            f'"{new}"' if not new.startswith('"') else new,
+        )
     path = tmp_path / "my_robot.xml"
     path.write_text(xml)
     joints = ["j1", "j2", "j3", "j4", "j5", "j6"]
-    sim = arm(SimRobotConfig(model=str(path), arm_joints=joints, arm_actuators=joints,
-                                ee_site="tool0", object_body="box"))  # fmt: skip
+    sim = arm(
+        SimRobotConfig(
+            model=str(path),
+            arm_joints=joints,
+            arm_actuators=joints,
+            ee_site="tool0",
+            object_body="box",
+        )
+    )
     assert sim.state(0).joint_names == joints
     start = sim.state(0).ee_pos
     run(sim, ee_velocity(0, 0, 0.12, 0, 0, 0), 20)
@@ -251,9 +268,15 @@ def test_joint_moves_that_leave_the_workspace_are_refused():
 
 @pytest.mark.parametrize(
     "key",
-    ["command_timeout_s", "max_ee_speed_m_s", "max_ee_rot_speed_rad_s",
-     "max_joint_speed_rad_s", "ik_tolerance_m", "ik_tolerance_rad"],
-)  # fmt: skip
+    [
+        "command_timeout_s",
+        "max_ee_speed_m_s",
+        "max_ee_rot_speed_rad_s",
+        "max_joint_speed_rad_s",
+        "ik_tolerance_m",
+        "ik_tolerance_rad",
+    ],
+)
 @pytest.mark.parametrize("value", [-0.6, 0.0, float("nan"), float("inf")])
 def test_limits_must_be_finite_and_positive(key, value):
     """A negative speed limit drove the target where nobody asked (np.clip with lo > hi);

@@ -38,14 +38,33 @@ def test_sticks_and_triggers_move_the_joints_only_with_the_deadman(
     write_video(video)
     camera = f"{{name: front, source: '{video}', width: 320, height: 240, rate_hz: 30, loop: true}}"
     launch = subprocess.Popen(
-        [sys.executable, "-m", "teledemo.tools.cli", "launch", str(RIG),
-         "--data", str(tmp_path / "data"),
-         "--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback),
-         "--set", f"lerobot_robot.port={follower.path}", "--set", f"lerobot_robot.id={FOLLOWER_ID}",
-         "--set", f"input.gamepad.path={fifo.path}", "--set", "mapper.smoothing=none",
-         "--set", f"camera_front.cameras=[{camera}]"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "launch",
+            str(RIG),
+            "--data",
+            str(tmp_path / "data"),
+            "--set",
+            f"rig.prefix={prefix}",
+            "--set",
+            zenoh_override(zenoh_loopback),
+            "--set",
+            f"lerobot_robot.port={follower.path}",
+            "--set",
+            f"lerobot_robot.id={FOLLOWER_ID}",
+            "--set",
+            f"input.gamepad.path={fifo.path}",
+            "--set",
+            "mapper.smoothing=none",
+            "--set",
+            f"camera_front.cameras=[{camera}]",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     bus = Bus("test", prefix, zenoh_loopback)
     sm = SubMaster(bus, [], queued=[topics.ROBOT_STATE, "input/gamepad"])
     states: list[RobotState] = []

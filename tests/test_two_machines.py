@@ -149,10 +149,18 @@ def test_two_machines_restart_agent_loss_and_a_cut_link(machines, tmp_path, pref
     launcher = spawn(
         machines.cmd(
             0,
-            cli_argv("launch", str(launch_file), "--data", str(data), "--machine", "ctl",
-                "--agent-timeout", "30"),
+            cli_argv(
+                "launch",
+                str(launch_file),
+                "--data",
+                str(data),
+                "--machine",
+                "ctl",
+                "--agent-timeout",
+                "30",
+            ),
         )
-    )  # fmt: skip
+    )
     out = Output(launcher)
     try:
         # B's frames reach A's logger: the episode starts once A has seen camera/front.

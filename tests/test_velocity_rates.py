@@ -34,12 +34,22 @@ def test_the_hand_moves_at_pos_scale_whatever_the_two_rates(
 ):
     common = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
     procs = [
-        subprocess.Popen(process_cmd("sim_robot", *common, "--set", f"sim_robot.rate_hz={robot_hz}")),
         subprocess.Popen(
-            process_cmd("mapper", *common, "--set", f"mapper.rate_hz={mapper_hz}",
-                        "--set", "mapper.smoothing=none", "--set", f"mapper.pos_scale={POS_SCALE}")
+            process_cmd("sim_robot", *common, "--set", f"sim_robot.rate_hz={robot_hz}")
         ),
-    ]  # fmt: skip
+        subprocess.Popen(
+            process_cmd(
+                "mapper",
+                *common,
+                "--set",
+                f"mapper.rate_hz={mapper_hz}",
+                "--set",
+                "mapper.smoothing=none",
+                "--set",
+                f"mapper.pos_scale={POS_SCALE}",
+            )
+        ),
+    ]
     bus = Bus("keyboard", prefix, zenoh_loopback)
     pm = PubMaster(bus)
     sm = SubMaster(bus, [], queued=[topics.ROBOT_STATE, topics.ROBOT_COMMAND, topics.SIM_STATE])

@@ -59,28 +59,48 @@ class Rig:
         self.proc = subprocess.Popen(
             [
                 # Under deathsig: a test run killed mid-way leaves no rig running.
-                sys.executable, "-m", "teledemo.common.deathsig",
-                sys.executable, "-m", "teledemo.tools.cli", "launch", str(LAUNCH),
-                "--data", str(self.data),
-                "--set", "input.device=phone",
-                "--set", f"rig.prefix={self.prefix}",
-                "--set", zenoh_override(zenoh_section),
-                "--set", "bridge.port=0",
-                "--set", f"web.port={self.port}",
-                "--set", f"web.tls_dir={self.tls}",
-                "--set", "web.qr=false",
+                sys.executable,
+                "-m",
+                "teledemo.common.deathsig",
+                sys.executable,
+                "-m",
+                "teledemo.tools.cli",
+                "launch",
+                str(LAUNCH),
+                "--data",
+                str(self.data),
+                "--set",
+                "input.device=phone",
+                "--set",
+                f"rig.prefix={self.prefix}",
+                "--set",
+                zenoh_override(zenoh_section),
+                "--set",
+                "bridge.port=0",
+                "--set",
+                f"web.port={self.port}",
+                "--set",
+                f"web.tls_dir={self.tls}",
+                "--set",
+                "web.qr=false",
                 *camera_rate_overrides(CAMERA_HZ),
             ],
-            stdout=self.log, stderr=subprocess.STDOUT,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
             env={**os.environ, "TELEDEMO_SUPERVISOR_PID": str(os.getpid())},
-        )  # fmt: skip
+        )
         self.bus = Bus("web-test", self.prefix, zenoh_section)
         self.sm = SubMaster(
             self.bus,
             [topics.ROBOT_STATE, topics.ROBOT_STATUS, topics.EPISODE_STATUS, topics.WEB_STATUS],
-            queued=[topics.ROBOT_STATE, topics.PHONE_SAMPLE, topics.EPISODE_STATUS,
-                    topics.ROBOT_ESTOP, topics.ROBOT_STATUS],
-        )  # fmt: skip
+            queued=[
+                topics.ROBOT_STATE,
+                topics.PHONE_SAMPLE,
+                topics.EPISODE_STATUS,
+                topics.ROBOT_ESTOP,
+                topics.ROBOT_STATUS,
+            ],
+        )
         self.states: list[RobotState] = []
         self.samples: list[PhoneSample] = []
         self.statuses: list[EpisodeStatus] = []
@@ -351,9 +371,14 @@ def test_malformed_and_nan_messages_are_dropped_and_counted(rig, browser):
 def test_a_socket_from_another_origin_is_refused(rig):
     status, body = rig.get(
         f"/ws?page=phone&token={rig.token}",
-        {"Origin": "https://evil.example", "Connection": "Upgrade", "Upgrade": "websocket",
-         "Sec-WebSocket-Version": "13", "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ=="},
-    )  # fmt: skip
+        {
+            "Origin": "https://evil.example",
+            "Connection": "Upgrade",
+            "Upgrade": "websocket",
+            "Sec-WebSocket-Version": "13",
+            "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ==",
+        },
+    )
     assert status == 403 and "origin https://evil.example refused" in body
 
 
@@ -368,8 +393,12 @@ def test_a_new_page_is_pinged_over_its_first_second_not_in_one_burst(rig, browse
     pings: list[float] = []
 
     def on_socket(ws) -> None:
-        ws.on("framereceived", lambda payload: (
-            pings.append(time.monotonic()) if '"type": "ping"' in str(payload) else None))  # fmt: skip
+        ws.on(
+            "framereceived",
+            lambda payload: (
+                pings.append(time.monotonic()) if '"type": "ping"' in str(payload) else None
+            ),
+        )
 
     page.on("websocket", on_socket)
     page.goto(rig.url("/phone"))
@@ -387,8 +416,12 @@ def test_a_new_page_is_pinged_over_its_first_second_not_in_one_burst(rig, browse
 def test_the_phone_moves_the_arm_while_held_and_release_stops_it_within_200_ms(rig, browser, home):
     page = phone_page(browser, rig)
     orient(page, 0.0)
-    rig.wait(lambda: rig.samples and rig.samples[-1].orientation == [0.0, 0.0, 0.0], 5,
-             "the page's orientation on phone/sample", page)  # fmt: skip
+    rig.wait(
+        lambda: rig.samples and rig.samples[-1].orientation == [0.0, 0.0, 0.0],
+        5,
+        "the page's orientation on phone/sample",
+        page,
+    )
     start = time.time_ns()
     turn(rig, page, seconds=0.5)  # not held: the turns move nothing
     assert moved_since(rig.states, start) < 1e-3
@@ -397,8 +430,15 @@ def test_the_phone_moves_the_arm_while_held_and_release_stops_it_within_200_ms(r
     assert rig.samples[-1].held and rig.samples[-1].clock_rtt_ns > 0  # its clock is measured
     released = time.time_ns()
     page.mouse.up()
-    rig.wait(lambda: still_since(rig.states, released) is not None
-             and rig.states[-1].stamp_ns > released + 0.5e9, 5, "the arm to stop", page)  # fmt: skip
+    rig.wait(
+        lambda: (
+            still_since(rig.states, released) is not None
+            and rig.states[-1].stamp_ns > released + 0.5e9
+        ),
+        5,
+        "the arm to stop",
+        page,
+    )
     stopped = still_since(rig.states, released)
     assert (stopped - released) / 1e6 < 200, f"stopped {(stopped - released) / 1e6:.0f} ms after"
     screenshot(page, "web_phone.png")
@@ -435,8 +475,14 @@ def test_when_the_phone_stops_sending_the_arm_holds(rig, browser, home):
     page.evaluate("teledemo.pause = true")  # as a lost network would: nothing more comes
     rig.pump()
     silent = rig.samples[-1].stamp_ns
-    rig.wait(lambda: still_since(rig.states, silent) is not None
-             and rig.states[-1].stamp_ns > silent + 0.7e9, 5, "the arm to hold", page)  # fmt: skip
+    rig.wait(
+        lambda: (
+            still_since(rig.states, silent) is not None and rig.states[-1].stamp_ns > silent + 0.7e9
+        ),
+        5,
+        "the arm to hold",
+        page,
+    )
     held_after = (still_since(rig.states, silent) - silent) / 1e6
     # The input holds after 200 ms of silence; the command then in force expires at once.
     assert held_after < 400, f"held {held_after:.0f} ms after the last message"
@@ -458,8 +504,10 @@ def iwer_script() -> str:
             pytest.fail("npm is needed to install the WebXR emulator (apt-get install npm)")
         run = subprocess.run(
             ["npm", "install", "--prefix", str(cache), IWER, "--no-audit", "--no-fund"],
-            capture_output=True, text=True, timeout=300,
-        )  # fmt: skip
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert run.returncode == 0, run.stderr[-2000:]
     return build.read_text()
 
@@ -481,8 +529,12 @@ def test_a_webxr_phone_drives_the_hand_by_its_6dof_pose(rig, browser, home, iwer
     page.goto(rig.url("/phone"))
     page.wait_for_function("window.teledemo && teledemo.connected")
     page.locator("#xr").click()  # shown only where immersive-ar is supported
-    rig.wait(lambda: rig.samples and len(rig.samples[-1].xr_pose) == 7, 10,
-             "a WebXR pose on phone/sample", page)  # fmt: skip
+    rig.wait(
+        lambda: rig.samples and len(rig.samples[-1].xr_pose) == 7,
+        10,
+        "a WebXR pose on phone/sample",
+        page,
+    )
     start_x = rig.robot_state().ee_pos[0]
     hold(page)
     deadline = time.monotonic() + 20
@@ -621,9 +673,17 @@ def test_a_slow_page_does_not_lower_the_recorded_frame_rate(rig, browser, far_br
         slow = new_page(far_browser, rig, "/", viewport={"width": 1280, "height": 900})
         slow.context.new_cdp_session(slow).send("Emulation.setCPUThrottlingRate", {"rate": 20})
         stuck = subprocess.Popen(
-            [sys.executable, "-c", STUCK_CLIENT, str(rig.port), rig.token, str(rig.tls / "cert.pem")],
-            stdout=subprocess.PIPE, text=True,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-c",
+                STUCK_CLIENT,
+                str(rig.port),
+                rig.token,
+                str(rig.tls / "cert.pem"),
+            ],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         try:
             assert stuck.stdout.readline().strip() == "open"
             # Opening a page costs the machine a burst of CPU: record once it drew frames.

@@ -29,10 +29,15 @@ def test_console_keys_are_the_keyboards_and_do_what_the_mapper_does():
     assert keys["episode_end"] == {"key": "right", "action": "stop"}
     assert keys["episode_rerecord"]["action"] == "rerecord"
     assert "quit" not in keys and "enable" not in keys  # the session's and the motion's
-    rebound = console_keys(load_launch(LAUNCH, [
-        "input.keyboard.buttons.label_success=s",
-        'mapper.events={"keyboard": {"label_success": "stop_success", "quit": "stop"}}',
-    ]))  # fmt: skip
+    rebound = console_keys(
+        load_launch(
+            LAUNCH,
+            [
+                "input.keyboard.buttons.label_success=s",
+                'mapper.events={"keyboard": {"label_success": "stop_success", "quit": "stop"}}',
+            ],
+        )
+    )
     assert rebound == {"label_success": {"key": "s", "action": "stop_success"}}
 
 
@@ -109,8 +114,15 @@ def test_the_page_clock_takes_the_fastest_exchange():
 def test_a_phone_message_is_checked_clamped_and_stamped_on_this_clock():
     clock = PageClock()
     recv = 2_000_000_000_000
-    msg = {"seq": 3, "t": (recv - 4_000_000) / 1e6, "held": True, "stick": [2.0, -0.5],
-           "lift": 0.25, "orientation": [10, 20, 30], "gripper": 1.5}  # fmt: skip
+    msg = {
+        "seq": 3,
+        "t": (recv - 4_000_000) / 1e6,
+        "held": True,
+        "stick": [2.0, -0.5],
+        "lift": 0.25,
+        "orientation": [10, 20, 30],
+        "gripper": 1.5,
+    }
     sample = phone_sample(msg, "abc", clock, recv)
     assert sample.stick == [1.0, -0.5] and sample.gripper == 1.0  # clamped
     assert sample.stamp_ns == recv  # no ping answered yet: the receive time
@@ -133,8 +145,15 @@ def test_a_phone_message_is_checked_clamped_and_stamped_on_this_clock():
 
 
 def sample(client="a", seq=1, held=True, orientation=(0.0, 0.0, 0.0), **kw) -> PhoneSample:
-    return PhoneSample(client=client, page_seq=seq, page_stamp_ns=seq, held=held,
-                       orientation=list(orientation), stamp_ns=1000 + seq, **kw)  # fmt: skip
+    return PhoneSample(
+        client=client,
+        page_seq=seq,
+        page_stamp_ns=seq,
+        held=held,
+        orientation=list(orientation),
+        stamp_ns=1000 + seq,
+        **kw,
+    )
 
 
 def settled(teleop: PhoneTeleop, t: float) -> dict[str, float]:

@@ -34,25 +34,64 @@ def openssl(*args: str, cwd: Path) -> None:
 
 def make_ca(d: Path, name: str) -> None:
     openssl(
-        "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
-        "-days", "2", "-subj", f"/CN={name}", "-keyout", f"{name}.key", "-out", f"{name}.pem",
-        "-addext", "basicConstraints=critical,CA:TRUE",
-        "-addext", "keyUsage=critical,keyCertSign,cRLSign",
+        "req",
+        "-x509",
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:prime256v1",
+        "-nodes",
+        "-days",
+        "2",
+        "-subj",
+        f"/CN={name}",
+        "-keyout",
+        f"{name}.key",
+        "-out",
+        f"{name}.pem",
+        "-addext",
+        "basicConstraints=critical,CA:TRUE",
+        "-addext",
+        "keyUsage=critical,keyCertSign,cRLSign",
         cwd=d,
-    )  # fmt: skip
+    )
 
 
 def make_cert(d: Path, name: str, ca: str, extensions: str) -> None:
     (d / f"{name}.ext").write_text(extensions)
     openssl(
-        "req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
-        "-subj", f"/CN={name}", "-keyout", f"{name}.key", "-out", f"{name}.csr", cwd=d,
-    )  # fmt: skip
-    openssl(
-        "x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key",
-        "-CAcreateserial", "-days", "2", "-extfile", f"{name}.ext", "-out", f"{name}.pem",
+        "req",
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:prime256v1",
+        "-nodes",
+        "-subj",
+        f"/CN={name}",
+        "-keyout",
+        f"{name}.key",
+        "-out",
+        f"{name}.csr",
         cwd=d,
-    )  # fmt: skip
+    )
+    openssl(
+        "x509",
+        "-req",
+        "-in",
+        f"{name}.csr",
+        "-CA",
+        f"{ca}.pem",
+        "-CAkey",
+        f"{ca}.key",
+        "-CAcreateserial",
+        "-days",
+        "2",
+        "-extfile",
+        f"{name}.ext",
+        "-out",
+        f"{name}.pem",
+        cwd=d,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -74,8 +113,10 @@ def start_router(*args: str) -> subprocess.Popen:
     """`teledemo router` as a subprocess, once it says it is listening."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "teledemo.tools.cli", "router", *args],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     ready, _, _ = select.select([proc.stdout], [], [], 30)
     line = proc.stdout.readline() if ready else ""
     if "router: listening on" not in line:
@@ -91,10 +132,14 @@ def stop_router(proc: subprocess.Popen) -> None:
 
 def tls_router(certs: Path, port: int, *more: str) -> subprocess.Popen:
     return start_router(
-        "--listen", f"tls/127.0.0.1:{port}",
-        "--tls-cert", str(certs / "router.pem"), "--tls-key", str(certs / "router.key"),
+        "--listen",
+        f"tls/127.0.0.1:{port}",
+        "--tls-cert",
+        str(certs / "router.pem"),
+        "--tls-key",
+        str(certs / "router.key"),
         *more,
-    )  # fmt: skip
+    )
 
 
 def client(port: int, ca: Path | None, cert: Path | None = None, **tls) -> dict:
@@ -197,9 +242,13 @@ def test_the_router_certificate_must_name_the_host(certs):
     client turns name verification off (the control: only the name was wrong)."""
     port = free_port()
     router = start_router(
-        "--listen", f"tls/127.0.0.1:{port}",
-        "--tls-cert", str(certs / "wrong-name.pem"), "--tls-key", str(certs / "wrong-name.key"),
-    )  # fmt: skip
+        "--listen",
+        f"tls/127.0.0.1:{port}",
+        "--tls-cert",
+        str(certs / "wrong-name.pem"),
+        "--tls-key",
+        str(certs / "wrong-name.key"),
+    )
     try:
         with pytest.raises(zenoh.ZError):
             zenoh.open(zenoh_config(client(port, certs)))
@@ -212,24 +261,43 @@ def test_the_router_certificate_must_name_the_host(certs):
     "args, message",
     [
         (["--listen", "tls/127.0.0.1:0"], "needs both --tls-cert and --tls-key"),
-        (["--tls-cert", "{d}/missing.pem", "--tls-key", "{d}/router.key"],
-         "--tls-cert {d}/missing.pem: cannot read it (No such file or directory)"),
-        (["--tls-cert", "{d}/router.key", "--tls-key", "{d}/router.key"],
-         "--tls-cert {d}/router.key: no PEM certificate"),
-        (["--tls-cert", "{d}/router.pem", "--tls-key", "{d}/router.pem"],
-         "--tls-key {d}/router.pem: no PEM private key"),
-        (["--tls-cert", "{d}/router.pem", "--tls-key", "{d}/router.key", "--mtls"],
-         "--mtls needs --tls-ca"),
-        (["--tls-cert", "{d}/router.pem", "--tls-key", "{d}/router.key", "--listen",
-          "tcp/127.0.0.1:0"], "no --listen endpoint is tls/"),
+        (
+            ["--tls-cert", "{d}/missing.pem", "--tls-key", "{d}/router.key"],
+            "--tls-cert {d}/missing.pem: cannot read it (No such file or directory)",
+        ),
+        (
+            ["--tls-cert", "{d}/router.key", "--tls-key", "{d}/router.key"],
+            "--tls-cert {d}/router.key: no PEM certificate",
+        ),
+        (
+            ["--tls-cert", "{d}/router.pem", "--tls-key", "{d}/router.pem"],
+            "--tls-key {d}/router.pem: no PEM private key",
+        ),
+        (
+            ["--tls-cert", "{d}/router.pem", "--tls-key", "{d}/router.key", "--mtls"],
+            "--mtls needs --tls-ca",
+        ),
+        (
+            [
+                "--tls-cert",
+                "{d}/router.pem",
+                "--tls-key",
+                "{d}/router.key",
+                "--listen",
+                "tcp/127.0.0.1:0",
+            ],
+            "no --listen endpoint is tls/",
+        ),
     ],
-)  # fmt: skip
+)
 def test_router_tls_options_are_checked(certs, args, message):
     from teledemo.tools import cli
 
     done = subprocess.run(
         [sys.executable, "-m", cli.__name__, "router", *(a.format(d=certs) for a in args)],
-        capture_output=True, text=True, timeout=30,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert done.returncode == 1
     assert message.format(d=certs) in done.stderr

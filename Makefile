@@ -77,5 +77,9 @@ test-fast: venv
 lint-imports: venv
 	$(VENV)/bin/lint-imports --no-cache
 
-bench: system-deps venv
-	$(VENV)/bin/teledemo bench rig
+# make bench [BENCH=NAME]: one bench (default rig), with what the baselines need installed
+# first: LeRobot in both venvs (the rig's baseline is LeRobot 0.7.1's recorder, in .venv312;
+# the export and leader-follower benches measure against the LeRobot of their venv).
+BENCH ?= rig
+bench: system-deps $(VENV)/.lerobot $(VENV312)/.installed
+	$(VENV)/bin/teledemo bench $(BENCH)

@@ -210,12 +210,21 @@ def test_leader_follower_bench_measures_the_rig_and_lerobots_loop(tmp_path):
     each goal write on the follower's bus is traced to the leader read it carries."""
     run = subprocess.run(
         [sys.executable, "-m", "teledemo.tools.cli", "bench", "leader-follower", "--json",
-         "--duration", "2", "--data", str(tmp_path)],
-        capture_output=True, text=True, timeout=120,
+         "--duration", "2", "--blocks", "1", "--data", str(tmp_path)],
+        capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert run.returncode == 0, run.stderr[-3000:]
     result = json.loads(run.stdout)
     assert result["bench"] == "leader-follower"
+    headlines = result["headlines"]
+    assert [h["goal"] for h in headlines] == ["<= 0.6", "<= 1.5"]
+    for headline in headlines:
+        assert headline["baseline"] is not None and headline["ratio"] is not None, headline
+        assert isinstance(headline["met"], bool)
+    for kind, steps in result["figures"]["step_runs"].items():
+        assert steps["step_to_goal"]["n"] >= 2, kind
+        assert steps["step_to_goal"]["missed_steps"] == 0, kind
+    assert result["figures"]["step_runs"]["baseline_lerobot_record"]["frames_recorded"] > 30
     for half in ("teledemo", "baseline_lerobot_loop"):
         figures = result["figures"][half]
         assert figures["latency"]["n"] > 100, half

@@ -31,11 +31,12 @@ def wait_until(
     timeout: float,
     procs: Iterable[subprocess.Popen] = (),
     between: Callable[[], Any] | None = None,
+    describe: Callable[[], str] | None = None,
 ) -> T:
     """Call check() until it returns something true, and return that. Fail naming `what` at
     the deadline, or as soon as one of `procs` has exited. Between two calls, `between()`
     (a SubMaster's update, a device's wait: something that waits a little for news), else
-    a 20 ms sleep."""
+    a 20 ms sleep. `describe()` adds to the failure what would explain it (a log's end)."""
     procs = list(procs)
     deadline = time.monotonic() + timeout
     while True:
@@ -43,8 +44,15 @@ def wait_until(
         if result:
             return result
         dead = [p.args for p in procs if p.poll() is not None]
-        assert not dead, f"waiting for {what}: {dead} exited first"
-        assert time.monotonic() < deadline, f"timed out after {timeout:g} s waiting for {what}"
+        more = (
+            f"\n{describe()}"
+            if describe is not None and (dead or time.monotonic() >= deadline)
+            else ""
+        )
+        assert not dead, f"waiting for {what}: {dead} exited first{more}"
+        assert time.monotonic() < deadline, (
+            f"timed out after {timeout:g} s waiting for {what}{more}"
+        )
         if between is None:
             time.sleep(0.02)
         else:
@@ -77,60 +85,76 @@ def set_args(overrides: Mapping[str, Any]) -> list[str]:
     return argv
 
 
-class LaunchedRig:
-    """`teledemo launch CONFIG` as a test runs it: its output in a log file, stopped (as
-    Ctrl-C does) and waited for when the test is done, its log in the failure message."""
+class RigUnderTest:
+    """A rig under test: the processes it runs (a `teledemo launch`, or process modules run
+    alone), their output in one log file, and the test's own view of the rig's bus (a
+    PubMaster, a SubMaster). Each test file's rig builds on this one and adds what its tests
+    look at; `pump()` is where it takes in what arrived."""
 
     def __init__(
         self,
-        config: Path,
+        argvs: Iterable[list[str]],
         log: Path,
-        *args: str,
-        overrides: Mapping[str, Any] = {},
+        prefix: str,
+        zenoh_section: dict,
+        watch: Iterable[str] = (),
+        queued: Iterable[str] = (),
+        name: str = "test",
         env: Mapping[str, str] | None = None,
     ):
+        from teledemo.common.bus import Bus, PubMaster, SubMaster
+
         self.log_path = log
         self._log = log.open("w")
-        self.proc = subprocess.Popen(
-            cli_argv("launch", str(config), *args, *set_args(overrides)),
-            stdout=self._log,
-            stderr=subprocess.STDOUT,
-            env=env,
-        )
+        self.procs = [
+            subprocess.Popen(
+                argv, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
+            )
+            for argv in argvs
+        ]
+        self.proc = self.procs[0]
+        self.bus = Bus(name, prefix, zenoh_section)
+        self.pm = PubMaster(self.bus)
+        self.sm = SubMaster(self.bus, list(watch), queued=list(queued))
 
     def log(self) -> str:
         self._log.flush()
         return self.log_path.read_text() if self.log_path.exists() else ""
 
-    def alive(self) -> bool:
-        return self.proc.poll() is None
+    def tail(self, chars: int = 4000) -> str:
+        return self.log()[-chars:]
 
-    def stop(self, timeout: float = 60) -> int:
-        """Stop it as Ctrl-C would, wait for its processes to stop in order; its exit code."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
+    def pump(self) -> None:
+        """Take in what arrived on the bus (a rig that keeps messages drains them here)."""
+        self.sm.update(timeout=0.02)
+
+    def wait_until(self, what: str, check: Callable[[], T], timeout: float) -> T:
+        """wait_until, taking in messages between checks; fails at once if a process of
+        the rig exits, with the end of its log."""
+        return wait_until(what, check, timeout, self.procs, between=self.pump, describe=self.tail)
+
+    def wait(self, seconds: float) -> None:
+        """Take in messages for `seconds`."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.pump()
+
+    def close(self, sig: int = signal.SIGTERM, timeout: float = 60) -> str:
+        """Stop its processes (last started first) with `sig`, close the bus; its log."""
         try:
-            return self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-            raise AssertionError(
-                f"the rig did not stop within {timeout:g} s:\n{self.log()}"
-            ) from None
+            for proc in reversed(self.procs):
+                if proc.poll() is None:
+                    proc.send_signal(sig)
+            for proc in reversed(self.procs):
+                try:
+                    proc.wait(timeout)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+                    raise AssertionError(
+                        f"{proc.args} did not stop within {timeout:g} s:\n{self.tail()}"
+                    ) from None
         finally:
+            self.bus.close()
             self._log.close()
-
-    def wait(self, timeout: float) -> int:
-        """Wait for it to end by itself (--episodes N); its exit code."""
-        try:
-            return self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            raise AssertionError(
-                f"the rig did not end within {timeout:g} s:\n{self.log()}"
-            ) from None
-
-    def __enter__(self) -> LaunchedRig:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
+        return self.log_path.read_text()

@@ -85,11 +85,21 @@ def test_figures_with_numpy_scalars_print_as_json():
 
     from teledemo.bench import json_ready
 
-    figures = {"frames": np.int64(3), "ok": np.bool_(True), "p99": np.float64("nan"),
-               "per_camera": [np.float32(1.5)], "hist": np.array([1, 2])}  # fmt: skip
+    figures = {
+        "frames": np.int64(3),
+        "ok": np.bool_(True),
+        "p99": np.float64("nan"),
+        "per_camera": [np.float32(1.5)],
+        "hist": np.array([1, 2]),
+    }
     text = json.dumps(json_ready(figures), allow_nan=False)
-    assert json.loads(text) == {"frames": 3, "ok": True, "p99": None, "per_camera": [1.5],
-                                "hist": [1, 2]}  # fmt: skip
+    assert json.loads(text) == {
+        "frames": 3,
+        "ok": True,
+        "p99": None,
+        "per_camera": [1.5],
+        "hist": [1, 2],
+    }
 
 
 def _episode(tmp_path):
@@ -119,15 +129,27 @@ def test_rig_pairs_the_stop_with_its_own_ok_reply(tmp_path):
     ep = Episode(tmp_path, "task", {"rig": "bench"}, chunk_size=1 << 16)
     ep.begin()
     exchange = [
-        (EpisodeControl(action="start", request_id="r1", stamp_ns=100),
-         EpisodeReply(request_id="r1", action="start", result="ok", state="recording", stamp_ns=110)),
-        (EpisodeControl(action="stop", request_id="r2", stamp_ns=200),
-         EpisodeReply(request_id="r2", action="stop", result="error", state="idle", stamp_ns=210)),
-        (None,
-         EpisodeReply(request_id="r9", action="stop", result="ok", state="idle", stamp_ns=250)),
-        (EpisodeControl(action="stop", request_id="r3", stamp_ns=300),
-         EpisodeReply(request_id="r3", action="stop", result="ok", state="idle", stamp_ns=310)),
-    ]  # fmt: skip
+        (
+            EpisodeControl(action="start", request_id="r1", stamp_ns=100),
+            EpisodeReply(
+                request_id="r1", action="start", result="ok", state="recording", stamp_ns=110
+            ),
+        ),
+        (
+            EpisodeControl(action="stop", request_id="r2", stamp_ns=200),
+            EpisodeReply(
+                request_id="r2", action="stop", result="error", state="idle", stamp_ns=210
+            ),
+        ),
+        (
+            None,
+            EpisodeReply(request_id="r9", action="stop", result="ok", state="idle", stamp_ns=250),
+        ),
+        (
+            EpisodeControl(action="stop", request_id="r3", stamp_ns=300),
+            EpisodeReply(request_id="r3", action="stop", result="ok", state="idle", stamp_ns=310),
+        ),
+    ]
     for request, reply in exchange:
         if request is not None:
             ep.write(topics.EPISODE_REQUEST, request.stamp_ns, request)
@@ -178,10 +200,24 @@ def test_leader_follower_bench_measures_the_rig_and_lerobots_loop(tmp_path):
     """Both halves, shortened: the rig engages, records an episode with two cameras, and
     each goal write on the follower's bus is traced to the leader read it carries."""
     run = subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", "bench", "leader-follower", "--json",
-         "--duration", "2", "--blocks", "1", "--data", str(tmp_path)],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "bench",
+            "leader-follower",
+            "--json",
+            "--duration",
+            "2",
+            "--blocks",
+            "1",
+            "--data",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     result = json.loads(run.stdout)
     assert result["bench"] == "leader-follower"
@@ -211,11 +247,31 @@ def test_realtime_bench_runs_the_rig_with_real_time_off_then_on(tmp_path, zenoh_
     """Shortened: each phase records an episode with both cameras while the gamepad
     reports go through to the robot; the report compares the two phases."""
     run = subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", "bench", "realtime", str(LAUNCH), "--json",
-         "--rates", "30", "--seconds", "3", "--hogs", "1", "--data", str(tmp_path),
-         "--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "bench",
+            "realtime",
+            str(LAUNCH),
+            "--json",
+            "--rates",
+            "30",
+            "--seconds",
+            "3",
+            "--hogs",
+            "1",
+            "--data",
+            str(tmp_path),
+            "--set",
+            f"rig.prefix={prefix}",
+            "--set",
+            zenoh_override(zenoh_loopback),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     figures = json.loads(run.stdout)["figures"]["rates"]["30"]
     for phase in ("off", "on"):
@@ -245,11 +301,27 @@ def test_realtime_bench_runs_the_rig_with_real_time_off_then_on(tmp_path, zenoh_
 @pytest.mark.slow
 def test_priorities_bench_times_commands_behind_frame_bursts(zenoh_loopback, prefix):
     run = subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", "bench", "priorities", str(LAUNCH), "--json",
-         "--seconds", "1", "--command-hz", "100",
-         "--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "bench",
+            "priorities",
+            str(LAUNCH),
+            "--json",
+            "--seconds",
+            "1",
+            "--command-hz",
+            "100",
+            "--set",
+            f"rig.prefix={prefix}",
+            "--set",
+            zenoh_override(zenoh_loopback),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     result = json.loads(run.stdout)
     figures = result["figures"]
@@ -270,19 +342,39 @@ def test_web_bench_drives_the_phone_and_console_pages_in_chromium(tmp_path, zeno
     """Shortened: the held phone page's messages become robot commands, one console draws
     both cameras, and the web process's CPU is measured with 0, 1 and 3 consoles."""
     run = subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", "bench", "web", str(LAUNCH), "--json",
-         "--seconds", "2", "--data", str(tmp_path),
-         "--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "bench",
+            "web",
+            str(LAUNCH),
+            "--json",
+            "--seconds",
+            "2",
+            "--data",
+            str(tmp_path),
+            "--set",
+            f"rig.prefix={prefix}",
+            "--set",
+            zenoh_override(zenoh_loopback),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     result = json.loads(run.stdout)
     assert result["bench"] == "web" and result["arguments"]["seconds"] == 2
     figures = result["figures"]
     phone = figures["phone"]
     assert phone["held_samples"] > 20  # the page sends 50 a second
-    for key in ("event_to_phone_sample_received", "event_to_input_state_received",
-                "event_to_command_stamp", "event_to_command_received"):  # fmt: skip
+    for key in (
+        "event_to_phone_sample_received",
+        "event_to_input_state_received",
+        "event_to_command_stamp",
+        "event_to_command_received",
+    ):
         assert phone[key]["n"] > 20 and phone[key]["p50_ms"] > 0, key
     frames = figures["frames"]
     assert set(frames["frame_to_shown"]) == {"front", "wrist"}
@@ -293,8 +385,11 @@ def test_web_bench_drives_the_phone_and_console_pages_in_chromium(tmp_path, zeno
     assert all(cpu[n]["cpu_percent"] > 0 and len(cpu[n]["shown_fps"]) == int(n) for n in cpu)
     for n in ("1", "3"):
         assert {"cpu_percent_per_client", "cpu_percent_per_client_at_camera_rate"} <= set(cpu[n])
-    assert set(figures["goals"]) == {"event_to_command_p99_ms", "frame_to_screen_p99_ms",
-                                     "cpu_percent_per_client"}  # fmt: skip
+    assert set(figures["goals"]) == {
+        "event_to_command_p99_ms",
+        "frame_to_screen_p99_ms",
+        "cpu_percent_per_client",
+    }
     assert "goal event_to_command_p99_ms <= 10" in run.stderr  # the report went to stderr
     assert figures["phone_baseline"]["event_to_put"]["n"] > 20
     assert figures["frames_baseline"]["frame_to_shown_all"]["n"] > 0

@@ -23,7 +23,7 @@ from teledemo.schemas import EStop, RobotCommand, RobotState, topics
 from teledemo.tools import replay
 
 from .conftest import LAUNCH, REPO, free_port, zenoh_loopback, zenoh_override  # noqa: F401
-from .harness import cli_argv
+from .harness import RigUnderTest, cli_argv, set_args
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "episode_schema3.mcap"
 JOINTS = ["waist", "shoulder", "elbow", "forearm_roll", "wrist_pitch", "wrist_roll"]
@@ -40,35 +40,20 @@ def rig_file(path: Path, keep: list[str]) -> Path:
     return path
 
 
-class SimRig:
+class SimRig(RigUnderTest):
     """`teledemo launch rigs/sim_replay.yaml` (the sim arm alone) on this test's prefix,
     and a bus to watch it."""
 
     def __init__(self, tmp: Path, zenoh_section: dict, prefix: str, *sets: str):
         self.launch = REPO / "rigs" / "sim_replay.yaml"
-        self.sets = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_section)]
-        self.log = (tmp / "rig.log").open("w")
-        self.proc = subprocess.Popen(
-            cli_argv(
-                "launch",
-                str(self.launch),
-                *self.sets,
-                "--set",
-                "bridge.port=0",
-                *[arg for s in sets for arg in ("--set", s)],
-            ),
-            stdout=self.log,
-            stderr=self.log,
+        self.sets = set_args({"rig.prefix": prefix, "zenoh": zenoh_section})
+        more = set_args({"bridge.port": 0}) + [a for s in sets for a in ("--set", s)]
+        argv = cli_argv("launch", str(self.launch), *self.sets, *more)
+        watch, queued = [topics.ROBOT_STATE, topics.ROBOT_STATUS], [topics.ROBOT_COMMAND]
+        super().__init__(
+            [argv], tmp / "rig.log", prefix, zenoh_section, watch, queued, name="replay-test"
         )
-        self.bus = Bus("replay-test", prefix, zenoh_section)
-        self.pm = PubMaster(self.bus)
-        self.sm = SubMaster(
-            self.bus, [topics.ROBOT_STATE, topics.ROBOT_STATUS], queued=[topics.ROBOT_COMMAND]
-        )
-        deadline = time.monotonic() + 30
-        while self.sm[topics.ROBOT_STATUS] is None:
-            assert time.monotonic() < deadline, "the sim rig did not come up"
-            self.sm.update(timeout=0.1)
+        self.wait_until("the sim rig's first status", lambda: self.sm[topics.ROBOT_STATUS], 30)
 
     def replay(self, episode: Path, *args: str) -> list[str]:
         return cli_argv("replay", str(episode), "--launch", str(self.launch), *self.sets, *args)
@@ -86,12 +71,6 @@ class SimRig:
             assert time.monotonic() < deadline, "the replay sent no commands"
             seen += len(self.commands_from("replay"))
             self.sm.update(timeout=0.02)
-
-    def close(self) -> None:
-        self.proc.terminate()
-        self.proc.wait(timeout=30)
-        self.bus.close()
-        self.log.close()
 
 
 @pytest.fixture(scope="module")

@@ -5,38 +5,45 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from teledemo.common.bus import Bus, PubMaster, SubMaster
+from teledemo.common.bus import SubMaster
 from teledemo.common.episode_client import EpisodeClient
 from teledemo.common.rate import Ratekeeper
 from teledemo.schemas import EStop, RobotCommand, RobotState, RobotStatus, topics
 
 from .conftest import LAUNCH, process_cmd, zenoh_override
+from .harness import RigUnderTest, set_args
 
 pytestmark = pytest.mark.slow  # every test here starts processes
 
 
-class Rig:
+class Rig(RigUnderTest):
+    """sim_robot alone on the test's prefix, and the test driving it as a mapper would."""
+
     def __init__(self, zenoh_section, prefix, *sets, wrapper: str = "", env=None):
-        args = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_section)]
-        for s in sets:
-            args += ["--set", s]
-        cmd = process_cmd("sim_robot", *args)
+        overrides = {"rig.prefix": prefix, "zenoh": zenoh_section}
+        cmd = process_cmd(
+            "sim_robot", *set_args(overrides), *[a for s in sets for a in ("--set", s)]
+        )
         if wrapper:  # python WRAPPER MODULE ...: the wrapper runs the process's module
             cmd[1:3] = [wrapper, cmd[2]]
-        self.proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env)
-        self.bus = Bus("safety-test", prefix, zenoh_section)
-        self.pm = PubMaster(self.bus)
-        self.sm = SubMaster(self.bus, [topics.ROBOT_STATE, topics.ROBOT_STATUS])
-        deadline = time.monotonic() + 30
-        while self.sm[topics.ROBOT_STATUS] is None:
-            assert time.monotonic() < deadline, "sim_robot did not come up"
-            self.sm.update(timeout=0.1)
+        log = Path(tempfile.mkdtemp(prefix="teledemo-safety-")) / "sim_robot.log"
+        super().__init__(
+            [cmd],
+            log,
+            prefix,
+            zenoh_section,
+            [topics.ROBOT_STATE, topics.ROBOT_STATUS],
+            name="safety-test",
+            env=env,
+        )
+        self.wait_until("sim_robot's first status", lambda: self.sm[topics.ROBOT_STATUS], 30)
         self.rk = Ratekeeper(30)
 
     def drive(self, velocity, seconds: float, **kw) -> None:
@@ -51,11 +58,6 @@ class Rig:
             self.sm.update()
             self.rk.keep_time()
 
-    def wait(self, seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.sm.update(timeout=0.02)
-
     @property
     def ee(self) -> np.ndarray:
         state = self.sm[topics.ROBOT_STATE]
@@ -65,12 +67,6 @@ class Rig:
     @property
     def status(self) -> RobotStatus:
         return self.sm[topics.ROBOT_STATUS]
-
-    def close(self) -> str:
-        self.proc.terminate()
-        _, err = self.proc.communicate(timeout=20)
-        self.bus.close()
-        return err
 
 
 UP = [0, 0, 0.15, 0, 0, 0]

@@ -14,7 +14,6 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
-from teledemo.common.bus import Bus, PubMaster, SubMaster
 from teledemo.common.config import ConfigError, build
 from teledemo.common.episode_client import EpisodeClient
 from teledemo.common.servo_emulator import (
@@ -26,6 +25,7 @@ from teledemo.common.servo_emulator import (
 from teledemo.processes.lerobot_robot import LeRobotRobotConfig, build_arm, lerobot_joint_names
 from teledemo.schemas import EpisodeStatus, EStop, RobotCommand, RobotState, RobotStatus, topics
 
+from .harness import RigUnderTest
 from .servo_rig import FOLLOWER_ID, ticks_to_lerobot
 
 pytestmark = pytest.mark.lerobot
@@ -187,7 +187,7 @@ def test_motors_calibrated_otherwise_get_the_files_calibration(tmp_path, emulate
 # -- the driver process on the bus ----------------------------------------------------------
 
 
-class DriverRig:
+class DriverRig(RigUnderTest):
     """The lerobot_robot process (and optionally the logger) of a rig file in tmp_path,
     on the test's loopback bus, with the emulated follower as its arm."""
 
@@ -210,15 +210,18 @@ class DriverRig:
         }
         self.path = tmp_path / "rig.yaml"
         self.path.write_text(yaml.safe_dump(rig))
-        self.procs = [self._start("lerobot_robot")]
-        if logger:
-            self.procs.append(self._start("logger"))
-        self.bus = Bus("driver-test", prefix, zenoh_section)
-        self.pm = PubMaster(self.bus)
-        self.sm = SubMaster(
-            self.bus,
+        names = ["lerobot_robot", *(["logger"] if logger else [])]
+        super().__init__(
+            [
+                [sys.executable, "-m", f"teledemo.processes.{n}", "--config", str(self.path)]
+                for n in names
+            ],
+            tmp_path / "rig.log",
+            prefix,
+            zenoh_section,
             [topics.ROBOT_STATE, topics.ROBOT_STATUS, topics.EPISODE_STATUS],
             queued=[topics.ROBOT_STATE, topics.EPISODE_STATUS],
+            name="driver-test",
         )
         self.states: list[tuple[float, RobotState]] = []
         self.episodes: list[EpisodeStatus] = []
@@ -228,12 +231,8 @@ class DriverRig:
             "no robot/state and robot/status from the driver",
         )
 
-    def _start(self, name: str) -> subprocess.Popen:
-        log = open(self.data / f"{name}.log", "w")  # noqa: SIM115 (the child keeps it)
-        cmd = [sys.executable, "-m", f"teledemo.processes.{name}", "--config", str(self.path)]
-        proc = subprocess.Popen(cmd, stderr=log, stdin=subprocess.DEVNULL)
-        log.close()
-        return proc
+    def pump(self) -> None:
+        self.update()
 
     def update(self, timeout: float = 0.01) -> None:
         self.sm.update(timeout=timeout)
@@ -245,17 +244,10 @@ class DriverRig:
 
     def pause(self, seconds: float) -> None:
         """Take in what arrives for `seconds`."""
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.update()
+        self.wait(seconds)
 
     def wait_for(self, condition, seconds: float, what: str) -> None:
-        deadline = time.monotonic() + seconds
-        while not condition():
-            for proc in self.procs:
-                assert proc.poll() is None, f"{what}: a process exited\n{self.log()}"
-            assert time.monotonic() < deadline, f"{what}\n{self.log()}"
-            self.update()
+        self.wait_until(what, condition, seconds)
 
     def send(self, seconds: float, until=None, valid_for_s: float = 0.2, **command) -> None:
         """Send the command at 50 Hz for `seconds` (or until `until()` holds)."""
@@ -274,16 +266,6 @@ class DriverRig:
 
     def hits(self, kind: str) -> int:
         return self.status.limit_hits.get(kind, 0) if self.status else 0
-
-    def log(self, name: str = "lerobot_robot") -> str:
-        return (self.data / f"{name}.log").read_text()
-
-    def close(self) -> str:
-        for proc in reversed(self.procs):
-            proc.terminate()
-            proc.wait(timeout=30)
-        self.bus.close()
-        return self.log()
 
 
 def arm_degrees(emulated_follower) -> np.ndarray:

@@ -133,7 +133,7 @@ class RigUnderTest:
         the rig exits, with the end of its log."""
         return wait_until(what, check, timeout, self.procs, between=self.pump, describe=self.tail)
 
-    def wait(self, seconds: float) -> None:
+    def pump_for(self, seconds: float) -> None:
         """Take in messages for `seconds`."""
         end = time.monotonic() + seconds
         while time.monotonic() < end:

@@ -244,7 +244,7 @@ class DriverRig(RigUnderTest):
 
     def pause(self, seconds: float) -> None:
         """Take in what arrives for `seconds`."""
-        self.wait(seconds)
+        self.pump_for(seconds)
 
     def wait_for(self, condition, seconds: float, what: str) -> None:
         self.wait_until(what, condition, seconds)

@@ -75,11 +75,11 @@ UP = [0, 0, 0.15, 0, 0, 0]
 def test_nan_and_inf_are_rejected_and_counted(zenoh_loopback, prefix):
     rig = Rig(zenoh_loopback, prefix)
     try:
-        rig.wait(1.0)
+        rig.pump_for(1.0)
         start = rig.ee
         rig.drive([np.nan, 0, 0, 0, 0, 0], 0.5)
         rig.drive(UP, 0.3, gripper=float("inf"))
-        rig.wait(1.2)
+        rig.pump_for(1.2)
         assert np.linalg.norm(rig.ee - start) < 0.005  # nothing moved
         # The 30 Hz loop takes the newest command each tick: most of the 24 sent are seen.
         assert rig.status.limit_hits.get("nonfinite", 0) >= 10
@@ -100,7 +100,7 @@ def test_watchdog_holds_when_commands_stop(zenoh_loopback, prefix):
             rig.sm.update(timeout=0.01)
         assert time.monotonic() - t_last < 0.2 + 1.1  # timeout, plus one status period
         held = rig.ee
-        rig.wait(0.6)
+        rig.pump_for(0.6)
         assert np.linalg.norm(rig.ee - held) < 0.005
         assert rig.status.limit_hits["watchdog"] >= 1
     finally:
@@ -128,7 +128,7 @@ def test_a_wall_clock_step_back_does_not_extend_a_command(zenoh_loopback, prefix
             assert time.monotonic() < deadline, "the watchdog never tripped"
             rig.sm.update(timeout=0.01)
         held = rig.ee
-        rig.wait(0.6)
+        rig.pump_for(0.6)
         assert np.linalg.norm(rig.ee - held) < 0.005
     finally:
         rig.close()
@@ -151,7 +151,7 @@ def test_a_command_holds_at_its_valid_for_s_or_the_command_timeout_if_sooner(
     moves until the sooner of its valid_for_s and the driver's command timeout, then holds."""
     rig = Rig(zenoh_loopback, prefix, f"sim_robot.command_timeout_s={command_timeout_s}")
     try:
-        rig.wait(1.0)
+        rig.pump_for(1.0)
         start = rig.ee
         trips = rig.status.limit_hits.get("watchdog", 0)
         before = rig.sm[topics.ROBOT_STATE].command_recv_ns
@@ -167,7 +167,7 @@ def test_a_command_holds_at_its_valid_for_s_or_the_command_timeout_if_sooner(
         while rig.status.limit_hits.get("watchdog", 0) == trips:
             assert time.monotonic() < deadline, "it never held"
             rig.sm.update(timeout=0.02)
-        rig.wait(0.5)
+        rig.pump_for(0.5)
         moved = rig.ee[2] - start[2]
         assert least_m < moved < most_m, moved
     finally:
@@ -185,7 +185,7 @@ def test_estop_freezes_until_cleared(zenoh_loopback, prefix):
         assert np.linalg.norm(rig.ee - frozen) < 0.005
         assert rig.status.estop is True and rig.status.limit_hits["estop"] >= 5
         rig.pm.send(topics.ROBOT_ESTOP, EStop(engaged=False))
-        rig.wait(0.2)
+        rig.pump_for(0.2)
         rig.drive(UP, 0.8)
         assert rig.ee[2] - frozen[2] > 0.05  # moving again
         assert rig.status.estop is False
@@ -223,7 +223,7 @@ def test_teledemo_estop_holds_the_robot_until_cleared_and_waits_for_the_driver(
         engage = estop_cli(zenoh_loopback, prefix, "--reason", "cli test")
         assert engage.returncode == 0, engage.stderr
         assert "e-stop ENGAGED" in engage.stdout
-        rig.wait(0.2)
+        rig.pump_for(0.2)
         assert rig.status.estop is True
         frozen = rig.ee
         rig.drive(UP, 0.6)
@@ -231,7 +231,7 @@ def test_teledemo_estop_holds_the_robot_until_cleared_and_waits_for_the_driver(
         clear = estop_cli(zenoh_loopback, prefix, "--clear")
         assert clear.returncode == 0, clear.stderr
         assert "e-stop cleared" in clear.stdout
-        rig.wait(0.2)
+        rig.pump_for(0.2)
         rig.drive(UP, 0.8)
         assert rig.ee[2] - frozen[2] > 0.05
     finally:
@@ -254,7 +254,7 @@ def test_a_rejected_command_holds_and_leaves_nothing_for_the_watchdog(zenoh_loop
         rig.drive([np.nan, 0, 0, 0, 0, 0], 1.0)  # a stream of bad commands only
         held = rig.ee
         rig.drive([np.nan, 0, 0, 0, 0, 0], 0.6)
-        rig.wait(1.2)  # a status period
+        rig.pump_for(1.2)  # a status period
         assert np.linalg.norm(rig.ee - held) < 0.005
         assert rig.status.limit_hits.get("nonfinite", 0) > 10
         assert rig.status.limit_hits.get("watchdog", 0) == 0
@@ -268,7 +268,7 @@ def test_a_command_that_arrives_expired_is_dropped_and_counted(zenoh_loopback, p
     commands once a control period) sees it."""
     rig = Rig(zenoh_loopback, prefix)
     try:
-        rig.wait(1.0)
+        rig.pump_for(1.0)
         start = rig.ee
         rig.drive(UP, 1.0, valid_for_s=1e-4)
         deadline = time.monotonic() + 3.0
@@ -284,7 +284,7 @@ def test_workspace_clamp_holds(zenoh_loopback, prefix):
     rig = Rig(zenoh_loopback, prefix, "sim_robot.workspace_max=[0.7, 0.45, 0.25]")
     try:
         rig.drive([0, 0, 0.3, 0, 0, 0], 2.0)
-        rig.wait(0.5)
+        rig.pump_for(0.5)
         assert rig.ee[2] < 0.255
         assert rig.status.limit_hits["workspace"] > 10
     finally:
@@ -385,7 +385,7 @@ def test_a_restarted_driver_starts_with_its_estop_cleared(zenoh_loopback, prefix
         deadline = time.monotonic() + 10
         while not rig.status.estop:
             assert time.monotonic() < deadline, "the e-stop was never engaged"
-            rig.wait(0.05)
+            rig.pump_for(0.05)
         rig.proc.kill()
         rig.proc.wait(timeout=10)
     finally:
@@ -417,14 +417,14 @@ def test_status_real_time_factor_and_jitter_match_the_published_states(zenoh_loo
     rig = Rig(zenoh_loopback, prefix)
     log = SubMaster(rig.bus, [], queued=[topics.SIM_STATE, topics.ROBOT_STATE, topics.ROBOT_STATUS])
     try:
-        rig.wait(3.5)
+        rig.pump_for(3.5)
         first_stall_ns = time.time_ns()
         for _ in range(5):
             os.kill(rig.proc.pid, signal.SIGSTOP)
             time.sleep(0.3)
             os.kill(rig.proc.pid, signal.SIGCONT)
-            rig.wait(0.3)
-        rig.wait(6.0)  # until the last 300 periods are all after the test subscribed
+            rig.pump_for(0.3)
+        rig.pump_for(6.0)  # until the last 300 periods are all after the test subscribed
         log.update()
         msgs = [m for _t, _r, m in log.drain()]
     finally:

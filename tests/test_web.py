@@ -21,7 +21,6 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from teledemo.common.bus import Bus, SubMaster
 from teledemo.common.episode_client import EpisodeClient
 from teledemo.schemas import (
     EpisodeStatus,
@@ -32,7 +31,8 @@ from teledemo.schemas import (
     topics,
 )
 
-from .conftest import LAUNCH, camera_rate_overrides, free_port, zenoh_loopback, zenoh_override
+from .conftest import LAUNCH, camera_rate_overrides, free_port, zenoh_loopback
+from .harness import RigUnderTest, cli_argv, set_args, wait_until
 
 pytestmark = pytest.mark.slow  # every test here starts processes
 
@@ -47,7 +47,7 @@ CAMERA_HZ = 15
 2-core machine under load, and a rate that falls is the web process's doing."""
 
 
-class Rig:
+class Rig(RigUnderTest):
     """The default rig with the phone as its input, its web process on a free port, its
     cameras at CAMERA_HZ."""
 
@@ -55,51 +55,43 @@ class Rig:
         self.data, self.tls = tmp / "data", tmp / "tls"
         self.port = free_port()
         self.prefix = f"teledemo/test/web_{self.port}"
-        self.log = open(tmp / "launch.log", "w")  # noqa: SIM115 (the child keeps it)
-        self.proc = subprocess.Popen(
-            [
-                # Under deathsig: a test run killed mid-way leaves no rig running.
-                sys.executable,
-                "-m",
-                "teledemo.common.deathsig",
-                sys.executable,
-                "-m",
-                "teledemo.tools.cli",
-                "launch",
-                str(LAUNCH),
-                "--data",
-                str(self.data),
-                "--set",
-                "input.device=phone",
-                "--set",
-                f"rig.prefix={self.prefix}",
-                "--set",
-                zenoh_override(zenoh_section),
-                "--set",
-                "bridge.port=0",
-                "--set",
-                f"web.port={self.port}",
-                "--set",
-                f"web.tls_dir={self.tls}",
-                "--set",
-                "web.qr=false",
-                *camera_rate_overrides(CAMERA_HZ),
-            ],
-            stdout=self.log,
-            stderr=subprocess.STDOUT,
-            env={**os.environ, "TELEDEMO_SUPERVISOR_PID": str(os.getpid())},
+        overrides = {
+            "input.device": "phone",
+            "rig.prefix": self.prefix,
+            "zenoh": zenoh_section,
+            "bridge.port": 0,
+            "web.port": self.port,
+            "web.tls_dir": self.tls,
+            "web.qr": "false",
+        }
+        launch = cli_argv(
+            "launch",
+            str(LAUNCH),
+            "--data",
+            str(self.data),
+            *set_args(overrides),
+            *camera_rate_overrides(CAMERA_HZ),
         )
-        self.bus = Bus("web-test", self.prefix, zenoh_section)
-        self.sm = SubMaster(
-            self.bus,
-            [topics.ROBOT_STATE, topics.ROBOT_STATUS, topics.EPISODE_STATUS, topics.WEB_STATUS],
-            queued=[
-                topics.ROBOT_STATE,
-                topics.PHONE_SAMPLE,
-                topics.EPISODE_STATUS,
-                topics.ROBOT_ESTOP,
-                topics.ROBOT_STATUS,
-            ],
+        # Under deathsig: a test run killed mid-way leaves no rig running.
+        argv = [sys.executable, "-m", "teledemo.common.deathsig", *launch]
+        watch = [topics.ROBOT_STATE, topics.ROBOT_STATUS, topics.EPISODE_STATUS, topics.WEB_STATUS]
+        queued = [
+            topics.ROBOT_STATE,
+            topics.PHONE_SAMPLE,
+            topics.EPISODE_STATUS,
+            topics.ROBOT_ESTOP,
+            topics.ROBOT_STATUS,
+        ]
+        env = {**os.environ, "TELEDEMO_SUPERVISOR_PID": str(os.getpid())}
+        super().__init__(
+            [argv],
+            tmp / "launch.log",
+            self.prefix,
+            zenoh_section,
+            watch,
+            queued,
+            name="web-test",
+            env=env,
         )
         self.states: list[RobotState] = []
         self.samples: list[PhoneSample] = []
@@ -141,13 +133,14 @@ class Rig:
                 self.estop_messages += 1
 
     def wait(self, ok, timeout: float, what: str, page=None) -> None:
-        deadline = time.monotonic() + timeout
-        while not ok():
-            assert self.proc.poll() is None, f"the rig stopped: {self.tail()}"
-            assert time.monotonic() < deadline, f"waited {timeout} s for {what}: {self.tail()}"
+        """Until ok(), taking in messages (and letting the browser's events run)."""
+
+        def between() -> None:
             self.pump()
             if page is not None:
-                page.wait_for_timeout(20)  # lets the browser's events run
+                page.wait_for_timeout(20)
+
+        wait_until(what, ok, timeout, self.procs, between=between, describe=self.tail)
 
     def robot_state(self) -> RobotState | None:
         msg = self.sm[topics.ROBOT_STATE]
@@ -156,18 +149,6 @@ class Rig:
     def estop(self) -> bool | None:
         msg = self.sm[topics.ROBOT_STATUS]
         return msg.estop if isinstance(msg, RobotStatus) else None
-
-    def tail(self) -> str:
-        self.log.flush()
-        return self.log.name + ":\n" + Path(self.log.name).read_text()[-3000:]
-
-    def close(self) -> None:
-        self.proc.terminate()
-        try:
-            self.proc.wait(timeout=60)
-        finally:
-            self.bus.close()
-            self.log.close()
 
 
 @pytest.fixture(scope="module")

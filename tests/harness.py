@@ -4,6 +4,7 @@ and a launched rig. One of each, so that every test waits, launches and fails al
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -101,18 +102,27 @@ class RigUnderTest:
         queued: Iterable[str] = (),
         name: str = "test",
         env: Mapping[str, str] | None = None,
+        new_session: bool = False,
     ):
+        """`new_session`: each process leads a process group of its own, which close()
+        signals whole (a launcher and all it started)."""
         from teledemo.common.bus import Bus, PubMaster, SubMaster
 
         self.log_path = log
         self._log = log.open("w")
         self.procs = [
             subprocess.Popen(
-                argv, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
+                argv,
+                stdout=self._log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=env,
+                start_new_session=new_session,
             )
             for argv in argvs
         ]
         self.proc = self.procs[0]
+        self.new_session = new_session
         self.bus = Bus(name, prefix, zenoh_section)
         self.pm = PubMaster(self.bus)
         self.sm = SubMaster(self.bus, list(watch), queued=list(queued))
@@ -139,17 +149,28 @@ class RigUnderTest:
         while time.monotonic() < end:
             self.pump()
 
+    def _signal(self, proc: subprocess.Popen, sig: int) -> None:
+        """`sig` to the process, or to its whole group; one that has just ended is let be."""
+        if self.new_session:
+            try:
+                os.killpg(proc.pid, sig)
+                return
+            except ProcessLookupError:
+                pass  # ended just now, or not a group: the process itself, then
+        proc.send_signal(sig)
+
     def close(self, sig: int = signal.SIGTERM, timeout: float = 60) -> str:
         """Stop its processes (last started first) with `sig`, close the bus; its log."""
         try:
             for proc in reversed(self.procs):
-                if proc.poll() is None:
-                    proc.send_signal(sig)
+                if proc.poll() is not None:
+                    continue
+                self._signal(proc, sig)
             for proc in reversed(self.procs):
                 try:
                     proc.wait(timeout)
                 except subprocess.TimeoutExpired:
-                    proc.kill()
+                    self._signal(proc, signal.SIGKILL)
                     proc.wait()
                     raise AssertionError(
                         f"{proc.args} did not stop within {timeout:g} s:\n{self.tail()}"

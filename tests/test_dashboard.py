@@ -10,7 +10,6 @@ import shlex
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -22,7 +21,8 @@ from mcap.reader import make_reader
 from teledemo.common.bus import Bus, SubMaster, TopicStats
 from teledemo.schemas import EpisodeStatus, topics
 
-from .conftest import LAUNCH, REPO, free_port, zenoh_override
+from .conftest import LAUNCH, REPO, free_port
+from .harness import RigUnderTest, cli_argv, set_args
 
 CAMERA_ROW = re.compile(r"^\s*camera/front\s+([\d.]+)\s+30\s", re.MULTILINE)
 
@@ -54,7 +54,7 @@ def small_rig(tmp_path: Path, scripted: bool) -> Path:
     return path
 
 
-class Rig:
+class Rig(RigUnderTest):
     """A launched rig plus the dashboard in tmux; everything it started, it stops."""
 
     def __init__(self, tmp_path: Path, zenoh_section: dict, prefix: str, scripted: bool):
@@ -63,37 +63,22 @@ class Rig:
         self.tmp = tmp_path
         self.data = tmp_path / "data"
         self.config = small_rig(tmp_path, scripted)
-        self.overrides = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_section)]
+        self.overrides = set_args({"rig.prefix": prefix, "zenoh": zenoh_section})
         self.socket = f"teledemo-test-{os.getpid()}-{time.monotonic_ns()}"
         self.stderr = tmp_path / "dashboard.stderr"
         self.env = {**os.environ, "LANG": "C.UTF-8", "LC_ALL": "C.UTF-8"}
         self.env.setdefault("MUJOCO_GL", "egl")
-        self._out = open(tmp_path / "launch.out", "w")  # closed in close()
-        self.launch = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "teledemo.tools.cli",
-                "launch",
-                str(self.config),
-                "--data",
-                str(self.data),
-                *self.overrides,
-            ],
-            stdout=self._out,
-            stderr=subprocess.STDOUT,
+        launch = cli_argv("launch", str(self.config), "--data", str(self.data), *self.overrides)
+        super().__init__(
+            [launch],
+            tmp_path / "launch.out",
+            prefix,
+            zenoh_section,
+            name="dashboard-test",
             env=self.env,
-            start_new_session=True,
+            new_session=True,
         )
-        cmd = [
-            sys.executable,
-            "-m",
-            "teledemo.tools.cli",
-            "monitor",
-            "--config",
-            str(self.config),
-            *self.overrides,
-        ]
+        cmd = cli_argv("monitor", "--config", str(self.config), *self.overrides)
         self.tmux(
             "new-session",
             "-d",
@@ -135,7 +120,7 @@ class Rig:
             text = self.screen()
             if text and ok(text):
                 return text
-            assert self.launch.poll() is None, f"the rig stopped:\n{self.launch_output()}"
+            assert self.proc.poll() is None, f"the rig stopped:\n{self.launch_output()}"
             time.sleep(0.3)
         raise AssertionError(f"the dashboard never showed {what}:\n{text}\n{self.errors()}")
 
@@ -147,19 +132,11 @@ class Rig:
         return f"--- dashboard stderr:\n{err}\n--- launch:\n{self.launch_output()}"
 
     def launch_output(self) -> str:
-        path = self.tmp / "launch.out"
-        return path.read_text()[-3000:] if path.exists() else ""
+        return self.tail(3000)
 
-    def close(self) -> None:
+    def close(self) -> str:
         self.tmux("kill-server", check=False)
-        if self.launch.poll() is None:
-            os.killpg(self.launch.pid, signal.SIGINT)  # the supervisor stops them in order
-            try:
-                self.launch.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.launch.pid, signal.SIGKILL)
-                self.launch.wait()
-        self._out.close()
+        return super().close(signal.SIGINT)  # the supervisor stops them in order
 
 
 @pytest.fixture

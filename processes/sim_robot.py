@@ -199,6 +199,7 @@ class ArmSim(MujocoScene):
         the box or the arm's reach forbids is dropped (a workspace hit), so at the edge the
         hand stops and stays there, slides along the edge with what remains, and comes
         back inside as soon as it is asked to."""
+        q_start = self.q_target.copy()
         step = velocity[:3] * dt
         step = self._within_speed(step, np.linalg.norm(step), self.cfg.max_ee_speed_m_s * dt)
         rot = velocity[3:] * dt
@@ -226,8 +227,23 @@ class ArmSim(MujocoScene):
                     self._try_target(part, np.zeros(3), dt, partial=True)
                 if np.any(rot):
                     self._try_target(self.target_pos, rot, dt, partial=True)
+            self._within_joint_speed(q_start, dt)
         if blocked:
             self.hits["workspace"] += 1
+
+    def _within_joint_speed(self, q_start: np.ndarray, dt: float) -> None:
+        """The parts of a move taken one after the other in a tick (x, y, z, the turn) may
+        each turn a joint at its limit: their sum is scaled back to the limit (joint-space
+        direction kept), or dropped if the way there leaves the box."""
+        turn = self.q_target - q_start
+        limit = self.cfg.max_joint_speed_rad_s * dt
+        if np.abs(turn).max() <= limit * (1 + 1e-9):
+            return
+        self.q_target = q_start + turn * (limit / np.abs(turn).max())
+        self._sync_target_to_joints()
+        if not self._in_workspace(self.target_pos):
+            self.q_target = q_start
+            self._sync_target_to_joints()
 
     def _within_speed(self, step: np.ndarray, size: float, limit: float) -> np.ndarray:
         """step scaled down as a whole until its size is within limit, so the direction

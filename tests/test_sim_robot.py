@@ -324,12 +324,16 @@ def hold_key(sim: ArmSim, mapper: Mapper, axes: dict[str, float], seconds: float
     in the rig (the mapper smooths, so a released key tails off over a few ticks). Returns
     the hand target's x after each tick."""
     xs = []
+    limit = sim.cfg.max_joint_speed_rad_s / sim.rate_hz
     for _ in range(round(seconds * sim.rate_hz)):
         t[0] += 1 / sim.rate_hz
         cmd = mapper.command(InputState(device="keyboard", axes=axes), now=t[0])
         assert sim.validate(cmd) is None
+        before = sim.q_target.copy()
         sim.apply(cmd)
         sim.step()
+        turned = np.abs(sim.q_target - before).max()
+        assert turned <= limit * (1 + 1e-6), f"a joint turned {turned:.4f} rad in a tick"
         xs.append(sim.target_pos[0])
     return np.array(xs)
 
@@ -365,3 +369,15 @@ def test_the_arm_comes_back_from_the_edge_of_its_reach_at_the_commanded_speed():
     assert -np.diff(xs[-6:]) == pytest.approx(speed / sim.rate_hz, rel=0.02)  # full speed
     assert sim.hits["velocity"] > velocity_hits  # the slow start is the joints' limit, counted
     assert np.abs(back[1:] - edge[1:]).max() < 0.005  # straight back, no sag or drift
+
+
+def test_at_the_edge_of_reach_no_joint_turns_past_its_speed_limit():
+    """At the edge, a move the box or the reach forbids as a whole is taken part by part
+    (x, y, z, the turn), each as fast as the joints go: together, in one tick, they must
+    still turn no joint past its limit (hold_key checks every tick)."""
+    sim = arm()
+    t = [0.0]
+    mapper = Mapper(MapperConfig(mode="cartesian-delta", pos_scale=0.25))
+    hold_key(sim, mapper, {"x": 1.0}, 1.2, t)  # to the edge of reach
+    hold_key(sim, mapper, {"x": 1.0, "y": 1.0, "z": 1.0, "yaw": 1.0}, 1.0, t)
+    assert sim.hits["workspace"] > 0 and sim.hits["velocity"] > 0

@@ -257,12 +257,12 @@ def run(args: argparse.Namespace) -> tuple[int, dict]:
     data = Path(args.data or tempfile.mkdtemp(prefix="teledemo-bench-export-"))
     episodes = data / "episodes"
     episodes.mkdir(parents=True, exist_ok=True)
-    rec = bench_logger.record(args.config, args.set, episodes, args.episodes, args.episode_s)
-    total_s = sum(episode_duration_s(path) for path in rec.files)
+    files = bench_logger.record(args.config, args.set, episodes, args.episodes, args.episode_s)
+    total_s = sum(episode_duration_s(path) for path in files)
     cameras = len(bench_logger.CAMERAS)
     runs = Runs(data)
     result: dict = {
-        "episodes": len(rec.files),
+        "episodes": len(files),
         "episode_s": round(total_s, 2),
         "cameras": cameras,
         "lerobot_version": version,
@@ -283,7 +283,7 @@ def run(args: argparse.Namespace) -> tuple[int, dict]:
     def baselines() -> dict[str, RecorderRun]:
         out = {
             "lerobot_record_defaults": run_lerobot_recorder(
-                rec.files,
+                files,
                 lambda: dataset_class.create(
                     repo_id="bench/lerobot_record",
                     fps=FPS,
@@ -300,7 +300,7 @@ def run(args: argparse.Namespace) -> tuple[int, dict]:
         )
         if streaming:
             out["lerobot_streaming"] = run_lerobot_recorder(
-                rec.files,
+                files,
                 lambda: lerobot_adapter.create(
                     "bench/lerobot_streaming",
                     runs.next("lerobot-streaming"),

@@ -254,6 +254,19 @@ class LoggerRig:
         self.bus.close()
 
 
+def record(config: str, sets: list[str], data: Path, episodes: int, episode_s: float) -> list[Path]:
+    """Record `episodes` episodes of `episode_s` s of the feeder's three cameras with a real
+    logger into `data`, back to back; their files (what `bench export` exports)."""
+    rig = LoggerRig(config, sets, data)
+    try:
+        rig.begin()
+        files = [rig.episode(episode_s).path for _ in range(episodes)]
+        rig.ask("discard")  # the one started after the last stop: not part of the set
+        return files
+    finally:
+        rig.close()
+
+
 def camera_images(path: Path, ticks: int) -> tuple[dict[str, list[np.ndarray]], list[int]]:
     """The first `ticks` frames of each camera of a recorded episode, decoded, and the
     front camera's stamps: what the baseline writes."""

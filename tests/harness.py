@@ -109,6 +109,9 @@ class RigUnderTest:
         from teledemo.common.bus import Bus, PubMaster, SubMaster
 
         self.log_path = log
+        self.bus = Bus(name, prefix, zenoh_section)  # first: a bus that fails leaves nothing
+        self.pm = PubMaster(self.bus)
+        self.sm = SubMaster(self.bus, list(watch), queued=list(queued))
         self._log = log.open("w")
         self.procs = [
             subprocess.Popen(
@@ -123,9 +126,6 @@ class RigUnderTest:
         ]
         self.proc = self.procs[0]
         self.new_session = new_session
-        self.bus = Bus(name, prefix, zenoh_section)
-        self.pm = PubMaster(self.bus)
-        self.sm = SubMaster(self.bus, list(watch), queued=list(queued))
 
     def log(self) -> str:
         self._log.flush()
@@ -160,22 +160,22 @@ class RigUnderTest:
         proc.send_signal(sig)
 
     def close(self, sig: int = signal.SIGTERM, timeout: float = 60) -> str:
-        """Stop its processes (last started first) with `sig`, close the bus; its log."""
+        """Stop its processes (last started first) with `sig`, close the bus; its log. Any
+        that does not stop within `timeout` is killed, and then the test fails."""
+        stuck = []
         try:
             for proc in reversed(self.procs):
-                if proc.poll() is not None:
-                    continue
-                self._signal(proc, sig)
+                if proc.poll() is None:
+                    self._signal(proc, sig)
             for proc in reversed(self.procs):
                 try:
                     proc.wait(timeout)
                 except subprocess.TimeoutExpired:
                     self._signal(proc, signal.SIGKILL)
                     proc.wait()
-                    raise AssertionError(
-                        f"{proc.args} did not stop within {timeout:g} s:\n{self.tail()}"
-                    ) from None
+                    stuck.append(proc.args)
         finally:
             self.bus.close()
             self._log.close()
+        assert not stuck, f"{stuck} did not stop within {timeout:g} s:\n{self.tail()}"
         return self.log_path.read_text()

@@ -23,7 +23,8 @@ from teledemo.common.episode_client import EpisodeClient
 from teledemo.common.servo_emulator import SCRIPTS, ArmProcess
 from teledemo.schemas import InputState, LogEntry, RobotCommand, RobotState, topics
 
-from .conftest import REPO, zenoh_override
+from .conftest import REPO
+from .harness import RigUnderTest, cli_argv, set_args
 from .servo_rig import CALIBRATION, FOLLOWER_ID, LEADER_ID, LEADER_SCRIPT, ticks_to_lerobot
 
 pytestmark = pytest.mark.slow  # every test here starts processes
@@ -105,7 +106,7 @@ class Watch:
         )
 
 
-class Rig:
+class Rig(RigUnderTest):
     """rigs/so101_leader.yaml launched on two emulated arms, and the test's view of its bus."""
 
     def __init__(
@@ -128,48 +129,28 @@ class Rig:
         camera = (
             f"{{name: front, source: '{video}', width: 320, height: 240, rate_hz: 30, loop: true}}"
         )
-        self.launch = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "teledemo.tools.cli",
-                "launch",
-                str(RIG),
-                "--data",
-                str(self.data),
-                "--set",
-                f"rig.prefix={prefix}",
-                "--set",
-                zenoh_override(zenoh_loopback),
-                "--set",
-                f"lerobot_robot.port={self.follower.path}",
-                "--set",
-                f"lerobot_robot.id={FOLLOWER_ID}",
-                "--set",
-                f"input.leader.port={self.leader.path}",
-                "--set",
-                f"input.leader.id={LEADER_ID}",
-                "--set",
-                f"mapper.engage_speed={ENGAGE_SPEED}",
-                "--set",
-                f"camera_front.cameras=[{camera}]",
-                *[arg for s in sets for arg in ("--set", s)],
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        self.bus = Bus("test", prefix, zenoh_loopback)
+        overrides = {
+            "rig.prefix": prefix,
+            "zenoh": zenoh_loopback,
+            "lerobot_robot.port": self.follower.path,
+            "lerobot_robot.id": FOLLOWER_ID,
+            "input.leader.port": self.leader.path,
+            "input.leader.id": LEADER_ID,
+            "mapper.engage_speed": ENGAGE_SPEED,
+            "camera_front.cameras": f"[{camera}]",
+        }
+        more = [arg for s in sets for arg in ("--set", s)]
+        launch = cli_argv("launch", str(RIG), "--data", str(self.data), *set_args(overrides), *more)
+        super().__init__([launch], tmp_path / "launch.log", prefix, zenoh_loopback)
         self.watch = Watch(self.bus)
         self.output = ""
 
     def stop(self) -> int:
-        self.launch.send_signal(signal.SIGINT)
-        self.output, _ = self.launch.communicate(timeout=60)
-        self.bus.close()
+        """Stop the rig as Ctrl-C does, then the arms; its exit code (its log: .output)."""
+        self.output = self.close(signal.SIGINT)
         self.follower.stop()
         self.leader.stop()
-        return self.launch.returncode
+        return self.proc.returncode
 
 
 def leader_degrees(script: str, t_s: float) -> np.ndarray:

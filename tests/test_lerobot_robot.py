@@ -210,19 +210,25 @@ class DriverRig(RigUnderTest):
         }
         self.path = tmp_path / "rig.yaml"
         self.path.write_text(yaml.safe_dump(rig))
-        names = ["lerobot_robot", *(["logger"] if logger else [])]
+
+        def command(name: str) -> list[str]:
+            return [sys.executable, "-m", f"teledemo.processes.{name}", "--config", str(self.path)]
+
         super().__init__(
-            [
-                [sys.executable, "-m", f"teledemo.processes.{n}", "--config", str(self.path)]
-                for n in names
-            ],
-            tmp_path / "rig.log",
+            [command("lerobot_robot")],
+            tmp_path / "lerobot_robot.log",
             prefix,
             zenoh_section,
             [topics.ROBOT_STATE, topics.ROBOT_STATUS, topics.EPISODE_STATUS],
             queued=[topics.ROBOT_STATE, topics.EPISODE_STATUS],
             name="driver-test",
         )
+        if logger:  # a log of its own: close() returns the driver's alone
+            with (tmp_path / "logger.log").open("w") as log:
+                logger_proc = subprocess.Popen(
+                    command("logger"), stdout=log, stderr=log, stdin=subprocess.DEVNULL
+                )
+                self.procs.append(logger_proc)
         self.states: list[tuple[float, RobotState]] = []
         self.episodes: list[EpisodeStatus] = []
         self.wait_for(

@@ -32,18 +32,14 @@ from tests.servo_rig import (
     ticks_to_lerobot,
 )
 
+from .harness import wait_until
+
 LEROBOT_0_4 = version("lerobot").startswith("0.4.")
 JOINTS = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper"]
 
 
 def wait_for(condition, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = condition()
-        if value:
-            return value
-        time.sleep(0.01)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+    return wait_until(what, condition, timeout, between=lambda: time.sleep(0.01))
 
 
 def follower(port, rig: RigCalibration, **config):

@@ -73,7 +73,13 @@ class ArmProcess:
     def start(self) -> ArmProcess:
         ours, theirs = socket.socketpair()
         self._process = subprocess.Popen(
-            [sys.executable, "-m", __name__, "--control-fd", str(theirs.fileno())],
+            [
+                sys.executable,
+                "-m",
+                "teledemo.common.servo_emulator",
+                "--control-fd",
+                str(theirs.fileno()),
+            ],
             pass_fds=[theirs.fileno()],
         )
         theirs.close()
@@ -148,9 +154,3 @@ class ArmProcess:
     def position_reads(self) -> list[tuple[int, dict[int, int]]]:
         """The arm's Present_Position read log so far (a copy)."""
         return self._call("position_reads")
-
-
-if __name__ == "__main__":  # the process of an ArmProcess
-    from teledemo.common.servo_emulator.process import serve_arm as serve
-
-    serve(Connection(int(sys.argv[sys.argv.index("--control-fd") + 1])))

@@ -382,9 +382,9 @@ def fill_machine_folders(section: Any, module: str, launch_dir: Path) -> Any:
     they are empty: its config class's MACHINE_FOLDERS, as folders in `launch_dir` (the
     launch file's folder of the launcher or agent that runs it, on that machine)."""
     folders = getattr(process_config_class(module, "machine folders"), "MACHINE_FOLDERS", {})
-    if not folders:
-        return section
-    section = section if isinstance(section, dict) else {}
+    if not folders or (section is not None and not isinstance(section, dict)):
+        return section  # a section that is not a map stays as it is: the check names it
+    section = section or {}
     for key, folder in folders.items():
         if not section.get(key):
             section[key] = str(launch_dir / folder)

@@ -161,8 +161,10 @@ def test_bench_json_holds_the_headlines_and_the_chain_latencies_without_hogs(
     assert result["machine"]["cores"] == os.cpu_count() and result["machine"]["cpu"]
     speed = result["machine"]["speed"]  # sampled before the bench starts, then every 5 s
     assert speed["samples"] >= 1 and speed["sampler_failed"] is None
+    assert 1 < speed["loop_cpu_ms_p50"] < 500 and speed["copy_gbps_p50"] > 0.5
     assert result["versions"]["python"] == platform.python_version()
-    assert result["versions"]["eclipse-zenoh"] and result["versions"]["teledemo"]
+    versions = result["versions"]
+    assert versions["mujoco"] and versions["eclipse-zenoh"] and versions["teledemo"]
     assert result["arguments"]["hogs"] == 0
     for phase in ("off", "on"):
         got = result["figures"]["rates"]["30"][phase]
@@ -187,6 +189,6 @@ def test_bench_json_holds_the_headlines_and_the_chain_latencies_without_hogs(
         assert h["goal"] == "<= 2" and h["met"] == (h["ratio"] <= 2) and h["unit"] == "ms"
     # the report and the progress bar went to stderr
     assert "200/200 reports" in proc.stderr and "headline: input event -> mapper" in proc.stderr
-    assert "machine speed, median of" in proc.stderr
+    assert "machine speed, median of" in proc.stderr and "a 64 MB copy ran at" in proc.stderr
     log = Path(tmp_path / "30hz_on" / "launch.log").read_text()
     assert "scheduling: SCHED_FIFO 60" in log

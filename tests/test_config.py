@@ -313,6 +313,7 @@ def test_building_the_rigs_rates_loads_neither_mujoco_nor_cv2(tmp_path):
     assert out.stdout.splitlines() == ["[]", "None None"], out.stdout
 
 
+@pytest.mark.slow  # importing sim_robot imports MuJoCo, which starts a probe process
 def test_every_process_has_a_config_module_and_every_config_module_a_process():
     """config.process_config_class finds a process by name through importlib, which the
     import-linter contract cannot see: the two folders must pair up exactly."""

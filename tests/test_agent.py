@@ -24,6 +24,7 @@ from teledemo.schemas import AgentReply, ProcessLaunch, ProcessStatus, ProcessSt
 from teledemo.schemas.codec import decode, encode
 
 from .conftest import LAUNCH, free_port, zenoh_override
+from .harness import wait_until
 
 CLI = [sys.executable, "-m", "teledemo.tools.cli"]
 HERE = "here"  # the launchers' own machine name in these tests (never m1)
@@ -41,15 +42,7 @@ def sleeper(marker: Path) -> list[str]:
 def wait_for(what: str, check, timeout: float = 30.0, procs: tuple = ()):
     """Poll `check()` until it returns something true; fail naming `what` at the deadline
     or as soon as one of `procs` has exited."""
-    deadline = time.monotonic() + timeout
-    while True:
-        result = check()
-        if result:
-            return result
-        dead = [p.args[3] if len(p.args) > 3 else p.args for p in procs if p.poll() is not None]
-        assert not dead, f"{what}: {dead} exited first"
-        assert time.monotonic() < deadline, f"{what}: not within {timeout:g} s"
-        time.sleep(0.05)
+    return wait_until(what, check, timeout, procs, between=lambda: time.sleep(0.05))
 
 
 def read(path: Path) -> str:

@@ -31,6 +31,7 @@ from teledemo.schemas import (
 )
 
 from .conftest import process_cmd, zenoh_override
+from .harness import wait_for_message
 from .test_logger import ask, start_logger, stop_logger, wait_status
 
 ROOT = os.geteuid() == 0
@@ -126,13 +127,7 @@ def test_a_bad_realtime_section_names_the_key(tmp_path, value, message):
 
 def wait_for(sm: SubMaster, topic: str, what: str, ok, timeout: float = 30.0):
     """The first message on `topic` (from now) for which ok(msg) holds."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        sm.update(timeout=0.05)
-        for got, _recv, msg in sm.drain():
-            if got == topic and ok(msg):
-                return msg
-    raise AssertionError(f"no {what} on {topic} within {timeout} s")
+    return wait_for_message(sm, f"{what} on {topic}", ok, timeout, topic)
 
 
 @pytest.mark.slow

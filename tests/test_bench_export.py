@@ -20,6 +20,7 @@ def test_versions_compare_by_their_numbers():
     assert export.version_tuple("0.4.4") < export.STREAMING_SINCE
 
 
+@pytest.mark.slow  # LeRobot 0.7.1 runs ldconfig to find its libraries on import
 @pytest.mark.lerobot
 def test_the_defaults_baseline_is_what_lerobot_record_passes_by_default():
     """PNG frames on 4 threads a camera, no streaming, libsvtav1: read from the installed

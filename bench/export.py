@@ -96,19 +96,9 @@ def episode_duration_s(path: Path) -> float:
 def decoded_frames(path: Path) -> dict[str, list[np.ndarray]]:
     """Every camera's frames of one episode as RGB arrays, as many for each camera (the
     fewest any camera has): what a camera hands lerobot-record's loop."""
-    import cv2
-
     jpegs = camera_jpegs(path)
     n = min(len(v) for v in jpegs.values())
-    return {
-        cam: [
-            cv2.cvtColor(
-                cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB
-            )
-            for j in v[:n]
-        ]
-        for cam, v in jpegs.items()
-    }
+    return {cam: lerobot_recorder.decode_rgb(v[:n]) for cam, v in jpegs.items()}
 
 
 def baseline_features() -> dict:

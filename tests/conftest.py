@@ -3,6 +3,7 @@ session listening on 127.0.0.1, peers that find each other through it, multicast
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -10,6 +11,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -18,7 +20,7 @@ import zenoh
 from teledemo.common.bus import zenoh_config
 from teledemo.common.netns import NetnsError, NetnsPair
 
-pytest_plugins = ["tests.process_starts"]
+pytest_plugins = ["tests.process_starts", "tests.recordings"]
 
 REPO = Path(__file__).resolve().parent.parent
 LAUNCH = REPO / "launch.yaml"
@@ -30,9 +32,10 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture
-def zenoh_loopback() -> dict:
-    """A Zenoh router on 127.0.0.1; returns the `zenoh:` section that connects to it."""
+@contextlib.contextmanager
+def loopback_router() -> Iterator[dict]:
+    """A Zenoh router on 127.0.0.1 while the block runs; yields the `zenoh:` section that
+    connects to it. For fixtures of a wider scope than `zenoh_loopback`'s."""
     port = free_port()
     router = zenoh.open(
         zenoh_config(
@@ -46,13 +49,22 @@ def zenoh_loopback() -> dict:
     # Peers that meet through the router (gossip) and then talk to each other directly,
     # each listening on a loopback port of its own: the default peer topology, minus
     # multicast, so no packet leaves 127.0.0.1.
-    yield {
-        "mode": "peer",
-        "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-        "listen": {"endpoints": ["tcp/127.0.0.1:0"]},
-        "scouting": {"multicast": {"enabled": False}},
-    }
-    router.close()
+    try:
+        yield {
+            "mode": "peer",
+            "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+            "listen": {"endpoints": ["tcp/127.0.0.1:0"]},
+            "scouting": {"multicast": {"enabled": False}},
+        }
+    finally:
+        router.close()
+
+
+@pytest.fixture
+def zenoh_loopback() -> Iterator[dict]:
+    """A Zenoh router on 127.0.0.1; yields the `zenoh:` section that connects to it."""
+    with loopback_router() as section:
+        yield section
 
 
 def zenoh_override(section: dict) -> str:

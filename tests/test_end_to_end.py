@@ -21,21 +21,12 @@ from mcap_protobuf.decoder import DecoderFactory
 from teledemo.common.config import load_launch
 from teledemo.schemas import SCHEMA_VERSION
 
-from .conftest import (  # noqa: F401
-    LAUNCH,
-    camera_rate_overrides,
-    free_port,
-    zenoh_loopback,
-    zenoh_override,
-)
+from .conftest import LAUNCH, free_port
+from .recordings import CAMERA_HZ, launch_cmd
 
 pytestmark = pytest.mark.slow  # every test here starts processes
 
 CAMERAS = ("front", "wrist")
-CAMERA_HZ = 15
-"""The recorded rig's camera rate, half the default: the tests check that every frame the
-cameras make is recorded at their rate, and at 15 Hz the two renderers have CPU to spare on
-2 cores. Whether this machine renders the default 30 Hz is `teledemo bench rig`'s to say."""
 EXPECTED_TOPICS = {
     "/camera/front",
     "/camera/wrist",
@@ -53,25 +44,6 @@ EXPECTED_TOPICS = {
     "/log",
 }
 LAYOUT = Path(__file__).resolve().parent.parent / "tools" / "layouts" / "default_rig.json"
-
-
-def launch_cmd(data: Path, zenoh_section: dict, prefix: str, *extra: str) -> list[str]:
-    return [
-        sys.executable,
-        "-m",
-        "teledemo.tools.cli",
-        "launch",
-        str(LAUNCH),
-        "--data",
-        str(data),
-        "--set",
-        "input.device=scripted",
-        "--set",
-        f"rig.prefix={prefix}",
-        "--set",
-        zenoh_override(zenoh_section),
-        *extra,
-    ]
 
 
 def read_episode(path: Path) -> dict:
@@ -95,29 +67,14 @@ def read_episode(path: Path) -> dict:
 
 
 @pytest.fixture(scope="module")
-def recorded(tmp_path_factory):
-    """Run the default rig headless for 2 episodes once (cameras at CAMERA_HZ); all tests
-    below read its output."""
-    data = tmp_path_factory.mktemp("data")
-    gen = zenoh_loopback.__wrapped__()
-    section = next(gen)
-    prefix = f"teledemo/test/e2e_{free_port()}"
-    try:
-        run = subprocess.run(
-            launch_cmd(data, section, prefix, "--episodes", "2", *camera_rate_overrides(CAMERA_HZ)),
-            capture_output=True,
-            text=True,
-            timeout=240,
-        )
-    finally:
-        next(gen, None)  # closes the router
-    assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-2000:]
-    files = sorted(data.glob("episode_*.mcap"))
+def recorded(scripted_episodes):
+    """The session's 2 scripted episodes of the default rig (cameras at CAMERA_HZ), read
+    back once; all tests below read them."""
     return {
-        "data": data,
-        "run": run,
-        "files": files,
-        "episodes": [read_episode(f) for f in files],
+        "data": scripted_episodes.data,
+        "run": scripted_episodes.run,
+        "files": scripted_episodes.files,
+        "episodes": [read_episode(f) for f in scripted_episodes.files],
     }
 
 

@@ -26,9 +26,9 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from .conftest import free_port, zenoh_loopback  # noqa: F401
+from .conftest import free_port, loopback_router
 from .harness import cli
-from .test_end_to_end import launch_cmd
+from .recordings import launch_cmd
 
 pytestmark = [pytest.mark.lerobot, pytest.mark.slow]
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the datasets are local: never ask the hub
@@ -67,26 +67,24 @@ def kill_wrist_camera_in_second_episode(
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     data = tmp_path_factory.mktemp("data")
-    gen = zenoh_loopback.__wrapped__()
-    section = next(gen)
-    prefix = f"teledemo/test/export_{free_port()}"
-    stop = threading.Event()
-    killed: list[int] = []
-    freezer = threading.Thread(
-        target=kill_wrist_camera_in_second_episode, args=(prefix, data, stop, killed)
-    )
-    freezer.start()
-    try:
-        run = subprocess.run(
-            launch_cmd(data, section, prefix, "--episodes", "3"),
-            capture_output=True,
-            text=True,
-            timeout=300,
+    with loopback_router() as section:
+        prefix = f"teledemo/test/export_{free_port()}"
+        stop = threading.Event()
+        killed: list[int] = []
+        freezer = threading.Thread(
+            target=kill_wrist_camera_in_second_episode, args=(prefix, data, stop, killed)
         )
-    finally:
-        stop.set()
-        freezer.join()
-        next(gen, None)
+        freezer.start()
+        try:
+            run = subprocess.run(
+                launch_cmd(data, section, prefix, "--episodes", "3"),
+                capture_output=True,
+                text=True,
+                timeout=300,
+            )
+        finally:
+            stop.set()
+            freezer.join()
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
     assert killed and not any(isinstance(k, str) for k in killed), (
         f"the wrist camera was not killed while episode 1 recorded: {killed}\n" + run.stdout[-3000:]

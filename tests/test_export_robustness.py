@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from .conftest import LAUNCH, free_port, zenoh_loopback, zenoh_override  # noqa: F401
+from .conftest import LAUNCH, free_port, loopback_router, zenoh_override
 from .harness import cli
 
 pytestmark = pytest.mark.slow  # every test here starts processes
@@ -71,41 +71,39 @@ def recorded(tmp_path_factory):
     """Episodes 0 and 2 saved, episode 1 killed mid-way and recovered."""
     root = tmp_path_factory.mktemp("robust")
     data = root / "data"
-    gen = zenoh_loopback.__wrapped__()
-    section = next(gen)
-    prefix = f"teledemo/test/robust_{free_port()}"
-    config = small_rig(root / "rig.yaml", prefix, section)
-    stop = threading.Event()
-    killed: list[int] = []
-    killer = threading.Thread(
-        target=lambda: killed.extend(kill_logger_in_second_episode(config, data, stop))
-    )
-    killer.start()
-    try:
-        run = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "teledemo.tools.cli",
-                "launch",
-                str(config),
-                "--data",
-                str(data),
-                "--episodes",
-                "2",
-                "--set",
-                "input.device=scripted",
-                "--set",
-                zenoh_override(section),
-            ],
-            capture_output=True,
-            text=True,
-            timeout=240,
+    with loopback_router() as section:
+        prefix = f"teledemo/test/robust_{free_port()}"
+        config = small_rig(root / "rig.yaml", prefix, section)
+        stop = threading.Event()
+        killed: list[int] = []
+        killer = threading.Thread(
+            target=lambda: killed.extend(kill_logger_in_second_episode(config, data, stop))
         )
-    finally:
-        stop.set()
-        killer.join()
-        next(gen, None)
+        killer.start()
+        try:
+            run = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "teledemo.tools.cli",
+                    "launch",
+                    str(config),
+                    "--data",
+                    str(data),
+                    "--episodes",
+                    "2",
+                    "--set",
+                    "input.device=scripted",
+                    "--set",
+                    zenoh_override(section),
+                ],
+                capture_output=True,
+                text=True,
+                timeout=240,
+            )
+        finally:
+            stop.set()
+            killer.join()
     assert killed, "no logger to kill:\n" + run.stdout[-3000:]
     assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-2000:]
     names = sorted(p.name for p in data.glob("episode_*"))

@@ -23,7 +23,7 @@ from mcap.reader import make_reader
 
 from teledemo.schemas import CameraFrame, RobotCommand, RobotState, topics
 
-from .conftest import free_port, zenoh_loopback  # noqa: F401
+from .conftest import free_port, loopback_router
 from .harness import cli
 from .test_logger import ask, start_logger, stop_logger, wait_status
 
@@ -122,19 +122,19 @@ def publish_episode(pm) -> None:
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory) -> Path:
     data = tmp_path_factory.mktemp("so101")
-    gen = zenoh_loopback.__wrapped__()
-    section = next(gen)
-    prefix = f"teledemo/test/so101_{free_port()}"
-    proc, bus, pm, sm = start_logger(data, section, prefix, "--set", f"rig.robot_type={ROBOT_TYPE}")
-    try:
-        ask(pm, "start", task="pick the cube")
-        wait_status(sm, "recording")
-        publish_episode(pm)
-        assert ask(pm, "stop", success=True).ok
-        wait_status(sm, "saved", timeout=10.0)
-    finally:
-        log = stop_logger(proc, bus, data)
-        next(gen, None)
+    with loopback_router() as section:
+        prefix = f"teledemo/test/so101_{free_port()}"
+        proc, bus, pm, sm = start_logger(
+            data, section, prefix, "--set", f"rig.robot_type={ROBOT_TYPE}"
+        )
+        try:
+            ask(pm, "start", task="pick the cube")
+            wait_status(sm, "recording")
+            publish_episode(pm)
+            assert ask(pm, "stop", success=True).ok
+            wait_status(sm, "saved", timeout=10.0)
+        finally:
+            log = stop_logger(proc, bus, data)
     files = sorted(data.glob("episode_*.mcap"))
     assert len(files) == 1, log
     return files[0]

@@ -22,7 +22,7 @@ from teledemo.common.episode_file import EpisodeFile
 from teledemo.schemas import EStop, RobotCommand, RobotState, topics
 from teledemo.tools import replay
 
-from .conftest import LAUNCH, REPO, free_port, zenoh_loopback, zenoh_override  # noqa: F401
+from .conftest import LAUNCH, REPO, zenoh_override
 from .harness import RigUnderTest, cli_argv, set_args
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "episode_schema3.mcap"
@@ -54,8 +54,11 @@ class SimRig(RigUnderTest):
             [argv], tmp / "rig.log", prefix, zenoh_section, watch, queued, name="replay-test"
         )
         self.wait_until("the sim rig's first status", lambda: self.sm[topics.ROBOT_STATUS], 30)
+        self.replay_started_ns = 0
 
     def replay(self, episode: Path, *args: str) -> list[str]:
+        """The argv of a replay about to start: commands stamped before now are not its."""
+        self.replay_started_ns = time.time_ns()
         return cli_argv("replay", str(episode), "--launch", str(self.launch), *self.sets, *args)
 
     def commands_from(self, src: str) -> list[RobotCommand]:
@@ -69,45 +72,16 @@ class SimRig(RigUnderTest):
         while seen < count:
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() < deadline, "the replay sent no commands"
-            seen += len(self.commands_from("replay"))
+            commands = self.commands_from("replay")  # a previous replay's, late, are not
+            seen += sum(c.stamp_ns >= self.replay_started_ns for c in commands)
             self.sm.update(timeout=0.02)
 
 
 @pytest.fixture(scope="module")
-def episode(tmp_path_factory) -> Path:
-    """One sim episode recorded by the scripted operator (cameras left out: replay reads
-    the robot state and commands only)."""
-    tmp = tmp_path_factory.mktemp("recorded")
-    launch = rig_file(tmp / "record.yaml", ["logger", "sim_robot", "mapper", "input"])
-    gen = zenoh_loopback.__wrapped__()
-    section = next(gen)
-    prefix = f"teledemo/test/replay_rec_{free_port()}"
-    try:
-        run = subprocess.run(
-            cli_argv(
-                "launch",
-                str(launch),
-                "--data",
-                str(tmp / "data"),
-                "--episodes",
-                "1",
-                "--set",
-                "input.device=scripted",
-                "--set",
-                f"rig.prefix={prefix}",
-                "--set",
-                zenoh_override(section),
-                "--set",
-                "input.scripted.wait_for=[robot/state, episode/status]",
-            ),
-            capture_output=True,
-            text=True,
-            timeout=240,
-        )
-    finally:
-        next(gen, None)
-    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
-    (path,) = sorted((tmp / "data").glob("episode_*.mcap"))
+def episode(scripted_episodes) -> Path:
+    """A sim episode recorded by the scripted operator: the session's first (replay reads
+    its robot state and commands)."""
+    path = scripted_episodes.files[0]
     with EpisodeFile(path) as ep:
         assert ep.episode["success"] == "true" and int(ep.episode["scene_seed"]) >= 0
     return path

@@ -31,7 +31,7 @@ from teledemo.schemas import (
     topics,
 )
 
-from .conftest import LAUNCH, camera_rate_overrides, free_port, zenoh_loopback
+from .conftest import LAUNCH, camera_rate_overrides, free_port, loopback_router
 from .harness import RigUnderTest, cli_argv, set_args, wait_until
 
 pytestmark = pytest.mark.slow  # every test here starts processes
@@ -153,12 +153,10 @@ class Rig(RigUnderTest):
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
-    gen = zenoh_loopback.__wrapped__()
-    section = next(gen)
-    rig = Rig(tmp_path_factory.mktemp("web"), section)
-    yield rig
-    rig.close()
-    next(gen, None)
+    with loopback_router() as section:
+        rig = Rig(tmp_path_factory.mktemp("web"), section)
+        yield rig
+        rig.close()
 
 
 @pytest.fixture(scope="module")

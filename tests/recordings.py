@@ -1,0 +1,70 @@
+"""Recordings that several test files read: each is made once per test session."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from .conftest import LAUNCH, camera_rate_overrides, free_port, loopback_router, zenoh_override
+
+CAMERA_HZ = 15
+"""The recorded rig's camera rate, half the default: the tests check that every frame the
+cameras make is recorded at their rate, and at 15 Hz the two renderers have CPU to spare on
+2 cores. Whether this machine renders the default 30 Hz is `teledemo bench rig`'s to say."""
+
+
+def launch_cmd(data: Path, zenoh_section: dict, prefix: str, *extra: str) -> list[str]:
+    """`teledemo launch launch.yaml` with the scripted operator, on a bus of its own."""
+    return [
+        sys.executable,
+        "-m",
+        "teledemo.tools.cli",
+        "launch",
+        str(LAUNCH),
+        "--data",
+        str(data),
+        "--set",
+        "input.device=scripted",
+        "--set",
+        f"rig.prefix={prefix}",
+        "--set",
+        zenoh_override(zenoh_section),
+        *extra,
+    ]
+
+
+@dataclass
+class Recording:
+    data: Path
+    """The data folder the rig wrote."""
+    run: subprocess.CompletedProcess
+    """The launcher's exit, with its output."""
+    files: list[Path]
+    """The saved episodes, in index order."""
+
+
+@pytest.fixture(scope="session")
+def scripted_episodes(tmp_path_factory) -> Recording:
+    """The default rig run headless by the scripted operator for 2 episodes, cameras at
+    CAMERA_HZ. Tests read it and never write to it."""
+    data = tmp_path_factory.mktemp("scripted")
+    with loopback_router() as section:
+        run = subprocess.run(
+            launch_cmd(
+                data,
+                section,
+                f"teledemo/test/scripted_{free_port()}",
+                "--episodes",
+                "2",
+                *camera_rate_overrides(CAMERA_HZ),
+            ),
+            capture_output=True,
+            text=True,
+            timeout=240,
+        )
+    assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-2000:]
+    return Recording(data, run, sorted(data.glob("episode_*.mcap")))

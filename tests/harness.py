@@ -86,6 +86,29 @@ def set_args(overrides: Mapping[str, Any]) -> list[str]:
     return argv
 
 
+def bench(
+    name: str, *args: str, rig: tuple[str, dict] | None = None, timeout: float = 600
+) -> tuple[dict, str]:
+    """Run `teledemo bench NAME ARGS... --json` to its end, on `rig` (a prefix and a
+    `zenoh:` section) if given. Fail unless it exits 0 and stdout is the JSON object alone,
+    each headline with a goal and whether it is met. Returns the result and stderr (the
+    report and the progress bars)."""
+    on_rig = set_args({"rig.prefix": rig[0], "zenoh": rig[1]}) if rig else []
+    run = subprocess.run(
+        cli_argv("bench", name, *args, "--json", *on_rig),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=dict(os.environ, MUJOCO_GL="egl"),
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    result = json.loads(run.stdout)  # fails on any other text on stdout
+    assert result["bench"] == name
+    for headline in result["headlines"]:
+        assert headline["goal"] and isinstance(headline["met"], bool), headline
+    return result, run.stderr
+
+
 class RigUnderTest:
     """A rig under test: the processes it runs (a `teledemo launch`, or process modules run
     alone), their output in one log file, and the test's own view of the rig's bus (a

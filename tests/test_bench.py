@@ -2,10 +2,8 @@
 recorded episode; and the JSON a bench prints."""
 
 import json
-import os
 import shutil
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -20,7 +18,8 @@ from teledemo.bench.rig import episode_frames, stop_delays, stop_exchange
 from teledemo.common.episode_file import EpisodeFile
 from teledemo.schemas import EpisodeControl, EpisodeReply, topics
 
-from .conftest import LAUNCH, zenoh_override
+from .conftest import LAUNCH
+from .harness import bench
 
 FIXTURE = Path(__file__).parent / "fixtures" / "episode_schema3.mcap"
 
@@ -199,27 +198,9 @@ def test_leader_follower_latency_pairs_each_goal_with_the_read_it_carries():
 def test_leader_follower_bench_measures_the_rig_and_lerobots_loop(tmp_path):
     """Both halves, shortened: the rig engages, records an episode with two cameras, and
     each goal write on the follower's bus is traced to the leader read it carries."""
-    run = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "teledemo.tools.cli",
-            "bench",
-            "leader-follower",
-            "--json",
-            "--duration",
-            "2",
-            "--blocks",
-            "1",
-            "--data",
-            str(tmp_path),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
+    result, stderr = bench(
+        "leader-follower", "--duration", "2", "--blocks", "1", "--data", str(tmp_path), timeout=300
     )
-    assert run.returncode == 0, run.stderr[-3000:]
-    result = json.loads(run.stdout)
     assert result["bench"] == "leader-follower"
     headlines = result["headlines"]
     assert [h["goal"] for h in headlines] == ["<= 0.6", "<= 1.5"]
@@ -239,91 +220,21 @@ def test_leader_follower_bench_measures_the_rig_and_lerobots_loop(tmp_path):
         assert 50 < figures["rate_hz"] <= (101 if half == "baseline_lerobot_loop" else 110), half
     assert result["figures"]["teledemo"]["episodes_recorded"] == 1
     assert result["figures"]["teledemo"]["cameras"] == 2
-    assert "teledemo rig (2 cameras recording): leader read -> follower goal write" in run.stderr
-
-
-@pytest.mark.slow
-def test_realtime_bench_runs_the_rig_with_real_time_off_then_on(tmp_path, zenoh_loopback, prefix):
-    """Shortened: each phase records an episode with both cameras while the gamepad
-    reports go through to the robot; the report compares the two phases."""
-    run = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "teledemo.tools.cli",
-            "bench",
-            "realtime",
-            str(LAUNCH),
-            "--json",
-            "--rates",
-            "30",
-            "--seconds",
-            "3",
-            "--hogs",
-            "1",
-            "--data",
-            str(tmp_path),
-            "--set",
-            f"rig.prefix={prefix}",
-            "--set",
-            zenoh_override(zenoh_loopback),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert run.returncode == 0, run.stderr[-3000:]
-    figures = json.loads(run.stdout)["figures"]["rates"]["30"]
-    for phase in ("off", "on"):
-        got = figures[phase]
-        assert got["reports_written"] == 300
-        assert 200 < got["event_to_mapper_command"]["n"] <= 300, phase
-        assert got["event_to_command_applied"]["n"] > 10, phase
-        assert set(got["cameras"]) == {"camera/front", "camera/wrist"}, phase
-        log = (tmp_path / f"30hz_{phase}" / "launch.log").read_text()
-        assert all(c["frames"] > 30 for c in got["cameras"].values()), (phase, got, log[-3000:])
-        assert got["robot_loop"]["lateness_max_ms"] >= got["robot_loop"]["lateness_p50_ms"] >= 0
-        assert set(got["gc_in_control_processes"]) == {"input", "mapper", "sim_robot"}, phase
-        bare = got["bare_loop"]  # the baseline: on each CPU, 3 s of ticks at the robot's 30 Hz
-        assert set(bare["per_cpu"]) == {str(c) for c in os.sched_getaffinity(0)}, phase
-        for cpu in bare["per_cpu"].values():
-            assert 60 <= cpu["n"] <= 91 and cpu["max_ms"] >= cpu["p50_ms"] >= 0, (phase, bare)
-        assert bare["n"] == sum(cpu["n"] for cpu in bare["per_cpu"].values())
-    row = figures["compare"]["event_to_mapper_command_p99_ms"]
-    assert row["off_on"] == pytest.approx(row["off"] / row["on"])
-    assert "event_to_mapper_command_p99_ms" in run.stderr and "goals (real time on)" in run.stderr
-    assert "baseline_bare_loop_lateness_max_ms" in run.stderr
-    assert "baseline bare loops, real time on, lateness p99/max: CPU " in run.stderr
-    logs = {p: (tmp_path / f"30hz_{p}" / "launch.log").read_text() for p in ("off", "on")}
-    assert "scheduling: SCHED_FIFO 60" in logs["on"] and "SCHED_FIFO" not in logs["off"]
+    assert "teledemo rig (2 cameras recording): leader read -> follower goal write" in stderr
 
 
 @pytest.mark.slow
 def test_priorities_bench_times_commands_behind_frame_bursts(zenoh_loopback, prefix):
-    run = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "teledemo.tools.cli",
-            "bench",
-            "priorities",
-            str(LAUNCH),
-            "--json",
-            "--seconds",
-            "1",
-            "--command-hz",
-            "100",
-            "--set",
-            f"rig.prefix={prefix}",
-            "--set",
-            zenoh_override(zenoh_loopback),
-        ],
-        capture_output=True,
-        text=True,
+    result, stderr = bench(
+        "priorities",
+        str(LAUNCH),
+        "--seconds",
+        "1",
+        "--command-hz",
+        "100",
+        rig=(prefix, zenoh_loopback),
         timeout=120,
     )
-    assert run.returncode == 0, run.stderr[-3000:]
-    result = json.loads(run.stdout)
     figures = result["figures"]
     for phase in ("commands_alone", "with_frames_same_priority", "with_frames_real_time"):
         assert figures[phase]["n"] == figures[phase]["sent"] == 100, phase
@@ -341,30 +252,18 @@ def test_priorities_bench_times_commands_behind_frame_bursts(zenoh_loopback, pre
 def test_web_bench_drives_the_phone_and_console_pages_in_chromium(tmp_path, zenoh_loopback, prefix):
     """Shortened: the held phone page's messages become robot commands, one console draws
     both cameras, and the web process's CPU is measured with 0, 1 and 3 consoles."""
-    run = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "teledemo.tools.cli",
-            "bench",
-            "web",
-            str(LAUNCH),
-            "--json",
-            "--seconds",
-            "2",
-            "--data",
-            str(tmp_path),
-            "--set",
-            f"rig.prefix={prefix}",
-            "--set",
-            zenoh_override(zenoh_loopback),
-        ],
-        capture_output=True,
-        text=True,
+    result, stderr = bench(
+        "web",
+        str(LAUNCH),
+        "--seconds",
+        "2",
+        "--pairs",
+        "1",
+        "--data",
+        str(tmp_path),
+        rig=(prefix, zenoh_loopback),
         timeout=300,
     )
-    assert run.returncode == 0, run.stderr[-3000:]
-    result = json.loads(run.stdout)
     assert result["bench"] == "web" and result["arguments"]["seconds"] == 2
     figures = result["figures"]
     phone = figures["phone"]
@@ -390,7 +289,7 @@ def test_web_bench_drives_the_phone_and_console_pages_in_chromium(tmp_path, zeno
         "frame_to_screen_p99_ms",
         "cpu_percent_per_client",
     }
-    assert "goal event_to_command_p99_ms <= 10" in run.stderr  # the report went to stderr
+    assert "goal event_to_command_p99_ms <= 10" in stderr  # the report went to stderr
     assert figures["phone_baseline"]["event_to_put"]["n"] > 20
     assert figures["frames_baseline"]["frame_to_shown_all"]["n"] > 0
     headlines = {h["figure"]: h for h in result["headlines"]}

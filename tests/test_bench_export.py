@@ -3,15 +3,12 @@ its headlines are ratios to them."""
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
-
 import pytest
 
 from teledemo.bench import export
 
-from .conftest import LAUNCH, zenoh_override
+from .conftest import LAUNCH
+from .harness import bench
 
 
 def test_versions_compare_by_their_numbers():
@@ -41,17 +38,16 @@ def test_export_bench_reports_av1_time_as_ratios_to_lerobots_recorder(
 ):
     """Shortened to one pair on one short episode: the headlines hold ours, the baseline
     and their ratio; the streaming baseline is measured from LeRobot 0.5 on."""
-    short = ["--episodes", "1", "--episode-s", "2", "--pairs", "1", "--json"]
-    rig = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
-    run = subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", "bench", "export", str(LAUNCH), *short]
-        + ["--data", str(tmp_path), *rig],
-        capture_output=True,
-        text=True,
+    short = ["--episodes", "1", "--episode-s", "2", "--pairs", "1"]
+    result, _ = bench(
+        "export",
+        str(LAUNCH),
+        *short,
+        "--data",
+        str(tmp_path),
+        rig=(prefix, zenoh_loopback),
         timeout=900,
     )
-    assert run.returncode == 0, run.stderr[-3000:]
-    result = json.loads(run.stdout)
     figures = result["figures"]
     assert figures["cameras"] == 3 and figures["lerobot_version"] == result["versions"]["lerobot"]
     (pair,) = figures["pairs"]

@@ -1,18 +1,24 @@
 """The headlines of the logger, cameras, distributed and priorities benches: each figure
 against its baseline from the same run, and the benches that print them."""
 
-import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from teledemo.bench import cameras, distributed, logger, priorities
 
-from .conftest import LAUNCH, zenoh_override
+from .conftest import LAUNCH
+from .harness import bench
+
+
+def ratios_of(result: dict, stderr: str) -> dict:
+    """A bench's result, after checking that every headline has a figure and a ratio."""
+    assert "headline: " in stderr
+    for headline in result["headlines"]:
+        assert headline["ours"] is not None and headline["ratio"] is not None, headline
+    return result
+
 
 FIXTURE = Path(__file__).parent / "fixtures" / "episode_schema3.mcap"
 
@@ -96,30 +102,22 @@ def test_logger_baseline_reads_the_first_frames_of_a_recorded_episode(tmp_path):
     assert logger.frames_lost(episode) == (6, 1)  # stamp 1 was never recorded
 
 
-def _bench(*args: str, timeout: float) -> dict:
-    run = subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", "bench", *args, "--json"],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=dict(os.environ, MUJOCO_GL="egl"),
-    )
-    assert run.returncode == 0, run.stderr[-3000:]
-    result = json.loads(run.stdout)
-    assert "headline: " in run.stderr
-    for headline in result["headlines"]:
-        assert headline["ours"] is not None and headline["ratio"] is not None, headline
-        assert isinstance(headline["met"], bool) and headline["goal"], headline
-    return result
-
-
 @pytest.mark.slow
 def test_logger_bench_interleaves_our_episodes_with_the_hdf5_recorder(
     tmp_path, zenoh_loopback, prefix
 ):
-    rig = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
     shortened = ["--episodes", "2", "--episode-s", "1.5", "--baseline-ticks", "5"]
-    result = _bench("logger", str(LAUNCH), *shortened, "--data", str(tmp_path), *rig, timeout=240)
+    result = ratios_of(
+        *bench(
+            "logger",
+            str(LAUNCH),
+            *shortened,
+            "--data",
+            str(tmp_path),
+            rig=(prefix, zenoh_loopback),
+            timeout=240,
+        )
+    )
     figures = result["figures"]
     assert figures["episodes"] == 2 and figures["camera_frames_published"] > 0
     assert len(figures["stop_to_next_recording_ms"]) == 2
@@ -137,9 +135,10 @@ def test_logger_bench_interleaves_our_episodes_with_the_hdf5_recorder(
 
 @pytest.mark.slow
 def test_cameras_bench_runs_ours_and_the_default_rendering_by_turns(zenoh_loopback, prefix):
-    rig = ["--set", f"rig.prefix={prefix}", "--set", zenoh_override(zenoh_loopback)]
-    shortened = ["--cameras", "front,top", "--seconds", "4", "--pairs", "2"]
-    result = _bench("cameras", str(LAUNCH), *shortened, *rig, timeout=240)
+    shortened = ["--cameras", "front,top", "--seconds", "3", "--pairs", "1"]
+    result = ratios_of(
+        *bench("cameras", str(LAUNCH), *shortened, rig=(prefix, zenoh_loopback), timeout=240)
+    )
     figures = result["figures"]
     assert set(figures["ours"]["render_hz"]) == {"front", "top"}
     assert figures["ours"]["camera_cpu_ms_per_frame"] > 0

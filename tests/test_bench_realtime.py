@@ -2,12 +2,9 @@
 them, and the JSON it prints (it took in `bench input-latency`'s figures)."""
 
 import datetime
-import json
 import os
 import platform
 import struct
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -21,6 +18,7 @@ from teledemo.common.config import load_launch
 from teledemo.schemas import RobotState
 
 from .conftest import LAUNCH, zenoh_override
+from .harness import bench
 
 MS = 1_000_000
 
@@ -123,39 +121,27 @@ def test_bare_chain_republishes_each_fifo_report_stamped_after_its_write(tmp_pat
 
 
 @pytest.mark.slow
-def test_bench_json_holds_the_headlines_and_the_chain_latencies_without_hogs(
+def test_bench_runs_the_rig_with_real_time_off_then_on_against_the_bare_chain(
     tmp_path, zenoh_loopback, prefix
 ):
-    """Shortened, with no hogs (the figures `bench input-latency` gave): stdout is the JSON
-    object and nothing else; it holds every headline with its baseline and ratio."""
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "teledemo.tools.cli",
-            "bench",
-            "realtime",
-            str(LAUNCH),
-            "--rates",
-            "30",
-            "--seconds",
-            "2",
-            "--hogs",
-            "0",
-            "--json",
-            "--data",
-            str(tmp_path),
-            "--set",
-            f"rig.prefix={prefix}",
-            "--set",
-            zenoh_override(zenoh_loopback),
-        ],
-        capture_output=True,
-        text=True,
+    """Shortened, one hog: each phase records an episode with both cameras while the
+    gamepad reports go through to the robot, and the bare chain runs beside it; stdout is
+    the JSON object and nothing else; it holds every headline with its baseline and ratio,
+    and the report compares the two phases."""
+    result, stderr = bench(
+        "realtime",
+        str(LAUNCH),
+        "--rates",
+        "30",
+        "--seconds",
+        "3",
+        "--hogs",
+        "1",
+        "--data",
+        str(tmp_path),
+        rig=(prefix, zenoh_loopback),
         timeout=300,
     )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    result = json.loads(proc.stdout)  # fails on any other text on stdout
     assert result["bench"] == "realtime"
     assert datetime.datetime.fromisoformat(result["date"]).tzinfo is not None
     assert result["machine"]["cores"] == os.cpu_count() and result["machine"]["cpu"]
@@ -165,10 +151,10 @@ def test_bench_json_holds_the_headlines_and_the_chain_latencies_without_hogs(
     assert result["versions"]["python"] == platform.python_version()
     versions = result["versions"]
     assert versions["mujoco"] and versions["eclipse-zenoh"] and versions["teledemo"]
-    assert result["arguments"]["hogs"] == 0
+    assert result["arguments"]["hogs"] == 1
     for phase in ("off", "on"):
         got = result["figures"]["rates"]["30"][phase]
-        assert got["reports_written"] == got["bare_chain_reports_written"] == 200
+        assert got["reports_written"] == got["bare_chain_reports_written"] == 300
         for key in (
             "event_to_input_state",
             "event_to_mapper_command",
@@ -176,19 +162,42 @@ def test_bench_json_holds_the_headlines_and_the_chain_latencies_without_hogs(
             "event_to_command_received_by_driver",
         ):
             assert got[key]["n"] > 0 and got[key]["p99_ms"] >= got[key]["p50_ms"] > 0, key
-        assert 150 < got["bare_chain_event_to_republished"]["n"] <= 200, phase
+        assert 225 < got["bare_chain_event_to_republished"]["n"] <= 300, phase
         assert got["bare_loop_as_driver"]["p99.9_ms"] >= got["bare_loop_as_driver"]["p50_ms"]
-        assert got["robot_loop_beside_baseline"]["n"] > 30, phase  # 2 s of a 30 Hz loop
+        assert got["robot_loop_beside_baseline"]["n"] > 30, phase  # 3 s of a 30 Hz loop
     headlines = {h["figure"]: h for h in result["headlines"]}
     assert set(headlines) == {
-        "input event -> mapper command p99 (real time on, 0 CPU hogs)",
-        "robot loop lateness p99.9 at 30 Hz (real time on, 0 CPU hogs)",
+        "input event -> mapper command p99 (real time on, 1 CPU hogs)",
+        "robot loop lateness p99.9 at 30 Hz (real time on, 1 CPU hogs)",
     }
     for h in headlines.values():
         assert h["baseline"] > 0 and h["ratio"] == pytest.approx(h["ours"] / h["baseline"])
         assert h["goal"] == "<= 2" and h["met"] == (h["ratio"] <= 2) and h["unit"] == "ms"
     # the report and the progress bar went to stderr
-    assert "200/200 reports" in proc.stderr and "headline: input event -> mapper" in proc.stderr
-    assert "machine speed, median of" in proc.stderr and "a 64 MB copy ran at" in proc.stderr
+    assert "300/300 reports" in stderr and "headline: input event -> mapper" in stderr
+    assert "machine speed, median of" in stderr and "a 64 MB copy ran at" in stderr
     log = Path(tmp_path / "30hz_on" / "launch.log").read_text()
     assert "scheduling: SCHED_FIFO 60" in log
+    figures = result["figures"]["rates"]["30"]
+    for phase in ("off", "on"):
+        got = figures[phase]
+        assert got["reports_written"] == 300
+        assert 200 < got["event_to_mapper_command"]["n"] <= 300, phase
+        assert got["event_to_command_applied"]["n"] > 10, phase
+        assert set(got["cameras"]) == {"camera/front", "camera/wrist"}, phase
+        log = (tmp_path / f"30hz_{phase}" / "launch.log").read_text()
+        assert all(c["frames"] > 30 for c in got["cameras"].values()), (phase, got, log[-3000:])
+        assert got["robot_loop"]["lateness_max_ms"] >= got["robot_loop"]["lateness_p50_ms"] >= 0
+        assert set(got["gc_in_control_processes"]) == {"input", "mapper", "sim_robot"}, phase
+        bare = got["bare_loop"]  # the baseline: on each CPU, 3 s of ticks at the robot's 30 Hz
+        assert set(bare["per_cpu"]) == {str(c) for c in os.sched_getaffinity(0)}, phase
+        for cpu in bare["per_cpu"].values():
+            assert 60 <= cpu["n"] <= 91 and cpu["max_ms"] >= cpu["p50_ms"] >= 0, (phase, bare)
+        assert bare["n"] == sum(cpu["n"] for cpu in bare["per_cpu"].values())
+    row = figures["compare"]["event_to_mapper_command_p99_ms"]
+    assert row["off_on"] == pytest.approx(row["off"] / row["on"])
+    assert "event_to_mapper_command_p99_ms" in stderr and "goals (real time on)" in stderr
+    assert "baseline_bare_loop_lateness_max_ms" in stderr
+    assert "baseline bare loops, real time on, lateness p99/max: CPU " in stderr
+    logs = {p: (tmp_path / f"30hz_{p}" / "launch.log").read_text() for p in ("off", "on")}
+    assert "scheduling: SCHED_FIFO 60" in logs["on"] and "SCHED_FIFO" not in logs["off"]

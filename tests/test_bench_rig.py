@@ -4,7 +4,6 @@ the episode's own 30 fps grid), whether real time was granted, and its headline 
 import json
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -14,7 +13,8 @@ from teledemo.bench.harness import BenchError
 from teledemo.bench.rig import default_lerobot_python, lerobot_version, realtime_granted
 from teledemo.common.config import load_launch
 
-from .conftest import LAUNCH, zenoh_override
+from .conftest import LAUNCH
+from .harness import bench
 
 FIXTURE = Path(__file__).parent / "fixtures" / "episode_schema3.mcap"
 
@@ -66,8 +66,9 @@ needs_lerobot_312 = pytest.mark.skipif(
 )
 
 
+# The rig bench's baseline is LeRobot 0.7.1 in .venv312, whichever interpreter runs the
+# test: not marked lerobot, so the 3.12 suite does not run the same thing twice.
 @pytest.mark.slow
-@pytest.mark.lerobot
 @needs_lerobot_312
 def test_lerobots_recorder_times_save_episode_on_the_episodes_frames(tmp_path):
     """The baseline under LeRobot 0.7.1, as bench rig runs it: every tick added, the
@@ -96,39 +97,24 @@ def test_lerobots_recorder_times_save_episode_on_the_episodes_frames(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.lerobot
 @needs_lerobot_312
 def test_rig_bench_reports_both_headlines_against_lerobot(tmp_path, zenoh_loopback, prefix):
     """Shortened, hogs off: one episode, then LeRobot's recorder on its frames; the JSON
     holds the two headlines, the per-camera ratios and whether real time was granted."""
-    run = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "teledemo.tools.cli",
-            "bench",
-            "rig",
-            str(LAUNCH),
-            "--episodes",
-            "1",
-            "--episode-s",
-            "3",
-            "--no-baseline",
-            "--no-hogs",
-            "--json",
-            "--data",
-            str(tmp_path),
-            "--set",
-            f"rig.prefix={prefix}",
-            "--set",
-            zenoh_override(zenoh_loopback),
-        ],
-        capture_output=True,
-        text=True,
+    result, stderr = bench(
+        "rig",
+        str(LAUNCH),
+        "--episodes",
+        "1",
+        "--episode-s",
+        "3",
+        "--no-baseline",
+        "--no-hogs",
+        "--data",
+        str(tmp_path),
+        rig=(prefix, zenoh_loopback),
         timeout=600,
     )
-    assert run.returncode == 0, run.stderr[-3000:]
-    result = json.loads(run.stdout)
     wait, frames = result["headlines"]
     assert wait["figure"].startswith("wait from an episode's stop to the next start")
     assert wait["baseline_name"].startswith("LeRobot 0.7")
@@ -143,4 +129,4 @@ def test_rig_bench_reports_both_headlines_against_lerobot(tmp_path, zenoh_loopba
     assert set(figures["realtime_granted"]) == {"sim_robot", "mapper", "input"}
     assert figures["cpu_hogs"] == 0
     assert len(figures["lerobot_save_episode_ms_by_turn"]) == 1
-    assert "headline: wait from an episode's stop" in run.stderr
+    assert "headline: wait from an episode's stop" in stderr

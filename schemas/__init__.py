@@ -8,6 +8,8 @@ from teledemo.schemas.messages import (
     ClockOffset,
     ClockReply,
     ClockRequest,
+    ControlRequest,
+    ControlSource,
     EpisodeControl,
     EpisodeReply,
     EpisodeStatus,
@@ -17,6 +19,7 @@ from teledemo.schemas.messages import (
     LogEntry,
     MapperParams,
     PhoneSample,
+    PolicyStep,
     ProcessLaunch,
     ProcessOutput,
     ProcessStatus,
@@ -29,8 +32,8 @@ from teledemo.schemas.messages import (
     WebStatus,
 )
 
-SCHEMA_VERSION = 9
-"""The version of the whole message set, recorded in episode metadata."""
+SCHEMA_VERSION = 10
+"""The version of the whole message set, recorded in episode metadata (10: policy/step, control/source)."""
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -40,6 +43,8 @@ __all__ = [
     "ClockOffset",
     "ClockReply",
     "ClockRequest",
+    "ControlRequest",
+    "ControlSource",
     "EpisodeControl",
     "EpisodeReply",
     "EStop",
@@ -49,6 +54,7 @@ __all__ = [
     "LogEntry",
     "MapperParams",
     "PhoneSample",
+    "PolicyStep",
     "ProcessLaunch",
     "ProcessOutput",
     "ProcessStatus",

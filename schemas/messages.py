@@ -235,6 +235,67 @@ class SimState(Message):
 
 @register
 @dataclasses.dataclass(kw_only=True)
+class ControlSource(Message):
+    """Who is in control of the robot, from the mapper: with every command it sends, and
+    at each switch. source: policy | human | paused. device: the operator device in
+    control (source human). reason: why the last switch happened. interventions: the
+    takeovers from the policy since the mapper started."""
+
+    SCHEMA = "control_source"
+    VERSION = 1
+
+    source: str
+    device: str = ""
+    reason: str = ""
+    interventions: int = 0
+
+    def check(self) -> str | None:
+        if self.source not in ("policy", "human", "paused"):
+            return f"source must be policy, human or paused, got {self.source!r}"
+        return None
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class ControlRequest(Message):
+    """Asks the mapper to switch who is in control: takeover, handback, pause, resume or
+    pause_toggle (a web page's button, a script). The answer is the next ControlSource."""
+
+    SCHEMA = "control_request"
+    VERSION = 1
+
+    action: str
+    device: str = ""
+    """Who asks, as the arbiter notes it ("" : the sender's process name)."""
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
+class PolicyStep(Message):
+    """One step of a policy input device: when its action was ready (stamp_ns), how old
+    each input it used was when the step began (topic -> ms from that message's stamp),
+    the inference time, and the action (the dataset's action names, in order)."""
+
+    SCHEMA = "policy_step"
+    VERSION = 1
+
+    step: int
+    inference_ms: float
+    observation_age_ms: dict[str, float] = field(default_factory=dict)
+    action: np.ndarray = field(default_factory=_empty)
+    checkpoint: str = ""
+    """The checkpoint folder the policy was loaded from."""
+    weights_sha256: str = ""
+    """The sha256 of its weights (model.safetensors)."""
+
+    def check(self) -> str | None:
+        if not all(isinstance(v, (int, float)) for v in self.observation_age_ms.values()):
+            return "observation_age_ms must be numbers"
+        return _numeric_1d(action=self.action)
+
+
+@register
+@dataclasses.dataclass(kw_only=True)
 class SceneFrames(Message):
     """Where each body of the scene is, stamped like the robot state it goes with, so a
     3D view can show the robot move (the logger writes it as foxglove.FrameTransforms).

@@ -25,6 +25,12 @@ CLOCK_OFFSET_ALL = "clock/offset/*"
 PHONE_SAMPLE = "phone/sample"
 """What phone teleop pages send, checked by the web process; the `phone` input reads it."""
 WEB_STATUS = "web/status"
+POLICY_STEP = "policy/step"
+CONTROL_SOURCE = "control/source"
+CONTROL_REQUEST = "control/request"
+"""Take over, hand back, pause, resume: to the mapper, which answers on control/source."""
+"""Who is in control (policy, human, paused): the mapper decides, with every command."""
+"""Each step of a policy input device: its observation ages and inference time."""
 
 
 def is_control(topic: str) -> bool:

@@ -46,6 +46,10 @@ COMMANDS = {
         "teledemo.tools.export",
         "export recorded episodes as a LeRobot dataset, resampled onto the fps grid",
     ),
+    "train": Command(
+        "teledemo.tools.train",
+        "train a small ACT on an exported dataset with LeRobot's lerobot-train, on the CPU",
+    ),
     "replay": Command(
         "teledemo.tools.replay",
         "play an episode's recorded actions on the running rig's robot; how closely it followed",

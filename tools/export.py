@@ -48,7 +48,7 @@ import argparse
 import os
 import sys
 
-from teledemo.common import lerobot_adapter
+from teledemo.common import lerobot_adapter, policy_features
 from teledemo.tools.lib.export.layout import ARM_ACTION_KINDS
 from teledemo.tools.lib.export.streams import ExportError
 from teledemo.tools.lib.export.write import export
@@ -96,6 +96,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--clock-correct", action=argparse.BooleanOptionalAction, default=None,
         help="put stamps taken on other machines on the launcher's clock with the offsets "
         "their agents measured (default: on when the episode recorded any)",
+    )  # fmt: skip
+    p.add_argument(
+        "--environment-state", nargs="?", const=",".join(policy_features.TASK_BODIES),
+        metavar="BODIES",
+        help="add observation.environment_state: the recorded scene poses (/tf) of these "
+        f"bodies, x y z qw qx qy qz each (default: {','.join(policy_features.TASK_BODIES)}, "
+        "the sim task's); sim episodes only",
+    )  # fmt: skip
+    images = p.add_mutually_exclusive_group()
+    images.add_argument(
+        "--cameras", metavar="NAMES", help="cameras to export, e.g. front,wrist (default: all)"
+    )
+    images.add_argument(
+        "--no-images", action="store_true", help="export no camera (state and action only)"
+    )
+    p.add_argument(
+        "--image-size",
+        metavar="WxH",
+        help="resize every video, e.g. 160x120 (default: as recorded)",
+    )
+    p.add_argument(
+        "--intervention", action=argparse.BooleanOptionalAction, default=None,
+        help="add `intervention` (bool, True on the ticks a human was in control), as "
+        "lerobot-rollout's DAgger writes it (default: on when an episode ran a policy)",
     )  # fmt: skip
     p.add_argument("--workers", type=int, default=os.cpu_count() or 2, help="JPEG decode threads")
     p.add_argument(

@@ -9,15 +9,17 @@ from pathlib import Path
 
 import numpy as np
 
+from teledemo.common import policy_features
 from teledemo.common.episode_file import EpisodeFile, EpisodeFileError, Frame
 from teledemo.tools.lib.export.plan import Plan
 from teledemo.tools.lib.export.streams import BadEpisode, Camera, Streams
 
 
-def decode_jpeg(frame: Frame, camera: Camera) -> np.ndarray:
+def decode_jpeg(frame: Frame, camera: Camera, size: tuple[int, int] | None = None) -> np.ndarray:
     """The frame as a contiguous HxWx3 uint8 RGB array, the layout LeRobot's encoder takes
-    as it is. OpenCV 4.11 and later decode straight to RGB (IMREAD_COLOR_RGB); older ones
-    decode to BGR, then swap the channels: the same pixels either way."""
+    as it is, resized to `size` (width, height) if given. OpenCV 4.11 and later decode
+    straight to RGB (IMREAD_COLOR_RGB); older ones decode to BGR, then swap the channels:
+    the same pixels either way."""
     import cv2
 
     rgb_flag = getattr(cv2, "IMREAD_COLOR_RGB", None)
@@ -30,14 +32,23 @@ def decode_jpeg(frame: Frame, camera: Camera) -> np.ndarray:
             f"{frame.topic}: a {image.shape[1]}x{image.shape[0]} frame among "
             f"{camera.width}x{camera.height} ones (the camera changed size)"
         )
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB) if rgb_flag is None else image
+    rgb = cv2.cvtColor(image, cv2.COLOR_BGR2RGB) if rgb_flag is None else image
+    return policy_features.resize_rgb(rgb, size)
 
 
 def frames(
-    path: Path, streams: Streams, plan: Plan, pool: concurrent.futures.Executor
+    path: Path,
+    streams: Streams,
+    plan: Plan,
+    pool: concurrent.futures.Executor,
+    size: tuple[int, int] | None = None,
 ) -> Iterator[dict[str, np.ndarray]]:
     """The RGB images of every kept tick, in order, streamed from the file: frames are
-    decoded on the pool as they are read, and let go once their last tick is out."""
+    decoded (and resized to `size`) on the pool as they are read, and let go once their
+    last tick is out. An export without cameras gets an empty dict per tick."""
+    if not streams.cameras:
+        yield from ({} for _ in plan.ticks)
+        return
     uses: dict[tuple[str, int], list[int]] = {}
     for name, stamps in plan.frame_stamps.items():
         for k, stamp in enumerate(stamps):
@@ -53,7 +64,7 @@ def frames(
                 ticks = uses.pop((camera.name, frame.stamp_ns), None)
                 if not ticks:
                     continue
-                future = pool.submit(decode_jpeg, frame, camera)
+                future = pool.submit(decode_jpeg, frame, camera, size)
                 for k in ticks:
                     slots.setdefault(k, {})[camera.name] = future
                 while next_tick in slots and len(slots[next_tick]) == n_cams:

@@ -8,7 +8,7 @@ import dataclasses
 import functools
 import tempfile
 
-from teledemo.common import lerobot_adapter
+from teledemo.common import lerobot_adapter, policy_features
 from teledemo.common.config import ConfigError
 from teledemo.tools.lib.export.streams import (
     CARTESIAN_MODES,
@@ -66,9 +66,54 @@ class Layout:
     """observation.state and action are LeRobot's declaration for the robot: the joints
     alone (the gripper is one of them), no ee_pose."""
     joint_units: tuple[str, ...] = ()
+    environment_bodies: tuple[str, ...] = ()
+    """The scene bodies whose poses make observation.environment_state (none: no such
+    feature)."""
+    image_size: tuple[int, int] | None = None
+    """(width, height) every camera's video is resized to; None: as recorded."""
+    intervention: bool = False
+    """The dataset has `intervention`: True on the ticks a human was in control."""
 
 
-def lerobot_layout(streams: Streams, action_kind: str, robot_type: str, declared: dict) -> Layout:
+@dataclasses.dataclass(frozen=True)
+class Extras:
+    """What the export adds to the state and action, the same for every episode."""
+
+    environment_bodies: tuple[str, ...] = ()
+    image_size: tuple[int, int] | None = None
+    intervention: bool = False
+    """Add `intervention` (bool, True on the ticks a human was in control), as
+    lerobot-rollout's DAgger strategy writes it."""
+
+
+INTERVENTION = "intervention"
+INTERVENTION_FEATURE = {"dtype": "bool", "shape": (1,), "names": None}
+
+
+def add_extras(features: dict, streams: Streams, extras: Extras) -> None:
+    """The environment state and the cameras, at the export's resolution."""
+    if extras.environment_bodies:
+        if streams.scene is None:
+            raise BadEpisode("no scene poses were read for the environment state")
+        try:
+            policy_features.body_rows(
+                streams.scene.names, extras.environment_bodies, "--environment-state"
+            )
+        except ValueError as exc:
+            raise BadEpisode(str(exc)) from exc
+        names = policy_features.environment_state_names(extras.environment_bodies)
+        features[policy_features.ENVIRONMENT_STATE] = {
+            "dtype": "float32", "shape": (len(names),), "names": names,
+        }  # fmt: skip
+    for cam in streams.cameras:
+        features[f"{policy_features.IMAGES}{cam.name}"] = camera_feature(cam, extras.image_size)
+    if extras.intervention:
+        features[INTERVENTION] = dict(INTERVENTION_FEATURE)
+
+
+def lerobot_layout(
+    streams: Streams, action_kind: str, robot_type: str, declared: dict, extras: Extras
+) -> Layout:
     """The layout of a robot LeRobot declares: its own observation.state and action, then
     the cameras."""
     state, action = declared["observation.state"], declared["action"]
@@ -93,29 +138,30 @@ def lerobot_layout(streams: Streams, action_kind: str, robot_type: str, declared
             f"to export for LeRobot's {robot_type}"
         )
     features = {key: copy.deepcopy(ft) for key, ft in declared.items()}
-    for cam in streams.cameras:
-        features[f"observation.images.{cam.name}"] = camera_feature(cam)
+    add_extras(features, streams, extras)
     return Layout(
         features, "joint-target", mobile=False, lerobot_declared=True,
-        joint_units=tuple(streams.joint_units),
+        joint_units=tuple(streams.joint_units), environment_bodies=extras.environment_bodies,
+        image_size=extras.image_size, intervention=extras.intervention,
     )  # fmt: skip
 
 
-def camera_feature(cam: Camera) -> dict:
-    return {
-        "dtype": "video",
-        "shape": (cam.height, cam.width, 3),
-        "names": ["height", "width", "channels"],
-    }
+def camera_feature(cam: Camera, size: tuple[int, int] | None = None) -> dict:
+    width, height = size or (cam.width, cam.height)
+    return {"dtype": "video", "shape": (height, width, 3), "names": ["height", "width", "channels"]}
 
 
 def layout_for(
-    streams: Streams, action_kind: str, robot_type: str = "", declared: dict | None = None
+    streams: Streams,
+    action_kind: str,
+    robot_type: str = "",
+    declared: dict | None = None,
+    extras: Extras = Extras(),
 ) -> Layout:
     """The dataset's layout for one episode. `declared`: LeRobot's own features for
     `robot_type` (robot_features), where LeRobot knows that robot."""
     if declared is not None:
-        return lerobot_layout(streams, action_kind, robot_type, declared)
+        return lerobot_layout(streams, action_kind, robot_type, declared, extras)
     mobile = "base_pose" in streams.state
     names = list(streams.joint_names)
     state_names = [*names, "gripper"] if names else []
@@ -160,9 +206,12 @@ def layout_for(
         features["observation.ee_pose"] = {
             "dtype": "float32", "shape": (7,), "names": ["x", "y", "z", "qw", "qx", "qy", "qz"],
         }  # fmt: skip
-    for cam in streams.cameras:
-        features[f"observation.images.{cam.name}"] = camera_feature(cam)
-    return Layout(features, kind, mobile, joint_units=tuple(streams.joint_units))
+    add_extras(features, streams, extras)
+    return Layout(
+        features, kind, mobile, joint_units=tuple(streams.joint_units),
+        environment_bodies=extras.environment_bodies, image_size=extras.image_size,
+        intervention=extras.intervention,
+    )  # fmt: skip
 
 
 @functools.cache

@@ -7,6 +7,7 @@ import dataclasses
 
 import numpy as np
 
+from teledemo.common import policy_features
 from teledemo.common.sync import nearest
 from teledemo.tools.lib import resample
 from teledemo.tools.lib.export.layout import Layout
@@ -21,6 +22,9 @@ class Plan:
     state: np.ndarray
     action: np.ndarray
     ee_pose: np.ndarray | None
+    environment_state: np.ndarray | None
+    human: np.ndarray
+    """Per kept tick, whether a human was in control (a rig with no policy: always)."""
     frame_stamps: dict[str, np.ndarray]  # per camera, the chosen frame's stamp per kept tick
     first_tick_ns: int
     """The tick of dataset timestamp 0, on the launcher's clock."""
@@ -36,6 +40,9 @@ def plan_episode(
     lasts = [int(streams.state_t[-1]), int(streams.command_t[-1])]
     firsts += [int(c.times[0]) for c in streams.cameras]
     lasts += [int(c.times[-1]) for c in streams.cameras]
+    if layout.environment_bodies:
+        firsts.append(int(streams.scene.times[0]))
+        lasts.append(int(streams.scene.times[-1]))
     ticks = resample.grid(firsts, lasts, fps)
     if not len(ticks):
         raise BadEpisode("the streams never all have data at the same time")
@@ -83,6 +90,7 @@ def plan_episode(
     else:
         key = layout.action_kind.replace("-", "_")
         action = np.hstack([c[key][now], c["gripper"][now][:, None]])
+    env = environment_state(streams, layout, t)
     ee = None
     if streams.joint_names and not layout.lerobot_declared:
         ee = np.hstack([resample.linear(st, s["ee_pos"], t), resample.slerp(st, s["ee_quat"], t)])
@@ -92,9 +100,36 @@ def plan_episode(
         state=state[keep].astype(np.float32),
         action=action[keep].astype(np.float32),
         ee_pose=ee[keep].astype(np.float32) if ee is not None else None,
+        environment_state=env[keep].astype(np.float32) if env is not None else None,
+        human=human_in_control(streams, t)[keep],
         frame_stamps={k: v[keep] for k, v in chosen.items()},
         first_tick_ns=int(t[keep][0]) if keep.any() else int(t[0]),
         gap_ticks=int(gap.sum()),
         total_ticks=len(ticks),
         max_frame_offset_ms=float(kept_offsets.max() / 1e6) if len(kept_offsets) else 0.0,
     )
+
+
+def human_in_control(streams: Streams, ticks: np.ndarray) -> np.ndarray:
+    """At each tick, whether a human was in control: the control source in force then
+    (the first one before it was first published); a rig that recorded none had no policy."""
+    if not len(streams.control_t):
+        return np.ones(len(ticks), dtype=bool)
+    return streams.control_human[resample.latest(streams.control_t, ticks)]
+
+
+def environment_state(streams: Streams, layout: Layout, ticks: np.ndarray) -> np.ndarray | None:
+    """Each tick's pose of the layout's bodies, interpolated between the recorded scene
+    poses (positions linearly, orientations by slerp), flattened as the feature names say."""
+    if not layout.environment_bodies:
+        return None
+    scene = streams.scene
+    rows = policy_features.body_rows(scene.names, layout.environment_bodies, "--environment-state")
+    parts = []
+    for row in rows:
+        poses = scene.poses[:, row]
+        parts += [
+            resample.linear(scene.times, poses[:, :3], ticks),
+            resample.slerp(scene.times, poses[:, 3:], ticks),
+        ]
+    return np.hstack(parts)

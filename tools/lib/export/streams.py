@@ -9,16 +9,17 @@ import json
 from pathlib import Path
 
 import numpy as np
+from mcap_protobuf.decoder import DecoderFactory
 
 from teledemo.common.clock import ClockTrack, tracks_from_recorded
 from teledemo.common.episode_file import EpisodeFile, EpisodeFileError, camera_name
 from teledemo.schemas import topics
-from teledemo.schemas.recorded import mcap_topic
+from teledemo.schemas.recorded import TF_TOPIC, mcap_topic
 
 STATE_TOPIC = mcap_topic(topics.ROBOT_STATE)
-
-
 COMMAND_TOPIC = mcap_topic(topics.ROBOT_COMMAND)
+CONTROL_TOPIC = mcap_topic(topics.CONTROL_SOURCE)
+POLICY_TOPIC = mcap_topic(topics.POLICY_STEP)
 
 
 CARTESIAN_MODES = ("ee_velocity", "ee_delta")  # ee_delta: per-tick, message set 3 and before
@@ -79,6 +80,17 @@ class Camera:
 
 
 @dataclasses.dataclass
+class Scene:
+    """The recorded scene poses (/tf): every body's pose at each stamp."""
+
+    names: list[str]
+    times: np.ndarray
+    """Stamps on the launcher's clock."""
+    poses: np.ndarray
+    """len(times) x len(names) x 7: x y z qw qx qy qz."""
+
+
+@dataclasses.dataclass
 class Streams:
     """Everything but the pixels of one episode, in capture-stamp order."""
 
@@ -95,6 +107,14 @@ class Streams:
     and the topics."""
     recorded_offsets: dict[str, float] = dataclasses.field(default_factory=dict)
     """Machine -> its median recorded offset (ms), corrected or not."""
+    scene: Scene | None = None
+    """The scene poses, when asked for (the environment state)."""
+    control_t: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    control_human: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, bool))
+    """Who was in control (control/source, a rig with a policy): stamps, and whether a
+    human was; empty when the episode recorded none (a human drove it all)."""
+    policy: dict = dataclasses.field(default_factory=dict)
+    """The policy that ran, from its first policy/step: checkpoint and weights_sha256."""
 
 
 class Clocks:
@@ -125,26 +145,62 @@ class Clocks:
         return {m: round(float(np.median(t.offsets_ns)) / 1e6, 3) for m, t in self.tracks.items()}
 
 
-def read_streams(path: Path, clock_correct: bool | None = None) -> Streams:
-    """One pass over the file for state, commands, frame stamps and clock offsets; each
-    camera's size comes from its frames. clock_correct None: correct if offsets were
+def chosen_camera_topics(recorded: dict[str, str], cameras: list[str] | None) -> list[str]:
+    """The MCAP topics of the cameras asked for (None: every recorded one); a BadEpisode
+    naming a camera the episode did not record."""
+    if cameras is None:
+        return sorted(recorded.values())
+    missing = [c for c in cameras if c not in recorded]
+    if missing:
+        raise BadEpisode(
+            f"no camera {', '.join(missing)} recorded (it has: {', '.join(sorted(recorded)) or 'none'})"
+        )
+    return sorted(recorded[c] for c in cameras)
+
+
+def read_streams(
+    path: Path,
+    clock_correct: bool | None = None,
+    cameras: list[str] | None = None,
+    scene: bool = False,
+) -> Streams:
+    """One pass over the file for state, commands, frame stamps and clock offsets, and the
+    scene poses if `scene`; each camera's size comes from its frames. `cameras`: the names
+    to read, None for all, [] for none. clock_correct None: correct if offsets were
     recorded."""
     states: list[tuple[int, dict]] = []
     commands: list[tuple[int, dict]] = []
     cams: dict[str, list[int]] = {}
     offsets: list[dict] = []
+    tf: list[tuple[int, list]] = []
+    control: list[tuple[int, str]] = []
+    policy: dict = {}
+    decoders = DecoderFactory()
     try:
         with EpisodeFile(path) as ep:
+            camera_topics = chosen_camera_topics(ep.cameras(), cameras)
             sizes = ep.camera_sizes()
             clock_topics = ep.clock_topics
-            wanted = [STATE_TOPIC, COMMAND_TOPIC, *ep.camera_topics, *clock_topics]
-            for _schema, channel, message in ep.messages(wanted):
+            wanted = [STATE_TOPIC, COMMAND_TOPIC, *camera_topics, *clock_topics, CONTROL_TOPIC]
+            wanted.append(POLICY_TOPIC)
+            if scene:
+                wanted.append(TF_TOPIC)
+            for schema, channel, message in ep.messages(wanted):
                 if channel.topic == STATE_TOPIC:
                     states.append((message.publish_time, json.loads(message.data)))
                 elif channel.topic == COMMAND_TOPIC:
                     commands.append((message.publish_time, json.loads(message.data)))
                 elif channel.topic in clock_topics:
                     offsets.append(json.loads(message.data))
+                elif channel.topic == CONTROL_TOPIC:
+                    control.append((message.publish_time, json.loads(message.data)["source"]))
+                elif channel.topic == POLICY_TOPIC:
+                    if not policy:
+                        step = json.loads(message.data)
+                        policy = {k: step.get(k, "") for k in ("checkpoint", "weights_sha256")}
+                elif channel.topic == TF_TOPIC:
+                    decode = decoders.decoder_for(channel.message_encoding, schema)
+                    tf.append((message.publish_time, decode(message.data).transforms))
                 else:
                     cams.setdefault(channel.topic, []).append(message.publish_time)
             machines = ep.machines()
@@ -154,8 +210,12 @@ def read_streams(path: Path, clock_correct: bool | None = None) -> Streams:
         raise BadEpisode(f"{path}: no {STATE_TOPIC} messages")
     if not commands:
         raise BadEpisode(f"{path}: no {COMMAND_TOPIC} messages")
-    if not cams:
+    if camera_topics and not cams:
         raise BadEpisode(f"{path}: no camera frames")
+    if scene and not tf:
+        raise BadEpisode(
+            f"{path}: no {TF_TOPIC} scene poses (--environment-state needs a sim episode)"
+        )
     try:
         tracks = tracks_from_recorded(offsets)
     except KeyError as exc:
@@ -219,7 +279,32 @@ def read_streams(path: Path, clock_correct: bool | None = None) -> Streams:
         cameras=cameras,
         corrections=clocks.corrections,
         recorded_offsets=clocks.recorded(),
+        scene=read_scene(path, tf, clocks) if scene else None,
+        control_t=clocks.times(
+            CONTROL_TOPIC, np.array([t for t, _ in sorted(control)], dtype=np.int64)
+        ),
+        control_human=np.array([s == "human" for _, s in sorted(control)], dtype=bool),
+        policy=policy,
     )
+
+
+def read_scene(path: Path, tf: list[tuple[int, list]], clocks: Clocks) -> Scene:
+    """The /tf transforms as one array of poses; every message must name the same bodies."""
+    tf.sort(key=lambda r: r[0])
+    names: list[str] | None = None
+    poses = np.zeros((len(tf), 0, 7))
+    for k, (_stamp, transforms) in enumerate(tf):
+        here = [t.child_frame_id for t in transforms]
+        if names is None:
+            names = here
+            poses = np.zeros((len(tf), len(names), 7))
+        elif here != names:
+            raise BadEpisode(f"{path}: the {TF_TOPIC} bodies change within the episode")
+        for b, t in enumerate(transforms):
+            p, q = t.translation, t.rotation
+            poses[k, b] = (p.x, p.y, p.z, q.w, q.x, q.y, q.z)
+    stamps = np.array([r[0] for r in tf], dtype=np.int64)
+    return Scene(names or [], clocks.times(TF_TOPIC, stamps), poses)
 
 
 OLD_DELTA_MODES = {"ee_delta": "ee_velocity", "joint_delta": "joint_velocity"}

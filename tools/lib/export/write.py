@@ -18,11 +18,20 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-from teledemo.common import episode_file, lerobot_adapter
+import numpy as np
+
+from teledemo.common import episode_file, lerobot_adapter, policy_features
 from teledemo.tools.lib.export.frames import frames
-from teledemo.tools.lib.export.layout import Layout, declared_features, layout_for
+from teledemo.tools.lib.export.layout import (
+    INTERVENTION,
+    Extras,
+    Layout,
+    declared_features,
+    layout_for,
+)
 from teledemo.tools.lib.export.plan import Plan, plan_episode
 from teledemo.tools.lib.export.streams import (
+    CONTROL_TOPIC,
     BadEpisode,
     ExportError,
     Source,
@@ -145,6 +154,59 @@ def camera_fps(meta: dict[str, str]) -> int:
     return int(round(min(rates))) if rates else 30
 
 
+def policy_record(ready: Prepared) -> dict:
+    """What the sidecar says of the policy in an episode: its checkpoint and the sha256 of
+    its weights, the operator's takeovers, and the share of ticks a human was in control."""
+    human = ready.plan.human
+    takeovers = int(np.sum(human[1:] & ~human[:-1])) + int(bool(len(human)) and human[0])
+    if not ready.streams.policy and not len(ready.streams.control_t):
+        return {"policy": None, "interventions": 0, "human_share": 1.0}
+    return {
+        "policy": ready.streams.policy or None,
+        "interventions": takeovers if ready.streams.policy else 0,
+        "human_share": round(float(human.mean()), 4) if len(human) else 0.0,
+    }
+
+
+def chosen_cameras(args: argparse.Namespace) -> list[str] | None:
+    """--cameras as names, [] for --no-images, None for every recorded camera."""
+    if args.no_images:
+        return []
+    if args.cameras is None:
+        return None
+    return [c.strip() for c in args.cameras.split(",") if c.strip()]
+
+
+def export_extras(args: argparse.Namespace, sources: list[Source] | None = None) -> Extras:
+    """--environment-state, --image-size and --intervention, checked; `intervention`
+    None (auto): on if any of `sources` recorded who was in control."""
+    bodies = ()
+    if args.environment_state is not None:
+        bodies = tuple(b.strip() for b in args.environment_state.split(",") if b.strip())
+        if not bodies:
+            raise ExportError("--environment-state: no body named")
+    size = None
+    if args.image_size:
+        try:
+            size = policy_features.parse_image_size(args.image_size)
+        except ValueError as exc:
+            raise ExportError(f"--image-size: {exc}") from exc
+    intervention = args.intervention
+    if intervention is None:
+        intervention = any(recorded_control(s.path) for s in sources or [])
+    return Extras(environment_bodies=bodies, image_size=size, intervention=intervention)
+
+
+def recorded_control(path: Path) -> bool:
+    """Whether the episode recorded control/source (a rig with a policy), from its
+    summary alone."""
+    try:
+        with episode_file.EpisodeFile(path) as ep:
+            return CONTROL_TOPIC in ep.topics
+    except episode_file.EpisodeFileError:
+        return False
+
+
 @dataclasses.dataclass
 class Prepared:
     """An episode read and planned, ready to be added."""
@@ -155,12 +217,17 @@ class Prepared:
     plan: Plan
 
 
-def prepare(src: Source, args: argparse.Namespace, fps: int, tolerance: float) -> Prepared:
+def prepare(
+    src: Source, args: argparse.Namespace, fps: int, tolerance: float, extras: Extras
+) -> Prepared:
     """Everything but the pixels; a BadEpisode if the episode cannot be exported."""
-    streams = read_streams(src.path, args.clock_correct)
+    streams = read_streams(
+        src.path, args.clock_correct, cameras=chosen_cameras(args),
+        scene=bool(extras.environment_bodies),
+    )  # fmt: skip
     robot_type = src.meta.get("robot_type", "")
     declared = declared_features(robot_type) if robot_type else None
-    layout = layout_for(streams, args.action, robot_type, declared)
+    layout = layout_for(streams, args.action, robot_type, declared, extras)
     plan = plan_episode(streams, layout, fps, tolerance, args.on_gap)
     if plan.gap_ticks and args.on_gap == "fail":
         raise ExportError(
@@ -176,18 +243,19 @@ def read_ahead(
     args: argparse.Namespace,
     fps: int,
     tolerance: float,
+    extras: Extras,
 ) -> Iterator[tuple[Source, concurrent.futures.Future]]:
     """Each episode with its prepare() running on `reader`: the first is submitted at once,
     each next one before this one is handed out, so the next episode is read while this one
     is encoded and the encoders do not wait for it between episodes."""
-    first = reader.submit(prepare, todo[0], args, fps, tolerance) if todo else None
+    first = reader.submit(prepare, todo[0], args, fps, tolerance, extras) if todo else None
 
     def items() -> Iterator[tuple[Source, concurrent.futures.Future]]:
         pending = first
         for i, src in enumerate(todo):
             current = pending
             if i + 1 < len(todo):
-                pending = reader.submit(prepare, todo[i + 1], args, fps, tolerance)
+                pending = reader.submit(prepare, todo[i + 1], args, fps, tolerance, extras)
             yield src, current
 
     return items()
@@ -219,6 +287,7 @@ def export(args: argparse.Namespace) -> int:
     if not todo:
         print(f"nothing to export: {len(sources)} selected, all already in {out}")
         return 0
+    extras = export_extras(args, todo)
     for stale in out.parent.glob(f".{out.name}.staging-*"):
         shutil.rmtree(stale, ignore_errors=True)  # left by an export that was killed
     staging = out.parent / f".{out.name}.staging-{os.getpid()}"
@@ -235,7 +304,7 @@ def export(args: argparse.Namespace) -> int:
             for robot_type in sorted({s.meta.get("robot_type", "") for s in todo} - {""}):
                 declared_features(robot_type)  # LeRobot's robot imports, here and not on reader
             gc.freeze()  # what the imports made lives to the end: no collection walks it again
-            ahead = read_ahead(todo, reader, args, fps, tolerance)
+            ahead = read_ahead(todo, reader, args, fps, tolerance, extras)
             for src, pending in tqdm(
                 ahead, total=len(todo), desc="episodes", unit="ep", disable=None
             ):
@@ -278,6 +347,9 @@ def export(args: argparse.Namespace) -> int:
                     "flag_reasons": src.flag_reasons,
                     "action": layout.action_kind,
                     "joint_units": list(layout.joint_units),
+                    "environment_bodies": list(layout.environment_bodies),
+                    **policy_record(ready),
+                    "image_size": list(layout.image_size) if layout.image_size else None,
                     "recovered": src.meta.get("recovered") == "true",
                 }
                 records.append(record)
@@ -362,10 +434,15 @@ def add_episode(
     task = args.task or src.meta.get("task") or "unknown task"
     bar = tqdm(total=len(plan.ticks), desc=src.path.name, unit="frame", leave=False, disable=None)
     try:
-        for k, images in enumerate(frames(src.path, ready.streams, plan, pool)):
+        images_of_ticks = frames(src.path, ready.streams, plan, pool, ready.layout.image_size)
+        for k, images in enumerate(images_of_ticks):
             frame = {"observation.state": plan.state[k], "action": plan.action[k], "task": task}
             if plan.ee_pose is not None:
                 frame["observation.ee_pose"] = plan.ee_pose[k]
+            if plan.environment_state is not None:
+                frame[policy_features.ENVIRONMENT_STATE] = plan.environment_state[k]
+            if ready.layout.intervention:
+                frame[INTERVENTION] = np.array([plan.human[k]], dtype=bool)
             for name, image in images.items():
                 frame[f"observation.images.{name}"] = image
             ds.add_frame(frame)

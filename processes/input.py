@@ -3,9 +3,9 @@
 `input.device` picks the backend (processes/input_devices/): keyboard (X11), terminal
 (termios, works over SSH), gamepad and spacemouse (Linux evdev), a LeRobot leader arm
 (any LeRobot teleoperator type), the phone (a page of the web process, heard on
-phone/sample), or scripted. A state is
-published as soon as the device reports something, and at least `rate_hz` times a second
-so that consumers can tell a live device from a dead one.
+phone/sample), a trained LeRobot policy (its actions as joints, like a leader arm's), or
+scripted. A state is published as soon as the device reports something, and at least
+`rate_hz` times a second so that consumers can tell a live device from a dead one.
 """
 
 from __future__ import annotations
@@ -15,6 +15,8 @@ import time
 
 from teledemo.common import node as node_lib
 from teledemo.common.config import ConfigError
+from teledemo.common.lerobot_adapter import LeRobotMissing
+from teledemo.common.lerobot_policy import PolicyError
 from teledemo.common.node import Node
 from teledemo.processes.configs.input import InputConfig
 from teledemo.processes.input_devices import InputDevice
@@ -22,10 +24,11 @@ from teledemo.processes.input_devices.gamepad import GamepadDevice
 from teledemo.processes.input_devices.keyboard import KeyboardDevice
 from teledemo.processes.input_devices.leader import LeaderDevice
 from teledemo.processes.input_devices.phone import PhoneDevice
+from teledemo.processes.input_devices.policy import PolicyDevice, RigMismatch
 from teledemo.processes.input_devices.scripted import ScriptedOperator
 from teledemo.processes.input_devices.spacemouse import SpacemouseDevice
 from teledemo.processes.input_devices.terminal import TerminalDevice
-from teledemo.schemas import topics
+from teledemo.schemas import PolicyStep, topics
 
 DEVICES = {
     "keyboard": KeyboardDevice,
@@ -77,6 +80,16 @@ def run_device(node: Node, dev: InputDevice, name: str, rate_hz: float) -> None:
             report_to(None)  # before the bus closes
 
 
+def policy_device(node: Node, cfg: InputConfig) -> InputDevice:
+    """The policy device: its checkpoint loaded (torch and LeRobot imported only now)."""
+
+    def publish_step(step: PolicyStep) -> None:
+        node.pm.send(topics.POLICY_STEP, step)
+
+    node.log.info("loading policy %s", cfg.policy.path)
+    return PolicyDevice(cfg.policy, node.bus, node.launch.rig.task, publish_step)
+
+
 def main(argv: list[str] | None = None) -> None:
     node, cfg = node_lib.start("input", InputConfig, argv)
     with node:
@@ -86,14 +99,16 @@ def main(argv: list[str] | None = None) -> None:
         try:
             if cfg.device == "phone":  # its samples come over the bus, from the web process
                 dev = PhoneDevice(cfg.phone, node.bus)
+            elif cfg.device == "policy":  # its observations come over the bus
+                dev = policy_device(node, cfg)
             else:
                 dev = DEVICES[cfg.device](getattr(cfg, cfg.device))
         except ConfigError as exc:  # the leader's LeRobot keys, or its calibration file
             node.log.error("%s: %s", node.launch.path, exc)
             raise SystemExit(2) from None
-        except RuntimeError as exc:
+        except (RuntimeError, PolicyError, RigMismatch, LeRobotMissing) as exc:
             node.log.error("%s", exc)
-            raise SystemExit(1) from None
+            raise SystemExit(1 if isinstance(exc, RuntimeError) else 2) from None
         node.log.info("%s ready", cfg.device)
         try:
             run_device(node, dev, cfg.device, cfg.rate_hz)

@@ -8,12 +8,14 @@ mapper's and the robot's rates:
 - joint-delta: device axes move selected joints, axis x joint_scale in the robot's joint
   units per second (rad/s on the sim arm); with `joint_names` (a LeRobot arm) the
   command names its joints and the gripper is one of them, moved by the triggers;
-- joint-target: a leader arm (input device `leader`) sets the follower's joint targets by
-  name, with optional offsets and signs. It engages safely: directly when every joint is
-  within `engage_distance` of the leader, else from the follower's pose, closing the gap
-  to the leader at `engage_speed`; a leader that stops reporting, or a follower
-  whose state stops, makes it stop sending (the driver holds) until both are back, when
-  it engages again by the same rule.
+- joint-target: a joint device (a leader arm, input device `leader`; a trained policy,
+  `policy`) sets the follower's joint targets by name, with optional offsets and signs,
+  and the gripper (its `gripper` joint, where the follower has none of that name). It
+  engages safely: directly when every joint is within `engage_distance` of the device's
+  target, else from the follower's pose, closing the gap at `engage_speed` (both in the
+  follower's joint units); a device that stops reporting, or a follower whose state
+  stops, makes it stop sending (the driver holds) until both are back, when it engages
+  again by the same rule.
 
 Bindings say which device axis drives which command axis ("-lx" flips the sign); each
 device has defaults. Then: deadzone, smoothing (EMA or moving average), the dead-man
@@ -46,14 +48,19 @@ from teledemo.common.episode_client import (
 )
 from teledemo.processes.configs.mapper import (
     CARTESIAN_AXES,
+    CONTROL_ACTIONS,
     DEFAULT_BINDINGS,
     DEFAULT_GRIPPER_BINDING,
     MapperConfig,
+    engage_limits,
     episode_buttons,
     per_device,
 )
+from teledemo.processes.control.arbiter import Arbiter
 from teledemo.processes.input_devices.leader import DEVICE as LEADER_DEVICE
 from teledemo.schemas import (
+    ControlRequest,
+    ControlSource,
     EpisodeControl,
     InputState,
     MapperParams,
@@ -116,8 +123,19 @@ class Mapper:
         self.smoother = Smoother(cfg.smoothing, cfg.smoothing_strength, cfg.smoothing_window)
         self._prev_buttons: dict[str, dict[str, bool]] = {}
         self._last_t: float | None = None
-        self._parsed: dict[str, list[tuple[str, float, str]]] = {}
+        self._parsed: dict[tuple[str, str], list[tuple[str, float, str]]] = {}
         self.follower = LeaderFollower(cfg)
+        self.arbiter = Arbiter(cfg.takeover)
+        self.policy_seen = False
+        """A joint-target rig with a policy: the arbiter decides who is in control. Until
+        the policy device is heard, the rig follows any joint device, as without one."""
+        self.devices: dict[str, tuple[InputState, float]] = {}
+        """Each device's latest state and when it came."""
+        self._leader_anchor: dict[str, dict[str, float]] = {}
+        self._last_reason = "start"
+        self._notes: list[str] = []
+        """A leader arm's joints when the policy last took control: moving away from them
+        is a takeover."""
 
     def set_params(self, params: MapperParams) -> dict[str, float]:
         """Apply the non-None values that are positive and finite; return what changed."""
@@ -143,13 +161,19 @@ class Mapper:
             joint_scale=self.cfg.joint_scale,
         )
 
-    def bindings(self, device: str) -> dict[str, str]:
+    def velocity_mode(self) -> str:
+        """What a velocity device commands: the rig's mode, or in a joint-target rig the
+        human_mode of an operator who takes over from a policy."""
+        return self.cfg.human_mode if self.cfg.mode == "joint-target" else self.cfg.mode
+
+    def bindings(self, device: str, mode: str | None = None) -> dict[str, str]:
         """{command axis: "[-]device axis"} for this device; in joint-delta with
         joint_names the command axes are joint names (an index binding: the i-th name)."""
+        mode = mode or self.velocity_mode()
         given = self.cfg.bindings.get(device)
-        bindings = given or per_device(DEFAULT_BINDINGS[self.cfg.mode], device)
+        bindings = given or per_device(DEFAULT_BINDINGS[mode], device)
         names = self.cfg.joint_names
-        if self.cfg.mode != "joint-delta" or not names:
+        if mode != "joint-delta" or not names:
             return bindings
         out = {}
         for joint, source in bindings.items():
@@ -164,14 +188,16 @@ class Mapper:
     def _sources(self, device: str) -> list[tuple[str, float, str]]:
         """(command axis, sign, device axis) of each binding, parsed once per device:
         the mapping runs for every input state, on the path to its command."""
-        sources = self._parsed.get(device)
+        mode = self.velocity_mode()
+        sources = self._parsed.get((device, mode))
         if sources is None:
             sources = [(target, -1.0 if source.startswith("-") else 1.0, source.lstrip("-"))
-                       for target, source in self.bindings(device).items()]  # fmt: skip
-            self._parsed[device] = sources
+                       for target, source in self.bindings(device, mode).items()]  # fmt: skip
+            self._parsed[(device, mode)] = sources
         return sources
 
-    def _axes(self, state: InputState, dt: float) -> dict[str, float]:
+    def _raw_axes(self, state: InputState) -> dict[str, float]:
+        """Each bound command axis's value in [-1, 1], after the deadzone, unsmoothed."""
         out = {}
         for target, sign, name in self._sources(state.device):
             if name == "triggers":  # one axis from two: RT up, LT down
@@ -179,9 +205,11 @@ class Mapper:
             else:
                 raw = state.axes.get(name, 0.0)
             value = sign * raw if math.isfinite(raw) else 0.0
-            value = max(-1.0, min(1.0, value))
-            out[target] = self.smoother(target, deadzone(value, self.cfg.deadzone), dt)
+            out[target] = deadzone(max(-1.0, min(1.0, value)), self.cfg.deadzone)
         return out
+
+    def _axes(self, state: InputState, dt: float) -> dict[str, float]:
+        return {t: self.smoother(t, v, dt) for t, v in self._raw_axes(state).items()}
 
     def enabled(self, state: InputState) -> bool:
         if not self.cfg.deadman.get(state.device, False):
@@ -190,31 +218,126 @@ class Mapper:
         return bool(state.buttons.get(button, False))
 
     def leader_state(self, state: InputState, now: float | None = None) -> None:
-        """A leader arm's reading, for joint-target: every one, whichever device's state
-        is the freshest (a second input may send the episode keys)."""
-        if state.device == LEADER_DEVICE:
-            self.follower.leader_state(state, time.monotonic() if now is None else now)
+        """Every device's state, for joint-target: a joint device's reading (a leader
+        arm's, a policy's: any device whose states carry joints) goes to the follower when
+        that device is in control, whichever device's state is the freshest (a second
+        input may send the episode keys); an operator device's activity to the arbiter."""
+        now = time.monotonic() if now is None else now
+        self.devices[state.device] = (state, now)
+        if state.device == self.cfg.takeover.policy_device and not self.policy_seen:
+            self.policy_seen = True
+            self._leader_anchor = {}
+        if self.policy_seen and state.device != self.cfg.takeover.policy_device:
+            self.arbiter.activity(state.device, self.operator_active(state), now)
+        if self._follows(state):
+            self.follower.leader_state(state, now)
+
+    def _follows(self, state: InputState) -> bool:
+        """Whether this state's device is the joint device in control."""
+        if not self.policy_seen:
+            is_joint = state.device == LEADER_DEVICE or bool(state.joints)
+            return is_joint or state.device == self.follower.device
+        source = self.arbiter.source
+        if source == "policy":
+            return state.device == self.cfg.takeover.policy_device
+        return source == "human" and state.device == self.arbiter.human_device
+
+    def operator_active(self, state: InputState) -> bool:
+        """An operator device moved beyond its deadzone, or holds its dead-man or clutch:
+        it takes over from the policy. A leader arm: a joint moved `joint_threshold` from
+        where it was when the policy took control."""
+        if not state.connected:
+            return False
+        if state.joints:
+            anchor = self._leader_anchor.setdefault(state.device, dict(state.joints))
+            robot = self.follower.robot
+            limit = self.cfg.takeover.joint_threshold
+            if limit is None:
+                limit = engage_limits(self.cfg, robot.joint_units if robot else [])[0]
+            return any(abs(v - anchor.get(k, v)) > limit for k, v in state.joints.items())
+        if self.cfg.deadman.get(state.device, False) and self.enabled(state):
+            return True
+        threshold = self.cfg.takeover.threshold
+        return any(abs(v) >= threshold for v in self._raw_axes(state).values())
 
     def robot_state(self, state: RobotState, now: float | None = None) -> None:
         """The follower's pose, for joint-target's engage."""
         self.follower.robot_state(state, time.monotonic() if now is None else now)
 
+    def control_source(self) -> ControlSource | None:
+        """Who is in control, in a joint-target rig with a policy (None otherwise)."""
+        if not self.policy_seen:
+            return None
+        a = self.arbiter
+        return ControlSource(
+            source=a.source,
+            device=a.human_device if a.source == "human" else "",
+            reason=self._last_reason,
+            interventions=a.interventions,
+        )
+
+    def control_request(self, request: ControlRequest, now: float | None = None) -> None:
+        """A control button from elsewhere (a web page): as a device's control button. A
+        rig without a policy has nobody to switch to: a ValueError says so."""
+        if not self.policy_seen:
+            raise ValueError(f"{request.action}: no policy is running in this rig")
+        if request.action not in CONTROL_ACTIONS:
+            raise ValueError(f"unknown control action {request.action!r}")
+        now = time.monotonic() if now is None else now
+        self.arbiter.button(request.action, request.device or request.src or "web", now)
+
+    def _apply_switches(self, now: float) -> None:
+        """At each switch: the follower engages again from the robot's pose (every step
+        bounded), the velocity filters start from rest, the leader's anchor is where it
+        is now; noted for the log."""
+        for switch in self.arbiter.take_switches():
+            self._last_reason = switch.why
+            self._notes.append(f"control: {switch.old} -> {switch.new} ({switch.why})")
+            self.follower.phase = "waiting"
+            self.follower.leader, self.follower.device = None, ""
+            self.smoother.reset()
+            self._last_t = None
+            if switch.new == "policy":
+                self._leader_anchor = {
+                    d: dict(st.joints) for d, (st, _at) in self.devices.items() if st.joints
+                }
+            latest = self.devices.get(
+                self.cfg.takeover.policy_device if switch.new == "policy" else switch.device
+            )
+            if latest is not None and latest[0].joints:
+                self.follower.leader_state(latest[0], latest[1])
+
     def take_notes(self) -> list[str]:
-        """What joint-target did since the last call (engaged how, held why), for the log."""
-        return self.follower.take_notes()
+        """What joint-target and the arbiter did since the last call, for the log."""
+        notes, self._notes = self._notes + self.follower.take_notes(), []
+        return notes
 
     def command(self, state: InputState | None, now: float | None = None) -> RobotCommand | None:
         """The command for this moment; zero motion without a live, enabled device. In
-        joint-target mode None while not engaged: nothing is sent, so the driver holds."""
+        joint-target mode None while not engaged, or paused: nothing is sent, so the
+        driver holds. With a policy in the rig, the source in control gives it."""
         now = time.monotonic() if now is None else now
-        if self.cfg.mode == "joint-target":
-            if state is not None:
-                self.leader_state(state, now)
+        if self.cfg.mode != "joint-target":
+            return self._velocity_command(state, now, self.cfg.mode)
+        if state is not None and self.devices.get(state.device, (None,))[0] is not state:
+            self.leader_state(state, now)
+        if not self.policy_seen:
             return self.follower.command(now)
+        source = self.arbiter.update(now)
+        self._apply_switches(now)
+        if source == "paused":
+            return None
+        human = self.devices.get(self.arbiter.human_device) if source == "human" else None
+        if human is not None and not human[0].joints:  # a velocity device took over
+            fresh = now - human[1] <= self.cfg.input_timeout_s
+            return self._velocity_command(human[0] if fresh else None, now, self.cfg.human_mode)
+        return self.follower.command(now)
+
+    def _velocity_command(self, state: InputState | None, now: float, mode: str) -> RobotCommand:
         dt = 0.0 if self._last_t is None else min(now - self._last_t, 0.2)
         self._last_t = now
         cmd = RobotCommand(
-            mode=MODE_COMMAND[self.cfg.mode],
+            mode=MODE_COMMAND[mode],
             gripper=self.gripper,
             valid_for_s=command_valid_for_s(self.cfg),
         )
@@ -229,12 +352,12 @@ class Mapper:
                 self._gripper(state, dt)
             cmd.gripper = self.gripper
             cmd.input_stamp_ns = state.stamp_ns
-        if self.cfg.mode == "cartesian-delta":
+        if mode == "cartesian-delta":
             pos, rot = self.cfg.pos_scale, self.cfg.rot_scale
             cmd.ee_velocity = np.array(
                 [axes.get(a, 0.0) * (pos if i < 3 else rot) for i, a in enumerate(CARTESIAN_AXES)]
             )
-        elif self.cfg.mode == "diff-drive":
+        elif mode == "diff-drive":
             cmd.base_velocity = np.array(
                 [axes.get("linear", 0.0) * self.cfg.linear_max,
                  axes.get("angular", 0.0) * self.cfg.angular_max]
@@ -261,12 +384,14 @@ class Mapper:
             if math.isfinite(rate):
                 self.gripper = min(1.0, max(0.0, self.gripper + rate * self.cfg.gripper_speed * dt))
 
-    def events(self, state: InputState | None) -> list[EpisodeControl]:
+    def events(self, state: InputState | None, now: float | None = None) -> list[EpisodeControl]:
         """Episode requests from buttons that went down since this device's last state:
         one press is one request (a rerecord two), each with its own id, however fast
-        the device is polled. What toggle and stop_if_recording do is the logger's call."""
+        the device is polled. What toggle and stop_if_recording do is the logger's call.
+        A control button (take over, hand back, pause) goes to the arbiter instead."""
         if state is None:
             return []
+        now = time.monotonic() if now is None else now
         prev = self._prev_buttons.get(state.device, {})
         pressed = [b for b, down in state.buttons.items() if down and not prev.get(b, False)]
         self._prev_buttons[state.device] = dict(state.buttons)
@@ -275,7 +400,12 @@ class Mapper:
         table = episode_buttons(self.cfg, state.device)
         out = []
         for button in pressed:
-            steps = EVENT_ACTIONS.get(table.get(button, ""), [])
+            action = table.get(button, "")
+            if action in CONTROL_ACTIONS:
+                if self.policy_seen:
+                    self.arbiter.button(action, state.device, now)
+                continue
+            steps = EVENT_ACTIONS.get(action, [])
             out += [
                 EpisodeControl(action=a, success=s, request_id=new_request_id()) for a, s in steps
             ]
@@ -312,6 +442,8 @@ class LeaderFollower:
         self.robot_at = -math.inf
         self.leader: InputState | None = None
         self.leader_at = -math.inf
+        self.device = ""
+        """The joint device followed (its last reading's device name)."""
         self.target = np.zeros(0)
         self.gap = np.zeros(0)
         """Ramping: the follower's target minus the leader's mapped pose, closing to 0."""
@@ -332,7 +464,13 @@ class LeaderFollower:
 
     def leader_state(self, state: InputState, now: float) -> None:
         """A new reading (a stamp not seen before) keeps the leader live; a repeat of the
-        last one, as a keepalive carries, does not."""
+        last one, as a keepalive carries, does not. A reading from another joint device
+        engages again, from the follower's pose."""
+        if state.device != self.device and state.joints:
+            if self.device:
+                self._note(f"joint-target: now following {state.device} (was {self.device})")
+                self.phase = "waiting"
+            self.device, self.leader = state.device, None
         if not state.connected:
             self.leader, self.leader_at = None, -math.inf
         elif state.joints and (self.leader is None or state.stamp_ns != self.leader.stamp_ns):
@@ -346,7 +484,7 @@ class LeaderFollower:
         for joint in self.robot.joint_names:
             source = self.cfg.joint_map.get(joint, joint)
             if source not in self.leader.joints:
-                return f"the leader has no joint {source!r} for the follower's {joint!r}"
+                return f"the {self.device} has no joint {source!r} for the follower's {joint!r}"
             value = self.leader.joints[source] * self.cfg.joint_signs.get(joint, 1.0)
             out.append(value + self.cfg.joint_offsets.get(joint, 0.0))
         return np.array(out, dtype=np.float64)
@@ -357,9 +495,9 @@ class LeaderFollower:
         if now - self.robot_at > self.cfg.robot_timeout_s:
             return f"no follower state for {now - self.robot_at:.2f} s"
         if self.leader is None:
-            return "the leader is not connected"
+            return f"the {self.device or 'leader'} is not connected"
         if now - self.leader_at > self.cfg.leader_timeout_s:
-            return f"no leader reading for {now - self.leader_at:.2f} s"
+            return f"no {self.device} reading for {now - self.leader_at:.2f} s"
         return ""
 
     def _hold(self, why: str) -> None:
@@ -382,7 +520,7 @@ class LeaderFollower:
         if self.phase == "ramping":
             dt = min(max(0.0, now - self._ramp_t), 1.0 / self.cfg.rate_hz)
             self._ramp_t = now
-            step = self.cfg.engage_speed * dt
+            step = engage_limits(self.cfg, self.robot.joint_units)[1] * dt
             self.gap = self.gap - np.clip(self.gap, -step, step)
             self.target = desired + self.gap
             if not np.any(self.gap):
@@ -393,10 +531,12 @@ class LeaderFollower:
                 )
         else:
             self.target = desired
+        gripper = self.leader.joints.get("gripper") if "gripper" not in names else None
         return RobotCommand(
             mode="joint_target",
             joint_target=self.target.copy(),
             joint_names=names,
+            gripper=float(np.clip(gripper, 0.0, 1.0)) if gripper is not None else 0.0,
             valid_for_s=command_valid_for_s(self.cfg),
             input_stamp_ns=self.leader.stamp_ns,
         )
@@ -406,20 +546,22 @@ class LeaderFollower:
         self._last_hold = ""
         gap = np.abs(desired - pose)
         worst = int(np.argmax(gap))
-        if gap[worst] <= self.cfg.engage_distance:
+        assert self.robot is not None
+        distance, speed = engage_limits(self.cfg, self.robot.joint_units)
+        if gap[worst] <= distance:
             self.phase = "following"
             self._note(
                 f"joint-target: engaged directly: every joint within engage_distance "
-                f"{self.cfg.engage_distance:g} of the leader (largest gap {gap[worst]:.2f} "
+                f"{distance:g} of the {self.device} (largest gap {gap[worst]:.2f} "
                 f"on {names[worst]})"
             )
             return
         self.phase, self.gap = "ramping", pose - desired
         self._ramp_t = self._ramp_started = now
         self._note(
-            f"joint-target: the leader is {gap[worst]:.2f} from the follower on "
-            f"{names[worst]} (engage_distance {self.cfg.engage_distance:g}): closing the gap "
-            f"at engage_speed {self.cfg.engage_speed:g}/s, then following"
+            f"joint-target: the {self.device} is {gap[worst]:.2f} from the follower on "
+            f"{names[worst]} (engage_distance {distance:g}): closing the gap "
+            f"at engage_speed {speed:g}/s, then following"
         )
 
 
@@ -438,8 +580,8 @@ def main(argv: list[str] | None = None) -> None:
     with node:
         mapper = Mapper(cfg)
         queued = ["input/*", topics.MAPPER_PARAMS]
-        if cfg.mode == "joint-target":  # the follower's pose, for the engage
-            queued.append(topics.ROBOT_STATE)
+        if cfg.mode == "joint-target":  # the follower's pose, for the engage; control buttons
+            queued += [topics.ROBOT_STATE, topics.CONTROL_REQUEST]
         sm = SubMaster(node.bus, ["input/*"], queued=queued)
         episodes = EpisodeClient(node.bus)
         period = 1.0 / cfg.rate_hz
@@ -466,6 +608,11 @@ def main(argv: list[str] | None = None) -> None:
                     fresh_input = True
                 elif isinstance(msg, RobotState) and topic == topics.ROBOT_STATE:
                     mapper.robot_state(msg)
+                elif isinstance(msg, ControlRequest) and topic == topics.CONTROL_REQUEST:
+                    try:
+                        mapper.control_request(msg)
+                    except ValueError as exc:
+                        node.log.warning("control/request from %s refused: %s", msg.src, exc)
             # The command first: the episode requests, their replies and the log can wait
             # for it, a new input's motion should not wait for them.
             now = time.monotonic()
@@ -474,6 +621,9 @@ def main(argv: list[str] | None = None) -> None:
                 command = mapper.command(state, now)
                 if command is not None:
                     node.pm.send(topics.ROBOT_COMMAND, command)
+                control = mapper.control_source()
+                if control is not None:  # a policy in the rig: who is in control, each tick
+                    node.pm.send(topics.CONTROL_SOURCE, control)
                 next_command = max(next_command + period, now) if not fresh_input else now + period
                 for note in mapper.take_notes():
                     node.log.info("%s", note)

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from teledemo.common.config import ConfigError, build
+from teledemo.processes.configs.mapper import TakeoverConfig
 from teledemo.processes.drivers.robot_driver import LoopSafety
 from teledemo.processes.mapper import Mapper, MapperConfig
 from teledemo.schemas import InputState, MapperParams, RobotState
@@ -376,3 +377,149 @@ def test_joint_target_offsets_signs_and_name_map():
     assert "no joint 'jaw' for the follower's 'gripper.pos'" in m.take_notes()[0]
     with pytest.raises(ValueError, match="joint_signs.gripper.pos must be 1 or -1"):
         MapperConfig(mode="joint-target", joint_signs={"gripper.pos": 2.0})
+
+
+SIM_ARM = ["waist", "shoulder", "elbow", "forearm_roll", "wrist_pitch", "wrist_roll"]
+
+
+def sim_arm(pos):
+    return RobotState(
+        robot_type="teledemo_sim_arm",
+        joint_names=list(SIM_ARM),
+        joint_units=["rad"] * 6,
+        joint_pos=np.array(pos, float),
+        joint_vel=np.zeros(6),
+        ee_pos=np.zeros(3),
+        ee_quat=np.array([1.0, 0, 0, 0]),
+        gripper=0.0,
+    )
+
+
+def policy_state(stamp, pos, gripper):
+    joints = {**dict(zip(SIM_ARM, map(float, pos), strict=True)), "gripper": gripper}
+    return InputState(device="policy", stamp_ns=stamp, joints=joints)
+
+
+def test_a_policy_drives_the_sim_arm_with_its_gripper_and_radian_engage_defaults():
+    m = Mapper(MapperConfig(mode="joint-target", rate_hz=30.0))
+    m.robot_state(sim_arm([0.0] * 6), now=0.0)
+    cmd = m.command(policy_state(1, [0.05, 0, 0, 0, 0, 0], 0.7), now=0.01)
+    assert cmd.joint_target == pytest.approx([0.05, 0, 0, 0, 0, 0])  # within 0.1 rad: at once
+    assert cmd.gripper == pytest.approx(0.7) and cmd.joint_names == SIM_ARM
+    assert "engage_distance 0.1 of the policy" in m.take_notes()[0]
+    m = Mapper(MapperConfig(mode="joint-target", rate_hz=30.0))  # 1 rad away: a ramp
+    m.robot_state(sim_arm([0.0] * 6), now=0.0)
+    targets = []
+    for k in range(1, 90):
+        m.robot_state(sim_arm([0.0] * 6), now=k / 30)
+        targets.append(m.command(policy_state(k, [1.0, 0, 0, 0, 0, 0], 2.0), now=k / 30))
+    assert targets[0].joint_target[0] == pytest.approx(0.0)  # from the follower's pose
+    steps = np.abs(np.diff([t.joint_target[0] for t in targets]))
+    assert steps.max() <= 0.5 / 30 + 1e-9  # engage_speed 0.5 rad/s by default on radians
+    assert targets[-1].joint_target[0] == pytest.approx(1.0) and targets[-1].gripper == 1.0
+
+
+def test_a_reading_from_another_joint_device_engages_again_from_the_follower():
+    m, lead = target_mapper(), Leader()
+    m.robot_state(follower([0, 0, 0, 0, 0, 0]), now=0.0)
+    m.command(lead([1, 0, 0, 0, 0, 0]), now=0.01)
+    assert m.follower.phase == "following"
+    other = InputState(device="policy", stamp_ns=99, joints=dict.fromkeys(SO101, 30.0))
+    m.robot_state(follower([1, 0, 0, 0, 0, 0]), now=0.02)
+    cmd = m.command(other, now=0.02)
+    assert m.follower.phase == "ramping"
+    assert cmd.joint_target == pytest.approx([1, 0, 0, 0, 0, 0])  # no jump to 30
+    assert any("now following policy (was leader)" in n for n in m.take_notes())
+
+
+def keys(stamp, x=0.0, **buttons):
+    return InputState(device="keyboard", stamp_ns=stamp, axes={"x": x}, buttons=buttons)
+
+
+class PolicyRig:
+    """A joint-target mapper with a policy device and a keyboard, at 30 Hz."""
+
+    def __init__(self, **takeover):
+        cfg = MapperConfig(mode="joint-target", rate_hz=30.0, takeover=TakeoverConfig(**takeover))
+        self.m = Mapper(cfg)
+        self.t, self.k = 0.0, 0
+        self.pose = np.zeros(6)
+
+    def tick(self, *states):
+        self.t += 1 / 30
+        self.k += 1
+        self.m.robot_state(sim_arm(self.pose), now=self.t)
+        self.m.leader_state(policy_state(self.k, [0.8, 0, 0, 0, 0, 0], 1.0), now=self.t)
+        for state in states:
+            self.m.events(state, now=self.t)
+            self.m.leader_state(state, now=self.t)
+        cmd = self.m.command(None, now=self.t)
+        if cmd is not None and cmd.mode == "joint_target":
+            self.pose = cmd.joint_target.copy()  # a robot that reaches each target
+        return cmd
+
+
+def test_the_operator_takes_over_by_moving_and_hands_back_by_the_key():
+    rig = PolicyRig()
+    for _ in range(90):
+        cmd = rig.tick()
+    assert rig.m.control_source().source == "policy" and cmd.mode == "joint_target"
+    assert cmd.joint_target[0] == pytest.approx(0.8)  # engaged, following the policy
+    cmd = rig.tick(keys(1, x=1.0))  # W held: beyond the deadzone
+    control = rig.m.control_source()
+    assert (control.source, control.device, control.interventions) == ("human", "keyboard", 1)
+    assert cmd.mode == "ee_velocity" and 0 < cmd.ee_velocity[0] < 0.25  # from rest, smoothed
+    for k in range(30):
+        cmd = rig.tick(keys(2 + k, x=0.0))  # let go: no handback_s, so still human
+    assert rig.m.control_source().source == "human" and not np.any(cmd.ee_velocity)
+    rig.pose = np.array([0.2, 0, 0, 0, 0, 0])  # where the operator left the arm
+    cmd = rig.tick(keys(40, control_handback=True))
+    assert rig.m.control_source().source == "policy"
+    assert cmd.joint_target[0] == pytest.approx(0.2)  # from the arm's pose: no jump to 0.8
+    steps = [cmd.joint_target[0]]
+    for _ in range(60):
+        steps.append(rig.tick().joint_target[0])
+    assert np.abs(np.diff(steps)).max() <= 0.5 / 30 + 1e-9 and steps[-1] == pytest.approx(0.8)
+    notes = rig.m.take_notes()
+    assert "control: policy -> human (keyboard moved)" in notes
+    assert "control: human -> policy (keyboard: handback)" in notes
+
+
+def test_control_goes_back_after_handback_s_and_a_pause_holds_the_robot():
+    rig = PolicyRig(handback_s=0.5)
+    for _ in range(5):
+        rig.tick()
+    rig.tick(keys(1, x=-1.0))
+    assert rig.m.control_source().source == "human"
+    for k in range(14):  # 0.47 s let go
+        rig.tick(keys(2 + k))
+    assert rig.m.control_source().source == "human"
+    for k in range(3):
+        rig.tick(keys(20 + k))
+    control = rig.m.control_source()
+    assert control.source == "policy" and control.reason == "keyboard let go for 0.5 s"
+    assert rig.tick(keys(30, control_pause=True)) is None  # paused: nothing is sent
+    assert rig.m.control_source().source == "paused" and rig.tick(keys(31)) is None
+    assert rig.tick(keys(32, control_pause=True)).mode == "joint_target"  # resumed
+
+
+def test_a_leader_arm_takes_over_when_moved_and_is_followed_from_the_robot_pose():
+    rig = PolicyRig()
+    lead = {n: 0.0 for n in SIM_ARM}
+    leader = lambda k: InputState(device="leader", stamp_ns=1000 + k, joints=dict(lead))  # noqa: E731
+    for k in range(60):
+        cmd = rig.tick(leader(k))
+    assert rig.m.control_source().source == "policy"  # a still leader does not take over
+    lead["waist"] = 0.15  # beyond the 0.1 rad engage distance
+    cmd = rig.tick(leader(100))
+    assert rig.m.control_source().source == "human" and cmd.mode == "joint_target"
+    assert cmd.joint_target[0] == pytest.approx(rig.pose[0])  # the robot's pose, not a jump
+    for k in range(60):
+        cmd = rig.tick(leader(200 + k))
+    assert cmd.joint_target[0] == pytest.approx(0.15)  # now following the leader
+
+
+def test_without_a_policy_a_control_key_does_nothing_and_no_source_is_published():
+    m = Mapper(MapperConfig(mode="joint-target"))
+    assert m.events(keys(1, control_takeover=True), now=0.0) == []
+    assert m.control_source() is None

@@ -10,6 +10,7 @@ from teledemo.processes.input_devices.gamepad import GamepadConfig
 from teledemo.processes.input_devices.keyboard import KeyboardConfig
 from teledemo.processes.input_devices.leader import LeaderConfig
 from teledemo.processes.input_devices.phone import PhoneConfig
+from teledemo.processes.input_devices.policy import PolicyConfig
 from teledemo.processes.input_devices.scripted import ScriptedConfig
 from teledemo.processes.input_devices.spacemouse import SpacemouseConfig
 from teledemo.processes.input_devices.terminal import TerminalConfig
@@ -20,7 +21,7 @@ class InputConfig:
     """Operator input device: which backend, and each backend's settings."""
 
     device: Literal[
-        "keyboard", "terminal", "gamepad", "spacemouse", "leader", "phone", "scripted"
+        "keyboard", "terminal", "gamepad", "spacemouse", "leader", "phone", "scripted", "policy"
     ] = "keyboard"
     rate_hz: float = 30.0
     """Least publish rate; device events are published as they come."""
@@ -31,6 +32,7 @@ class InputConfig:
     scripted: ScriptedConfig = dataclasses.field(default_factory=ScriptedConfig)
     leader: LeaderConfig = dataclasses.field(default_factory=LeaderConfig)
     phone: PhoneConfig = dataclasses.field(default_factory=PhoneConfig)
+    policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
 
 
 CONFIG_CLASS = InputConfig

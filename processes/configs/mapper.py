@@ -12,6 +12,39 @@ from teledemo.common.episode_client import (
 )
 
 CARTESIAN_AXES = ("x", "y", "z", "roll", "pitch", "yaw")
+VELOCITY_MODES = ("cartesian-delta", "diff-drive", "joint-delta")
+Source = Literal["policy", "human", "paused"]
+
+CONTROL_ACTIONS = ("takeover", "handback", "pause", "resume", "pause_toggle")
+"""What a control button asks the arbiter (mapper.events names them beside the episode
+actions)."""
+
+
+@dataclasses.dataclass
+class TakeoverConfig:
+    """A policy and an operator in one rig (mapper.takeover)."""
+
+    policy_device: str = "policy"
+    """The joint device that is the policy (its input/<device> topic)."""
+    handback_s: float = 0.0
+    """Give control back to the policy once the operator has let go for this long; 0:
+    only on the handback button."""
+    threshold: float = 0.1
+    """A velocity device takes over when an axis it drives passes this (0..1, after the
+    deadzones)."""
+    joint_threshold: float | None = None
+    """A leader arm takes over when a joint moves this far from where it was when the
+    policy took control (the follower's joint units; None: the engage distance)."""
+    start: Source = "policy"
+    """Who is in control when the rig starts."""
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.handback_s) and self.handback_s >= 0):
+            raise ValueError(f"handback_s must be 0 or more, got {self.handback_s}")
+        if not 0 < self.threshold <= 1:
+            raise ValueError(f"threshold must be in (0, 1], got {self.threshold}")
+        if self.start not in ("policy", "human", "paused"):
+            raise ValueError(f"start must be policy, human or paused, got {self.start!r}")
 
 
 DEFAULT_BINDINGS: dict[str, dict[str, dict[str, str]]] = {
@@ -45,6 +78,9 @@ DEFAULT_EVENTS: dict[str, dict[str, str]] = {
         "label_success": "label_success",
         "label_failure": "label_failure",
         "quit": "stop_if_recording",
+        "control_takeover": "takeover",
+        "control_handback": "handback",
+        "control_pause": "pause_toggle",
     },
 }
 
@@ -85,14 +121,17 @@ class MapperConfig:
     """joint-target: {follower joint: value} added to the leader's (after the sign)."""
     joint_signs: dict[str, float] = dataclasses.field(default_factory=dict)
     """joint-target: {follower joint: 1 or -1}, for a joint mounted the other way round."""
-    engage_distance: float = 5.0
-    """joint-target: follow at once only when every joint is this close to the leader, in
-    the follower's joint units (degrees on a LeRobot arm with use_degrees)."""
-    engage_speed: float = 20.0
-    """joint-target: otherwise the target starts at the follower's pose and the gap to the
-    leader closes at this speed (joint units per second, each joint), then it follows."""
+    engage_distance: float | None = None
+    """joint-target: follow at once only when every joint is this close to the joint
+    device's target, in the follower's joint units. None: by those units, ENGAGE_DEFAULTS
+    (0.1 on the sim arm's radians, 5 on a LeRobot arm's degrees or -100..100 range)."""
+    engage_speed: float | None = None
+    """joint-target: otherwise the target starts at the follower's pose and the gap
+    closes at this speed (joint units per second, each joint), then it follows. None: by
+    the joint units (0.5 rad/s, 20 deg/s)."""
     leader_timeout_s: float = 0.1
-    """joint-target: no new leader reading for this long: stop sending, the driver holds."""
+    """joint-target: no new reading from the joint device (a leader arm, a policy) for
+    this long: stop sending, the driver holds."""
     robot_timeout_s: float = 0.25
     """joint-target: no follower state for this long: stop sending, engage again after."""
     pan_tilt_max: float = 1.0
@@ -101,6 +140,11 @@ class MapperConfig:
     input_timeout_s: float = 0.25
     deadzone: float = 0.0
     """Extra deadzone applied here, after the device's own."""
+    human_mode: Literal["cartesian-delta", "diff-drive", "joint-delta"] = "cartesian-delta"
+    """joint-target with a policy: what a velocity device (keyboard, gamepad, spacemouse,
+    phone) commands once its operator takes over."""
+    takeover: TakeoverConfig = dataclasses.field(default_factory=TakeoverConfig)
+    """joint-target with a policy: when the operator takes over and hands back."""
     smoothing: Literal["none", "ema", "moving-average"] = "ema"
     smoothing_strength: float = 0.3
     """ema: weight kept from the previous value per 1/30 s, in [0, 1) (time-based, so
@@ -124,6 +168,8 @@ class MapperConfig:
                     "joint_scale", "input_timeout_s", "engage_distance", "engage_speed",
                     "leader_timeout_s", "robot_timeout_s"):  # fmt: skip
             value = getattr(self, key)
+            if value is None and key.startswith("engage_"):
+                continue
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{key} must be a positive number, got {value}")
         if not 0.0 <= self.smoothing_strength < 1.0:
@@ -143,8 +189,23 @@ class MapperConfig:
                         )
         for device, events in self.events.items():
             for button, action in events.items():
-                if action not in EVENT_ACTIONS:
+                if action not in EVENT_ACTIONS and action not in CONTROL_ACTIONS:
                     raise ValueError(f"events.{device}.{button}: unknown action {action!r}")
+
+
+ENGAGE_DEFAULTS = {"rad": (0.1, 0.5), "*": (5.0, 20.0)}
+"""joint-target's (engage_distance, engage_speed) by the follower's joint units when the
+config leaves them unset: radians on the sim arm; degrees, or LeRobot's -100..100 range."""
+
+
+def engage_limits(cfg: MapperConfig, units: list[str]) -> tuple[float, float]:
+    """(engage_distance, engage_speed) for a follower whose joints have these units."""
+    unit = "rad" if units and all(u == "rad" for u in units) else "*"
+    distance, speed = ENGAGE_DEFAULTS[unit]
+    return (
+        distance if cfg.engage_distance is None else cfg.engage_distance,
+        speed if cfg.engage_speed is None else cfg.engage_speed,
+    )
 
 
 def per_device(table: dict, device: str, default=None):

@@ -29,6 +29,9 @@ def _default_button_keys() -> dict[str, str]:
         "label_success": "y",
         "label_failure": "n",
         "quit": "esc",
+        "control_takeover": "t",  # a policy rig: take over, hand back, pause or resume
+        "control_handback": "h",
+        "control_pause": "p",
     }
 
 

@@ -100,6 +100,26 @@ teledemo.handlers.hello = (msg) => {
 
 teledemo.handlers.episode = (msg) => showEpisode(msg);
 
+// Who is in control (mapper: control/source), shown once a policy runs in the rig.
+const CONTROL_TEXT = { policy: "POLICY in control", human: "HUMAN in control", paused: "PAUSED" };
+teledemo.handlers.control = (msg) => {
+  const banner = $("control");
+  banner.hidden = false;
+  banner.className = msg.source;
+  $("control-source").textContent = CONTROL_TEXT[msg.source] +
+    (msg.source === "human" && msg.device ? ` (${msg.device})` : "");
+  $("control-detail").textContent = `${msg.reason} · ${msg.interventions} takeover(s)`;
+  $("control-pause-label").textContent = msg.source === "paused" ? "Resume" : "Pause";
+};
+
+function controlRequest(action) {
+  send({ type: "control", action });
+}
+$("control-pause").onclick = () => controlRequest("pause_toggle");
+$("control-takeover").onclick = () => controlRequest("takeover");
+$("control-handback").onclick = () => controlRequest("handback");
+const CONTROL_ACTIONS = ["takeover", "handback", "pause", "resume", "pause_toggle"];
+
 teledemo.handlers.snapshot = (snap) => {
   teledemo.snapshot = snap;
   if (snap.episode) {
@@ -145,7 +165,8 @@ document.addEventListener("keydown", (ev) => {
   for (const { key, action } of Object.values(teledemo.keys)) {
     if ((KEY_NAMES[key] || key) === ev.key) {
       ev.preventDefault();
-      episodeRequest(action);
+      if (CONTROL_ACTIONS.includes(action)) controlRequest(action);
+      else episodeRequest(action);
     }
   }
 });

@@ -20,7 +20,7 @@ from teledemo.common import realtime, watch
 from teledemo.common.config import LaunchConfig, build
 from teledemo.common.episode_client import EVENT_ACTIONS, EpisodeClient, NoAnswer, describe
 from teledemo.common.node import Node
-from teledemo.processes.configs.mapper import MapperConfig, episode_buttons
+from teledemo.processes.configs.mapper import CONTROL_ACTIONS, MapperConfig, episode_buttons
 from teledemo.processes.configs.web import WebConfig
 from teledemo.processes.input_devices.keyboard import KeyboardConfig
 from teledemo.processes.web_server.phone import (
@@ -40,6 +40,8 @@ from teledemo.processes.web_server.tls import (
 )
 from teledemo.schemas import (
     CameraFrame,
+    ControlRequest,
+    ControlSource,
     EpisodeStatus,
     EStop,
     RobotStatus,
@@ -64,8 +66,9 @@ log = logging.getLogger("web")
 
 def console_keys(launch: LaunchConfig) -> dict[str, dict[str, str]]:
     """The console's shortcuts: {button: {"key", "action"}} for each of the keyboard
-    device's episode buttons, with its key (input.keyboard.buttons) and what the mapper
-    does on it (mapper.events), so a key does on the console what it does on the keyboard.
+    device's episode and control buttons, with its key (input.keyboard.buttons) and what
+    the mapper does on it (mapper.events), so a key does on the console what it does on
+    the keyboard.
     The keyboard's quit button is left out: it ends the session, not the page's to do."""
     keys = build(KeyboardConfig, launch.section("input").get("keyboard", {}),
                  f"{launch.path}: input.keyboard").buttons  # fmt: skip
@@ -73,7 +76,9 @@ def console_keys(launch: LaunchConfig) -> dict[str, dict[str, str]]:
     return {
         button: {"key": keys[button], "action": action}
         for button, action in episode_buttons(mapper, "keyboard").items()
-        if button in keys and button != "quit" and action in EVENT_ACTIONS
+        if button in keys
+        and button != "quit"
+        and (action in EVENT_ACTIONS or action in CONTROL_ACTIONS)
     }
 
 
@@ -172,6 +177,8 @@ class WebServer:
         self.frames: dict[str, tuple[int, bytes]] = {}
         self.last_snapshot: dict | None = None
         self.last_episode: dict | None = None
+        self.last_control: dict | None = None
+        """Who is in control, in a rig with a policy (None: no policy seen)."""
         self.estop = False
         self.refused = 0
         self.rate_limited = 0
@@ -346,7 +353,7 @@ class WebServer:
         try:
             await ws.send_json({"type": "hello", "client": client.id, "keys": self.keys,
                                 "task": self.node.launch.rig.task})  # fmt: skip
-            for msg in (self.last_snapshot, self.last_episode, self._robot()):
+            for msg in (self.last_snapshot, self.last_episode, self.last_control, self._robot()):
                 if msg:
                     await ws.send_json(msg)
             pinger = self.loop.create_task(self._pings(client))
@@ -411,6 +418,12 @@ class WebServer:
                 )
             elif kind == "episode":
                 self._episode(client, msg)
+            elif kind == "control":
+                action = msg.get("action")
+                if action not in CONTROL_ACTIONS:
+                    raise ValueError(f"unknown control action {action!r}")
+                request = ControlRequest(action=action, device=f"web page {client.id}")
+                self.node.pm.send(topics.CONTROL_REQUEST, request)
             else:
                 raise ValueError(f"unknown message type {kind!r}")
         except ValueError as exc:
@@ -504,6 +517,10 @@ class WebServer:
             if message["estop"] == self.estop:
                 return
             self.estop = message["estop"]
+        elif message["type"] == "control":  # sent with every command: pass on changes only
+            if message == self.last_control:
+                return
+            self.last_control = message
         for client in list(self.clients):
             if not client.ws.closed and client.pending < MAX_PENDING:
                 client.pending += 1
@@ -549,6 +566,11 @@ class PagesView:
             })  # fmt: skip
         elif isinstance(msg, RobotStatus) and topic == topics.ROBOT_STATUS:
             self.server.post({"type": "robot", "estop": msg.estop})
+        elif isinstance(msg, ControlSource) and topic == topics.CONTROL_SOURCE:
+            self.server.post({
+                "type": "control", "source": msg.source, "device": msg.device,
+                "reason": msg.reason, "interventions": msg.interventions,
+            })  # fmt: skip
         return False
 
     def poll(self) -> bool:

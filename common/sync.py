@@ -162,6 +162,7 @@ def sync_report(
     machines: dict[str, str] | None = None,
     clocks: dict[str, ClockTrack] | None = None,
     loop: tuple[list[float], list[int]] | None = None,
+    frame_indexes: dict[str, list[int]] | None = None,
 ) -> tuple[dict[str, dict], list[str]]:
     """The per-stream report (cameras and the state stream) and the reasons to flag it.
 
@@ -169,7 +170,9 @@ def sync_report(
     machine that stamped it (none: the launcher's); clocks a machine to its recorded
     offsets, with which each camera's skew is also given on the launcher's clock
     (`corrected_skew_*`); `loop`, the lateness (ms) and missed-deadline count each robot
-    state carried, adds the control loop's timing to the state stream's entry."""
+    state carried, adds the control loop's timing to the state stream's entry;
+    `frame_indexes`, each camera's frame_index per frame, its `skipped` frames (gaps in its
+    own count: a sim camera that fell behind and rendered the newest state)."""
     expected_hz = expected_hz or {}
     machines, clocks = machines or {}, clocks or {}
 
@@ -200,6 +203,8 @@ def sync_report(
                 entry.update({f"corrected_{k}": v for k, v in corrected.items()})
         if topic == state_topic and loop and loop[0]:
             entry["loop"] = loop_report(*loop)
+        if frame_indexes and frame_indexes.get(topic):
+            entry["skipped"] = seq_drops(sorted(frame_indexes[topic]))
         report[topic] = entry
         flags += _judge(topic, entry, thresholds)
     return report, flags
@@ -213,6 +218,12 @@ def _judge(topic: str, entry: dict, t: SyncThresholds) -> list[str]:
         )
     if entry["frames"] and entry["dropped"] / entry["frames"] > t.max_dropped_ratio:
         reasons.append(f"{topic}: {entry['dropped']} dropped of {entry['frames']} received")
+    skipped = entry.get("skipped", 0)
+    if entry["frames"] and skipped / entry["frames"] > t.max_dropped_ratio:
+        reasons.append(
+            f"{topic}: {skipped} frames skipped by the camera, which fell behind "
+            f"(of {entry['frames'] + skipped})"
+        )
     if entry.get("skew_p99_ms", 0.0) > t.max_skew_p99_ms:
         reasons.append(f"{topic}: skew p99 {entry['skew_p99_ms']:.1f} ms > {t.max_skew_p99_ms} ms")
     if entry.get("latency_p99_ms", 0.0) > t.max_latency_ms:

@@ -70,6 +70,15 @@ class SimCamera:
         self.last_sim_time = -1.0
         self.frames = 0
         self.dropped = 0
+        self.skipped = 0
+        """Due states left unrendered because a newer one was waiting (fallen behind)."""
+        self.due_states = 0
+        """States due for a frame, rendered or skipped: each frame's frame_index, so a
+        gap in the recorded frame_index is a skipped state."""
+
+    def _due(self, last: float, sim_time: float) -> bool:
+        elapsed = sim_time - last
+        return last < 0 or elapsed < 0 or elapsed >= self.period_s - 1e-6
 
     def due(self, sim_time: float) -> bool:
         """Decimate by simulated time, which advances exactly one control period per state
@@ -77,10 +86,25 @@ class SimCamera:
         elapsed = sim_time - self.last_sim_time
         if self.last_sim_time >= 0 and elapsed > 1.5 * self.period_s:
             self.dropped += round(elapsed / self.period_s) - 1  # states that never came
-        return elapsed < 0 or elapsed >= self.period_s - 1e-6
+        return self._due(self.last_sim_time, sim_time)
+
+    def pick(self, sim_times: list[float]) -> int | None:
+        """Of the states waiting (in order), the one to render: the newest that is due.
+        A camera that keeps up has at most one due state waiting and renders each; one
+        that fell behind skips to the newest, so its frame shows the robot as it is now,
+        and counts the due states it skipped."""
+        chosen, last = None, self.last_sim_time
+        for k, sim_time in enumerate(sim_times):
+            if self.due(sim_time) if k == 0 else self._due(last, sim_time):
+                if chosen is not None:
+                    self.skipped += 1
+                    self.due_states += 1
+                chosen, last = k, sim_time
+        return chosen
 
     def render(self, data: mujoco.MjData, stamp_ns: int) -> CameraFrame:
         self.last_sim_time = data.time
+        self.due_states += 1
         self.renderer.update_scene(data, camera=self.cam_id)
         rgb = self.renderer.render()
         ok, jpeg = cv2.imencode(
@@ -96,7 +120,7 @@ class SimCamera:
             height=self.spec.height,
             jpeg=jpeg.tobytes(),
             intrinsics=self.intrinsics,
-            frame_index=self.frames,
+            frame_index=self.due_states,
         )
 
 
@@ -246,6 +270,12 @@ class RealCamera:
         return (len(stamps) - 1) / (stamps[-1] - stamps[0])
 
 
+def skipped_note(cam: SimCamera) -> str:
+    if not cam.skipped:
+        return ""
+    return f"fell behind: skipped {cam.skipped} states to render the newest"
+
+
 def publish_health(node: node_lib.Node, cams: list, rates: dict[str, float]) -> None:
     for cam in cams:
         real = isinstance(cam, RealCamera)
@@ -259,9 +289,33 @@ def publish_health(node: node_lib.Node, cams: list, rates: dict[str, float]) -> 
                 frames=cam.frames,
                 dropped=cam.dropped,
                 reconnects=cam.reconnects if real else 0,
-                message=cam.message if real else "",
+                message=cam.message if real else skipped_note(cam),
             ),
         )
+
+
+def render_newest(
+    node: node_lib.Node, model, data, sims: list[SimCamera], states: list[SimState]
+) -> None:
+    """Render, for each camera, the state it picks of those waiting (SimCamera.pick), in
+    the states' order, each state's pose set once for every camera that picked it."""
+    picks: dict[int, list[SimCamera]] = {}
+    times = [s.sim_time for s in states]
+    for cam in sims:
+        k = cam.pick(times)
+        if k is not None:
+            picks.setdefault(k, []).append(cam)
+    for k in sorted(picks):
+        state = states[k]
+        data.qpos[:] = state.qpos
+        data.time = state.sim_time
+        if model.nmocap and state.mocap_pos.size == 3 * model.nmocap:
+            data.mocap_pos[:] = state.mocap_pos.reshape(-1, 3)
+            data.mocap_quat[:] = state.mocap_quat.reshape(-1, 4)
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_camlight(model, data)
+        for cam in picks[k]:
+            node.pm.send(topics.camera_topic(cam.spec.name), cam.render(data, state.stamp_ns))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -283,8 +337,9 @@ def main(argv: list[str] | None = None) -> None:
         for cam in sims:
             node.pm.declare(topics.camera_topic(cam.spec.name), bulk=True)
         reals = [RealCamera(spec, node) for spec in cfg.cameras if not spec.is_sim]
-        # Queued, not latest-only: after a stall (a busy or paused machine) the backlog is
-        # rendered late rather than skipped, so no state goes without its frames.
+        # Queued, not latest-only: a camera that keeps up renders every state due; one
+        # that fell behind (a busy or paused machine) skips to the newest due state and
+        # counts the rest (SimCamera.pick), so its frames are never older than the render.
         sm = SubMaster(
             node.bus, [], queued=[topics.SIM_STATE] if sims else [], queue_size=cfg.max_backlog
         )
@@ -308,6 +363,7 @@ def main(argv: list[str] | None = None) -> None:
                 last_health = now
                 publish_health(node, [*sims, *reals], rates)
                 next_health = now + 1.0
+            states = []
             for _topic, _recv_ns, state in sm.drain():
                 if not isinstance(state, SimState):
                     continue
@@ -316,17 +372,8 @@ def main(argv: list[str] | None = None) -> None:
                         "sim state has %s qpos, model has %d: dropped", state.qpos.shape, model.nq
                     )
                     continue
-                data.qpos[:] = state.qpos
-                data.time = state.sim_time
-                if model.nmocap and state.mocap_pos.size == 3 * model.nmocap:
-                    data.mocap_pos[:] = state.mocap_pos.reshape(-1, 3)
-                    data.mocap_quat[:] = state.mocap_quat.reshape(-1, 4)
-                mujoco.mj_kinematics(model, data)
-                mujoco.mj_camlight(model, data)
-                for cam in sims:
-                    if cam.due(state.sim_time):
-                        frame = cam.render(data, state.stamp_ns)
-                        node.pm.send(topics.camera_topic(cam.spec.name), frame)
+                states.append(state)
+            render_newest(node, model, data, sims, states)
 
 
 if __name__ == "__main__":

@@ -116,6 +116,8 @@ class Episode:
         self.counts: dict[str, int] = {}
         self.cameras: dict[str, dict] = {}
         self.streams: dict[str, tuple[list[int], list[int], list[int]]] = {}
+        self.frame_indexes: dict[str, list[int]] = {}
+        """Each camera's frame_index per recorded frame: its gaps are skipped frames."""
         """Capture stamps, seqs and receive times of the cameras and the robot state, for
         the sync report."""
         self.loop: tuple[list[float], list[int]] = ([], [])
@@ -209,6 +211,8 @@ class Episode:
             seqs.append(msg.seq)
             recvs.append(recv_ns)
             self.stream_machines[topic] = self.machines.get(msg.src, "")
+            if isinstance(msg, CameraFrame):
+                self.frame_indexes.setdefault(topic, []).append(msg.frame_index)
         elif isinstance(msg, ClockOffset):
             track = self.clocks.setdefault(msg.machine, ClockTrack(msg.reference))
             track.add(msg.sample_time_ns, msg.offset_ns, msg.uncertainty_ns)
@@ -229,7 +233,8 @@ class Episode:
         end_ns = self.end_ns or time.time_ns()
         cameras = sorted(t for t in self.streams if t != topics.ROBOT_STATE)
         sync, flags = sync_report(self.streams, cameras, topics.ROBOT_STATE, thresholds, rates,
-                                  self.stream_machines, self.clocks, self.loop)  # fmt: skip
+                                  self.stream_machines, self.clocks, self.loop,
+                                  self.frame_indexes)  # fmt: skip
         clock, clock_flags = clock_report(self.clocks, thresholds.max_clock_offset_ms)
         flags += clock_flags
         return {

@@ -80,6 +80,36 @@ def _axes_series(rows: list[tuple[float, dict]]) -> dict[str, tuple[list, list]]
     return out
 
 
+CONTROL_COLORS = {"human": "tab:orange", "paused": "tab:gray"}
+"""Spans of the timeline where the policy was not in control (a rig with a policy)."""
+
+
+def control_spans(rows: list[tuple[float, dict]]) -> list[tuple[float, float, str]]:
+    """(start, end, source) of each run of one control source (control/source), in time
+    order; the last runs to the last message."""
+    spans: list[tuple[float, float, str]] = []
+    for t, body in sorted(rows, key=lambda r: r[0]):
+        source = body.get("source", "?")
+        if spans and spans[-1][2] == source:
+            spans[-1] = (spans[-1][0], t, source)
+        else:
+            if spans:
+                spans[-1] = (spans[-1][0], t, spans[-1][2])
+            spans.append((t, t, source))
+    return spans
+
+
+def control_line(spans: list[tuple[float, float, str]]) -> str:
+    """What the control spans say: the takeovers and the share of time a human had it."""
+    total = sum(end - start for start, end, _ in spans)
+    human = sum(end - start for start, end, s in spans if s == "human")
+    takeovers = sum(
+        1 for a, b in zip(spans, spans[1:], strict=False) if a[2] == "policy" and b[2] == "human"
+    )
+    share = f"{100 * human / total:.0f}%" if total else "-"
+    return f"control: {takeovers} takeover(s) from the policy, human in control {share} of the time"
+
+
 def read_episode(ep: EpisodeFile) -> dict:
     """The JSON streams and metadata of one episode."""
     json_topics = [c.topic for c in ep.channels.values() if c.message_encoding == JSON_ENCODING]
@@ -206,10 +236,13 @@ def write_report(path: Path, out: Path, columns: int = 6) -> Path:
 
     sync = json.loads(meta.get("sync", "{}") or "{}")
     reasons = json.loads(meta.get("flag_reasons", "[]") or "[]")
+    spans = control_spans(rel("/control/source"))
 
     n_plot, n_cam = len(plots), len(sheets)
     text = sync_lines(sync) if sync else ["sync: no report"]
     text += [f"FLAG: {reason}" for reason in reasons] or ["not flagged"]
+    if spans:
+        text.append(control_line(spans))
     heights = [2.2] * n_plot + [1.9] * n_cam + [0.5 + 0.2 * len(text)]
     fig = plt.figure(figsize=(15, sum(heights)), layout="constrained")
     grid = fig.add_gridspec(len(heights), 1, height_ratios=heights)
@@ -224,6 +257,12 @@ def write_report(path: Path, out: Path, columns: int = 6) -> Path:
         first_ax = first_ax or ax
         for label, times, values in lines:
             ax.plot(times, values, label=label, linewidth=1)
+        for start, end, source in spans:  # the operator's corrections, shaded
+            if source in CONTROL_COLORS:
+                ax.axvspan(start, end, color=CONTROL_COLORS[source], alpha=0.18, linewidth=0)
+                if i == 0:
+                    ax.annotate(source, (start, 0.02), xycoords=("data", "axes fraction"),
+                                fontsize=8, color=CONTROL_COLORS[source])  # fmt: skip
         for t, action, success in events:
             ax.axvline(t, color=EVENT_COLORS.get(action, "k"), linestyle="--", linewidth=1)
             if i == 0:

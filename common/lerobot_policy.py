@@ -70,7 +70,10 @@ def read_checkpoint(path: Path) -> Checkpoint:
     for key, ft in config.get("input_features", {}).items():
         if key not in features:
             raise PolicyError(f"{path}: the policy takes {key}, which its dataset's features lack")
-        if list(features[key]["shape"]) != list(ft["shape"]):
+        shape = list(features[key]["shape"])
+        if features[key]["dtype"] in ("video", "image") and len(shape) == 3:
+            shape = [shape[2], shape[0], shape[1]]  # the dataset's HWC, the policy's CHW
+        if shape != list(ft["shape"]):
             raise PolicyError(
                 f"{path}: {key} has shape {ft['shape']} in the policy, "
                 f"{features[key]['shape']} in its dataset's features"

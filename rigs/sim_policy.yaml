@@ -39,6 +39,9 @@ processes:
   - name: policy                # inference: its own process, so a slow step never delays the driver
     module: input
     restart: on-failure
+  # An operator who can take over (docs/policies.md): the keyboard under X11, for example.
+  # - name: input
+  #   restart: on-failure
 
 logger:
   max_episodes: 0
@@ -69,3 +72,6 @@ policy:
   policy:
     path: ""                    # a LeRobot checkpoint folder: --set policy.policy.path=...
     torch_device: cpu
+
+# input:                        # the operator's device, with the process above
+#   device: keyboard

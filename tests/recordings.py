@@ -68,3 +68,32 @@ def scripted_episodes(tmp_path_factory) -> Recording:
         )
     assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-2000:]
     return Recording(data, run, sorted(data.glob("episode_*.mcap")))
+
+
+@pytest.fixture(scope="session")
+def state_export(scripted_episodes, tmp_path_factory) -> Path:
+    """The scripted episodes exported with the environment state and no images: what a
+    small policy learns from on a CPU."""
+    dataset = tmp_path_factory.mktemp("state") / "dataset"
+    export = subprocess.run(
+        [sys.executable, "-m", "teledemo.tools.cli", "export", "lerobot",
+         str(scripted_episodes.data), "--out", str(dataset), "--repo-id", "test/policy",
+         "--environment-state", "--no-images"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert export.returncode == 0, export.stderr[-3000:]
+    return dataset
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(state_export, tmp_path_factory) -> Path:
+    """A small ACT trained for a few steps by LeRobot's own lerobot-train (`teledemo train`)
+    on state_export: a real checkpoint of this LeRobot version, once per test session."""
+    out = tmp_path_factory.mktemp("policy") / "train"
+    train = subprocess.run(
+        [sys.executable, "-m", "teledemo.tools.cli", "train", str(state_export),
+         "--out", str(out), "--steps", "20", "--set", "log_freq=10"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert train.returncode == 0, train.stdout[-2000:] + train.stderr[-3000:]
+    return out / "checkpoints" / "last" / "pretrained_model"

@@ -96,7 +96,8 @@ def test_the_recipe_trains_a_checkpoint_that_loads_with_its_feature_names(
         assert saved["features"][key]["names"] == info["features"][key]["names"], key
     ckpt = lerobot_policy.read_checkpoint(tiny_checkpoint)
     assert ckpt.policy_type == "act" and ckpt.fps == info["fps"]
-    assert ckpt.chunk_size == 30 and ckpt.n_action_steps == 30  # 1 s at 30 fps
+    fps = info["fps"]  # the cameras' rate: 15 Hz in the session's recording
+    assert ckpt.chunk_size == ckpt.n_action_steps == round(fps)  # 1 s of the dataset's fps
     policy = lerobot_policy.Policy(ckpt)
     policy.reset()
     obs = {k: np.zeros(ckpt.features[k]["shape"], np.float32) for k in ckpt.inputs}

@@ -37,8 +37,8 @@ POLICY_RIG = REPO / "rigs" / "sim_policy.yaml"
 def policy_rig_file(path: Path, keep: list[str]) -> Path:
     """rigs/sim_policy.yaml with only the processes `keep`."""
     data = yaml.safe_load(POLICY_RIG.read_text())
-    for name in {p["name"] for p in data["processes"]} - set(keep) - {"policy"}:
-        data.pop(name, None)  # the policy's section stays: a test may run it on its own
+    for name in {p["name"] for p in data["processes"]} - set(keep):
+        data.pop(name, None)
     data["processes"] = [p for p in data["processes"] if p["name"] in keep]
     path.write_text(yaml.safe_dump(data))
     return path
@@ -58,7 +58,8 @@ def test_a_checkpoint_the_rig_cannot_feed_is_refused_naming_what_is_missing(
     config = json.loads((wanting / "config.json").read_text())
     config["input_features"]["observation.images.top"] = {"type": "VISUAL", "shape": [3, 72, 96]}
     (wanting / "config.json").write_text(json.dumps(config))
-    launch = policy_rig_file(tmp_path / "rig.yaml", ["sim_robot"])  # the policy: run below
+    launch = policy_rig_file(tmp_path / "rig.yaml", ["sim_robot"])
+    with_policy = policy_rig_file(tmp_path / "policy.yaml", ["sim_robot", "policy"])  # run below
     on_rig = set_args({"rig.prefix": prefix, "zenoh": zenoh_loopback})
     sim = RigUnderTest(
         [cli_argv("launch", str(launch), *on_rig)], tmp_path / "sim.log", prefix, zenoh_loopback
@@ -66,7 +67,7 @@ def test_a_checkpoint_the_rig_cannot_feed_is_refused_naming_what_is_missing(
     sets = on_rig + set_args({"policy.policy.path": wanting, "policy.policy.wait_for_inputs_s": 5})
     try:
         policy = subprocess.run(
-            [sys.executable, "-m", "teledemo.processes.input", "--config", str(launch),
+            [sys.executable, "-m", "teledemo.processes.input", "--config", str(with_policy),
              "--name", "policy", *sets],
             capture_output=True, text=True, timeout=120,
         )  # fmt: skip

@@ -187,6 +187,10 @@ def layout_for(
             action_names = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
     elif mode == "base_velocity":
         kind, action_names = "base-velocity", ["v", "w"]
+    elif mode == "joint_target" and "joint_target" in streams.state:
+        # The goal the driver servoed to, as for Cartesian rigs: one column whoever was in
+        # control (a policy's joint targets, an operator's velocities after a takeover).
+        kind, action_names = "joint-target", [*names, "gripper"]
     elif mode in ("joint_velocity", "joint_target"):
         kind = mode.replace("_", "-")
         if mode not in streams.command:

@@ -61,12 +61,12 @@ def read_checkpoint(path: Path) -> Checkpoint:
         if (path / "checkpoints").is_dir():
             hint = f" (a training folder: try {path}/checkpoints/last/pretrained_model)"
         raise PolicyError(f"{path}: not a LeRobot checkpoint, it has no config.json{hint}")
-    config = json.loads(config_file.read_text())
     try:
+        config = json.loads(config_file.read_text())
         saved = policy_features.read_features(path)
-    except ValueError as exc:
-        raise PolicyError(str(exc)) from exc
-    features = saved["features"]
+        features, fps = saved["features"], float(saved["fps"])
+    except (ValueError, KeyError, TypeError) as exc:  # JSONDecodeError is a ValueError
+        raise PolicyError(f"{path}: its config or feature names cannot be read: {exc}") from exc
     for key, ft in config.get("input_features", {}).items():
         if key not in features:
             raise PolicyError(f"{path}: the policy takes {key}, which its dataset's features lack")
@@ -83,7 +83,7 @@ def read_checkpoint(path: Path) -> Checkpoint:
         path=path,
         policy_type=config.get("type", ""),
         features={k: v for k, v in features.items() if k in inputs},
-        fps=float(saved["fps"]),
+        fps=fps,
         trained_with=saved.get("lerobot_version", ""),
         chunk_size=int(config.get("chunk_size", 1)),
         n_action_steps=int(config.get("n_action_steps", 1)),
@@ -134,14 +134,17 @@ class Policy:
                 f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
             ) from exc
         config.device = device
-        self.device = torch.device(device)
-        self.policy = get_policy_class(config.type).from_pretrained(path, config=config)
-        self.policy.eval()
-        self.pre, self.post = make_pre_post_processors(
-            config,
-            pretrained_path=path,
-            preprocessor_overrides={"device_processor": {"device": device}},
-        )
+        try:
+            self.device = torch.device(device)
+            self.policy = get_policy_class(config.type).from_pretrained(path, config=config)
+            self.policy.eval()
+            self.pre, self.post = make_pre_post_processors(
+                config,
+                pretrained_path=path,
+                preprocessor_overrides={"device_processor": {"device": device}},
+            )
+        except Exception as exc:  # missing weights, a device torch lacks, a bad processor
+            raise PolicyError(f"{path}: LeRobot {here} cannot load it on {device}: {exc}") from exc
         self._predict = _predict_action()
 
     def reset(self) -> None:

@@ -65,6 +65,22 @@ def seq_drops(seqs: list[int]) -> int:
     return int(np.sum(steps[steps > 1] - 1))
 
 
+def skipped_frames(frame_indexes: list[int], seqs: list[int]) -> int:
+    """Frames a camera counted but never sent, from its frame_index per message in arrival
+    order: a jump in the index between two messages that are consecutive on the bus (a
+    jump in seq too is a transport drop, counted as such; an index going back is a
+    restarted camera)."""
+    skipped = 0
+    for (i0, s0), (i1, s1) in zip(
+        zip(frame_indexes, seqs, strict=False),
+        zip(frame_indexes[1:], seqs[1:], strict=False),
+        strict=False,
+    ):
+        if s1 == s0 + 1 and i1 > i0 + 1:
+            skipped += i1 - i0 - 1
+    return skipped
+
+
 def stream_report(
     stamps_ns: list[int],
     seqs: list[int],
@@ -204,7 +220,7 @@ def sync_report(
         if topic == state_topic and loop and loop[0]:
             entry["loop"] = loop_report(*loop)
         if frame_indexes and frame_indexes.get(topic):
-            entry["skipped"] = seq_drops(sorted(frame_indexes[topic]))
+            entry["skipped"] = skipped_frames(frame_indexes[topic], seqs)
         report[topic] = entry
         flags += _judge(topic, entry, thresholds)
     return report, flags

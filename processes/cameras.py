@@ -95,7 +95,10 @@ class SimCamera:
         and counts the due states it skipped."""
         chosen, last = None, self.last_sim_time
         for k, sim_time in enumerate(sim_times):
-            if self.due(sim_time) if k == 0 else self._due(last, sim_time):
+            elapsed = sim_time - last
+            if last >= 0 and elapsed > 1.5 * self.period_s:
+                self.dropped += round(elapsed / self.period_s) - 1  # states that never came
+            if self._due(last, sim_time):
                 if chosen is not None:
                     self.skipped += 1
                     self.due_states += 1

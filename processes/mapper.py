@@ -134,6 +134,7 @@ class Mapper:
         self._leader_anchor: dict[str, dict[str, float]] = {}
         self._last_reason = "start"
         self._notes: list[str] = []
+        self._leader_previous: dict[str, dict[str, float]] = {}
         """A leader arm's joints when the policy last took control: moving away from them
         is a takeover."""
 
@@ -227,8 +228,16 @@ class Mapper:
         if state.device == self.cfg.takeover.policy_device and not self.policy_seen:
             self.policy_seen = True
             self._leader_anchor = {}
+            self._notes.append(
+                f"control: a policy is in the rig (input/{state.device}): the arbiter decides "
+                f"who is in control, starting with the {self.arbiter.source}"
+            )
+            self.follower.phase, self.follower.leader, self.follower.device = "waiting", None, ""
         if self.policy_seen and state.device != self.cfg.takeover.policy_device:
             self.arbiter.activity(state.device, self.operator_active(state), now)
+            self._apply_switches(now)
+        if state.joints:
+            self._leader_previous[state.device] = dict(state.joints)
         if self._follows(state):
             self.follower.leader_state(state, now)
 
@@ -249,11 +258,15 @@ class Mapper:
         if not state.connected:
             return False
         if state.joints:
-            anchor = self._leader_anchor.setdefault(state.device, dict(state.joints))
             robot = self.follower.robot
             limit = self.cfg.takeover.joint_threshold
             if limit is None:
                 limit = engage_limits(self.cfg, robot.joint_units if robot else [])[0]
+            if self.arbiter.source == "human" and state.device == self.arbiter.human_device:
+                # In control: moving at all (against its previous reading) is activity.
+                anchor, limit = self._leader_previous.get(state.device, {}), limit / 20
+            else:  # not in control: moved away from where it was at the last switch
+                anchor = self._leader_anchor.setdefault(state.device, dict(state.joints))
             return any(abs(v - anchor.get(k, v)) > limit for k, v in state.joints.items())
         if self.cfg.deadman.get(state.device, False) and self.enabled(state):
             return True
@@ -284,7 +297,9 @@ class Mapper:
         if request.action not in CONTROL_ACTIONS:
             raise ValueError(f"unknown control action {request.action!r}")
         now = time.monotonic() if now is None else now
-        self.arbiter.button(request.action, request.device or request.src or "web", now)
+        who = request.device or request.src or "web"
+        self.arbiter.button(request.action, who if who in self.devices else "", now)
+        self._apply_switches(now)
 
     def _apply_switches(self, now: float) -> None:
         """At each switch: the follower engages again from the robot's pose (every step
@@ -297,10 +312,11 @@ class Mapper:
             self.follower.leader, self.follower.device = None, ""
             self.smoother.reset()
             self._last_t = None
-            if switch.new == "policy":
-                self._leader_anchor = {
-                    d: dict(st.joints) for d, (st, _at) in self.devices.items() if st.joints
-                }
+            if self.follower.robot is not None:  # the gripper stays as it is: no drop
+                self.gripper = float(self.follower.robot.gripper)
+            self._leader_anchor = {  # a leader takes over by moving from where it is now
+                d: dict(st.joints) for d, (st, _at) in self.devices.items() if st.joints
+            }
             latest = self.devices.get(
                 self.cfg.takeover.policy_device if switch.new == "policy" else switch.device
             )
@@ -325,13 +341,17 @@ class Mapper:
             return self.follower.command(now)
         source = self.arbiter.update(now)
         self._apply_switches(now)
-        if source == "paused":
-            return None
+        if source == "paused" or (source == "human" and not self.arbiter.human_device):
+            return None  # paused, or a human in control whose device has not moved yet
         human = self.devices.get(self.arbiter.human_device) if source == "human" else None
         if human is not None and not human[0].joints:  # a velocity device took over
             fresh = now - human[1] <= self.cfg.input_timeout_s
             return self._velocity_command(human[0] if fresh else None, now, self.cfg.human_mode)
-        return self.follower.command(now)
+        cmd = self.follower.command(now)
+        followed = self.follower.leader
+        if cmd is not None and followed is not None and "gripper" not in followed.joints:
+            cmd.gripper = self.gripper  # a joint device without a gripper leaves it be
+        return cmd
 
     def _velocity_command(self, state: InputState | None, now: float, mode: str) -> RobotCommand:
         dt = 0.0 if self._last_t is None else min(now - self._last_t, 0.2)
@@ -480,6 +500,9 @@ class LeaderFollower:
         """The follower's target from the leader's pose, in the follower's joint order,
         or why there is none."""
         assert self.robot is not None and self.leader is not None
+        bad = [k for k, v in self.leader.joints.items() if not math.isfinite(v)]
+        if bad:
+            return f"the {self.device} sent a value that is not a number for {', '.join(bad)}"
         out = []
         for joint in self.robot.joint_names:
             source = self.cfg.joint_map.get(joint, joint)
@@ -496,7 +519,12 @@ class LeaderFollower:
             return f"no follower state for {now - self.robot_at:.2f} s"
         if self.leader is None:
             return f"the {self.device or 'leader'} is not connected"
-        if now - self.leader_at > self.cfg.leader_timeout_s:
+        timeout = (
+            self.cfg.policy_timeout_s
+            if self.device == self.cfg.takeover.policy_device
+            else self.cfg.leader_timeout_s
+        )
+        if now - self.leader_at > timeout:
             return f"no {self.device} reading for {now - self.leader_at:.2f} s"
         return ""
 

@@ -382,7 +382,7 @@ def test_joint_target_offsets_signs_and_name_map():
 SIM_ARM = ["waist", "shoulder", "elbow", "forearm_roll", "wrist_pitch", "wrist_roll"]
 
 
-def sim_arm(pos):
+def sim_arm(pos, gripper=0.0):
     return RobotState(
         robot_type="teledemo_sim_arm",
         joint_names=list(SIM_ARM),
@@ -391,7 +391,7 @@ def sim_arm(pos):
         joint_vel=np.zeros(6),
         ee_pos=np.zeros(3),
         ee_quat=np.array([1.0, 0, 0, 0]),
-        gripper=0.0,
+        gripper=gripper,
     )
 
 
@@ -406,7 +406,9 @@ def test_a_policy_drives_the_sim_arm_with_its_gripper_and_radian_engage_defaults
     cmd = m.command(policy_state(1, [0.05, 0, 0, 0, 0, 0], 0.7), now=0.01)
     assert cmd.joint_target == pytest.approx([0.05, 0, 0, 0, 0, 0])  # within 0.1 rad: at once
     assert cmd.gripper == pytest.approx(0.7) and cmd.joint_names == SIM_ARM
-    assert "engage_distance 0.1 of the policy" in m.take_notes()[0]
+    notes = m.take_notes()
+    assert notes[0].startswith("control: a policy is in the rig (input/policy)")
+    assert "engage_distance 0.1 of the policy" in notes[1]
     m = Mapper(MapperConfig(mode="joint-target", rate_hz=30.0))  # 1 rad away: a ramp
     m.robot_state(sim_arm([0.0] * 6), now=0.0)
     targets = []
@@ -424,12 +426,12 @@ def test_a_reading_from_another_joint_device_engages_again_from_the_follower():
     m.robot_state(follower([0, 0, 0, 0, 0, 0]), now=0.0)
     m.command(lead([1, 0, 0, 0, 0, 0]), now=0.01)
     assert m.follower.phase == "following"
-    other = InputState(device="policy", stamp_ns=99, joints=dict.fromkeys(SO101, 30.0))
+    other = InputState(device="leader_b", stamp_ns=99, joints=dict.fromkeys(SO101, 30.0))
     m.robot_state(follower([1, 0, 0, 0, 0, 0]), now=0.02)
     cmd = m.command(other, now=0.02)
     assert m.follower.phase == "ramping"
     assert cmd.joint_target == pytest.approx([1, 0, 0, 0, 0, 0])  # no jump to 30
-    assert any("now following policy (was leader)" in n for n in m.take_notes())
+    assert any("now following leader_b (was leader)" in n for n in m.take_notes())
 
 
 def keys(stamp, x=0.0, **buttons):
@@ -443,12 +445,12 @@ class PolicyRig:
         cfg = MapperConfig(mode="joint-target", rate_hz=30.0, takeover=TakeoverConfig(**takeover))
         self.m = Mapper(cfg)
         self.t, self.k = 0.0, 0
-        self.pose = np.zeros(6)
+        self.pose, self.grip = np.zeros(6), 0.0
 
     def tick(self, *states):
         self.t += 1 / 30
         self.k += 1
-        self.m.robot_state(sim_arm(self.pose), now=self.t)
+        self.m.robot_state(sim_arm(self.pose, self.grip), now=self.t)
         self.m.leader_state(policy_state(self.k, [0.8, 0, 0, 0, 0, 0], 1.0), now=self.t)
         for state in states:
             self.m.events(state, now=self.t)
@@ -456,6 +458,8 @@ class PolicyRig:
         cmd = self.m.command(None, now=self.t)
         if cmd is not None and cmd.mode == "joint_target":
             self.pose = cmd.joint_target.copy()  # a robot that reaches each target
+        if cmd is not None:
+            self.grip = cmd.gripper
         return cmd
 
 
@@ -523,3 +527,54 @@ def test_without_a_policy_a_control_key_does_nothing_and_no_source_is_published(
     m = Mapper(MapperConfig(mode="joint-target"))
     assert m.events(keys(1, control_takeover=True), now=0.0) == []
     assert m.control_source() is None
+
+
+def test_the_gripper_stays_closed_when_the_operator_takes_over():
+    rig = PolicyRig()
+    for _ in range(30):
+        rig.tick()  # the policy closes the gripper (1.0), and the robot's follows
+    assert rig.grip == 1.0
+    cmd = rig.tick(keys(1, x=1.0))
+    assert rig.m.control_source().source == "human" and cmd.gripper == pytest.approx(1.0)
+
+
+def test_a_takeover_from_a_page_gives_control_to_the_first_device_that_moves():
+    from teledemo.schemas import ControlRequest
+
+    rig = PolicyRig()
+    for _ in range(10):
+        rig.tick()
+    rig.m.control_request(ControlRequest(action="takeover", device="web page 1"), now=rig.t)
+    assert rig.tick() is None  # a human has control, no device yet: the robot holds
+    assert rig.m.control_source().source == "human"
+    cmd = rig.tick(keys(1, x=1.0))
+    assert rig.m.control_source().device == "keyboard" and cmd.mode == "ee_velocity"
+
+
+def test_a_policy_that_sends_nan_is_held_not_followed():
+    m = Mapper(MapperConfig(mode="joint-target", rate_hz=30.0))
+    m.robot_state(sim_arm([0.0] * 6), now=0.0)
+    assert m.command(policy_state(1, [float("nan"), 0, 0, 0, 0, 0], 0.5), now=0.01) is None
+    assert any("not a number for waist" in n for n in m.take_notes())
+
+
+def test_start_human_with_handback_s_waits_for_the_operator_to_let_go():
+    rig = PolicyRig(start="human", handback_s=0.5)
+    rig.tick()
+    assert rig.m.control_source().source == "human"  # not handed back at the first tick
+    for _ in range(20):
+        rig.tick()
+    assert rig.m.control_source().source == "policy"  # idle 0.5 s from the start
+
+
+def test_a_handback_is_not_undone_by_the_leader_that_had_control():
+    rig = PolicyRig()
+    lead = {n: 0.0 for n in SIM_ARM}
+    leader = lambda k: InputState(device="leader", stamp_ns=5000 + k, joints=dict(lead))  # noqa: E731
+    rig.tick(leader(0))
+    lead["waist"] = 0.3
+    rig.tick(leader(1))
+    assert rig.m.control_source().source == "human"
+    rig.tick(leader(2), keys(3, control_handback=True))  # the leader still away at 0.3
+    rig.tick(leader(4))
+    assert rig.m.control_source().source == "policy"

@@ -64,3 +64,19 @@ def test_the_sync_report_counts_skipped_frames_and_flags_them():
         frame_indexes={"camera/front": list(range(1, 101))},
     )  # fmt: skip
     assert report["camera/front"]["skipped"] == 0 and not flags
+
+
+def test_a_restarted_camera_or_a_bus_drop_is_not_a_skipped_frame():
+    from teledemo.common.sync import skipped_frames
+
+    # 1..5; a restart (1, 2, 3); bus drops (seq 3 -> 9 -> 11, the index with it); a skip
+    indexes = [1, 2, 3, 4, 5, 1, 2, 3, 9, 11, 12, 13, 15]
+    seqs = [1, 2, 3, 4, 5, 1, 2, 3, 9, 11, 12, 13, 14]
+    assert skipped_frames(indexes, seqs) == 1  # only 13 -> 15 on consecutive seqs
+
+
+def test_states_that_never_came_are_counted_as_dropped_within_a_batch():
+    cam = camera(30.0)
+    rendered(cam, 0.0)
+    cam.pick([1 / 30, 4 / 30])  # 2/30 and 3/30 never came
+    assert cam.dropped == 2 and cam.skipped == 1

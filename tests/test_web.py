@@ -23,6 +23,8 @@ from mcap.reader import make_reader
 
 from teledemo.common.episode_client import EpisodeClient
 from teledemo.schemas import (
+    ControlRequest,
+    ControlSource,
     EpisodeStatus,
     PhoneSample,
     RobotState,
@@ -611,6 +613,46 @@ def test_the_consoles_estop_freezes_the_arm(rig, browser, home):
     phone.mouse.up()
     phone.context.close()
     console.context.close()
+
+
+def test_the_console_shows_who_is_in_control_and_its_buttons_ask_the_mapper(rig, browser):
+    """The banner is the mapper's control/source (published here as the mapper would, in a
+    rig with a policy); its buttons and the keyboard's keys ask on control/request."""
+    from teledemo.common.bus import SubMaster
+
+    requests = SubMaster(rig.bus, [], queued=[topics.CONTROL_REQUEST])
+    page = new_page(browser, rig, "/", viewport={"width": 1280, "height": 900})
+    assert page.is_hidden("#control")  # no policy seen: no banner
+    source = ControlSource(source="policy", reason="start")
+
+    def shown(text: str) -> None:
+        rig.pm.send(topics.CONTROL_SOURCE, source)
+        page.wait_for_function(
+            f"document.getElementById('control-source').textContent === {text!r}", timeout=5000
+        )
+
+    shown("POLICY in control")
+    assert page.get_attribute("#control", "class") == "policy"
+
+    def asked() -> list[str]:
+        requests.update(timeout=0.05)
+        return [m.action for _, _, m in requests.drain() if isinstance(m, ControlRequest)]
+
+    page.click("#control-takeover")
+    assert wait_until("a takeover request", asked, 5) == ["takeover"]
+    source = ControlSource(source="human", device="keyboard", reason="keyboard moved",
+                           interventions=1)  # fmt: skip
+    shown("HUMAN in control (keyboard)")
+    assert "1 takeover(s)" in page.text_content("#control-detail")
+    page.keyboard.press("h")  # the keyboard device's handback key
+    assert wait_until("a handback request", asked, 5) == ["handback"]
+    source = ControlSource(source="paused", reason="web page: pause")
+    shown("PAUSED")
+    assert page.text_content("#control-pause-label") == "Resume"
+    page.click("#control-pause")
+    assert wait_until("a resume request", asked, 5) == ["pause_toggle"]
+    requests.close()
+    page.context.close()
 
 
 def record(rig: Rig, seconds: float, page, task: str) -> dict:

@@ -130,8 +130,11 @@ class MapperConfig:
     closes at this speed (joint units per second, each joint), then it follows. None: by
     the joint units (0.5 rad/s, 20 deg/s)."""
     leader_timeout_s: float = 0.1
-    """joint-target: no new reading from the joint device (a leader arm, a policy) for
-    this long: stop sending, the driver holds."""
+    """joint-target: no new reading from a leader arm for this long: stop sending, the
+    driver holds."""
+    policy_timeout_s: float = 0.5
+    """joint-target: the same for the policy device, whose steps come at its dataset's fps
+    (10 to 30 Hz) and wait for a chunk's inference now and then."""
     robot_timeout_s: float = 0.25
     """joint-target: no follower state for this long: stop sending, engage again after."""
     pan_tilt_max: float = 1.0
@@ -166,7 +169,7 @@ class MapperConfig:
     def __post_init__(self) -> None:
         for key in ("rate_hz", "pos_scale", "rot_scale", "linear_max", "angular_max",
                     "joint_scale", "input_timeout_s", "engage_distance", "engage_speed",
-                    "leader_timeout_s", "robot_timeout_s"):  # fmt: skip
+                    "leader_timeout_s", "policy_timeout_s", "robot_timeout_s"):  # fmt: skip
             value = getattr(self, key)
             if value is None and key.startswith("engage_"):
                 continue

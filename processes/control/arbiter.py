@@ -10,7 +10,6 @@ topic."""
 from __future__ import annotations
 
 import dataclasses
-import math
 
 from teledemo.processes.configs.mapper import Source, TakeoverConfig
 
@@ -33,7 +32,9 @@ class Arbiter:
         self.cfg = cfg
         self.source: Source = cfg.start
         self.human_device = ""
-        self.last_active = -math.inf
+        """The operator device in control; "" while the human has control but no device
+        has moved yet (a web page's take over, start: human): the first that moves is it."""
+        self.last_active: float | None = None
         self.interventions = 0
         """Takeovers from the policy, counted."""
         self._switches: list[Switch] = []
@@ -57,16 +58,19 @@ class Arbiter:
         dead-man or clutch is held. Activity takes over at any moment, paused too."""
         if not active:
             return
+        if self.source == "human" and not self.human_device:
+            self.human_device = device
         if self.source != "human" or device == self.human_device:
             self.last_active = now
         if self.source != "human":
             self._switch("human", f"{device} moved", device)
 
     def button(self, action: str, device: str, now: float) -> None:
-        """A control button: takeover, handback, pause, resume or pause_toggle."""
+        """A control button: takeover, handback, pause, resume or pause_toggle. `device`:
+        the operator device it is on, "" for one that is not a device (a web page)."""
         if action == "takeover":
             self.last_active = now
-            self._switch("human", f"{device}: take over", device)
+            self._switch("human", f"{device or 'a page'}: take over", device)
         elif action == "handback" or action == "resume":
             self._switch("policy", f"{device}: {action}")
         elif action == "pause":
@@ -80,6 +84,8 @@ class Arbiter:
     def update(self, now: float) -> Source:
         """The source for this moment: back to the policy once the operator has let go for
         handback_s."""
+        if self.last_active is None:
+            self.last_active = now  # the operator has been idle since the start, not before
         idle = now - self.last_active
         if self.source == "human" and self.cfg.handback_s > 0 and idle >= self.cfg.handback_s:
             self._switch("policy", f"{self.human_device} let go for {idle:.1f} s")

@@ -18,6 +18,7 @@ comes back to it from the operator (control/source).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -39,6 +40,7 @@ from teledemo.schemas import (
 )
 
 DEVICE = "policy"
+log = logging.getLogger(__name__)
 
 BASE_FIELDS = ("base_x", "base_y", "base_yaw", "base_v", "base_w")
 EE_POSE = "observation.ee_pose"
@@ -82,7 +84,8 @@ class ObservationBuilder:
             for key in checkpoint.inputs
             if key.startswith(policy_features.IMAGES)
         }
-        self._env_rows: list[int] | None = None
+        self._env_rows: list[int] = []
+        self._env_names: list[str] = []
 
     @property
     def topics(self) -> list[str]:
@@ -128,6 +131,7 @@ class ObservationBuilder:
                 try:
                     bodies = policy_features.bodies_of(names)
                     self._env_rows = policy_features.body_rows(scene.names, bodies, key)
+                    self._env_names = list(scene.names)
                 except ValueError as exc:
                     missing.append(str(exc))
             elif key.startswith(policy_features.IMAGES):
@@ -139,6 +143,11 @@ class ObservationBuilder:
         action = self.ckpt.names(policy_features.ACTION)
         if not action:
             missing.append("the action's names (the dataset names none)")
+        elif absent := [j for j in robot.joint_names if j not in action]:
+            missing.append(
+                f"joint targets for {', '.join(absent)} (its action is {', '.join(action)}: "
+                "train on an export with --action joint-target)"
+            )
         if missing:
             raise RigMismatch(
                 f"{self.ckpt.path}: the rig cannot supply: {'; '.join(missing)}. "
@@ -164,11 +173,18 @@ class ObservationBuilder:
         for key in self.ckpt.inputs:
             if key == policy_features.STATE:
                 values = [self._state_value(robot, n) for n in self.ckpt.names(key)]
+                if None in values:
+                    raise ValueError(f"the robot state no longer has {key}'s names")
                 obs[key] = np.array(values, dtype=np.float32)
             elif key == EE_POSE:
                 obs[key] = np.hstack([robot.ee_pos, robot.ee_quat]).astype(np.float32)
             elif key == policy_features.ENVIRONMENT_STATE:
-                assert scene is not None and self._env_rows is not None
+                if scene is None:
+                    raise ValueError(f"no scene poses on {topics.SCENE_FRAMES}")
+                if scene.names != self._env_names:  # the scene changed its bodies
+                    bodies = policy_features.bodies_of(self.ckpt.names(key))
+                    self._env_rows = policy_features.body_rows(scene.names, bodies, key)
+                    self._env_names = list(scene.names)
                 obs[key] = policy_features.environment_state(scene.poses, self._env_rows)
             else:
                 height, width = self.ckpt.features[key]["shape"][:2]
@@ -206,7 +222,10 @@ class PolicyDevice:
         publish_step: Callable[[PolicyStep], object],
     ) -> None:
         if not cfg.path:
-            raise ValueError("input.policy.path: name a LeRobot checkpoint folder")
+            raise lerobot_policy.PolicyError(
+                "policy.path is empty: name a LeRobot checkpoint folder "
+                "(--set <process>.policy.path=.../checkpoints/last/pretrained_model)"
+            )
         self.cfg = cfg
         self.quit = False
         self.task = cfg.task or task
@@ -222,6 +241,9 @@ class PolicyDevice:
         self.state = InputState(device=DEVICE, connected=False)
         self.steps = 0
         self.resets = 0
+        self.dropped = 0
+        """Steps not taken: an input it could not use (logged once per reason)."""
+        self.last_error = ""
         self._recording: int | None = None
         self.wait_for_inputs()  # a rig that cannot feed the policy: refused before loading
         self.policy = lerobot_policy.Policy(self.ckpt, cfg.torch_device)
@@ -294,12 +316,19 @@ class PolicyDevice:
             self.state = InputState(device=DEVICE, connected=False)
             return True
         start_ns = time.time_ns()
-        obs = self.builder.build(robot, scene, frames)
-        action = self.policy.act(obs, self.task)
+        try:
+            obs = self.builder.build(robot, scene, frames)
+            action = self.policy.act(obs, self.task)
+            joints = self.builder.action_joints(action)
+        except (ValueError, IndexError, KeyError) as exc:  # an unreadable frame, a changed rig
+            self.dropped += 1
+            if str(exc) != self.last_error:
+                log.warning("policy step dropped (%d so far): %s", self.dropped, exc)
+                self.last_error = str(exc)
+            self.state = InputState(device=DEVICE, connected=False)  # the mapper holds
+            return True
         done_ns = time.time_ns()
-        self.state = InputState(
-            device=DEVICE, joints=self.builder.action_joints(action), stamp_ns=done_ns
-        )
+        self.state = InputState(device=DEVICE, joints=joints, stamp_ns=done_ns)
         used = {topics.ROBOT_STATE: robot.stamp_ns}
         if scene is not None:
             used[topics.SCENE_FRAMES] = scene.stamp_ns

@@ -187,9 +187,9 @@ def layout_for(
             action_names = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
     elif mode == "base_velocity":
         kind, action_names = "base-velocity", ["v", "w"]
-    elif mode == "joint_target" and "joint_target" in streams.state:
-        # The goal the driver servoed to, as for Cartesian rigs: one column whoever was in
-        # control (a policy's joint targets, an operator's velocities after a takeover).
+    elif mode == "joint_target" and mode not in streams.command and "joint_target" in streams.state:
+        # Some commands were not joint targets (an operator's velocities after a takeover
+        # from a policy): the goal the driver servoed to, as for Cartesian rigs.
         kind, action_names = "joint-target", [*names, "gripper"]
     elif mode in ("joint_velocity", "joint_target"):
         kind = mode.replace("_", "-")

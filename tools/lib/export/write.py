@@ -177,9 +177,16 @@ def chosen_cameras(args: argparse.Namespace) -> list[str] | None:
     return [c.strip() for c in args.cameras.split(",") if c.strip()]
 
 
-def export_extras(args: argparse.Namespace, sources: list[Source] | None = None) -> Extras:
+def existing_features(out: Path) -> dict:
+    return json.loads((out / "meta" / "info.json").read_text()).get("features", {})
+
+
+def export_extras(
+    args: argparse.Namespace, sources: list[Source] | None = None, appending: dict | None = None
+) -> Extras:
     """--environment-state, --image-size and --intervention, checked; `intervention`
-    None (auto): on if any of `sources` recorded who was in control."""
+    None (auto): what the dataset appended to has (`appending`: its features), else on if
+    any of `sources` recorded who was in control."""
     bodies = ()
     if args.environment_state is not None:
         bodies = tuple(b.strip() for b in args.environment_state.split(",") if b.strip())
@@ -192,6 +199,8 @@ def export_extras(args: argparse.Namespace, sources: list[Source] | None = None)
         except ValueError as exc:
             raise ExportError(f"--image-size: {exc}") from exc
     intervention = args.intervention
+    if intervention is None and appending is not None:
+        intervention = INTERVENTION in appending
     if intervention is None:
         intervention = any(recorded_control(s.path) for s in sources or [])
     return Extras(environment_bodies=bodies, image_size=size, intervention=intervention)
@@ -287,7 +296,7 @@ def export(args: argparse.Namespace) -> int:
     if not todo:
         print(f"nothing to export: {len(sources)} selected, all already in {out}")
         return 0
-    extras = export_extras(args, todo)
+    extras = export_extras(args, todo, existing_features(out) if existing else None)
     for stale in out.parent.glob(f".{out.name}.staging-*"):
         shutil.rmtree(stale, ignore_errors=True)  # left by an export that was killed
     staging = out.parent / f".{out.name}.staging-{os.getpid()}"

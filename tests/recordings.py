@@ -76,11 +76,24 @@ def state_export(scripted_episodes, tmp_path_factory) -> Path:
     small policy learns from on a CPU."""
     dataset = tmp_path_factory.mktemp("state") / "dataset"
     export = subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", "export", "lerobot",
-         str(scripted_episodes.data), "--out", str(dataset), "--repo-id", "test/policy",
-         "--environment-state", "--no-images"],
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "export",
+            "lerobot",
+            str(scripted_episodes.data),
+            "--out",
+            str(dataset),
+            "--repo-id",
+            "test/policy",
+            "--environment-state",
+            "--no-images",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert export.returncode == 0, export.stderr[-3000:]
     return dataset
 
@@ -91,9 +104,22 @@ def tiny_checkpoint(state_export, tmp_path_factory) -> Path:
     on state_export: a real checkpoint of this LeRobot version, once per test session."""
     out = tmp_path_factory.mktemp("policy") / "train"
     train = subprocess.run(
-        [sys.executable, "-m", "teledemo.tools.cli", "train", str(state_export),
-         "--out", str(out), "--steps", "20", "--set", "log_freq=10"],
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "teledemo.tools.cli",
+            "train",
+            str(state_export),
+            "--out",
+            str(out),
+            "--steps",
+            "20",
+            "--set",
+            "log_freq=10",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert train.returncode == 0, train.stdout[-2000:] + train.stderr[-3000:]
     return out / "checkpoints" / "last" / "pretrained_model"

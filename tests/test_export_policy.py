@@ -30,8 +30,17 @@ def recorded_poses(path: Path, body: str) -> tuple[np.ndarray, np.ndarray]:
             tf = decoders.decoder_for(channel.message_encoding, schema)(message.data)
             (t,) = [t for t in tf.transforms if t.child_frame_id == body]
             stamps.append(message.publish_time)
-            poses.append([t.translation.x, t.translation.y, t.translation.z,
-                          t.rotation.w, t.rotation.x, t.rotation.y, t.rotation.z])  # fmt: skip
+            poses.append(
+                [
+                    t.translation.x,
+                    t.translation.y,
+                    t.translation.z,
+                    t.rotation.w,
+                    t.rotation.x,
+                    t.rotation.y,
+                    t.rotation.z,
+                ]
+            )
     order = np.argsort(stamps)
     return np.array(stamps)[order], np.array(poses)[order]
 
@@ -67,9 +76,18 @@ def test_the_environment_state_is_the_recorded_scene_at_each_tick(scripted_episo
 def test_chosen_cameras_at_a_smaller_size(scripted_episodes, tmp_path):
     out = tmp_path / "small"
     run = cli(
-        "export", "lerobot", str(scripted_episodes.data), "--out", str(out),
-        "--repo-id", "test/policy", "--cameras", "front", "--image-size", "96x72",
-    )  # fmt: skip
+        "export",
+        "lerobot",
+        str(scripted_episodes.data),
+        "--out",
+        str(out),
+        "--repo-id",
+        "test/policy",
+        "--cameras",
+        "front",
+        "--image-size",
+        "96x72",
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     ds = load(out)
     keys = [k for k in ds.meta.features if k.startswith("observation.images.")]
@@ -79,9 +97,16 @@ def test_chosen_cameras_at_a_smaller_size(scripted_episodes, tmp_path):
 
 def test_a_camera_not_recorded_is_named_with_those_that_were(scripted_episodes, tmp_path):
     run = cli(
-        "export", "lerobot", str(scripted_episodes.data), "--out", str(tmp_path / "x"),
-        "--repo-id", "test/policy", "--cameras", "top",
-    )  # fmt: skip
+        "export",
+        "lerobot",
+        str(scripted_episodes.data),
+        "--out",
+        str(tmp_path / "x"),
+        "--repo-id",
+        "test/policy",
+        "--cameras",
+        "top",
+    )
     assert run.returncode == 1
     assert "no camera top recorded (it has: front, wrist)" in run.stdout + run.stderr
     assert not (tmp_path / "x").exists()

@@ -52,8 +52,10 @@ def test_a_checkpoint_the_rig_cannot_feed_is_refused_naming_what_is_missing(
     env = features["features"]["observation.environment_state"]
     env["names"] = [n.replace("bin.", "lid.") for n in env["names"]]
     features["features"]["observation.images.top"] = {
-        "dtype": "video", "shape": [72, 96, 3], "names": ["height", "width", "channels"]
-    }  # fmt: skip
+        "dtype": "video",
+        "shape": [72, 96, 3],
+        "names": ["height", "width", "channels"],
+    }
     (wanting / "teledemo_features.json").write_text(json.dumps(features))
     config = json.loads((wanting / "config.json").read_text())
     config["input_features"]["observation.images.top"] = {"type": "VISUAL", "shape": [3, 72, 96]}
@@ -67,10 +69,20 @@ def test_a_checkpoint_the_rig_cannot_feed_is_refused_naming_what_is_missing(
     sets = on_rig + set_args({"policy.policy.path": wanting, "policy.policy.wait_for_inputs_s": 5})
     try:
         policy = subprocess.run(
-            [sys.executable, "-m", "teledemo.processes.input", "--config", str(with_policy),
-             "--name", "policy", *sets],
-            capture_output=True, text=True, timeout=120,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-m",
+                "teledemo.processes.input",
+                "--config",
+                str(with_policy),
+                "--name",
+                "policy",
+                *sets,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
     finally:
         sim.close()
     assert policy.returncode == 2, policy.stderr[-3000:]
@@ -185,8 +197,17 @@ def test_a_policy_drives_the_arm_the_operator_takes_over_and_the_export_marks_it
     gaps = np.array([c.joint_target - actions[c.input_stamp_ns] for c in after])
     assert np.abs(np.diff(gaps, axis=0)).max() <= 0.5 / 30 + 1e-6
     out = tmp_path / "dataset"
-    run = cli("export", "lerobot", str(rig.data), "--out", str(out), "--repo-id", "test/dagger",
-              "--environment-state", "--no-images")  # fmt: skip
+    run = cli(
+        "export",
+        "lerobot",
+        str(rig.data),
+        "--out",
+        str(out),
+        "--repo-id",
+        "test/dagger",
+        "--environment-state",
+        "--no-images",
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

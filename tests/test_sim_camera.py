@@ -50,19 +50,27 @@ def test_a_camera_that_fell_behind_renders_the_newest_state_and_counts_the_rest(
 
 def test_the_sync_report_counts_skipped_frames_and_flags_them():
     stamps = [k * 33_333_333 for k in range(100)]
-    streams = {"camera/front": (stamps, list(range(1, 101)), stamps),
-               "robot/state": (stamps, list(range(1, 101)), stamps)}  # fmt: skip
+    streams = {
+        "camera/front": (stamps, list(range(1, 101)), stamps),
+        "robot/state": (stamps, list(range(1, 101)), stamps),
+    }
     indexes = [k for k in range(1, 121) if k % 6]  # every 6th frame skipped: 20 of 120
     report, flags = sync_report(
-        streams, ["camera/front"], "robot/state", SyncThresholds(),
+        streams,
+        ["camera/front"],
+        "robot/state",
+        SyncThresholds(),
         frame_indexes={"camera/front": indexes[:100]},
-    )  # fmt: skip
+    )
     assert report["camera/front"]["skipped"] == indexes[99] - 100
     assert any("frames skipped by the camera, which fell behind" in f for f in flags)
     report, flags = sync_report(
-        streams, ["camera/front"], "robot/state", SyncThresholds(),
+        streams,
+        ["camera/front"],
+        "robot/state",
+        SyncThresholds(),
         frame_indexes={"camera/front": list(range(1, 101))},
-    )  # fmt: skip
+    )
     assert report["camera/front"]["skipped"] == 0 and not flags
 
 

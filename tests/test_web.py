@@ -640,8 +640,9 @@ def test_the_console_shows_who_is_in_control_and_its_buttons_ask_the_mapper(rig,
 
     page.click("#control-takeover")
     assert wait_until("a takeover request", asked, 5) == ["takeover"]
-    source = ControlSource(source="human", device="keyboard", reason="keyboard moved",
-                           interventions=1)  # fmt: skip
+    source = ControlSource(
+        source="human", device="keyboard", reason="keyboard moved", interventions=1
+    )
     shown("HUMAN in control (keyboard)")
     assert "1 takeover(s)" in page.text_content("#control-detail")
     page.keyboard.press("h")  # the keyboard device's handback key

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 from pathlib import Path
 from typing import Any
 
@@ -52,8 +53,6 @@ class Checkpoint:
 
 def read_checkpoint(path: Path) -> Checkpoint:
     """The checkpoint's type, features with their names, fps and chunking, from its files."""
-    import json
-
     path = Path(path)
     config_file = path / "config.json"
     if not config_file.exists():

@@ -61,6 +61,21 @@ def parse_image_size(text: str) -> tuple[int, int]:
     return int(m.group(1)), int(m.group(2))
 
 
+def jpeg_to_rgb(jpeg: bytes) -> np.ndarray | None:
+    """A JPEG as a contiguous HxWx3 uint8 RGB array (None if it is not one), the layout
+    LeRobot takes as it is. OpenCV 4.11 and later decode straight to RGB
+    (IMREAD_COLOR_RGB); older ones decode to BGR, then swap the channels: the same pixels
+    either way."""
+    import cv2
+
+    rgb_flag = getattr(cv2, "IMREAD_COLOR_RGB", None)
+    data = np.frombuffer(jpeg, np.uint8)
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR if rgb_flag is None else rgb_flag)
+    if image is None or rgb_flag is not None:
+        return image
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
 def resize_rgb(image: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
     """The HxWx3 uint8 image at `size` (width, height), by area averaging (what OpenCV
     advises for shrinking), or as it is when `size` is None or already its size."""

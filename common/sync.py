@@ -71,11 +71,8 @@ def skipped_frames(frame_indexes: list[int], seqs: list[int]) -> int:
     jump in seq too is a transport drop, counted as such; an index going back is a
     restarted camera)."""
     skipped = 0
-    for (i0, s0), (i1, s1) in zip(
-        zip(frame_indexes, seqs, strict=False),
-        zip(frame_indexes[1:], seqs[1:], strict=False),
-        strict=False,
-    ):
+    pairs = zip(frame_indexes, frame_indexes[1:], seqs, seqs[1:], strict=False)
+    for i0, i1, s0, s1 in pairs:
         if s1 == s0 + 1 and i1 > i0 + 1:
             skipped += i1 - i0 - 1
     return skipped

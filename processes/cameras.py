@@ -77,16 +77,10 @@ class SimCamera:
         gap in the recorded frame_index is a skipped state."""
 
     def _due(self, last: float, sim_time: float) -> bool:
-        elapsed = sim_time - last
-        return last < 0 or elapsed < 0 or elapsed >= self.period_s - 1e-6
-
-    def due(self, sim_time: float) -> bool:
         """Decimate by simulated time, which advances exactly one control period per state
         (wall-clock stamps jitter). A reset sends sim time back: render at once."""
-        elapsed = sim_time - self.last_sim_time
-        if self.last_sim_time >= 0 and elapsed > 1.5 * self.period_s:
-            self.dropped += round(elapsed / self.period_s) - 1  # states that never came
-        return self._due(self.last_sim_time, sim_time)
+        elapsed = sim_time - last
+        return last < 0 or elapsed < 0 or elapsed >= self.period_s - 1e-6
 
     def pick(self, sim_times: list[float]) -> int | None:
         """Of the states waiting (in order), the one to render: the newest that is due.

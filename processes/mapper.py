@@ -134,7 +134,6 @@ class Mapper:
         self._leader_anchor: dict[str, dict[str, float]] = {}
         self._last_reason = "start"
         self._notes: list[str] = []
-        self._leader_previous: dict[str, dict[str, float]] = {}
         """A leader arm's joints when the policy last took control: moving away from them
         is a takeover."""
 
@@ -224,6 +223,7 @@ class Mapper:
         that device is in control, whichever device's state is the freshest (a second
         input may send the episode keys); an operator device's activity to the arbiter."""
         now = time.monotonic() if now is None else now
+        previous = self.devices.get(state.device)
         self.devices[state.device] = (state, now)
         if state.device == self.cfg.takeover.policy_device and not self.policy_seen:
             self.policy_seen = True
@@ -234,10 +234,9 @@ class Mapper:
             )
             self.follower.phase, self.follower.leader, self.follower.device = "waiting", None, ""
         if self.policy_seen and state.device != self.cfg.takeover.policy_device:
-            self.arbiter.activity(state.device, self.operator_active(state), now)
+            before = previous[0].joints if previous else {}
+            self.arbiter.activity(state.device, self.operator_active(state, before), now)
             self._apply_switches(now)
-        if state.joints:
-            self._leader_previous[state.device] = dict(state.joints)
         if self._follows(state):
             self.follower.leader_state(state, now)
 
@@ -251,10 +250,11 @@ class Mapper:
             return state.device == self.cfg.takeover.policy_device
         return source == "human" and state.device == self.arbiter.human_device
 
-    def operator_active(self, state: InputState) -> bool:
+    def operator_active(self, state: InputState, before: dict[str, float] | None = None) -> bool:
         """An operator device moved beyond its deadzone, or holds its dead-man or clutch:
         it takes over from the policy. A leader arm: a joint moved `joint_threshold` from
-        where it was when the policy took control."""
+        where it was at the last switch; in control, a joint moving from `before` (its
+        previous reading)."""
         if not state.connected:
             return False
         if state.joints:
@@ -264,7 +264,7 @@ class Mapper:
                 limit = engage_limits(self.cfg, robot.joint_units if robot else [])[0]
             if self.arbiter.source == "human" and state.device == self.arbiter.human_device:
                 # In control: moving at all (against its previous reading) is activity.
-                anchor, limit = self._leader_previous.get(state.device, {}), limit / 20
+                anchor, limit = before or {}, limit / 20
             else:  # not in control: moved away from where it was at the last switch
                 anchor = self._leader_anchor.setdefault(state.device, dict(state.joints))
             return any(abs(v - anchor.get(k, v)) > limit for k, v in state.joints.items())

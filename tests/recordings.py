@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import subprocess
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
-from .conftest import LAUNCH, camera_rate_overrides, free_port, loopback_router, zenoh_override
+from .conftest import LAUNCH, camera_rate_overrides, free_port, loopback_router
+from .harness import cli, cli_argv, set_args
 
 CAMERA_HZ = 15
 """The recorded rig's camera rate, half the default: the tests check that every frame the
@@ -19,22 +19,8 @@ cameras make is recorded at their rate, and at 15 Hz the two renderers have CPU 
 
 def launch_cmd(data: Path, zenoh_section: dict, prefix: str, *extra: str) -> list[str]:
     """`teledemo launch launch.yaml` with the scripted operator, on a bus of its own."""
-    return [
-        sys.executable,
-        "-m",
-        "teledemo.tools.cli",
-        "launch",
-        str(LAUNCH),
-        "--data",
-        str(data),
-        "--set",
-        "input.device=scripted",
-        "--set",
-        f"rig.prefix={prefix}",
-        "--set",
-        zenoh_override(zenoh_section),
-        *extra,
-    ]
+    sets = set_args({"input.device": "scripted", "rig.prefix": prefix, "zenoh": zenoh_section})
+    return cli_argv("launch", str(LAUNCH), "--data", str(data), *sets, *extra)
 
 
 @dataclass
@@ -75,24 +61,16 @@ def state_export(scripted_episodes, tmp_path_factory) -> Path:
     """The scripted episodes exported with the environment state and no images: what a
     small policy learns from on a CPU."""
     dataset = tmp_path_factory.mktemp("state") / "dataset"
-    export = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "teledemo.tools.cli",
-            "export",
-            "lerobot",
-            str(scripted_episodes.data),
-            "--out",
-            str(dataset),
-            "--repo-id",
-            "test/policy",
-            "--environment-state",
-            "--no-images",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
+    export = cli(
+        "export",
+        "lerobot",
+        str(scripted_episodes.data),
+        "--out",
+        str(dataset),
+        "--repo-id",
+        "test/policy",
+        "--environment-state",
+        "--no-images",
     )
     assert export.returncode == 0, export.stderr[-3000:]
     return dataset
@@ -103,23 +81,8 @@ def tiny_checkpoint(state_export, tmp_path_factory) -> Path:
     """A small ACT trained for a few steps by LeRobot's own lerobot-train (`teledemo train`)
     on state_export: a real checkpoint of this LeRobot version, once per test session."""
     out = tmp_path_factory.mktemp("policy") / "train"
-    train = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "teledemo.tools.cli",
-            "train",
-            str(state_export),
-            "--out",
-            str(out),
-            "--steps",
-            "20",
-            "--set",
-            "log_freq=10",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
+    train = cli(
+        "train", str(state_export), "--out", str(out), "--steps", "20", "--set", "log_freq=10"
     )
     assert train.returncode == 0, train.stdout[-2000:] + train.stderr[-3000:]
     return out / "checkpoints" / "last" / "pretrained_model"

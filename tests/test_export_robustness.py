@@ -13,7 +13,6 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -21,8 +20,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from .conftest import LAUNCH, free_port, loopback_router, zenoh_override
-from .harness import cli
+from .conftest import LAUNCH, free_port, loopback_router
+from .harness import cli, set_args
 
 pytestmark = pytest.mark.slow  # every test here starts processes
 
@@ -81,25 +80,9 @@ def recorded(tmp_path_factory):
         )
         killer.start()
         try:
-            run = subprocess.run(
-                [
-                    sys.executable,
-                    "-m",
-                    "teledemo.tools.cli",
-                    "launch",
-                    str(config),
-                    "--data",
-                    str(data),
-                    "--episodes",
-                    "2",
-                    "--set",
-                    "input.device=scripted",
-                    "--set",
-                    zenoh_override(section),
-                ],
-                capture_output=True,
-                text=True,
-                timeout=240,
+            sets = set_args({"input.device": "scripted", "zenoh": section})
+            run = cli(
+                "launch", str(config), "--data", str(data), "--episodes", "2", *sets, timeout=240
             )
         finally:
             stop.set()

@@ -124,8 +124,10 @@ def train_argv(args: argparse.Namespace, info: dict, version: str) -> list[str]:
 
 
 def checkpoints(out: Path) -> list[Path]:
-    """Every `pretrained_model` folder lerobot-train wrote under `out`."""
-    return sorted(out.glob("checkpoints/*/pretrained_model"))
+    """Every `pretrained_model` folder lerobot-train wrote under `out`, each once: its
+    `checkpoints/last` is a link to the newest."""
+    found = {p.resolve(): p for p in sorted(out.glob("checkpoints/*/pretrained_model"))}
+    return sorted(found)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -151,5 +153,6 @@ def run(args: argparse.Namespace) -> int:
     if not saved:
         print(f"error: lerobot-train saved no checkpoint under {args.out}", file=sys.stderr)
         return 1
-    print(f"trained: {saved[-1]} (input.policy.path for the rig)")
+    last = Path(args.out) / "checkpoints" / "last" / "pretrained_model"
+    print(f"trained: {last} (input.policy.path for the rig)")
     return 0

@@ -199,15 +199,11 @@ class ObservationBuilder:
 
 
 def decode_rgb(frame: CameraFrame) -> np.ndarray:
-    """A camera frame's JPEG as HxWx3 uint8 RGB, as the export decodes it."""
-    import cv2
-
-    rgb_flag = getattr(cv2, "IMREAD_COLOR_RGB", None)
-    data = np.frombuffer(frame.jpeg, np.uint8)
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR if rgb_flag is None else rgb_flag)
+    """A camera frame's JPEG as HxWx3 uint8 RGB, decoded as the export decodes it."""
+    image = policy_features.jpeg_to_rgb(frame.jpeg)
     if image is None:
         raise ValueError(f"camera {frame.camera}: frame {frame.frame_index} is not a JPEG")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB) if rgb_flag is None else image
+    return image
 
 
 class PolicyDevice:

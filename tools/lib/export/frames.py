@@ -16,15 +16,9 @@ from teledemo.tools.lib.export.streams import BadEpisode, Camera, Streams
 
 
 def decode_jpeg(frame: Frame, camera: Camera, size: tuple[int, int] | None = None) -> np.ndarray:
-    """The frame as a contiguous HxWx3 uint8 RGB array, the layout LeRobot's encoder takes
-    as it is, resized to `size` (width, height) if given. OpenCV 4.11 and later decode
-    straight to RGB (IMREAD_COLOR_RGB); older ones decode to BGR, then swap the channels:
-    the same pixels either way."""
-    import cv2
-
-    rgb_flag = getattr(cv2, "IMREAD_COLOR_RGB", None)
-    data = np.frombuffer(frame.jpeg, np.uint8)
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR if rgb_flag is None else rgb_flag)
+    """The frame as HxWx3 uint8 RGB (policy_features.jpeg_to_rgb), resized to `size`
+    (width, height) if given."""
+    image = policy_features.jpeg_to_rgb(frame.jpeg)
     if image is None:
         raise BadEpisode(f"{frame.topic}: the frame at {frame.stamp_ns} is not a readable JPEG")
     if image.shape[:2] != (camera.height, camera.width):
@@ -32,8 +26,7 @@ def decode_jpeg(frame: Frame, camera: Camera, size: tuple[int, int] | None = Non
             f"{frame.topic}: a {image.shape[1]}x{image.shape[0]} frame among "
             f"{camera.width}x{camera.height} ones (the camera changed size)"
         )
-    rgb = cv2.cvtColor(image, cv2.COLOR_BGR2RGB) if rgb_flag is None else image
-    return policy_features.resize_rgb(rgb, size)
+    return policy_features.resize_rgb(image, size)
 
 
 def frames(

@@ -40,6 +40,8 @@ class Source:
 
     path: Path
     meta: dict[str, str]
+    recorded_control: bool = False
+    """It recorded control/source: a rig with a policy."""
 
     @property
     def key(self) -> str:
@@ -60,10 +62,11 @@ class Source:
             return ["flagged"]
 
 
-def read_metadata(path: Path) -> dict[str, str]:
+def read_source(path: Path) -> Source:
+    """The episode's metadata, and whether it recorded control/source, from its summary."""
     try:
         with EpisodeFile(path) as ep:
-            return ep.require_episode()
+            return Source(path, ep.require_episode(), CONTROL_TOPIC in ep.topics)
     except EpisodeFileError as exc:
         raise BadEpisode(str(exc)) from exc
 

@@ -31,13 +31,12 @@ from teledemo.tools.lib.export.layout import (
 )
 from teledemo.tools.lib.export.plan import Plan, plan_episode
 from teledemo.tools.lib.export.streams import (
-    CONTROL_TOPIC,
     BadEpisode,
     ExportError,
     Source,
     Streams,
     clock_notes,
-    read_metadata,
+    read_source,
     read_streams,
 )
 
@@ -124,7 +123,7 @@ def select(
         if chosen is not None and name.index not in chosen:
             continue
         try:
-            src = Source(path, read_metadata(path))
+            src = read_source(path)
         except BadEpisode as exc:
             skips.add(path, exc)
             continue
@@ -202,18 +201,8 @@ def export_extras(
     if intervention is None and appending is not None:
         intervention = INTERVENTION in appending
     if intervention is None:
-        intervention = any(recorded_control(s.path) for s in sources or [])
+        intervention = any(s.recorded_control for s in sources or [])
     return Extras(environment_bodies=bodies, image_size=size, intervention=intervention)
-
-
-def recorded_control(path: Path) -> bool:
-    """Whether the episode recorded control/source (a rig with a policy), from its
-    summary alone."""
-    try:
-        with episode_file.EpisodeFile(path) as ep:
-            return CONTROL_TOPIC in ep.topics
-    except episode_file.EpisodeFileError:
-        return False
 
 
 @dataclasses.dataclass

@@ -586,8 +586,11 @@ class Recorder:
         """Record a message; the driver's status also gives the episode its scene."""
         if isinstance(msg, RobotStatus):
             self.scene = msg
-            if self.episode and self.episode.scene_seed < 0:
-                self.episode.scene_seed = msg.scene_seed
+            ep = self.episode
+            # A status stamped before the start is the scene the episode began in, even
+            # when it arrives after the start's request (a reset just before the start).
+            if ep and (ep.scene_seed < 0 or msg.stamp_ns <= ep.start_stamp_ns):
+                ep.scene_seed = msg.scene_seed
         elif isinstance(msg, ClockOffset):
             self.clock_offsets[msg.machine] = (topic, msg)
         self.record(topic, recv_ns, msg)

@@ -171,6 +171,27 @@ def test_lifecycle_late_frames_and_indices(logger):
     assert meta["task"] == "t1" and meta["success"] == "false" and meta["index"] == "5"
 
 
+def test_the_scene_seed_is_the_one_stamped_before_the_start_even_if_it_comes_after(logger):
+    """A reset just before the start: its robot/status may reach the logger after the
+    start's request. The episode's seed is the newest stamped before its start; a reset
+    during the episode does not change it."""
+    from teledemo.schemas import RobotStatus
+
+    pm, sm, _data = logger
+    pm.send(topics.ROBOT_STATUS, RobotStatus(robot_type="arm", scene_seed=3))
+    before_start = time.time_ns()
+    rec = ask(pm, "start")
+    assert rec.result == "ok", rec
+    late = RobotStatus(robot_type="arm", scene_seed=7, stamp_ns=before_start - 1_000_000)
+    pm.send(topics.ROBOT_STATUS, late)
+    pm.send(topics.ROBOT_STATUS, RobotStatus(robot_type="arm", scene_seed=9))
+    assert ask(pm, "stop", success=True).result == "ok"
+    _, saved = wait_status(sm, "saved", index=rec.episode_index)
+    with open(saved.path, "rb") as f:
+        meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}["episode"]
+    assert meta["scene_seed"] == "7"
+
+
 def test_the_scene_pre_labels_what_the_operator_did_not(logger):
     """The driver's robot/status says whether the task succeeded: an episode stopped
     without a label takes it (success_source: scene); the operator's own label wins."""

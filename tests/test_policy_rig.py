@@ -12,12 +12,14 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import yaml
 from mcap.reader import make_reader
 
 from teledemo.common.episode_client import EpisodeClient
+from teledemo.common.episode_file import EpisodeFile
 from teledemo.schemas import (
     ControlSource,
     InputState,
@@ -222,3 +224,42 @@ def test_a_policy_drives_the_arm_the_operator_takes_over_and_the_export_marks_it
     assert record["interventions"] == 1 and 0 < record["human_share"] < 1
     assert record["policy"]["checkpoint"] == str(tiny_checkpoint.resolve())
     assert len(record["policy"]["weights_sha256"]) == 64
+
+
+def test_eval_runs_seeded_trials_of_the_policy_and_the_scripted_operator(
+    tiny_checkpoint, tmp_path, zenoh_loopback, prefix
+):
+    out = tmp_path / "eval"
+    sets = set_args({"rig.prefix": prefix, "zenoh": zenoh_loopback})
+    trials = ["--trials", "2", "--seed", "1000", "--timeout", "12", "--scripted", "--record"]
+    run = cli("eval", str(tiny_checkpoint), *trials, "--json", "--out", str(out), *sets)
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-3000:]
+    report = json.loads(run.stdout.strip().splitlines()[-1])
+    rows = {row["operator"]: row for row in report["rows"]}
+    assert set(rows) == {"policy", "scripted"}
+    for name, row in rows.items():
+        trials = row["per_trial"]
+        assert [t["seed"] for t in trials] == [1000, 1001] and row["error"] == ""
+        low, high = row["wilson95"]
+        assert low <= row["success_rate"] <= high
+        assert row["ticks"] > 0.7 * 30 * sum(t["duration_s"] for t in trials)
+        sheet = cv2.imread(row["contact_sheet"])
+        assert sheet is not None and sheet.shape[1] == 2 * 256, row["contact_sheet"]
+        for trial in trials:  # each trial is its episode: the seed's scene, the verdict
+            with EpisodeFile(trial["episode"]) as episode:
+                meta = episode.episode
+            assert meta["scene_seed"] == str(trial["seed"]), name
+            assert meta["success"] == ("true" if trial["success"] else "false"), name
+            if trial["success"]:
+                assert 0 < trial["time_to_success_s"] < trial["duration_s"] <= 12.5
+            else:
+                assert trial["duration_s"] >= 12
+    # The policy's observation ages were recorded by its device at each step.
+    ages = rows["policy"]["observation_age_ms"]
+    assert set(ages) == {topics.ROBOT_STATE, topics.SCENE_FRAMES}
+    assert all(0 <= a["p50"] <= a["p99"] < 1000 for a in ages.values())
+    assert rows["scripted"]["observation_age_ms"] == {}
+    # The scripted operator is the ceiling: with 12 s a trial, it places the cube.
+    assert rows["scripted"]["successes"] >= 1, run.stderr[-3000:]
+    assert "policy / scripted success rate:" in run.stderr
+    assert json.loads((out / "report.json").read_text()) == report

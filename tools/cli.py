@@ -50,6 +50,10 @@ COMMANDS = {
         "teledemo.tools.train",
         "train a small ACT on an exported dataset with LeRobot's lerobot-train, on the CPU",
     ),
+    "eval": Command(
+        "teledemo.tools.eval",
+        "a policy's success rate on the sim rig over seeded trials, against the scripted operator",
+    ),
     "replay": Command(
         "teledemo.tools.replay",
         "play an episode's recorded actions on the running rig's robot; how closely it followed",

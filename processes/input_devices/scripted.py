@@ -4,12 +4,15 @@ It watches robot/state like a person watching the arm, takes the cube's and the 
 positions from robot/status after each reset (the sim randomizes the cube), steers the
 end effector above the cube, down, closed, up, over the bin and lets go, takes the
 scene's success verdict (cube in the bin), and asks for the reset (robot driver), the
-start and the stop (logger) itself: one request each, one reply.
+start and the stop (logger) itself: one request each, one reply. In trial mode
+(`teledemo eval --scripted`) another process resets the scene and starts and stops the
+episodes: the operator makes one attempt at each episode start, then holds still.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 
 import numpy as np
@@ -53,6 +56,9 @@ class ScriptedConfig:
     """A camera still behind this long after every stream is there is on a machine that
     renders slower than its rate: start anyway, with a warning (the episodes' sync reports
     flag a camera below its rate)."""
+    trials: bool = False
+    """Trial mode, for `teledemo eval --scripted`: one attempt at each episode another
+    process starts (after its seeded reset); it never resets, starts or stops one itself."""
     task: str = ""
     """Empty uses rig.task."""
     request_timeout_s: float = 10.0
@@ -76,6 +82,8 @@ class ScriptedOperator:
         self.topic = topics.input_topic("scripted")
         self.episodes = EpisodeClient(node.bus)
         self.saved: set[int] = set()
+        self.recording: int | None = None
+        """The episode the logger is recording, from episode/status; None when idle."""
 
     def tick(self, axes: dict[str, float]) -> None:
         full = {a: 0.0 for a in AXES} | axes
@@ -83,11 +91,11 @@ class ScriptedOperator:
         self.node.heartbeat(self.rk, self.sm.invalid_total)
         self.rk.keep_time()
         self.sm.update()
-        self.saved |= {
-            m.episode_index
-            for _, _, m in self.sm.drain()
-            if isinstance(m, EpisodeStatus) and m.state == "saved"
-        }
+        for _, _, m in self.sm.drain():
+            if isinstance(m, EpisodeStatus):
+                self.recording = m.episode_index if m.state == "recording" else None
+                if m.state == "saved":
+                    self.saved.add(m.episode_index)
 
     def wait_ready(self) -> bool:
         started = time.monotonic()
@@ -200,13 +208,33 @@ class ScriptedOperator:
         if not started.ok:
             self.node.log.warning("episode not started (%s): %s", started.reason, started.message)
             return False
+        success = self.attempt(cube)
+        if success is None:
+            return False  # stopped mid-episode: the logger closes it as a shutdown
+        try:  # refused or not, this demonstration is over: on to the next
+            stopped = self.episodes.request(
+                "stop", success=success, timeout_s=timeout, give_up=self.stopping
+            )
+        except NoAnswer as exc:
+            self.node.log.warning("episode not stopped: %s", exc)
+            return True
+        if not stopped.ok:  # a logger restarted mid-episode has lost it (recover keeps it)
+            self.node.log.warning("episode not stopped (%s): %s", stopped.reason, stopped.message)
+            return True
+        self.wait(lambda: stopped.episode_index in self.saved, 5.0)
+        self.node.log.info("episode done: success=%s", success)
+        return True
+
+    def attempt(self, cube: np.ndarray) -> bool | None:
+        """Reach, grasp, lift (and place): whether it succeeded, by the scene's verdict
+        when placing; None when the operator was stopped part-way."""
         ok = self.move_to(cube + [0, 0, self.cfg.hover_height], 0.0)
         ok &= self.move_to(cube, 0.0)
         self.hold(self.cfg.grasp_dwell_s, 1.0)
         ok &= self.move_to(cube + [0, 0, self.cfg.lift_height], 1.0)
         self.hold(self.cfg.hold_s, 1.0)
         if not self.node.running:
-            return False  # stopped mid-episode: the logger closes it as a shutdown
+            return None
         state = self.sm[topics.ROBOT_STATE]
         # Fingers stopped part-way closed: something (the cube) is between them.
         holding = isinstance(state, RobotState) and 0.2 < state.gripper < 0.9
@@ -221,22 +249,32 @@ class ScriptedOperator:
             status = self.scene()
             success = bool(status and status.task_success)  # the scene's verdict
         if not self.node.running:
-            return False
-        try:  # refused or not, this demonstration is over: on to the next
-            stopped = self.episodes.request(
-                "stop", success=success, timeout_s=timeout, give_up=self.stopping
-            )
-        except NoAnswer as exc:
-            self.node.log.warning("episode not stopped: %s", exc)
-            return True
-        if not stopped.ok:  # a logger restarted mid-episode has lost it (recover keeps it)
-            self.node.log.warning("episode not stopped (%s): %s", stopped.reason, stopped.message)
-            return True
-        self.wait(lambda: stopped.episode_index in self.saved, 5.0)
-        self.node.log.info("episode done: reached=%s holding=%s success=%s", ok, holding, success)
-        return True
+            return None
+        self.node.log.info("attempt: reached=%s holding=%s success=%s", ok, holding, success)
+        return success
+
+    def trial_mode(self) -> None:
+        """One attempt per episode that another process starts, from where robot/status
+        puts the cube after that process's reset; the arm is held still between them."""
+        attempted: set[int] = set()
+        while self.node.running:
+            index = self.recording
+            if index is None or index in attempted:
+                self.tick({"gripper": 0.0})
+                continue
+            attempted.add(index)
+            self.hold(self.cfg.pause_s, 0.0)
+            cube = self.object_pos("cube", self.cfg.cube_pos)
+            if cube is None:
+                self.node.log.error("no cube position: set input.scripted.cube_pos")
+            else:
+                self.attempt(cube)
+            self.wait(lambda index=index: self.recording != index, math.inf)
 
     def run(self) -> None:
+        if self.cfg.trials:
+            self.trial_mode()
+            return
         if not self.wait_ready():
             return
         done = 0

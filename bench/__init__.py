@@ -9,6 +9,7 @@
     teledemo bench realtime        the control path under two CPU hogs, real time off vs on
     teledemo bench priorities      commands behind frame bursts on one link: Zenoh priorities
     teledemo bench web             phone page to command, frame to console, web CPU per client
+    teledemo bench policy          demonstrations, training, then a policy's success vs scripted
 
 Each bench prints a report on stdout and its progress on stderr. The report ends with its
 headline figures, each ours against a baseline run in the same command (interleaved), as a
@@ -74,6 +75,11 @@ BENCHES = {
         "teledemo.bench.web",
         "phone page event to robot command, camera frame to console screen, web process CPU "
         "per console, in Chromium",
+    ),
+    "policy": Command(
+        "teledemo.bench.policy",
+        "record scripted demonstrations, train a small ACT, evaluate it against the scripted "
+        "operator on the same seeds (stages)",
     ),
     "distributed": Command(
         "teledemo.bench.distributed",

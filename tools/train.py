@@ -16,6 +16,7 @@ import argparse
 import json
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -66,6 +67,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--save-freq", type=int, help="steps between checkpoints (default: --steps)"
     )
     parser.add_argument("--seed", type=int, default=1000, help="training seed (default 1000)")
+    parser.add_argument(
+        "--max-minutes",
+        type=float,
+        help="stop training after this long and keep the checkpoints saved by then "
+        "(save often with --save-freq); default: run all --steps",
+    )
     parser.add_argument(
         "--set",
         action="append",
@@ -130,6 +137,42 @@ def checkpoints(out: Path) -> list[Path]:
     return sorted(found)
 
 
+def drop_unfinished(out: Path) -> None:
+    """After a stop at the time budget: checkpoints newer than `last` were being written
+    when it came, so they are removed; `last` is the newest complete one."""
+    last = out / "checkpoints" / "last"
+    if not last.exists():
+        return
+    keep = last.resolve()
+    for folder in out.glob("checkpoints/[0-9]*"):
+        if folder.resolve() != keep and folder.name > keep.name:
+            shutil.rmtree(folder)
+
+
+def trained_steps(checkpoint: Path) -> int | None:
+    """The training step a checkpoint was saved at (LeRobot's training_state)."""
+    state = checkpoint.parent / "training_state" / "training_step.json"
+    try:
+        return int(json.loads(state.read_text())["step"])
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def run_lerobot_train(argv: list[str], env: dict, max_minutes: float | None) -> tuple[int, bool]:
+    """Run lerobot-train; its exit code, and whether the time budget stopped it."""
+    proc = subprocess.Popen(argv, env=env)
+    try:
+        return proc.wait(timeout=None if max_minutes is None else 60 * max_minutes), False
+    except subprocess.TimeoutExpired:
+        proc.terminate()
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        return proc.returncode, True
+
+
 def run(args: argparse.Namespace) -> int:
     root = Path(args.dataset)
     info = dataset_info(root)
@@ -143,10 +186,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {args.out}: exists (lerobot-train writes a new folder)", file=sys.stderr)
         return 1
     print(f"lerobot {version}: {shlex.join(argv[3:])}", file=sys.stderr)
-    done = subprocess.run(argv, env=env)
-    if done.returncode != 0:
-        print(f"error: lerobot-train exited {done.returncode}", file=sys.stderr)
-        return done.returncode
+    code, budget_hit = run_lerobot_train(argv, env, args.max_minutes)
+    if budget_hit:
+        drop_unfinished(Path(args.out))
+        print(f"stopped at the time budget ({args.max_minutes:g} min)", file=sys.stderr)
+    elif code != 0:
+        print(f"error: lerobot-train exited {code}", file=sys.stderr)
+        return code
     saved = checkpoints(Path(args.out))
     for checkpoint in saved:
         policy_features.write_features(checkpoint, info, str(root.resolve()), version)
@@ -154,5 +200,5 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: lerobot-train saved no checkpoint under {args.out}", file=sys.stderr)
         return 1
     last = Path(args.out) / "checkpoints" / "last" / "pretrained_model"
-    print(f"trained: {last} (input.policy.path for the rig)")
+    print(f"trained: {last}, step {trained_steps(last)} (input.policy.path for the rig)")
     return 0

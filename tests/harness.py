@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 T = TypeVar("T")
+POLICY_RIG = Path(__file__).resolve().parent.parent / "rigs" / "sim_policy.yaml"
 
 
 def cli_argv(*args: str) -> list[str]:
@@ -202,3 +203,16 @@ class RigUnderTest:
             self._log.close()
         assert not stuck, f"{stuck} did not stop within {timeout:g} s:\n{self.tail()}"
         return self.log_path.read_text()
+
+
+def policy_rig_file(path: Path, keep: list[str], sections: Mapping[str, Any] = ()) -> Path:
+    """rigs/sim_policy.yaml with only the processes `keep`, and `sections` merged in."""
+    import yaml
+
+    data = yaml.safe_load(POLICY_RIG.read_text())
+    for name in {p["name"] for p in data["processes"]} - set(keep):
+        data.pop(name, None)
+    data["processes"] = [p for p in data["processes"] if p["name"] in keep]
+    data.update(dict(sections))
+    path.write_text(yaml.safe_dump(data))
+    return path

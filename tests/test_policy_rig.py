@@ -15,7 +15,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import yaml
 from mcap.reader import make_reader
 
 from teledemo.common.episode_client import EpisodeClient
@@ -29,21 +28,9 @@ from teledemo.schemas import (
     topics,
 )
 
-from .conftest import REPO
-from .harness import RigUnderTest, cli, cli_argv, set_args
+from .harness import RigUnderTest, cli, cli_argv, policy_rig_file, set_args
 
 pytestmark = [pytest.mark.lerobot, pytest.mark.slow]
-POLICY_RIG = REPO / "rigs" / "sim_policy.yaml"
-
-
-def policy_rig_file(path: Path, keep: list[str]) -> Path:
-    """rigs/sim_policy.yaml with only the processes `keep`."""
-    data = yaml.safe_load(POLICY_RIG.read_text())
-    for name in {p["name"] for p in data["processes"]} - set(keep):
-        data.pop(name, None)
-    data["processes"] = [p for p in data["processes"] if p["name"] in keep]
-    path.write_text(yaml.safe_dump(data))
-    return path
 
 
 def test_a_checkpoint_the_rig_cannot_feed_is_refused_naming_what_is_missing(

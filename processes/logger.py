@@ -107,6 +107,8 @@ class Episode:
         self.start_stamp_ns = 0
         self.stop_stamp_ns = 0
         self.scene_seed = -1
+        self.scene_stamp_ns = 0
+        """The stamp of the robot/status the scene seed came from."""
         self.success_source = ""
         self.finish_at = 0.0
         self.ended_by = "stop"
@@ -457,7 +459,8 @@ class Recorder:
         except WriteError as exc:
             return self.fail(exc, ctl), None
         ep.drops_at_start = self._drops()
-        ep.scene_seed = self.scene.scene_seed if self.scene else -1
+        if self.scene:
+            ep.scene_seed, ep.scene_stamp_ns = self.scene.scene_seed, self.scene.stamp_ns
         ep.start_stamp_ns = ctl.stamp_ns
         self.episode = ep
         self.failure = None
@@ -586,11 +589,12 @@ class Recorder:
         """Record a message; the driver's status also gives the episode its scene."""
         if isinstance(msg, RobotStatus):
             self.scene = msg
-            ep = self.episode
-            # A status stamped before the start is the scene the episode began in, even
-            # when it arrives after the start's request (a reset just before the start).
-            if ep and (ep.scene_seed < 0 or msg.stamp_ns <= ep.start_stamp_ns):
-                ep.scene_seed = msg.scene_seed
+            # The newest status stamped before the start is the scene the episode began
+            # in, even when it arrives after the start's request (a reset just before),
+            # or after the stop (a short episode still taking its late messages).
+            for ep in [e for e in (self.episode, *self.closing) if e]:
+                if ep.scene_seed < 0 or ep.scene_stamp_ns < msg.stamp_ns <= ep.start_stamp_ns:
+                    ep.scene_seed, ep.scene_stamp_ns = msg.scene_seed, msg.stamp_ns
         elif isinstance(msg, ClockOffset):
             self.clock_offsets[msg.machine] = (topic, msg)
         self.record(topic, recv_ns, msg)

@@ -5,13 +5,18 @@ from __future__ import annotations
 
 import json
 import os
+import queue
+import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any, TypeVar
+
+import pytest
 
 T = TypeVar("T")
 POLICY_RIG = Path(__file__).resolve().parent.parent / "rigs" / "sim_policy.yaml"
@@ -216,3 +221,48 @@ def policy_rig_file(path: Path, keep: list[str], sections: Mapping[str, Any] = (
     data.update(dict(sections))
     path.write_text(yaml.safe_dump(data))
     return path
+
+
+class Output:
+    """A process's output lines, read on a thread, searchable with a deadline."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.lines: list[str] = []
+        self._new: queue.Queue[str] = queue.Queue()
+        self._thread = threading.Thread(target=self._read, args=(proc,), daemon=True)
+        self._thread.start()
+
+    def _read(self, proc: subprocess.Popen) -> None:
+        for line in proc.stdout:
+            self._new.put(line.rstrip("\n"))
+
+    def wait(self, pattern: str, timeout: float, after: int = 0) -> tuple[int, re.Match]:
+        """The first line at index >= after matching pattern; fails after timeout s."""
+        deadline = time.monotonic() + timeout
+        while True:
+            for i in range(after, len(self.lines)):
+                found = re.search(pattern, self.lines[i])
+                if found:
+                    return i, found
+            after = max(after, len(self.lines))
+            left = deadline - time.monotonic()
+            if left <= 0:
+                tail = "\n".join(self.lines[-60:])
+                pytest.fail(f"no line matching {pattern!r} within {timeout:g} s:\n{tail}")
+            try:
+                self.lines.append(self._new.get(timeout=min(left, 0.2)))
+            except queue.Empty:
+                pass
+
+    @property
+    def text(self) -> str:
+        while not self._new.empty():
+            self.lines.append(self._new.get())
+        return "\n".join(self.lines)
+
+
+def spawn(argv: list[str]) -> subprocess.Popen:
+    env = dict(os.environ, MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
+    return subprocess.Popen(
+        argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+    )

@@ -178,13 +178,16 @@ def test_the_scene_seed_is_the_one_stamped_before_the_start_even_if_it_comes_aft
     from teledemo.schemas import RobotStatus
 
     pm, sm, _data = logger
-    pm.send(topics.ROBOT_STATUS, RobotStatus(robot_type="arm", scene_seed=3))
     before_start = time.time_ns()
+    old = RobotStatus(robot_type="arm", scene_seed=3, stamp_ns=before_start - 2_000_000)
+    pm.send(topics.ROBOT_STATUS, old)
     rec = ask(pm, "start")
     assert rec.result == "ok", rec
     late = RobotStatus(robot_type="arm", scene_seed=7, stamp_ns=before_start - 1_000_000)
-    pm.send(topics.ROBOT_STATUS, late)
-    pm.send(topics.ROBOT_STATUS, RobotStatus(robot_type="arm", scene_seed=9))
+    pm.send(topics.ROBOT_STATUS, late)  # the reset's status, stamped before the start
+    older = RobotStatus(robot_type="arm", scene_seed=5, stamp_ns=before_start - 3_000_000)
+    pm.send(topics.ROBOT_STATUS, older)  # late too, but not the newest before the start
+    pm.send(topics.ROBOT_STATUS, RobotStatus(robot_type="arm", scene_seed=9))  # a reset after
     assert ask(pm, "stop", success=True).result == "ok"
     _, saved = wait_status(sm, "saved", index=rec.episode_index)
     with open(saved.path, "rb") as f:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -27,15 +28,17 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from teledemo.common import policy_features
-from teledemo.common.bus import SubMaster
-from teledemo.common.config import ConfigError, load_launch
+from teledemo.common.bus import PubMaster, SubMaster
+from teledemo.common.config import ConfigError, LaunchConfig, load_launch
 from teledemo.common.episode_client import EpisodeClient, NoAnswer
 from teledemo.common.node import open_bus
 from teledemo.schemas import (
     CameraFrame,
+    ControlRequest,
     ControlSource,
     EpisodeStatus,
     PolicyStep,
@@ -78,28 +81,49 @@ def rig_file(config: Path, out: Path) -> Path:
     return path
 
 
+class Counter:
+    """The growth of a counter published since its process started (missed deadlines,
+    takeovers), over a trial: a process restarted mid-trial starts again from 0, and
+    what it counts from then on is added."""
+
+    def __init__(self) -> None:
+        self.last: int | None = None
+        self.total = 0
+
+    def add(self, value: int) -> None:
+        if self.last is not None:
+            self.total += value - self.last if value >= self.last else value
+        self.last = value
+
+
 class TrialRig:
     """One launched rig and the bus view eval runs its trials through."""
 
-    def __init__(self, operator: str, config: Path, sets: list[str], data: Path, out: Path):
+    def __init__(
+        self, operator: str, rig: Path, launch: LaunchConfig, sets: list[str], data: Path, out: Path
+    ):
         self.operator = operator
-        self.launch = load_launch(config, sets)
+        self.launch = launch
         self.camera = self._first_camera()
         self.log_path = out / f"rig-{operator}.log"
-        argv = [sys.executable, "-m", "teledemo.tools.cli", "launch", str(config)]
-        argv += ["--data", str(data), *[a for s in sets for a in ("--set", s)]]
-        self._log = open(self.log_path, "w")
-        self.proc = subprocess.Popen(argv, stdout=self._log, stderr=subprocess.STDOUT)
         self.bus = open_bus("eval", self.launch)
+        self.pm = PubMaster(self.bus)
         watched = [topics.ROBOT_STATUS, topics.EPISODE_STATUS, topics.CONTROL_SOURCE]
         watched += [topics.input_topic("scripted")]
         if self.camera:
             watched.append(topics.camera_topic(self.camera))
         queued = [topics.POLICY_STEP, topics.CONTROL_SOURCE, topics.ROBOT_STATE]
         self.sm = SubMaster(self.bus, watched, queued=queued + [topics.EPISODE_STATUS])
-        self.episodes = EpisodeClient(self.bus)
         self.ages: dict[str, list[float]] = {}
-        self.frames: list = []
+        self.frames: list[np.ndarray | None] = []
+        # Last: the launch, which stops (SIGTERM) if eval dies, even by SIGKILL.
+        argv = [sys.executable, "-m", "teledemo.common.deathsig", sys.executable, "-m"]
+        argv += ["teledemo.tools.cli", "launch", str(rig), "--data", str(data)]
+        argv += [a for s in sets for a in ("--set", s)]
+        env = dict(os.environ, TELEDEMO_SUPERVISOR_PID=str(os.getpid()))
+        self._log = open(self.log_path, "w")
+        self.proc = subprocess.Popen(argv, stdout=self._log, stderr=subprocess.STDOUT, env=env)
+        self.episodes = EpisodeClient(self.bus)
 
     def _first_camera(self) -> str:
         """The camera of the contact sheet: the first the rig renders."""
@@ -142,14 +166,22 @@ class TrialRig:
         msg = self.sm[topics.ROBOT_STATUS]
         return msg if isinstance(msg, RobotStatus) else None
 
-    def last_frame(self):
+    def last_frame(self) -> np.ndarray | None:
         msg = self.sm[topics.camera_topic(self.camera)] if self.camera else None
         if not isinstance(msg, CameraFrame):
             return None
         return policy_features.jpeg_to_rgb(msg.jpeg)
 
+    def control(self, action: str) -> None:
+        """Ask the mapper to pause the policy or resume it (control/request)."""
+        if self.operator == "policy":
+            self.pm.send(topics.CONTROL_REQUEST, ControlRequest(action=action, device="eval"))
+
     def trial(self, seed: int, timeout_s: float, task: str) -> Trial:
-        """Reset to `seed`, start the episode, run to success or the timeout, stop."""
+        """Reset to `seed`, start the episode, run to success or the timeout, stop. The
+        policy is paused from the reset to the start, so each trial begins at the seed's
+        home pose, and resumes (reset, its queue dropped) as the episode starts."""
+        self.control("pause")
         try:
             reset = self.episodes.reset(timeout_s=10.0, seed=seed)
         except NoAnswer as exc:
@@ -167,44 +199,49 @@ class TrialRig:
             raise EvalError(f"seed {seed}: {exc}") from exc
         if not started.ok:
             raise EvalError(f"seed {seed}: start refused ({started.reason}): {started.message}")
+        self.control("resume")
         t0_ns, t0 = time.time_ns(), time.monotonic()
         self.pump(0.0)  # what came before the start is not the trial's
         trial = Trial(seed=seed, success=False, duration_s=0.0)
         sources: list[str] = []
-        first_missed: int | None = None
-        last_missed = 0
+        takeovers = Counter()
+        missed = Counter()
+        first_success_ns = None
         settle_until = None
         while time.monotonic() - t0 < timeout_s:
             for topic, msg in self.pump(0.02):
                 if isinstance(msg, ControlSource):
-                    if msg.source == "human" and (not sources or sources[-1] != "human"):
-                        trial.interventions += 1
                     sources.append(msg.source)
+                    takeovers.add(msg.interventions)
                 elif isinstance(msg, PolicyStep):
                     for name, age in msg.observation_age_ms.items():
                         self.ages.setdefault(name, []).append(age)
                 elif isinstance(msg, RobotState) and topic == topics.ROBOT_STATE:
                     trial.ticks += 1
-                    first_missed = (
-                        msg.loop_missed_deadlines if first_missed is None else first_missed
-                    )
-                    last_missed = msg.loop_missed_deadlines
+                    missed.add(msg.loop_missed_deadlines)
             status = self.status()
-            if not trial.success and status and status.scene_seed == seed and status.task_success:
-                trial.success = True
-                trial.time_to_success_s = max(0.0, (status.stamp_ns - t0_ns) / 1e9)
+            ours = status is not None and status.scene_seed == seed
+            if first_success_ns is None and ours and status.task_success:
+                first_success_ns = status.stamp_ns
                 settle_until = time.monotonic() + SETTLE_S
             if settle_until is not None and time.monotonic() >= settle_until:
                 break
+        status = self.status()
+        # The verdict is the scene's at the end: a cube that fell out again is a failure.
+        trial.success = bool(status and status.scene_seed == seed and status.task_success)
+        if trial.success and first_success_ns is not None:
+            trial.time_to_success_s = max(0.0, (first_success_ns - t0_ns) / 1e9)
         trial.duration_s = time.monotonic() - t0
-        trial.missed_deadlines = max(0, last_missed - (first_missed or 0))
+        trial.missed_deadlines, trial.interventions = missed.total, takeovers.total
         trial.human_share = sources.count("human") / len(sources) if sources else 0.0
-        self.frames.append(self.last_frame())
+        frame = self.last_frame()
         trial.episode = self.stop(seed, trial.success)
+        self.frames.append(frame)
         return trial
 
     def stop(self, seed: int, success: bool) -> str:
-        """Stop the episode with the trial's label; the saved file's path."""
+        """Stop the episode with the trial's label; the saved file's path ("" if the
+        logger did not say it was saved)."""
         try:
             stopped = self.episodes.request("stop", success=success, timeout_s=10.0)
         except NoAnswer as exc:
@@ -220,7 +257,9 @@ class TrialRig:
                     and msg.episode_index == stopped.episode_index
                 ):
                     return msg.path
-        return stopped.path
+        print(f"warning: seed {seed}: episode {stopped.episode_index} not saved in 10 s",
+              file=sys.stderr)  # fmt: skip
+        return ""
 
     def close(self) -> None:
         """Stop the rig as Ctrl-C does (the logger last), then the session."""
@@ -237,36 +276,46 @@ class TrialRig:
 
 
 def run_row(
-    operator: str, config: Path, sets: list[str], args: argparse.Namespace, out: Path
+    operator: str,
+    rig: tuple[Path, LaunchConfig],
+    sets: list[str],
+    args: argparse.Namespace,
+    out: Path,
 ) -> dict:
     """All the trials of one operator on its own launch of the rig."""
     keep = out / f"episodes-{operator}" if args.record else None
+    trials: list[Trial] = []
+    error = ""
+    trial_rig = None
     with tempfile.TemporaryDirectory(prefix="teledemo-eval-") as scratch:
-        data = keep or Path(scratch)
-        rig = TrialRig(operator, rig_file(config, out), sets, data, out)
-        trials: list[Trial] = []
-        error = ""
+        print(f"{operator}: starting the rig ({out / f'rig-{operator}.log'})", file=sys.stderr)
         try:
-            print(f"{operator}: starting the rig ({rig.log_path})", file=sys.stderr)
-            rig.wait_ready()
-            task = rig.launch.rig.task
+            trial_rig = TrialRig(operator, *rig, sets, keep or Path(scratch), out)
+            trial_rig.wait_ready()
+            task = trial_rig.launch.rig.task
             for i in range(args.trials):
-                trials.append(rig.trial(args.seed + i, args.timeout, task))
+                trials.append(trial_rig.trial(args.seed + i, args.timeout, task))
                 print(eval_report.trial_line(i + 1, trials[-1]), file=sys.stderr)
-        except EvalError as exc:
+        except (EvalError, ConfigError) as exc:
             error = str(exc)
             print(f"error: {operator}: {exc}", file=sys.stderr)
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the report of the trials so far
+            error = f"interrupted after {len(trials)} trials"
+            print(f"{operator}: {error}", file=sys.stderr)
         finally:
-            rig.close()
-        row = eval_report.summarize(operator, trials, rig.ages if operator == "policy" else {})
-        if trials:
-            sheet = out / f"contact_sheet_{operator}.png"
-            row["contact_sheet"] = str(eval_report.contact_sheet(rig.frames, trials, sheet))
-        if not keep:
-            for t in row["per_trial"]:
-                t["episode"] = ""
-        row["error"] = error
-        return row
+            if trial_rig is not None:
+                trial_rig.close()
+    ages = trial_rig.ages if trial_rig is not None and operator == "policy" else {}
+    row = eval_report.summarize(operator, trials, ages)
+    if trials and trial_rig is not None:
+        sheet = out / f"contact_sheet_{operator}.png"
+        frames = trial_rig.frames[: len(trials)]
+        row["contact_sheet"] = str(eval_report.contact_sheet(frames, trials, sheet))
+    if not keep:
+        for t in row["per_trial"]:
+            t["episode"] = ""
+    row["error"] = error
+    return row
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -312,6 +361,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
 
 
+def interrupt(_signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def run(args: argparse.Namespace) -> int:
     if not args.checkpoint and not args.scripted:
         print("error: name a checkpoint, or --scripted for the scripted operator", file=sys.stderr)
@@ -324,19 +377,29 @@ def run(args: argparse.Namespace) -> int:
         return 2
     out = Path(args.out or Path("outputs/eval") / time.strftime("%Y%m%d-%H%M%S"))
     out.mkdir(parents=True, exist_ok=True)
-    rows = []
-    try:
-        if args.checkpoint:
-            path = Path(args.checkpoint).resolve()
-            sets = [*args.set, f"policy.policy.path={path}"]
-            rows.append(run_row("policy", Path(args.config), sets, args, out))
-            rows[-1]["checkpoint"] = str(path)
-        if args.scripted:
-            sets = [*args.set, "input.device=scripted", "input.scripted.trials=true"]
-            rows.append(run_row("scripted", Path(args.scripted_config), sets, args, out))
+    plan: list[tuple[str, Path, list[str]]] = []
+    if args.checkpoint:
+        path = Path(args.checkpoint).resolve()
+        plan.append(("policy", Path(args.config), [*args.set, f"policy.policy.path={path}"]))
+    if args.scripted:
+        scripted = [*args.set, "input.device=scripted", "input.scripted.trials=true"]
+        plan.append(("scripted", Path(args.scripted_config), scripted))
+    try:  # every rig file checked before any rig starts
+        rigs = {}
+        for operator, config, sets in plan:
+            rig = rig_file(config, out)
+            rigs[operator] = (rig, load_launch(rig, sets))
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    signal.signal(signal.SIGTERM, interrupt)  # stopped: the rig too, and the report
+    rows = []
+    for operator, _config, sets in plan:
+        rows.append(run_row(operator, rigs[operator], sets, args, out))
+        if operator == "policy":
+            rows[-1]["checkpoint"] = str(Path(args.checkpoint).resolve())
+        if rows[-1]["error"].startswith("interrupted"):
+            break
     report = {"seeds": [args.seed, args.seed + args.trials - 1], "rows": rows}
     rates = {r["operator"]: r["success_rate"] for r in rows}
     if rates.get("scripted") and rates.get("policy") is not None:

@@ -84,6 +84,8 @@ class ScriptedOperator:
         self.saved: set[int] = set()
         self.recording: int | None = None
         """The episode the logger is recording, from episode/status; None when idle."""
+        self.trial: int | None = None
+        """Trial mode: the episode of the attempt under way."""
 
     def tick(self, axes: dict[str, float]) -> None:
         full = {a: 0.0 for a in AXES} | axes
@@ -136,12 +138,12 @@ class ScriptedOperator:
 
     def hold(self, seconds: float, gripper: float) -> None:
         end = time.monotonic() + seconds
-        while self.node.running and time.monotonic() < end:
+        while self.going() and time.monotonic() < end:
             self.tick({"gripper": gripper})
 
     def move_to(self, target: np.ndarray, gripper: float) -> bool:
         end = time.monotonic() + self.cfg.phase_timeout_s
-        while self.node.running and time.monotonic() < end:
+        while self.going() and time.monotonic() < end:
             state = self.sm[topics.ROBOT_STATE]
             if not isinstance(state, RobotState):
                 self.tick({"gripper": gripper})
@@ -173,6 +175,11 @@ class ScriptedOperator:
         if status is None or name not in status.objects:
             return None
         return np.array(status.objects[name], dtype=float)
+
+    def going(self) -> bool:
+        """Whether a motion goes on: not asked to stop, and in trial mode, its episode is
+        still being recorded (one stopped at its timeout ends the attempt there)."""
+        return self.node.running and (self.trial is None or self.recording == self.trial)
 
     def stopping(self) -> bool:
         """Asked to stop (SIGTERM): a request still waiting for its reply gives up."""
@@ -227,13 +234,13 @@ class ScriptedOperator:
 
     def attempt(self, cube: np.ndarray) -> bool | None:
         """Reach, grasp, lift (and place): whether it succeeded, by the scene's verdict
-        when placing; None when the operator was stopped part-way."""
+        when placing; None when it was stopped part-way (or its trial ended)."""
         ok = self.move_to(cube + [0, 0, self.cfg.hover_height], 0.0)
         ok &= self.move_to(cube, 0.0)
         self.hold(self.cfg.grasp_dwell_s, 1.0)
         ok &= self.move_to(cube + [0, 0, self.cfg.lift_height], 1.0)
         self.hold(self.cfg.hold_s, 1.0)
-        if not self.node.running:
+        if not self.going():
             return None
         state = self.sm[topics.ROBOT_STATE]
         # Fingers stopped part-way closed: something (the cube) is between them.
@@ -248,7 +255,7 @@ class ScriptedOperator:
             self.move_to(above, 0.0)
             status = self.scene()
             success = bool(status and status.task_success)  # the scene's verdict
-        if not self.node.running:
+        if not self.going():
             return None
         self.node.log.info("attempt: reached=%s holding=%s success=%s", ok, holding, success)
         return success
@@ -263,6 +270,7 @@ class ScriptedOperator:
                 self.tick({"gripper": 0.0})
                 continue
             attempted.add(index)
+            self.trial = index
             self.hold(self.cfg.pause_s, 0.0)
             cube = self.object_pos("cube", self.cfg.cube_pos)
             if cube is None:
@@ -270,6 +278,7 @@ class ScriptedOperator:
             else:
                 self.attempt(cube)
             self.wait(lambda index=index: self.recording != index, math.inf)
+            self.trial = None
 
     def run(self) -> None:
         if self.cfg.trials:

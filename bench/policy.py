@@ -15,6 +15,9 @@ state), within the same training budget: it reports what it reaches, with no goa
 Headlines: the policy's success rate against the scripted operator's (goal >= 0.8), and
 the driver's missed deadlines during the rollout, as a share of its ticks, less the
 scripted rig's (goal <= 0.01). The policy's observation ages are reported beside them.
+The scripted trials run after the policy's, on the same seeds, not interleaved with them:
+a success rate does not move with the machine's speed, and the missed deadlines' goal is
+an allowance on top of the scripted rig's.
 """
 
 from __future__ import annotations
@@ -207,8 +210,11 @@ def run(args: argparse.Namespace) -> tuple[int, dict]:
     figures_file = work / "figures.json"
     figures = json.loads(figures_file.read_text()) if figures_file.exists() else {}
     stages = ["record", "train", "eval"] if args.stage == "all" else [args.stage]
+    order = ["record", "train", "eval"]
     for stage in stages:
         sys.stderr.write(f"bench: stage {stage}\n")
+        for later in order[order.index(stage) :]:  # a rerun stage makes later figures stale
+            figures.pop(later, None)
         figures[stage] = {"record": record, "train": train, "eval": evaluate}[stage](args, work)
         figures_file.write_text(json.dumps(figures, indent=2))
     rows = figures.get("eval", {})

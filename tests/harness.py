@@ -210,15 +210,14 @@ class RigUnderTest:
         return self.log_path.read_text()
 
 
-def policy_rig_file(path: Path, keep: list[str], sections: Mapping[str, Any] = ()) -> Path:
-    """rigs/sim_policy.yaml with only the processes `keep`, and `sections` merged in."""
+def policy_rig_file(path: Path, keep: list[str]) -> Path:
+    """rigs/sim_policy.yaml with only the processes `keep`."""
     import yaml
 
     data = yaml.safe_load(POLICY_RIG.read_text())
     for name in {p["name"] for p in data["processes"]} - set(keep):
         data.pop(name, None)
     data["processes"] = [p for p in data["processes"] if p["name"] in keep]
-    data.update(dict(sections))
     path.write_text(yaml.safe_dump(data))
     return path
 

@@ -315,8 +315,7 @@ def test_a_camera_on_a_machine_40_ms_ahead_is_measured_flagged_and_corrected(
 
     from teledemo.schemas.recorded import image_jpeg
 
-    from .harness import cli_argv
-    from .test_two_machines import Output
+    from .harness import Output, cli_argv
 
     video = tmp_path / "coded.avi"
     write_coded_video(video, 900)  # 30 s: more than the episode, which loops it anyway

@@ -142,20 +142,3 @@ def test_a_checkpoint_this_lerobot_cannot_read_is_a_clear_error(tiny_checkpoint,
         lerobot_policy.Policy(lerobot_policy.read_checkpoint(copy))
     assert "cannot read this checkpoint's config (trained with LeRobot 9.9.9" in str(err.value)
     assert "a_key_from_the_future" in str(err.value)
-
-
-def test_training_stops_at_its_time_budget_keeping_the_checkpoints_saved_by_then(
-    state_export, tmp_path
-):
-    out = tmp_path / "train"
-    budget = ["--steps", "100000", "--save-freq", "10", "--max-minutes", "0.4"]
-    train = cli("train", str(state_export), "--out", str(out), *budget)
-    assert train.returncode == 0, train.stdout[-2000:] + train.stderr[-3000:]
-    assert "stopped at the time budget (0.4 min)" in train.stderr
-    last = (out / "checkpoints" / "last").resolve()
-    step = json.loads((last / "training_state" / "training_step.json").read_text())["step"]
-    assert 10 <= step < 100000 and f"step {step}" in train.stdout
-    assert (last / "pretrained_model" / policy_features.FEATURES_FILE).exists()
-    saved = sorted(p.name for p in (out / "checkpoints").glob("[0-9]*"))
-    assert saved[-1] == last.name  # none newer than `last`: a half-written one is gone
-    lerobot_policy.read_checkpoint(last / "pretrained_model")

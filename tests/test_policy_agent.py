@@ -17,7 +17,7 @@ from mcap.reader import make_reader
 
 from .harness import POLICY_RIG, Output, cli_argv, spawn
 
-pytestmark = [pytest.mark.lerobot, pytest.mark.slow]
+pytestmark = pytest.mark.slow  # one LeRobot version is enough: the agent carries any process
 RECORD_S = 4.0
 """How long the episode runs: the policy's steps in it are counted after."""
 

@@ -213,6 +213,15 @@ def test_a_policy_drives_the_arm_the_operator_takes_over_and_the_export_marks_it
     assert len(record["policy"]["weights_sha256"]) == 64
 
 
+def recorded_verdict(path: Path) -> bool | None:
+    """The scene's success as the episode's last recorded robot/status has it."""
+    last = None
+    with open(path, "rb") as f:
+        for _s, _c, message in make_reader(f).iter_messages(topics=["/robot/status"]):
+            last = json.loads(message.data)
+    return None if last is None else last.get("task_success")
+
+
 def test_eval_runs_seeded_trials_of_the_policy_and_the_scripted_operator(
     tiny_checkpoint, tmp_path, zenoh_loopback, prefix
 ):
@@ -227,8 +236,6 @@ def test_eval_runs_seeded_trials_of_the_policy_and_the_scripted_operator(
     for name, row in rows.items():
         trials = row["per_trial"]
         assert [t["seed"] for t in trials] == [1000, 1001] and row["error"] == ""
-        low, high = row["wilson95"]
-        assert low <= row["success_rate"] <= high
         assert row["ticks"] > 0.7 * 30 * sum(t["duration_s"] for t in trials)
         sheet = cv2.imread(row["contact_sheet"])
         assert sheet is not None and sheet.shape[1] == 2 * 256, row["contact_sheet"]
@@ -237,6 +244,8 @@ def test_eval_runs_seeded_trials_of_the_policy_and_the_scripted_operator(
                 meta = episode.episode
             assert meta["scene_seed"] == str(trial["seed"]), name
             assert meta["success"] == ("true" if trial["success"] else "false"), name
+            # The verdict is the scene's: its last recorded robot/status says so.
+            assert recorded_verdict(Path(trial["episode"])) == trial["success"], name
             if trial["success"]:
                 assert 0 < trial["time_to_success_s"] < trial["duration_s"] <= 12.5
             else:

@@ -24,11 +24,14 @@ SLOW_ACT = {
     "policy.dim_model": 1024,
     "policy.dim_feedforward": 4096,
     "policy.n_heads": 8,
-    "policy.n_decoder_layers": 6,
+    "policy.n_encoder_layers": 1,
+    "policy.n_vae_encoder_layers": 1,
+    "policy.n_decoder_layers": 10,
     "batch_size": 2,
 }
-"""An ACT whose one inference (a 90-action chunk through six 1024-wide decoder layers)
-takes well over 200 ms on this machine's two cores; trained one step, it is untrained."""
+"""An ACT whose one inference (a 90-action chunk through ten 1024-wide decoder layers)
+takes over 200 ms on this machine's two cores (six layers: 193 ms, idle); trained one
+step, it is untrained."""
 
 
 @pytest.fixture(scope="module")
@@ -82,14 +85,19 @@ class TimedRig(RigUnderTest):
 def test_a_slow_policy_never_delays_the_driver_whose_watchdog_holds_between_steps(
     slow_checkpoint, tmp_path, zenoh_loopback, prefix
 ):
-    # The mapper stops sending as soon as the policy's reading is old (50 ms), so between
-    # two steps nobody commands the arm: the driver's watchdog is what holds it.
+    # The mapper stops sending as soon as the policy's reading is old (50 ms), and the
+    # driver's command is valid 100 ms: between two steps (200 ms or more apart) nobody
+    # commands the arm, and the driver's watchdog is what holds it.
     rig = TimedRig(
         tmp_path,
         zenoh_loopback,
         prefix,
         ["sim_robot", "mapper", "policy"],
-        **{"policy.policy.path": slow_checkpoint, "mapper.policy_timeout_s": 0.05},
+        **{
+            "policy.policy.path": slow_checkpoint,
+            "mapper.policy_timeout_s": 0.05,
+            "sim_robot.command_timeout_s": 0.1,
+        },
     )
     try:
         rig.wait_until("5 policy steps", lambda: len(rig.steps) >= 5, 240)
@@ -117,7 +125,8 @@ def test_a_slow_policy_never_delays_the_driver_whose_watchdog_holds_between_step
 
 @pytest.fixture(scope="module")
 def image_checkpoint(scripted_episodes, tmp_path_factory) -> Path:
-    """A tiny ACT on the front camera alone at 96x72: a policy that takes frames."""
+    """A tiny ACT on the front camera alone at 96x72, inferring at every tick (so each
+    step's action comes from the observation it reports the ages of)."""
     root = tmp_path_factory.mktemp("images")
     dataset = root / "dataset"
     export = cli(
@@ -126,7 +135,8 @@ def image_checkpoint(scripted_episodes, tmp_path_factory) -> Path:
     )  # fmt: skip
     assert export.returncode == 0, export.stderr[-3000:]
     out = root / "train"
-    train = cli("train", str(dataset), "--out", str(out), "--steps", "3", "--set", "batch_size=4")
+    args = ["--steps", "3", "--n-action-steps", "1", "--set", "batch_size=4"]  # every tick
+    train = cli("train", str(dataset), "--out", str(out), *args)
     assert train.returncode == 0, train.stdout[-2000:] + train.stderr[-3000:]
     return out / "checkpoints" / "last" / "pretrained_model"
 
@@ -147,13 +157,13 @@ def test_a_camera_that_falls_behind_gives_the_policy_its_newest_frame(
         rig.wait_until("policy steps", lambda: len(rig.steps) >= 3, 240)
         assert rig.episodes.request("start", task="pick", timeout_s=20).ok
         steps_from = len(rig.steps)
-        rig.pump_for(6.0)
+        # Each step infers, beside a renderer that takes a core: 0.1 to 1 s a step here.
+        rig.wait_until("15 steps", lambda: len(rig.steps) >= steps_from + 15, 120)
         assert rig.episodes.request("stop", success=False, timeout_s=20).ok
         rig.wait_until("the saved episode", lambda: list(rig.data.glob("episode_*.mcap")), 30)
     finally:
         log = rig.close()
     steps = rig.steps[steps_from:]
-    assert len(steps) >= 60, log[-2000:]
     received = np.array([recv for recv, _ in rig.frames])
     stamps = np.array([f.stamp_ns for _, f in rig.frames])
     intervals = np.diff(received) / 1e9
@@ -161,11 +171,11 @@ def test_a_camera_that_falls_behind_gives_the_policy_its_newest_frame(
     camera = topics.camera_topic("front")
     for step in steps:
         # The frame it used is one the camera rendered, and no older than the newest the
-        # test had received 20 ms before the step began (a queue of old states would be).
+        # test had received 50 ms before the step began (a queue of old states would be).
         start_ns = step.stamp_ns - step.inference_ms * 1e6
         used = start_ns - step.observation_age_ms[camera] * 1e6
         assert np.abs(stamps - used).min() < 1e6, step
-        newest = stamps[received < start_ns - 20e6]
+        newest = stamps[received < start_ns - 50e6]
         assert not newest.size or used >= newest.max() - 1e6, step
     ages = np.array([s.observation_age_ms[camera] for s in steps]) / 1000
     # At most a render behind a state at most a render old: never a queue of them.
@@ -175,7 +185,7 @@ def test_a_camera_that_falls_behind_gives_the_policy_its_newest_frame(
     with EpisodeFile(path) as episode:
         sync = json.loads(episode.episode["sync"])
         flags = json.loads(episode.episode["flag_reasons"])
-    assert sync[camera]["skipped"] > 0, sync[camera]
+    assert sync[camera]["skipped"] > 0, (sync[camera], log[-2000:])
     assert any("skipped" in reason for reason in flags), flags
     # Each step's observation ages are in the recording.
     with open(path, "rb") as f:

@@ -138,15 +138,24 @@ def checkpoints(out: Path) -> list[Path]:
 
 
 def drop_unfinished(out: Path) -> None:
-    """After a stop at the time budget: checkpoints newer than `last` were being written
-    when it came, so they are removed; `last` is the newest complete one."""
-    last = out / "checkpoints" / "last"
-    if not last.exists():
-        return
-    keep = last.resolve()
-    for folder in out.glob("checkpoints/[0-9]*"):
-        if folder.resolve() != keep and folder.name > keep.name:
+    """After a stop at the time budget: a checkpoint being written when it came is
+    removed, and `last` names the newest complete one (the stop may have come between a
+    save and LeRobot's update of the link)."""
+    folders = sorted((out / "checkpoints").glob("[0-9]*"))
+    complete = [
+        f
+        for f in folders
+        if (f / "training_state" / "training_step.json").exists()
+        and (f / "pretrained_model" / "model.safetensors").exists()
+    ]
+    newest = complete[-1].name if complete else ""
+    for folder in folders:
+        if folder.name > newest:
             shutil.rmtree(folder)
+    last = out / "checkpoints" / "last"
+    if newest and not (last.exists() and last.resolve().name == newest):
+        last.unlink(missing_ok=True)
+        last.symlink_to(newest)
 
 
 def trained_steps(checkpoint: Path) -> int | None:

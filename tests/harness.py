@@ -265,3 +265,16 @@ def spawn(argv: list[str]) -> subprocess.Popen:
     return subprocess.Popen(
         argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
     )
+
+
+def stop_processes(procs: Iterable[subprocess.Popen], timeout: float = 20) -> None:
+    """SIGTERM to each process still running, in order; one that has not exited within
+    `timeout` is killed."""
+    for proc in procs:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()

@@ -24,7 +24,7 @@ from teledemo.schemas import ClockOffset, topics
 from teledemo.tools.lib.clock_sync import ClockServer
 
 from .conftest import LAUNCH, zenoh_override
-from .harness import wait_until
+from .harness import stop_processes, wait_until
 
 MS = 1_000_000
 SHIFT_S = 0.04
@@ -359,13 +359,7 @@ def test_a_camera_on_a_machine_40_ms_ahead_is_measured_flagged_and_corrected(
         _, shown = out.wait(r"A/monitor +\| clock B: ([+-][\d.]+) ms ±([\d.]+) from A's", 5)
         assert abs(float(shown.group(1)) - SHIFT_S * 1e3) < 1.0, shown.group(0)
     finally:
-        for proc in (launcher, agent):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-                try:
-                    proc.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+        stop_processes((launcher, agent), timeout=30)
         print(f"--- launcher ---\n{out.text[-3000:]}\n--- agent B ---\n{agent_out.text[-3000:]}")
     assert agent.returncode == 0
 

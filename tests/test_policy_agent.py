@@ -15,7 +15,7 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
-from .harness import POLICY_RIG, Output, cli_argv, spawn
+from .harness import POLICY_RIG, Output, cli_argv, spawn, stop_processes
 
 pytestmark = pytest.mark.slow  # one LeRobot version is enough: the agent carries any process
 RECORD_S = 4.0
@@ -81,13 +81,7 @@ def test_the_policy_runs_on_another_machine_through_its_agent(
             print(f"--- agent {name} ---\n{agent.text[-4000:]}")
         raise
     finally:
-        for proc in [launcher, *agents]:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-                try:
-                    proc.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+        stop_processes([launcher, *agents])
     (path,) = data.glob("episode_*.mcap")
     with open(path, "rb") as f:
         reader = make_reader(f)

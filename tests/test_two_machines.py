@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
 import time
 from pathlib import Path
 
@@ -19,7 +18,7 @@ import yaml
 from mcap.reader import make_reader
 
 from .conftest import LAUNCH
-from .harness import Output, cli_argv, spawn
+from .harness import Output, cli_argv, spawn, stop_processes
 
 pytestmark = pytest.mark.slow  # every test here starts processes
 
@@ -160,13 +159,7 @@ def test_two_machines_restart_agent_loss_and_a_cut_link(machines, tmp_path, pref
             print(f"--- agent {name} ---\n{agent.text[-8000:]}")
         raise
     finally:
-        for proc in [launcher, *agents, *([router] if router else [])]:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-                try:
-                    proc.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+        stop_processes([launcher, *agents, *([router] if router else [])])
 
     frames, t0, meta = camera_frames(path)
     episode = meta["episode"]

@@ -26,6 +26,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -34,12 +35,13 @@ import yaml
 from teledemo.common import policy_features
 from teledemo.common.bus import PubMaster, SubMaster
 from teledemo.common.config import ConfigError, LaunchConfig, load_launch
-from teledemo.common.episode_client import EpisodeClient, NoAnswer
+from teledemo.common.episode_client import EpisodeClient, NoAnswer, describe
 from teledemo.common.node import open_bus
 from teledemo.schemas import (
     CameraFrame,
     ControlRequest,
     ControlSource,
+    EpisodeReply,
     EpisodeStatus,
     PolicyStep,
     RobotState,
@@ -79,6 +81,18 @@ def rig_file(config: Path, out: Path) -> Path:
     path = out / f"rig-{config.stem}.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
+
+
+def answered(seed: int, ask: Callable[[], EpisodeReply]) -> EpisodeReply:
+    """The reply to a request that was done; an EvalError naming the trial's seed when
+    it was refused or nobody answered."""
+    try:
+        reply = ask()
+    except NoAnswer as exc:
+        raise EvalError(f"seed {seed}: {exc}") from exc
+    if not reply.ok:
+        raise EvalError(f"seed {seed}: {describe(reply)}")
+    return reply
 
 
 class Counter:
@@ -182,23 +196,13 @@ class TrialRig:
         policy is paused from the reset to the start, so each trial begins at the seed's
         home pose, and resumes (reset, its queue dropped) as the episode starts."""
         self.control("pause")
-        try:
-            reset = self.episodes.reset(timeout_s=10.0, seed=seed)
-        except NoAnswer as exc:
-            raise EvalError(f"seed {seed}: {exc}") from exc
-        if not reset.ok:
-            raise EvalError(f"seed {seed}: reset refused ({reset.reason}): {reset.message}")
+        answered(seed, lambda: self.episodes.reset(timeout_s=10.0, seed=seed))
         deadline = time.monotonic() + 10.0
         while getattr(self.status(), "scene_seed", None) != seed:
             if time.monotonic() > deadline:
                 raise EvalError(f"seed {seed}: robot/status never showed the new scene")
             self.pump(0.05)
-        try:
-            started = self.episodes.request("start", task=task, timeout_s=10.0)
-        except NoAnswer as exc:
-            raise EvalError(f"seed {seed}: {exc}") from exc
-        if not started.ok:
-            raise EvalError(f"seed {seed}: start refused ({started.reason}): {started.message}")
+        answered(seed, lambda: self.episodes.request("start", task=task, timeout_s=10.0))
         self.control("resume")
         t0_ns, t0 = time.time_ns(), time.monotonic()
         self.pump(0.0)  # what came before the start is not the trial's
@@ -242,12 +246,9 @@ class TrialRig:
     def stop(self, seed: int, success: bool) -> str:
         """Stop the episode with the trial's label; the saved file's path ("" if the
         logger did not say it was saved)."""
-        try:
-            stopped = self.episodes.request("stop", success=success, timeout_s=10.0)
-        except NoAnswer as exc:
-            raise EvalError(f"seed {seed}: {exc}") from exc
-        if not stopped.ok:
-            raise EvalError(f"seed {seed}: stop refused ({stopped.reason}): {stopped.message}")
+        stopped = answered(
+            seed, lambda: self.episodes.request("stop", success=success, timeout_s=10.0)
+        )
         deadline = time.monotonic() + 10.0
         while time.monotonic() < deadline:
             for _topic, msg in self.pump(0.05):

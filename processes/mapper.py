@@ -304,7 +304,8 @@ class Mapper:
     def _apply_switches(self, now: float) -> None:
         """At each switch: the follower engages again from the robot's pose (every step
         bounded), the velocity filters start from rest, the leader's anchor is where it
-        is now; noted for the log."""
+        is now; noted for the log. A policy is followed from its first reading after the
+        switch: the one before was planned before the pause or the correction."""
         for switch in self.arbiter.take_switches():
             self._last_reason = switch.why
             self._notes.append(f"control: {switch.old} -> {switch.new} ({switch.why})")
@@ -317,9 +318,11 @@ class Mapper:
             self._leader_anchor = {  # a leader takes over by moving from where it is now
                 d: dict(st.joints) for d, (st, _at) in self.devices.items() if st.joints
             }
-            latest = self.devices.get(
-                self.cfg.takeover.policy_device if switch.new == "policy" else switch.device
-            )
+            if switch.new == "policy":  # its last reading was planned before the switch
+                latest = self.devices.get(self.cfg.takeover.policy_device)
+                self.follower.not_before_ns = latest[0].stamp_ns if latest else 0
+                continue
+            latest = self.devices.get(switch.device)
             if latest is not None and latest[0].joints:
                 self.follower.leader_state(latest[0], latest[1])
 
@@ -471,6 +474,9 @@ class LeaderFollower:
         self._ramp_started = 0.0
         self._notes: list[str] = []
         self._last_hold = ""
+        self.not_before_ns = 0
+        """Readings stamped at or before this are not followed: at a switch to a policy,
+        its last output (planned before the pause or the correction) is not engaged on."""
 
     def _note(self, text: str) -> None:
         self._notes.append(text)
@@ -486,6 +492,8 @@ class LeaderFollower:
         """A new reading (a stamp not seen before) keeps the leader live; a repeat of the
         last one, as a keepalive carries, does not. A reading from another joint device
         engages again, from the follower's pose."""
+        if state.stamp_ns <= self.not_before_ns:
+            return
         if state.device != self.device and state.joints:
             if self.device:
                 self._note(f"joint-target: now following {state.device} (was {self.device})")

@@ -7,7 +7,7 @@ from teledemo.common.config import ConfigError, build
 from teledemo.processes.configs.mapper import TakeoverConfig
 from teledemo.processes.drivers.robot_driver import LoopSafety
 from teledemo.processes.mapper import Mapper, MapperConfig
-from teledemo.schemas import InputState, MapperParams, RobotState
+from teledemo.schemas import ControlRequest, InputState, MapperParams, RobotState
 
 
 def pad(axes=None, **buttons):
@@ -477,8 +477,9 @@ def test_the_operator_takes_over_by_moving_and_hands_back_by_the_key():
         cmd = rig.tick(keys(2 + k, x=0.0))  # let go: no handback_s, so still human
     assert rig.m.control_source().source == "human" and not np.any(cmd.ee_velocity)
     rig.pose = np.array([0.2, 0, 0, 0, 0, 0])  # where the operator left the arm
-    cmd = rig.tick(keys(40, control_handback=True))
+    assert rig.tick(keys(40, control_handback=True)) is None  # the policy's next step
     assert rig.m.control_source().source == "policy"
+    cmd = rig.tick()
     assert cmd.joint_target[0] == pytest.approx(0.2)  # from the arm's pose: no jump to 0.8
     steps = [cmd.joint_target[0]]
     for _ in range(60):
@@ -504,7 +505,22 @@ def test_control_goes_back_after_handback_s_and_a_pause_holds_the_robot():
     assert control.source == "policy" and control.reason == "keyboard let go for 0.5 s"
     assert rig.tick(keys(30, control_pause=True)) is None  # paused: nothing is sent
     assert rig.m.control_source().source == "paused" and rig.tick(keys(31)) is None
-    assert rig.tick(keys(32, control_pause=True)).mode == "joint_target"  # resumed
+    assert rig.tick(keys(32, control_pause=True)) is None  # resumed: the policy's next step
+    assert rig.tick(keys(33)).mode == "joint_target"
+
+
+def test_after_a_pause_the_policy_is_engaged_on_its_next_reading_not_its_last():
+    m = Mapper(MapperConfig(mode="joint-target", rate_hz=30.0))
+    m.robot_state(sim_arm([0.0] * 6), now=0.0)
+    assert m.command(policy_state(1, [0.05, 0, 0, 0, 0, 0], 0.0), now=0.01) is not None
+    m.control_request(ControlRequest(action="pause"), now=0.02)
+    m.robot_state(sim_arm([0.9, 0, 0, 0, 0, 0]), now=0.03)  # the scene reset meanwhile
+    m.control_request(ControlRequest(action="resume"), now=0.04)
+    stale = m.devices["policy"][0]
+    assert m.command(stale, now=0.05) is None  # a repeat of the step from before the pause
+    cmd = m.command(policy_state(2, [0.85, 0, 0, 0, 0, 0], 0.0), now=0.06)
+    assert cmd.joint_target[0] == pytest.approx(0.85)  # engaged directly: no gap carried
+    assert m.follower.phase == "following"
 
 
 def test_a_leader_arm_takes_over_when_moved_and_is_followed_from_the_robot_pose():

@@ -9,10 +9,11 @@ which the mapper's joint-target mode follows with its safe engage, like a leader
 
 A checkpoint whose features the rig cannot supply is refused before the first step, naming
 the missing features and what the rig offers. Inference runs in this process only: while
-a step is slow the mapper gets no new reading, stops sending, and the driver's watchdog
-holds. Each step's observation ages and inference time go out on `policy/step`. The
-policy is reset (its queued actions dropped) at each episode start, and when control
-comes back to it from the operator (control/source).
+a step is slow the mapper holds the last action for its `policy_timeout_s`, then stops
+sending, and the driver's watchdog holds. Each step's observation ages and inference
+time go out on `policy/step`. The policy is reset (its queued actions dropped) at each
+episode start, and when control comes back to it (control/source); it takes no step
+while paused or while the operator is in control.
 """
 
 from __future__ import annotations
@@ -306,6 +307,8 @@ class PolicyDevice:
         return self.step()
 
     def step(self) -> bool:
+        if self._source != "policy":  # paused or corrected: its output would not be applied
+            return True
         robot, scene, frames = self.inputs()
         stale = [t for t in self.builder.topics if not self.sm.fresh(t, self.cfg.max_input_age_s)]
         if robot is None or stale:

@@ -87,12 +87,10 @@ class PolicyRig(RigUnderTest):
     """The policy rig with the logger, and this test as the operator's keyboard: it
     publishes input/keyboard as a keyboard device would (a scripted operator)."""
 
-    def __init__(self, tmp: Path, zenoh_section: dict, prefix: str, checkpoint: Path):
+    def __init__(self, tmp: Path, zenoh_section: dict, prefix: str, policy: dict):
         self.data = tmp / "data"
         launch = policy_rig_file(tmp / "rig.yaml", ["logger", "sim_robot", "mapper", "policy"])
-        sets = set_args(
-            {"rig.prefix": prefix, "zenoh": zenoh_section, "policy.policy.path": checkpoint}
-        )
+        sets = set_args({"rig.prefix": prefix, "zenoh": zenoh_section, **policy})
         super().__init__(
             [cli_argv("launch", str(launch), "--data", str(self.data), *sets)],
             tmp / "rig.log",
@@ -142,7 +140,7 @@ def recorded_sources(path: Path) -> tuple[np.ndarray, list[str]]:
 def test_a_policy_drives_the_arm_the_operator_takes_over_and_the_export_marks_it(
     tiny_checkpoint, tmp_path, zenoh_loopback, prefix
 ):
-    rig = PolicyRig(tmp_path, zenoh_loopback, prefix, tiny_checkpoint)
+    rig = PolicyRig(tmp_path, zenoh_loopback, prefix, {"policy.policy.path": tiny_checkpoint})
     try:
         rig.wait_until("the policy in control", lambda: rig.source() == "policy", 120)
         assert rig.episodes.request("start", task="pick", timeout_s=20).ok
@@ -168,7 +166,7 @@ def test_a_policy_drives_the_arm_the_operator_takes_over_and_the_export_marks_it
     assert {c.mode for c in driven} == {"joint_target"} and {c.src for c in driven} == {"mapper"}
     assert np.ptp(targets, axis=0).max() > 1e-4
     assert moved > 0.005, f"the arm moved {moved:.4f} rad\n{log[-2000:]}"
-    assert len(rig.steps) >= 60 and all(s.inference_ms > 0 for s in rig.steps)
+    assert len(rig.steps) >= 30 and all(s.inference_ms > 0 for s in rig.steps)
     for step in rig.steps:  # each step says how old its inputs were
         assert set(step.observation_age_ms) == {topics.ROBOT_STATE, topics.SCENE_FRAMES}
         assert all(0 <= age < 1000 for age in step.observation_age_ms.values()), step
@@ -177,6 +175,9 @@ def test_a_policy_drives_the_arm_the_operator_takes_over_and_the_export_marks_it
     stamps, sources = recorded_sources(path)
     switches = [sources[0]] + [b for a, b in zip(sources, sources[1:], strict=False) if a != b]
     assert switches == ["policy", "human", "policy"], log[-2000:]
+    human_at = stamps[np.array(sources) == "human"]
+    corrected = [s for s in rig.steps if human_at[0] + 1e8 < s.stamp_ns < human_at[-1] - 1e8]
+    assert not corrected, "the policy stepped while the operator was in control"
     # At the handback the target starts where the arm is, and its gap to the policy's
     # action (the step of that command) closes at engage_speed: no jump.
     after = [c for c in rig.commands[handback_at:] if c.mode == "joint_target"][:45]

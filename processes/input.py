@@ -86,7 +86,8 @@ def policy_device(node: Node, cfg: InputConfig) -> InputDevice:
     def publish_step(step: PolicyStep) -> None:
         node.pm.send(topics.POLICY_STEP, step)
 
-    node.log.info("loading policy %s", cfg.policy.path)
+    where = cfg.policy.path or f"{cfg.policy.server} on {cfg.policy.endpoint} (policy server)"
+    node.log.info("loading policy %s", where)
     return PolicyDevice(cfg.policy, node.bus, node.launch.rig.task, publish_step)
 
 

@@ -54,6 +54,10 @@ COMMANDS = {
         "teledemo.tools.eval",
         "a policy's success rate on the sim rig over seeded trials, against the scripted operator",
     ),
+    "serve": Command(
+        "teledemo.tools.serve",
+        "serve a checkpoint with LeRobot's lerobot-policy-server, for a rig's policy.server",
+    ),
     "replay": Command(
         "teledemo.tools.replay",
         "play an episode's recorded actions on the running rig's robot; how closely it followed",

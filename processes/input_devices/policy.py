@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from teledemo.common import lerobot_policy, policy_features
+from teledemo.common import lerobot_policy, policy_features, policy_server
 from teledemo.common.bus import Bus, SubMaster
 from teledemo.schemas import (
     CameraFrame,
@@ -54,6 +54,11 @@ class PolicyConfig:
     path: str = ""
     """A LeRobot checkpoint folder (`.../checkpoints/last/pretrained_model`), trained on a
     teledemo export under this LeRobot version."""
+    server: str = ""
+    """Instead of `path`: a deployment on a LeRobot policy server (`teledemo serve`,
+    LeRobot 0.7 and newer), which runs the policy; the rig sends it observations."""
+    endpoint: str = "tcp/127.0.0.1:7450"
+    """The policy server's Zenoh endpoint, with `server`."""
     torch_device: str = "cpu"
     """Where inference runs (cpu, cuda, mps)."""
     task: str = ""
@@ -64,6 +69,8 @@ class PolicyConfig:
     """A stream older than this is not acted on: no step, the mapper and driver hold."""
 
     def __post_init__(self) -> None:
+        if self.path and self.server:
+            raise ValueError("path and server: name one, the checkpoint or its policy server")
         for key in ("wait_for_inputs_s", "max_input_age_s"):
             value = getattr(self, key)
             if not (math.isfinite(value) and value > 0):
@@ -218,16 +225,22 @@ class PolicyDevice:
         task: str,
         publish_step: Callable[[PolicyStep], object],
     ) -> None:
-        if not cfg.path:
+        if not cfg.path and not cfg.server:
             raise lerobot_policy.PolicyError(
                 "policy.path is empty: name a LeRobot checkpoint folder "
-                "(--set <process>.policy.path=.../checkpoints/last/pretrained_model)"
+                "(--set <process>.policy.path=.../checkpoints/last/pretrained_model), "
+                "or a policy server's deployment (policy.server)"
             )
         self.cfg = cfg
         self.quit = False
         self.task = cfg.task or task
         self.publish_step = publish_step
-        self.ckpt = lerobot_policy.read_checkpoint(Path(cfg.path))
+        remote = None
+        if cfg.server:  # its contract (the features' names) comes from the server
+            remote = policy_server.RemotePolicy(cfg.server, cfg.endpoint, cfg.wait_for_inputs_s)
+            self.ckpt = remote.checkpoint
+        else:
+            self.ckpt = lerobot_policy.read_checkpoint(Path(cfg.path))
         self.builder = ObservationBuilder(self.ckpt)
         self.sm = SubMaster(
             bus, self.builder.topics, queued=[topics.EPISODE_STATUS, topics.CONTROL_SOURCE]
@@ -243,8 +256,14 @@ class PolicyDevice:
         self.last_error = ""
         self._recording: int | None = None
         self.wait_for_inputs()  # a rig that cannot feed the policy: refused before loading
-        self.policy = lerobot_policy.Policy(self.ckpt, cfg.torch_device)
-        self.weights_sha256 = lerobot_policy.weights_sha256(self.ckpt.path)
+        if remote is not None:
+            self.policy: lerobot_policy.Policy | policy_server.RemotePolicy = remote
+            self.source = remote.where
+            self.weights_sha256 = remote.identity
+        else:
+            self.policy = lerobot_policy.Policy(self.ckpt, cfg.torch_device)
+            self.source = str(self.ckpt.path.resolve())
+            self.weights_sha256 = lerobot_policy.weights_sha256(self.ckpt.path)
         self.reset()
 
     def inputs(self) -> tuple[RobotState | None, SceneFrames | None, dict[str, CameraFrame]]:
@@ -338,7 +357,7 @@ class PolicyDevice:
             inference_ms=(done_ns - start_ns) / 1e6,
             observation_age_ms={t: (start_ns - s) / 1e6 for t, s in used.items()},
             action=np.asarray(action, dtype=np.float64),
-            checkpoint=str(self.ckpt.path.resolve()),
+            checkpoint=self.source,
             weights_sha256=self.weights_sha256,
         ))  # fmt: skip
         self.steps += 1
@@ -349,3 +368,5 @@ class PolicyDevice:
 
     def close(self) -> None:
         self.sm.close()
+        if isinstance(getattr(self, "policy", None), policy_server.RemotePolicy):
+            self.policy.close()  # the server's one session, free for the next client

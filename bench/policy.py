@@ -11,6 +11,7 @@ Stages, each resuming from the last one's files in --work (run them one at a tim
 
 `--images` adds a row trained on the front camera alone at low resolution (no environment
 state), within the same training budget: it reports what it reaches, with no goal.
+`--only images --stage train` (then `--stage eval`) adds that row to a finished run.
 
 Headlines: the policy's success rate against the scripted operator's (goal >= 0.8), and
 the driver's missed deadlines during the rollout, as a share of its ticks, less the
@@ -65,6 +66,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--images", action="store_true", help="also train and evaluate on the camera alone"
     )
     parser.add_argument(
+        "--only",
+        choices=["state", "images"],
+        help="run the train or eval stage for this row alone, keeping the other row's figures",
+    )
+    parser.add_argument(
         "--set",
         action="append",
         default=[],
@@ -100,19 +106,8 @@ def record(args: argparse.Namespace, work: Path) -> dict:
         log=work / "record.log",
     )  # fmt: skip
     report = json.loads((out / "report.json").read_text())
-    episodes = out / "episodes-scripted"
-    exports = {"state": ["--environment-state", "--no-images"]}
-    if args.images:
-        exports["images"] = ["--cameras", "front", "--image-size", IMAGE_SIZE]
-    for name, options in exports.items():
-        dataset = work / f"dataset-{name}"
-        if dataset.exists():
-            shutil.rmtree(dataset)
-        teledemo(
-            "export", "lerobot", str(episodes), "--out", str(dataset),
-            "--repo-id", f"bench/{name}", "--success-only", *options,
-            log=work / f"export-{name}.log",
-        )  # fmt: skip
+    for name in rows(args):
+        export(work, name)
     (row,) = report["rows"]
     return {
         "demos": row["trials"],
@@ -121,13 +116,43 @@ def record(args: argparse.Namespace, work: Path) -> dict:
     }
 
 
+def rows(args: argparse.Namespace) -> list[str]:
+    """The rows this run's stages make: the state row, and the images row with --images."""
+    if args.only:
+        return [args.only]
+    return ["state"] + (["images"] if args.images else [])
+
+
+EXPORTS = {
+    "state": ["--environment-state", "--no-images"],
+    "images": ["--cameras", "front", "--image-size", IMAGE_SIZE],
+}
+
+
+def export(work: Path, name: str) -> Path:
+    """The row's dataset, exported from the recorded demonstrations."""
+    episodes = work / "record" / "episodes-scripted"
+    if not episodes.is_dir():
+        raise BenchError(f"{episodes}: missing: run --stage record first")
+    dataset = work / f"dataset-{name}"
+    if dataset.exists():
+        shutil.rmtree(dataset)
+    teledemo(
+        "export", "lerobot", str(episodes), "--out", str(dataset),
+        "--repo-id", f"bench/{name}", "--success-only", *EXPORTS[name],
+        log=work / f"export-{name}.log",
+    )  # fmt: skip
+    return dataset
+
+
 def train(args: argparse.Namespace, work: Path) -> dict:
-    """One training run per dataset, each within the budget."""
+    """One training run per row's dataset (exported now if the record stage did not), each
+    within the budget."""
     figures = {}
-    for dataset in sorted(work.glob("dataset-*")):
-        name = dataset.name.removeprefix("dataset-")
-        if name == "images" and not args.images:
-            continue
+    for name in rows(args):
+        dataset = work / f"dataset-{name}"
+        if not dataset.exists():
+            export(work, name)
         out = work / f"train-{name}"
         if out.exists():
             shutil.rmtree(out)
@@ -143,16 +168,13 @@ def train(args: argparse.Namespace, work: Path) -> dict:
             "train_s": time.monotonic() - started,
             "steps": json.loads(state.read_text())["step"],
         }
-    if not figures:
-        raise BenchError(f"no dataset in {work}: run --stage record first")
     return figures
 
 
 def evaluate(args: argparse.Namespace, work: Path) -> dict:
     """The policies' trials, and the scripted operator's on the same seeds."""
-    rows = {}
-    names = ["state"] + (["images"] if args.images else [])
-    for name in names:
+    found = {}
+    for name in rows(args):
         checkpoint = work / f"train-{name}" / "checkpoints" / "last" / "pretrained_model"
         if not checkpoint.exists():
             raise BenchError(f"{checkpoint}: missing: run --stage train first")
@@ -165,20 +187,20 @@ def evaluate(args: argparse.Namespace, work: Path) -> dict:
         )  # fmt: skip
         for row in json.loads(done.stdout)["rows"]:
             key = name if row["operator"] == "policy" else "scripted"
-            rows[key] = {k: v for k, v in row.items() if k != "per_trial"}
-            rows[key]["per_trial"] = [
+            found[key] = {k: v for k, v in row.items() if k != "per_trial"}
+            found[key]["per_trial"] = [
                 {k: t[k] for k in ("seed", "success", "time_to_success_s")}
                 for t in row["per_trial"]
             ]
-    return rows
+    return found
 
 
 def missed_share(row: dict) -> float | None:
     return row["missed_deadlines"] / row["ticks"] if row.get("ticks") else None
 
 
-def headlines(rows: dict) -> list[Headline]:
-    policy, scripted = rows.get("state"), rows.get("scripted")
+def headlines(found: dict) -> list[Headline]:
+    policy, scripted = found.get("state"), found.get("scripted")
     if not policy or not scripted:
         return []
     missed = None
@@ -211,14 +233,23 @@ def run(args: argparse.Namespace) -> tuple[int, dict]:
     figures = json.loads(figures_file.read_text()) if figures_file.exists() else {}
     stages = ["record", "train", "eval"] if args.stage == "all" else [args.stage]
     order = ["record", "train", "eval"]
+    if args.only and args.stage not in ("train", "eval"):
+        raise BenchError("--only runs one row's train or eval stage: add --stage train or eval")
     for stage in stages:
         sys.stderr.write(f"bench: stage {stage}\n")
-        for later in order[order.index(stage) :]:  # a rerun stage makes later figures stale
-            figures.pop(later, None)
-        figures[stage] = {"record": record, "train": train, "eval": evaluate}[stage](args, work)
+        kept = {}
+        if args.only:  # the other rows' figures stay; this row's later ones are stale
+            kept = {k: v for k, v in figures.get(stage, {}).items() if k != args.only}
+            for later in order[order.index(stage) + 1 :]:
+                figures.get(later, {}).pop(args.only, None)
+        else:
+            for later in order[order.index(stage) :]:  # a rerun stage makes later ones stale
+                figures.pop(later, None)
+        done = {"record": record, "train": train, "eval": evaluate}[stage](args, work)
+        figures[stage] = {**kept, **done} if args.only else done
         figures_file.write_text(json.dumps(figures, indent=2))
-    rows = figures.get("eval", {})
-    for name, row in rows.items():
+    found = figures.get("eval", {})
+    for name, row in found.items():
         sys.stderr.write(
             f"bench: {name}: success {row['successes']}/{row['trials']}, "
             f"95% Wilson {row['wilson95'][0]:.2f}-{row['wilson95'][1]:.2f}, "
@@ -229,5 +260,5 @@ def run(args: argparse.Namespace) -> tuple[int, dict]:
                 f"bench: {name}: observation age {topic} p50 {age['p50']:.0f} ms, "
                 f"p99 {age['p99']:.0f} ms\n"
             )
-    figures["headlines"] = headlines(rows)
+    figures["headlines"] = headlines(found)
     return 0, figures

@@ -9,7 +9,7 @@ import json
 
 import pytest
 
-from .harness import bench
+from .harness import bench, cli
 
 pytestmark = pytest.mark.slow  # LeRobot's lerobot-train: the one this interpreter has
 
@@ -44,3 +44,5 @@ def test_policy_bench_stages_resume_and_report_against_the_scripted_operator(
     assert missed["ours"] is not None and abs(missed["ours"]) <= 1
     assert "observation age robot/state" in stderr
     assert json.loads((work / "figures.json").read_text())["eval"]["state"]["trials"] == 1
+    refused = cli("bench", "policy", "--stage", "record", "--only", "images", *common)
+    assert refused.returncode == 2 and "--only runs one row's train or eval" in refused.stderr

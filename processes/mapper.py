@@ -320,7 +320,7 @@ class Mapper:
             }
             if switch.new == "policy":  # its last reading was planned before the switch
                 latest = self.devices.get(self.cfg.takeover.policy_device)
-                self.follower.not_before_ns = latest[0].stamp_ns if latest else 0
+                self.follower.stale = (latest[0].device, latest[0].stamp_ns) if latest else None
                 continue
             latest = self.devices.get(switch.device)
             if latest is not None and latest[0].joints:
@@ -474,9 +474,9 @@ class LeaderFollower:
         self._ramp_started = 0.0
         self._notes: list[str] = []
         self._last_hold = ""
-        self.not_before_ns = 0
-        """Readings stamped at or before this are not followed: at a switch to a policy,
-        its last output (planned before the pause or the correction) is not engaged on."""
+        self.stale: tuple[str, int] | None = None
+        """A (device, stamp) reading not to follow: at a switch to a policy, its last
+        output (planned before the pause or the correction), which keepalives repeat."""
 
     def _note(self, text: str) -> None:
         self._notes.append(text)
@@ -492,7 +492,7 @@ class LeaderFollower:
         """A new reading (a stamp not seen before) keeps the leader live; a repeat of the
         last one, as a keepalive carries, does not. A reading from another joint device
         engages again, from the follower's pose."""
-        if state.stamp_ns <= self.not_before_ns:
+        if self.stale == (state.device, state.stamp_ns):
             return
         if state.device != self.device and state.joints:
             if self.device:

@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -516,8 +517,8 @@ def test_after_a_pause_the_policy_is_engaged_on_its_next_reading_not_its_last():
     m.control_request(ControlRequest(action="pause"), now=0.02)
     m.robot_state(sim_arm([0.9, 0, 0, 0, 0, 0]), now=0.03)  # the scene reset meanwhile
     m.control_request(ControlRequest(action="resume"), now=0.04)
-    stale = m.devices["policy"][0]
-    assert m.command(stale, now=0.05) is None  # a repeat of the step from before the pause
+    stale = dataclasses.replace(m.devices["policy"][0])  # a keepalive: the same reading
+    assert m.command(stale, now=0.05) is None  # the step from before the pause, not followed
     cmd = m.command(policy_state(2, [0.85, 0, 0, 0, 0, 0], 0.0), now=0.06)
     assert cmd.joint_target[0] == pytest.approx(0.85)  # engaged directly: no gap carried
     assert m.follower.phase == "following"

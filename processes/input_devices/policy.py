@@ -64,7 +64,9 @@ class PolicyConfig:
     task: str = ""
     """The task text given to language-conditioned policies ("": the rig's task)."""
     wait_for_inputs_s: float = 20.0
-    """How long to wait at start for every stream the policy takes before giving up."""
+    """How long to wait at start for every stream the policy takes before giving up; with
+    `server`, also for each answer from the server (its session is held past the server's
+    idle timeout, 10 s by default, for a client that left)."""
     max_input_age_s: float = 0.5
     """A stream older than this is not acted on: no step, the mapper and driver hold."""
 
@@ -255,7 +257,12 @@ class PolicyDevice:
         """Steps not taken: an input it could not use (logged once per reason)."""
         self.last_error = ""
         self._recording: int | None = None
-        self.wait_for_inputs()  # a rig that cannot feed the policy: refused before loading
+        try:
+            self.wait_for_inputs()  # a rig that cannot feed the policy: refused before loading
+        except RigMismatch:
+            if remote is not None:
+                remote.close()  # the server's one session, free for the next client
+            raise
         if remote is not None:
             self.policy: lerobot_policy.Policy | policy_server.RemotePolicy = remote
             self.source = remote.where
@@ -314,7 +321,8 @@ class PolicyDevice:
                 self._recording = None
 
     def wait(self, timeout: float) -> bool:
-        """Sleep to the next tick (or `timeout`), then run one step: True if it acted."""
+        """Sleep to the next tick (or `timeout`), then run one step: True at each tick (its
+        state is new: an action, or not connected), False if the timeout came first."""
         now = time.monotonic()
         if now < self.next_tick:
             self.sm.update(timeout=min(timeout, self.next_tick - now))
@@ -327,6 +335,7 @@ class PolicyDevice:
 
     def step(self) -> bool:
         if self._source != "policy":  # paused or corrected: its output would not be applied
+            self.state = InputState(device=DEVICE, connected=False)  # nothing stale to engage on
             return True
         robot, scene, frames = self.inputs()
         stale = [t for t in self.builder.topics if not self.sm.fresh(t, self.cfg.max_input_age_s)]

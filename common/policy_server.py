@@ -105,56 +105,86 @@ def _client_classes() -> Any:
 class RemotePolicy:
     """A policy on a LeRobot policy server, with lerobot_policy.Policy's interface:
     `reset()` at each episode start and handback, `act(observation)` once a tick. It asks
-    for a chunk when the last one is used up, and plays it one action a tick."""
+    for a chunk when the last one is used up, and plays it one action a tick.
+
+    A server serves one session at a time, and a session that fails (an inference past
+    the server's deadline, a server restart) does not recover: the step is dropped (a
+    ValueError), the session closed, and the next step opens a new one, with the same
+    contract or a PolicyError."""
 
     def __init__(self, deployment: str, endpoint: str, timeout_s: float = 20.0):
-        inference, remote = _client_classes()
-        self._inference = inference
-        self._protocol_error = remote.ProtocolError
+        self._inference, self._remote = _client_classes()
+        from lerobot import transport
+
+        self._lost = (TimeoutError, ConnectionError, transport.TransportError, ValueError)
+        """What ends a session: the client's timeouts, a lost server, a refused request
+        (LeRobot's ProtocolError is a ValueError)."""
         self.where = f"{deployment}@{endpoint}"
-        config = inference.RemoteInferenceConfig(
-            endpoint=endpoint,
-            deployment=deployment,
+        self.deployment, self.endpoint, self.timeout_s = deployment, endpoint, timeout_s
+        self.client = self._open()
+        caps = self.client.capabilities
+        self.checkpoint = checkpoint_from_contract(self.where, caps)
+        self._contract = (caps.features, caps.action_feature, caps.action_interval)
+        self.identity = str(self.client.artifact_identity)
+        """The server's artifact identity: sha256 of the checkpoint's files and settings."""
+        self._queue: list[np.ndarray] = []
+
+    def _open(self) -> Any:
+        """Connect and admit one session. A client that just left holds the server's one
+        session until the server's idle timeout: admission is retried past it."""
+        config = self._inference.RemoteInferenceConfig(
+            endpoint=self.endpoint,
+            deployment=self.deployment,
             semantics=SEMANTICS,
             mode="chunk",
             chunk_merge="append",
-            handshake_timeout_s=timeout_s,
+            handshake_timeout_s=self.timeout_s,
         )
         try:
-            self.client = remote.RemoteClient.connect(config)
+            client = self._remote.RemoteClient.connect(config)
         except Exception as exc:  # ConnectionError, TimeoutError, ProtocolError
             raise PolicyError(f"policy server {self.where}: {exc}") from exc
-        caps = self.client.capabilities
-        self.checkpoint = checkpoint_from_contract(self.where, caps)
-        self.identity = str(self.client.artifact_identity)
-        """The server's artifact identity: sha256 of the checkpoint's files and settings."""
-        deadline = time.monotonic() + timeout_s
-        while True:  # one session per server: a client that just left holds it a while
+        caps = client.capabilities
+        if hasattr(self, "_contract") and self._contract != (
+            caps.features, caps.action_feature, caps.action_interval
+        ):  # fmt: skip
+            client.close()
+            raise PolicyError(f"policy server {self.where}: now serves another contract")
+        idle = float(client.descriptor.get("limits", {}).get("idle_timeout_s", 10.0))
+        deadline = time.monotonic() + max(self.timeout_s, idle + 5.0)
+        while True:
             try:
-                self.client.admit(
+                client.admit(
                     features=tuple(caps.features),
                     action_feature=caps.action_feature,
                     semantics=SEMANTICS,
                     action_interval=caps.action_interval,
                     mode="chunk",
                 )
-                break
-            except remote.AdmissionDeniedError as exc:
+                return client
+            except self._remote.AdmissionDeniedError as exc:
                 if time.monotonic() > deadline:
-                    self.client.close()
+                    client.close()
                     raise PolicyError(f"policy server {self.where}: busy: {exc}") from exc
                 time.sleep(0.5)
             except Exception as exc:
-                self.client.close()
+                client.close()
                 raise PolicyError(f"policy server {self.where}: refused the rig: {exc}") from exc
-        self._queue: list[np.ndarray] = []
-        self._generation = 0
+
+    def _drop_session(self) -> None:
+        if self.client is not None:
+            self.close()
+        self.client = None
 
     def reset(self) -> None:
         """Drop the queued actions and the server's history for this session."""
         self._queue = []
-        self._generation += 1
-        self.client.control("reset", self._generation)
+        if self.client is None:
+            return  # the next session starts fresh
+        try:
+            self.client.control("reset", self.client.generation + 1)
+        except self._lost:
+            self._drop_session()
 
     def act(self, observation: dict[str, np.ndarray], task: str = "") -> np.ndarray:
         """One action (float32, the dataset's action names) for one observation."""
@@ -164,32 +194,38 @@ class RemotePolicy:
 
     def _chunk(self, observation: dict[str, np.ndarray], task: str) -> np.ndarray:
         inf = self._inference
-        from lerobot.policies.rtc.action_queue import QueueSnapshot
+        from lerobot.policies import QueueSnapshot
 
-        snapshot = inf.ObservationSnapshot(
-            features=observation,
-            capture_time=time.monotonic(),
-            task=task,
-            observation_id=uuid.uuid4().hex,
-        )
-        empty = QueueSnapshot(self._generation, 0, 0, None, None, ())
+        if self.client is None:
+            try:
+                self.client = self._open()
+            except PolicyError as exc:
+                raise ValueError(str(exc)) from exc  # a dropped step; tried again next step
+        generation = self.client.generation
         request = inf.ChunkRequest(
-            observation=snapshot,
-            continuation=empty,
+            observation=inf.ObservationSnapshot(
+                features=observation,
+                capture_time=time.monotonic(),
+                task=task,
+                observation_id=uuid.uuid4().hex,
+            ),
+            continuation=QueueSnapshot(generation, 0, 0, None, None, ()),
             request_id=uuid.uuid4().hex,
-            generation=self._generation,
+            generation=generation,
             mode=inf.ExecutionMode.CHUNK,
             delay=0,
             submitted_at=time.monotonic(),
         )
         try:
             chunk = self.client.infer(request)
-        except (TimeoutError, ConnectionError, self._protocol_error) as exc:
-            raise ValueError(f"policy server {self.where}: {exc}") from exc  # a dropped step
+        except self._lost as exc:
+            self._drop_session()
+            raise ValueError(f"policy server {self.where}: {exc}; a new session next step") from exc
         return chunk.canonical_actions.numpy().astype(np.float32)
 
     def close(self) -> None:
         try:
-            self.client.close()
+            if self.client is not None:
+                self.client.close()
         except Exception:  # the server already gone: nothing to release
             pass

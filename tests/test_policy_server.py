@@ -23,16 +23,25 @@ pytestmark = [pytest.mark.lerobot, pytest.mark.slow]
 HAS_SERVER = tuple(int(n) for n in lerobot_adapter.version().split(".")[:2]) >= (0, 7)
 
 
+def serve(checkpoint: Path, deployment: str, endpoint: str) -> subprocess.Popen:
+    """`teledemo serve` on a loopback endpoint, once its deployment is warmed."""
+    proc = spawn(cli_argv("serve", str(checkpoint), "--deployment", deployment,
+                          "--listen", endpoint))  # fmt: skip
+    try:
+        Output(proc).wait(r"Deployment warmed", timeout=120)
+    except BaseException:
+        stop_processes([proc])
+        raise
+    return proc
+
+
 @pytest.fixture(scope="module")
 def served(tiny_checkpoint):
     """The tiny checkpoint on lerobot-policy-server, on a loopback port, ready."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = spawn(cli_argv("serve", str(tiny_checkpoint), "--deployment", "tiny",
-                          "--listen", endpoint))  # fmt: skip
-    out = Output(proc)
+    proc = serve(tiny_checkpoint, "tiny", endpoint)
     try:
-        out.wait(r"Deployment warmed", timeout=120)
-        yield endpoint, out
+        yield endpoint, proc
     finally:
         stop_processes([proc])
 
@@ -41,7 +50,7 @@ def served(tiny_checkpoint):
 def test_the_served_policy_answers_as_the_checkpoint_does_here(served, tiny_checkpoint):
     from teledemo.common import lerobot_policy, policy_server
 
-    endpoint, _out = served
+    endpoint, _proc = served
     remote = policy_server.RemotePolicy("tiny", endpoint, timeout_s=20)
     try:
         local = lerobot_policy.Policy(lerobot_policy.read_checkpoint(tiny_checkpoint))
@@ -66,10 +75,35 @@ def test_the_served_policy_answers_as_the_checkpoint_does_here(served, tiny_chec
 
 
 @pytest.mark.skipif(not HAS_SERVER, reason="LeRobot 0.4.4 has no policy server")
+def test_a_client_opens_a_new_session_when_its_server_restarts(tiny_checkpoint):
+    from teledemo.common import policy_server
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    server = serve(tiny_checkpoint, "again", endpoint)
+    remote = None
+    try:
+        remote = policy_server.RemotePolicy("again", endpoint, timeout_s=5)
+        features = remote.checkpoint.features
+        obs = {k: np.zeros(features[k]["shape"], np.float32) for k in remote.checkpoint.inputs}
+        remote.reset()
+        before = remote.act(obs)
+        stop_processes([server])
+        remote.reset()  # the session is gone: no error here
+        with pytest.raises(ValueError, match="policy server again@"):
+            remote.act(obs)  # a dropped step
+        server = serve(tiny_checkpoint, "again", endpoint)
+        np.testing.assert_allclose(remote.act(obs), before, atol=1e-5)  # a new session
+    finally:
+        if remote is not None:
+            remote.close()
+        stop_processes([server])
+
+
+@pytest.mark.skipif(not HAS_SERVER, reason="LeRobot 0.4.4 has no policy server")
 def test_a_rig_policy_device_drives_the_arm_from_the_policy_server(
     served, tmp_path, zenoh_loopback, prefix
 ):
-    endpoint, _out = served
+    endpoint, _proc = served
     policy = {"policy.policy.server": "tiny", "policy.policy.endpoint": endpoint}
     rig = PolicyRig(tmp_path, zenoh_loopback, prefix, policy=policy)
     try:

@@ -11,7 +11,8 @@ Stages, each resuming from the last one's files in --work (run them one at a tim
 
 `--images` adds a row trained on the front camera alone at low resolution (no environment
 state), within the same training budget: it reports what it reaches, with no goal.
-`--only images --stage train` (then `--stage eval`) adds that row to a finished run.
+`--only images --stage train`, then `--only images --stage eval`, adds that row to a
+finished run (the scripted operator's row goes with the state row).
 
 Headlines: the policy's success rate against the scripted operator's (goal >= 0.8), and
 the driver's missed deadlines during the rollout, as a share of its ticks, less the
@@ -239,9 +240,11 @@ def run(args: argparse.Namespace) -> tuple[int, dict]:
         sys.stderr.write(f"bench: stage {stage}\n")
         kept = {}
         if args.only:  # the other rows' figures stay; this row's later ones are stale
-            kept = {k: v for k, v in figures.get(stage, {}).items() if k != args.only}
+            row = {args.only} | ({"scripted"} if args.only == "state" else set())
+            kept = {k: v for k, v in figures.get(stage, {}).items() if k not in row}
             for later in order[order.index(stage) + 1 :]:
-                figures.get(later, {}).pop(args.only, None)
+                for key in row:
+                    figures.get(later, {}).pop(key, None)
         else:
             for later in order[order.index(stage) :]:  # a rerun stage makes later ones stale
                 figures.pop(later, None)

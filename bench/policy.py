@@ -9,8 +9,8 @@ Stages, each resuming from the last one's files in --work (run them one at a tim
     eval    --trials trials on new seeds (1000 ..) of the policy, and of the scripted
             operator on the same seeds, with `teledemo eval --scripted`
 
-`--images` adds a row trained on the front camera alone at low resolution (no environment
-state), within the same training budget: it reports what it reaches, with no goal.
+`--images` adds a row trained on the front camera at low resolution and the joint state (no
+environment state), within the same training budget: it reports what it reaches, with no goal.
 `--only images --stage train`, then `--only images --stage eval`, adds that row to a
 finished run (the scripted operator's row goes with the state row).
 

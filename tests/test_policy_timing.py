@@ -29,9 +29,9 @@ SLOW_ACT = {
     "policy.n_decoder_layers": 10,
     "batch_size": 2,
 }
-"""An ACT whose one inference (a 90-action chunk through ten 1024-wide decoder layers)
-takes over 200 ms on this machine's two cores (six layers: 193 ms, idle); trained one
-step, it is untrained."""
+"""An ACT whose one inference (an 8 s chunk of actions through ten 1024-wide decoder layers)
+takes over 200 ms on this machine's two cores even when the machine runs fast (a 3 s
+chunk: 190 ms once); trained one step, it is untrained."""
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +39,7 @@ def slow_checkpoint(state_export, tmp_path_factory) -> Path:
     """SLOW_ACT, one lerobot-train step, an inference at every tick (n_action_steps 1)."""
     out = tmp_path_factory.mktemp("slow") / "train"
     sets = [a for k, v in SLOW_ACT.items() for a in ("--set", f"{k}={v}")]
-    args = ["--steps", "1", "--chunk-s", "3", "--n-action-steps", "1", *sets]
+    args = ["--steps", "1", "--chunk-s", "8", "--n-action-steps", "1", *sets]
     train = cli("train", str(state_export), "--out", str(out), *args)
     assert train.returncode == 0, train.stdout[-2000:] + train.stderr[-3000:]
     return out / "checkpoints" / "last" / "pretrained_model"

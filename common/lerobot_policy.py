@@ -145,6 +145,9 @@ class Policy:
         except Exception as exc:  # missing weights, a device torch lacks, a bad processor
             raise PolicyError(f"{path}: LeRobot {here} cannot load it on {device}: {exc}") from exc
         self._predict = _predict_action()
+        self.where = str(checkpoint.path.resolve())
+        """What the episode metadata names as the policy: the checkpoint folder."""
+        self.identity = weights_sha256(checkpoint.path)
 
     def reset(self) -> None:
         """Forget the queued actions and any history: a new episode, or a handback."""
@@ -159,3 +162,6 @@ class Policy:
             observation, self.policy, self.device, self.pre, self.post, False, task or None, None
         )
         return np.asarray(action.detach().cpu().numpy(), dtype=np.float32).reshape(-1)
+
+    def close(self) -> None:
+        """Nothing held outside this process (RemotePolicy's interface)."""

@@ -90,6 +90,10 @@ def checkpoint_from_contract(where: str, capabilities: Any) -> Checkpoint:
     )
 
 
+def _contract(capabilities: Any) -> tuple:
+    return (capabilities.features, capabilities.action_feature, capabilities.action_interval)
+
+
 def _client_classes() -> Any:
     try:
         from lerobot import inference, remote_inference
@@ -121,10 +125,12 @@ class RemotePolicy:
         (LeRobot's ProtocolError is a ValueError)."""
         self.where = f"{deployment}@{endpoint}"
         self.deployment, self.endpoint, self.timeout_s = deployment, endpoint, timeout_s
+        self._contract: tuple | None = None
+        """The first session's features, action and interval: a new session must match."""
         self.client = self._open()
         caps = self.client.capabilities
         self.checkpoint = checkpoint_from_contract(self.where, caps)
-        self._contract = (caps.features, caps.action_feature, caps.action_interval)
+        self._contract = _contract(caps)
         self.identity = str(self.client.artifact_identity)
         """The server's artifact identity: sha256 of the checkpoint's files and settings."""
         self._queue: list[np.ndarray] = []
@@ -145,9 +151,7 @@ class RemotePolicy:
         except Exception as exc:  # ConnectionError, TimeoutError, ProtocolError
             raise PolicyError(f"policy server {self.where}: {exc}") from exc
         caps = client.capabilities
-        if hasattr(self, "_contract") and self._contract != (
-            caps.features, caps.action_feature, caps.action_interval
-        ):  # fmt: skip
+        if self._contract is not None and self._contract != _contract(caps):
             client.close()
             raise PolicyError(f"policy server {self.where}: now serves another contract")
         idle = float(client.descriptor.get("limits", {}).get("idle_timeout_s", 10.0))

@@ -260,6 +260,13 @@ class Output:
         return "\n".join(self.lines)
 
 
+def run_input_process(launch: Path, sets: list[str], name: str = "policy"):
+    """The input process `name` of `launch`, run to its exit (stderr kept)."""
+    argv = [sys.executable, "-m", "teledemo.processes.input", "--config", str(launch),
+            "--name", name, *sets]  # fmt: skip
+    return subprocess.run(argv, capture_output=True, text=True, timeout=120)
+
+
 def spawn(argv: list[str]) -> subprocess.Popen:
     env = dict(os.environ, MUJOCO_GL="egl", PYTHONUNBUFFERED="1")
     return subprocess.Popen(

@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -28,7 +26,7 @@ from teledemo.schemas import (
     topics,
 )
 
-from .harness import RigUnderTest, cli, cli_argv, policy_rig_file, set_args
+from .harness import RigUnderTest, cli, cli_argv, policy_rig_file, run_input_process, set_args
 
 pytestmark = [pytest.mark.lerobot, pytest.mark.slow]
 
@@ -57,21 +55,7 @@ def test_a_checkpoint_the_rig_cannot_feed_is_refused_naming_what_is_missing(
     )
     sets = on_rig + set_args({"policy.policy.path": wanting, "policy.policy.wait_for_inputs_s": 5})
     try:
-        policy = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "teledemo.processes.input",
-                "--config",
-                str(with_policy),
-                "--name",
-                "policy",
-                *sets,
-            ],
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
+        policy = run_input_process(with_policy, sets)
     finally:
         sim.close()
     assert policy.returncode == 2, policy.stderr[-3000:]

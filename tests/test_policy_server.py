@@ -6,7 +6,6 @@ server, both ends say so plainly."""
 from __future__ import annotations
 
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +14,16 @@ import pytest
 from teledemo.common import lerobot_adapter
 
 from .conftest import free_port
-from .harness import Output, cli, cli_argv, policy_rig_file, set_args, spawn, stop_processes
+from .harness import (
+    Output,
+    cli,
+    cli_argv,
+    policy_rig_file,
+    run_input_process,
+    set_args,
+    spawn,
+    stop_processes,
+)
 from .test_policy_rig import PolicyRig
 
 pytestmark = [pytest.mark.lerobot, pytest.mark.slow]
@@ -133,11 +141,7 @@ def test_without_a_policy_server_both_ends_say_which_lerobot_has_one(
     assert "needs LeRobot 0.7 or newer" in serve.stderr and "Traceback" not in serve.stderr
     launch = policy_rig_file(tmp_path / "rig.yaml", ["policy"])
     sets = set_args({"rig.prefix": prefix, "zenoh": zenoh_loopback, "policy.policy.server": "x"})
-    device = subprocess.run(
-        [sys.executable, "-m", "teledemo.processes.input", "--config", str(launch),
-         "--name", "policy", *sets],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+    device = run_input_process(launch, sets)
     assert device.returncode == 2, device.stderr[-2000:]
     assert "policy.server needs LeRobot 0.7 or newer" in device.stderr
     assert "Traceback" not in device.stderr
@@ -150,11 +154,7 @@ def test_a_rig_naming_a_server_that_is_not_there_exits_naming_it(tmp_path, zenoh
     sets = set_args({"rig.prefix": prefix, "zenoh": zenoh_loopback,
                      "policy.policy.server": "tiny", "policy.policy.endpoint": endpoint,
                      "policy.policy.wait_for_inputs_s": 3})  # fmt: skip
-    device = subprocess.run(
-        [sys.executable, "-m", "teledemo.processes.input", "--config", str(launch),
-         "--name", "policy", *sets],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+    device = run_input_process(launch, sets)
     assert device.returncode == 2, device.stderr[-2000:]
     assert f"policy server tiny@{endpoint}: " in device.stderr
     assert "Traceback" not in device.stderr

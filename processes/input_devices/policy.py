@@ -237,7 +237,7 @@ class PolicyDevice:
         self.quit = False
         self.task = cfg.task or task
         self.publish_step = publish_step
-        remote = None
+        remote: policy_server.RemotePolicy | None = None
         if cfg.server:  # its contract (the features' names) comes from the server
             remote = policy_server.RemotePolicy(cfg.server, cfg.endpoint, cfg.wait_for_inputs_s)
             self.ckpt = remote.checkpoint
@@ -263,14 +263,7 @@ class PolicyDevice:
             if remote is not None:
                 remote.close()  # the server's one session, free for the next client
             raise
-        if remote is not None:
-            self.policy: lerobot_policy.Policy | policy_server.RemotePolicy = remote
-            self.source = remote.where
-            self.weights_sha256 = remote.identity
-        else:
-            self.policy = lerobot_policy.Policy(self.ckpt, cfg.torch_device)
-            self.source = str(self.ckpt.path.resolve())
-            self.weights_sha256 = lerobot_policy.weights_sha256(self.ckpt.path)
+        self.policy = remote or lerobot_policy.Policy(self.ckpt, cfg.torch_device)
         self.reset()
 
     def inputs(self) -> tuple[RobotState | None, SceneFrames | None, dict[str, CameraFrame]]:
@@ -366,8 +359,8 @@ class PolicyDevice:
             inference_ms=(done_ns - start_ns) / 1e6,
             observation_age_ms={t: (start_ns - s) / 1e6 for t, s in used.items()},
             action=np.asarray(action, dtype=np.float64),
-            checkpoint=self.source,
-            weights_sha256=self.weights_sha256,
+            checkpoint=self.policy.where,
+            weights_sha256=self.policy.identity,
         ))  # fmt: skip
         self.steps += 1
         return True
@@ -377,5 +370,4 @@ class PolicyDevice:
 
     def close(self) -> None:
         self.sm.close()
-        if isinstance(getattr(self, "policy", None), policy_server.RemotePolicy):
-            self.policy.close()  # the server's one session, free for the next client
+        self.policy.close()  # a policy server's one session, free for the next client
